@@ -1,0 +1,99 @@
+"""The paper's two safety checks, driven by a fake clock."""
+
+from __future__ import annotations
+
+import random
+
+import pytest
+
+from marmctl.server.safety import (
+    CommBreakWatchdog,
+    ReferenceRateMonitor,
+)
+
+
+def feed(monitor: ReferenceRateMonitor, period_s: float, count: int, start: float = 0.0):
+    trips = []
+    now = start
+    for _ in range(count):
+        trip = monitor.on_reference(now)
+        if trip is not None:
+            trips.append(trip)
+        now += period_s
+    return trips, now
+
+
+@pytest.mark.parametrize("rate_hz", [225.0, 300.0, 500.0])
+def test_allowed_rates_never_trip(rate_hz: float) -> None:
+    trips, _ = feed(ReferenceRateMonitor(window=100), 1.0 / rate_hz, 1000)
+    assert trips == []
+
+
+@pytest.mark.parametrize("rate_hz", [200.0, 600.0])
+def test_out_of_band_rate_trips_exactly_when_the_window_fills(rate_hz: float) -> None:
+    monitor = ReferenceRateMonitor(window=100)
+    now = 0.0
+    first_trip_at = None
+    for i in range(300):
+        if monitor.on_reference(now) is not None and first_trip_at is None:
+            first_trip_at = i
+        now += 1.0 / rate_hz
+    # Sample 0 opens the first interval: the window holds 100 intervals at sample 100.
+    assert first_trip_at == 100
+    assert monitor.mean_period_s == pytest.approx(1.0 / rate_hz)
+
+
+def test_jittered_500hz_stream_with_random_intervals_stays_in_band() -> None:
+    # Figure 7 of the paper: 2 ms samples drawn at random around the period.
+    rng = random.Random(7)
+    monitor = ReferenceRateMonitor(window=100)
+    now = 0.0
+    for _ in range(2000):
+        assert monitor.on_reference(now) is None
+        now += rng.uniform(0.0015, 0.0035)
+
+
+def test_short_burst_of_slow_samples_is_absorbed_by_the_window() -> None:
+    monitor = ReferenceRateMonitor(window=100)
+    _, now = feed(monitor, 0.003, 200)
+    trips, _ = feed(monitor, 0.008, 5, start=now)
+    assert trips == []
+
+
+def test_reset_forgets_the_window() -> None:
+    monitor = ReferenceRateMonitor(window=10)
+    feed(monitor, 0.01, 50)
+    monitor.reset()
+    assert monitor.samples == 0
+    assert monitor.mean_period_s is None
+    trips, _ = feed(monitor, 0.003, 50)
+    assert trips == []
+
+
+def test_window_size_is_validated() -> None:
+    with pytest.raises(ValueError, match="at least 2"):
+        ReferenceRateMonitor(window=1)
+
+
+def test_comm_break_trips_after_period_plus_threshold_once() -> None:
+    wd = CommBreakWatchdog(period_s=0.002, threshold_s=0.010)
+    assert wd.poll(0.0) is None  # disarmed: nothing expected
+    wd.arm(1.0)
+    assert wd.deadline() == pytest.approx(1.012)
+    assert wd.poll(1.0119) is None
+    trip = wd.poll(1.0121)
+    assert trip is not None
+    assert trip.silence_s == pytest.approx(0.0121)
+    assert "communication break" in trip.describe()
+    assert wd.poll(2.0) is None  # reported once, then disarmed
+    assert not wd.armed
+
+
+def test_references_keep_the_watchdog_quiet() -> None:
+    wd = CommBreakWatchdog(period_s=0.004)
+    wd.arm(0.0)
+    now = 0.0
+    for _ in range(1000):
+        now += 0.004
+        wd.on_reference(now)
+        assert wd.poll(now + 0.0139) is None
