@@ -1,0 +1,156 @@
+"""Run the emulated MARM bench in its own process, on a marmsim hub.
+
+``python -m slave_emulators --config configs/marm.yaml --port N [--state-dir D]`` starts a
+marmsim :class:`~slave_emulators.marmsim.Hub` on 127.0.0.1:N (N = 0 picks a free port),
+runs a realtime :class:`~slave_emulators.bench.Bench` on the hub's in-process bus and
+prints ONE line on stdout, once every node has booted::
+
+    marmsim ready: interface=marmsim channel=127.0.0.1:N fd=True
+
+Other processes join with ``can.Bus(interface="marmsim", channel="127.0.0.1:N", fd=True)``.
+Ctrl-C or SIGTERM stops the bench and the hub cleanly (exit status 0).
+
+Faults can be injected from stdin, one command per line (numbers in any Python base);
+each is answered on stdout by ``ok <command>`` or ``error: <why>``::
+
+    drop_node ID | restore_node ID | encoder_fault ID [0|1] | over_temperature ID DELTA
+    brake_fails ID [0|1] | sdo_timeout ID INDEX [SUB] | emcy ID CODE | clear_all | stop
+
+``stats`` answers ``stats {json}`` with the bench counters (SYNC answer time percentiles
+in microseconds included).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from types import FrameType
+
+from .bench import Bench
+from .marmsim import Hub
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "marm.yaml"
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m slave_emulators",
+        description="Emulated MARM bench (realtime) on a marmsim CAN FD hub.",
+        epilog="Fault injection on stdin, one command per line: drop_node ID, restore_node ID, "
+        "encoder_fault ID [0|1], over_temperature ID DELTA, brake_fails ID [0|1], "
+        "sdo_timeout ID INDEX [SUB], emcy ID CODE, clear_all, stats, stop.",
+    )
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="robot topology")
+    parser.add_argument("--host", default="127.0.0.1", help="hub address (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=0, help="hub TCP port (0: pick one)")
+    parser.add_argument("--state-dir", type=Path, default=None, help="stored parameters")
+    parser.add_argument(
+        "--period-ms", type=float, default=2.0, help="physics period in ms (default 2)"
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="log to stderr")
+    return parser
+
+
+def execute(bench: Bench, line: str) -> str:
+    """Run one fault-injection command line; return the reply line."""
+    words = line.split()
+    if not words:
+        return ""
+    name, args = words[0], words[1:]
+    faults = bench.faults
+    if name == "stats":
+        return "stats " + json.dumps(bench.stats())
+    try:
+        numbers = [float(a) if "." in a else int(a, 0) for a in args]
+        if name == "clear_all" and not numbers:
+            faults.clear_all()
+        elif name in ("drop_node", "restore_node") and len(numbers) == 1:
+            getattr(faults, name)(int(numbers[0]))
+        elif name in ("encoder_fault", "brake_fails") and len(numbers) in (1, 2):
+            active = bool(numbers[1]) if len(numbers) == 2 else True
+            getattr(faults, name)(int(numbers[0]), active)
+        elif name == "over_temperature" and len(numbers) == 2:
+            faults.over_temperature(int(numbers[0]), float(numbers[1]))
+        elif name == "sdo_timeout" and len(numbers) in (2, 3):
+            sub = int(numbers[2]) if len(numbers) == 3 else None
+            faults.sdo_timeout(int(numbers[0]), int(numbers[1]), sub)
+        elif name == "emcy" and len(numbers) == 2:
+            faults.emcy(int(numbers[0]), int(numbers[1]))
+        else:
+            return f"error: unknown command or wrong arguments: {line.strip()}"
+    except (KeyError, ValueError) as exc:
+        return f"error: {exc}"
+    return f"ok {line.strip()}"
+
+
+def _read_commands(bench: Bench, stop: threading.Event) -> None:
+    for line in sys.stdin:
+        if line.strip() == "stop":
+            stop.set()
+            return
+        reply = execute(bench, line)
+        if reply:
+            print(reply, flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        stream=sys.stderr,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+    stop = threading.Event()
+
+    def _on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    try:
+        hub = Hub(host=args.host, port=args.port)
+        hub.start()
+    except OSError as exc:
+        print(
+            f"error: cannot start the marmsim hub on {args.host}:{args.port}: {exc}",
+            file=sys.stderr,
+        )
+        return 1
+    bus = hub.local_bus()
+    try:
+        bench = Bench(
+            args.config,
+            bus,
+            mode="realtime",
+            state_dir=args.state_dir,
+            period_s=args.period_ms / 1000.0,
+            realtime_priority=True,
+        )
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        bus.shutdown()
+        hub.stop()
+        return 1
+    try:
+        bench.start()
+        gc.freeze()  # the long-lived heap (model, dictionaries) leaves the GC's scans
+        print(f"marmsim ready: interface=marmsim channel={hub.address} fd=True", flush=True)
+        threading.Thread(target=_read_commands, args=(bench, stop), daemon=True).start()
+        while not stop.wait(0.5):
+            pass
+    finally:
+        bench.stop()
+        bus.shutdown()
+        hub.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

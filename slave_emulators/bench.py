@@ -1,0 +1,472 @@
+"""The emulated MARM bench: all slaves of the robot on ONE python-can bus.
+
+Theory of operation
+-------------------
+One :class:`Bench` owns the shared :class:`RobotPhysics` and one :class:`Slave` per node
+of the topology (18 drives, 3 FT6, the IMU, the power board), all served from a single
+``can.BusABC`` (never one bus per slave: each extra receiver costs a deep copy per frame
+on the ``virtual`` interface). Threads:
+
+* **receive** - the only reader of the bus (optionally SCHED_FIFO); dispatches by
+  COB-ID: 0x000 NMT, the SYNC COB-ID, 0x600 + id SDO requests, the RPDO COB-IDs of the
+  nodes (re-routed whenever a node recompiles its PDOs). Everything else is ignored.
+* **timer** - heartbeats by wall clock (both modes) and the SDO transfer timeout.
+* **physics** (realtime mode only) - advances the physics with wall-clock time.
+
+At a SYNC the bench first samples and sends every node's TPDOs (one batch: the inputs
+latched at the SYNC, so the answer is fast), then writes the RPDO data received before
+the SYNC to the objects (the outputs actuated at the SYNC). Then:
+
+* **lockstep**: every node hands its demand to the physics, the physics advances by the
+  drives' communication cycle period (0x1006, µs), every node reads it back. Physics time
+  moves ONLY on SYNC, so the same frame sequence gives bit-identical TPDOs whatever the
+  wall clock does (brake timings are simulated time too).
+* **realtime**: the physics thread steps every ``period_s`` (absolute deadlines,
+  ``dt`` = measured elapsed time clamped to ``2 * period_s``) whether or not SYNCs come;
+  when the SYNC comes at the physics rate, the steps are phase-locked half a period
+  after it, out of the SYNC -> TPDO window. Drives whose master stopped sending SYNC for
+  > 100 ms react per 0x6007.
+
+Two locks, always taken in this order: ``bench.lock`` guards every object store (each
+frame is handled under it), ``bench.physics_lock`` guards the physics. Nodes touch the
+physics only in ``control()`` / ``measure()``, which run under both; the realtime step
+itself holds only the physics lock, so a SYNC is answered while the physics computes.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import logging
+import os
+import statistics
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Literal
+
+import can
+
+from .drive import DriveSlave
+from .faults import FaultInjector
+from .nmt import NmtState
+from .persistence import ParameterStorage
+from .physics import ActuatorParams, RobotPhysics
+from .sensors import Ft6Slave, ImuSlave, PowerBoardSlave
+from .slave import Slave
+from .topology import NodeSpec, Topology, load_topology
+
+LOG = logging.getLogger(__name__)
+
+Mode = Literal["lockstep", "realtime"]
+
+#: Default realtime physics period and the default cycle if 0x1006 reads 0.
+DEFAULT_PERIOD_S = 0.002
+
+
+@dataclass
+class BenchCounters:
+    """What the bench has done since :meth:`Bench.start`."""
+
+    frames_received: int = 0
+    syncs: int = 0
+    tpdos_sent: int = 0
+    rpdos_received: int = 0
+    sdo_requests: int = 0
+    nmt_commands: int = 0
+    frames_sent: int = 0
+    send_errors: int = 0
+    physics_steps: int = 0
+    late_steps: int = 0
+    #: Time from picking up a SYNC to the last of its TPDOs handed to the bus (s).
+    sync_response_s: collections.deque[float] = field(
+        default_factory=lambda: collections.deque(maxlen=20000)
+    )
+
+    def sync_response_percentiles(self) -> dict[str, float]:
+        """p50/p99/max of :attr:`sync_response_s` in microseconds (empty if no SYNC)."""
+        samples = sorted(self.sync_response_s)
+        if not samples:
+            return {}
+        p99 = samples[min(len(samples) - 1, int(len(samples) * 0.99))]
+        return {
+            "p50_us": statistics.median(samples) * 1e6,
+            "p99_us": p99 * 1e6,
+            "max_us": samples[-1] * 1e6,
+        }
+
+
+def build_physics(topology: Topology) -> RobotPhysics:
+    """The robot physics for ``topology`` (URDF + actuator table + simulation settings)."""
+    joint_ids = topology.joint_ids
+    actuators = {
+        jid: ActuatorParams.from_mapping(topology.actuators[jid % 10]) for jid in joint_ids
+    }
+    sim = topology.simulation
+    return RobotPhysics(
+        topology.urdf_path,
+        joint_ids,
+        actuators,
+        substeps_per_cycle=sim.substeps_per_cycle,
+        brake_release_time_s=sim.brake_release_time_s,
+        brake_engage_time_s=sim.brake_engage_time_s,
+        ambient_temperature_degC=sim.ambient_temperature_degC,
+    )
+
+
+def _try_realtime_priority(priority: int) -> None:
+    """SCHED_FIFO for the calling thread if the OS allows it; silently nothing otherwise.
+
+    Only for threads that block between short bursts of work (never a spinning loop).
+    """
+    with contextlib.suppress(AttributeError, OSError, PermissionError):
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+
+
+class Bench:
+    """All emulated slaves of the robot on one bus.
+
+    :param config_path: the robot topology (``configs/marm.yaml``).
+    :param bus: the one bus the slaves share (``virtual`` in process, ``hub.local_bus()``).
+    :param mode: ``"lockstep"`` (physics advances only on SYNC) or ``"realtime"``.
+    :param state_dir: where stored parameters live (``None``: in memory).
+    :param physics: use this physics instead of building one from the topology.
+    :param period_s: realtime physics period.
+    :param sdo_timeout_s: a segmented SDO transfer idle this long is aborted.
+    :param realtime_priority: in realtime mode, try SCHED_FIFO for the receive and physics
+        threads. Only for a process of its own (``python -m slave_emulators``): with other
+        Python threads in the process, FIFO threads waiting for the GIL invert priorities.
+    """
+
+    def __init__(
+        self,
+        config_path: Path,
+        bus: can.BusABC,
+        *,
+        mode: Mode,
+        state_dir: Path | None = None,
+        physics: RobotPhysics | None = None,
+        period_s: float = DEFAULT_PERIOD_S,
+        sdo_timeout_s: float = 1.0,
+        realtime_priority: bool = False,
+    ) -> None:
+        if mode not in ("lockstep", "realtime"):
+            raise ValueError(f"mode must be 'lockstep' or 'realtime', not {mode!r}")
+        self.topology = load_topology(Path(config_path))
+        self.bus = bus
+        self.mode: Mode = mode
+        self.period_s = period_s
+        self._fifo = realtime_priority and mode == "realtime"
+        self.lock = threading.RLock()
+        self.physics_lock = threading.RLock()
+        self.physics = physics if physics is not None else build_physics(self.topology)
+        self.storage = ParameterStorage(state_dir)
+        self.counters = BenchCounters()
+        self._send_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._started = False
+        self._last_sync: float | None = None
+        self._sync_period: float | None = None  # running estimate of the SYNC interval
+        self.nodes: dict[int, Slave] = {}
+        for spec in sorted(self.topology.nodes, key=lambda n: n.node_id):
+            self.nodes[spec.node_id] = self._make_node(spec, sdo_timeout_s)
+        self._slaves: tuple[Slave, ...] = tuple(self.nodes.values())
+        self._drives: tuple[DriveSlave, ...] = tuple(
+            n for n in self._slaves if isinstance(n, DriveSlave)
+        )
+        self._rpdo_routes: dict[int, Slave] = {}
+        for node in self._slaves:
+            node.on_pdo_config_changed = self._reroute
+        self.faults = FaultInjector(self)
+
+    def _make_node(self, spec: NodeSpec, sdo_timeout_s: float) -> Slave:
+        common: dict[str, Any] = {
+            "lock": self.lock,
+            "transmit": self._transmit,
+            "storage": self.storage,
+            "sdo_timeout_s": sdo_timeout_s,
+        }
+        if spec.device_class == "drive":
+            actuator_cfg = self.topology.actuators.get(spec.node_id % 10)
+            return DriveSlave(
+                spec,
+                physics=self.physics,
+                actuator=ActuatorParams.from_mapping(actuator_cfg) if actuator_cfg else None,
+                brake_release_time_s=self.topology.simulation.brake_release_time_s,
+                **common,
+            )
+        if spec.device_class == "ft6":
+            return Ft6Slave(spec, physics=self.physics, **common)
+        if spec.device_class == "imu":
+            return ImuSlave(spec, physics=self.physics, **common)
+        if spec.device_class == "power_board":
+            return PowerBoardSlave(spec, physics=self.physics, **common)
+        return Slave(spec, **common)
+
+    # ------------------------------------------------------------------ life cycle
+    def start(self) -> Bench:
+        """Start the threads and boot every node (boot-up messages, then heartbeats)."""
+        if self._started:
+            return self
+        self._started = True
+        self._stop.clear()
+        self._spawn(self._receive_loop, "bench-rx")
+        with self.lock, self.physics_lock:
+            for node in self._slaves:
+                node.boot()
+        self._spawn(self._timer_loop, "bench-timer")
+        if self.mode == "realtime":
+            self._spawn(self._physics_loop, "bench-physics")
+        return self
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop the threads (the bus stays open: it belongs to the caller)."""
+        if not self._started:
+            return
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(timeout)
+        self._threads.clear()
+        self._started = False
+
+    def __enter__(self) -> Bench:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
+
+    def _spawn(self, target: Callable[[], None], name: str) -> None:
+        thread = threading.Thread(target=target, name=name, daemon=True)
+        thread.start()
+        self._threads.append(thread)
+
+    # ------------------------------------------------------------------ bus
+    def _transmit(self, messages: Sequence[can.Message]) -> None:
+        if not messages:
+            return
+        bus = self.bus
+        try:
+            with self._send_lock:
+                send_batch = getattr(bus, "send_batch", None)
+                if send_batch is not None and len(messages) > 1:
+                    send_batch(list(messages))
+                else:
+                    for message in messages:
+                        bus.send(message, timeout=0.1)
+            self.counters.frames_sent += len(messages)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.counters.send_errors += 1
+            LOG.debug("bench send failed: %s", exc)
+
+    def _reroute(self, node: Slave) -> None:
+        routes = {cob: n for cob, n in self._rpdo_routes.items() if n is not node}
+        for cob in node.pdo.rpdos:
+            routes[cob] = node
+        self._rpdo_routes = routes
+
+    def _receive_loop(self) -> None:
+        if self._fifo:
+            _try_realtime_priority(20)
+        bus = self.bus
+        sync_cob = self.topology.sync_cob_id
+        nodes = self.nodes
+        counters = self.counters
+        while not self._stop.is_set():
+            try:
+                message = bus.recv(timeout=0.05)
+            except (can.CanError, OSError, ValueError):
+                if self._stop.is_set():
+                    return
+                time.sleep(0.01)
+                continue
+            if message is None:
+                continue
+            if message.is_error_frame or message.is_remote_frame or message.is_extended_id:
+                continue
+            counters.frames_received += 1
+            cob = message.arbitration_id
+            try:
+                if cob == sync_cob:
+                    self._on_sync()
+                elif cob == 0x000:
+                    self._on_nmt(bytes(message.data))
+                elif 0x600 < cob < 0x680:
+                    node = nodes.get(cob - 0x600)
+                    if node is not None:
+                        counters.sdo_requests += 1
+                        with self.lock:
+                            node.on_sdo(bytes(message.data))
+                else:
+                    target = self._rpdo_routes.get(cob)
+                    if target is not None:
+                        counters.rpdos_received += 1
+                        with self.lock:
+                            target.on_rpdo(cob, bytes(message.data))
+            except Exception:  # a bad frame must not kill the bench
+                LOG.exception("bench: error handling frame 0x%03X", cob)
+
+    def _on_nmt(self, data: bytes) -> None:
+        if len(data) < 2:
+            return
+        self.counters.nmt_commands += 1
+        command, target = data[0], data[1]
+        with self.lock, self.physics_lock:  # a reset node restarts the application
+            if target == 0:
+                for node in self._slaves:
+                    node.on_nmt(command)
+            elif target in self.nodes:
+                self.nodes[target].on_nmt(command)
+
+    def _on_sync(self) -> None:
+        started = time.perf_counter()
+        picked_up = time.monotonic()
+        self._track_sync(picked_up)
+        counters = self.counters
+        counters.syncs += 1
+        frames: list[can.Message] = []
+        with self.lock:
+            for node in self._slaves:
+                if node.nmt_state is NmtState.OPERATIONAL:
+                    frames.extend(node.sample_tpdos())
+        self._transmit(frames)
+        counters.tpdos_sent += len(frames)
+        counters.sync_response_s.append(time.perf_counter() - started)
+        with self.lock:
+            for node in self._slaves:
+                node.apply_rpdos()
+                node.on_sync()
+            if self.mode == "lockstep":
+                with self.physics_lock:
+                    self._control()
+                    self.physics.step(self.cycle_period_s)
+                    self._measure()
+
+    def _track_sync(self, now: float) -> None:
+        last = self._last_sync
+        self._last_sync = now
+        if last is None:
+            return
+        interval = now - last
+        if interval > 4 * self.period_s:
+            self._sync_period = None
+        elif self._sync_period is None:
+            self._sync_period = interval
+        else:
+            self._sync_period += 0.1 * (interval - self._sync_period)
+
+    def _phase_locked(self, deadline: float, now: float) -> float:
+        """Move the next physics deadline to mid-way between two SYNCs.
+
+        When the master's SYNC period is the physics period, stepping half a period after
+        each SYNC keeps the physics (which holds the GIL for a few hundred µs) out of the
+        SYNC -> TPDO window. The correction is at most a quarter period per cycle; ``dt``
+        stays the measured elapsed time, so physics time still follows the wall clock.
+        """
+        last, sync_period, period = self._last_sync, self._sync_period, self.period_s
+        if last is None or sync_period is None or now - last > 2 * sync_period:
+            return deadline
+        if abs(sync_period - period) > 0.1 * period:
+            return deadline
+        error = 0.5 * sync_period - (deadline - last) % sync_period
+        return deadline + max(-0.25 * period, min(0.25 * period, error))
+
+    @property
+    def cycle_period_s(self) -> float:
+        """The drives' communication cycle period (0x1006 of the first drive), seconds."""
+        for node in self._drives:
+            micros = int(node.store.get((0x1006, 0)))
+            if micros > 0:
+                return micros / 1e6
+            break
+        return DEFAULT_PERIOD_S
+
+    def _control(self) -> None:
+        """Every node hands its demand to the physics (both locks held)."""
+        for node in self._slaves:
+            node.control()
+
+    def _measure(self) -> None:
+        """Every node reads the physics back (both locks held)."""
+        for node in self._slaves:
+            node.measure()
+        self.counters.physics_steps += 1
+
+    # ------------------------------------------------------------------ threads
+    def _timer_loop(self) -> None:
+        while not self._stop.is_set():
+            now = time.monotonic()
+            wake = now + 0.05
+            frames: list[can.Message] = []
+            with self.lock:
+                for node in self._slaves:
+                    due, out = node.poll(now)
+                    wake = min(wake, due)
+                    frames.extend(out)
+            self._transmit(frames)
+            self._stop.wait(max(0.0005, wake - time.monotonic()))
+
+    def _physics_loop(self) -> None:
+        if self._fifo:
+            _try_realtime_priority(10)
+        period = self.period_s
+        last = time.monotonic()
+        deadline = last + period
+        while not self._stop.is_set():
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            now = time.monotonic()
+            if now - deadline > 2 * period:
+                self.counters.late_steps += 1
+                deadline = now + period
+            else:
+                deadline = self._phase_locked(deadline + period, now)
+            dt = min(max(now - last, 0.0), 2 * period)
+            last = now
+            if dt <= 0.0:
+                continue
+            with self.lock, self.physics_lock:
+                self._control()
+            with self.physics_lock:
+                self.physics.step(dt)
+            with self.lock, self.physics_lock:
+                self._measure()
+                last_sync = self._last_sync
+                if last_sync is not None:
+                    since = now - last_sync
+                    for drive in self._drives:
+                        drive.check_master(since)
+
+    # ------------------------------------------------------------------ helpers
+    def stats(self) -> dict[str, object]:
+        """The counters as plain data (for logs, ``--json`` and the ``stats`` command)."""
+        c = self.counters
+        return {
+            "mode": self.mode,
+            "physics_time_s": self.physics.time_s,
+            "frames_received": c.frames_received,
+            "frames_sent": c.frames_sent,
+            "send_errors": c.send_errors,
+            "syncs": c.syncs,
+            "tpdos_sent": c.tpdos_sent,
+            "rpdos_received": c.rpdos_received,
+            "sdo_requests": c.sdo_requests,
+            "nmt_commands": c.nmt_commands,
+            "physics_steps": c.physics_steps,
+            "late_steps": c.late_steps,
+            "sync_response": c.sync_response_percentiles(),
+            "faults": self.faults.active(),
+        }
+
+    def node_ids(self, device_class: str | None = None) -> list[int]:
+        """Node ids on the bench (optionally of one class)."""
+        return [n.node_id for n in self._slaves if device_class in (None, n.device_class)]

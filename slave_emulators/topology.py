@@ -1,0 +1,117 @@
+"""Minimal loader of the robot topology (``configs/marm.yaml``) for the emulated bench.
+
+Only what the bench needs: the nodes (id, device class, name, EDS path resolved relative
+to the YAML file), the URDF path, the raw actuator table and the simulation settings.
+The marmctl side has its own, fuller loader; the two only share the file.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+DEVICE_CLASSES = ("drive", "ft6", "imu", "power_board")
+
+
+class TopologyError(ValueError):
+    """The topology file is missing something the bench needs."""
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One node of the bus."""
+
+    node_id: int
+    device_class: str
+    name: str
+    eds_path: Path
+
+
+@dataclass(frozen=True)
+class SimulationSpec:
+    """The ``simulation`` section."""
+
+    substeps_per_cycle: int = 4
+    brake_release_time_s: float = 0.06
+    brake_engage_time_s: float = 0.04
+    ambient_temperature_degC: float = 25.0
+
+
+@dataclass(frozen=True)
+class Topology:
+    """What the bench reads from the robot config."""
+
+    path: Path
+    robot_name: str
+    urdf_path: Path
+    nodes: tuple[NodeSpec, ...]
+    actuators: Mapping[int, Mapping[str, Any]] = field(default_factory=dict)
+    simulation: SimulationSpec = field(default_factory=SimulationSpec)
+    sync_cob_id: int = 0x80
+
+    def nodes_of(self, device_class: str) -> list[NodeSpec]:
+        """The nodes of one device class, in file order."""
+        return [n for n in self.nodes if n.device_class == device_class]
+
+    @property
+    def joint_ids(self) -> list[int]:
+        """Node ids of the drives (= joint ids)."""
+        return [n.node_id for n in self.nodes_of("drive")]
+
+
+def load_topology(path: Path) -> Topology:
+    """Read ``path`` (YAML).
+
+    :raises TopologyError: on a missing section, a bad node entry or a duplicate id.
+    :raises OSError: if the file cannot be read.
+    """
+    path = Path(path).resolve()
+    data = yaml.safe_load(path.read_text())
+    if not isinstance(data, Mapping):
+        raise TopologyError(f"{path}: not a YAML mapping")
+    base = path.parent
+    try:
+        robot = data["robot"]
+        urdf = base / str(robot["urdf"])
+        raw_nodes = data["nodes"]
+    except (KeyError, TypeError) as exc:
+        raise TopologyError(f"{path}: missing {exc}") from None
+    nodes: list[NodeSpec] = []
+    seen: set[int] = set()
+    for entry in raw_nodes:
+        try:
+            node_id = int(entry["id"])
+            device_class = str(entry["class"])
+            eds = base / str(entry["eds"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise TopologyError(f"{path}: bad node entry {entry!r}: {exc}") from None
+        if not 1 <= node_id <= 127:
+            raise TopologyError(f"{path}: node id {node_id} outside 1..127")
+        if node_id in seen:
+            raise TopologyError(f"{path}: duplicate node id {node_id}")
+        if device_class not in DEVICE_CLASSES:
+            raise TopologyError(f"{path}: node {node_id}: unknown class {device_class!r}")
+        seen.add(node_id)
+        nodes.append(NodeSpec(node_id, device_class, str(entry.get("name", node_id)), eds))
+    sim = data.get("simulation") or {}
+    simulation = SimulationSpec(
+        substeps_per_cycle=int(sim.get("substeps_per_cycle", 4)),
+        brake_release_time_s=float(sim.get("brake_release_time_ms", 60)) / 1000.0,
+        brake_engage_time_s=float(sim.get("brake_engage_time_ms", 40)) / 1000.0,
+        ambient_temperature_degC=float(sim.get("ambient_temperature_degC", 25.0)),
+    )
+    actuators = {int(k): dict(v) for k, v in (data.get("actuators") or {}).items()}
+    bus = data.get("bus") or {}
+    return Topology(
+        path=path,
+        robot_name=str(robot.get("name", "robot")),
+        urdf_path=urdf,
+        nodes=tuple(nodes),
+        actuators=actuators,
+        simulation=simulation,
+        sync_cob_id=int(bus.get("sync_cob_id", 0x80)),
+    )
