@@ -1,0 +1,162 @@
+"""The realtime simulator in its own process, as a context manager.
+
+``SimProcess`` runs ``python -m slave_emulators`` (the emulated MARM on a marmsim bus
+hub) as a child process, waits for its ready line and stops it on exit, leaving no
+process behind. It talks to the emulator only through the process boundary — the bus
+and the fault-injection lines on stdin — so marmctl never imports the emulator here.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+from types import TracebackType
+
+from marmctl.errors import MarmError
+
+_READY = re.compile(r"marmsim ready: interface=marmsim channel=(\S+) fd=(\w+)")
+
+
+class SimulatorError(MarmError):
+    """The simulator process did not start, or died."""
+
+
+class SimProcess:
+    """A realtime emulated MARM in a child process.
+
+    :param config_path: robot topology (default: the emulator's own default).
+    :param port: marmsim hub TCP port on 127.0.0.1 (0 = pick a free one).
+    :param state_dir: where the emulated nodes store parameters.
+    :param startup_timeout_s: how long to wait for the ready line.
+    """
+
+    def __init__(
+        self,
+        config_path: Path | None = None,
+        port: int = 0,
+        state_dir: Path | None = None,
+        startup_timeout_s: float = 30.0,
+    ) -> None:
+        self.config_path = config_path
+        self.port = port
+        self.state_dir = state_dir
+        self.startup_timeout_s = startup_timeout_s
+        self.channel = ""
+        self._proc: subprocess.Popen[str] | None = None
+        self._lines: queue.Queue[str] = queue.Queue()
+        self._reader: threading.Thread | None = None
+
+    def start(self) -> SimProcess:
+        """Start the child and wait until every emulated node has booted.
+
+        :raises SimulatorError: the process exited or stayed silent.
+        """
+        cmd = [sys.executable, "-m", "slave_emulators", "--port", str(self.port)]
+        if self.config_path is not None:
+            cmd += ["--config", str(self.config_path)]
+        if self.state_dir is not None:
+            cmd += ["--state-dir", str(self.state_dir)]
+        self._proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            bufsize=1,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        self._reader = threading.Thread(target=self._read_stdout, daemon=True)
+        self._reader.start()
+        while True:
+            try:
+                line = self._lines.get(timeout=self.startup_timeout_s)
+            except queue.Empty:
+                self.stop()
+                raise SimulatorError(
+                    f"the simulator printed no ready line within {self.startup_timeout_s:.0f} s"
+                ) from None
+            if line == "":  # EOF: the child died
+                err = self._stderr_tail()
+                self.stop()
+                raise SimulatorError(f"the simulator exited during start-up: {err}")
+            match = _READY.search(line)
+            if match:
+                self.channel = match.group(1)
+                return self
+
+    def _read_stdout(self) -> None:
+        assert self._proc is not None and self._proc.stdout is not None
+        for line in self._proc.stdout:
+            self._lines.put(line.rstrip("\n"))
+        self._lines.put("")
+
+    def _stderr_tail(self) -> str:
+        if self._proc is None or self._proc.stderr is None:
+            return "no output"
+        with contextlib.suppress(Exception):
+            self._proc.wait(timeout=2)
+            return (self._proc.stderr.read() or "").strip()[-2000:] or "no output"
+        return "no output"
+
+    @property
+    def bus_kwargs(self) -> dict[str, object]:
+        """python-can parameters to join the simulated bus."""
+        return {"interface": "marmsim", "channel": self.channel, "fd": True}
+
+    @property
+    def bus_spec(self) -> str:
+        """The ``--bus`` argument of ``marmctl server`` for this simulator."""
+        return f"marmsim:{self.channel}"
+
+    def inject(self, command: str, timeout_s: float = 5.0) -> str:
+        """Send one fault-injection line (``drop_node 12``) and return the reply line.
+
+        :raises SimulatorError: not running, no reply, or the emulator refused it.
+        """
+        proc = self._proc
+        if proc is None or proc.stdin is None or proc.poll() is not None:
+            raise SimulatorError("the simulator is not running")
+        proc.stdin.write(command.strip() + "\n")
+        proc.stdin.flush()
+        try:
+            reply = self._lines.get(timeout=timeout_s)
+        except queue.Empty:
+            raise SimulatorError(f"no reply to {command!r} within {timeout_s} s") from None
+        if reply.startswith("error"):
+            raise SimulatorError(f"the simulator refused {command!r}: {reply}")
+        return reply
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """Stop the child (SIGTERM, then SIGKILL) and reap it."""
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=timeout_s)
+        for stream in (proc.stdin, proc.stdout, proc.stderr):
+            with contextlib.suppress(Exception):
+                if stream is not None:
+                    stream.close()
+
+    def __enter__(self) -> SimProcess:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
