@@ -1,0 +1,1120 @@
+"""Sans-IO sessions of the MARM protocol: no sockets, threads or clocks.
+
+Theory of operation
+-------------------
+Both sessions take bytes and the caller's ``now`` (seconds, monotonic) and return what
+happened (event objects) and what to send (``bytes`` for the client, :class:`Datagram`
+for the server, which talks to several peers). ``next_deadline()`` says when ``poll(now)``
+must be called next; tests drive them with a fake clock and a lossy fake link.
+
+Client (:class:`ClientSession`). ``request(body, now)`` checks the client table
+(:data:`~marmctl.protocol.states.CLIENT_TABLE`), gives the request the next sequence
+number and remembers it with a deadline (1 s by default; START_MOTORS +1 s per 10
+motors). ``poll`` retransmits the SAME bytes when the deadline passes, up to 3
+attempts, then emits :class:`CommandFailed` with a :class:`~marmctl.errors.CommandTimeout`.
+A reply is matched by the sequence number it names (``re``); a reply to nothing pending
+(late, duplicate) is counted and dropped. An ACK fires the command's event in the client
+table; a NACK becomes :class:`CommandFailed` with the typed error (CommandRejected with
+status, reason and server state; SdoAbortError; SafetyStop). References are streamed
+with ``send_references`` (no reply) and move the state at once (MULTI_REF -> MOTORS_
+CONTROLLED, LAST_REF -> MOTORS_STARTED). Every SERVER_STATUS re-arms the not-alive timer:
+after 1.5 s without one the client goes NOT_ALIVE (:class:`NotAlive`) and leaves it when
+a status arrives again (:class:`Alive`). A status also synchronises the client with the
+server (a safety stop, a lost ACK) once it is *current*: it has seen the client's last
+state-changing message (``status.rx_seq >= that seq``) or that message is older than
+``sync_grace_s`` (it may have been lost).
+
+Server (:class:`ServerSession`). One controlling client at a time; anyone else gets a
+NACK (BUSY for a CONNECT, NOT_CONTROLLER otherwise). Per peer, a bounded reply cache
+maps the request's sequence number to the reply bytes: a retried request (same seq, same
+bytes) is answered from the cache and the handler is NOT called again; while the first
+copy is still being handled, retries are dropped. Before dispatching, the session checks
+the server table (:data:`~marmctl.protocol.states.SERVER_TABLE`): a command in the wrong
+state gets NACK WRONG_STATE naming the current state and the states where it is allowed,
+and changes nothing. What a command does to the robot is the injected
+:class:`CommandHandler`'s business; it may answer at once or later through
+:meth:`ServerSession.complete` (brakes: ACK once the brake status confirms). The state
+moves only on ACK. References are applied only from the controller, in the right state,
+and only when newer than the last applied one (a reordered older reference is stale).
+"""
+
+from __future__ import annotations
+
+import math
+import secrets
+from collections import OrderedDict
+from collections.abc import Callable, Hashable
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple, Protocol
+
+from marmctl.errors import (
+    CommandError,
+    CommandRejected,
+    CommandTimeout,
+    MessageError,
+    NotAliveError,
+    RemoteProtocolError,
+    SafetyStop,
+    SdoAbortError,
+)
+from marmctl.protocol.codec import Authenticator, Codec, DecodeStats, Limits, RejectCategory
+from marmctl.protocol.messages import (
+    PERIOD_MAX_S,
+    PERIOD_MIN_S,
+    PROTOCOL_VERSION,
+    Connect,
+    ConnectReply,
+    Ft6Status,
+    ImuStatus,
+    MessageType,
+    MotorStatus,
+    PingReply,
+    PowerStatus,
+    RefFlag,
+    Reply,
+    RequestBody,
+    Role,
+    SafetyAction,
+    SafetyCause,
+    SafetyEvent,
+    SdoReadReply,
+    SdoWriteReply,
+    ServerStatus,
+    SetMotorRefs,
+    SetPeriod,
+    StartMotors,
+    Status,
+    StatusFigures,
+    StreamBody,
+)
+from marmctl.protocol.states import (
+    CLIENT_TABLE,
+    SERVER_TABLE,
+    ClientEvent,
+    ClientState,
+    ServerEvent,
+    ServerState,
+    allowed_states,
+    client_state_for,
+    sync_event_for,
+    transition,
+)
+
+__all__ = [
+    "Alive",
+    "ClientConnected",
+    "ClientDisconnected",
+    "ClientSession",
+    "CommandFailed",
+    "CommandHandler",
+    "CommandRequest",
+    "CommandResult",
+    "Datagram",
+    "Event",
+    "NotAlive",
+    "QuitRequested",
+    "Rejected",
+    "ReplyReceived",
+    "SafetyEventReceived",
+    "Sent",
+    "ServerSession",
+    "StateChanged",
+    "StatusReceived",
+    "TelemetryReceived",
+    "seq_after",
+]
+
+Peer = Hashable
+_MAX_SEQ = 0xFFFF_FFFF
+
+
+def seq_after(a: int, b: int | None) -> bool:
+    """``a`` is later than ``b`` in 32-bit serial-number arithmetic (RFC 1982), so
+    comparisons survive the wrap from 2^32-1 to 1; anything is later than ``None``."""
+    return b is None or 0 < ((a - b) & _MAX_SEQ) < 0x8000_0000
+
+
+# --- events ------------------------------------------------------------------------
+
+
+class Event:
+    """Base class of everything the sessions report."""
+
+
+@dataclass(frozen=True)
+class StateChanged(Event):
+    """The session's state machine moved."""
+
+    old: ClientState | ServerState
+    new: ClientState | ServerState
+    event: ClientEvent | ServerEvent
+
+
+@dataclass(frozen=True)
+class Rejected(Event):
+    """Bytes or a message were rejected (already counted in the session's stats)."""
+
+    category: RejectCategory
+    detail: str
+    peer: Peer | None = None
+
+
+@dataclass(frozen=True)
+class ReplyReceived(Event):
+    """A command was ACKed. ``rtt_s`` is measured from the last transmission."""
+
+    seq: int
+    cmd: MessageType
+    reply: Reply
+    rtt_s: float
+    attempts: int
+
+
+@dataclass(frozen=True)
+class CommandFailed(Event):
+    """A command failed: NACK, timeout after every attempt, ... (``error`` is typed)."""
+
+    seq: int
+    cmd: MessageType
+    error: CommandError
+    reply: Reply | None = None  #: the NACK, when there was one (SDO results are in it)
+
+
+@dataclass(frozen=True)
+class StatusReceived(Event):
+    """A SERVER_STATUS arrived."""
+
+    status: ServerStatus
+    seq: int
+    timestamp_s: float
+
+
+@dataclass(frozen=True)
+class TelemetryReceived(Event):
+    """A MOTOR/FT6/IMU/POWER status arrived."""
+
+    body: MotorStatus | Ft6Status | ImuStatus | PowerStatus
+    seq: int
+    timestamp_s: float
+
+
+@dataclass(frozen=True)
+class SafetyEventReceived(Event):
+    """A SAFETY_EVENT arrived."""
+
+    event: SafetyEvent
+    seq: int
+    timestamp_s: float
+
+
+@dataclass(frozen=True)
+class NotAlive(Event):
+    """No server status for ``silent_s``: the client is NOT_ALIVE."""
+
+    silent_s: float
+
+
+@dataclass(frozen=True)
+class Alive(Event):
+    """Server status resumed; the client follows the server's state."""
+
+    server_state: ServerState
+
+
+@dataclass(frozen=True)
+class ClientConnected(Event):
+    """(server) A controlling client connected."""
+
+    peer: Peer
+    session_id: int
+    client_name: str
+
+
+@dataclass(frozen=True)
+class ClientDisconnected(Event):
+    """(server) The controlling client's session ended."""
+
+    peer: Peer
+    session_id: int
+    reason: str
+
+
+@dataclass(frozen=True)
+class QuitRequested(Event):
+    """(server) The client asked the server to exit, and it is allowed to."""
+
+    peer: Peer
+
+
+# --- client ------------------------------------------------------------------------
+
+
+class Sent(NamedTuple):
+    """A request the caller must transmit."""
+
+    seq: int
+    data: bytes
+
+
+@dataclass
+class _Pending:
+    seq: int
+    cmd: MessageType
+    data: bytes
+    timeout_s: float
+    first_sent: float
+    last_sent: float
+    deadline: float
+    attempts: int = 1
+
+
+class ClientSession:
+    """The client side of one connection to a MARM server (sans-IO).
+
+    :param client_name: sent in CONNECT.
+    :param client_version: sent in CONNECT.
+    :param role: sent in CONNECT.
+    :param reply_timeout_s: how long to wait for a reply per attempt.
+    :param attempts: how many times a request is sent before CommandTimeout.
+    :param start_timeout_per_10_motors_s: extra wait per attempt of START_MOTORS for
+        every (started) 10 motors.
+    :param not_alive_after_s: NOT_ALIVE after this long without a server status.
+    :param sync_grace_s: after this long, a status is trusted even if it has not seen
+        the client's last state-changing message (that message may have been lost).
+    :param authenticator: signs/verifies the envelope tag.
+    :param limits: decoding limits.
+    :param first_seq: the first sequence number (1..2^32-1).
+    """
+
+    def __init__(self, *, client_name: str = "marmctl", client_version: str = "",
+                 role: Role = Role.CONTROLLER, reply_timeout_s: float = 1.0,
+                 attempts: int = 3, start_timeout_per_10_motors_s: float = 1.0,
+                 not_alive_after_s: float = 1.5, sync_grace_s: float = 0.5,
+                 authenticator: Authenticator | None = None, limits: Limits | None = None,
+                 first_seq: int = 1) -> None:
+        if attempts < 1 or reply_timeout_s <= 0 or not_alive_after_s <= 0:
+            raise ValueError("attempts >= 1, reply_timeout_s > 0, not_alive_after_s > 0")
+        if not 1 <= first_seq <= _MAX_SEQ:
+            raise ValueError("first_seq must be 1..2^32-1")
+        self.client_name = client_name
+        self.client_version = client_version
+        self.role = role
+        self.reply_timeout_s = reply_timeout_s
+        self.attempts = attempts
+        self.start_timeout_per_10_motors_s = start_timeout_per_10_motors_s
+        self.not_alive_after_s = not_alive_after_s
+        self.sync_grace_s = sync_grace_s
+        self.stats = DecodeStats()
+        self._codec = Codec(authenticator, limits, self.stats)
+        self._next_seq = first_seq
+        self._state = ClientState.IDLE
+        self._sid = 0
+        self._server: ConnectReply | None = None
+        self._pending: dict[int, _Pending] = {}
+        self._last_status_at: float | None = None
+        self._last_status: ServerStatus | None = None
+        self._last_change_seq: int | None = None  #: our last state-changing message
+        self._last_change_at = -math.inf
+        self._state_seq: int | None = None  #: server seq of the newest state evidence
+
+    # -- properties ----------------------------------------------------------------
+
+    @property
+    def state(self) -> ClientState:
+        """The client state (figure 5)."""
+        return self._state
+
+    @property
+    def session_id(self) -> int:
+        """The session id the server gave (0 when not connected)."""
+        return self._sid
+
+    @property
+    def server(self) -> ConnectReply | None:
+        """What the server said in its CONNECT ACK (None when not connected)."""
+        return self._server
+
+    @property
+    def last_status(self) -> ServerStatus | None:
+        """The last SERVER_STATUS received."""
+        return self._last_status
+
+    @property
+    def pending(self) -> tuple[int, ...]:
+        """Sequence numbers of requests still waiting for a reply."""
+        return tuple(self._pending)
+
+    # -- sending -------------------------------------------------------------------
+
+    def _take_seq(self) -> int:
+        seq = self._next_seq
+        self._next_seq = 1 if seq >= _MAX_SEQ else seq + 1
+        return seq
+
+    def _check_allowed(self, event: ClientEvent) -> None:
+        if (self._state, event) in CLIENT_TABLE:
+            return
+        if self._state == ClientState.NOT_ALIVE:
+            raise NotAliveError(
+                f"{event.name}: the server is not alive (no status for "
+                f"{self.not_alive_after_s:.1f} s)", command=int(event))
+        transition(CLIENT_TABLE, self._state, event)  # raises IllegalTransition
+
+    def connect(self, period_s: float, now: float) -> Sent:
+        """The CONNECT request (see :meth:`request`)."""
+        return self.request(Connect(period_s, self.client_name, self.client_version,
+                                    self.role), now)
+
+    def request(self, body: RequestBody, now: float, *, timeout_s: float | None = None) -> Sent:
+        """Build an acknowledged request; the caller sends ``Sent.data``.
+
+        :param timeout_s: wait per attempt (default ``reply_timeout_s``; START_MOTORS adds
+            ``start_timeout_per_10_motors_s`` per 10 motors).
+        :raises NotAliveError: the client is NOT_ALIVE and the command needs a live server.
+        :raises IllegalTransition: the command is not allowed in the client's state.
+        :raises MessageError: the body does not fit its schema, or it is SET_MOTOR_REFS
+            (use :meth:`send_references`).
+        """
+        cmd = body.MSG_TYPE
+        if cmd == MessageType.SET_MOTOR_REFS or not cmd.is_request:
+            raise MessageError(f"{cmd.name} is not an acknowledged request")
+        self._check_allowed(ClientEvent(cmd.value))
+        if timeout_s is None:
+            timeout_s = self.reply_timeout_s
+            if isinstance(body, StartMotors):
+                timeout_s += self.start_timeout_per_10_motors_s * math.ceil(
+                    len(body.motors) / 10)
+        seq = self._take_seq()
+        sid = 0 if cmd == MessageType.CONNECT else self._sid
+        data = self._codec.encode(body, seq=seq, session_id=sid, timestamp_s=now,
+                                  validate=True)
+        self._pending[seq] = _Pending(seq, cmd, data, timeout_s, now, now, now + timeout_s)
+        return Sent(seq, data)
+
+    def send_references(self, refs: SetMotorRefs, now: float) -> bytes:
+        """Encode a streamed reference message (no reply) and move the state
+        (MULTI_REF: MOTORS_CONTROLLED, LAST_REF: MOTORS_STARTED).
+
+        :raises NotAliveError: the client is NOT_ALIVE.
+        :raises IllegalTransition: references are not allowed in the client's state.
+        :raises MessageError: bad flags or records (ids, modes, NaN/inf).
+        """
+        event = ClientEvent.REFS_MULTI if refs.flags == RefFlag.MULTI_REF else \
+            ClientEvent.REFS_LAST
+        self._check_allowed(event)
+        seq = self._take_seq()
+        data = self._codec.encode(refs, seq=seq, session_id=self._sid, timestamp_s=now,
+                                  validate=True)
+        new = CLIENT_TABLE[(self._state, event)]
+        if new != self._state:
+            self._state = new
+            self._last_change_seq, self._last_change_at = seq, now
+        return data
+
+    def reset(self) -> list[Event]:
+        """Abandon the session locally (the server is gone): IDLE, nothing pending."""
+        events: list[Event] = []
+        for p in self._pending.values():
+            events.append(CommandFailed(p.seq, p.cmd, CommandError(
+                f"{p.cmd.name}: abandoned by a reset", command=p.cmd, seq=p.seq)))
+        self._pending.clear()
+        self._change(ClientEvent.RESET, events)
+        self._end_session()
+        return events
+
+    # -- receiving -----------------------------------------------------------------
+
+    def _reject(self, category: RejectCategory, detail: str) -> list[Event]:
+        self.stats.record(category)
+        return [Rejected(category, detail)]
+
+    def receive(self, data: bytes, now: float) -> list[Event]:
+        """Process one datagram from the server.
+
+        Never raises for bad bytes: they come back as :class:`Rejected` (counted).
+        """
+        try:
+            msg = self._codec.decode(data)
+        except RemoteProtocolError as exc:
+            return [Rejected(RejectCategory(exc.category), exc.detail)]
+        t = msg.msg_type
+        if t.is_request:
+            return self._reject(RejectCategory.WRONG_DIRECTION, f"{t.name} from the server")
+        if t == MessageType.REPLY:
+            return self._on_reply(msg.body, msg.session_id, msg.seq, now)
+        if self._sid == 0 or msg.session_id != self._sid:
+            return self._reject(RejectCategory.BAD_SESSION,
+                                f"{t.name} for session {msg.session_id}, ours is {self._sid}")
+        body = msg.body
+        if t == MessageType.SERVER_STATUS:
+            return self._on_status(body, msg.seq, msg.timestamp_s, now)
+        if t == MessageType.SAFETY_EVENT:
+            return [SafetyEventReceived(body, msg.seq, msg.timestamp_s)]
+        return [TelemetryReceived(body, msg.seq, msg.timestamp_s)]
+
+    def _on_reply(self, reply: Reply, sid: int, reply_seq: int, now: float) -> list[Event]:
+        p = self._pending.get(reply.re)
+        if p is None:
+            self.stats.record(RejectCategory.UNEXPECTED_REPLY)
+            return []  # late or duplicate: normal with retransmissions
+        if p.cmd != reply.cmd:
+            return self._reject(RejectCategory.UNEXPECTED_REPLY,
+                                f"reply to {reply.re} names {reply.cmd.name}, "
+                                f"the request was {p.cmd.name}")
+        is_connect = p.cmd == MessageType.CONNECT
+        # a NACK from a server that does not know our session comes with session id 0
+        if not is_connect and sid != self._sid and (sid != 0 or reply.ok):
+            return self._reject(RejectCategory.BAD_SESSION,
+                                f"reply for session {sid}, ours is {self._sid}")
+        if is_connect and reply.ok:
+            data = reply.data
+            if not isinstance(data, ConnectReply) or data.session_id != sid:
+                return self._reject(RejectCategory.BAD_SESSION,
+                                    "CONNECT ACK without a matching session id")
+        del self._pending[reply.re]
+        events: list[Event] = []
+        if not reply.ok:
+            events.append(CommandFailed(p.seq, p.cmd, _error_for(p, reply), reply))
+            return events
+        events.append(ReplyReceived(p.seq, p.cmd, reply, now - p.last_sent, p.attempts))
+        event = ClientEvent(p.cmd.value)
+        # not in the table: a status already synchronised the client past this command
+        if (self._state, event) in CLIENT_TABLE and self._change(event, events):
+            self._last_change_seq, self._last_change_at = p.seq, now
+            self._state_seq = reply_seq
+        if is_connect:
+            assert isinstance(reply.data, ConnectReply)
+            self._sid, self._server = sid, reply.data
+            self._last_status_at = now
+            self._state_seq = reply_seq
+        elif p.cmd in (MessageType.DISCONNECT, MessageType.QUIT_SERVER):
+            self._end_session()
+        return events
+
+    def _on_status(self, status: ServerStatus, seq: int, ts: float, now: float) -> list[Event]:
+        self._last_status_at = now  # any status, even a reordered one, proves life
+        events: list[Event] = [StatusReceived(status, seq, ts)]
+        if not seq_after(seq, self._state_seq):
+            return events  # reordered: older than what the state already reflects
+        self._state_seq = seq
+        self._last_status = status
+        mirror = client_state_for(status.state)
+        if self._state == ClientState.NOT_ALIVE:
+            self._change(sync_event_for(status.state), events)
+            events.append(Alive(status.state))
+        elif mirror != self._state and (
+                self._last_change_seq is None
+                or status.rx_seq == self._last_change_seq
+                or seq_after(status.rx_seq, self._last_change_seq)
+                or now - self._last_change_at >= self.sync_grace_s):
+            self._change(sync_event_for(status.state), events)
+        if self._state == ClientState.IDLE:
+            self._end_session()
+        return events
+
+    def _change(self, event: ClientEvent, events: list[Event]) -> bool:
+        old = self._state
+        new = transition(CLIENT_TABLE, old, event)
+        if new == old:
+            return False
+        self._state = new
+        events.append(StateChanged(old, new, event))
+        return True
+
+    def _end_session(self) -> None:
+        self._sid = 0
+        self._server = None
+        self._last_status_at = None
+        self._state_seq = self._last_change_seq = None
+
+    # -- timers --------------------------------------------------------------------
+
+    def next_deadline(self) -> float | None:
+        """When :meth:`poll` must run next (None: nothing timed)."""
+        times = [p.deadline for p in self._pending.values()]
+        if self._last_status_at is not None and self._state not in (
+                ClientState.IDLE, ClientState.NOT_ALIVE):
+            times.append(self._last_status_at + self.not_alive_after_s)
+        return min(times) if times else None
+
+    def poll(self, now: float) -> list[Event | bytes]:
+        """Run the timers: retransmissions (``bytes`` to send), timeouts, NOT_ALIVE."""
+        out: list[Event | bytes] = []
+        for p in list(self._pending.values()):
+            if now < p.deadline:
+                continue
+            if p.attempts < self.attempts:
+                p.attempts += 1
+                p.last_sent = now
+                p.deadline = now + p.timeout_s
+                out.append(p.data)
+            else:
+                del self._pending[p.seq]
+                out.append(CommandFailed(p.seq, p.cmd, CommandTimeout(
+                    p.cmd, p.attempts, now - p.first_sent, seq=p.seq)))
+        if (self._last_status_at is not None
+                and self._state not in (ClientState.IDLE, ClientState.NOT_ALIVE)
+                and now - self._last_status_at >= self.not_alive_after_s):
+            events: list[Event] = []
+            self._change(ClientEvent.STATUS_TIMEOUT, events)
+            events.append(NotAlive(now - self._last_status_at))
+            out.extend(events)
+        return out
+
+
+def _error_for(p: _Pending, reply: Reply) -> CommandError:
+    """The typed exception for a NACK."""
+    if reply.status == Status.SDO_ABORT and isinstance(reply.data, (SdoReadReply,
+                                                                    SdoWriteReply)):
+        for r in reply.data.results:
+            if r.abort_code:
+                exc = SdoAbortError(r.abort_code, r.error, r.node_id, r.obj)
+                exc.command, exc.seq = p.cmd, p.seq
+                return exc
+    if reply.status == Status.SDO_ABORT:
+        exc = SdoAbortError(0, reply.reason, None, p.cmd.name)
+        exc.command, exc.seq = p.cmd, p.seq
+        return exc
+    if reply.status == Status.SAFETY_STOP:
+        return SafetyStop(reply.reason, None, command=p.cmd, seq=p.seq)
+    return CommandRejected(p.cmd, reply.status, reply.reason, reply.state, reply.allowed,
+                           seq=p.seq)
+
+
+# --- server ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Datagram:
+    """Bytes for the server to send to one peer."""
+
+    peer: Peer
+    data: bytes
+
+
+@dataclass(frozen=True)
+class CommandRequest:
+    """A command the session has validated and hands to the handler.
+
+    ``token`` identifies it for :meth:`ServerSession.complete` when the handler answers
+    later.
+    """
+
+    peer: Peer
+    seq: int
+    cmd: MessageType
+    body: RequestBody
+    state: ServerState
+    now: float
+    token: int
+
+
+@dataclass(frozen=True)
+class CommandResult:
+    """What the handler answers: status OK (ACK, with ``data`` for commands that return
+    some) or a NACK status and its reason."""
+
+    status: Status = Status.OK
+    reason: str = ""
+    data: Any = None
+
+    @classmethod
+    def ok(cls, data: Any = None) -> CommandResult:
+        """An ACK."""
+        return cls(Status.OK, "", data)
+
+    @classmethod
+    def nack(cls, status: Status, reason: str) -> CommandResult:
+        """A NACK."""
+        return cls(status, reason, None)
+
+
+class CommandHandler(Protocol):
+    """What the server plugs in: the robot side of every command.
+
+    The session calls it only for commands that are legal in the current state and
+    come from the controller, and never twice for the same request.
+    """
+
+    def handle_command(self, request: CommandRequest) -> CommandResult | None:
+        """Do the command. Return the result, or ``None`` to answer later with
+        :meth:`ServerSession.complete` (``request.token``). CONNECT: a NACK refuses the
+        client (an ACK's data is filled by the session). PING and GET_SERVER_STATUS are
+        answered by the session and never reach the handler."""
+        ...
+
+    def handle_references(self, refs: SetMotorRefs, peer: Peer, now: float) -> str | None:
+        """Apply streamed references; return ``None`` when applied, or why they were
+        rejected (the session reports a REF_REJECTED safety event)."""
+        ...
+
+
+@dataclass
+class _Entry:
+    """One request in a reply cache."""
+
+    seq: int
+    cmd: MessageType
+    event: ServerEvent
+    body: Any
+    digest: int
+    reply: bytes | None = None  #: None while the handler is still working
+    token: int = 0
+    deadline: float = math.inf
+    changes_state: bool = False
+
+
+@dataclass
+class _PeerSession:
+    peer: Peer
+    session_id: int
+    client_name: str
+    cache: OrderedDict[int, _Entry] = field(default_factory=OrderedDict)
+    floor: int | None = None  #: requests not after this seq and not cached are stale
+    rx_seq: int = 0  #: 0 = nothing yet
+    last_ref_seq: int | None = None
+    connected: bool = False  #: the CONNECT was ACKed
+
+
+_SCHEMA_CATEGORIES = frozenset({
+    RejectCategory.MISSING_FIELD, RejectCategory.EXTRA_FIELD, RejectCategory.WRONG_TYPE,
+    RejectCategory.BAD_VALUE, RejectCategory.TOO_DEEP,
+})
+_TELEMETRY = (MotorStatus, Ft6Status, ImuStatus, PowerStatus)
+_TELEMETRY_STATES = frozenset({ServerState.SLAVES_DESCRIBED, ServerState.MOTORS_STARTED,
+                               ServerState.MOTORS_CONTROLLED, ServerState.MOTORS_STOPPED})
+_NEVER_BLOCKED = frozenset({ServerEvent.DISCONNECT, ServerEvent.QUIT_SERVER})
+
+
+class ServerSession:
+    """The server side of the protocol (sans-IO): the controller's session, the reply
+    cache, the server state table and dispatch to the handler.
+
+    :param handler: the robot side (:class:`CommandHandler`).
+    :param server_version: reported in the CONNECT ACK.
+    :param allow_quit: accept QUIT_SERVER (otherwise NACK NOT_ALLOWED).
+    :param status_period_s: how often the core sends SERVER_STATUS (reported in CONNECT).
+    :param period_range_s: the allowed client period (default 2.0-4.44 ms).
+    :param authenticator: signs/verifies the envelope tag.
+    :param limits: decoding limits.
+    :param reply_cache_size: replies kept per session for retried requests.
+    :param closed_sessions_kept: ended sessions whose caches still answer retries
+        (a DISCONNECT whose ACK was lost).
+    :param pending_timeout_s: a command the handler has not completed after this long
+        gets NACK TIMEOUT.
+    :param ref_reject_report_interval_s: at most one REF_REJECTED safety event per
+        interval (all rejections are counted).
+    :param session_ids: source of new session ids (default: random 32-bit).
+    """
+
+    def __init__(self, handler: CommandHandler, *, server_version: str = "marmctl",
+                 allow_quit: bool = False, status_period_s: float = 0.1,
+                 period_range_s: tuple[float, float] = (PERIOD_MIN_S, PERIOD_MAX_S),
+                 authenticator: Authenticator | None = None, limits: Limits | None = None,
+                 reply_cache_size: int = 64, closed_sessions_kept: int = 4,
+                 pending_timeout_s: float = 30.0, ref_reject_report_interval_s: float = 0.1,
+                 session_ids: Callable[[], int] | None = None) -> None:
+        self.handler = handler
+        self.server_version = server_version
+        self.allow_quit = allow_quit
+        self.status_period_s = status_period_s
+        self.period_range_s = period_range_s
+        self.reply_cache_size = max(1, reply_cache_size)
+        self.closed_sessions_kept = closed_sessions_kept
+        self.pending_timeout_s = pending_timeout_s
+        self.ref_reject_report_interval_s = ref_reject_report_interval_s
+        self.stats = DecodeStats()
+        self.refs_rejected = 0
+        self._codec = Codec(authenticator, limits, self.stats)
+        self._session_ids = session_ids or (lambda: secrets.randbits(32) or 1)
+        self._state = ServerState.IDLE
+        self._ctl: _PeerSession | None = None
+        self._closed: OrderedDict[Peer, _PeerSession] = OrderedDict()
+        self._pending: dict[int, tuple[_PeerSession, _Entry]] = {}
+        self._next_token = 1
+        self._next_seq = 1
+        self._busy: int | None = None  #: token of the running state-changing command
+        self._period_s = 0.004
+        self._figures = StatusFigures()
+        self._last_ref_report = -math.inf
+
+    # -- properties ----------------------------------------------------------------
+
+    @property
+    def state(self) -> ServerState:
+        """The server state (figure 4)."""
+        return self._state
+
+    @property
+    def controller(self) -> Peer | None:
+        """The controlling client's address, or None."""
+        return None if self._ctl is None else self._ctl.peer
+
+    @property
+    def session_id(self) -> int:
+        """The current session id (0 when idle)."""
+        return 0 if self._ctl is None else self._ctl.session_id
+
+    @property
+    def period_s(self) -> float:
+        """The client period in force (CONNECT / SET_PERIOD)."""
+        return self._period_s
+
+    @property
+    def rx_seq(self) -> int:
+        """The highest sequence number processed from the controller."""
+        return 0 if self._ctl is None else self._ctl.rx_seq
+
+    # -- outgoing ------------------------------------------------------------------
+
+    def _encode(self, body: Any, sid: int, now: float, *, validate: bool = False) -> bytes:
+        seq = self._next_seq
+        self._next_seq = 1 if seq >= _MAX_SEQ else seq + 1
+        return self._codec.encode(body, seq=seq, session_id=sid, timestamp_s=now,
+                                  validate=validate)
+
+    def _reply_bytes(self, seq: int, cmd: MessageType, status: Status, reason: str, sid: int,
+                     now: float, data: Any = None,
+                     allowed: tuple[ServerState, ...] = ()) -> bytes:
+        reply = Reply(seq, cmd, status, reason[:512], self._state, allowed, data)
+        try:
+            return self._encode(reply, sid, now, validate=True)
+        except MessageError as exc:  # the handler returned data that does not fit
+            reply = Reply(seq, cmd, Status.INTERNAL, f"bad reply data: {exc}"[:512],
+                          self._state)
+            return self._encode(reply, sid, now)
+
+    def stream(self, body: StreamBody, now: float) -> list[Datagram]:
+        """Encode a stream message for the controller. Telemetry only flows once the
+        slaves are described (SLAVES_DESCRIBED and after); nothing without a controller.
+        """
+        ctl = self._ctl
+        if ctl is None or self._state == ServerState.IDLE:
+            return []
+        if isinstance(body, _TELEMETRY) and self._state not in _TELEMETRY_STATES:
+            return []
+        return [Datagram(ctl.peer, self._encode(body, ctl.session_id, now))]
+
+    def status(self) -> ServerStatus:
+        """The SERVER_STATUS body as of now (the last figures given to send_status)."""
+        return ServerStatus.make(self._state, self.rx_seq, self._period_s,
+                                 self.stats.decode_errors, self._figures)
+
+    def send_status(self, now: float, figures: StatusFigures | None = None) -> list[Datagram]:
+        """The periodic SERVER_STATUS (the heartbeat); ``figures`` from the core's safety
+        monitors are kept for GET_SERVER_STATUS too."""
+        if figures is not None:
+            self._figures = figures
+        return self.stream(self.status(), now)
+
+    # -- incoming ------------------------------------------------------------------
+
+    def receive(self, data: bytes, peer: Peer, now: float) -> list[Datagram | Event]:
+        """Process one datagram from ``peer``.
+
+        Never raises for bad bytes: they come back as :class:`Rejected` (counted), with a
+        NACK when the request could be identified (BAD_REQUEST with the schema error,
+        UNSUPPORTED_VERSION).
+        """
+        try:
+            msg = self._codec.decode(data)
+        except RemoteProtocolError as exc:
+            return self._on_bad(exc, peer, now)
+        t = msg.msg_type
+        if not t.is_request:
+            self.stats.record(RejectCategory.WRONG_DIRECTION)
+            return [Rejected(RejectCategory.WRONG_DIRECTION, f"{t.name} from a client", peer)]
+        if t == MessageType.SET_MOTOR_REFS:
+            return self._on_refs(msg.body, msg.seq, msg.session_id, peer, now)
+        return self._on_request(t, msg.body, msg.seq, msg.session_id, hash(data), peer, now)
+
+    def _on_bad(self, exc: RemoteProtocolError, peer: Peer,
+                now: float) -> list[Datagram | Event]:
+        out: list[Datagram | Event] = [Rejected(RejectCategory(exc.category), exc.detail, peer)]
+        if exc.seq is None or exc.msg_type is None:
+            return out
+        try:
+            cmd = MessageType(exc.msg_type)
+        except ValueError:
+            return out
+        ctl = self._ctl
+        from_ctl = ctl is not None and ctl.peer == peer
+        if cmd == MessageType.SET_MOTOR_REFS:
+            if from_ctl:
+                out.extend(self._ref_rejected(f"malformed references: {exc.detail}", now))
+            return out
+        if not cmd.is_request or not (from_ctl or cmd == MessageType.CONNECT):
+            return out
+        if exc.category == RejectCategory.BAD_VERSION:
+            status, reason = Status.UNSUPPORTED_VERSION, (
+                f"{exc.detail}; this server speaks version {PROTOCOL_VERSION}")
+        elif exc.category in _SCHEMA_CATEGORIES:
+            status, reason = Status.BAD_REQUEST, exc.detail
+        else:
+            return out
+        sid = ctl.session_id if (from_ctl and ctl is not None) else 0
+        out.append(Datagram(peer, self._reply_bytes(exc.seq, cmd, status, reason, sid, now)))
+        return out
+
+    def _nack_now(self, peer: Peer, seq: int, cmd: MessageType, status: Status, reason: str,
+                  sid: int, now: float) -> list[Datagram | Event]:
+        return [Datagram(peer, self._reply_bytes(seq, cmd, status, reason, sid, now))]
+
+    def _on_request(self, cmd: MessageType, body: Any, seq: int, sid: int, digest: int,
+                    peer: Peer, now: float) -> list[Datagram | Event]:
+        ctl = self._ctl
+        if ctl is None or ctl.peer != peer:
+            closed = self._closed.get(peer)
+            if closed is not None and seq in closed.cache:
+                return self._from_cache(closed, closed.cache[seq], digest, peer)
+            if cmd == MessageType.CONNECT:
+                return self._on_connect(body, seq, digest, peer, now)
+            self.stats.record(RejectCategory.NOT_CONTROLLER)
+            why = ("another client is the controller" if ctl is not None
+                   else "not connected: send CONNECT first")
+            return self._nack_now(peer, seq, cmd, Status.NOT_CONTROLLER, why, 0, now)
+        entry = ctl.cache.get(seq)
+        if entry is not None:
+            return self._from_cache(ctl, entry, digest, peer)
+        if not seq_after(seq, ctl.floor):
+            self.stats.record(RejectCategory.STALE)
+            return [Rejected(RejectCategory.STALE, f"request {seq} is older than the "
+                                                   "reply cache", peer)]
+        if cmd != MessageType.CONNECT and sid != ctl.session_id:
+            self.stats.record(RejectCategory.BAD_SESSION)
+            return self._nack_now(peer, seq, cmd, Status.BAD_SESSION,
+                                  f"session {sid} is not the current one", 0, now)
+        return self._dispatch(ctl, cmd, body, seq, digest, now)
+
+    def _from_cache(self, ps: _PeerSession, entry: _Entry, digest: int,
+                    peer: Peer) -> list[Datagram | Event]:
+        if entry.digest != digest:
+            self.stats.record(RejectCategory.SEQ_REUSED)
+            return [Rejected(RejectCategory.SEQ_REUSED,
+                             f"sequence number {entry.seq} reused for different bytes", peer)]
+        self.stats.record(RejectCategory.DUPLICATE)
+        if entry.reply is None:
+            return []  # still being handled: the reply will come
+        return [Datagram(peer, entry.reply)]
+
+    def _on_connect(self, body: Connect, seq: int, digest: int, peer: Peer,
+                    now: float) -> list[Datagram | Event]:
+        cmd = MessageType.CONNECT
+        if self._ctl is not None:
+            name = self._ctl.client_name
+            return self._nack_now(peer, seq, cmd, Status.BUSY,
+                                  f"the robot is controlled by another client ({name!r})",
+                                  0, now)
+        if body.role != Role.CONTROLLER:
+            return self._nack_now(peer, seq, cmd, Status.NOT_ALLOWED,
+                                  f"role {body.role.name} is not supported yet", 0, now)
+        sid = self._session_ids() & _MAX_SEQ or 1
+        self._ctl = _PeerSession(peer, sid, body.client_name)
+        self._closed.pop(peer, None)
+        return self._dispatch(self._ctl, cmd, body, seq, digest, now)
+
+    def _dispatch(self, ps: _PeerSession, cmd: MessageType, body: Any, seq: int, digest: int,
+                  now: float) -> list[Datagram | Event]:
+        if not ps.rx_seq or seq_after(seq, ps.rx_seq):
+            ps.rx_seq = seq
+        event = ServerEvent(cmd.value)
+        entry = _Entry(seq, cmd, event, body, digest)
+        self._cache(ps, entry)
+        state = self._state
+        target = SERVER_TABLE.get((state, event))
+        if target is None:
+            allowed = allowed_states(SERVER_TABLE, event)
+            where = ", ".join(s.name for s in allowed)
+            return self._finish(ps, entry, CommandResult.nack(
+                Status.WRONG_STATE, f"{cmd.name} is not allowed in state {state.name} "
+                                    f"(allowed in: {where})"), now, allowed)
+        entry.changes_state = target != state
+        if entry.changes_state and self._busy is not None and event not in _NEVER_BLOCKED:
+            return self._finish(ps, entry, CommandResult.nack(
+                Status.IN_PROGRESS, "another state-changing command is still running"), now)
+        result = self._protocol_level(entry, now)
+        if result is None:
+            token = self._next_token
+            self._next_token += 1
+            entry.token = token
+            result = self.handler.handle_command(CommandRequest(
+                ps.peer, seq, cmd, body, state, now, token))
+            if result is None:
+                entry.deadline = now + self.pending_timeout_s
+                self._pending[token] = (ps, entry)
+                if entry.changes_state:
+                    self._busy = token
+                return []
+        return self._finish(ps, entry, result, now)
+
+    def _protocol_level(self, entry: _Entry, now: float) -> CommandResult | None:
+        """Commands (or refusals) the session answers without the handler."""
+        cmd, body = entry.cmd, entry.body
+        if cmd == MessageType.PING:
+            return CommandResult.ok(PingReply(now))
+        if cmd == MessageType.GET_SERVER_STATUS:
+            return CommandResult.ok(self.status())
+        if cmd == MessageType.QUIT_SERVER and not self.allow_quit:
+            return CommandResult.nack(Status.NOT_ALLOWED,
+                                      "the server was not started with quit allowed")
+        if isinstance(body, (Connect, SetPeriod)):
+            lo, hi = self.period_range_s
+            if not lo <= body.period_s <= hi:
+                return CommandResult.nack(
+                    Status.OUT_OF_RANGE,
+                    f"period {body.period_s * 1e3:.3f} ms outside {lo * 1e3:.2f}–"
+                    f"{hi * 1e3:.2f} ms ({1 / hi:.0f}–{1 / lo:.0f} Hz)")
+        return None
+
+    def _cache(self, ps: _PeerSession, entry: _Entry) -> None:
+        ps.cache[entry.seq] = entry
+        while len(ps.cache) > self.reply_cache_size:
+            seq, old = ps.cache.popitem(last=False)
+            if old.reply is None:  # still running: keep it, evict the next one
+                ps.cache[seq] = old
+                if all(e.reply is None for e in ps.cache.values()):
+                    break
+                continue
+            if seq_after(seq, ps.floor):
+                ps.floor = seq
+
+    def _finish(self, ps: _PeerSession, entry: _Entry, result: CommandResult, now: float,
+                allowed: tuple[ServerState, ...] = ()) -> list[Datagram | Event]:
+        """Apply an ACK's transition, build and cache the reply bytes."""
+        out: list[Datagram | Event] = []
+        if self._busy == entry.token and entry.token:
+            self._busy = None
+        status, reason, data = result.status, result.reason, result.data
+        cmd, event = entry.cmd, entry.event
+        if status == Status.OK:
+            target = SERVER_TABLE.get((self._state, event))
+            if target is None:  # the state moved while the handler worked
+                status, reason, data = Status.WRONG_STATE, (
+                    f"the state changed to {self._state.name} while {cmd.name} ran"), None
+                allowed = allowed_states(SERVER_TABLE, event)
+            else:
+                if cmd == MessageType.CONNECT:
+                    self._period_s = entry.body.period_s
+                    data = ConnectReply(ps.session_id, self.server_version[:64],
+                                        PROTOCOL_VERSION, Role.CONTROLLER, self._period_s,
+                                        self.period_range_s[0], self.period_range_s[1],
+                                        self.status_period_s)
+                    ps.connected = True
+                    out.append(ClientConnected(ps.peer, ps.session_id, ps.client_name))
+                elif cmd == MessageType.SET_PERIOD:
+                    self._period_s = entry.body.period_s
+                self._move(event, out)
+        elif status == Status.SAFETY_STOP and data is not None:
+            data = None
+        entry.reply = self._reply_bytes(entry.seq, cmd, status, reason, ps.session_id, now,
+                                        data, allowed)
+        out.insert(0, Datagram(ps.peer, entry.reply))
+        if ps is self._ctl and self._state == ServerState.IDLE and (
+                cmd != MessageType.CONNECT or status != Status.OK):
+            self._close(ps, f"{cmd.name} ({status.name})", out)
+            if status == Status.OK and cmd == MessageType.QUIT_SERVER:
+                out.append(QuitRequested(ps.peer))
+        return out
+
+    def _move(self, event: ServerEvent, out: list[Datagram | Event]) -> None:
+        old = self._state
+        new = transition(SERVER_TABLE, old, event)
+        if new != old:
+            self._state = new
+            out.append(StateChanged(old, new, event))
+
+    def _close(self, ps: _PeerSession, reason: str, out: list[Datagram | Event]) -> None:
+        """End the controller's session; its cache keeps answering retries."""
+        if self._ctl is ps:
+            self._ctl = None
+        for token in [t for t, (p, _) in self._pending.items() if p is ps]:
+            del self._pending[token]
+        self._busy = None
+        self._closed[ps.peer] = ps
+        self._closed.move_to_end(ps.peer)
+        while len(self._closed) > self.closed_sessions_kept:
+            self._closed.popitem(last=False)
+        if ps.connected:  # not a refused CONNECT
+            out.append(ClientDisconnected(ps.peer, ps.session_id, reason))
+
+    def complete(self, token: int, result: CommandResult, now: float) -> list[Datagram | Event]:
+        """Answer a command the handler left pending. Unknown tokens (the session ended,
+        already timed out) are ignored."""
+        found = self._pending.pop(token, None)
+        if found is None:
+            return []
+        ps, entry = found
+        return self._finish(ps, entry, result, now)
+
+    def _ref_rejected(self, detail: str, now: float) -> list[Datagram | Event]:
+        self.refs_rejected += 1
+        if now - self._last_ref_report < self.ref_reject_report_interval_s:
+            return []
+        self._last_ref_report = now
+        ev = SafetyEvent(SafetyCause.REF_REJECTED, SafetyAction.REFERENCE_DROPPED,
+                         self._state, 0, 0, detail[:512],
+                         {"refs_rejected": float(self.refs_rejected)})
+        return list(self.stream(ev, now))
+
+    def _on_refs(self, refs: SetMotorRefs, seq: int, sid: int, peer: Peer,
+                 now: float) -> list[Datagram | Event]:
+        ps = self._ctl
+        if ps is None or ps.peer != peer:
+            self.stats.record(RejectCategory.NOT_CONTROLLER)
+            return [Rejected(RejectCategory.NOT_CONTROLLER, "references from a non-controller",
+                             peer)]
+        if sid != ps.session_id:
+            self.stats.record(RejectCategory.BAD_SESSION)
+            return [Rejected(RejectCategory.BAD_SESSION, f"references for session {sid}", peer)]
+        if not seq_after(seq, ps.last_ref_seq):
+            cat = RejectCategory.DUPLICATE if seq == ps.last_ref_seq else RejectCategory.STALE
+            self.stats.record(cat)
+            return [Rejected(cat, f"reference {seq} is not after the last applied "
+                                  f"{ps.last_ref_seq}", peer)]
+        ps.last_ref_seq = seq
+        if not ps.rx_seq or seq_after(seq, ps.rx_seq):
+            ps.rx_seq = seq
+        event = ServerEvent.REFS_MULTI if refs.flags == RefFlag.MULTI_REF else \
+            ServerEvent.REFS_LAST
+        state = self._state
+        target = SERVER_TABLE.get((state, event))
+        if target is None:
+            return self._ref_rejected(f"references are not accepted in state {state.name} "
+                                      "(allowed in: MOTORS_STARTED, MOTORS_CONTROLLED)", now)
+        problem = self.handler.handle_references(refs, peer, now)
+        if problem is not None:
+            return self._ref_rejected(problem, now)
+        if target == state:
+            return []
+        out: list[Datagram | Event] = []
+        self._move(event, out)
+        return out
+
+    # -- internal events and timers --------------------------------------------------
+
+    def fire(self, event: ServerEvent, now: float, reason: str = "") -> list[Datagram | Event]:
+        """Apply an internal event (SAFETY_STOP after the recovery, CLIENT_LOST).
+
+        :raises IllegalTransition: the event is not allowed in the current state.
+        """
+        if event not in (ServerEvent.SAFETY_STOP, ServerEvent.CLIENT_LOST):
+            raise ValueError(f"{event.name} is not an internal event")
+        out: list[Datagram | Event] = []
+        self._move(event, out)
+        if event == ServerEvent.CLIENT_LOST and self._ctl is not None:
+            self._close(self._ctl, reason or "client lost", out)
+        return out
+
+    def next_deadline(self) -> float | None:
+        """When :meth:`poll` must run next (None: nothing timed)."""
+        return min((e.deadline for _, e in self._pending.values()), default=None)
+
+    def poll(self, now: float) -> list[Datagram | Event]:
+        """NACK TIMEOUT for commands the handler did not complete in time."""
+        out: list[Datagram | Event] = []
+        for token, (_ps, entry) in list(self._pending.items()):
+            if now >= entry.deadline:
+                out.extend(self.complete(token, CommandResult.nack(
+                    Status.TIMEOUT, f"{entry.cmd.name} did not complete within "
+                                    f"{self.pending_timeout_s:.1f} s"), now))
+        return out
