@@ -8,6 +8,7 @@ shared and noisy). ``python -m bench NAME…`` runs only the named modules
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
 import pkgutil
@@ -38,10 +39,8 @@ def main(argv: list[str]) -> int:
     results: dict[str, Any] = {}
     if RESULTS_PATH.exists():
         # Keep figures of modules not run this time, so a partial run updates in place.
-        try:
+        with contextlib.suppress(OSError, ValueError):
             results.update(json.loads(RESULTS_PATH.read_text()))
-        except (OSError, ValueError):
-            pass
     failed: list[str] = []
     for name in _modules(argv):
         print(f"== {name} ==", flush=True)

@@ -1,0 +1,70 @@
+"""The root ``marmctl`` command group and its global options.
+
+Each command group lives in its own module under ``marmctl/cli/`` and is attached here.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from marmctl.cli.context import DEFAULT_PORT, CliContext
+from marmctl.cli.sim import sim
+
+
+@click.group(
+    context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100},
+)
+@click.option("--host", envvar="MARM_HOST", default="127.0.0.1", show_default=True,
+              help="Server address [env MARM_HOST].")
+@click.option("--port", envvar="MARM_PORT", type=click.IntRange(1, 65535),
+              default=DEFAULT_PORT, show_default=True, help="Server UDP port [env MARM_PORT].")
+@click.option("--config", "config_path", envvar="MARM_CONFIG",
+              type=click.Path(dir_okay=False, path_type=Path),
+              help="Robot topology YAML (default configs/marm.yaml) [env MARM_CONFIG].")
+@click.option("--timeout", "timeout_s", envvar="MARM_TIMEOUT", type=click.FloatRange(0.01),
+              default=1.0, show_default=True,
+              help="Seconds to wait for each reply (3 attempts) [env MARM_TIMEOUT].")
+@click.option("--key-file", envvar="MARM_KEY_FILE",
+              type=click.Path(dir_okay=False, exists=True, path_type=Path),
+              help="Shared-key file for signed datagrams (or MARM_KEY) [env MARM_KEY_FILE].")
+@click.option("-v", "--verbose", count=True, help="More log output (repeatable).")
+@click.option("-q", "--quiet", is_flag=True, help="No progress output on stderr.")
+@click.option("--json", "json_output", is_flag=True, envvar="MARM_JSON",
+              help="Machine-readable JSON on stdout [env MARM_JSON].")
+@click.option("--debug", is_flag=True, envvar="MARM_DEBUG",
+              help="Show tracebacks for expected failures [env MARM_DEBUG].")
+@click.version_option(package_name="marmctl")
+@click.pass_context
+def cli(
+    ctx: click.Context,
+    host: str,
+    port: int,
+    config_path: Path | None,
+    timeout_s: float,
+    key_file: Path | None,
+    verbose: int,
+    quiet: bool,
+    json_output: bool,
+    debug: bool,
+) -> None:
+    """marmctl — drive, test and calibrate the MARM robot (or its simulator).
+
+    Data goes to stdout, progress and errors to stderr. Exit codes: 0 ok, 1 error,
+    2 usage, 3 timeout, 4 NACK (command refused), 5 SDO abort, 6 safety stop,
+    130 interrupted.
+    """
+    ctx.obj = CliContext(
+        host=host,
+        port=port,
+        config_path=config_path,
+        timeout_s=timeout_s,
+        verbosity=-1 if quiet else verbose,
+        json=json_output,
+        debug=debug,
+        key_file=key_file,
+    )
+
+
+cli.add_command(sim)

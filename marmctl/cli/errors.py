@@ -1,0 +1,65 @@
+"""Exceptions become exit codes here, and only here (house rule 3).
+
+An expected failure prints one line on stderr — what failed, why, what to do — and no
+traceback unless ``--debug`` was given.
+"""
+
+from __future__ import annotations
+
+import sys
+import traceback
+
+import click
+
+from marmctl import errors
+from marmctl.cli.exit_codes import ExitCode
+
+# Most specific first: the first matching class decides the exit code.
+_EXIT_CODES: tuple[tuple[type[BaseException], ExitCode], ...] = (
+    (errors.SafetyStop, ExitCode.SAFETY_STOP),
+    (errors.SdoAbortError, ExitCode.SDO_ABORT),
+    (errors.CommandTimeout, ExitCode.TIMEOUT),
+    (errors.NotAliveError, ExitCode.TIMEOUT),
+    (errors.CommandRejected, ExitCode.NACK),
+    (errors.MarmError, ExitCode.ERROR),
+)
+
+
+def exit_code_for(exc: BaseException) -> ExitCode:
+    """The documented exit code of an exception raised by a command."""
+    for cls, code in _EXIT_CODES:
+        if isinstance(exc, cls):
+            return code
+    return ExitCode.ERROR
+
+
+def run_with_exit_codes(group: click.Group, argv: list[str]) -> int:
+    """Run the click group; map expected failures to one stderr line and an exit code."""
+    debug = "--debug" in argv
+    try:
+        group.main(args=argv, prog_name="marmctl", standalone_mode=False)
+    except click.exceptions.Abort:
+        click.echo("marmctl: interrupted", err=True)
+        return ExitCode.INTERRUPTED
+    except click.ClickException as exc:
+        exc.show()
+        return exc.exit_code
+    except click.exceptions.Exit as exc:
+        return exc.exit_code
+    except KeyboardInterrupt:
+        click.echo("marmctl: interrupted", err=True)
+        return ExitCode.INTERRUPTED
+    except errors.MarmError as exc:
+        if debug:
+            traceback.print_exc()
+        click.echo(f"marmctl: {exc}", err=True)
+        return exit_code_for(exc)
+    except OSError as exc:
+        if debug:
+            traceback.print_exc()
+        click.echo(f"marmctl: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "), err=True)
+        return ExitCode.ERROR
+    except SystemExit as exc:
+        return int(exc.code) if isinstance(exc.code, int) else ExitCode.ERROR
+    sys.stdout.flush()
+    return ExitCode.OK
