@@ -37,6 +37,7 @@ __all__ = [
     "NodeConfig",
     "RobotConfig",
     "SimulationConfig",
+    "YamlReader",
     "load_robot_config",
 ]
 
@@ -286,7 +287,11 @@ class _Reader:
         return path
 
     # -- the document
-    def read(self) -> RobotConfig:
+    def compose(self) -> _Node:
+        """Read the file and compose it into a node tree (every node keeps its line).
+
+        :raises ConfigError: the file cannot be read, is not valid YAML or is empty.
+        """
         try:
             text = self.path.read_text(encoding="utf-8")
         except OSError as exc:
@@ -301,6 +306,10 @@ class _Reader:
             raise ConfigError(f"{self.path}: invalid YAML: {exc}") from exc
         if root is None:
             raise ConfigError(f"{self.path}: the file is empty")
+        return root
+
+    def read(self) -> RobotConfig:
+        root = self.compose()
         top = self.fields(root, "", ("robot", "bus", "nodes", "actuators", "simulation"))
 
         robot = self.fields(top["robot"], "robot", ("name", "urdf"))
@@ -397,3 +406,14 @@ class _Reader:
                                                  "simulation.ambient_temperature_degC",
                                                  -50.0, 150.0),
         )
+
+
+class YamlReader(_Reader):
+    """The line-aware YAML reader of this module, for other configuration loaders.
+
+    ``YamlReader(path).compose()`` gives the node tree; ``fields``, ``mapping``,
+    ``scalar``, ``string``, ``integer``, ``number``, ``boolean`` and ``file`` convert
+    nodes and raise :class:`~marmctl.errors.ConfigError` naming the file, the line and
+    the key (``where``), exactly as :func:`load_robot_config` does. Relative paths are
+    resolved against the file's directory (``base``).
+    """
