@@ -1,0 +1,660 @@
+"""Benchmark of the CANopen master's cyclic path (prints figures, never asserts).
+
+Realtime, with the emulated bench in its own process
+(``python -m slave_emulators --config configs/marm.yaml --port P``) joined over the
+``marmsim`` bus:
+
+* discovery time of the 23 nodes;
+* a bare deadline-sleep loop at the same period (``time.sleep(deadline - now)``), its
+  SYNC-period jitter: the floor this machine gives any Python loop;
+* the full 23-node cyclic exchange at 500 Hz for ``MARM_BENCH_SECONDS`` (default 30) s:
+  missed cycles (skipped slots + cycles with a TPDO missing), master CPU % of one core
+  (the whole master process, ``time.process_time``; and the loop thread alone,
+  ``time.thread_time``), SYNC period jitter p50/p99/max;
+* the maximum sustained rate (0 missed cycles for ``MARM_BENCH_RATE_SECONDS`` s) of our
+  path and of the naive baseline: the same load through canopen's PDO variable API
+  (``node.tpdo[1][name].raw`` for every mapped variable, ``node.rpdo[1][name].raw = v``
+  and ``transmit()``), on its own canopen Network with canopen's Notifier.
+
+* a diagnostic 10 s run that reads the bench's own send timestamps of its TPDOs, so that
+  TPDOs late because of the bench are told from TPDOs late because of the master;
+* the two maximum-rate searches again against a *lean responder* (``--responder``: a hub
+  plus one participant answering each SYNC with 23 canned TPDOs), i.e. the capacity of
+  each master path when the nodes are not the bottleneck.
+
+Lockstep, in process on a ``virtual`` bus: the realtime factor (simulated time = cycles
+× 0x1006 over wall time).
+
+The master process tries SCHED_FIFO before opening its bus (its threads inherit it, the
+cyclic thread runs above them), as a deployed master would; the bench process is started
+as is. The bare loop runs in a thread scheduled like the cyclic thread.
+
+Figures go into ``results`` (``master.*``, ``bare.*``, ``baseline.*``, ``ours.*``,
+``lockstep.*``, ``discovery.*``).
+"""
+
+from __future__ import annotations
+
+import bisect
+import contextlib
+import dataclasses
+import itertools
+import os
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import can
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "configs" / "marm.yaml"
+PERIOD_S = 0.002
+SECONDS = float(os.environ.get("MARM_BENCH_SECONDS", "30"))
+RATE_SECONDS = float(os.environ.get("MARM_BENCH_RATE_SECONDS", "3"))
+BARE_SECONDS = float(os.environ.get("MARM_BENCH_BARE_SECONDS", "10"))
+LOCKSTEP_CYCLES = int(os.environ.get("MARM_BENCH_LOCKSTEP_CYCLES", "2000"))
+OUR_RATES = (500, 750, 1000, 1250, 1500, 1750, 2000, 2500, 3000)
+BASELINE_RATES = (100, 150, 200, 250, 300, 350, 400, 450, 500, 600, 750)
+LEAN_RATES = (500, 750, 1000, 1250, 1500, 1750, 2000, 2500, 3000, 4000)
+
+
+class BenchProcess:
+    """The emulated bench in its own process (``python -m slave_emulators``) serving a
+    marmsim hub; :attr:`channel` is ``127.0.0.1:PORT``; :meth:`command` injects faults."""
+
+    def __init__(self, config: Path = CONFIG, timeout_s: float = 30.0,
+                 argv: list[str] | None = None, fifo_priority: int | None = None) -> None:
+        argv = argv or ["-m", "slave_emulators", "--config", str(config), "--port", "0"]
+
+        def realtime() -> None:  # in the child, before exec: its threads inherit it
+            if fifo_priority is not None:
+                with contextlib.suppress(OSError):
+                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+
+        self.proc = subprocess.Popen(
+            [sys.executable, *argv],
+            cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL, text=True, bufsize=1,
+            preexec_fn=realtime if fifo_priority is not None else None,
+        )
+        self.channel = ""
+        deadline = time.monotonic() + timeout_s
+        assert self.proc.stdout is not None
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                break
+            if line.startswith("marmsim ready:"):
+                fields = dict(w.split("=", 1) for w in line.split()[2:] if "=" in w)
+                self.channel = fields["channel"]
+                return
+        self.close()
+        raise RuntimeError("the emulated bench did not start (python -m slave_emulators)")
+
+    def command(self, line: str) -> str:
+        """Send one fault-injection command; return the bench's reply line."""
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+        return self.proc.stdout.readline().strip()
+
+    def join(self) -> can.BusABC:
+        """A new marmsim bus joined to the bench's hub."""
+        return can.Bus(interface="marmsim", channel=self.channel, fd=True, reconnect=False)
+
+    def close(self) -> None:
+        """Stop the bench process."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        for stream in (self.proc.stdin, self.proc.stdout):
+            if stream is not None:
+                with contextlib.suppress(OSError):
+                    stream.close()
+
+    def __enter__(self) -> BenchProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _percentiles(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": 0.0, "p99": 0.0, "max": 0.0}
+    ordered = sorted(values)
+
+    def pct(p: float) -> float:
+        return ordered[min(len(ordered) - 1, round(p * (len(ordered) - 1)))]
+
+    return {"p50": pct(0.5), "p99": pct(0.99), "max": ordered[-1]}
+
+
+def bare_loop(period_s: float, seconds: float, fifo_priority: int = 50) -> list[float]:
+    """A loop that only sleeps to absolute deadlines, in its own thread scheduled like the
+    cyclic thread (SCHED_FIFO tried at the same priority); returns its SYNC-equivalent
+    times (perf_counter, s)."""
+    times: list[float] = []
+
+    def loop() -> None:
+        from marmctl.master import try_realtime_scheduling
+
+        try_realtime_scheduling(fifo_priority)
+        perf = time.perf_counter
+        deadline = perf() + period_s
+        end = deadline + seconds
+        while deadline < end:
+            delay = deadline - perf()
+            if delay > 0:
+                time.sleep(delay)
+            times.append(perf())
+            deadline += period_s
+
+    thread = threading.Thread(target=loop, name="bare-deadline-loop")
+    thread.start()
+    thread.join()
+    return times
+
+
+# --- ours --------------------------------------------------------------------------
+
+
+def _drive_hook(drive_ids: tuple[int, ...]) -> Callable[[Any, Any], None]:
+    """A per-cycle hook with the shape of the server's: read every drive's statusword and
+    position, write a reference (the load of a real controller, tiny)."""
+
+    def hook(image: Any, outputs: Any) -> None:
+        rows = outputs.rows()
+        for node_id in drive_ids:
+            values = image.row(node_id)
+            row = rows[node_id]
+            row[3] = values[3]  # position_ref_rad <- link_position_rad (hold still)
+
+    return hook
+
+
+def run_ours(master: Any, rate_hz: float, seconds: float, warmup_s: float = 0.5,
+             setup_sdo: bool = True) -> dict[str, Any]:
+    """Run our cyclic exchange at ``rate_hz`` for ``seconds``; return its figures.
+
+    :param setup_sdo: write 0x1006 and prime the outputs over SDO (not with the lean
+        responder, which answers no SDO).
+    """
+    period = 1.0 / rate_hz
+    cyclic = master.setup_cyclic(period_s=period, prime_outputs=setup_sdo,
+                                 write_cycle_period=setup_sdo)
+    cyclic.add_hook(_drive_hook(master.config.drive_ids))
+    cyclic.start()
+    try:
+        time.sleep(warmup_s)
+        cyclic.reset_stats()
+        cpu0, wall0 = time.process_time(), time.monotonic()
+        time.sleep(seconds)
+        cpu1, wall1 = time.process_time(), time.monotonic()
+        stats = cyclic.stats
+        jitter = cyclic.sync_jitter_us()
+        cycle_us = _percentiles([t * 1e6 for t in stats.cycle_times])
+        figures = {
+            "rate_hz": rate_hz,
+            "cycles": stats.cycles,
+            "missed_cycles": stats.missed_cycles + stats.incomplete_cycles,
+            "skipped_slots": stats.missed_cycles,
+            "incomplete_cycles": stats.incomplete_cycles,
+            "missing_tpdos": stats.missing_tpdos,
+            "send_errors": stats.send_errors,
+            "cpu_pct": 100.0 * (cpu1 - cpu0) / (wall1 - wall0),
+            "loop_thread_cpu_pct": 100.0 * stats.thread_cpu_s / max(stats.wall_s, 1e-9),
+            "sync_jitter_p50_us": jitter["p50"],
+            "sync_jitter_p99_us": jitter["p99"],
+            "sync_jitter_max_us": jitter["max"],
+            "cycle_time_p50_us": cycle_us["p50"],
+            "cycle_time_p99_us": cycle_us["p99"],
+            "sched_fifo": stats.sched_fifo,
+        }
+    finally:
+        cyclic.stop()
+    return figures
+
+
+def bench_response(master: Any, seconds: float) -> dict[str, float]:
+    """Diagnostic run at 500 Hz: when did the nodes send their TPDOs after our SYNC?
+
+    Frame timestamps on the marmsim bus are the sender's ``time.time()`` (same machine),
+    so the slaves' response time is measured on their side of the link: it tells late
+    TPDOs caused by the slaves from late TPDOs caused by the master.
+    """
+    cyclic = master.setup_cyclic(period_s=PERIOD_S, prime_outputs=False)
+    last_cob = cyclic.tpdo_codecs[cyclic.node_ids[-1]].cob_id
+    stamps: list[float] = []
+
+    def tap(msg: can.Message) -> None:
+        if msg.arbitration_id == last_cob:
+            stamps.append(msg.timestamp)
+
+    offset = time.time() - time.perf_counter()
+    master.network.add_tap(tap)
+    cyclic.start()
+    try:
+        time.sleep(seconds)
+    finally:
+        cyclic.stop()
+        master.network.remove_tap(tap)
+    syncs = sorted(t + offset for t in cyclic.stats.sync_times)
+    # pair each TPDO with the latest SYNC sent before it
+    response = []
+    for stamp in stamps:
+        i = bisect.bisect_right(syncs, stamp) - 1
+        if i >= 0:
+            response.append((stamp - syncs[i]) * 1e6)
+    pct = _percentiles(response)
+    deadline_us = cyclic.tpdo_deadline * PERIOD_S * 1e6
+    return {"p50_us": pct["p50"], "p99_us": pct["p99"], "max_us": pct["max"],
+            "late": float(sum(1 for r in response if r > deadline_us)),
+            "cycles": float(len(response)), "incomplete": float(cyclic.stats.incomplete_cycles)}
+
+
+def max_rate(run: Callable[[float], dict[str, Any]], rates: tuple[int, ...],
+             attempts: int = 3) -> tuple[float, float, list[dict[str, Any]]]:
+    """Search the maximum sustained rate over ``rates`` (ascending).
+
+    :return: (strict, master): the highest rate with 0 missed cycles (no skipped slot and
+        every TPDO in before its deadline) in one of ``attempts`` trials (the machines are
+        shared and noisy); and the highest rate at which the master itself never skipped
+        a slot (whatever the nodes' latency). The search stops at the first rate failing
+        both.
+    """
+    strict = master_only = 0.0
+    strict_chain = master_chain = True
+    trials: list[dict[str, Any]] = []
+    for rate in rates:
+        ok_strict = ok_master = False
+        for _attempt in range(attempts):
+            figures = run(rate)
+            trials.append(figures)
+            print(f"     {rate:5d} Hz: {figures['missed_cycles']} missed of "
+                  f"{figures['cycles']} cycles ({figures.get('skipped_slots', 0)} slots "
+                  f"skipped), CPU {figures['cpu_pct']:.0f}%", flush=True)
+            ok_master = ok_master or (figures.get("skipped_slots", 0) == 0
+                                      and figures["cycles"] > 0)
+            if figures["missed_cycles"] == 0 and figures["cycles"] > 0:
+                ok_strict = True
+                break
+        strict_chain = strict_chain and ok_strict
+        master_chain = master_chain and ok_master
+        if strict_chain:
+            strict = float(rate)
+        if master_chain:
+            master_only = float(rate)
+        if not strict_chain and not master_chain:
+            break
+    return strict, master_only, trials
+
+
+# --- the naive baseline: canopen's PDO variable API ---------------------------------
+
+
+def run_baseline(bus: can.BusABC, config: Any, rate_hz: float, seconds: float,
+                 network: Any) -> dict[str, Any]:
+    """The same load through canopen's PDO variable API at ``rate_hz``."""
+    nodes = network.marm_nodes
+    tpdo_maps = [n.tpdo[1] for n in nodes]
+    rpdo_maps = [n.rpdo[1] for n in nodes if n.id in config.drive_ids]
+    expected = len(tpdo_maps)
+    state = {"count": 0}
+    all_in = threading.Event()
+    lock = threading.Lock()
+
+    def on_tpdo(_map: Any) -> None:
+        with lock:
+            state["count"] += 1
+            if state["count"] >= expected:
+                all_in.set()
+
+    for tpdo in tpdo_maps:
+        tpdo.callbacks = [on_tpdo]
+    period = 1.0 / rate_hz
+    missed = incomplete = cycles = 0
+    sync_times: list[float] = []
+    perf = time.perf_counter
+    cpu0, wall0 = time.process_time(), time.monotonic()
+    deadline = perf() + period
+    end = deadline + seconds
+    while deadline < end:
+        delay = deadline - perf()
+        if delay > 0:
+            time.sleep(delay)
+        with lock:
+            state["count"] = 0
+            all_in.clear()
+        sync_times.append(perf())
+        network.sync.transmit()
+        if not all_in.wait(max(0.0, deadline + 0.75 * period - perf())):
+            incomplete += 1
+        # the variable API: every mapped variable decoded, every output encoded
+        image = [[var.raw for var in tpdo] for tpdo in tpdo_maps]
+        for rpdo, values in zip(rpdo_maps, image, strict=False):
+            for var in rpdo:
+                if var.name == "position_ref_rad" and var.index == 0x2003:
+                    var.raw = values[3]
+                else:
+                    var.raw = var.raw
+            rpdo.transmit()
+        cycles += 1
+        deadline += period
+        late = perf() - deadline
+        if late > period:
+            skipped = int(late // period)
+            missed += skipped
+            deadline += skipped * period
+    cpu1, wall1 = time.process_time(), time.monotonic()
+    jitter = [abs(b - a - period) * 1e6 for a, b in itertools.pairwise(sync_times)]
+    pct = _percentiles(jitter)
+    return {
+        "rate_hz": rate_hz, "cycles": cycles, "missed_cycles": missed + incomplete,
+        "skipped_slots": missed, "incomplete_cycles": incomplete,
+        "cpu_pct": 100.0 * (cpu1 - cpu0) / (wall1 - wall0),
+        "sync_jitter_p99_us": pct["p99"],
+    }
+
+
+def make_baseline_network(bus: can.BusABC, config: Any) -> Any:
+    """A plain canopen Network (canopen's Notifier) with FD sends, one RemoteNode per
+    configured node with its full EDS, PDOs read from the EDS."""
+    import logging
+
+    import canopen
+
+    # canopen logs "Max size of PDO exceeded" for every FD PDO it builds (it counts bits)
+    logging.getLogger("canopen.pdo.base").setLevel(logging.ERROR)
+
+    class FdNetwork(canopen.Network):
+        marm_nodes: list[Any]
+
+        def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+            size = len(data)
+            if size > 8:
+                from marmctl.master.pdo import fd_length
+
+                data = bytes(data) + bytes(fd_length(size) - size)
+            msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False,
+                              is_fd=True, bitrate_switch=True)
+            assert self.bus is not None
+            with self.send_lock:
+                self.bus.send(msg, timeout=0.05)
+
+    network = FdNetwork(bus)
+    nodes = []
+    for node_config in config.nodes:
+        od = canopen.import_od(str(node_config.eds_path), node_config.node_id)
+        node = canopen.RemoteNode(node_config.node_id, od)
+        network.add_node(node)
+        node.tpdo.read(from_od=True)
+        node.rpdo.read(from_od=True)
+        nodes.append(node)
+    network.connect()
+    network.marm_nodes = nodes
+    return network
+
+
+# --- a lean responder: the master's capacity without the emulator's cost ----------------
+
+
+def responder_main() -> None:
+    """``python -m bench.bench_master --responder``: a marmsim hub plus one participant that
+    answers every SYNC with the 23 TPDOs of the MARM (EDS-default contents, one batch) and
+    ignores everything else. Not an emulator: a load generator whose own cost is small, to
+    measure how fast each master path can go when the nodes are not the bottleneck."""
+    from marmctl.config import load_robot_config
+    from marmctl.master.od import load_eds
+    from marmctl.master.pdo import PdoDirection, compile_default_pdo
+    from slave_emulators.marmsim import Hub
+
+    config = load_robot_config(CONFIG)
+    frames = []
+    for node in config.nodes:
+        codec = compile_default_pdo(load_eds(node.eds_path), node.node_id, PdoDirection.TPDO)
+        assert codec is not None
+        frames.append(can.Message(arbitration_id=codec.cob_id,
+                                  data=codec.pack(*codec.defaults()), is_extended_id=False,
+                                  is_fd=True, bitrate_switch=True))
+    hub = Hub(host="127.0.0.1", port=0)
+    hub.start()
+    bus = hub.local_bus()
+    print(f"marmsim ready: interface=marmsim channel={hub.address} fd=True", flush=True)
+    stop = threading.Event()
+
+    def wait_for_eof() -> None:  # the parent closes stdin (or exits): stop
+        sys.stdin.read()
+        stop.set()
+
+    threading.Thread(target=wait_for_eof, daemon=True).start()
+    sync = config.bus.sync_cob_id
+    send_batch = bus.send_batch
+    try:
+        while not stop.is_set():
+            msg = bus.recv(0.1)
+            if msg is not None and msg.arbitration_id == sync:
+                send_batch(frames)
+    finally:
+        bus.shutdown()
+        hub.stop()
+
+
+# --- lockstep ------------------------------------------------------------------------
+
+
+def lockstep_factor(config: Any, cycles: int) -> dict[str, float]:
+    """Realtime factor of the in-process lockstep bench + master on a virtual bus."""
+    from marmctl.master import Master
+    from slave_emulators.bench import Bench
+
+    channel = f"bench-lockstep-{uuid.uuid4().hex[:8]}"
+    bench_bus = can.Bus(interface="virtual", channel=channel, fd=True)
+    master_bus = can.Bus(interface="virtual", channel=channel, fd=True)
+    try:
+        with Bench(CONFIG, bench_bus, mode="lockstep"), Master(config, master_bus) as master:
+            master.discover(scan_unconfigured=False)
+            cyclic = master.setup_cyclic(period_s=PERIOD_S)
+            master.start_operational()
+            cyclic.run_lockstep(50)
+            cyclic.reset_stats()
+            t0 = time.perf_counter()
+            cyclic.run_lockstep(cycles)
+            wall = time.perf_counter() - t0
+            stats = cyclic.stats
+            return {
+                "realtime_factor": cycles * PERIOD_S / wall,
+                "cycles": float(cycles),
+                "cycle_wall_us": wall / cycles * 1e6,
+                "incomplete_cycles": float(stats.incomplete_cycles),
+            }
+    finally:
+        master_bus.shutdown()
+        bench_bus.shutdown()
+
+
+# --- main ----------------------------------------------------------------------------
+
+
+def run(results: dict[str, Any]) -> None:
+    """Run the master benchmark and add its figures to ``results``."""
+    from marmctl.config import load_robot_config
+    from marmctl.master import Master, try_realtime_scheduling
+
+    config = load_robot_config(CONFIG)
+    # The master process as it would be deployed: SCHED_FIFO (if permitted) before the bus
+    # is opened, so that the bus's and the master's threads inherit it; the cyclic thread
+    # runs above them. The bench process is started as is.
+    results["master.process_fifo"] = try_realtime_scheduling(10)
+    with BenchProcess() as bench:
+        rt_config = dataclasses.replace(
+            config, bus=dataclasses.replace(config.bus, interface="marmsim",
+                                            channel=bench.channel))
+        print(f"   realtime: bench in its own process, marmsim {bench.channel}", flush=True)
+        bus = bench.join()
+        try:
+            with Master(rt_config, bus) as master:
+                time.sleep(0.3)
+                t0 = time.perf_counter()
+                report = master.discover()
+                disc = time.perf_counter() - t0
+                results["discovery.elapsed_ms"] = disc * 1e3
+                results["discovery.found"] = len(report.found)
+                print(f"   discovery: {len(report.found)} found, ok={report.ok}, "
+                      f"{disc * 1e3:.0f} ms", flush=True)
+                master.start_operational()
+
+                # the bare loop runs right before and right after our run (half each)
+                bare_before = bare_loop(PERIOD_S, BARE_SECONDS / 2)
+                figures = run_ours(master, 1 / PERIOD_S, SECONDS)
+                bare_after = bare_loop(PERIOD_S, BARE_SECONDS / 2)
+                dev = [abs(b - a - PERIOD_S) * 1e6 for t in (bare_before, bare_after)
+                       for a, b in itertools.pairwise(t)]
+                bare = _percentiles(dev)
+                results["bare.sync_jitter_p50_us"] = bare["p50"]
+                results["bare.sync_jitter_p99_us"] = bare["p99"]
+                results["bare.sync_jitter_max_us"] = bare["max"]
+                results["bare.seconds"] = BARE_SECONDS
+                print(f"   bare deadline-sleep loop {1 / PERIOD_S:.0f} Hz, {BARE_SECONDS:g} s "
+                      f"(before + after): jitter p50 {bare['p50']:.0f} µs, p99 "
+                      f"{bare['p99']:.0f} µs, max {bare['max']:.0f} µs", flush=True)
+                for key in ("cycles", "missed_cycles", "cpu_pct", "loop_thread_cpu_pct",
+                            "sync_jitter_p50_us", "sync_jitter_p99_us",
+                            "sync_jitter_max_us", "cycle_time_p50_us", "cycle_time_p99_us",
+                            "incomplete_cycles", "skipped_slots", "missing_tpdos"):
+                    results[f"master.{key}"] = figures[key]
+                results["master.rate_hz"] = 1 / PERIOD_S
+                results["master.seconds"] = SECONDS
+                results["master.sched_fifo"] = figures["sched_fifo"]
+                ratio = figures["sync_jitter_p99_us"] / max(bare["p99"], 1e-9)
+                results["master.jitter_vs_bare"] = ratio
+                print(f"   ours, 23 nodes at {1 / PERIOD_S:.0f} Hz for {SECONDS:g} s: "
+                      f"{figures['missed_cycles']} missed of {figures['cycles']} cycles, "
+                      f"master CPU {figures['cpu_pct']:.1f}% of one core (loop thread "
+                      f"{figures['loop_thread_cpu_pct']:.1f}%), SYNC jitter p50 "
+                      f"{figures['sync_jitter_p50_us']:.0f} µs p99 "
+                      f"{figures['sync_jitter_p99_us']:.0f} µs max "
+                      f"{figures['sync_jitter_max_us']:.0f} µs ({ratio:.2f}× bare p99), "
+                      f"cycle p99 {figures['cycle_time_p99_us']:.0f} µs", flush=True)
+
+                resp = bench_response(master, 10.0)
+                results["bench.tpdo_response_p50_us"] = resp["p50_us"]
+                results["bench.tpdo_response_p99_us"] = resp["p99_us"]
+                results["bench.tpdo_response_max_us"] = resp["max_us"]
+                results["bench.tpdo_sent_after_deadline"] = resp["late"]
+                print(f"   diagnostic, 10 s at 500 Hz: the bench sends its last TPDO "
+                      f"p50 {resp['p50_us']:.0f} µs, p99 {resp['p99_us']:.0f} µs, max "
+                      f"{resp['max_us']:.0f} µs after our SYNC (its own timestamps); "
+                      f"{resp['late']:.0f} of {resp['cycles']:.0f} sent after the TPDO "
+                      f"deadline; {resp['incomplete']:.0f} incomplete cycles", flush=True)
+
+                print("   ours, maximum sustained rate:", flush=True)
+                ours_rate, ours_master, _ = max_rate(
+                    lambda r: run_ours(master, r, RATE_SECONDS), OUR_RATES)
+                results["ours.max_rate_hz"] = ours_rate
+                results["ours.max_rate_master_only_hz"] = ours_master
+                master.setup_cyclic(period_s=PERIOD_S)  # leave the nodes at 0x1006 = 2 ms
+        finally:
+            bus.shutdown()
+
+        print("   baseline (canopen PDO variable API), maximum sustained rate:", flush=True)
+        bus = bench.join()
+        try:
+            network = make_baseline_network(bus, config)
+            try:
+                base_rate, base_master, _ = max_rate(
+                    lambda r: run_baseline(bus, config, r, RATE_SECONDS, network),
+                    BASELINE_RATES)
+            finally:
+                network.disconnect()
+        finally:
+            with contextlib.suppress(Exception):
+                bus.shutdown()
+        results["baseline.max_rate_hz"] = base_rate
+        results["baseline.max_rate_master_only_hz"] = base_master
+        results["ours.vs_baseline"] = ours_rate / base_rate if base_rate else float("inf")
+        print(f"   max sustained rate (0 missed): ours {ours_rate:.0f} Hz, baseline "
+              f"{base_rate:.0f} Hz ({results['ours.vs_baseline']:.1f}×); master never "
+              f"skipping a slot: ours {ours_master:.0f} Hz, baseline {base_master:.0f} Hz",
+              flush=True)
+
+    print("   the same two searches against a lean responder (23 canned TPDOs per SYNC, "
+          "in its own process): the masters' own capacity", flush=True)
+    with BenchProcess(argv=["-m", "bench.bench_master", "--responder"]) as lean:
+        lean_config = dataclasses.replace(
+            config, bus=dataclasses.replace(config.bus, interface="marmsim",
+                                            channel=lean.channel))
+        bus = lean.join()
+        try:
+            with Master(lean_config, bus) as master:
+
+                def ours_lean(rate: float) -> dict[str, Any]:
+                    return run_ours(master, rate, RATE_SECONDS, setup_sdo=False)
+
+                lean_ours, _, _ = max_rate(ours_lean, LEAN_RATES)
+        finally:
+            bus.shutdown()
+        bus = lean.join()
+        try:
+            network = make_baseline_network(bus, config)
+            try:
+                lean_base, _, _ = max_rate(
+                    lambda r: run_baseline(bus, config, r, RATE_SECONDS, network),
+                    BASELINE_RATES)
+            finally:
+                network.disconnect()
+        finally:
+            with contextlib.suppress(Exception):
+                bus.shutdown()
+    results["ours.max_rate_lean_hz"] = lean_ours
+    results["baseline.max_rate_lean_hz"] = lean_base
+    results["ours.vs_baseline_lean"] = lean_ours / lean_base if lean_base else float("inf")
+    print(f"   lean responder, max sustained rate (0 missed): ours {lean_ours:.0f} Hz, "
+          f"baseline {lean_base:.0f} Hz ({results['ours.vs_baseline_lean']:.1f}×)", flush=True)
+
+    # lockstep in this process: back to normal scheduling (the in-process bench's threads
+    # would inherit FIFO, which only adds scheduling overhead to a run-as-fast-as-possible)
+    with contextlib.suppress(AttributeError, OSError, PermissionError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+    lock = lockstep_factor(config, LOCKSTEP_CYCLES)
+    results["lockstep.realtime_factor"] = lock["realtime_factor"]
+    results["lockstep.cycle_wall_us"] = lock["cycle_wall_us"]
+    results["lockstep.incomplete_cycles"] = lock["incomplete_cycles"]
+    print(f"   lockstep: {LOCKSTEP_CYCLES} cycles, {lock['cycle_wall_us']:.0f} µs wall per "
+          f"2 ms cycle: {lock['realtime_factor']:.1f}× faster than real time", flush=True)
+
+
+def main() -> None:
+    """``python -m bench.bench_master``: run and print; write .bench/results.json.
+    (``--responder``: run the lean responder, see :func:`responder_main`.)"""
+    import json
+
+    if "--responder" in sys.argv[1:]:
+        responder_main()
+        return
+
+    results: dict[str, Any] = {}
+    run(results)
+    out = ROOT / ".bench" / "results.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    merged: dict[str, Any] = {}
+    if out.exists():
+        with contextlib.suppress(ValueError, OSError):
+            merged = json.loads(out.read_text())
+    merged.update(results)
+    out.write_text(json.dumps(merged, indent=2, sort_keys=True) + "\n")
+    print(json.dumps(results, indent=2, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,124 @@
+"""Helpers of the master tests: the rig (lockstep bench + master on one virtual channel),
+a sniffer bus, a raw SDO responder for an unknown node, the bench in its own process."""
+
+from __future__ import annotations
+
+import struct
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+
+from marmctl.master import Master
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG_PATH = ROOT / "configs" / "marm.yaml"
+
+
+@dataclass
+class Rig:
+    bench: object
+    master: Master
+    channel: str
+
+
+class Sniffer:
+    """A second bus on the channel that records every frame sent on it."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel, fd=True)
+
+    def frames(self) -> list[can.Message]:
+        out = []
+        while (msg := self.bus.recv(0)) is not None:
+            out.append(msg)
+        return out
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
+class RawResponder:
+    """A minimal node at ``node_id`` answering expedited SDO uploads of 0x1000/0x1018 and
+    sending heartbeats: an unknown device for discovery."""
+
+    def __init__(self, channel: str, node_id: int, identity: dict[tuple[int, int], int]
+                 ) -> None:
+        self.node_id = node_id
+        self.identity = identity
+        self.bus = can.Bus(interface="virtual", channel=channel, fd=True)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(0.02)
+            if msg is None or msg.arbitration_id != 0x600 + self.node_id:
+                continue
+            command, index, sub = struct.unpack_from("<BHB", msg.data)
+            if command != 0x40:
+                continue
+            value = self.identity.get((index, sub))
+            if value is None:
+                reply = struct.pack("<BHBI", 0x80, index, sub, 0x06020000)
+            else:
+                reply = struct.pack("<BHBI", 0x43, index, sub, value)
+            self.bus.send(can.Message(arbitration_id=0x580 + self.node_id, data=reply,
+                                      is_extended_id=False), timeout=0.1)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        self.bus.shutdown()
+
+
+class RealtimeBench:
+    """The emulated bench in its own process (``python -m slave_emulators --port 0``) on a
+    marmsim hub; :meth:`command` injects faults through its stdin."""
+
+    def __init__(self, timeout_s: float = 30.0) -> None:
+        import subprocess
+        import sys
+        import time
+
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "slave_emulators", "--config", str(CONFIG_PATH),
+             "--port", "0"],
+            cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL, text=True, bufsize=1,
+        )
+        self.channel = ""
+        assert self.proc.stdout is not None
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                break
+            if line.startswith("marmsim ready:"):
+                fields = dict(w.split("=", 1) for w in line.split()[2:] if "=" in w)
+                self.channel = fields["channel"]
+                return
+        self.close()
+        raise RuntimeError("python -m slave_emulators did not start")
+
+    def command(self, line: str) -> str:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+        return self.proc.stdout.readline().strip()
+
+    def close(self) -> None:
+        import subprocess
+
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        for stream in (self.proc.stdin, self.proc.stdout):
+            if stream is not None:
+                stream.close()

@@ -1,0 +1,163 @@
+"""The cyclic path against the lockstep bench: CiA 402 walk into a control mode and back,
+TPDO values equal SDO reads, PDO mapping written to a node, realtime loop on virtual."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from master_helpers import Rig
+
+from marmctl.errors import MasterError, PdoError, SdoValidationError
+from marmctl.master import DriveState, controlword_towards, drive_state
+
+POSITION = 0x3B
+RELEASE, ENGAGE = 1, 2
+
+
+def _walk(cyclic, drives, target: DriveState, max_cycles: int = 40):
+    """Step lockstep cycles, each drive's controlword one transition towards target."""
+    sw = {n: cyclic.tpdo_codecs[n].field("Statusword") for n in drives}
+    cw = {n: cyclic.outputs.field(n, "Controlword") for n in drives}
+    image = cyclic.step()
+    seen: dict[int, list[DriveState | None]] = {n: [] for n in drives}
+    for _ in range(max_cycles):
+        states = {n: drive_state(image.row(n)[sw[n]]) for n in drives}
+        for n, s in states.items():
+            if not seen[n] or seen[n][-1] is not s:
+                seen[n].append(s)
+        if all(s is target for s in states.values()):
+            return image, seen
+        for n in drives:
+            row = cyclic.outputs.row(n)
+            row[cw[n]] = controlword_towards(states[n], target, row[cw[n]])
+        image = cyclic.step()
+    raise AssertionError(f"drives did not reach {target}: {seen}")
+
+
+def test_cia402_walk_into_position_mode_and_back(rig: Rig) -> None:
+    master = rig.master
+    drives = master.config.drive_ids
+    assert len(drives) == 18
+    cyclic = master.setup_cyclic(period_s=0.002)
+    master.start_operational()
+    image = cyclic.step()
+    assert image.missing == ()
+    assert sorted(image.node_ids) == sorted(n.node_id for n in master.config.nodes)
+    for n in drives:
+        position = image.get(n, "measurements.link_position_rad")
+        cyclic.outputs.set_many(n, {"control_mode": POSITION, "brake_command": RELEASE,
+                                    "references.position_ref_rad": position})
+    image, seen = _walk(cyclic, drives, DriveState.OPERATION_ENABLED)
+    assert seen[11] == [DriveState.SWITCH_ON_DISABLED, DriveState.READY_TO_SWITCH_ON,
+                        DriveState.SWITCHED_ON, DriveState.OPERATION_ENABLED]
+    image = cyclic.run_lockstep(
+        60, until=lambda im: all(im.get(n, "brake_status") == 1 for n in drives))
+    for n in drives:
+        assert image.get(n, "control_mode_actual") == POSITION
+        assert image.get(n, "brake_status") == 1  # released
+        assert image.get(n, "fault_bits") == 0
+    # and back: engage the brakes, walk down to switch on disabled
+    cyclic.outputs.set_all("brake_command", ENGAGE)
+    image, seen = _walk(cyclic, drives, DriveState.SWITCH_ON_DISABLED)
+    assert seen[36][-3:] == [DriveState.SWITCHED_ON, DriveState.READY_TO_SWITCH_ON,
+                             DriveState.SWITCH_ON_DISABLED]
+    image = cyclic.run_lockstep(5)
+    for n in drives:
+        assert image.get(n, "control_mode_actual") == 0  # idle unless operation enabled
+    assert cyclic.stats.incomplete_cycles == 0
+    assert cyclic.stats.hook_errors == 0 and cyclic.stats.encode_errors == 0
+
+
+def test_tpdo_values_match_sdo_reads(rig: Rig) -> None:
+    master = rig.master
+    cyclic = master.setup_cyclic()
+    master.start_operational()
+    cyclic.run_lockstep(20)  # the arm sags under gravity: values move every cycle
+    # Lockstep: objects change only at a SYNC; the next TPDOs carry what SDO reads now.
+    expected = {}
+    for node_id in cyclic.node_ids:
+        codec = cyclic.tpdo_codecs[node_id]
+        expected[node_id] = [master.sdo_read(node_id, (e.index, e.sub)) for e in codec.entries]
+    image = cyclic.step()
+    for node_id in cyclic.node_ids:
+        assert list(image.row(node_id)) == expected[node_id], node_id
+    assert image.get(40, "acceleration.z_m_s2") == pytest.approx(9.81, abs=0.01)
+
+
+def test_hooks_outputs_and_validation(rig: Rig) -> None:
+    master = rig.master
+    cyclic = master.setup_cyclic()
+    master.start_operational()
+    seen: list[int] = []
+
+    def hook(image, outputs) -> None:
+        seen.append(image.cycle)
+        outputs.row(11)[outputs.field(11, "led")] = image.cycle % 2
+
+    cyclic.add_hook(hook)
+    cyclic.run_lockstep(3)
+    assert seen == [1, 2, 3]
+    cyclic.step()
+    assert master.sdo_read(11, "led") == 1  # cycle 3's RPDO applied at SYNC 4
+    cyclic.remove_hook(hook)
+    with pytest.raises(SdoValidationError, match=r"within 0\.\.2"):
+        cyclic.outputs.set(11, "brake_command", 3)
+    with pytest.raises(PdoError, match="not mapped"):
+        cyclic.outputs.set(11, "Statusword", 0)
+    with pytest.raises(PdoError, match="no RPDO"):
+        cyclic.outputs.set(17, "control_mode", 0)
+    assert cyclic.outputs.get(11, "gains.gain_1") == 200.0  # primed from the drive
+
+
+def test_missing_tpdo_is_counted(rig: Rig) -> None:
+    master = rig.master
+    cyclic = master.setup_cyclic()
+    master.start_operational()
+    cyclic.run_lockstep(2)
+    rig.bench.faults.drop_node(41)
+    image = cyclic.step(timeout_s=0.05)
+    assert image.missing == (41,)
+    assert cyclic.stats.missing_tpdos == 1 and cyclic.stats.incomplete_cycles == 1
+    assert image.get(41, "power.battery_voltage_V") == pytest.approx(48.0, abs=1.0)  # kept
+
+
+def test_pdo_mapping_written_to_the_node(rig: Rig) -> None:
+    master = rig.master
+    mappings = {15: {"tpdo": ["Statusword", "Position actual value", "fault_bits"],
+                     "rpdo": ["Controlword", "led"]}}
+    cyclic = master.setup_cyclic(mappings=mappings, configure_nodes=True)
+    assert cyclic.tpdo_codecs[15].size == 8 and cyclic.rpdo_codecs[15].size == 3
+    assert master.sdo_read(15, "0x1A00:0") == 3
+    assert master.sdo_read(15, "0x1A00:2") == 0x60640020
+    master.start_operational()
+    cyclic.outputs.set(15, "led", 1)
+    cyclic.run_lockstep(3)
+    image = cyclic.step()
+    assert image.missing == ()
+    assert image.as_dict(15) == {
+        "Statusword": master.sdo_read(15, "Statusword"),
+        "Position actual value": master.sdo_read(15, "Position actual value"),
+        "fault_bits": 0,
+    }
+    assert master.sdo_read(15, "led") == 1
+
+
+def test_realtime_loop_on_virtual_bus(rig: Rig) -> None:
+    master = rig.master
+    cyclic = master.setup_cyclic(period_s=0.004)
+    master.start_operational()
+    cyclic.start()
+    try:
+        with pytest.raises(MasterError, match="running"):
+            cyclic.step()
+        first = cyclic.wait_image(0, 1.0)
+        time.sleep(0.3)
+        last = cyclic.wait_image(first.cycle, 1.0)
+        assert last.cycle > first.cycle + 30
+    finally:
+        cyclic.stop()
+    assert not cyclic.running
+    assert cyclic.stats.cycles >= 60
+    jitter = cyclic.sync_jitter_us()
+    assert jitter["n"] > 50
