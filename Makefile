@@ -32,5 +32,9 @@ bench: $(STAMP)
 	@mkdir -p .bench
 	$(PY) -m bench
 
+# A long fuzz run of the codec and a running server (>= 100 000 hostile datagrams).
+fuzz: $(STAMP)
+	$(PY) fuzz/fuzz_server.py
+
 clean:
 	rm -rf $(VENV) .bench .pytest_cache .mypy_cache .ruff_cache build *.egg-info

@@ -1,0 +1,60 @@
+"""``marmctl plot``: draw a recording (tracking, torques, temperatures, reference period)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from marmctl.cli.context import CliContext
+from marmctl.cli.output import dump_json
+
+
+def _joint_list(ctx: click.Context, param: click.Parameter, value: str | None
+                ) -> list[int] | None:
+    if value is None:
+        return None
+    try:
+        ids = [int(v) for v in value.replace(" ", "").split(",") if v]
+    except ValueError:
+        raise click.BadParameter(f"a comma-separated list of joint ids, got {value!r}") \
+            from None
+    if not ids or any(not 1 <= i <= 127 for i in ids):
+        raise click.BadParameter(f"joint ids are 1..127, got {value!r}")
+    return ids
+
+
+@click.command()
+@click.argument("path", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--joints", callback=_joint_list, metavar="ID,ID,...",
+              help="The joints to draw, e.g. 11,12 (default: the first 6 recorded).")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              help="The PNG to write (default: PATH with .png).")
+@click.option("--show", is_flag=True,
+              help="Open an interactive window (when a display is available; otherwise "
+                   "the PNG is written).")
+@click.option("--window", type=click.IntRange(1), default=100, show_default=True,
+              help="Rolling-mean window of the period panel.")
+@click.pass_obj
+def plot(obj: CliContext, path: Path, joints: list[int] | None, output: Path | None,
+         show: bool, window: int) -> None:
+    """Plot a recording (.mcap or .csv): position vs reference, torque, temperatures and
+    the reference period with its rolling mean and the 2.0-4.44 ms band (the paper's
+    figure 7). Prints the PNG written."""
+    from marmctl.recording.plots import interactive_available, plot_recording
+    from marmctl.recording.reader import load_recording
+
+    obj = obj if obj is not None else CliContext()
+    recording = load_recording(path)
+    if not recording.complete:
+        obj.progress(f"warning: {path} is incomplete ({recording.problem}); "
+                     "plotting what could be read")
+    if show and not interactive_available():
+        obj.progress("no display available: writing a PNG instead of opening a window")
+        show = False
+    written = plot_recording(recording, joints, output, show=show, window=window)
+    if obj.json:
+        click.echo(dump_json({"output": None if written is None else str(written),
+                              "shown": show, **recording.describe()}))
+    elif written is not None:
+        click.echo(str(written))
