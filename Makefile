@@ -34,7 +34,8 @@ bench: $(STAMP)
 
 # A long fuzz run of the codec and a running server (>= 100 000 hostile datagrams).
 fuzz: $(STAMP)
-	$(PY) fuzz/fuzz_server.py
+	MARM_FUZZ_EXAMPLES=2000 $(PY) -m pytest -q -p no:cacheprovider tests/protocol/test_fuzz.py
+	$(PY) fuzz/fuzz_server.py --target session server -n 100000 --attack-each 10000
 
 clean:
 	rm -rf $(VENV) .bench .pytest_cache .mypy_cache .ruff_cache build *.egg-info

@@ -9,8 +9,10 @@
 The wire format is documented in ``docs/protocol.md``.
 """
 
+from marmctl.protocol.auth import HmacAuthenticator, load_key
 from marmctl.protocol.codec import (
     Authenticator,
+    CheckingAuthenticator,
     Codec,
     DecodeStats,
     Limits,
@@ -130,6 +132,7 @@ __all__ = [
     "Authenticator",
     "AuxOp",
     "BrakeStatus",
+    "CheckingAuthenticator",
     "Cia402State",
     "ClientConnected",
     "ClientDisconnected",
@@ -154,6 +157,7 @@ __all__ = [
     "Ft6Status",
     "GetServerStatus",
     "GetSlavesDescription",
+    "HmacAuthenticator",
     "ImuStatus",
     "Limits",
     "Message",
@@ -209,6 +213,7 @@ __all__ = [
     "StatusReceived",
     "StopMotors",
     "TelemetryReceived",
+    "load_key",
     "make_records",
     "stream_layouts",
 ]

@@ -6,8 +6,11 @@ A datagram is ONE msgpack array of 7 elements::
 
 ``auth_tag`` is a ``bin 8`` that covers every byte of the datagram before it (the
 array header and the first six elements). Without authentication it is empty
-(``c4 00``); a later issue fills it with a truncated HMAC-SHA256 through the
-:class:`Authenticator` hook.
+(``c4 00``); :class:`marmctl.protocol.auth.HmacAuthenticator` fills it with a truncated
+HMAC-SHA256 through the :class:`Authenticator` hook. An authenticator that also has a
+``check`` method (:class:`CheckingAuthenticator`) decides the finer categories itself
+(UNSIGNED, BAD_AUTH, REPLAYED); such rejections carry no seq/msg_type, so the sessions
+never answer them.
 
 Decoding never lets an exception other than :class:`~marmctl.errors.RemoteProtocolError`
 escape, and counts every rejection by :class:`RejectCategory` in :class:`DecodeStats`:
@@ -43,6 +46,7 @@ from marmctl.protocol.messages import (
 __all__ = [
     "DECODE_CATEGORIES",
     "Authenticator",
+    "CheckingAuthenticator",
     "Codec",
     "DecodeStats",
     "Limits",
@@ -61,7 +65,10 @@ class RejectCategory(StrEnum):
     BAD_ENVELOPE = "bad_envelope"  #: not the 7-element envelope, bad seq/sid/tag
     BAD_VERSION = "bad_version"  #: another protocol version
     UNKNOWN_TYPE = "unknown_type"  #: no such message type
-    BAD_AUTH = "bad_auth"  #: the authentication tag does not verify
+    BAD_AUTH = "bad_auth"  #: the authentication tag does not verify (wrongly signed)
+    BAD_TAG = "bad_auth"  #: alias of BAD_AUTH
+    UNSIGNED = "unsigned"  #: no tag where a key is required
+    REPLAYED = "replayed"  #: correctly signed, but seen before or too old (replay window)
     MISSING_FIELD = "missing_field"
     EXTRA_FIELD = "extra_field"
     WRONG_TYPE = "wrong_type"
@@ -134,6 +141,21 @@ class Authenticator(Protocol):
 
     def verify(self, data: bytes, tag: bytes) -> bool:
         """True when ``tag`` authenticates ``data``."""
+        ...
+
+
+class CheckingAuthenticator(Authenticator, Protocol):
+    """An authenticator that also classifies failures and tracks replays.
+
+    ``check`` gets the bytes before the tag, the tag and the envelope header (already
+    validated) and returns ``None`` to accept the datagram (remembering it for replay
+    detection) or ``(category, detail)`` to reject it. The codec calls it instead of
+    ``verify`` when it exists.
+    """
+
+    def check(self, data: bytes, tag: bytes, msg_type: MessageType, seq: int,
+              timestamp_s: float, session_id: int) -> tuple[RejectCategory, str] | None:
+        """``None`` to accept, or why the datagram is rejected."""
         ...
 
 
@@ -520,6 +542,9 @@ class Codec:
                  limits: Limits | None = None, stats: DecodeStats | None = None) -> None:
         self.auth: Authenticator = authenticator or NullAuthenticator()
         self._null_auth = type(self.auth) is NullAuthenticator
+        self._check: Callable[[bytes, bytes, MessageType, int, float, int],
+                              tuple[RejectCategory, str] | None] | None = getattr(
+            self.auth, "check", None)
         self.limits = limits or Limits()
         self.stats = stats if stats is not None else DecodeStats()
         self._packer = msgpack.Packer(use_bin_type=True)
@@ -617,9 +642,12 @@ class Codec:
         version = obj[0]
         if type(version) is not int:
             raise RemoteProtocolError(RejectCategory.BAD_ENVELOPE, "version must be an int")
-        seq = obj[2] if len(obj) > 2 and type(obj[2]) is int else None
+        seq = obj[2] if len(obj) > 2 and type(obj[2]) is int and 1 <= obj[2] <= _MAX_ID \
+            else None  # only a valid seq may be named in a NACK
         if version != PROTOCOL_VERSION:
             mt = obj[1] if len(obj) > 1 and type(obj[1]) is int else None
+            if not self._null_auth and not self._authentic(data, obj):
+                seq = mt = None  # unauthenticated: nothing the session may answer
             raise RemoteProtocolError(RejectCategory.BAD_VERSION,
                                       f"protocol version {version}, expected "
                                       f"{PROTOCOL_VERSION}", seq=seq, msg_type=mt)
@@ -658,6 +686,10 @@ class Codec:
                 raise RemoteProtocolError(RejectCategory.BAD_AUTH,
                                           "unexpected authentication tag", seq=seq,
                                           msg_type=msg_type, session_id=sid)
+        elif self._check is not None:
+            problem = self._check(data[:-len(tag_wire)], tag, msg_type, seq, ts, sid)
+            if problem is not None:
+                raise RemoteProtocolError(problem[0], problem[1])
         elif not self.auth.verify(data[:-len(tag_wire)], tag):
             raise RemoteProtocolError(RejectCategory.BAD_AUTH, "authentication tag rejected",
                                       seq=seq, msg_type=msg_type, session_id=sid)
@@ -675,6 +707,14 @@ class Codec:
             raise RemoteProtocolError(e.category, f"{msg_type.name} {_where(e)}", seq=seq,
                                       msg_type=msg_type, session_id=sid) from None
         return Message(msg_type, seq, ts, sid, value, tag)
+
+    def _authentic(self, data: bytes, obj: tuple[Any, ...]) -> bool:
+        """The datagram has a 7-element envelope whose tag verifies (no replay check)."""
+        tag = obj[-1]
+        if len(obj) != 7 or type(tag) is not bytes or not tag:
+            return False
+        tag_wire = bytes((0xC4, len(tag))) + tag
+        return data.endswith(tag_wire) and self.auth.verify(data[:-len(tag_wire)], tag)
 
 
 def _where(e: _Bad) -> str:
