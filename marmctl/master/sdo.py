@@ -22,7 +22,9 @@ ignores.
 
 from __future__ import annotations
 
+import queue
 import threading
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -43,6 +45,9 @@ from marmctl.master.od import EdsDictionary, ObjectAddress, ObjectEntry, decode
 from marmctl.master.sdo_abort_codes import abort_text
 
 __all__ = ["ObjectInfo", "SdoService"]
+
+#: how long to wait for a stray late SDO answer before asking again
+_LATE_RESPONSE_SETTLE_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -231,10 +236,17 @@ class SdoService:
         lock = self._locks[node_id]
         with lock:
             try:
-                if data is None:
-                    return bytes(node.sdo.upload(index, sub))
-                node.sdo.download(index, sub, data)
-                return data
+                try:
+                    return self._transfer_once(node, index, sub, data)
+                except SdoCommunicationError as exc:
+                    if "instead" not in str(exc):
+                        raise
+                    # A late answer to an earlier, timed-out request was taken for this
+                    # one (canopen only drains its queue before sending). Let the real
+                    # answer arrive, drop it, and ask again once.
+                    time.sleep(_LATE_RESPONSE_SETTLE_S)
+                    node.sdo.responses = queue.Queue()
+                    return self._transfer_once(node, index, sub, data)
             except SdoAbortedError as exc:
                 raise SdoAbortError(exc.code, abort_text(exc.code), node_id, what) from None
             except SdoCommunicationError as exc:
@@ -245,3 +257,10 @@ class SdoService:
             except can.CanError as exc:
                 raise SdoError(f"node {node_id}: {what}: cannot send the SDO request: {exc}"
                                ) from exc
+
+    @staticmethod
+    def _transfer_once(node: Any, index: int, sub: int, data: bytes | None) -> bytes:
+        if data is None:
+            return bytes(node.sdo.upload(index, sub))
+        node.sdo.download(index, sub, data)
+        return data
