@@ -1,67 +1,195 @@
-"""``make demo``: the main job, end to end, on the built-in simulator.
+"""``make demo``: the whole chain on the built-in simulator, end to end, in about a minute.
 
-It starts the realtime simulator in its own process (23 emulated CANopen nodes on a
-marmsim bus), joins the bus as the CANopen master, discovers the nodes and shows them
-with their identities, then stops everything it started.
+1. the realtime simulator in its own process (23 emulated CANopen nodes on a marmsim
+   bus: :class:`~marmctl.sim_process.SimProcess`);
+2. the server against it (``marmctl server --bus marmsim:HOST:PORT --port 0``, a
+   subprocess: the CANopen master, the UDP protocol, the safety checks);
+3. through the client API: the GMV test procedure (paper figure 11) and a short
+   trajectory (homing, one round trip) with live progress, then both reports;
+4. everything it started is stopped (server: SIGINT, its safe stop; simulator:
+   SIGTERM), and waited for -- no process is left behind, also on Ctrl-C or an error.
+
+The demo server uses a comm-break threshold of 50 ms instead of 10 ms: the demo runs
+three Python processes with realtime loops on whatever machine it is given, often a
+busy laptop or CI runner; a scheduling hiccup there must not end the demo. Everything
+else is the default.
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import os
+import queue
+import re
+import signal
+import subprocess
 import sys
+import threading
 import time
+from collections.abc import Iterator
 
-import can
 from rich.console import Console
-from rich.table import Table
+from rich.rule import Rule
 
-from marmctl.config import load_robot_config
 from marmctl.errors import MarmError
-from marmctl.master import Master
-from marmctl.master.discovery import DiscoveryReport
-from marmctl.sim_process import SimProcess
+from marmctl.sim_process import SimProcess, SimulatorError
+
+__all__ = ["DEMO_COMM_BREAK_MS", "ServerProcess", "demo_trajectory_config", "main"]
+
+#: The demo server's comm-break threshold (see the module docstring).
+DEMO_COMM_BREAK_MS = 50.0
+_LISTENING = re.compile(r"listening on udp://([^:\s]+):(\d+)")
 
 
-def slaves_table(report: DiscoveryReport) -> Table:
-    """The discovered nodes as a rich table."""
-    table = Table(title=f"{len(report.found)} nodes found in {report.elapsed_s * 1e3:.0f} ms")
-    for column in ("id", "name", "class", "EDS", "vendor", "product", "revision", "serial",
-                   "NMT"):
-        table.add_column(column, justify="right" if column == "id" else "left")
-    for node in report.found:
-        ident = node.identity
-        table.add_row(
-            str(node.node_id), node.name, node.device_class, node.eds,
-            f"0x{ident.vendor_id or 0:08X}", f"0x{ident.product_code or 0:08X}",
-            f"0x{ident.revision or 0:08X}", f"0x{ident.serial or 0:08X}",
-            node.nmt_state.name if node.nmt_state is not None else "-",
-        )
-    return table
+class ServerProcess:
+    """``marmctl server`` as a child process; :attr:`address` once it listens.
+
+    :param args: the server's options (``--bus ...``).
+    :param startup_timeout_s: how long to wait for its "listening" line.
+    """
+
+    def __init__(self, args: list[str], startup_timeout_s: float = 30.0) -> None:
+        self.args = args
+        self.startup_timeout_s = startup_timeout_s
+        self.address: tuple[str, int] | None = None
+        self._proc: subprocess.Popen[str] | None = None
+        self._lines: queue.Queue[str] = queue.Queue()
+        self.log: list[str] = []
+
+    def start(self) -> ServerProcess:
+        """Start it and wait until it listens.
+
+        :raises MarmError: it exited or stayed silent.
+        """
+        cmd = [sys.executable, "-c", "import sys; from marmctl.cli import main; "
+               "sys.exit(main())", "server", *self.args]
+        self._proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                      stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        threading.Thread(target=self._read, daemon=True).start()
+        deadline = time.monotonic() + self.startup_timeout_s
+        while True:
+            try:
+                line = self._lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                raise MarmError(f"the server did not start within "
+                                f"{self.startup_timeout_s:g} s") from None
+            if line == "" and self._proc.poll() is not None:
+                raise MarmError("the server exited: " + " | ".join(self.log[-5:]))
+            match = _LISTENING.search(line)
+            if match:
+                self.address = (match.group(1), int(match.group(2)))
+                return self
+
+    def _read(self) -> None:
+        assert self._proc is not None and self._proc.stdout is not None
+        for line in self._proc.stdout:
+            line = line.rstrip("\n")
+            self.log.append(line)
+            self._lines.put(line)
+        self._lines.put("")
+
+    @property
+    def pid(self) -> int | None:
+        """The child's process id."""
+        return None if self._proc is None else self._proc.pid
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """SIGINT (the server's safe stop), then SIGKILL if needed; reap it."""
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=timeout_s)
+        if proc.stdout is not None:
+            with contextlib.suppress(Exception):
+                proc.stdout.close()
 
 
-def main() -> int:
-    """Run the demo; returns the exit status."""
+def demo_trajectory_config(homing_s: float = 3.0, trajectory_s: float = 2.5,
+                           repeat: int = 1) -> object:
+    """``configs/trajectory.yaml`` shortened for the demo (a few seconds).
+
+    :raises ConfigError: the configuration is invalid.
+    """
+    from marmctl.apps.usecase_config import load_trajectory_config
+
+    cfg = load_trajectory_config()
+    return dataclasses.replace(cfg, homing_time_s=homing_s, trajectory_time_s=trajectory_s,
+                               repeat_trj=repeat)
+
+
+@contextlib.contextmanager
+def _stack(err: Console) -> Iterator[tuple[SimProcess, ServerProcess]]:
+    """Simulator and server, stopped (and reaped) whatever happens."""
+    sim = SimProcess()
+    server: ServerProcess | None = None
+    try:
+        err.print("[bold]1/4 starting the simulator[/] (23 emulated CANopen nodes, realtime "
+                  "physics, marmsim bus) ...")
+        sim.start()
+        err.print(f"    simulator ready on marmsim {sim.channel}")
+        err.print(f"[bold]2/4 starting the server[/] (marmctl server --bus {sim.bus_spec}, "
+                  f"comm-break {DEMO_COMM_BREAK_MS:g} ms) ...")
+        server = ServerProcess(["--bus", sim.bus_spec, "--port", "0", "--comm-break-ms",
+                                f"{DEMO_COMM_BREAK_MS:g}"]).start()
+        assert server.address is not None
+        err.print(f"    server listening on udp://{server.address[0]}:{server.address[1]}")
+        yield sim, server
+    finally:
+        err.print("[bold]4/4 stopping everything the demo started[/] ...")
+        if server is not None:
+            server.stop()
+        sim.stop()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the demo; returns the exit status (0: both the GMV procedure and the
+    trajectory passed)."""
+    from marmctl.apps.gmv import GmvConfig, run_gmv
+    from marmctl.apps.runner import connect_realtime, run_trajectory
+    from marmctl.cli.context import CliContext
+    from marmctl.cli.run import JobProgressDisplay
+    from marmctl.client import MarmClient
+
     err = Console(stderr=True)
     out = Console()
     started = time.monotonic()
-    config = load_robot_config()
+    obj = CliContext(out=out, err=err)
+    ok = False
     try:
-        err.print("[bold]starting the simulator[/] (23 emulated nodes, realtime, marmsim bus)")
-        with SimProcess() as sim:
-            err.print(f"simulator ready on {sim.channel}; joining the bus as CANopen master")
-            bus = can.Bus(**sim.bus_kwargs)  # type: ignore[arg-type]
-            try:
-                with Master(config, bus) as master:
-                    report = master.discover(listen_s=0.25)
-                    out.print(slaves_table(report))
-                    for problem in report.problems():
-                        err.print(f"[yellow]{problem}[/]")
-            finally:
-                bus.shutdown()
-    except MarmError as exc:
+        with _stack(err) as (_, server):
+            assert server.address is not None
+            err.print("[bold]3/4 the use cases, through the client API[/]")
+            with MarmClient(*server.address, client_name="marmctl demo") as client:
+                connect_realtime(client, 0.004)
+                err.print(Rule("GMV test procedure (figure 11)"))
+                with JobProgressDisplay(obj, "gmv") as display:
+                    gmv = run_gmv(client, GmvConfig(torque_duration_s=1.5, ramp_time_s=0.75),
+                                  progress=display)
+                out.print(gmv.render())
+                err.print(Rule("trajectory generator (figure 10 config, shortened)"))
+                cfg = demo_trajectory_config()
+                with JobProgressDisplay(obj, "trajectory") as display:
+                    traj = run_trajectory(client, cfg, progress=display)  # type: ignore[arg-type]
+                out.print(traj.render())
+            ok = gmv.ok and traj.ok
+    except KeyboardInterrupt:
+        err.print("[yellow]demo interrupted; everything it started is stopped[/]")
+        return 130
+    except (MarmError, SimulatorError) as exc:
         err.print(f"[red]demo failed:[/] {exc}")
         return 1
-    err.print(f"demo done in {time.monotonic() - started:.1f} s; everything it started is stopped")
-    return 0 if report.ok else 1
+    verdict = "[green]PASSED[/]" if ok else "[red]FAILED[/]"
+    err.print(f"demo {verdict} in {time.monotonic() - started:.1f} s; everything it started "
+              "is stopped")
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

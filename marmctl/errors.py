@@ -17,6 +17,7 @@ exit codes in one place::
     │   ├── PdoError           a PDO mapping cannot be compiled or configured
     │   ├── DiscoveryError     the bus does not match the configuration (.report)
     │   └── NodeLostError      a node stopped sending heartbeats
+    ├── ServerError            the server cannot start or serve (socket bind, bus spec)
     ├── ProtocolError          the client/server protocol (marmctl.protocol)
     │   ├── RemoteProtocolError    bytes from the peer rejected (.category for counting)
     │   ├── MessageError           a message we were asked to send does not fit its schema
@@ -55,6 +56,7 @@ __all__ = [
     "SdoError",
     "SdoTimeoutError",
     "SdoValidationError",
+    "ServerError",
     "UnknownNodeError",
 ]
 
@@ -218,6 +220,14 @@ class DiscoveryError(MasterError):
 
 class NodeLostError(MasterError):
     """A node stopped sending heartbeats (it was lost)."""
+
+
+# --- server (marmctl.server) ---------------------------------------------------------
+
+
+class ServerError(MarmError):
+    """The server cannot start or serve: the UDP socket cannot be bound, a ``--bus``
+    specification is malformed, the server is used before it was started."""
 
 
 # --- protocol (marmctl.protocol) -------------------------------------------------------

@@ -18,6 +18,15 @@ each is answered on stdout by ``ok <command>`` or ``error: <why>``::
 
 ``stats`` answers ``stats {json}`` with the bench counters (SYNC answer time percentiles
 in microseconds included).
+
+Scheduling: the process tries SCHED_FIFO before it creates any thread, so that every
+thread inherits it -- the hub's relay thread is on the SYNC path, and a thread the OS
+preempts while it holds the GIL (or the bench lock) stalls the SYNC path whatever its
+priority. The hub relays at :data:`~slave_emulators.bench.RECEIVE_PRIORITY`, the bench
+sets its own threads' priorities, the main and stdin threads end up lowest. The GIL
+switch interval is shortened (:data:`SWITCH_INTERVAL_S`) so that a thread woken by a
+frame takes the GIL from the physics thread within that time (the default 5 ms is more
+than two cycles). Without the permission, everything runs as before at normal priority.
 """
 
 from __future__ import annotations
@@ -32,10 +41,14 @@ import threading
 from pathlib import Path
 from types import FrameType
 
-from .bench import Bench
+from .bench import RECEIVE_PRIORITY, Bench, try_realtime_priority
 from .marmsim import Hub
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "marm.yaml"
+#: GIL switch interval of the bench process (Python's default is 5 ms).
+SWITCH_INTERVAL_S = 0.0002
+#: FIFO priority the main and stdin threads drop to once the others are running.
+MAIN_PRIORITY = 1
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -114,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    fifo = try_realtime_priority(RECEIVE_PRIORITY)  # inherited by the hub's thread
     try:
         hub = Hub(host=args.host, port=args.port)
         hub.start()
@@ -140,6 +155,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     try:
         bench.start()
+        if fifo:
+            try_realtime_priority(MAIN_PRIORITY)  # and the stdin thread started below
         gc.freeze()  # the long-lived heap (model, dictionaries) leaves the GC's scans
         print(f"marmsim ready: interface=marmsim channel={hub.address} fd=True", flush=True)
         threading.Thread(target=_read_commands, args=(bench, stop), daemon=True).start()

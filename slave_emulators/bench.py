@@ -21,23 +21,29 @@ the SYNC to the objects (the outputs actuated at the SYNC). Then:
   drives' communication cycle period (0x1006, µs), every node reads it back. Physics time
   moves ONLY on SYNC, so the same frame sequence gives bit-identical TPDOs whatever the
   wall clock does (brake timings are simulated time too).
-* **realtime**: the physics thread steps every ``period_s`` (absolute deadlines,
-  ``dt`` = measured elapsed time clamped to ``2 * period_s``) whether or not SYNCs come;
-  when the SYNC comes at the physics rate, the steps are phase-locked half a period
-  after it, out of the SYNC -> TPDO window. Drives whose master stopped sending SYNC for
-  > 100 ms react per 0x6007.
+* **realtime**: the physics advances with wall-clock time, one step per ``period_s``
+  (``dt`` = the measured time since the last step, clamped to ``2 * period_s``), whether
+  or not SYNCs come. While a master sends SYNC at least at the physics rate, the receive
+  thread itself does the step right after it has answered a SYNC, when one is due (a
+  period, less a quarter of jitter, since the last): the physics then never competes with
+  the SYNC -> TPDO path, for the GIL or for ``bench.lock``, and the next SYNC finds it
+  done. Then the physics thread steps only when no SYNC did for 2.5 periods (a SYNC more
+  than 1.5 periods late); without a master, or with one slower than 1.25 periods, it
+  steps once per period. Drives whose master stopped sending SYNC for > 100 ms react
+  per 0x6007.
 
-Two locks, always taken in this order: ``bench.lock`` guards every object store (each
-frame is handled under it), ``bench.physics_lock`` guards the physics. Nodes touch the
-physics only in ``control()`` / ``measure()``, which run under both; the realtime step
-itself holds only the physics lock, so a SYNC is answered while the physics computes.
+Locks, always taken in this order: ``bench._step_lock`` makes one realtime step at a
+time, ``bench.lock`` guards every object store (each frame is handled under it),
+``bench.physics_lock`` guards the physics. Nodes touch the physics only in ``control()``
+/ ``measure()``, which run under both; a realtime step in the physics thread holds only
+the physics lock while it computes, so a SYNC is answered meanwhile.
 """
 
 from __future__ import annotations
 
 import collections
-import contextlib
 import logging
+import math
 import os
 import statistics
 import threading
@@ -65,6 +71,12 @@ Mode = Literal["lockstep", "realtime"]
 
 #: Default realtime physics period and the default cycle if 0x1006 reads 0.
 DEFAULT_PERIOD_S = 0.002
+#: Realtime: a SYNC steps the physics if at least this fraction of a period has passed
+#: since the last step (SYNC jitter tolerated; a faster master steps it every n-th SYNC).
+SYNC_STEP_FRACTION = 0.75
+#: Realtime: SYNCs drive the physics while their mean period is below this many physics
+#: periods (else the physics thread steps in between).
+SYNC_DRIVES_BELOW = 1.25
 
 
 @dataclass
@@ -80,6 +92,8 @@ class BenchCounters:
     frames_sent: int = 0
     send_errors: int = 0
     physics_steps: int = 0
+    #: Realtime physics steps done by the receive thread right after a SYNC.
+    sync_steps: int = 0
     late_steps: int = 0
     #: Time from picking up a SYNC to the last of its TPDOs handed to the bus (s).
     sync_response_s: collections.deque[float] = field(
@@ -117,13 +131,27 @@ def build_physics(topology: Topology) -> RobotPhysics:
     )
 
 
-def _try_realtime_priority(priority: int) -> None:
+#: SCHED_FIFO priorities of the bench's threads (``realtime_priority``): the SYNC path
+#: (receive thread; a hub relaying to it should run at the same priority) above the
+#: physics, the heartbeat timer below both.
+RECEIVE_PRIORITY = 30
+PHYSICS_PRIORITY = 10
+TIMER_PRIORITY = 5
+
+
+def try_realtime_priority(priority: int) -> bool:
     """SCHED_FIFO for the calling thread if the OS allows it; silently nothing otherwise.
 
-    Only for threads that block between short bursts of work (never a spinning loop).
+    Threads created afterwards by this thread inherit the policy. Only for threads that
+    block between short bursts of work (never a spinning loop).
+
+    :return: whether it took effect.
     """
-    with contextlib.suppress(AttributeError, OSError, PermissionError):
+    try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError, PermissionError):
+        return False
+    return True
 
 
 class Bench:
@@ -136,9 +164,11 @@ class Bench:
     :param physics: use this physics instead of building one from the topology.
     :param period_s: realtime physics period.
     :param sdo_timeout_s: a segmented SDO transfer idle this long is aborted.
-    :param realtime_priority: in realtime mode, try SCHED_FIFO for the receive and physics
-        threads. Only for a process of its own (``python -m slave_emulators``): with other
-        Python threads in the process, FIFO threads waiting for the GIL invert priorities.
+    :param realtime_priority: in realtime mode, try SCHED_FIFO for the receive, physics
+        and timer threads (:data:`RECEIVE_PRIORITY` > :data:`PHYSICS_PRIORITY` >
+        :data:`TIMER_PRIORITY`). Only for a process of its own (``python -m
+        slave_emulators``), whose other threads should be FIFO too (a thread the OS
+        preempts while it holds the GIL or ``bench.lock`` stalls the SYNC path).
     """
 
     def __init__(
@@ -170,7 +200,11 @@ class Bench:
         self._threads: list[threading.Thread] = []
         self._started = False
         self._last_sync: float | None = None
-        self._sync_period: float | None = None  # running estimate of the SYNC interval
+        self._sync_interval = math.inf  # running mean of the SYNC period (realtime)
+        # realtime stepping (monotonic times): the last step, the last one a SYNC drove
+        self._step_lock = threading.Lock()
+        self._last_step = time.monotonic()
+        self._last_sync_step = -math.inf
         self.nodes: dict[int, Slave] = {}
         for spec in sorted(self.topology.nodes, key=lambda n: n.node_id):
             self.nodes[spec.node_id] = self._make_node(spec, sdo_timeout_s)
@@ -275,7 +309,7 @@ class Bench:
 
     def _receive_loop(self) -> None:
         if self._fifo:
-            _try_realtime_priority(20)
+            try_realtime_priority(RECEIVE_PRIORITY)
         bus = self.bus
         sync_cob = self.topology.sync_cob_id
         nodes = self.nodes
@@ -349,35 +383,53 @@ class Bench:
                     self._control()
                     self.physics.step(self.cycle_period_s)
                     self._measure()
+                return
+        # realtime: the answer is out, the next SYNC is a period away: step now if due
+        if picked_up - self._last_step >= SYNC_STEP_FRACTION * self.period_s:
+            self._realtime_step(time.monotonic(), from_sync=True)
 
     def _track_sync(self, now: float) -> None:
         last = self._last_sync
         self._last_sync = now
-        if last is None:
-            return
-        interval = now - last
-        if interval > 4 * self.period_s:
-            self._sync_period = None
-        elif self._sync_period is None:
-            self._sync_period = interval
+        interval = math.inf if last is None else now - last
+        if interval > 4 * self.period_s or math.isinf(self._sync_interval):
+            self._sync_interval = interval  # (re)start the estimate
         else:
-            self._sync_period += 0.1 * (interval - self._sync_period)
+            self._sync_interval += 0.2 * (interval - self._sync_interval)
 
-    def _phase_locked(self, deadline: float, now: float) -> float:
-        """Move the next physics deadline to mid-way between two SYNCs.
-
-        When the master's SYNC period is the physics period, stepping half a period after
-        each SYNC keeps the physics (which holds the GIL for a few hundred µs) out of the
-        SYNC -> TPDO window. The correction is at most a quarter period per cycle; ``dt``
-        stays the measured elapsed time, so physics time still follows the wall clock.
-        """
-        last, sync_period, period = self._last_sync, self._sync_period, self.period_s
-        if last is None or sync_period is None or now - last > 2 * sync_period:
-            return deadline
-        if abs(sync_period - period) > 0.1 * period:
-            return deadline
-        error = 0.5 * sync_period - (deadline - last) % sync_period
-        return deadline + max(-0.25 * period, min(0.25 * period, error))
+    def _realtime_step(self, now: float, *, from_sync: bool) -> bool:
+        """One realtime step of the wall-clock time elapsed since the last one (either
+        thread; one at a time). The physics thread's step releases ``bench.lock`` while
+        the physics computes. :return: whether it stepped."""
+        if not self._step_lock.acquire(blocking=not from_sync):
+            return False  # the physics thread is stepping right now
+        try:
+            period = self.period_s
+            elapsed = now - self._last_step
+            minimum = SYNC_STEP_FRACTION * period if from_sync else period
+            if elapsed < minimum:
+                return False  # the other thread stepped meanwhile
+            self._last_step = now
+            if from_sync:
+                self._last_sync_step = now
+                self.counters.sync_steps += 1
+            if elapsed > 2 * period:
+                self.counters.late_steps += 1
+            dt = min(elapsed, 2 * period)
+            with self.lock, self.physics_lock:
+                self._control()
+            with self.physics_lock:
+                self.physics.step(dt)
+            with self.lock, self.physics_lock:
+                self._measure()
+                last_sync = self._last_sync
+                if last_sync is not None:
+                    since = time.monotonic() - last_sync
+                    for drive in self._drives:
+                        drive.check_master(since)
+            return True
+        finally:
+            self._step_lock.release()
 
     @property
     def cycle_period_s(self) -> float:
@@ -402,6 +454,8 @@ class Bench:
 
     # ------------------------------------------------------------------ threads
     def _timer_loop(self) -> None:
+        if self._fifo:
+            try_realtime_priority(TIMER_PRIORITY)
         while not self._stop.is_set():
             now = time.monotonic()
             wake = now + 0.05
@@ -416,35 +470,24 @@ class Bench:
 
     def _physics_loop(self) -> None:
         if self._fifo:
-            _try_realtime_priority(10)
+            try_realtime_priority(PHYSICS_PRIORITY)
         period = self.period_s
-        last = time.monotonic()
-        deadline = last + period
         while not self._stop.is_set():
-            delay = deadline - time.monotonic()
+            last = self._last_step
+            # SYNCs at the physics rate drive the physics: leave them a period and a half
+            # of jitter. (A step follows a SYNC answer, so ``last + n * period`` is where
+            # the next answers are: waking there would take the GIL from them; half-way
+            # is free.) Slower SYNCs: step once per period in between.
+            driven = (
+                last - self._last_sync_step < 0.5 * period
+                and self._sync_interval < SYNC_DRIVES_BELOW * period
+            )
+            due = last + (2.5 * period if driven else period)
+            delay = due - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            now = time.monotonic()
-            if now - deadline > 2 * period:
-                self.counters.late_steps += 1
-                deadline = now + period
-            else:
-                deadline = self._phase_locked(deadline + period, now)
-            dt = min(max(now - last, 0.0), 2 * period)
-            last = now
-            if dt <= 0.0:
-                continue
-            with self.lock, self.physics_lock:
-                self._control()
-            with self.physics_lock:
-                self.physics.step(dt)
-            with self.lock, self.physics_lock:
-                self._measure()
-                last_sync = self._last_sync
-                if last_sync is not None:
-                    since = now - last_sync
-                    for drive in self._drives:
-                        drive.check_master(since)
+                continue  # look again: a SYNC may have stepped meanwhile
+            self._realtime_step(time.monotonic(), from_sync=False)
 
     # ------------------------------------------------------------------ helpers
     def stats(self) -> dict[str, object]:
@@ -462,6 +505,7 @@ class Bench:
             "sdo_requests": c.sdo_requests,
             "nmt_commands": c.nmt_commands,
             "physics_steps": c.physics_steps,
+            "sync_steps": c.sync_steps,
             "late_steps": c.late_steps,
             "sync_response": c.sync_response_percentiles(),
             "faults": self.faults.active(),

@@ -175,14 +175,21 @@ def decode_controlword(controlword: int, previous: int) -> Command | None:
     return None
 
 
-def state_bits(state: State402) -> int:
-    """Statusword bits 0-6 of ``state`` (voltage enabled and quick stop included)."""
+def _state_bits(state: State402) -> int:
     bits = SW_MASK[state][1]
     if state in _VOLTAGE_ENABLED:
         bits |= SW_VOLTAGE_ENABLED
     if state in _NO_QUICK_STOP:
         bits |= SW_QUICK_STOP
     return bits
+
+
+_STATE_BITS = {state: _state_bits(state) for state in State402}
+
+
+def state_bits(state: State402) -> int:
+    """Statusword bits 0-6 of ``state`` (voltage enabled and quick stop included)."""
+    return _STATE_BITS[state]
 
 
 def state_from_statusword(statusword: int) -> State402 | None:
@@ -259,7 +266,7 @@ class DeviceControl:
         self, *, warning: bool = False, target_reached: bool = False, internal_limit: bool = False
     ) -> int:
         """The statusword of the current state (bit 9 remote always set)."""
-        word = state_bits(self.state) | SW_REMOTE
+        word = _STATE_BITS[self.state] | SW_REMOTE
         if warning:
             word |= SW_WARNING
         if target_reached:

@@ -119,6 +119,11 @@ _MODE_OF_CIA = {
     MODE_CSV: ControlMode.VELOCITY,
     MODE_CST: ControlMode.TORQUE,
 }
+_CONTROL_MODES = {int(m): m for m in ControlMode}
+_IDLE = ControlMode.IDLE
+_OPERATION_ENABLED = State402.OPERATION_ENABLED
+_QUICK_STOP_ACTIVE = State402.QUICK_STOP_ACTIVE
+_OFF_COMMAND = JointCommand()
 
 
 def _f32(value: float) -> float:
@@ -126,9 +131,13 @@ def _f32(value: float) -> float:
 
 
 def _clamp_int(value: float, bounds: tuple[int, int]) -> int:
+    """``value`` rounded and clamped to ``bounds``; 0 if it is not finite."""
+    low, high = bounds
+    if low <= value <= high:
+        return round(value)
     if not math.isfinite(value):
         return 0
-    return max(bounds[0], min(bounds[1], round(value)))
+    return low if value < low else high
 
 
 class DriveSlave(Slave):
@@ -160,7 +169,9 @@ class DriveSlave(Slave):
         self._install_drive_objects()
         self._hold_position = 0.0
         self._release_started_s: float | None = None
-        self._last_command: JointCommand | None = None
+        self._control_key: tuple[Any, ...] | None = None
+        self._rated_raw: Value | None = None
+        self._rated_Nm = 0.001
         self._clear_application_state()
 
     def _clear_application_state(self) -> None:
@@ -169,7 +180,7 @@ class DriveSlave(Slave):
         self._brake_release = False
         self._release_started_s = None
         self._brake_failure_reported = False
-        self._last_command = None
+        self._control_key = None
         self._accepted = [0.0, 0.0, 0.0]  # MARM refs: rad, rad/s, Nm
         self._targets = [0.0, 0.0, 0.0]  # CSP rad, CSV rad/s, CST Nm
         self._sync_seen_enabled = False
@@ -203,13 +214,16 @@ class DriveSlave(Slave):
             store.add_validator(key, self._limit_validator(key))
         for key in GAINS:
             store.add_validator(key, self._check_finite)
-        self.add_hook(CONTROLWORD, self._on_controlword)
+        # All of them repeatable: writing the same value again changes nothing unless
+        # the drive's state changed since, and every state change calls
+        # invalidate_rpdo_cache() (_after_transition; a new controlword edge memory).
+        self.add_hook(CONTROLWORD, self._on_controlword, repeatable=True)
         for key in (REF_POSITION, REF_VELOCITY, REF_TORQUE):
-            self.add_hook(key, self._on_marm_reference)
+            self.add_hook(key, self._on_marm_reference, repeatable=True)
         for key in (TARGET_POSITION, TARGET_VELOCITY, TARGET_TORQUE):
-            self.add_hook(key, self._on_cia_target)
-        self.add_hook(BRAKE_COMMAND, self._on_brake_command)
-        self.add_hook(DIGITAL_OUTPUTS, self._on_digital_outputs)
+            self.add_hook(key, self._on_cia_target, repeatable=True)
+        self.add_hook(BRAKE_COMMAND, self._on_brake_command, repeatable=True)
+        self.add_hook(DIGITAL_OUTPUTS, self._on_digital_outputs, repeatable=True)
 
     @staticmethod
     def _check_control_mode(value: Value) -> None:
@@ -259,12 +273,17 @@ class DriveSlave(Slave):
 
     # ------------------------------------------------------------------ hooks
     def _on_controlword(self, key: Key, value: Value, source: WriteSource) -> None:
-        transition = self.device.on_controlword(int(value))
+        word = int(value)
+        if word != self.device.last_controlword:
+            # the edge detection's memory changes: the same word again may act differently
+            self.invalidate_rpdo_cache()
+        transition = self.device.on_controlword(word)
         if transition is not None:
             self._after_transition(transition)
         self._refresh_statusword()
 
     def _after_transition(self, transition: Transition) -> None:
+        self.invalidate_rpdo_cache()
         new = transition.new
         if transition.old is State402.OPERATION_ENABLED:
             self._brake_release = False
@@ -310,12 +329,25 @@ class DriveSlave(Slave):
         return bits
 
     def _on_marm_reference(self, key: Key, value: Value, source: WriteSource) -> None:
+        # _accept(0, kind, number) inlined: this runs for 3 objects x 18 drives per cycle
         kind = key[1] - 1
         number = float(value)
+        values = self.store.values
         if kind == 0:
-            number -= float(self.store.values[CAL_ENCODER_OFFSET])
-        if self._accept(0, kind, number):
+            number -= float(values[CAL_ENCODER_OFFSET])
+            accepted = float(values[LIMITS[0]]) <= number <= float(values[LIMITS[1]])
+        elif kind == 1:
+            accepted = abs(number) <= float(values[LIMITS[2]])
+        else:
+            accepted = abs(number) <= float(values[LIMITS[3]])
+        rejected = self._rejected
+        if accepted and math.isfinite(number):
+            rejected[0] &= ~(1 << kind)
             self._accepted[kind] = number
+        else:
+            rejected[0] |= 1 << kind
+        source_bits = rejected[0] if int(values[MODES]) == MODE_MARM else rejected[1]
+        values[FAULT_BITS] = (self._fault_bits & ~0x7) | source_bits
 
     def _on_cia_target(self, key: Key, value: Value, source: WriteSource) -> None:
         if key == TARGET_POSITION:
@@ -353,7 +385,11 @@ class DriveSlave(Slave):
 
     # ------------------------------------------------------------------ helpers
     def _rated_torque_Nm(self) -> float:
-        return max(int(self.store.values[RATED_TORQUE]), 1) / 1000.0
+        raw = self.store.values[RATED_TORQUE]
+        if raw is not self._rated_raw:  # a constant (ro): recomputed only if replaced
+            self._rated_raw = raw
+            self._rated_Nm = max(int(raw), 1) / 1000.0
+        return self._rated_Nm
 
     def _physical_position(self) -> float:
         """The last measured link position without the encoder offset (no physics call:
@@ -373,23 +409,36 @@ class DriveSlave(Slave):
             self.emcy.report(code, register)
         self._refresh_statusword()
 
-    def _refresh_statusword(self) -> None:
+    def _refresh_statusword(
+        self,
+        mode: ControlMode | None = None,
+        references: tuple[float, float, float] | None = None,
+    ) -> None:
+        """Recompute 0x2005 and the statusword (``mode``/``references``: the active mode
+        and references if the caller has them at hand)."""
         bits = self._publish_fault_bits()
         warning = bool(bits & FB_TEMPERATURE_WARNING)
         limit = bool(bits & (FB_POSITION_REF | FB_VELOCITY_REF | FB_TORQUE_REF | FB_OUT_OF_LIMITS))
         word = self.device.statusword(
-            warning=warning, target_reached=self._target_reached(), internal_limit=limit
+            warning=warning,
+            target_reached=self._target_reached(mode, references),
+            internal_limit=limit,
         )
-        self.store.set(STATUSWORD, word)
+        self.store.values[STATUSWORD] = word
 
-    def _target_reached(self) -> bool:
-        if not self.device.operation_enabled:
+    def _target_reached(
+        self,
+        mode: ControlMode | None = None,
+        references: tuple[float, float, float] | None = None,
+    ) -> bool:
+        if self.device.state is not _OPERATION_ENABLED:
             return False
-        mode = self._active_mode()
+        if mode is None:
+            mode = self._active_mode()
         values = self.store.values
         position = float(values[MEAS[0]]) - float(values[CAL_ENCODER_OFFSET])
         velocity = float(values[MEAS[2]])
-        pos_ref, vel_ref, _ = self._references()
+        pos_ref, vel_ref, _ = references if references is not None else self._references()
         if mode in (ControlMode.POSITION, ControlMode.IMPEDANCE):
             return (
                 abs(pos_ref - position) < TARGET_POSITION_WINDOW_RAD
@@ -400,16 +449,17 @@ class DriveSlave(Slave):
         return True
 
     def _active_mode(self) -> ControlMode:
-        op = int(self.store.values[MODES])
+        values = self.store.values
+        op = int(values[MODES])
         if op == MODE_MARM:
-            code = int(self.store.values[CONTROL_MODE])
-            return ControlMode(code) if code in VALID_CONTROL_MODES else ControlMode.IDLE
-        return _MODE_OF_CIA.get(op, ControlMode.IDLE)
+            return _CONTROL_MODES.get(int(values[CONTROL_MODE]), _IDLE)
+        return _MODE_OF_CIA.get(op, _IDLE)
 
     def _references(self) -> tuple[float, float, float]:
         """Accepted (position, velocity, torque) of the active mode, physical units."""
-        op = int(self.store.values[MODES])
-        offset = int(self.store.values[TORQUE_OFFSET]) * self._rated_torque_Nm() / 1000.0
+        values = self.store.values
+        op = int(values[MODES])
+        offset = int(values[TORQUE_OFFSET]) * self._rated_torque_Nm() / 1000.0
         if op == MODE_MARM:
             return self._accepted[0], self._accepted[1], self._accepted[2] + offset
         if op == MODE_CSP:
@@ -422,42 +472,63 @@ class DriveSlave(Slave):
     def control(self) -> None:
         """Hand the demand to the physics (before each physics step)."""
         state = self.device.state
-        values = self.store.values
-        if state is State402.OPERATION_ENABLED:
-            pos, vel, tor = self._references()
-            command = JointCommand(
-                enabled=True,
-                mode=self._active_mode(),
-                gains=(
-                    float(values[GAINS[0]]),
-                    float(values[GAINS[1]]),
-                    float(values[GAINS[2]]),
-                    float(values[GAINS[3]]),
-                    float(values[GAINS[4]]),
-                ),
-                position_ref_rad=pos,
-                velocity_ref_rad_s=vel,
-                torque_ref_Nm=tor,
-                brake_release=self._brake_release,
+        if state is _OPERATION_ENABLED:
+            values = self.store.values
+            # everything the command depends on, as stored (cheap to compare)
+            key: tuple[Any, ...] = (
+                values[MODES],
+                values[CONTROL_MODE],
+                values[GAINS[0]],
+                values[GAINS[1]],
+                values[GAINS[2]],
+                values[GAINS[3]],
+                values[GAINS[4]],
+                values[TORQUE_OFFSET],
+                values[RATED_TORQUE],
+                *self._accepted,
+                *self._targets,
+                self._brake_release,
             )
-        elif state is State402.QUICK_STOP_ACTIVE:
-            command = JointCommand(
-                enabled=True,
-                mode=ControlMode.POSITION,
-                gains=QUICK_STOP_GAINS,
-                position_ref_rad=self._hold_position,
-                brake_release=False,
-            )
+        elif state is _QUICK_STOP_ACTIVE:
+            key = (_QUICK_STOP_ACTIVE, self._hold_position)
         else:
-            command = JointCommand()
-        if command != self._last_command:
+            key = ()
+        if key != self._control_key:
+            if state is _OPERATION_ENABLED:
+                pos, vel, tor = self._references()
+                command = JointCommand(
+                    enabled=True,
+                    mode=self._active_mode(),
+                    gains=(
+                        float(values[GAINS[0]]),
+                        float(values[GAINS[1]]),
+                        float(values[GAINS[2]]),
+                        float(values[GAINS[3]]),
+                        float(values[GAINS[4]]),
+                    ),
+                    position_ref_rad=pos,
+                    velocity_ref_rad_s=vel,
+                    torque_ref_Nm=tor,
+                    brake_release=self._brake_release,
+                )
+            elif state is _QUICK_STOP_ACTIVE:
+                command = JointCommand(
+                    enabled=True,
+                    mode=ControlMode.POSITION,
+                    gains=QUICK_STOP_GAINS,
+                    position_ref_rad=self._hold_position,
+                    brake_release=False,
+                )
+            else:
+                command = _OFF_COMMAND
             try:
-                self.physics.set_command(self.joint_id, command)
+                self.physics.set_command(self.joint_id, command)  # a no-op if unchanged
             except ValueError:
+                self._control_key = None
                 self.on_pdo_value_rejected(MODES, AbortCode.VALUE_RANGE_EXCEEDED)
                 return
-            self._last_command = command
-        if command.brake_release and self._release_started_s is None:
+            self._control_key = key
+        if state is _OPERATION_ENABLED and self._brake_release and self._release_started_s is None:
             self._release_started_s = self.physics.time_s
 
     def measure(self) -> None:
@@ -468,30 +539,33 @@ class DriveSlave(Slave):
         gain = float(values[CAL_TORQUE_GAIN])
         torque = gain * js.torque_Nm + float(values[CAL_TORQUE_OFFSET])
         motor_temperature = js.motor_temperature_degC + int(values[CAL_TEMP_OFFSET]) / 100.0
-        position = js.link_position_rad + encoder_offset
+        link_position = js.link_position_rad
+        link_velocity = js.link_velocity_rad_s
+        position = link_position + encoder_offset
         values[MEAS[0]] = position
         values[MEAS[1]] = js.motor_position_rad + encoder_offset
-        values[MEAS[2]] = js.link_velocity_rad_s
+        values[MEAS[2]] = link_velocity
         values[MEAS[3]] = js.motor_velocity_rad_s
         values[MEAS[4]] = torque
         values[MEAS[5]] = js.current_A
         values[MEAS[6]] = motor_temperature
         values[MEAS[7]] = js.board_temperature_degC
         values[POSITION_ACTUAL] = _clamp_int(position * 1e6, _INT32)
-        values[VELOCITY_ACTUAL] = _clamp_int(js.link_velocity_rad_s * 1e6, _INT32)
+        values[VELOCITY_ACTUAL] = _clamp_int(link_velocity * 1e6, _INT32)
         values[TORQUE_ACTUAL] = _clamp_int(torque / self._rated_torque_Nm() * 1000.0, _INT16)
-        values[BRAKE_STATUS] = int(js.brake_status)
-        enabled = self.device.operation_enabled
-        values[CONTROL_MODE_ACTUAL] = int(self._active_mode()) if enabled else 0
+        brake_status = js.brake_status
+        values[BRAKE_STATUS] = int(brake_status)
+        mode = self._active_mode()
+        values[CONTROL_MODE_ACTUAL] = int(mode) if self.device.state is _OPERATION_ENABLED else 0
         values[MODES_DISPLAY] = int(values[MODES])
-        pos_ref, vel_ref, tor_ref = self._references()
+        references = self._references()
+        pos_ref, vel_ref, tor_ref = references
         values[FEEDBACK[0]] = pos_ref + encoder_offset
         values[FEEDBACK[1]] = vel_ref
         values[FEEDBACK[2]] = tor_ref
 
         bits = self._fault_bits
-        low, high = float(values[LIMITS[0]]), float(values[LIMITS[1]])
-        if low <= js.link_position_rad <= high:
+        if float(values[LIMITS[0]]) <= link_position <= float(values[LIMITS[1]]):
             bits &= ~FB_OUT_OF_LIMITS
         else:
             bits |= FB_OUT_OF_LIMITS
@@ -500,14 +574,16 @@ class DriveSlave(Slave):
         else:
             bits &= ~FB_TEMPERATURE_WARNING
         self._fault_bits = bits
-        new_fault = not self.device.faulted
-        if self.physics.encoder_fault(self.joint_id) and (new_fault or not bits & FB_LINK_ENCODER):
+        physics = self.physics
+        if physics.encoder_fault(self.joint_id) and (
+            not self.device.faulted or not bits & FB_LINK_ENCODER
+        ):
             self._fault(codes.ENCODER, codes.MANUFACTURER, FB_LINK_ENCODER)
         too_hot = motor_temperature > float(values[LIMITS[6]])
         if too_hot and (not self.device.faulted or not self._fault_bits & FB_TEMPERATURE_ERROR):
             self._fault(codes.TEMPERATURE_DRIVE, codes.TEMPERATURE, FB_TEMPERATURE_ERROR)
-        self._check_brake(js.brake_status)
-        self._refresh_statusword()
+        self._check_brake(brake_status)
+        self._refresh_statusword(mode, references)
 
     def _check_brake(self, status: BrakeStatus) -> None:
         """Fault bit 3 + EMCY 0x7121 while a demanded release does not happen in time."""

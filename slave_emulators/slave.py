@@ -22,6 +22,18 @@ download does it at once; RPDO data is stored on receipt and written at the next
 (transmission types 0-240) or at once (254/255). A value an RPDO carries that the
 object refuses is dropped (``on_pdo_value_rejected``), the rest of the PDO is applied.
 
+The cyclic path is cheap because most of an RPDO repeats: each RPDO is compiled once more
+into an apply plan (per mapped object: store only, EDS range inline, or the generic check
++ hook path) and remembers the bytes it last applied. A field whose bytes did not change
+is skipped when the write would change nothing: the object has no hook, or a hook
+registered ``repeatable`` (writing the value again is a no-op unless something happened
+since), and nothing happened since the last application. "Something happened" is the
+node's RPDO generation, bumped by :meth:`Slave.invalidate_rpdo_cache`: every write that
+is not an RPDO's (SDO, internal), NMT state changes, resets, PDO recompilation, and the
+device's own events (a drive's state transitions, a controlword it had not seen). An
+application during which the generation moved leaves the plan dirty: the next one applies
+everything again. The result is the same as applying every field every time.
+
 Subclasses (drive, sensors) add their objects' hooks and validators and override
 :meth:`application_reset`, :meth:`control`, :meth:`measure` and :meth:`on_sync`.
 """
@@ -29,11 +41,15 @@ Subclasses (drive, sensors) add their objects' hooks and validators and override
 from __future__ import annotations
 
 import logging
+import re
+import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import can
+from canopen.objectdictionary.datatypes import NUMBER_TYPES
 
 from . import emcy as emcy_codes
 from .emcy import EmcyProducer
@@ -61,6 +77,60 @@ def _classic(cob_id: int, data: bytes) -> can.Message:
     return can.Message(arbitration_id=cob_id, data=data, is_extended_id=False, check=False)
 
 
+def _fd_frame(cob_id: int, data: bytes) -> can.Message:
+    """A CAN FD frame carrying ``data`` as ``bytes``.
+
+    python-can stores ``bytearray`` data, which ``copy.deepcopy`` (what the ``virtual``
+    interface does for every receiver) copies through ``__reduce_ex__``: ~7 µs a frame
+    against ~2 µs for immutable ``bytes``. Every bus we send to only reads ``data``.
+    """
+    msg = can.Message(
+        arbitration_id=cob_id, is_extended_id=False, is_fd=True, bitrate_switch=True, check=False
+    )
+    msg.data = data  # type: ignore[assignment]
+    msg.dlc = len(data)
+    return msg
+
+
+# Field kinds of an RPDO apply plan.
+_PLAIN = 0  # store the value
+_RANGE = 1  # EDS limits only: checked inline, then stored
+_CHECKED = 2  # validators (and maybe a hook): the store's check, then store / Slave.write
+_HOOKED = 3  # a hook, nothing to check: Slave.write
+_UNSIGNED = {1: "B", 2: "H", 4: "I", 8: "Q"}
+_FORMAT_ITEM = re.compile(r"(\d*)([a-zA-Z?])")
+
+
+def _raw_format(fmt: str) -> str:
+    """The layout of ``fmt`` with every field as an unsigned int of its size (bit-exact
+    comparison of two frames field by field: -0.0 differs from 0.0, NaN equals itself)."""
+    out = [fmt[0]] if fmt[:1] in "<>!=@" else []
+    for count, char in _FORMAT_ITEM.findall(fmt):
+        if char == "x":
+            out.append(count + char)
+        else:
+            out.append(count + _UNSIGNED[struct.calcsize("<" + char)])
+    return "".join(out)
+
+
+@dataclass
+class _RpdoPlan:
+    """How to apply one compiled RPDO, and what it applied last."""
+
+    pdo: CompiledPdo
+    raw: struct.Struct
+    #: Per mapped object: key, info, kind, low, high, hook, skippable.
+    fields: tuple[
+        tuple[Key, ObjectInfo, int, float | None, float | None, Hook | None, bool], ...
+    ]
+    #: Every field can be skipped when unchanged (no non-repeatable hook).
+    all_skippable: bool
+    last_data: bytes = b""
+    last_raw: tuple[int, ...] = ()
+    #: The node's RPDO generation the last application left valid (-1: dirty).
+    generation: int = -1
+
+
 class Slave:
     """A generic CANopen slave built from an EDS.
 
@@ -73,6 +143,10 @@ class Slave:
     """
 
     device_class = "generic"
+    #: Skip the RPDO fields whose bytes did not change when that changes nothing (see
+    #: the module notes); ``False`` writes every field every time (the reference the
+    #: tests compare the fast path with).
+    skip_unchanged_rpdo_fields = True
 
     def __init__(
         self,
@@ -100,14 +174,18 @@ class Slave:
             self.store, self._send_classic, lambda: emcy_allowed(self.nmt_state)
         )
         self._hooks: dict[Key, Hook] = {}
+        self._repeatable: set[Key] = set()
         self._next_heartbeat = 0.0
-        self._rpdo_checked: dict[int, tuple[bool, ...]] = {}
-        self._rpdo_hooks: dict[int, tuple[Hook | None, ...]] = {}
+        self._rpdo_plans: dict[int, _RpdoPlan] = {}
+        self._rpdo_generation = 0
+        self._tpdo_messages: dict[int, can.Message] = {}
         #: Called when the RPDO COB-IDs may have changed (the bench re-routes).
         self.on_pdo_config_changed: Callable[[Slave], None] | None = None
         #: Counters.
         self.tpdos_sent = 0
         self.rpdos_applied = 0
+        #: RPDOs applied that repeated the last one while nothing had happened (no-ops).
+        self.rpdos_unchanged = 0
         self.heartbeats_sent = 0
         self.bootups_sent = 0
         if (0x1018, 4) in self.store:
@@ -115,10 +193,26 @@ class Slave:
         self._install_communication_hooks()
 
     # ------------------------------------------------------------------ hooks
-    def add_hook(self, key: Key, hook: Hook) -> None:
-        """Make writes of ``key`` take effect through ``hook`` (one hook per object)."""
+    def add_hook(self, key: Key, hook: Hook, *, repeatable: bool = False) -> None:
+        """Make writes of ``key`` take effect through ``hook`` (one hook per object).
+
+        :param repeatable: writing the value the hook saw last, again, changes nothing
+            unless :meth:`invalidate_rpdo_cache` was called since (the hook calls it
+            itself when it changes state that makes a repeated write act differently).
+            An RPDO then skips the object while its bytes do not change.
+        """
         self.store.info(key)
         self._hooks[key] = hook
+        if repeatable:
+            self._repeatable.add(key)
+        else:
+            self._repeatable.discard(key)
+        self._rpdo_plans.clear()
+
+    def invalidate_rpdo_cache(self) -> None:
+        """Something changed how writes act (or an object an RPDO maps): the next RPDO
+        application writes every field again."""
+        self._rpdo_generation += 1
 
     def _install_communication_hooks(self) -> None:
         store = self.store
@@ -195,6 +289,8 @@ class Slave:
 
         :raises SdoAbort: if the object's hook refuses it (the old value is kept).
         """
+        if source is not WriteSource.PDO:
+            self.invalidate_rpdo_cache()
         values = self.store.values
         old = values[key]
         values[key] = value
@@ -231,6 +327,7 @@ class Slave:
             self.reset(application=False)
             return
         old, self.nmt_state = self.nmt_state, target
+        self.invalidate_rpdo_cache()
         if target is NmtState.OPERATIONAL and old is not NmtState.OPERATIONAL:
             self._compile_pdos()
         elif old is NmtState.OPERATIONAL and target is not NmtState.OPERATIONAL:
@@ -263,17 +360,19 @@ class Slave:
             return []
         frames = self.pdo.sample()
         self.tpdos_sent += len(frames)
-        return [
-            can.Message(
-                arbitration_id=cob,
-                data=data,
-                is_extended_id=False,
-                is_fd=True,
-                bitrate_switch=True,
-                check=False,
-            )
-            for cob, data in frames
-        ]
+        messages = self._tpdo_messages
+        out = []
+        for cob, data in frames:
+            # One frame object per TPDO, refilled at every SYNC: the bench's buses
+            # (virtual, marmsim) copy or encode a frame before send() returns.
+            msg = messages.get(cob)
+            if msg is None:
+                msg = messages[cob] = _fd_frame(cob, data)
+            else:
+                msg.data = data  # type: ignore[assignment]  # bytes, see _fd_frame
+                msg.dlc = len(data)
+            out.append(msg)
+        return out
 
     def apply_rpdos(self) -> None:
         """Write the RPDO data received before this SYNC to the objects."""
@@ -288,45 +387,91 @@ class Slave:
             return
         if len(data) != pdo.frame_length:
             data = bytes(data[: pdo.frame_length]).ljust(pdo.frame_length, b"\x00")
+        plan = self._rpdo_plans.get(pdo.cob_id)
+        if plan is None or plan.pdo is not pdo:
+            plan = self._rpdo_plan(pdo)
+        generation = self._rpdo_generation
+        valid = plan.generation == generation and self.skip_unchanged_rpdo_fields
+        if valid and plan.all_skippable and data == plan.last_data:
+            self.rpdos_applied += 1  # nothing changed, nothing happened: a no-op
+            self.rpdos_unchanged += 1
+            return
+        raw = plan.raw.unpack(data)
         unpacked = pdo.codec.unpack(data)
-        checked = self._rpdo_checked.get(pdo.cob_id)
-        hooks = self._rpdo_hooks.get(pdo.cob_id)
-        if checked is None or hooks is None:
-            checked, hooks = self._rpdo_plan(pdo)
+        last = plan.last_raw if valid else None
         store = self.store
         values = store.values
-        for key, info, value, check, hook in zip(
-            pdo.keys, pdo.infos, unpacked, checked, hooks, strict=True
-        ):
-            if check:
-                try:
-                    store.check_range(info, value)
-                except SdoAbort as exc:
-                    self.on_pdo_value_rejected(key, exc.code)
+        for i, (key, info, kind, low, high, hook, skippable) in enumerate(plan.fields):
+            if last is not None:
+                if self._rpdo_generation != generation:
+                    last = None  # a hook changed something: write the rest
+                elif skippable and raw[i] == last[i]:
                     continue
-            if hook is None:
+            value = unpacked[i]
+            if kind == _PLAIN:
                 values[key] = value
+            elif kind == _RANGE:
+                number = float(value)
+                if number != number:  # NaN with limits
+                    self.on_pdo_value_rejected(key, AbortCode.VALUE_RANGE_EXCEEDED)
+                elif high is not None and number > high:
+                    self.on_pdo_value_rejected(key, AbortCode.VALUE_TOO_HIGH)
+                elif low is not None and number < low:
+                    self.on_pdo_value_rejected(key, AbortCode.VALUE_TOO_LOW)
+                else:
+                    values[key] = value
+            elif kind == _HOOKED:
+                assert hook is not None
+                old = values[key]
+                values[key] = value
+                try:  # what self.write(key, value, WriteSource.PDO) does
+                    hook(key, value, WriteSource.PDO)
+                except SdoAbort as exc:
+                    values[key] = old
+                    self.on_pdo_value_rejected(key, exc.code)
             else:
                 try:
-                    self.write(key, value, WriteSource.PDO)
+                    store.check_range(info, value)
+                    if hook is None:
+                        values[key] = value
+                    else:
+                        self.write(key, value, WriteSource.PDO)
                 except SdoAbort as exc:
                     self.on_pdo_value_rejected(key, exc.code)
+        plan.last_data = data
+        plan.last_raw = raw
+        plan.generation = generation if self._rpdo_generation == generation else -1
         self.rpdos_applied += 1
 
-    def _rpdo_plan(self, pdo: CompiledPdo) -> tuple[tuple[bool, ...], tuple[Hook | None, ...]]:
-        checked = tuple(
-            info.low is not None or info.high is not None or bool(self.store.validators(info.key))
-            for info in pdo.infos
+    def _rpdo_plan(self, pdo: CompiledPdo) -> _RpdoPlan:
+        store = self.store
+        fields = []
+        for key, info in zip(pdo.keys, pdo.infos, strict=True):
+            hook = self._hooks.get(key)
+            limited = info.low is not None or info.high is not None
+            if store.validators(key) or (hook is not None and limited):
+                kind = _CHECKED
+            elif hook is not None:
+                kind = _HOOKED
+            elif limited and info.data_type in NUMBER_TYPES:
+                kind = _RANGE
+            else:
+                kind = _PLAIN
+            skippable = hook is None or key in self._repeatable
+            fields.append((key, info, kind, info.low, info.high, hook, skippable))
+        plan = _RpdoPlan(
+            pdo=pdo,
+            raw=struct.Struct(_raw_format(pdo.codec.format)),
+            fields=tuple(fields),
+            all_skippable=all(f[6] for f in fields),
         )
-        hooks = tuple(self._hooks.get(key) for key in pdo.keys)
-        self._rpdo_checked[pdo.cob_id] = checked
-        self._rpdo_hooks[pdo.cob_id] = hooks
-        return checked, hooks
+        self._rpdo_plans[pdo.cob_id] = plan
+        return plan
 
     def _compile_pdos(self) -> None:
         self.pdo.compile()
-        self._rpdo_checked.clear()
-        self._rpdo_hooks.clear()
+        self._rpdo_plans.clear()
+        self.invalidate_rpdo_cache()
         if self.on_pdo_config_changed is not None:
             self.on_pdo_config_changed(self)
 
@@ -338,6 +483,7 @@ class Slave:
     def reset(self, *, application: bool) -> None:
         """NMT reset node (``application``) or reset communication."""
         self.nmt_state = NmtState.INITIALISING
+        self.invalidate_rpdo_cache()
         self.sdo.reset()
         self.pdo.clear()
         store = self.store

@@ -9,8 +9,20 @@ from pathlib import Path
 
 import click
 
+from marmctl.cli.chaos import chaos
 from marmctl.cli.context import DEFAULT_PORT, CliContext
+from marmctl.cli.link import ping, status
+from marmctl.cli.monitor import monitor
+from marmctl.cli.motion import brakes, leds, motors, move
+from marmctl.cli.plot import plot
+from marmctl.cli.procedure import procedure
+from marmctl.cli.record import record
+from marmctl.cli.run import run
+from marmctl.cli.sdo import sdo
+from marmctl.cli.server import server
+from marmctl.cli.shell import shell
 from marmctl.cli.sim import sim
+from marmctl.cli.slaves import slaves
 
 
 @click.group(
@@ -67,4 +79,20 @@ def cli(
     )
 
 
+cli.add_command(server)
 cli.add_command(sim)
+cli.add_command(ping)
+cli.add_command(status)
+cli.add_command(slaves)
+cli.add_command(sdo)
+cli.add_command(motors)
+cli.add_command(brakes)
+cli.add_command(leds)
+cli.add_command(move)
+cli.add_command(shell)
+cli.add_command(record)
+cli.add_command(monitor)
+cli.add_command(plot)
+cli.add_command(chaos)
+cli.add_command(run)
+cli.add_command(procedure)

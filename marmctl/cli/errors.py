@@ -37,7 +37,9 @@ def run_with_exit_codes(group: click.Group, argv: list[str]) -> int:
     """Run the click group; map expected failures to one stderr line and an exit code."""
     debug = "--debug" in argv
     try:
-        group.main(args=argv, prog_name="marmctl", standalone_mode=False)
+        # Without standalone mode click returns the code of ctx.exit(n) instead of
+        # raising it.
+        returned = group.main(args=argv, prog_name="marmctl", standalone_mode=False)
     except click.exceptions.Abort:
         click.echo("marmctl: interrupted", err=True)
         return ExitCode.INTERRUPTED
@@ -62,4 +64,6 @@ def run_with_exit_codes(group: click.Group, argv: list[str]) -> int:
     except SystemExit as exc:
         return int(exc.code) if isinstance(exc.code, int) else ExitCode.ERROR
     sys.stdout.flush()
+    if isinstance(returned, int) and not isinstance(returned, bool):
+        return returned
     return ExitCode.OK

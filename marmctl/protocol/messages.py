@@ -1035,6 +1035,7 @@ class StatusFigures:
     rate_violations: U64 = 0
     comm_breaks: U64 = 0
     overruns: U64 = 0  #: cycles that missed their deadline
+    cycle_jitter_p99_s: Seconds = 0.0  #: p99 of |cycle period - period| (recent cycles)
 
 
 @dataclass(frozen=True)
@@ -1056,6 +1057,7 @@ class ServerStatus:
     rate_violations: U64  #: rolling mean left 2.0-4.44 ms
     comm_breaks: U64  #: comm-break recoveries
     overruns: U64  #: cycles that missed their deadline
+    cycle_jitter_p99_s: Seconds = 0.0  #: p99 of |cycle period - period| (recent cycles)
 
     @classmethod
     def make(cls, state: ServerState, rx_seq: int, period_s: float, decode_errors: int,
@@ -1064,7 +1066,7 @@ class ServerStatus:
         return cls(state, rx_seq, period_s, decode_errors, figures.cycle, figures.uptime_s,
                    figures.ref_period_mean_s, figures.ref_window, figures.refs_received,
                    figures.refs_rejected, figures.rate_violations, figures.comm_breaks,
-                   figures.overruns)
+                   figures.overruns, figures.cycle_jitter_p99_s)
 
 
 @dataclass(frozen=True, eq=False)

@@ -25,17 +25,26 @@ state-changing message (``status.rx_seq >= that seq``) or that message is older 
 ``sync_grace_s`` (it may have been lost).
 
 Server (:class:`ServerSession`). One controlling client at a time; anyone else gets a
-NACK (BUSY for a CONNECT, NOT_CONTROLLER otherwise). Per peer, a bounded reply cache
-maps the request's sequence number to the reply bytes: a retried request (same seq, same
-bytes) is answered from the cache and the handler is NOT called again; while the first
-copy is still being handled, retries are dropped. Before dispatching, the session checks
-the server table (:data:`~marmctl.protocol.states.SERVER_TABLE`): a command in the wrong
-state gets NACK WRONG_STATE naming the current state and the states where it is allowed,
-and changes nothing. What a command does to the robot is the injected
-:class:`CommandHandler`'s business; it may answer at once or later through
-:meth:`ServerSession.complete` (brakes: ACK once the brake status confirms). The state
-moves only on ACK. References are applied only from the controller, in the right state,
-and only when newer than the last applied one (a reordered older reference is stale).
+NACK (BUSY for a CONNECT, NOT_CONTROLLER otherwise). Next to it, up to ``max_observers``
+observers (CONNECT with role OBSERVER) receive the same streams (SERVER_STATUS in every
+state, telemetry where it flows to the controller, SAFETY_EVENT); their CONNECT does not
+touch the server state or period. An observer may only send PING, GET_SERVER_STATUS and
+DISCONNECT, answered by the session itself: anything else is NACK NOT_CONTROLLER and its
+references are counted rejections; none of it reaches the handler (SDO reads are refused
+too: they would go through the controller's master and could disturb it). An observer
+silent for ``observer_timeout_s`` is dropped by :meth:`ServerSession.poll`.
+
+Per peer, a bounded reply cache maps the request's sequence number to the reply bytes: a
+retried request (same seq, same bytes) is answered from the cache and the handler is NOT
+called again; while the first copy is still being handled, retries are dropped. Before
+dispatching, the session checks the server table
+(:data:`~marmctl.protocol.states.SERVER_TABLE`): a command in the wrong state gets NACK
+WRONG_STATE naming the current state and the states where it is allowed, and changes
+nothing. What a command does to the robot is the injected :class:`CommandHandler`'s
+business; it may answer at once or later through :meth:`ServerSession.complete` (brakes:
+ACK once the brake status confirms). The state moves only on ACK. References are applied
+only from the controller, in the right state, and only when newer than the last applied
+one (a reordered older reference is stale).
 """
 
 from __future__ import annotations
@@ -112,6 +121,8 @@ __all__ = [
     "Datagram",
     "Event",
     "NotAlive",
+    "ObserverConnected",
+    "ObserverDisconnected",
     "QuitRequested",
     "Rejected",
     "ReplyReceived",
@@ -233,6 +244,24 @@ class ClientConnected(Event):
 @dataclass(frozen=True)
 class ClientDisconnected(Event):
     """(server) The controlling client's session ended."""
+
+    peer: Peer
+    session_id: int
+    reason: str
+
+
+@dataclass(frozen=True)
+class ObserverConnected(Event):
+    """(server) An observer connected (the server state is unchanged)."""
+
+    peer: Peer
+    session_id: int
+    client_name: str
+
+
+@dataclass(frozen=True)
+class ObserverDisconnected(Event):
+    """(server) An observer's session ended (DISCONNECT, silence, replaced)."""
 
     peer: Peer
     session_id: int
@@ -498,6 +527,11 @@ class ClientSession:
             return events  # reordered: older than what the state already reflects
         self._state_seq = seq
         self._last_status = status
+        if self.role == Role.OBSERVER:  # watches any state, stays CONNECTED
+            if self._state == ClientState.NOT_ALIVE:
+                self._change(sync_event_for(ServerState.CONNECTED), events)
+                events.append(Alive(status.state))
+            return events
         mirror = client_state_for(status.state)
         if self._state == ClientState.NOT_ALIVE:
             self._change(sync_event_for(status.state), events)
@@ -674,6 +708,7 @@ class _PeerSession:
     rx_seq: int = 0  #: 0 = nothing yet
     last_ref_seq: int | None = None
     connected: bool = False  #: the CONNECT was ACKed
+    last_rx: float = 0.0  #: (observers) when the peer was last heard
 
 
 _SCHEMA_CATEGORIES = frozenset({
@@ -684,6 +719,9 @@ _TELEMETRY = (MotorStatus, Ft6Status, ImuStatus, PowerStatus)
 _TELEMETRY_STATES = frozenset({ServerState.SLAVES_DESCRIBED, ServerState.MOTORS_STARTED,
                                ServerState.MOTORS_CONTROLLED, ServerState.MOTORS_STOPPED})
 _NEVER_BLOCKED = frozenset({ServerEvent.DISCONNECT, ServerEvent.QUIT_SERVER})
+#: what an observer may send (answered by the session, never by the handler)
+_OBSERVER_COMMANDS = frozenset({MessageType.PING, MessageType.GET_SERVER_STATUS,
+                                MessageType.DISCONNECT})
 
 
 class ServerSession:
@@ -705,6 +743,8 @@ class ServerSession:
     :param ref_reject_report_interval_s: at most one REF_REJECTED safety event per
         interval (all rejections are counted).
     :param session_ids: source of new session ids (default: random 32-bit).
+    :param max_observers: observers accepted at once (more: NACK BUSY).
+    :param observer_timeout_s: an observer heard from for this long is dropped.
     """
 
     def __init__(self, handler: CommandHandler, *, server_version: str = "marmctl",
@@ -713,8 +753,12 @@ class ServerSession:
                  authenticator: Authenticator | None = None, limits: Limits | None = None,
                  reply_cache_size: int = 64, closed_sessions_kept: int = 4,
                  pending_timeout_s: float = 30.0, ref_reject_report_interval_s: float = 0.1,
-                 session_ids: Callable[[], int] | None = None) -> None:
+                 session_ids: Callable[[], int] | None = None, max_observers: int = 8,
+                 observer_timeout_s: float = 5.0) -> None:
         self.handler = handler
+        self.max_observers = max(0, max_observers)
+        self.observer_timeout_s = observer_timeout_s
+        self._observers: dict[Peer, _PeerSession] = {}
         self.server_version = server_version
         self.allow_quit = allow_quit
         self.status_period_s = status_period_s
@@ -751,6 +795,11 @@ class ServerSession:
         return None if self._ctl is None else self._ctl.peer
 
     @property
+    def observers(self) -> tuple[Peer, ...]:
+        """The connected observers' addresses."""
+        return tuple(self._observers)
+
+    @property
     def session_id(self) -> int:
         """The current session id (0 when idle)."""
         return 0 if self._ctl is None else self._ctl.session_id
@@ -785,15 +834,19 @@ class ServerSession:
             return self._encode(reply, sid, now)
 
     def stream(self, body: StreamBody, now: float) -> list[Datagram]:
-        """Encode a stream message for the controller. Telemetry only flows once the
-        slaves are described (SLAVES_DESCRIBED and after); nothing without a controller.
+        """Encode a stream message for the controller and every observer. Telemetry only
+        flows once the slaves are described (SLAVES_DESCRIBED and after); without a
+        controller, only observers get status (and safety events).
         """
-        ctl = self._ctl
-        if ctl is None or self._state == ServerState.IDLE:
-            return []
         if isinstance(body, _TELEMETRY) and self._state not in _TELEMETRY_STATES:
             return []
-        return [Datagram(ctl.peer, self._encode(body, ctl.session_id, now))]
+        out: list[Datagram] = []
+        ctl = self._ctl
+        if ctl is not None and self._state != ServerState.IDLE:
+            out.append(Datagram(ctl.peer, self._encode(body, ctl.session_id, now)))
+        for obs in self._observers.values():
+            out.append(Datagram(obs.peer, self._encode(body, obs.session_id, now)))
+        return out
 
     def status(self) -> ServerStatus:
         """The SERVER_STATUS body as of now (the last figures given to send_status)."""
@@ -824,8 +877,14 @@ class ServerSession:
         if not t.is_request:
             self.stats.record(RejectCategory.WRONG_DIRECTION)
             return [Rejected(RejectCategory.WRONG_DIRECTION, f"{t.name} from a client", peer)]
+        obs = self._observers.get(peer)
+        if obs is not None and msg.session_id == obs.session_id:
+            obs.last_rx = now
         if t == MessageType.SET_MOTOR_REFS:
             return self._on_refs(msg.body, msg.seq, msg.session_id, peer, now)
+        if obs is not None and (self._ctl is None or self._ctl.peer != peer):
+            return self._on_observer_request(obs, t, msg.body, msg.seq, msg.session_id,
+                                             hash(data), now)
         return self._on_request(t, msg.body, msg.seq, msg.session_id, hash(data), peer, now)
 
     def _on_bad(self, exc: RemoteProtocolError, peer: Peer,
@@ -886,6 +945,76 @@ class ServerSession:
                                   f"session {sid} is not the current one", 0, now)
         return self._dispatch(ctl, cmd, body, seq, digest, now)
 
+    def _on_observer_request(self, obs: _PeerSession, cmd: MessageType, body: Any, seq: int,
+                             sid: int, digest: int, now: float) -> list[Datagram | Event]:
+        """A request from an observer: answered here, never by the handler."""
+        peer = obs.peer
+        entry = obs.cache.get(seq)
+        if entry is not None:
+            return self._from_cache(obs, entry, digest, peer)
+        if cmd == MessageType.CONNECT:  # a new session replaces the old one
+            out: list[Datagram | Event] = []
+            self._drop_observer(obs, "reconnected", out)
+            self._closed.pop(peer, None)
+            out.extend(self._on_connect(body, seq, digest, peer, now))
+            return out
+        if sid != obs.session_id:
+            self.stats.record(RejectCategory.BAD_SESSION)
+            return self._nack_now(peer, seq, cmd, Status.BAD_SESSION,
+                                  f"session {sid} is not the current one", 0, now)
+        if cmd not in _OBSERVER_COMMANDS:
+            self.stats.record(RejectCategory.NOT_CONTROLLER)
+            return [Rejected(RejectCategory.NOT_CONTROLLER, f"{cmd.name} from an observer",
+                             peer),
+                    *self._nack_now(peer, seq, cmd, Status.NOT_CONTROLLER,
+                                    f"an observer may not send {cmd.name} (only PING, "
+                                    "GET_SERVER_STATUS, DISCONNECT)", obs.session_id, now)]
+        entry = _Entry(seq, cmd, ServerEvent(cmd.value), body, digest)
+        self._cache(obs, entry)
+        if cmd == MessageType.PING:
+            data: Any = PingReply(now)
+        elif cmd == MessageType.GET_SERVER_STATUS:
+            data = self.status()
+        else:
+            data = None
+        entry.reply = self._reply_bytes(seq, cmd, Status.OK, "", obs.session_id, now, data)
+        out = [Datagram(peer, entry.reply)]
+        if cmd == MessageType.DISCONNECT:
+            self._drop_observer(obs, "DISCONNECT", out)
+        return out
+
+    def _drop_observer(self, obs: _PeerSession, reason: str,
+                       out: list[Datagram | Event]) -> None:
+        """End an observer's session; its cache keeps answering retries."""
+        if self._observers.get(obs.peer) is not obs:
+            return
+        del self._observers[obs.peer]
+        self._closed[obs.peer] = obs
+        self._closed.move_to_end(obs.peer)
+        while len(self._closed) > self.closed_sessions_kept:
+            self._closed.popitem(last=False)
+        out.append(ObserverDisconnected(obs.peer, obs.session_id, reason))
+
+    def _connect_observer(self, body: Connect, seq: int, digest: int, peer: Peer,
+                          now: float) -> list[Datagram | Event]:
+        cmd = MessageType.CONNECT
+        if len(self._observers) >= self.max_observers:
+            return self._nack_now(peer, seq, cmd, Status.BUSY,
+                                  f"{len(self._observers)} observers already connected "
+                                  f"(at most {self.max_observers})", 0, now)
+        sid = self._session_ids() & _MAX_SEQ or 1
+        obs = _PeerSession(peer, sid, body.client_name, connected=True, last_rx=now,
+                           rx_seq=seq)
+        self._closed.pop(peer, None)
+        self._observers[peer] = obs
+        entry = _Entry(seq, cmd, ServerEvent.CONNECT, body, digest)
+        self._cache(obs, entry)
+        data = ConnectReply(sid, self.server_version[:64], PROTOCOL_VERSION, Role.OBSERVER,
+                            self._period_s, self.period_range_s[0], self.period_range_s[1],
+                            self.status_period_s)
+        entry.reply = self._reply_bytes(seq, cmd, Status.OK, "", sid, now, data)
+        return [Datagram(peer, entry.reply), ObserverConnected(peer, sid, body.client_name)]
+
     def _from_cache(self, ps: _PeerSession, entry: _Entry, digest: int,
                     peer: Peer) -> list[Datagram | Event]:
         if entry.digest != digest:
@@ -900,6 +1029,8 @@ class ServerSession:
     def _on_connect(self, body: Connect, seq: int, digest: int, peer: Peer,
                     now: float) -> list[Datagram | Event]:
         cmd = MessageType.CONNECT
+        if body.role == Role.OBSERVER:
+            return self._connect_observer(body, seq, digest, peer, now)
         if self._ctl is not None:
             name = self._ctl.client_name
             return self._nack_now(peer, seq, cmd, Status.BUSY,
@@ -1107,11 +1238,18 @@ class ServerSession:
 
     def next_deadline(self) -> float | None:
         """When :meth:`poll` must run next (None: nothing timed)."""
-        return min((e.deadline for _, e in self._pending.values()), default=None)
+        times = [e.deadline for _, e in self._pending.values()]
+        times.extend(o.last_rx + self.observer_timeout_s for o in self._observers.values())
+        return min(times, default=None)
 
     def poll(self, now: float) -> list[Datagram | Event]:
-        """NACK TIMEOUT for commands the handler did not complete in time."""
+        """NACK TIMEOUT for commands the handler did not complete in time; drop observers
+        silent for ``observer_timeout_s``."""
         out: list[Datagram | Event] = []
+        for obs in list(self._observers.values()):
+            silent = now - obs.last_rx
+            if silent >= self.observer_timeout_s:
+                self._drop_observer(obs, f"observer silent for {silent:.1f} s", out)
         for token, (_ps, entry) in list(self._pending.items()):
             if now >= entry.deadline:
                 out.extend(self.complete(token, CommandResult.nack(

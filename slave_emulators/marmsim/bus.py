@@ -47,7 +47,10 @@ __all__ = ["MarmSimBus", "parse_channel"]
 
 LOG = logging.getLogger(__name__)
 
-_RECV_SIZE = 1 << 18
+#: Bytes asked of one recv(). Not more: CPython allocates the whole size for every
+#: call, and glibc serves 128 KiB or more with mmap/munmap (~45 us a call, against
+#: ~3 us for 64 KiB); a longer burst just takes several reads.
+_RECV_SIZE = 1 << 16
 _READER_POLL_S = 0.25
 #: The reader thread stays parked this long after a recv() last read the socket itself.
 _PARK_S = 0.05

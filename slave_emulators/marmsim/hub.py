@@ -49,7 +49,10 @@ DEFAULT_PORT = 29536
 
 #: Seconds a new connection may take to send its HELLO before it is closed.
 HANDSHAKE_TIMEOUT_S = 5.0
-_RECV_SIZE = 1 << 18
+#: Bytes asked of one recv(). Not more: CPython allocates the whole size for every
+#: call, and glibc serves 128 KiB or more with mmap/munmap (~45 us a call, against
+#: ~3 us for 64 KiB); a longer burst just takes several reads.
+_RECV_SIZE = 1 << 16
 #: Linux caps one sendmsg at IOV_MAX (1024) buffers.
 _IOV_MAX = 1024
 

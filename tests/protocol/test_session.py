@@ -604,11 +604,10 @@ def test_second_client_gets_busy_and_non_controller_not_controller() -> None:
     assert [type(e) for e in out] == [Rejected] and not h.handler.refs
 
 
-def test_observer_role_is_refused_for_now() -> None:
-    h = Harness()
+def test_observer_connect_leaves_the_server_state_alone() -> None:
+    h = Harness()  # more in test_session_observers.py
     res = h.command(m.Connect(0.004, "watcher", role=m.Role.OBSERVER))
-    assert isinstance(res, CommandFailed) and isinstance(res.error, CommandRejected)
-    assert res.error.status == Status.NOT_ALLOWED
+    assert isinstance(res, ReplyReceived)
     assert h.server.state == ServerState.IDLE and h.server.controller is None
 
 

@@ -1,0 +1,418 @@
+"""Benchmark of the client/server link (prints figures, never asserts).
+
+* **ping**: PING round trips against ``marmctl server --sim`` in a subprocess (a
+  synchronous client on ClientSession, one request at a time, connected, no telemetry),
+  and, in the same run and with the same client loop, against a bare msgpack UDP echo in
+  a subprocess: p50/p99. The client loop and the echo run SCHED_FIFO when permitted, as
+  the server's receive thread does.
+* **comm-break reaction**: the realtime emulator in its own process
+  (``python -m slave_emulators``), ``marmctl server --bus marmsim:...`` in another, a CAN
+  listener here on the same marmsim bus and a MarmClient. The client streams references
+  at 250 Hz and stops; the figure is the time from its last reference to the RPDO that
+  carries ``brake_command`` = engage for every drive, as seen on the bus (and, next to it,
+  to the TPDO where every drive's brake status reads ENGAGED). ``MARM_BENCH_LINK_TRIALS``
+  trials (default 5); the key is the worst.
+* **500 Hz end-to-end loop** on the same rig for ``MARM_BENCH_LINK_SECONDS`` (default 30)
+  s: a MarmClient feeds the 18 motors at 500 Hz and receives all four telemetry streams;
+  server CPU % of one core (``/proc/PID/stat`` of the server process), cycle jitter p99
+  (the server status figure ``cycle_jitter_p99_s``, last 8192 cycles), telemetry gaps %
+  (MOTOR_STATUS messages missing against one per period of the run).
+
+Keys: ``link.ping_p50_us``, ``link.ping_p99_us``, ``link.bare_echo_p99_us``,
+``link.comm_break_reaction_ms``, ``link.server_cpu_pct``, ``link.cycle_jitter_p99_us``,
+``link.telemetry_gap_pct`` (and a few more ``link.*`` details). Targets (the issue): ping
+p99 <= 500 us and <= 2x the bare echo; reaction <= period + threshold + 2 periods; server
+<= 50 % of a core; <= 0.1 % telemetry gaps.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import can
+import msgpack
+import numpy as np
+
+from bench.bench_master import BenchProcess
+
+ROOT = Path(__file__).resolve().parent.parent
+SECONDS = float(os.environ.get("MARM_BENCH_LINK_SECONDS", "30"))
+PINGS = int(os.environ.get("MARM_BENCH_PINGS", "3000"))
+TRIALS = int(os.environ.get("MARM_BENCH_LINK_TRIALS", "5"))
+IDS = (11, 12, 13, 14, 15, 16, 21, 22, 23, 24, 25, 26, 31, 32, 33, 34, 35, 36)
+REACTION_PERIOD_S = 0.004
+THRESHOLD_S = 0.010
+LOOP_PERIOD_S = 0.002
+
+_ECHO = """
+import socket, sys, msgpack
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.bind(("127.0.0.1", 0))
+print(s.getsockname()[1], flush=True)
+while True:
+    data, peer = s.recvfrom(65536)
+    s.sendto(msgpack.packb(msgpack.unpackb(data)), peer)
+"""
+
+
+def _pct(values: list[float], p: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, round(p * (len(ordered) - 1)))] if ordered else 0.0
+
+
+def _cpu_s(pid: int) -> float:
+    """utime + stime of a process (s)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _realtime(priority: int) -> bool:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError):
+        return False
+    return True
+
+
+def _normal() -> None:
+    with contextlib.suppress(AttributeError, OSError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+@contextlib.contextmanager
+def _server(*args: str) -> Iterator[tuple[subprocess.Popen[str], tuple[str, int]]]:
+    """``marmctl server --port 0 ARGS`` in its own process: (process, address)."""
+    cmd = [sys.executable, "-c", "import sys; from marmctl.cli import main; sys.exit(main())",
+           "server", "--port", "0", *args]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stderr is not None
+        address = None
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            if not line:
+                break
+            if "listening on udp://" in line:
+                host, port = line.split("udp://", 1)[1].split()[0].rsplit(":", 1)
+                address = (host, int(port))
+                break
+        if address is None:
+            raise RuntimeError("marmctl server did not start")
+        threading.Thread(target=proc.stderr.read, daemon=True).start()
+        yield proc, address
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+# --- ping ------------------------------------------------------------------------------
+
+
+def _rtts_marmctl(address: tuple[str, int], count: int) -> list[float]:
+    from marmctl.protocol.messages import Disconnect, Ping
+    from marmctl.protocol.session import ClientSession, CommandFailed, ReplyReceived
+
+    session = ClientSession(client_name="bench-link")
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.settimeout(1.0)
+    sock.connect(address)
+
+    def call(sent: Any) -> float:
+        t0 = time.perf_counter()
+        sock.send(sent.data)
+        while True:
+            data = sock.recv(65536)
+            for event in session.receive(data, time.monotonic()):
+                if isinstance(event, (ReplyReceived, CommandFailed)) and event.seq == sent.seq:
+                    if isinstance(event, CommandFailed):
+                        raise RuntimeError(f"{event.cmd.name}: {event.error}")
+                    return time.perf_counter() - t0
+
+    try:
+        call(session.connect(0.004, time.monotonic()))
+        for _ in range(200):  # warm-up
+            call(session.request(Ping(), time.monotonic()))
+        rtts = [call(session.request(Ping(), time.monotonic())) for _ in range(count)]
+        call(session.request(Disconnect(), time.monotonic()))
+        return rtts
+    finally:
+        sock.close()
+
+
+def _rtts_echo(count: int) -> list[float]:
+    def fifo() -> None:  # as the server's receive thread: SCHED_FIFO 40 when permitted
+        _realtime(40)
+
+    proc = subprocess.Popen([sys.executable, "-c", _ECHO], stdout=subprocess.PIPE, text=True,
+                            preexec_fn=fifo)
+    try:
+        assert proc.stdout is not None
+        port = int(proc.stdout.readline())
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.settimeout(1.0)
+        sock.connect(("127.0.0.1", port))
+        rtts = []
+        for i in range(200 + count):
+            payload = msgpack.packb([1, 0x04, i + 1, time.monotonic(), 12345, {}, b""])
+            t0 = time.perf_counter()
+            sock.send(payload)
+            msgpack.unpackb(sock.recv(65536))
+            if i >= 200:
+                rtts.append(time.perf_counter() - t0)
+        sock.close()
+        return rtts
+    finally:
+        proc.terminate()
+        proc.wait(5)
+
+
+def run_ping(results: dict[str, Any]) -> None:
+    fifo = _realtime(30)  # the client loop, the same for both measurements
+    try:
+        with _server("--sim") as (_proc, address):
+            ours = _rtts_marmctl(address, PINGS)
+        bare = _rtts_echo(PINGS)
+    finally:
+        if fifo:
+            _normal()
+    figures = {
+        "link.ping_p50_us": _pct(ours, 0.5) * 1e6,
+        "link.ping_p99_us": _pct(ours, 0.99) * 1e6,
+        "link.ping_max_us": max(ours) * 1e6,
+        "link.bare_echo_p50_us": _pct(bare, 0.5) * 1e6,
+        "link.bare_echo_p99_us": _pct(bare, 0.99) * 1e6,
+    }
+    results.update(figures)
+    ratio = figures["link.ping_p99_us"] / max(figures["link.bare_echo_p99_us"], 1e-9)
+    print(f"   ping vs marmctl server --sim ({PINGS} pings): p50 "
+          f"{figures['link.ping_p50_us']:.0f} us, p99 {figures['link.ping_p99_us']:.0f} us "
+          f"(target <= 500 us and <= 2x bare)")
+    print(f"   bare msgpack UDP echo:                p50 "
+          f"{figures['link.bare_echo_p50_us']:.0f} us, p99 "
+          f"{figures['link.bare_echo_p99_us']:.0f} us  -> ping p99 / bare p99 = {ratio:.2f}")
+
+
+# --- the marmsim rig -------------------------------------------------------------------
+
+
+class _BrakeListener:
+    """Drive RPDO brake commands and TPDO brake statuses on the bus, with timestamps."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        self.frames: list[tuple[float, int, int]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        _realtime(20)
+        while not self._stop.is_set():
+            msg = self.bus.recv(0.05)
+            if msg is None:
+                continue
+            cob = msg.arbitration_id
+            node = cob & 0x7F
+            if node not in IDS:
+                continue
+            if cob - node == 0x200 and len(msg.data) >= 4:
+                self.frames.append((msg.timestamp, 0x200 + node, msg.data[3]))
+            elif cob - node == 0x180 and len(msg.data) >= 39:
+                self.frames.append((msg.timestamp, 0x180 + node, msg.data[38]))
+
+    def first_all(self, base: int, value: int, after: float) -> float | None:
+        """When every drive had first shown ``value`` (RPDO: base 0x200, TPDO 0x180)."""
+        seen: dict[int, float] = {}
+        for ts, cob, v in list(self.frames):
+            node = cob - base
+            if node in IDS and node not in seen and ts > after and v == value:
+                seen[node] = ts
+        return max(seen.values()) if len(seen) == len(IDS) else None
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        self.bus.shutdown()
+
+
+def _feed(client: Any, period_s: float, seconds: float, q0: dict[int, float],
+          restart: Any = None) -> float:
+    """MULTI_REF at ``period_s`` for ``seconds`` (MarmClient's Rate); the last send time.
+
+    Near 500 Hz a late tick is skipped (``max_lag_periods=0``: a catch-up burst would pull
+    the server's rolling mean under 2.0 ms); at slower rates the Rate catches up. After
+    a safety stop, ``restart()`` (if given) starts the motors again and feeding goes on.
+    """
+    from marmctl.client import Rate
+    from marmctl.errors import SafetyStop
+
+    rate = Rate(period_s, max_lag_periods=0 if period_s < 0.003 else 4)
+    end = time.monotonic() + seconds
+    last = time.time()
+    while time.monotonic() < end:
+        try:
+            client.feed_motors(q0)
+        except SafetyStop:
+            if restart is None:
+                raise
+            restart()
+            rate.reset()
+            continue
+        last = time.time()
+        rate.sleep()
+    return last
+
+
+def run_rig(results: dict[str, Any]) -> None:
+    from marmctl.client import MarmClient
+    from marmctl.errors import SafetyStop
+    from marmctl.protocol.messages import ControlMode, MessageType, RefFlag
+    from marmctl.protocol.states import ClientState
+
+    with BenchProcess() as bench, _server("--bus", f"marmsim:{bench.channel}") as (
+            proc, (host, port)):
+        listener = _BrakeListener(bench.join())
+        fifo = _realtime(30)  # the client threads inherit it
+        try:
+            client = MarmClient(host, port, period_s=REACTION_PERIOD_S,
+                                client_name="bench-link")
+            safety: list[Any] = []
+            client.register_handler(MessageType.SAFETY_EVENT,
+                                    lambda ev: safety.append(ev.event))
+            client.connect()
+            client.retrieve_slave_info()
+            motors = dict.fromkeys(IDS, ControlMode.POSITION)
+            # --- comm-break reaction
+            commands, engaged = [], []
+            for _ in range(TRIALS):
+                safety.clear()
+                client.start_motors(motors)
+                client.release_brakes()
+                status = client.motor_status()
+                assert status is not None
+                q0 = {int(r["motor_id"]): float(r["link_position_rad"])
+                      for r in status.records}
+                try:
+                    last = _feed(client, REACTION_PERIOD_S, 0.4, q0)
+                except SafetyStop as exc:  # a stall of this machine, not the measurement
+                    print(f"   comm break trial disturbed: {exc}")
+                    time.sleep(0.2)
+                    continue
+                deadline = time.monotonic() + 2.0
+                t_cmd = t_eng = None
+                while time.monotonic() < deadline and (t_cmd is None or t_eng is None):
+                    time.sleep(0.02)
+                    t_cmd = listener.first_all(0x200, 2, last)
+                    t_eng = listener.first_all(0x180, 2, last)
+                if t_cmd is None or t_eng is None or not safety:
+                    print(f"   comm break trial: no reaction seen (events {safety})")
+                    continue
+                commands.append((t_cmd - last) * 1e3)
+                engaged.append((t_eng - last) * 1e3)
+                time.sleep(0.2)
+            bound = (REACTION_PERIOD_S + THRESHOLD_S + 2 * REACTION_PERIOD_S) * 1e3
+            if commands:
+                results["link.comm_break_reaction_ms"] = max(commands)
+                results["link.comm_break_reaction_p50_ms"] = float(np.median(commands))
+                results["link.comm_break_brakes_engaged_ms"] = max(engaged)
+                print(f"   comm break at {1 / REACTION_PERIOD_S:.0f} Hz, threshold "
+                      f"{THRESHOLD_S * 1e3:.0f} ms, {len(commands)} trials: last reference "
+                      f"-> RPDO brake engage on all drives {min(commands):.1f}..."
+                      f"{max(commands):.1f} ms (target <= {bound:.1f} ms); -> brake status "
+                      f"ENGAGED {min(engaged):.1f}...{max(engaged):.1f} ms (40 ms engage "
+                      "time included)")
+            # --- the 500 Hz loop
+            client.set_period(LOOP_PERIOD_S)
+            client.start_motors(motors)
+            client.release_brakes()
+            status = client.motor_status()
+            assert status is not None
+            q0 = {int(r["motor_id"]): float(r["link_position_rad"]) for r in status.records}
+            counts: dict[MessageType, list[int]] = {t: [] for t in (
+                MessageType.MOTOR_STATUS, MessageType.FT6_STATUS, MessageType.IMU_STATUS,
+                MessageType.POWER_STATUS)}
+
+            def count(ev: Any) -> None:
+                counts[ev.body.MSG_TYPE].append(ev.body.cycle)
+
+            for t in counts:
+                client.register_handler(t, count)
+            restarts: list[float] = []
+
+            def restart() -> None:  # a safety stop (counted): start again, go on
+                restarts.append(time.monotonic())
+                deadline = time.monotonic() + 2.0  # the next status brings the client to
+                while client.state != ClientState.MOTORS_STOPPED:  # MOTORS_STOPPED
+                    if time.monotonic() > deadline:
+                        raise RuntimeError(f"client state {client.state.name} after a stop")
+                    time.sleep(0.01)
+                client.start_motors(motors)
+                client.release_brakes()
+
+            _feed(client, LOOP_PERIOD_S, 1.0, q0, restart)  # warm-up
+            safety.clear()
+            restarts.clear()
+            for c in counts.values():
+                c.clear()
+            first = client.server_status()
+            cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
+            _feed(client, LOOP_PERIOD_S, SECONDS, q0, restart)
+            cpu1, wall1 = _cpu_s(proc.pid), time.monotonic()
+            client.feed_motors(q0, RefFlag.LAST_REF)
+            time.sleep(0.15)
+            last_status = client.server_status()
+            elapsed = wall1 - wall0
+            expected = elapsed / LOOP_PERIOD_S
+            motor = counts[MessageType.MOTOR_STATUS]
+            gap = 100.0 * max(0.0, 1.0 - len(motor) / expected)
+            span = (max(motor) - min(motor) + 1) if motor else 0
+            lost = 100.0 * max(0.0, 1.0 - len(set(motor)) / span) if span else 100.0
+            cpu = 100.0 * (cpu1 - cpu0) / elapsed
+            jitter = last_status.cycle_jitter_p99_s * 1e6 if last_status else float("nan")
+            overruns = (last_status.overruns - first.overruns) if last_status and first else -1
+            results.update({
+                "link.server_cpu_pct": cpu,
+                "link.cycle_jitter_p99_us": jitter,
+                "link.telemetry_gap_pct": gap,
+                "link.telemetry_lost_pct": lost,
+                "link.loop_overruns": overruns,
+                "link.loop_safety_events": len(safety),
+                "link.loop_restarts": len(restarts),
+            })
+            per_stream = ", ".join(f"{t.name} {len(c) / elapsed:.1f}/s"
+                                   for t, c in counts.items())
+            print(f"   500 Hz loop, 18 motors, {elapsed:.0f} s (client SCHED_FIFO: {fifo}): "
+                  f"server CPU {cpu:.1f} % of a core (target <= 50 %), cycle jitter p99 "
+                  f"{jitter:.0f} us, skipped slots {overruns}")
+            print(f"   telemetry: {per_stream}; MOTOR_STATUS gaps {gap:.3f} % of the periods "
+                  f"(target <= 0.1 %), lost datagrams {lost:.3f} %; safety events "
+                  f"{[e.cause.name for e in safety]} ({len(restarts)} restarts)")
+            client.engage_brakes()
+            client.stop_motors()
+            client.stop_client()
+        finally:
+            if fifo:
+                _normal()
+            listener.close()
+
+
+def run(results: dict[str, Any]) -> None:
+    """Every figure of this module into ``results``."""
+    run_ping(results)
+    run_rig(results)

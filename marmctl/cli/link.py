@@ -1,0 +1,157 @@
+"""``marmctl ping`` (round-trip statistics) and ``marmctl status`` (server state, safety
+figures, counters)."""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from typing import Any
+
+import click
+
+from marmctl.cli.context import CliContext
+from marmctl.cli.session import emit, open_client, print_table
+from marmctl.errors import CommandTimeout
+
+
+def _stats_ms(samples_s: list[float]) -> dict[str, float | None]:
+    if not samples_s:
+        return {"min": None, "avg": None, "p50": None, "p99": None, "max": None,
+                "stdev": None}
+    ms = sorted(s * 1e3 for s in samples_s)
+    p99 = ms[min(len(ms) - 1, math.ceil(0.99 * len(ms)) - 1)]
+    return {"min": round(ms[0], 4), "avg": round(statistics.fmean(ms), 4),
+            "p50": round(statistics.median(ms), 4), "p99": round(p99, 4),
+            "max": round(ms[-1], 4),
+            "stdev": round(statistics.pstdev(ms), 4) if len(ms) > 1 else 0.0}
+
+
+@click.command()
+@click.option("-n", "--count", type=click.IntRange(1, 100000), default=5, show_default=True,
+              help="How many PINGs.")
+@click.option("-i", "--interval", "interval_s", type=click.FloatRange(0.0, 60.0),
+              default=0.05, show_default=True, help="Seconds between PINGs.")
+@click.pass_obj
+def ping(obj: CliContext, count: int, interval_s: float) -> None:
+    """PING the server N times and print round-trip statistics (ms).
+
+    A PING that gets no reply after every attempt counts as lost; the command fails
+    (exit 3) only when every PING was lost.
+    """
+    samples: list[float] = []
+    lost = 0
+    with open_client(obj, describe=False, role="observer") as client:
+        for k in range(count):
+            try:
+                rtt = client.ping()
+                samples.append(rtt)
+                if obj.verbosity >= 1:
+                    obj.progress(f"seq {k + 1}: {rtt * 1e3:.3f} ms")
+            except CommandTimeout:
+                lost += 1
+                obj.progress(f"seq {k + 1}: no reply")
+            if k + 1 < count and interval_s > 0:
+                time.sleep(interval_s)
+    stats = _stats_ms(samples)
+    doc: dict[str, Any] = {
+        "server": f"{obj.host}:{obj.port}", "sent": count, "received": len(samples),
+        "lost": lost, "rtt_ms": stats, "samples_ms": [round(s * 1e3, 4) for s in samples]}
+
+    def render() -> None:
+        obj.out.print(f"{obj.host}:{obj.port}: {count} sent, {len(samples)} received, "
+                      f"{lost} lost", highlight=False)
+        if samples:
+            obj.out.print("rtt min/avg/p50/p99/max/stdev = " + "/".join(
+                f"{stats[k]:.3f}" for k in ("min", "avg", "p50", "p99", "max", "stdev"))
+                + " ms", highlight=False)
+
+    emit(obj, doc, render)
+    if not samples:
+        from marmctl.protocol.messages import MessageType
+
+        raise CommandTimeout(MessageType.PING, 3 * count, count * obj.timeout_s * 3)
+
+
+def _status_doc(obj: CliContext, client: Any) -> dict[str, Any]:
+    status = client.get_server_status()
+    event = client.last_safety_event
+    info = client.server_info
+    doc: dict[str, Any] = {
+        "server": f"{obj.host}:{obj.port}",
+        "server_version": info.server_version if info is not None else None,
+        "state": status.state.name,
+        "client_state": client.state.name,
+        "period_ms": round(status.period_s * 1e3, 4),
+        "uptime_s": round(status.uptime_s, 3),
+        "cycle": status.cycle,
+        "safety": {
+            "ref_period_mean_ms": round(status.ref_period_mean_s * 1e3, 4),
+            "ref_rate_hz": (round(1.0 / status.ref_period_mean_s, 2)
+                            if status.ref_period_mean_s > 0 else None),
+            "allowed_period_ms": [2.0, 4.44],
+            "ref_window": status.ref_window,
+            "rate_violations": status.rate_violations,
+            "comm_breaks": status.comm_breaks,
+            "last_event": None if event is None else {
+                "cause": event.cause.name, "action": event.action.name,
+                "node_id": event.node_id, "detail": event.detail},
+        },
+        "counters": {
+            "refs_received": status.refs_received,
+            "refs_rejected": status.refs_rejected,
+            "overruns": status.overruns,
+            "decode_errors": status.decode_errors,
+            "rx_seq": status.rx_seq,
+            "cycle_jitter_p99_ms": round(getattr(status, "cycle_jitter_p99_s", 0.0) * 1e3,
+                                         4),
+        },
+        "client": {
+            "rtt_ms": round(client.rtt_s * 1e3, 4) if client.rtt_s is not None else None,
+            "send_errors": client.send_errors,
+        },
+    }
+    return doc
+
+
+@click.command()
+@click.pass_obj
+def status(obj: CliContext) -> None:
+    """Show the server state, its safety figures (reference rate, window, violations,
+    comm breaks, last safety event) and its counters."""
+    with open_client(obj, describe=False, role="observer") as client:
+        doc = _status_doc(obj, client)
+
+    def render() -> None:
+        from rich.table import Table
+
+        table = Table(title=f"server {doc['server']}", show_header=False)
+        table.add_column("what", style="bold")
+        table.add_column("value")
+        safety, counters = doc["safety"], doc["counters"]
+        rate = safety["ref_rate_hz"]
+        rows = [
+            ("state", doc["state"]),
+            ("version", doc["server_version"] or "—"),
+            ("period", f"{doc['period_ms']:.2f} ms"),
+            ("uptime", f"{doc['uptime_s']:.1f} s"),
+            ("cycle", str(doc["cycle"])),
+            ("reference period (mean)",
+             f"{safety['ref_period_mean_ms']:.3f} ms" + (f" ({rate:.1f} Hz)" if rate else "")
+             + " — allowed 2.00-4.44 ms"),
+            ("rolling window", f"{safety['ref_window']} samples"),
+            ("rate violations", str(safety["rate_violations"])),
+            ("comm breaks", str(safety["comm_breaks"])),
+            ("last safety event", "none" if safety["last_event"] is None else
+             "{cause} ({action}): {detail}".format(**safety["last_event"])),
+            ("references received", str(counters["refs_received"])),
+            ("references rejected", str(counters["refs_rejected"])),
+            ("cycle overruns", str(counters["overruns"])),
+            ("cycle jitter p99", f"{counters['cycle_jitter_p99_ms']:.3f} ms"),
+            ("decode errors", str(counters["decode_errors"])),
+        ]
+        for k, v in rows:
+            table.add_row(k, v)
+        print_table(obj, table)
+
+    emit(obj, doc, render)

@@ -1,0 +1,216 @@
+"""``marmctl procedure``: scripted test procedures and the GMV test procedure.
+
+* ``marmctl procedure run NAME|FILE [--junit F] [--json]`` -- run a procedure: ``gmv``
+  (the built-in GMV test procedure, paper figure 11), a name from ``configs/procedures/``
+  (``smoke``, ``calibration_check``) or a YAML file. Each step is shown as it ends; the
+  report goes to stdout (``--json``: JSON), ``--junit F`` writes a JUnit XML file for
+  CI. Any failing step runs the stop procedure (brakes engaged, motors stopped) first.
+  Exit code 0 only if every step passed; 1 otherwise; 130 interrupted (after the stop).
+* ``marmctl procedure list`` -- the procedures it knows.
+* ``marmctl procedure check FILE`` -- validate a file without a robot (file:line errors).
+
+The format is documented in ``docs/procedures.md``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import click
+
+from marmctl.cli.context import CliContext
+
+__all__ = ["BUILTIN", "PROCEDURES_DIR", "procedure", "resolve"]
+
+#: Where ``procedure run NAME`` looks for ``NAME.yaml``.
+PROCEDURES_DIR = Path(__file__).resolve().parents[2] / "configs" / "procedures"
+#: Built-in procedures (implemented in Python): name -> description.
+BUILTIN = {"gmv": "the GMV test procedure (paper figure 11): impedance, brake release "
+                  "without waiting, gravity torques, torque trajectory or stop procedure"}
+
+
+def resolve(name: str) -> Path | str:
+    """``gmv`` (built-in), a file path, or ``configs/procedures/NAME.yaml``.
+
+    :raises click.BadParameter: none of these.
+    """
+    if name in BUILTIN:
+        return name
+    path = Path(name)
+    if path.is_file():
+        return path
+    for candidate in (PROCEDURES_DIR / name, PROCEDURES_DIR / f"{name}.yaml"):
+        if candidate.is_file():
+            return candidate
+    known = ", ".join([*BUILTIN, *(p.stem for p in sorted(PROCEDURES_DIR.glob("*.yaml")))])
+    raise click.BadParameter(f"no procedure {name!r}: not a file, not a built-in and not "
+                             f"in {PROCEDURES_DIR} (known: {known})", param_hint="NAME|FILE")
+
+
+def _display_path(path: Path) -> str:
+    """``configs/procedures/smoke.yaml`` (relative to the working directory if inside)."""
+    try:
+        return str(path.resolve().relative_to(Path.cwd()))
+    except ValueError:
+        return str(path)
+
+
+class _StepPrinter:
+    """Each step on stderr as it ends (``-q``: nothing)."""
+
+    def __init__(self, obj: CliContext, display: Any) -> None:
+        self.obj = obj
+        self.display = display
+
+    def __call__(self, result: Any, finished: bool) -> None:
+        if not finished:
+            return
+        style = {"passed": "green", "failed": "red", "error": "red",
+                 "skipped": "yellow"}[result.status.value]
+        tag = "(stop) " if result.stop_procedure else ""
+        from rich.markup import escape
+
+        self.display.note(f"  [{style}]{result.status.value.upper():7}[/] "
+                          f"{result.index:2d} {escape(tag + result.name)} "
+                          f"[dim]({result.kind}, {result.duration_s:.2f} s)[/] "
+                          f"{escape(result.message)}")
+
+
+def _client(obj: CliContext) -> Any:
+    """A MarmClient for the global --host/--port/--timeout and key (not connected: the
+    procedure's ``connect`` step connects)."""
+    from marmctl.client import MarmClient
+
+    authenticator = None
+    try:
+        from marmctl.protocol.auth import HmacAuthenticator, load_key
+
+        key = load_key(obj.key_file)
+        authenticator = HmacAuthenticator(key) if key is not None else None
+    except ImportError:  # pragma: no cover - no authentication in this build
+        pass
+    return MarmClient(obj.host, obj.port, timeout_s=obj.timeout_s,
+                      authenticator=authenticator, client_name="marmctl procedure")
+
+
+@click.group("procedure")
+def procedure() -> None:
+    """Scripted test procedures (YAML steps + expectations) and the GMV test procedure."""
+
+
+@procedure.command("run")
+@click.argument("name")
+@click.option("--junit", "junit_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write the report as JUnit XML here (one test case per step).")
+@click.option("--json", "json_flag", is_flag=True, help="The report as JSON on stdout.")
+@click.pass_obj
+def run_cmd(obj: CliContext, name: str, junit_path: Path | None, json_flag: bool) -> None:
+    """Run NAME (gmv, a name in configs/procedures/) or FILE (a procedure YAML).
+
+    Exit code 0 only if every step passed.
+    """
+    from marmctl.apps.runner import interrupt_event
+    from marmctl.cli.exit_codes import ExitCode
+    from marmctl.cli.run import JobProgressDisplay
+    from marmctl.cli.session import emit, print_table, robot_config
+
+    what = resolve(name)
+    robot = robot_config(obj)
+    client = _client(obj)
+    title = what if isinstance(what, str) else what.stem
+    report = None
+    try:
+        with interrupt_event() as stop, JobProgressDisplay(obj, title) as display:
+            printer = _StepPrinter(obj, display)
+            if isinstance(what, str):
+                from marmctl.apps.gmv import GmvConfig, run_gmv
+
+                display.note(f"procedure gmv (built-in): {BUILTIN['gmv']}; server "
+                             f"{obj.host}:{obj.port}")
+                report = run_gmv(client, GmvConfig(), progress=display, stop_event=stop)
+                for step in report.steps:
+                    printer(step, True)
+            else:
+                from marmctl.procedures.runner import run_procedure
+                from marmctl.procedures.schema import load_procedure
+
+                proc = load_procedure(what, robot)
+                display.note(f"procedure {proc.name} ({what}): {len(proc.steps)} steps; "
+                             f"server {obj.host}:{obj.port}")
+                report = run_procedure(client, proc, robot=robot, progress=display,
+                                       on_step=printer, stop_event=stop)
+    finally:
+        client.stop_client()
+    if junit_path is not None:
+        junit_path.write_text(report.to_junit_xml(), encoding="utf-8")
+        obj.progress(f"JUnit report written to {junit_path}")
+    if json_flag and not obj.json:
+        click.echo(report.to_json())
+    else:
+        emit(obj, report.to_dict(), lambda: print_table(obj, report.render()))
+    if not report.ok:
+        interrupted = report.stop_reason == "interrupted (Ctrl-C)" or any(
+            s.message == "interrupted (Ctrl-C)" for s in report.steps)
+        raise SystemExit(int(ExitCode.INTERRUPTED if interrupted else ExitCode.ERROR))
+
+
+@procedure.command("list")
+@click.pass_obj
+def list_cmd(obj: CliContext) -> None:
+    """The procedures `procedure run NAME` knows (built-in and configs/procedures/)."""
+    from rich.table import Table
+
+    from marmctl.cli.session import emit, print_table, robot_config
+    from marmctl.errors import ConfigError
+    from marmctl.procedures.schema import load_procedure
+
+    rows: list[dict[str, Any]] = [
+        {"name": n, "source": "built-in", "steps": None, "description": d, "valid": True}
+        for n, d in BUILTIN.items()]
+    robot = robot_config(obj)
+    for path in sorted(PROCEDURES_DIR.glob("*.yaml")):
+        # how to run it: the name, unless a built-in has that name (then the path)
+        run_as = path.stem if path.stem not in BUILTIN else _display_path(path)
+        try:
+            proc = load_procedure(path, robot)
+            rows.append({"name": run_as, "source": _display_path(path),
+                         "steps": len(proc.steps), "description": proc.description,
+                         "valid": True})
+        except ConfigError as exc:
+            rows.append({"name": run_as, "source": _display_path(path), "steps": None,
+                         "description": f"INVALID: {exc}", "valid": False})
+
+    def render() -> None:
+        table = Table(title="procedures (marmctl procedure run NAME)", title_justify="left")
+        for col in ("name", "steps", "description", "source"):
+            table.add_column(col)
+        for r in rows:
+            table.add_row(r["name"], "-" if r["steps"] is None else str(r["steps"]),
+                          r["description"], r["source"])
+        print_table(obj, table)
+
+    emit(obj, rows, render)
+
+
+@procedure.command("check")
+@click.argument("name")
+@click.pass_obj
+def check_cmd(obj: CliContext, name: str) -> None:
+    """Validate a procedure file without a robot: every key, type, id and the order of
+    the steps (errors name the file and the line). Exit 0 when valid."""
+    from marmctl.cli.session import emit, robot_config
+    from marmctl.procedures.schema import load_procedure
+
+    what = resolve(name)
+    if isinstance(what, str):
+        emit(obj, {"name": what, "valid": True, "builtin": True},
+             lambda: obj.out.print(f"{what}: built-in procedure (nothing to check)"))
+        return
+    proc = load_procedure(what, robot_config(obj))  # ConfigError -> exit 1, file:line
+    doc = {"name": proc.name, "file": str(what), "valid": True, "period_ms": proc.period_ms,
+           "steps": [{"index": i + 1, "kind": s.kind, "name": s.name, "line": s.line}
+                     for i, s in enumerate(proc.steps)]}
+    emit(obj, doc, lambda: obj.out.print(
+        f"{what}: OK, procedure {proc.name!r}, {len(proc.steps)} steps at "
+        f"{proc.period_ms:g} ms"))

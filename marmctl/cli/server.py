@@ -1,0 +1,122 @@
+"""``marmctl server``: the MARM UDP server on the CANopen master (or a whole simulated
+robot in one process with ``--sim``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from types import FrameType
+
+import click
+
+from marmctl.cli.context import CliContext
+from marmctl.config import load_robot_config
+from marmctl.protocol.messages import DEFAULT_PORT
+from marmctl.server.safety import DEFAULT_COMM_BREAK_THRESHOLD_S, DEFAULT_WINDOW
+
+#: The log format of the paper's figure 8: ``10:30:43.467 [server] [info] ...``.
+LOG_FORMAT = "%(asctime)s.%(msecs)03d [server] [%(levelname)s] %(message)s"
+LOG_DATEFMT = "%H:%M:%S"
+
+
+class _LowerLevel(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        record.levelname = record.levelname.lower()
+        return super().format(record)
+
+
+def _configure_logging(verbosity: int) -> None:
+    level = (logging.ERROR if verbosity < 0 else logging.WARNING if verbosity == 0
+             else logging.INFO if verbosity == 1 else logging.DEBUG)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_LowerLevel(LOG_FORMAT, LOG_DATEFMT))
+    logger = logging.getLogger("marmctl.server")
+    logger.handlers[:] = [handler]
+    logger.setLevel(level)
+    logger.propagate = False
+    fieldbus = logging.getLogger("marmctl.master")
+    fieldbus.handlers[:] = [handler]
+    fieldbus.setLevel(max(level, logging.WARNING))
+    fieldbus.propagate = False
+
+
+@click.command()
+@click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Robot topology YAML (default: the global --config, MARM_CONFIG or "
+                   "configs/marm.yaml).")
+@click.option("--bind", default="127.0.0.1", show_default=True,
+              help="UDP address to listen on (loopback only by default).")
+@click.option("--port", type=click.IntRange(0, 65535), default=DEFAULT_PORT,
+              show_default=True, help="UDP port (0 = any free port).")
+@click.option("--bus", "bus_spec", metavar="INTERFACE[:CHANNEL]",
+              help="Fieldbus: virtual[:NAME], marmsim:HOST:PORT (a `marmctl sim`), "
+                   "socketcan:can0, pcan:PCAN_USBBUS1, ... (default: the config's bus).")
+@click.option("--rolling-window", type=click.IntRange(2, 100000), default=DEFAULT_WINDOW,
+              show_default=True, help="Samples of the reference-rate rolling mean.")
+@click.option("--comm-break-ms", type=click.FloatRange(0.1, 10000.0),
+              default=DEFAULT_COMM_BREAK_THRESHOLD_S * 1e3, show_default=True,
+              help="Comm break: no reference for the period plus this long.")
+@click.option("--status-period-ms", type=click.FloatRange(10.0, 1000.0), default=100.0,
+              show_default=True, help="Server status (heartbeat) period.")
+@click.option("--client-silence-ms", type=click.FloatRange(0.0, 600000.0), default=1000.0,
+              show_default=True,
+              help="While motors run, a controller silent this long is lost (safe stop); "
+                   "0 disables.")
+@click.option("--allow-quit", is_flag=True, help="Accept QUIT_SERVER from the client.")
+@click.option("--sim", is_flag=True,
+              help="Embed the emulated MARM (lockstep physics, real time): one process is "
+                   "a complete robot.")
+@click.pass_obj
+def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
+           bus_spec: str | None, rolling_window: int, comm_break_ms: float,
+           status_period_ms: float, client_silence_ms: float, allow_quit: bool,
+           sim: bool) -> None:
+    """Run the MARM server: UDP + msgpack protocol, CANopen master, safety checks.
+
+    The cyclic loop (SYNC -> TPDOs -> safety -> RPDOs -> telemetry) runs at the client's
+    period. Safety: a rolling mean of the reference period outside 2.0-4.44 ms (once the
+    window is full), a comm break, a lost node or a drive fault engage the brakes, idle
+    the drives and stop the motors; nothing resumes by itself. Quiet by default; -v logs
+    requests and the mean reference period (figure 8 of the paper), -vv every reference.
+    Ctrl-C or SIGTERM stops the motors safely and exits. With a shared key (the global
+    --key-file, MARM_KEY_FILE or MARM_KEY) every datagram is signed and verified.
+    """
+    from marmctl.server.core import MarmServer, bus_config_from_spec
+
+    _configure_logging(obj.verbosity if obj is not None else 0)
+    path = config_path or (obj.config_path if obj is not None else None)
+    config = load_robot_config(path)
+    if sim and bus_spec is not None:
+        raise click.UsageError("--sim embeds its own bus; do not combine it with --bus")
+    if bus_spec is not None:
+        config = dataclasses.replace(config, bus=bus_config_from_spec(bus_spec, config.bus))
+    from marmctl.protocol.auth import HmacAuthenticator, load_key
+
+    key = load_key(obj.key_file if obj is not None else None)  # --key-file / MARM_KEY
+    srv = MarmServer(config, bind=bind, port=port, rolling_window=rolling_window,
+                     comm_break_threshold_s=comm_break_ms / 1e3, allow_quit=allow_quit,
+                     sim=sim, status_period_s=status_period_ms / 1e3,
+                     client_silence_s=client_silence_ms / 1e3,
+                     authenticator=HmacAuthenticator(key) if key is not None else None,
+                     switch_interval_s=0.0005)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        srv.start()
+        host, bound = srv.address
+        what = f"sim: {len(srv.present)} nodes" if sim else (
+            f"bus {config.bus.interface}:{config.bus.channel}: {len(srv.present)} nodes")
+        click.echo(f"marmctl server listening on udp://{host}:{bound} ({what})", err=True)
+        srv.serve_forever(stop)
+    finally:
+        srv.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

@@ -1,0 +1,182 @@
+"""``marmctl slaves``: the bus discovery as a table (or ``--json``).
+
+Per node: id, name, class, EDS file, vendor/product/revision/serial (0x1018 as the
+server's discovery read it), NMT state, the age of its latest data and its faults
+(the error register 0x1001, read by SDO, plus the drive fault bits, the FT6 status and
+the power-board status from the telemetry). Configured nodes that did not answer the
+discovery are listed as ``ABSENT``.
+
+The protocol's ``SlaveInfo`` carries no NMT state or heartbeat age yet: when the server
+sends them (fields ``nmt_state``, ``heartbeat_age_s``) they are shown as is; until then
+the NMT state is inferred from the process data (a node whose PDO telemetry is fresh is
+``OPERATIONAL``) and the age is that of its latest telemetry sample
+(``"age_source": "telemetry"`` in the JSON).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import click
+
+from marmctl.cli.context import CliContext
+from marmctl.cli.session import (
+    emit,
+    make_progress,
+    open_client,
+    print_table,
+    robot_config,
+    sdo_read,
+)
+from marmctl.errors import CommandRejected, CommandTimeout, SdoAbortError
+
+#: Error register (0x1001) bits, CiA 301.
+_ERROR_REGISTER_BITS = {0: "generic", 1: "current", 2: "voltage", 3: "temperature",
+                        4: "communication", 5: "device profile", 7: "manufacturer"}
+_FT_STATUS_BITS = {0: "saturated", 1: "sensor fault"}
+_POWER_STATUS_BITS = {0: "undervoltage", 1: "overcurrent", 2: "overtemperature"}
+_FRESH_S = 0.5  #: telemetry younger than this: the node's PDOs flow (OPERATIONAL)
+
+
+def _bits(value: int, names: dict[int, str], what: str) -> list[str]:
+    return [f"{what}: {names.get(b, f'bit {b}')}" for b in range(16) if value >> b & 1]
+
+
+def _telemetry_rows(client: Any) -> dict[int, tuple[str, Any, float]]:
+    """{node id: (stream, record, received_at_s)} from the latest telemetry."""
+    out: dict[int, tuple[str, Any, float]] = {}
+    for stream, getter, key in (("motor", client.motor_status, "motor_id"),
+                                ("ft6", client.ft6, "node_id"),
+                                ("imu", client.imu, "node_id"),
+                                ("power", client.power, "node_id")):
+        t = getter()
+        if t is None:
+            continue
+        for rec in t.records:
+            out[int(rec[key])] = (stream, rec, t.received_at_s)
+    return out
+
+
+def _faults(stream: str, rec: Any) -> list[str]:
+    from marmctl.protocol.messages import Cia402State, FaultBits
+
+    out: list[str] = []
+    if stream == "motor":
+        bits = int(rec["fault_bits"])
+        out += [f"fault: {f.name}" for f in FaultBits if bits & int(f)]
+        try:
+            state = Cia402State(int(rec["cia402_state"]))
+        except ValueError:
+            state = Cia402State.UNKNOWN
+        if state in (Cia402State.FAULT, Cia402State.FAULT_REACTION_ACTIVE):
+            out.append(f"CiA 402 {state.name}")
+    elif stream == "ft6":
+        out += _bits(int(rec["ft_status"]), _FT_STATUS_BITS, "ft")
+    elif stream == "power":
+        out += _bits(int(rec["power_status"]), _POWER_STATUS_BITS, "power")
+    return out
+
+
+@click.command()
+@click.option("--no-sdo", is_flag=True,
+              help="Do not read the error registers (0x1001) by SDO.")
+@click.pass_obj
+def slaves(obj: CliContext, no_sdo: bool) -> None:
+    """Discover the bus: one row per node (id, class, EDS, identity, NMT state, data age,
+    faults). Configured nodes that did not answer are shown as ABSENT."""
+    from marmctl.protocol.messages import SdoKey
+
+    config = robot_config(obj)
+    with open_client(obj, describe=True) as client:
+        desc = client.slaves
+        assert desc is not None
+        # the telemetry starts with the description: give every stream a moment
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end and (client.motor_status() is None
+                                          or client.server_status() is None):
+            time.sleep(0.01)
+        time.sleep(0.05)
+        error_registers: dict[int, int | str] = {}
+        if not no_sdo:
+            with make_progress(obj) as progress:
+                task = progress.add_task("reading error registers", total=len(desc.slaves))
+                for slave in desc.slaves:
+                    nid = slave.node_id
+                    try:
+                        (result,) = sdo_read(client, [SdoKey(nid, "0x1001")])
+                        value = result.value
+                        error_registers[nid] = int(value) if isinstance(
+                            value, (int, float)) else str(value)
+                    except SdoAbortError as exc:
+                        error_registers[nid] = f"SDO abort 0x{exc.code:08X}"
+                    except (CommandRejected, CommandTimeout) as exc:
+                        error_registers[nid] = str(exc)
+                    progress.advance(task)
+        telemetry = _telemetry_rows(client)
+        now = time.monotonic()
+    rows: list[dict[str, Any]] = []
+    found = {s.node_id: s for s in desc.slaves}
+    for node in config.nodes:
+        s: Any = found.get(node.node_id)
+        row: dict[str, Any] = {
+            "node_id": node.node_id, "name": node.name,
+            "device_class": node.device_class.value, "eds": node.eds_path.name,
+            "present": s is not None,
+            "vendor_id": s.vendor_id if s else None,
+            "product_code": s.product_code if s else None,
+            "revision": s.revision if s else None,
+            "serial_number": s.serial_number if s else None,
+        }
+        faults: list[str] = []
+        nmt = getattr(s, "nmt_state", None) if s else None
+        hb_age = getattr(s, "heartbeat_age_s", None) if s else None
+        tel = telemetry.get(node.node_id)
+        age = round(now - tel[2], 4) if tel is not None else None
+        if s is None:
+            row.update(nmt_state="ABSENT", nmt_source="discovery", age_s=None,
+                       age_source=None)
+        elif nmt is not None:
+            row.update(nmt_state=getattr(nmt, "name", str(nmt)), nmt_source="server",
+                       age_s=hb_age, age_source="heartbeat")
+        else:
+            fresh = age is not None and age <= _FRESH_S
+            row.update(nmt_state="OPERATIONAL" if fresh else "UNKNOWN",
+                       nmt_source="telemetry", age_s=age,
+                       age_source="telemetry" if age is not None else None)
+        if tel is not None:
+            faults += _faults(tel[0], tel[1])
+        reg = error_registers.get(node.node_id)
+        if isinstance(reg, int):
+            faults += _bits(reg, _ERROR_REGISTER_BITS, "error register")
+        elif isinstance(reg, str):
+            faults.append(f"0x1001 unreadable: {reg}")
+        row["error_register"] = reg if s is not None and not no_sdo else None
+        row["faults"] = faults
+        rows.append(row)
+
+    def render() -> None:
+        from rich.table import Table
+
+        present = sum(1 for r in rows if r["present"])
+        table = Table(title=f"{config.name}: {present} of {len(rows)} configured nodes "
+                            "on the bus")
+        for col, justify in (("id", "right"), ("name", "left"), ("class", "left"),
+                             ("EDS", "left"), ("vendor", "left"), ("product", "left"),
+                             ("rev", "left"), ("NMT", "left"), ("age", "right"),
+                             ("faults", "left")):
+            table.add_column(col, justify=justify)  # type: ignore[arg-type]
+        for r in rows:
+            hexed = ["—" if r[k] is None else f"0x{r[k]:08X}"
+                     for k in ("vendor_id", "product_code", "revision")]
+            age = "—" if r["age_s"] is None else f"{r['age_s'] * 1e3:.0f} ms"
+            nmt = r["nmt_state"]
+            style = "red" if nmt == "ABSENT" or r["faults"] else None
+            table.add_row(str(r["node_id"]), r["name"], r["device_class"], r["eds"],
+                          *hexed, nmt, age, ", ".join(r["faults"]) or "none", style=style)
+        print_table(obj, table)
+        if any(r["nmt_source"] == "telemetry" for r in rows):
+            obj.progress("(NMT state and age from the PDO telemetry: this server does not "
+                         "report heartbeats)")
+
+    emit(obj, {"server": f"{obj.host}:{obj.port}", "slaves": rows}, render)

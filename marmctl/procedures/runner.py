@@ -1,0 +1,665 @@
+"""Run a scripted procedure (:mod:`marmctl.procedures.schema`) on a MarmClient.
+
+Theory of operation
+===================
+
+Steps run in file order, each timed and logged as a
+:class:`~marmctl.procedures.report.StepResult`. A step *fails* when its expectation is
+not met (an ``expect``, an ``sdo_read`` with ``expect``, a ``move_to`` that does not
+reach its tolerance, a drift limit, a ``discover`` that does not find the expected
+slaves) and *errors* when it cannot be carried out (a NACK, a timeout, a safety stop of
+the server). The first step that does not pass ends the run: the remaining steps are
+reported as skipped, then the **stop procedure** runs (LAST_REF holding the pose if
+references were streaming, brakes engaged, motors stopped, both checked in the
+telemetry: :func:`marmctl.apps.runner.stop_procedure`), and the report is returned.
+When every step passed but motors are still on at the end, the same stop procedure
+runs as a final tidy-up (and must pass too). The robot is never left with released
+brakes by this runner.
+
+Motion steps stream references at the client's period with
+:class:`~marmctl.apps.runner.ReferenceStream` and end with LAST_REF, so between steps
+the server is in Motors Started (no comm-break watchdog) and the drives hold the last
+reference. ``move_to`` / ``hold`` send the gravity torque of the reference pose as
+feed-forward (the controller's pinocchio model from the robot's URDF) unless told not
+to; ``torque_trajectory`` / ``gravity_comp`` are :func:`marmctl.apps.runner.torque_trajectory`.
+
+The runner never raises for an expected failure; :class:`KeyboardInterrupt` (a second
+Ctrl-C) runs the stop procedure, then propagates. A ``stop_event`` set during the run
+(the first Ctrl-C) fails the running step as "interrupted" and stops safely.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marmctl.apps.model import RobotModel
+from marmctl.apps.runner import (
+    MotorSnapshot,
+    ProgressCallback,
+    Records,
+    RefBuilder,
+    ReferenceStream,
+    _Throttle,
+    connect_realtime,
+    release_brakes_unconfirmed,
+    snapshot,
+    stop_procedure,
+    torque_trajectory,
+    wait_for,
+)
+from marmctl.apps.trajectory import quintic
+from marmctl.client import MarmClient, SdoObject
+from marmctl.config import RobotConfig, load_robot_config
+from marmctl.errors import ConfigError, MarmError
+from marmctl.procedures.report import (
+    ProcedureReport,
+    StepFailed,
+    StepLog,
+    StepResult,
+    StepStatus,
+)
+from marmctl.procedures.schema import (
+    BrakesCheck,
+    Check,
+    ConnectStep,
+    DiscoverStep,
+    EngageBrakesStep,
+    ExpectStep,
+    FtCheck,
+    HoldStep,
+    MoveToStep,
+    NoFaultsCheck,
+    PositionCheck,
+    Procedure,
+    RecordStep,
+    ReleaseBrakesStep,
+    SdoReadStep,
+    SdoWriteStep,
+    StartMotorsStep,
+    StateCheck,
+    Step,
+    TemperatureCheck,
+    TorqueTrajectoryStep,
+    WaitStep,
+)
+from marmctl.protocol.messages import ControlMode, FaultBits, RefFlag
+from marmctl.protocol.states import ClientState
+
+__all__ = ["StepCallback", "run_procedure"]
+
+#: ``on_step(result, finished)``: called when a step starts (``finished`` False; the
+#: result is still being filled in) and when it has ended.
+StepCallback = Callable[[StepResult, bool], None]
+
+_MOTORS_ON = (ClientState.MOTORS_STARTED, ClientState.MOTORS_CONTROLLED)
+
+
+def run_procedure(client: MarmClient, procedure: Procedure, *,
+                  robot: RobotConfig | None = None,
+                  progress: ProgressCallback | None = None,
+                  on_step: StepCallback | None = None,
+                  stop_event: threading.Event | None = None) -> ProcedureReport:
+    """Run ``procedure`` on ``client``; see the module docstring.
+
+    :param client: a client; the ``connect`` step connects it (a client already
+        connected is fine: the step then only sets the period). Left connected unless
+        the procedure disconnects.
+    :param robot: the topology (for the URDF of the gravity model; default
+        :func:`~marmctl.config.load_robot_config`).
+    :param progress: live progress of the motion steps (about 10 Hz).
+    :param on_step: called when each step starts and ends.
+    :param stop_event: set it to interrupt (the running step fails, then the stop
+        procedure).
+    :returns: the report; ``report.ok`` only if every step passed.
+    :raises KeyboardInterrupt: after the stop procedure.
+    """
+    return _Runner(client, procedure, robot, progress, on_step, stop_event).run()
+
+
+class _Interrupted(Exception):  # an outcome, never leaves the runner
+    pass
+
+
+class _Runner:
+    def __init__(self, client: MarmClient, procedure: Procedure, robot: RobotConfig | None,
+                 progress: ProgressCallback | None, on_step: StepCallback | None,
+                 stop_event: threading.Event | None) -> None:
+        self.client = client
+        self.procedure = procedure
+        self._robot = robot
+        self.progress = progress
+        self.on_step = on_step
+        self.stop_event = stop_event
+        self.log = StepLog()
+        self.report = ProcedureReport(
+            name=procedure.name,
+            source=str(procedure.source_path) if procedure.source_path else "")
+        self.report.steps = self.log.steps
+        self._model: RobotModel | None = None
+        self._model_error: str | None = None
+        self.last_refs: dict[int, float] = {}  # position reference per joint
+        self.hold: Records | None = None
+        self.recorders: list[tuple[Any, float | None]] = []  # (recorder, stop at)
+        self.throttle = _Throttle(progress)
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def robot(self) -> RobotConfig:
+        if self._robot is None:
+            self._robot = load_robot_config()
+        return self._robot
+
+    def model(self) -> RobotModel | None:
+        """The controller model from the robot's URDF (None if it cannot be built)."""
+        if self._model is None and self._model_error is None:
+            try:
+                self._model = RobotModel.from_urdf(self.robot.urdf_path)
+            except (ConfigError, ValueError) as exc:
+                self._model_error = str(exc)
+        return self._model
+
+    def need_model(self) -> RobotModel:
+        model = self.model()
+        if model is None:
+            raise StepFailed(f"no robot model for the gravity torque: {self._model_error}")
+        return model
+
+    def snap(self) -> MotorSnapshot:
+        snap = wait_for(self.client, lambda s: True, 1.0)
+        if snap is None:
+            raise StepFailed("no motor telemetry (discover first)")
+        return snap
+
+    def started(self) -> dict[int, tuple[ControlMode, tuple[float, ...]]]:
+        return {j: (ControlMode(m.control_mode), tuple(m.gains))
+                for j, m in self.client.started_motors.items()}
+
+    def builders(self, joints: Sequence[int]) -> tuple[list[tuple[RefBuilder, list[int]]],
+                                                       list[int]]:
+        """One RefBuilder per (mode, gains) group of started ``joints``."""
+        started = self.started()
+        model = self.model()
+        groups: dict[tuple[ControlMode, tuple[float, ...]], list[int]] = {}
+        for j in joints:
+            groups.setdefault(started[j], []).append(j)
+        out = []
+        order: list[int] = []
+        for (mode, gains), ids in groups.items():
+            limits = ({j: model.joint_limits(j) for j in ids if j in model.joint_ids}
+                      if model is not None else None)
+            out.append((RefBuilder(ids, mode, gains, limits), ids))
+            order.extend(ids)
+        return out, order
+
+    def records(self, groups: list[tuple[RefBuilder, list[int]]], q: Mapping[int, float],
+                v: Mapping[int, float] | None, tau: Mapping[int, float] | None) -> Records:
+        parts = []
+        for builder, ids in groups:
+            parts.append(builder.build(
+                [q[j] for j in ids],
+                None if v is None else [v[j] for j in ids],
+                None if tau is None else [tau.get(j, 0.0) for j in ids]))
+        return np.concatenate(parts) if len(parts) > 1 else parts[0]
+
+    def feedforward(self, enabled: bool, snap: MotorSnapshot,
+                    q: Mapping[int, float]) -> dict[int, float] | None:
+        if not enabled:
+            return None
+        model = self.model()
+        if model is None or not all(j in snap.positions for j in model.joint_ids):
+            return None
+        pose = {**snap.positions, **q}
+        g = model.gravity_torques(pose)
+        return {j: float(g[model.index(j)]) for j in q if j in model.joint_ids}
+
+    def check_stop(self) -> None:
+        if self.stop_event is not None and self.stop_event.is_set():
+            raise _Interrupted
+
+    def _emit(self, result: StepResult, finished: bool) -> None:
+        if self.on_step is not None:
+            with contextlib.suppress(Exception):
+                self.on_step(result, finished)
+
+    # ------------------------------------------------------------------ the run
+    def run(self) -> ProcedureReport:
+        t0 = time.monotonic()
+        steps = self.procedure.steps
+        failed: StepResult | None = None
+        try:
+            for i, step in enumerate(steps):
+                if failed is not None:
+                    break
+                result = self.run_step(step)
+                if not result.passed:
+                    failed = result
+                    for rest in steps[i + 1:]:
+                        self.log.add(rest.name, rest.kind, StepStatus.SKIPPED,
+                                     f"not run: {result.label} did not pass", line=rest.line)
+            self.poll_recorders(force=False)
+            if failed is not None:
+                self.report.stop_reason = f"{failed.label}: {failed.message}"
+                self.safe_stop()
+            elif self.client.state in (*_MOTORS_ON,):
+                self.safe_stop()
+        except KeyboardInterrupt:
+            self.report.stop_reason = "interrupted (Ctrl-C)"
+            self.safe_stop()
+            raise
+        finally:
+            self.poll_recorders(force=True)
+            self.report.duration_s = time.monotonic() - t0
+        return self.report
+
+    def safe_stop(self) -> None:
+        before = len(self.log.steps)
+        stop_procedure(self.client, self.log, None, self.hold)
+        for result in self.log.steps[before:]:
+            self._emit(result, True)
+
+    def run_step(self, step: Step) -> StepResult:
+        handler = getattr(self, f"do_{step.kind}")
+        result: StepResult | None = None
+        try:
+            with self.log.step(step.name, step.kind, line=step.line) as result:
+                self._emit(result, False)
+                self.check_stop()
+                handler(step, result)
+        except _Interrupted:
+            assert result is not None
+            result.status = StepStatus.ERROR
+            result.message = "interrupted (Ctrl-C)"
+        except MarmError:
+            pass  # logged as ERROR by the step log
+        assert result is not None
+        self.poll_recorders(force=False)
+        self._emit(result, True)
+        return result
+
+    # ------------------------------------------------------------------ steps
+    def do_connect(self, step: ConnectStep, result: StepResult) -> None:
+        period = (step.period_ms or self.procedure.period_ms) / 1000.0
+        client = self.client
+        if client.state == ClientState.IDLE:
+            connect_realtime(client, period)
+            info = client.server_info
+            assert info is not None
+            result.message = (f"session {info.session_id}, {info.server_version}, "
+                              f"period {info.period_s * 1e3:g} ms")
+        else:
+            if not math.isclose(client.period_s, period, abs_tol=1e-9):
+                client.set_period(period)
+            result.message = f"already connected; period {period * 1e3:g} ms"
+
+    def do_disconnect(self, step: Step, result: StepResult) -> None:
+        self.client.stop_client()
+        result.message = "disconnected"
+
+    def do_discover(self, step: DiscoverStep, result: StepResult) -> None:
+        desc = self.client.retrieve_slave_info()
+        found: dict[str, set[int]] = {}
+        for s in desc.slaves:
+            found.setdefault(s.device_class, set()).add(s.node_id)
+        result.details["found"] = {k: sorted(v) for k, v in sorted(found.items())}
+        result.message = f"{len(desc.slaves)} slaves: " + ", ".join(
+            f"{len(v)} {k}" for k, v in sorted(found.items()))
+        if step.expect is not None:
+            problems = []
+            expected_all: set[int] = set()
+            for cls, ids in step.expect.items():
+                expected_all |= set(ids)
+                missing = sorted(set(ids) - found.get(cls, set()))
+                if missing:
+                    problems.append(f"missing {cls} {missing}")
+            if step.exact:
+                extra = sorted({s.node_id for s in desc.slaves} - expected_all)
+                if extra:
+                    problems.append(f"unexpected slaves {extra}")
+            if problems:
+                raise StepFailed("; ".join(problems), {"found": result.details["found"]})
+        wait_for(self.client, lambda s: True, 2.0)
+
+    def do_start_motors(self, step: StartMotorsStep, result: StepResult) -> None:
+        spec: dict[int, Any] = {j: step.mode if step.gains is None else (step.mode, step.gains)
+                                for j in step.joints}
+        self.client.start_motors(spec)
+        self.last_refs = {}
+        self.hold = None
+        gains = step.gains or self.client.started_motors[step.joints[0]].gains
+        result.message = (f"{len(step.joints)} motor(s) in {step.mode.name.lower()}, "
+                          f"gains {list(gains)}")
+
+    def do_stop_motors(self, step: Step, result: StepResult) -> None:
+        if self.client.state == ClientState.MOTORS_CONTROLLED and self.hold is not None:
+            self.client.feed_motors(self.hold, RefFlag.LAST_REF)
+        self.client.stop_motors()
+        self.hold = None
+        result.message = "STOP_MOTORS acknowledged"
+
+    def do_engage_brakes(self, step: EngageBrakesStep, result: StepResult) -> None:
+        self.client.engage_brakes(step.joints)
+        result.message = "brake status ENGAGED (acknowledged)"
+
+    def do_release_brakes(self, step: ReleaseBrakesStep, result: StepResult) -> None:
+        joints = list(step.joints or self.client.started_motors)
+        snap = self.snap()
+        if step.confirm == "ack":
+            # hold the measured pose with the gravity feed-forward while they open
+            groups, _ = self.builders(joints)
+            q = {j: snap.positions[j] for j in joints}
+            self.hold = self.records(groups, q, None,
+                                     self.feedforward(step.gravity_torque, snap, q))
+            self.client.feed_motors(self.hold, RefFlag.LAST_REF)
+            self.last_refs.update(q)
+            self.client.release_brakes(joints)
+            result.message = "RELEASE_BRAKES acknowledged: brake status RELEASED"
+            return
+        groups, _ = self.builders(joints)
+        if len(groups) != 1:
+            raise StepFailed("confirm: telemetry needs one control mode and one set of "
+                             "gains for the joints")
+        builder = groups[0][0]
+        model = self.model() if step.gravity_torque else None
+        with ReferenceStream(self.client) as stream:
+            out = release_brakes_unconfirmed(self.client, stream, builder, model,
+                                             snap.positions, step.timeout_s)
+            self.hold = out.last
+            self.last_refs.update({j: snap.positions[j] for j in builder.joint_ids})
+            if out.released:
+                stream.send(out.last, RefFlag.LAST_REF)
+        result.details["stream"] = stream.stats().to_dict()
+        result.details["waited_s"] = out.waited_s
+        if not out.released:
+            raise StepFailed(out.problem)
+        result.message = (f"aux op BRAKE_RELEASE without waiting; brake status RELEASED "
+                          f"after {out.waited_s * 1e3:.0f} ms ({out.references} references)")
+
+    def do_move_to(self, step: MoveToStep, result: StepResult) -> None:
+        joints = list(step.positions)
+        snap = self.snap()
+        q0 = np.array([snap.positions[j] for j in joints])
+        target = np.array([step.positions[j] for j in joints])
+        if step.relative:
+            target = q0 + target
+        groups, _ = self.builders(joints)
+        duration = step.duration_s
+        stream = ReferenceStream(self.client)
+        with stream, _stats_into(result, stream):
+            while True:
+                self.check_stop()
+                t = min(stream.ticks * stream.period_s, duration)
+                q, qd, _ = quintic(q0, target, duration, t)
+                qm = dict(zip(joints, q.tolist(), strict=True))
+                vm = dict(zip(joints, qd.tolist(), strict=True))
+                snap = snapshot(self.client) or snap
+                rec = self.records(groups, qm, vm,
+                                   self.feedforward(step.gravity_feedforward, snap, qm))
+                last = t >= duration
+                stream.send(rec, RefFlag.LAST_REF if last else RefFlag.MULTI_REF)
+                self.hold = rec
+                self.throttle("move_to", step.name, t, duration, dict)
+                if last:
+                    break
+                stream.wait()
+        self.last_refs.update(dict(zip(joints, target.tolist(), strict=True)))
+        result.details["target_rad"] = dict(zip(joints, target.tolist(), strict=True))
+        if step.tolerance_rad is None:
+            result.message = f"moved in {duration:g} s"
+            return
+        tol = step.tolerance_rad
+
+        def reached(s: MotorSnapshot) -> bool:
+            return all(abs(s.positions[j] - target[k]) <= tol for k, j in enumerate(joints))
+
+        end = wait_for(self.client, reached, step.settle_s)
+        assert end is not None
+        errors = {j: float(end.positions[j] - target[k]) for k, j in enumerate(joints)}
+        result.details["error_rad"] = errors
+        worst = max(abs(e) for e in errors.values())
+        if worst > tol:
+            bad = {j: round(e, 4) for j, e in errors.items() if abs(e) > tol}
+            raise StepFailed(f"not within {tol:g} rad after {step.settle_s:g} s: "
+                             f"errors {bad} rad", {"error_rad": errors})
+        result.message = f"within {tol:g} rad (max error {worst:.4f} rad)"
+
+    def do_hold(self, step: HoldStep, result: StepResult) -> None:
+        joints = list(step.joints or self.client.started_motors)
+        snap = self.snap()
+        q = {j: self.last_refs.get(j, snap.positions[j]) for j in joints}
+        groups, _ = self.builders(joints)
+        zero = dict.fromkeys(joints, 0.0)
+        stream = ReferenceStream(self.client)
+        with stream, _stats_into(result, stream):
+            while True:
+                self.check_stop()
+                t = stream.ticks * stream.period_s
+                snap = snapshot(self.client) or snap
+                rec = self.records(groups, q, zero,
+                                   self.feedforward(step.gravity_feedforward, snap, q))
+                last = t >= step.duration_s
+                stream.send(rec, RefFlag.LAST_REF if last else RefFlag.MULTI_REF)
+                self.hold = rec
+                self.throttle("hold", step.name, t, step.duration_s, dict)
+                if last:
+                    break
+                stream.wait()
+        self.last_refs.update(q)
+        result.message = f"held {len(joints)} joint(s) for {step.duration_s:g} s"
+
+    def do_torque_trajectory(self, step: TorqueTrajectoryStep, result: StepResult) -> None:
+        started = self.started()
+        joints = list(step.joints or [j for j, (m, _) in started.items()
+                                      if m == ControlMode.IMPEDANCE])
+        model = self.need_model()
+        order = list(joints)
+        mode = ControlMode.IMPEDANCE
+        limits = {j: model.joint_limits(j) for j in order}
+        builder = RefBuilder(order, mode, started[order[0]][1], limits)
+        gains = np.array([started[j][1] for j in order], dtype=float)
+        stream = ReferenceStream(self.client)
+        with stream, _stats_into(result, stream):
+            out = torque_trajectory(self.client, stream, builder, model, gains, step.ramp_s,
+                                    step.duration_s, gravity=step.gravity,
+                                    offsets=step.offsets, stop_event=self.stop_event,
+                                    progress=self.progress, job=step.kind)
+        self.hold = out.last
+        self.last_refs.update({j: float(out.last["position_ref_rad"][k])
+                               for k, j in enumerate(order)})
+        result.details["drift_rad"] = out.drift_rad
+        result.details["compensating_s"] = out.compensating_s
+        result.message = (f"{out.compensating_s:.2f} s at zero stiffness and damping, max "
+                          f"drift {out.max_drift_rad:.4f} rad")
+        if out.interrupted:
+            raise _Interrupted
+        limit = step.drift_limit_rad
+        if limit is not None and out.max_drift_rad > limit:
+            bad = {j: round(d, 4) for j, d in out.drift_rad.items() if d > limit}
+            raise StepFailed(f"drift beyond {limit:g} rad at zero gains: {bad} rad",
+                             {"drift_rad": out.drift_rad})
+
+    do_gravity_comp = do_torque_trajectory
+
+    def do_sdo_read(self, step: SdoReadStep, result: StepResult) -> None:
+        value = self.client.read_sdo(step.node, step.object)
+        result.details["value"] = value
+        result.message = f"{step.object} of node {step.node} = {value!r}"
+        if step.expect is not None:
+            problem = step.expect.check(value)
+            if problem is not None:
+                raise StepFailed(f"{step.object} of node {step.node}: {problem} (expected "
+                                 f"{step.expect.describe()})", {"value": value})
+            result.message += f" (expected {step.expect.describe()})"
+
+    def do_sdo_write(self, step: SdoWriteStep, result: StepResult) -> None:
+        values: dict[SdoObject, Any] = {k: v for k, v in step.values.items()}
+        self.client.write_sdo(step.node, values)
+        result.message = f"wrote {', '.join(f'{k}={v!r}' for k, v in step.values.items())} " \
+                         f"to node {step.node}"
+
+    def do_wait(self, step: WaitStep, result: StepResult) -> None:
+        end = time.monotonic() + step.seconds
+        while (left := end - time.monotonic()) > 0:
+            self.check_stop()
+            time.sleep(min(left, 0.05))
+        result.message = f"waited {step.seconds:g} s"
+
+    def do_expect(self, step: ExpectStep, result: StepResult) -> None:
+        deadline = time.monotonic() + step.within_s
+        while True:
+            self.check_stop()
+            problems, passed = self.evaluate(step.checks)
+            if not problems or time.monotonic() >= deadline:
+                break
+            time.sleep(0.01)
+        if problems:
+            raise StepFailed("; ".join(problems), {"passed": passed, "failed": problems})
+        result.message = "; ".join(passed)
+
+    def evaluate(self, checks: Sequence[Check]) -> tuple[list[str], list[str]]:
+        problems: list[str] = []
+        passed: list[str] = []
+        snap = snapshot(self.client)
+        for check in checks:
+            if isinstance(check, StateCheck):
+                state = self.client.state.name.lower()
+                (passed if state == check.state else problems).append(
+                    f"client state {state}" + ("" if state == check.state
+                                               else f" (expected {check.state})"))
+                continue
+            if isinstance(check, FtCheck):
+                self.check_ft(check, problems, passed)
+                continue
+            if snap is None:
+                problems.append("no motor telemetry")
+                continue
+            if isinstance(check, PositionCheck):
+                bad = {j: round(snap.positions[j] - q, 4)
+                       for j, q in check.positions.items()
+                       if j not in snap.positions
+                       or not abs(snap.positions[j] - q) <= check.tolerance_rad}
+                if bad:
+                    problems.append(f"position not within {check.tolerance_rad:g} rad: "
+                                    f"errors {bad} rad")
+                else:
+                    passed.append(f"{len(check.positions)} joint(s) within "
+                                  f"{check.tolerance_rad:g} rad")
+            elif isinstance(check, NoFaultsCheck):
+                bad_f = {j: _bits(snap.faults.get(j, 0) & ~check.ignore)
+                         for j in check.joints if snap.faults.get(j, 0) & ~check.ignore}
+                if bad_f:
+                    problems.append(f"fault bits set: {bad_f}")
+                else:
+                    passed.append(f"no fault bits on {len(check.joints)} joint(s)")
+            elif isinstance(check, BrakesCheck):
+                bad_b = {j: snap.brakes[j].name if j in snap.brakes else "missing"
+                         for j in check.joints if snap.brakes.get(j) != check.status}
+                if bad_b:
+                    problems.append(f"brakes not {check.status.name}: {bad_b}")
+                else:
+                    passed.append(f"{len(check.joints)} brake(s) {check.status.name}")
+            elif isinstance(check, TemperatureCheck):
+                self.check_temperature(check, problems, passed)
+        return problems, passed
+
+    def check_temperature(self, check: TemperatureCheck, problems: list[str],
+                          passed: list[str]) -> None:
+        t = self.client.motor_status()
+        if t is None:
+            problems.append("no motor telemetry")
+            return
+        rec = t.records
+        hot: dict[int, float] = {}
+        worst = -math.inf
+        for row in rec:
+            jid = int(row["motor_id"])
+            if jid not in check.joints:
+                continue
+            temp = max(float(row["motor_temperature_degC"]),
+                       float(row["board_temperature_degC"]))
+            worst = max(worst, temp)
+            if not temp < check.below_degC:
+                hot[jid] = round(temp, 1)
+        if hot:
+            problems.append(f"temperature not below {check.below_degC:g} degC: {hot}")
+        else:
+            passed.append(f"temperatures below {check.below_degC:g} degC "
+                          f"(max {worst:.1f} degC)")
+
+    def check_ft(self, check: FtCheck, problems: list[str], passed: list[str]) -> None:
+        t = self.client.ft6()
+        if t is None:
+            problems.append("no FT6 telemetry")
+            return
+        rows = {int(r["node_id"]): r for r in t.records}
+        bad: dict[int, str] = {}
+        for node in check.nodes:
+            row = rows.get(node)
+            if row is None:
+                bad[node] = "missing"
+                continue
+            out = []
+            for bounds, names in ((check.force_N, ("force_x_N", "force_y_N", "force_z_N")),
+                                  (check.torque_Nm, ("torque_x_Nm", "torque_y_Nm",
+                                                     "torque_z_Nm"))):
+                if bounds is None:
+                    continue
+                for name in names:
+                    v = float(row[name])
+                    if not bounds[0] <= v <= bounds[1]:
+                        out.append(f"{name} {v:.2f}")
+            if out:
+                bad[node] = ", ".join(out)
+        if bad:
+            problems.append(f"FT outside bounds: {bad}")
+        else:
+            passed.append(f"{len(check.nodes)} FT6 within bounds")
+
+    def do_record(self, step: RecordStep, result: StepResult) -> None:
+        from marmctl.recording import TelemetryRecorder
+
+        path = step.path if step.path.is_absolute() else Path.cwd() / step.path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        recorder = TelemetryRecorder(path, metadata={"procedure": self.procedure.name})
+        recorder.attach(self.client)
+        stop_at = None if step.duration_s is None else time.monotonic() + step.duration_s
+        self.recorders.append((recorder, stop_at))
+        result.details["path"] = str(path)
+        result.message = f"recording to {path}" + (
+            f" for {step.duration_s:g} s" if step.duration_s is not None
+            else " until the end")
+
+    def poll_recorders(self, force: bool) -> None:
+        keep = []
+        for recorder, stop_at in self.recorders:
+            if force or (stop_at is not None and time.monotonic() >= stop_at):
+                with contextlib.suppress(Exception):
+                    recorder.detach(self.client)
+                with contextlib.suppress(Exception):
+                    stats = recorder.close()
+                    self.report.details.setdefault("recordings", []).append(
+                        {"path": str(recorder.path), **stats.as_dict()})
+            else:
+                keep.append((recorder, stop_at))
+        self.recorders = keep
+
+
+@contextlib.contextmanager
+def _stats_into(result: StepResult, stream: ReferenceStream) -> Iterator[None]:
+    """The step's reference-stream figures into its details, also on an exception."""
+    try:
+        yield
+    finally:
+        result.details["stream"] = stream.stats().to_dict()
+
+
+def _bits(value: int) -> str:
+    return "|".join(f.name or "" for f in FaultBits if value & f) or "0"
+

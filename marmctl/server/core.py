@@ -1,0 +1,988 @@
+"""The MARM UDP server: one socket, the protocol session, the cyclic loop and safety.
+
+Theory of operation
+-------------------
+:class:`MarmServer` wires the sans-IO :class:`~marmctl.protocol.session.ServerSession` to
+the world. Three threads of its own plus the master's:
+
+* **receive** — blocks in ``recvmsg`` on the UDP socket (short timeout). Each datagram
+  goes to ``session.receive`` under the session lock with its *arrival time*: the
+  kernel's receive timestamp (``SO_TIMESTAMPNS``) mapped to the monotonic clock, so the
+  reference-rate monitor measures the link, not this process's scheduling. The replies
+  are sent at once. References are validated and stored for the next RPDOs here
+  (:meth:`MarmServer.handle_references` → :meth:`RobotBridge.apply_references`).
+* **command worker** — one thread, commands in order: everything that waits for the
+  robot (start/stop motors, brakes, SDO, describe, period changes) runs here, then
+  completes the session (``session.complete``) under the lock. The receive thread and
+  the cyclic loop go on meanwhile.
+* **cyclic** — the master's realtime :class:`~marmctl.master.cyclic.CyclicExchange`
+  (SYNC → TPDOs → hook → RPDOs, absolute deadlines, SCHED_FIFO tried) at the client's
+  period. The hook (:meth:`MarmServer._on_cycle`) runs the safety checks, then streams
+  the telemetry (four messages built from the process image as numpy records) and, every
+  ``status_period_s``, the server status (the heartbeat) with the figures.
+
+Safety (paper section 3). Every accepted reference feeds a
+:class:`~marmctl.server.safety.ReferenceRateMonitor` (rolling mean over the window) and a
+:class:`~marmctl.server.safety.CommBreakWatchdog`, both re-armed by the first reference
+of a motion and reset by LAST_REF. The recovery runs, in the cyclic thread, on a rate
+trip, a comm break, a lost node (heartbeat), a node leaving OPERATIONAL, an EMCY of a
+drive or a drive reporting FAULT while motors are started or controlled: brakes engaged,
+control mode idle and disable operation in the output image (so the very next RPDOs carry
+them), ``SAFETY_STOP`` fired (state MOTORS_STOPPED), a SAFETY_EVENT with the cause and the
+figures, a log line. Nothing resumes by itself: motors must be started again. A client
+that stays silent longer than ``client_silence_s`` while motors run (no command of its
+own in progress) gets the same recovery and loses its session; an idle client (motors
+off) loses it after ``idle_timeout_s``. A DISCONNECT while motors run stops them first.
+
+``sim=True`` embeds the emulated MARM (:class:`slave_emulators.bench.Bench`, lockstep:
+its physics advances by 0x1006 per SYNC, so SYNCs at the wall-clock period make it real
+time) on a private in-process ``virtual`` channel: one process is a whole robot.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import dataclasses
+import itertools
+import logging
+import math
+import os
+import select
+import socket
+import struct
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterable, Iterator
+from importlib import metadata
+from types import TracebackType
+from typing import Any
+
+import can
+import numpy as np
+
+from marmctl.config import BusConfig, RobotConfig
+from marmctl.errors import MarmError, ServerError
+from marmctl.master.cyclic import (
+    CyclicExchange,
+    OutputImage,
+    ProcessImage,
+    try_realtime_scheduling,
+)
+from marmctl.master.emcy import EmcyEvent
+from marmctl.master.heartbeat import (
+    BootUp,
+    HeartbeatEvent,
+    NmtState,
+    NodeLost,
+    NodeRecovered,
+    NodeStateChanged,
+)
+from marmctl.master.master import Master
+from marmctl.master.network import open_bus
+from marmctl.master.nmt import NmtCommand
+from marmctl.protocol.codec import Authenticator
+from marmctl.protocol.messages import (
+    DEFAULT_PORT,
+    Connect,
+    EngageBrakes,
+    MessageType,
+    RefFlag,
+    ReleaseBrakes,
+    SafetyAction,
+    SafetyCause,
+    SafetyEvent,
+    SdoInfo,
+    SdoRead,
+    SdoWrite,
+    SetGains,
+    SetLeds,
+    SetMotorRefs,
+    SetPeriod,
+    StartMotors,
+    Status,
+    StatusFigures,
+    StopMotors,
+)
+from marmctl.protocol.session import (
+    ClientConnected,
+    ClientDisconnected,
+    CommandRequest,
+    CommandResult,
+    Datagram,
+    Event,
+    ObserverConnected,
+    ObserverDisconnected,
+    QuitRequested,
+    Rejected,
+    ServerSession,
+    StateChanged,
+)
+from marmctl.protocol.states import ServerEvent, ServerState
+from marmctl.server.robot import RobotBridge
+from marmctl.server.safety import (
+    DEFAULT_COMM_BREAK_THRESHOLD_S,
+    DEFAULT_WINDOW,
+    CommBreakTrip,
+    CommBreakWatchdog,
+    RateTrip,
+    ReferenceRateMonitor,
+)
+from marmctl.server.telemetry import TelemetryEncoder
+
+__all__ = ["MarmServer", "bus_config_from_spec", "server_version"]
+
+LOG = logging.getLogger("marmctl.server")
+
+_MOTORS_ON = frozenset({ServerState.MOTORS_STARTED, ServerState.MOTORS_CONTROLLED})
+_TELEMETRY_STATES = frozenset({ServerState.SLAVES_DESCRIBED, ServerState.MOTORS_STARTED,
+                               ServerState.MOTORS_CONTROLLED, ServerState.MOTORS_STOPPED})
+#: Linux SO_TIMESTAMPNS / SCM_TIMESTAMPNS (Python's socket module lacks the constant)
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TIMESPEC = struct.Struct("@qq")
+_ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size)
+_RECV_TIMEOUT_S = 0.05
+_RESTART_PAUSE_S = 0.03
+_RX_FIFO_PRIORITY = 40
+_SIM_FIFO_PRIORITY = 30
+#: cycle-period deviations kept for the jitter figure (16 s at 500 Hz)
+_JITTER_HISTORY = 8192
+
+
+@contextlib.contextmanager
+def _inherited_fifo(priority: int) -> Iterator[None]:
+    """SCHED_FIFO for the calling thread while the block runs (the threads it starts
+    inherit it), then its previous policy again; nothing if not permitted."""
+    try:
+        policy = os.sched_getscheduler(0)
+        param = os.sched_getparam(0)
+    except (AttributeError, OSError):
+        yield
+        return
+    changed = try_realtime_scheduling(priority)
+    try:
+        yield
+    finally:
+        if changed:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, policy, param)
+
+
+def _peer(peer: Any) -> str:
+    try:
+        return f"{peer[0]}:{peer[1]}"
+    except (TypeError, IndexError):
+        return str(peer)
+
+
+def server_version() -> str:
+    """``marmctl-server 0.1.0``."""
+    try:
+        return f"marmctl-server {metadata.version('marmctl')}"
+    except metadata.PackageNotFoundError:  # pragma: no cover - running from a checkout
+        return "marmctl-server"
+
+
+def bus_config_from_spec(spec: str, base: BusConfig) -> BusConfig:
+    """The bus of a ``--bus`` option: ``virtual[:CHANNEL]``, ``marmsim:HOST:PORT``,
+    ``socketcan:can0``, any ``INTERFACE[:CHANNEL]`` python-can knows. CAN FD, SYNC id and
+    heartbeat come from ``base`` (the robot configuration).
+
+    :raises ServerError: an empty spec, or marmsim without HOST:PORT.
+    """
+    text = spec.strip()
+    if not text:
+        raise ServerError("--bus: empty bus specification")
+    interface, _, channel = text.partition(":")
+    if not interface:
+        raise ServerError(f"--bus {spec!r}: missing the interface (virtual, marmsim, "
+                          "socketcan, pcan, ...)")
+    if interface == "marmsim" and channel.count(":") != 1:
+        raise ServerError(f"--bus {spec!r}: marmsim needs HOST:PORT "
+                          "(e.g. marmsim:127.0.0.1:29536)")
+    return dataclasses.replace(base, interface=interface, channel=channel or base.channel)
+
+
+class MarmServer:
+    """The MARM server: UDP protocol, command worker, cyclic loop and safety.
+
+    :param config: the robot configuration.
+    :param bus: the fieldbus (python-can); ``None`` opens ``config.bus`` (or, with
+        ``sim``, a private virtual channel shared with the embedded emulator).
+    :param bind: UDP address to bind (default loopback only).
+    :param port: UDP port (0: any free port; see :attr:`address`).
+    :param rolling_window: samples of the reference-rate rolling mean (>= 2).
+    :param comm_break_threshold_s: a comm break is a silence longer than the period plus
+        this.
+    :param allow_quit: accept QUIT_SERVER.
+    :param sim: embed the emulated MARM (lockstep) on a private virtual bus.
+    :param status_period_s: SERVER_STATUS period (the heartbeat).
+    :param client_silence_s: while motors run, a controller that sends nothing for this
+        long (and has no command in progress) is lost: recovery, then CLIENT_LOST
+        (0 disables).
+    :param idle_timeout_s: with motors off, a silent controller loses its session after
+        this long (0 disables).
+    :param brake_timeout_s: how long a brake command waits for the brake status.
+    :param idle_period_s: the cyclic period while no client is connected (the loop keeps
+        running — drives expect their SYNC — but slower: an idle ``--sim`` server then
+        costs a fraction of the CPU); a client's CONNECT sets its own period.
+    :param authenticator: signs/verifies datagrams (default none).
+    :param switch_interval_s: if given, ``sys.setswitchinterval`` for the server's
+        lifetime (a short one lets the cyclic thread take the GIL sooner; the CLI uses
+        0.5 ms).
+    """
+
+    def __init__(self, config: RobotConfig, bus: can.BusABC | None = None, *,
+                 bind: str = "127.0.0.1", port: int = DEFAULT_PORT,
+                 rolling_window: int = DEFAULT_WINDOW,
+                 comm_break_threshold_s: float = DEFAULT_COMM_BREAK_THRESHOLD_S,
+                 allow_quit: bool = False, sim: bool = False, status_period_s: float = 0.1,
+                 client_silence_s: float = 1.0, idle_timeout_s: float = 30.0,
+                 brake_timeout_s: float = 1.0, idle_period_s: float = 0.010,
+                 authenticator: Authenticator | None = None,
+                 switch_interval_s: float | None = None) -> None:
+        if status_period_s <= 0 or not math.isfinite(status_period_s):
+            raise ValueError("status_period_s must be > 0")
+        if comm_break_threshold_s <= 0:
+            raise ValueError("comm_break_threshold_s must be > 0")
+        self.config = config
+        self.bind = bind
+        self.port = port
+        self.sim = sim
+        self.status_period_s = status_period_s
+        self.client_silence_s = client_silence_s
+        self.idle_timeout_s = idle_timeout_s
+        self.brake_timeout_s = brake_timeout_s
+        self.idle_period_s = idle_period_s
+        self.switch_interval_s = switch_interval_s
+        self.rate = ReferenceRateMonitor(rolling_window)
+        self.watchdog = CommBreakWatchdog(idle_period_s, comm_break_threshold_s)
+        self.session = ServerSession(self, server_version=server_version(),
+                                     allow_quit=allow_quit, status_period_s=status_period_s,
+                                     authenticator=authenticator, pending_timeout_s=20.0)
+        self._given_bus = bus
+        self._owned_buses: list[can.BusABC] = []
+        self.bench: Any = None  #: the embedded emulator (``sim``), else None
+        self.sim_channel: str | None = None  #: its virtual channel name (``sim``)
+        self.master: Master | None = None
+        self.cyclic: CyclicExchange | None = None
+        self.bridge: RobotBridge | None = None
+        self.present: tuple[int, ...] = ()
+        self._telemetry: TelemetryEncoder | None = None
+        self._sock: socket.socket | None = None
+        self._lock = threading.RLock()
+        self._jobs: collections.deque[tuple[int, MessageType, Callable[[], CommandResult]]] \
+            = collections.deque()
+        self._jobs_ready = threading.Condition()
+        self._jobs_running = 0
+        self._threads: list[threading.Thread] = []
+        self._closing = threading.Event()
+        self._quit = threading.Event()
+        self._started = False
+        self._trips: collections.deque[tuple[str, Any, float]] = collections.deque()
+        self._last_rx = 0.0
+        self._t0 = time.monotonic()
+        self._cycle = 0
+        self._next_status = 0.0
+        self._last_sync: float | None = None
+        self._jitter = np.zeros(_JITTER_HISTORY)
+        self._jitter_n = 0
+        self._refs_accepted = 0
+        self._rate_violations = 0
+        self._comm_breaks = 0
+        self._lost: set[int] = set()
+        self._rx_busy = False
+        self._old_switch: float | None = None
+        self._info = LOG.isEnabledFor(logging.INFO)
+        self._debug = LOG.isEnabledFor(logging.DEBUG)
+        self._last_mean_log = 0.0
+        self._safety_log: list[SafetyEvent] = []
+
+    # --- life cycle -------------------------------------------------------------------
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound UDP address (host, port).
+
+        :raises ServerError: not started.
+        """
+        if self._sock is None:
+            raise ServerError("the server is not started")
+        host, port = self._sock.getsockname()[:2]
+        return str(host), int(port)
+
+    @property
+    def safety_events(self) -> list[SafetyEvent]:
+        """Every safety event of this server, oldest first (also when not streamed)."""
+        return list(self._safety_log)
+
+    def start(self) -> MarmServer:
+        """Open the bus (or the embedded emulator), discover the nodes, set up and start
+        the cyclic loop, bind the socket and start the threads.
+
+        :raises ServerError: the socket cannot be bound or the fieldbus fails to start.
+        :raises MarmError: the master failed (bus, EDS, SDO) during start-up.
+        """
+        if self._started:
+            return self
+        self._started = True
+        self._info = LOG.isEnabledFor(logging.INFO)
+        self._debug = LOG.isEnabledFor(logging.DEBUG)
+        try:
+            self._start_fieldbus()
+            self._start_network()
+        except BaseException:
+            self.close()
+            raise
+        if self.switch_interval_s is not None:
+            self._old_switch = sys.getswitchinterval()
+            sys.setswitchinterval(self.switch_interval_s)
+        return self
+
+    def _start_fieldbus(self) -> None:
+        config = self.config
+        bus = self._given_bus
+        if self.sim:
+            from slave_emulators.bench import Bench  # --sim only: embed the emulator
+
+            self.sim_channel = f"marmctl-sim-{uuid.uuid4().hex[:12]}"
+            bench_bus = can.Bus(interface="virtual", channel=self.sim_channel,
+                                fd=config.bus.fd)
+            self._owned_buses.append(bench_bus)
+            self.bench = Bench(config.source_path, bench_bus, mode="lockstep")
+            # The emulator's threads inherit SCHED_FIFO (below the receive and cyclic
+            # threads) when permitted: starved by other processes, a lockstep emulator
+            # falls behind the SYNCs for good (its queue only grows) and the robot looks
+            # lost; it must keep up with the master like a real bus does.
+            with _inherited_fifo(_SIM_FIFO_PRIORITY):
+                self.bench.start()
+            if bus is None:
+                bus = can.Bus(interface="virtual", channel=self.sim_channel, fd=config.bus.fd)
+                self._owned_buses.append(bus)
+        if bus is None:
+            bus = open_bus(config.bus)
+            self._owned_buses.append(bus)
+        # the embedded lockstep emulator shares this process: under load it answers later
+        master = Master(config, bus, sdo_timeout_s=1.0 if self.sim else 0.5)
+        self.master = master
+        master.subscribe_heartbeat(self._on_heartbeat)
+        master.subscribe_emcy(self._on_emcy)
+        report = master.discover()
+        LOG.info("%s", report.text())
+        for problem in report.problems():
+            LOG.warning("fieldbus: %s", problem)
+        self.present = tuple(f.node_id for f in report.found)
+        if not self.present:
+            LOG.warning("no node answered on the fieldbus (%s %s)%s", config.bus.interface,
+                        config.bus.channel if bus is None else bus.channel_info,
+                        "" if self.sim else "; did you mean --sim?")
+        else:
+            master.nmt_all(NmtCommand.START, timeout_s=1.0, node_ids=self.present)
+        tpdos, rpdos = master.compile_pdos()
+        keep = set(self.present)
+        cyclic = CyclicExchange(master.network,
+                                {n: c for n, c in tpdos.items() if n in keep},
+                                {n: c for n, c in rpdos.items() if n in keep},
+                                period_s=self.idle_period_s,
+                                sync_cob_id=config.bus.sync_cob_id)
+        cyclic.install()
+        self.cyclic = cyclic
+        self._write_cycle_period(self.idle_period_s)
+        bridge = RobotBridge(master, cyclic, config, self.present,
+                             brake_timeout_s=self.brake_timeout_s)
+        self.bridge = bridge
+        try:
+            bridge.read_limits()
+        except MarmError as exc:
+            LOG.warning("reading the joint limits at start-up: %s (retried at describe "
+                        "and start)", exc)
+            bridge.limits.clear()
+        bridge.all_idle()
+        self._telemetry = TelemetryEncoder(config, cyclic.tpdo_codecs, cyclic.node_ids,
+                                           self.present)
+        cyclic.add_hook(self._on_cycle)
+        cyclic.start()
+
+    def _start_network(self) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            sock.bind((self.bind, self.port))
+        except OSError as exc:
+            sock.close()
+            raise ServerError(f"cannot bind udp://{self.bind}:{self.port}: "
+                              f"{exc.strerror or exc}") from exc
+        sock.settimeout(_RECV_TIMEOUT_S)
+        self._sock = sock
+        for target, name in ((self._rx_loop, "marm-server-rx"),
+                             (self._worker_loop, "marm-server-worker")):
+            thread = threading.Thread(target=target, name=name, daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        LOG.info("listening on udp://%s:%d", *self.address)
+
+    def serve_forever(self, stop: threading.Event | None = None) -> None:
+        """Block until a QUIT_SERVER was accepted or ``stop`` is set (then return; the
+        caller closes)."""
+        while not self._quit.is_set() and not (stop is not None and stop.is_set()):
+            self._quit.wait(0.1)
+
+    @property
+    def quit_requested(self) -> bool:
+        """A QUIT_SERVER was accepted."""
+        return self._quit.is_set()
+
+    def close(self) -> None:
+        """Safe stop (if motors run), stop the threads, release the socket, the master,
+        the emulator and the buses this server opened. Idempotent."""
+        if self._closing.is_set():
+            return
+        self._closing.set()
+        bridge, cyclic = self.bridge, self.cyclic
+        if bridge is not None and cyclic is not None and cyclic.running:
+            started = bridge.safe_stop()
+            if started:
+                LOG.warning("server stopping: motors %s stopped, brakes engaged",
+                            ", ".join(map(str, started)))
+            # let the safe outputs go out on a few RPDOs
+            image = cyclic.image
+            with contextlib.suppress(MarmError):
+                if image is not None:
+                    cyclic.wait_image(image.cycle + 3, 0.5)
+        with self._jobs_ready:
+            self._jobs_ready.notify_all()
+        for thread in self._threads:
+            thread.join(2.0)
+        self._threads.clear()
+        if cyclic is not None:
+            cyclic.stop()
+            cyclic.uninstall()
+        if self._sock is not None:
+            self._sock.close()
+        if self.master is not None:
+            self.master.close()
+        if self.bench is not None:
+            self.bench.stop()
+        for bus in self._owned_buses:
+            with contextlib.suppress(Exception):
+                bus.shutdown()
+        self._owned_buses.clear()
+        if self._old_switch is not None:
+            sys.setswitchinterval(self._old_switch)
+            self._old_switch = None
+
+    def __enter__(self) -> MarmServer:
+        return self.start()
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    # --- fieldbus helpers -------------------------------------------------------------
+
+    def _write_cycle_period(self, period_s: float) -> None:
+        """0x1006 (µs) of every present node that has it (errors are logged)."""
+        master = self.master
+        if master is None:
+            return
+        micros = round(period_s * 1e6)
+        for n in self.present:
+            entry = master.dictionaries[n].get(0x1006)
+            if entry is None or not entry.writable:
+                continue
+            try:
+                master.sdo_write(n, 0x1006, micros)
+            except MarmError as exc:
+                LOG.warning("node %d: cannot write the cycle period 0x1006: %s", n, exc)
+
+    def _set_period(self, period_s: float) -> CommandResult:
+        """Run the cyclic exchange at ``period_s`` (worker thread)."""
+        cyclic = self.cyclic
+        assert cyclic is not None
+        self.watchdog.period_s = period_s
+        if abs(cyclic.period_s - period_s) > 1e-9:
+            cyclic.stop()
+            # let the master's receiver thread leave its park before the loop parks it
+            # again: a pause right after the resume can miss it and leave the bus unread
+            # for the pause timeout (1 s)
+            time.sleep(_RESTART_PAUSE_S)
+            cyclic.period_s = period_s
+            self._last_sync = None
+            self._jitter_n = 0
+            cyclic.start()
+            self._write_cycle_period(period_s)
+            LOG.info("cyclic period %.3f ms (%.0f Hz)", period_s * 1e3, 1.0 / period_s)
+        return CommandResult.ok()
+
+    # --- sending, events ----------------------------------------------------------------
+
+    def _dispatch(self, out: Iterable[Datagram | Event], now: float) -> None:
+        """Send the datagrams, handle the events (call with the lock held)."""
+        sock = self._sock
+        for item in out:
+            if isinstance(item, Datagram):
+                if sock is None:
+                    continue
+                peer: Any = item.peer
+                try:
+                    sock.sendto(item.data, peer)
+                except OSError as exc:
+                    if self._debug:
+                        LOG.debug("send to %s failed: %s", item.peer, exc)
+            else:
+                self._on_event(item, now)
+
+    def _on_event(self, event: Event, now: float) -> None:
+        if isinstance(event, StateChanged):
+            LOG.info("state %s -> %s (%s)", event.old.name, event.new.name, event.event.name)
+            if event.new not in _MOTORS_ON:
+                self.watchdog.disarm()
+        elif isinstance(event, ClientConnected):
+            self._last_rx = now
+            LOG.info("client %r connected from %s (session %d)", event.client_name,
+                     _peer(event.peer), event.session_id)
+        elif isinstance(event, ClientDisconnected):
+            self.watchdog.disarm()
+            self.rate.reset()
+            LOG.info("client %s disconnected: %s", _peer(event.peer), event.reason)
+            idle = self.idle_period_s
+            self._queue(0, MessageType.DISCONNECT, lambda: self._set_period(idle))
+        elif isinstance(event, (ObserverConnected, ObserverDisconnected)):
+            # observers never drive the robot: no watchdog, period or safe-stop logic
+            LOG.info("observer %s %s", _peer(event.peer),
+                     f"{event.client_name!r} connected" if isinstance(
+                         event, ObserverConnected) else f"left: {event.reason}")
+        elif isinstance(event, QuitRequested):
+            LOG.info("quit requested by %s", _peer(event.peer))
+            self._quit.set()
+        elif isinstance(event, Rejected) and self._debug:
+            LOG.debug("rejected from %s: %s %s", event.peer, event.category.value,
+                      event.detail)
+
+    # --- receive thread ---------------------------------------------------------------
+
+    def _rx_loop(self) -> None:
+        # below the cyclic thread (50): a receive thread preempted by other processes
+        # while it holds the GIL would stall the cyclic loop and delay the references
+        try_realtime_scheduling(_RX_FIFO_PRIORITY)
+        sock = self._sock
+        assert sock is not None
+        session = self.session
+        lock = self._lock
+        monotonic = time.monotonic
+        wall = time.time
+        unpack = _TIMESPEC.unpack
+        while not self._closing.is_set():
+            try:
+                data, ancillary, _flags, peer = sock.recvmsg(65536, _ANC_SIZE)
+                self._rx_busy = True  # received, not yet handled (see _check_comm_break)
+            except TimeoutError:
+                data = None
+            except OSError:
+                if self._closing.is_set():
+                    return
+                time.sleep(0.01)
+                continue
+            now = monotonic()
+            if data is not None:
+                arrival = now
+                for level, kind, cdata in ancillary:
+                    if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and \
+                            len(cdata) >= _TIMESPEC.size:
+                        sec, nsec = unpack(cdata[:_TIMESPEC.size])
+                        arrival = min(now, sec + nsec * 1e-9 - (wall() - now))
+                if self._info:
+                    self._log_request(data)
+                with lock:
+                    if peer == session.controller:
+                        self._last_rx = now
+                    self._dispatch(session.receive(data, peer, arrival), now)
+                self._rx_busy = False
+            deadline = session.next_deadline()
+            if deadline is not None and now >= deadline:
+                with lock:
+                    self._dispatch(session.poll(now), now)
+
+    def _log_request(self, data: bytes) -> None:
+        # envelope: fixarray(7), version, msg_type (a positive fixint for requests)
+        if len(data) > 2 and data[0] == 0x97 and data[2] < 0x40:
+            try:
+                name = MessageType(data[2]).name
+            except ValueError:
+                return
+            if data[2] == MessageType.SET_MOTOR_REFS:
+                if self._debug:
+                    LOG.debug("REPL REQ : %s", name)
+            else:
+                LOG.info("REPL REQ : %s", name)
+
+    # --- command handler (called by the session under the lock) -------------------------
+
+    def handle_command(self, request: CommandRequest) -> CommandResult | None:
+        """The robot side of a command (see :class:`~marmctl.protocol.session.
+        CommandHandler`): immediate answers here, waiting ones go to the worker."""
+        bridge = self.bridge
+        assert bridge is not None
+        body = request.body
+        cmd = request.cmd
+        if isinstance(body, Connect):
+            return self._later(request, lambda: self._set_period(body.period_s))
+        if isinstance(body, SetPeriod):
+            return self._later(request, lambda: self._set_period(body.period_s))
+        if cmd == MessageType.DISCONNECT:
+            if request.state in _MOTORS_ON:
+                return self._later(request, self._stop_for_disconnect)
+            return CommandResult.ok()
+        if cmd == MessageType.QUIT_SERVER:
+            return CommandResult.ok()
+        if cmd == MessageType.GET_SLAVES_DESCRIPTION:
+            return self._later(request, bridge.describe)
+        if isinstance(body, StartMotors):
+            refusal = bridge.check_start(body.motors)
+            if refusal is not None:
+                return refusal
+            motors = body.motors
+            return self._later(request, lambda: self._start_motors(motors))
+        if isinstance(body, StopMotors):
+            _, refusal = bridge.check_stop(body.motor_ids)
+            if refusal is not None:
+                return refusal
+            ids = body.motor_ids
+            return self._later(request, lambda: bridge.stop_motors(ids))
+        if isinstance(body, (ReleaseBrakes, EngageBrakes)):
+            release = isinstance(body, ReleaseBrakes)
+            ids = body.motor_ids
+            return self._later(request, lambda: bridge.set_brakes(ids, release))
+        if isinstance(body, SetGains):
+            return bridge.set_gains(body.motors)
+        if isinstance(body, SetLeds):
+            return bridge.set_leds(body.node_ids, body.on)
+        if isinstance(body, SdoRead):
+            items = body.items
+            return self._later(request, lambda: bridge.sdo_read(items))
+        if isinstance(body, SdoWrite):
+            assignments = body.items
+            return self._later(request, lambda: bridge.sdo_write(assignments))
+        if isinstance(body, SdoInfo):
+            node_id = body.node_id
+            return self._later(request, lambda: bridge.sdo_info(node_id))
+        return CommandResult.nack(Status.INTERNAL, f"{cmd.name} has no handler")
+
+    def _later(self, request: CommandRequest,
+               job: Callable[[], CommandResult]) -> CommandResult | None:
+        """Queue a waiting command for the worker (None: the session answers later)."""
+        self._queue(request.token, request.cmd, job)
+        return None
+
+    def _queue(self, token: int, cmd: MessageType, job: Callable[[], CommandResult]) -> None:
+        """Queue a job for the worker (token 0: the server's own, no reply)."""
+        with self._jobs_ready:
+            self._jobs.append((token, cmd, job))
+            self._jobs_running += 1
+            self._jobs_ready.notify()
+
+    def _start_motors(self, motors: Any) -> CommandResult:
+        bridge = self.bridge
+        assert bridge is not None
+        result = bridge.start_motors(motors)
+        if result.status == Status.OK:
+            self.rate.reset()
+            self.watchdog.disarm()
+        return result
+
+    def _stop_for_disconnect(self) -> CommandResult:
+        bridge = self.bridge
+        cyclic = self.cyclic
+        assert bridge is not None and cyclic is not None
+        started = bridge.safe_stop()
+        self.watchdog.disarm()
+        LOG.info("disconnect while motors run: motors %s stopped, brakes engaged",
+                 ", ".join(map(str, started)))
+        deadline = time.monotonic() + bridge.stop_timeout_s
+        while time.monotonic() < deadline:
+            try:
+                image = cyclic.wait_image(cyclic.image.cycle if cyclic.image else 0, 0.2)
+            except MarmError:
+                continue
+            if not bridge.operation_enabled(image):
+                break
+        return CommandResult.ok()
+
+    def _worker_loop(self) -> None:
+        while not self._closing.is_set():
+            with self._jobs_ready:
+                while not self._jobs and not self._closing.is_set():
+                    self._jobs_ready.wait(0.2)
+                if self._closing.is_set():
+                    return
+                token, cmd, job = self._jobs.popleft()
+            try:
+                result = job()
+            except Exception as exc:  # a bug must not kill the worker or hang the client
+                LOG.exception("%s failed", cmd.name)
+                result = CommandResult.nack(Status.INTERNAL, f"{cmd.name} failed: {exc!r}")
+            now = time.monotonic()
+            with self._lock:
+                self._last_rx = max(self._last_rx, now)
+                self._dispatch(self.session.complete(token, result, now), now)
+                self._jobs_running -= 1
+            if self._info and token:
+                LOG.info("send request reply %s %s%s", cmd.name, result.status.name,
+                         f": {result.reason}" if result.reason else "")
+
+    # --- references (called by the session under the lock) -------------------------------
+
+    def handle_references(self, refs: SetMotorRefs, peer: Any, now: float) -> str | None:
+        """Validate and store references; feed the safety monitors (see
+        :class:`~marmctl.protocol.session.CommandHandler`)."""
+        bridge = self.bridge
+        assert bridge is not None
+        problem = bridge.apply_references(refs)
+        if problem is not None:
+            return problem
+        rate, watchdog = self.rate, self.watchdog
+        if self.session.state == ServerState.MOTORS_STARTED:  # first reference of a motion
+            rate.reset()
+            watchdog.arm(now)
+        self._refs_accepted += 1
+        watchdog.on_reference(now)
+        trip = rate.on_reference(now)
+        if trip is not None:
+            rate.reset()  # one trip per window
+            self._trips.append(("rate", trip, now))
+        if refs.flags != RefFlag.MULTI_REF:
+            watchdog.disarm()
+            rate.reset()
+        if self._debug:
+            mean = rate.mean_period_s
+            LOG.debug("mean refs freq mean %s", "-" if mean is None else f"{mean:.9f}")
+        return None
+
+    # --- fieldbus events (master threads: queue them for the cyclic thread) ------------
+
+    def _on_heartbeat(self, event: HeartbeatEvent) -> None:
+        self._trips.append(("heartbeat", event, time.monotonic()))
+
+    def _on_emcy(self, event: EmcyEvent) -> None:
+        self._trips.append(("emcy", event, time.monotonic()))
+
+    # --- the cyclic hook --------------------------------------------------------------
+
+    def _on_cycle(self, image: ProcessImage, outputs: OutputImage) -> None:
+        now = time.monotonic()
+        self._cycle += 1
+        last, self._last_sync = self._last_sync, image.sync_time
+        if last is not None:
+            self._jitter[self._jitter_n % _JITTER_HISTORY] = image.sync_time - last
+            self._jitter_n += 1
+        if self._trips:
+            self._handle_trips(now)
+        session = self.session
+        state = session.state
+        motors_on = state in _MOTORS_ON
+        if motors_on:
+            deadline = self.watchdog.deadline()
+            if deadline is not None and now > deadline:
+                self._check_comm_break(now)
+            bridge = self.bridge
+            assert bridge is not None
+            faulted = bridge.faulted(image, bridge.started)
+            if faulted:
+                self._drive_fault(faulted, image, now)
+        controller = session.controller
+        if controller is not None and not self._jobs_running:
+            limit = self.client_silence_s if motors_on else self.idle_timeout_s
+            if limit > 0 and now - self._last_rx > limit:
+                self._client_silent(now, motors_on)
+        if controller is not None and state in _TELEMETRY_STATES:
+            telemetry = self._telemetry
+            assert telemetry is not None
+            bodies = telemetry.build(image, self._cycle)
+            with self._lock:
+                for body in bodies:
+                    self._dispatch(session.stream(body, now), now)
+        if now >= self._next_status:
+            self._next_status = max(self._next_status + self.status_period_s, now)
+            self._send_status(now)
+
+    def _send_status(self, now: float) -> None:
+        figures = self.figures(now)
+        with self._lock:
+            self._dispatch(self.session.send_status(now, figures), now)
+        if self._info and figures.ref_period_mean_s and self.watchdog.armed:
+            LOG.info("mean refs freq mean %.9f", figures.ref_period_mean_s)
+        if self._debug and self._jitter_n:
+            i = (self._jitter_n - 1) % _JITTER_HISTORY
+            LOG.debug("periodicActivity tdiff %.9f", self._jitter[i])
+
+    def cycle_jitter_s(self) -> float:
+        """p99 of |cycle period − period| over the recent cycles (s)."""
+        n = min(self._jitter_n, _JITTER_HISTORY)
+        cyclic = self.cyclic
+        if n < 2 or cyclic is None:
+            return 0.0
+        dev = np.abs(self._jitter[:n] - cyclic.period_s)
+        k = min(n - 1, math.ceil(0.99 * (n - 1)))
+        return float(np.partition(dev, k)[k])
+
+    def figures(self, now: float | None = None) -> StatusFigures:
+        """The core's part of the server status."""
+        now = time.monotonic() if now is None else now
+        cyclic = self.cyclic
+        mean = self.rate.mean_period_s
+        rejected = self.session.refs_rejected
+        return StatusFigures(
+            cycle=self._cycle, uptime_s=max(0.0, now - self._t0),
+            ref_period_mean_s=mean if mean is not None else 0.0,
+            ref_window=self.rate.window,
+            refs_received=self._refs_accepted + rejected, refs_rejected=rejected,
+            rate_violations=self._rate_violations, comm_breaks=self._comm_breaks,
+            overruns=cyclic.stats.missed_cycles if cyclic is not None else 0,
+            cycle_jitter_p99_s=self.cycle_jitter_s())
+
+    # --- safety -----------------------------------------------------------------------
+
+    def _handle_trips(self, now: float) -> None:
+        trips = self._trips
+        while trips:
+            kind, event, _at = trips.popleft()
+            if kind == "rate":
+                self._rate_trip(event, now)
+            elif kind == "heartbeat":
+                self._heartbeat_event(event, now)
+            elif kind == "emcy":
+                self._emcy_event(event, now)
+
+    def _rate_trip(self, trip: RateTrip, now: float) -> None:
+        if self.session.state != ServerState.MOTORS_CONTROLLED:
+            return
+        self._rate_violations += 1
+        self._recover(SafetyCause.RATE_DEGRADED, trip.describe(), {
+            "ref_period_mean_s": trip.mean_period_s, "window": float(trip.window),
+            "min_period_s": trip.min_period_s, "max_period_s": trip.max_period_s,
+        }, now)
+
+    def _check_comm_break(self, now: float) -> None:
+        sock = self._sock
+        watchdog = self.watchdog
+        deadline = watchdog.deadline()
+        if sock is not None and deadline is not None and \
+                now < deadline + watchdog.threshold_s:
+            # a datagram is waiting in the socket, or received and waiting for the GIL or
+            # the lock: the receive thread is late, not the client; wait for it (at most
+            # one more threshold)
+            if self._rx_busy:
+                return
+            with contextlib.suppress(OSError, ValueError):
+                if select.select([sock], [], [], 0)[0]:
+                    return
+        with self._lock:
+            if self.session.state != ServerState.MOTORS_CONTROLLED:
+                self.watchdog.disarm()
+                return
+            trip: CommBreakTrip | None = self.watchdog.poll(now)
+            if trip is None:
+                return
+            self._comm_breaks += 1
+            self._recover(SafetyCause.COMM_BREAK, trip.describe(), {
+                "silence_s": trip.silence_s, "period_s": trip.period_s,
+                "threshold_s": trip.threshold_s,
+            }, now)
+
+    def _heartbeat_event(self, event: HeartbeatEvent, now: float) -> None:
+        if isinstance(event, NodeRecovered):
+            self._lost.discard(event.node_id)
+            LOG.warning("node %d is back (NMT %s)", event.node_id,
+                        event.state.name if event.state else "?")
+            return
+        if isinstance(event, NodeLost):
+            if event.node_id in self._lost or event.node_id not in self.present:
+                return
+            self._lost.add(event.node_id)
+            detail = (f"node {event.node_id} lost: no heartbeat for "
+                      f"{(event.detected_at - event.last_seen) * 1e3:.0f} ms (period "
+                      f"{event.period * 1e3:.0f} ms)")
+            figures = {"silence_s": event.detected_at - event.last_seen,
+                       "heartbeat_period_s": event.period}
+        elif isinstance(event, BootUp):
+            if event.node_id not in self.present:
+                return
+            detail = f"node {event.node_id} rebooted (boot-up message)"
+            figures = {}
+        elif isinstance(event, NodeStateChanged):
+            if event.node_id not in self.present or event.new is NmtState.OPERATIONAL \
+                    or event.old is None:
+                return
+            detail = (f"node {event.node_id} left OPERATIONAL (NMT "
+                      f"{event.new.name if event.new else '?'})")
+            figures = {}
+        else:
+            return
+        self._recover(SafetyCause.NODE_LOST, detail, figures, now, node_id=event.node_id)
+
+    def _emcy_event(self, event: EmcyEvent, now: float) -> None:
+        if event.is_reset:
+            LOG.info("node %d: EMCY error reset", event.node_id)
+            return
+        bridge = self.bridge
+        is_drive = bridge is not None and event.node_id in bridge.drive_ids
+        self._recover(SafetyCause.EMCY, str(event), {
+            "emcy_code": float(event.code), "error_register": float(event.register),
+        }, now, node_id=event.node_id, emcy_code=event.code, stop=is_drive)
+
+    def _drive_fault(self, faulted: list[int], image: ProcessImage, now: float) -> None:
+        bridge = self.bridge
+        master = self.master
+        assert bridge is not None and master is not None
+        node = faulted[0]
+        active = master.emcy.active(node)
+        detail = "drive(s) in FAULT: " + ", ".join(str(n) for n in faulted)
+        if active is not None:
+            detail += f" ({active})"
+        self._recover(SafetyCause.EMCY, detail[:512], {"drives_faulted": float(len(faulted))},
+                      now, node_id=node, emcy_code=active.code if active else 0)
+
+    def _recover(self, cause: SafetyCause, detail: str, figures: dict[str, float],
+                 now: float, *, node_id: int = 0, emcy_code: int = 0,
+                 stop: bool = True) -> None:
+        """The recovery (motors on and ``stop``) or a report, as a SAFETY_EVENT."""
+        bridge = self.bridge
+        assert bridge is not None
+        with self._lock:
+            session = self.session
+            action = SafetyAction.NONE
+            out: list[Datagram | Event] = []
+            if stop and session.state in _MOTORS_ON:
+                started = bridge.safe_stop()
+                self.watchdog.disarm()
+                self.rate.reset()
+                out.extend(session.fire(ServerEvent.SAFETY_STOP, now, detail))
+                action = SafetyAction.RECOVERY
+                figures = {**figures, "motors_stopped": float(len(started))}
+            event = SafetyEvent(cause, action, session.state, node_id, emcy_code,
+                                detail[:512], dict(itertools.islice(figures.items(), 16)))
+            self._safety_log.append(event)
+            out.extend(session.stream(event, now))
+            self._dispatch(out, now)
+        if action == SafetyAction.RECOVERY:
+            LOG.warning("SAFETY %s: %s -> recovery: brakes engaged, drives idle, "
+                        "MOTORS_STOPPED", cause.name, detail)
+        else:
+            LOG.warning("SAFETY %s: %s", cause.name, detail)
+
+    def _client_silent(self, now: float, motors_on: bool) -> None:
+        with self._lock:
+            silence = now - self._last_rx
+            if motors_on:
+                self._recover(SafetyCause.COMM_BREAK,
+                              f"client silent for {silence:.2f} s while motors run "
+                              f"(limit {self.client_silence_s:.2f} s)",
+                              {"silence_s": silence, "limit_s": self.client_silence_s}, now)
+            if self.session.controller is not None:
+                reason = f"client silent for {silence:.1f} s"
+                LOG.warning("client lost: %s", reason)
+                self._dispatch(self.session.fire(ServerEvent.CLIENT_LOST, now, reason), now)

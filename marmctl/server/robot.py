@@ -1,0 +1,957 @@
+"""The robot side of every server command, on the CANopen master.
+
+Theory of operation
+-------------------
+:class:`RobotBridge` owns the drives' half of the cyclic exchange: it writes the RPDO
+:class:`~marmctl.master.cyclic.OutputImage` (controlword, control mode, brake command,
+references, gains, LED) and reads the TPDO :class:`~marmctl.master.cyclic.ProcessImage`
+(statusword, brake status, measurements). Nothing here talks UDP or knows the session:
+the server core calls it and turns its :class:`~marmctl.protocol.session.CommandResult`
+into replies.
+
+Two kinds of calls:
+
+* **waiting commands** — start/stop motors, release/engage brakes, SDO, describe — run in
+  the server's command worker thread (never in the cyclic thread, never in the UDP
+  receive thread). They set outputs and then watch the process images the cyclic loop
+  publishes until the drives confirm (statusword OPERATION ENABLED, brake status
+  RELEASED/ENGAGED), or until their timeout: then a NACK names every drive that did not
+  follow and what it reports. A brake is confirmed only by an image whose SYNC came at
+  least :data:`CONFIRM_CYCLES` cycles after the demand was written, so the status of
+  before the demand never confirms it.
+* **immediate calls** — :meth:`RobotBridge.apply_references`, :meth:`set_gains`,
+  :meth:`set_leds`, :meth:`safe_stop` — are short and may run in any thread.
+
+Every write to the output image happens under its lock. :meth:`safe_stop` (the safety
+recovery) bumps a *generation* counter under that lock; a waiting command that sees the
+generation change stops writing and returns NACK SAFETY_STOP, so a recovery always wins
+over a command in progress.
+
+References are validated before anything is written (:meth:`apply_references`): known
+started motor, the control mode it was started in, finite numbers, position within the
+joint limits 0x2010:1..2 (the drive's own check, after its encoder offset 0x2011:1),
+``|velocity| <= 0x2010:3``, ``|torque| <= 0x2010:4`` (``0x2010:5`` amperes in CURRENT mode).
+A message with one bad record is rejected whole: a partial set of references for a
+multi-arm robot is not a safe motion. The limits are read by SDO when the slaves are
+described and, for drives whose cached limits were invalidated by an SDO write, when
+motors start.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from marmctl.config import RobotConfig
+from marmctl.errors import (
+    MarmError,
+    MasterError,
+    SdoAbortError,
+    SdoError,
+    SdoTimeoutError,
+    SdoValidationError,
+    UnknownNodeError,
+)
+from marmctl.master.cia402 import DriveState, controlword_towards, drive_state
+from marmctl.master.cyclic import CyclicExchange, ProcessImage
+from marmctl.master.discovery import DiscoveryReport, parallel_upload
+from marmctl.master.master import Master
+from marmctl.master.od import decode
+from marmctl.protocol.messages import (
+    AuxOp,
+    BrakeStatus,
+    ControlMode,
+    FaultBits,
+    MotorGains,
+    MotorStart,
+    SdoAssignment,
+    SdoInfoReply,
+    SdoKey,
+    SdoObjectInfo,
+    SdoReadReply,
+    SdoResult,
+    SdoWriteReply,
+    SetMotorRefs,
+    SlaveInfo,
+    SlavesDescription,
+    Status,
+    stream_layouts,
+)
+from marmctl.protocol.session import CommandResult
+
+__all__ = [
+    "BRAKE_ENGAGE",
+    "BRAKE_RELEASE",
+    "CONFIRM_CYCLES",
+    "JointLimits",
+    "RobotBridge",
+]
+
+#: 0x2006 brake_command values
+BRAKE_RELEASE = 1
+BRAKE_ENGAGE = 2
+#: controlwords the bridge writes besides the CiA 402 walk
+CW_DISABLE_VOLTAGE = 0x0000
+CW_DISABLE_OPERATION = 0x0007
+#: an image confirms a demand only if its SYNC is this many cycles after the write
+#: (the RPDO goes out at the end of the cycle in progress, the drive applies it at the
+#: next SYNC, the TPDO of the SYNC after that shows the effect)
+CONFIRM_CYCLES = 3
+#: CiA 301 abort code for an SDO request the device did not answer in time
+SDO_TIMEOUT_ABORT = 0x05040000
+_SDO_TIMEOUT_TEXT = "SDO protocol timed out"
+
+LOG = logging.getLogger("marmctl.server")
+
+_LIMIT_OBJECTS = ((0x2010, 1), (0x2010, 2), (0x2010, 3), (0x2010, 4), (0x2010, 5),
+                  (0x2011, 1))
+_LIMIT_INDICES = frozenset({0x2010, 0x2011})
+
+
+class _Aborted(Exception):
+    """A safety stop happened while a command waited (internal)."""
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """What a drive accepts as references (0x2010) and its encoder offset (0x2011:1)."""
+
+    position_min_rad: float
+    position_max_rad: float
+    velocity_max_rad_s: float
+    torque_max_Nm: float
+    current_max_A: float
+    encoder_offset_rad: float
+
+
+@dataclass(frozen=True)
+class _Rpdo:
+    """Positions of the drive objects in a node's RPDO row."""
+
+    controlword: int
+    control_mode: int
+    brake: int
+    position: int
+    velocity: int
+    torque: int
+    gains: tuple[int, int, int, int, int]
+    led: int | None
+
+
+@dataclass(frozen=True)
+class _Tpdo:
+    """Slot of a drive in the process image and positions in its TPDO tuple."""
+
+    slot: int
+    statusword: int
+    brake_status: int | None
+    link_position: int | None
+    fault_bits: int | None
+
+
+def _names(ids: Iterable[int]) -> str:
+    return ", ".join(str(i) for i in ids)
+
+
+class RobotBridge:
+    """Commands and references for the drives of the cyclic exchange.
+
+    :param master: the CANopen master (SDO, EMCY, discovery).
+    :param cyclic: the master's cyclic exchange (its outputs and images).
+    :param config: the robot configuration.
+    :param present: node ids found on the bus (the others are refused as not on the bus).
+    :param brake_timeout_s: how long a brake command waits for the brake status.
+    :param stop_timeout_s: how long STOP_MOTORS waits for the drives to leave OPERATION
+        ENABLED.
+    :param start_timeout_s: START_MOTORS waits this long plus ``start_timeout_per_10_s``
+        per (started) 10 motors for OPERATION ENABLED.
+    :param start_timeout_per_10_s: see ``start_timeout_s``.
+    :raises MasterError: a configured drive lacks a mandatory object in its PDOs.
+    """
+
+    def __init__(self, master: Master, cyclic: CyclicExchange, config: RobotConfig,
+                 present: Iterable[int], *, brake_timeout_s: float = 1.0,
+                 stop_timeout_s: float = 1.0, start_timeout_s: float = 1.0,
+                 start_timeout_per_10_s: float = 1.0) -> None:
+        self.master = master
+        self.cyclic = cyclic
+        self.config = config
+        self.present = frozenset(present)
+        self.brake_timeout_s = brake_timeout_s
+        self.stop_timeout_s = stop_timeout_s
+        self.start_timeout_s = start_timeout_s
+        self.start_timeout_per_10_s = start_timeout_per_10_s
+        outputs = cyclic.outputs
+        slots = {n: i for i, n in enumerate(cyclic.node_ids)}
+        self.drive_ids: tuple[int, ...] = tuple(
+            n for n in config.drive_ids
+            if n in self.present and n in outputs.codecs and n in slots)
+        self._rp: dict[int, _Rpdo] = {}
+        self._tp: dict[int, _Tpdo] = {}
+        for n in self.drive_ids:
+            self._rp[n] = self._rpdo_positions(n)
+            self._tp[n] = self._tpdo_positions(n, slots[n])
+        self._led_ids = tuple(n for n in self.drive_ids if self._rp[n].led is not None)
+        # per-motor state, indexed by node id (numpy arrays for the reference hot path)
+        self._started_mode = np.zeros(128, dtype=np.int16)  # 0: not started
+        self._pos_min = np.full(128, np.nan)
+        self._pos_max = np.full(128, np.nan)
+        self._vel_max = np.full(128, np.nan)
+        self._tor_max = np.full(128, np.nan)
+        self._cur_max = np.full(128, np.nan)
+        self._offset = np.zeros(128)
+        self._tor_limit = np.full(128, np.nan)  # torque or current limit by started mode
+        self._known = np.zeros(128, dtype=bool)
+        for n in self.drive_ids:
+            self._known[n] = True
+        self.limits: dict[int, JointLimits] = {}
+        self._started: tuple[int, ...] = ()
+        self._gen = 0
+        self._sdo_lock = threading.Lock()
+
+    # --- PDO layout -------------------------------------------------------------------
+
+    def _rpdo_positions(self, node_id: int) -> _Rpdo:
+        out = self.cyclic.outputs
+        codec = out.codecs[node_id]
+
+        def pos(name: str) -> int:
+            try:
+                return out.field(node_id, name)
+            except MarmError as exc:
+                raise MasterError(f"drive {node_id}: its RPDO must map {name}: {exc}"
+                                  ) from None
+
+        led = codec.names.index("led") if "led" in codec.names else None
+        return _Rpdo(pos("Controlword"), pos("control_mode"), pos("brake_command"),
+                     pos("references.position_ref_rad"), pos("references.velocity_ref_rad_s"),
+                     pos("references.torque_ref_Nm"),
+                     (pos("gains.gain_1"), pos("gains.gain_2"), pos("gains.gain_3"),
+                      pos("gains.gain_4"), pos("gains.gain_5")), led)
+
+    def _tpdo_positions(self, node_id: int, slot: int) -> _Tpdo:
+        names = self.cyclic.tpdo_codecs[node_id].names
+
+        def opt(name: str) -> int | None:
+            return names.index(name) if name in names else None
+
+        statusword = opt("Statusword")
+        if statusword is None:
+            raise MasterError(f"drive {node_id}: its TPDO must map the Statusword")
+        return _Tpdo(slot, statusword, opt("brake_status"),
+                     opt("measurements.link_position_rad"), opt("fault_bits"))
+
+    # --- state --------------------------------------------------------------------
+
+    @property
+    def started(self) -> tuple[int, ...]:
+        """The motors of the last successful START_MOTORS (in request order)."""
+        return self._started
+
+    @property
+    def generation(self) -> int:
+        """Bumped by every :meth:`safe_stop`."""
+        return self._gen
+
+    def started_mode(self, motor_id: int) -> ControlMode:
+        """The control mode a motor was started in (IDLE: not started)."""
+        return ControlMode(int(self._started_mode[motor_id]))
+
+    def _image(self, timeout_s: float = 1.0) -> ProcessImage:
+        image = self.cyclic.image
+        if image is None:
+            image = self.cyclic.wait_image(0, timeout_s)
+        return image
+
+    def statusword(self, image: ProcessImage, node_id: int) -> int:
+        """A drive's statusword in an image."""
+        tp = self._tp[node_id]
+        return int(image.values[tp.slot][tp.statusword])
+
+    def brake_status(self, image: ProcessImage, node_id: int) -> BrakeStatus:
+        """A drive's brake status in an image (UNKNOWN if its TPDO does not map it)."""
+        tp = self._tp[node_id]
+        if tp.brake_status is None:
+            return BrakeStatus.UNKNOWN
+        value = int(image.values[tp.slot][tp.brake_status])
+        return BrakeStatus(value) if value in (0, 1, 2, 3) else BrakeStatus.ERROR
+
+    def _describe_drive(self, image: ProcessImage, node_id: int) -> str:
+        tp = self._tp[node_id]
+        row = image.values[tp.slot]
+        state = drive_state(int(row[tp.statusword]))
+        text = f"{node_id} {state.value if state else 'undefined state'}"
+        if tp.fault_bits is not None and int(row[tp.fault_bits]):
+            bits = FaultBits(int(row[tp.fault_bits]))
+            names = "|".join(b.name or "" for b in FaultBits if b in bits)
+            text += f" (fault bits 0x{int(bits):04X} {names})"
+        if node_id in image.missing:
+            text += " (no TPDO this cycle)"
+        return text
+
+    def faulted(self, image: ProcessImage, node_ids: Iterable[int]) -> list[int]:
+        """The drives among ``node_ids`` whose statusword shows FAULT or FAULT REACTION
+        ACTIVE (cheap: for the cyclic thread)."""
+        out = []
+        values = image.values
+        for n in node_ids:
+            tp = self._tp.get(n)
+            if tp is not None and int(values[tp.slot][tp.statusword]) & 0x4F in (0x08, 0x0F):
+                out.append(n)
+        return out
+
+    # --- validation helpers ---------------------------------------------------------
+
+    def _unknown(self, ids: Iterable[int]) -> list[int]:
+        return [i for i in ids if i not in self._rp]
+
+    def _not_on_bus_reason(self, ids: Sequence[int]) -> str:
+        configured = set(self.config.drive_ids)
+        parts = []
+        for i in ids:
+            if i not in configured:
+                parts.append(f"{i} is not a configured drive")
+            else:
+                parts.append(f"{i} is not on the bus")
+        return "; ".join(parts)
+
+    def _motor_set(self, ids: Sequence[int]) -> tuple[list[int], CommandResult | None]:
+        """``ids`` or (empty) every started motor; a NACK when some are not started."""
+        wanted = list(ids) if ids else list(self._started)
+        if not wanted:
+            return [], CommandResult.nack(Status.WRONG_STATE, "no motor is started")
+        unknown = self._unknown(wanted)
+        if unknown:
+            return [], CommandResult.nack(Status.UNKNOWN_MOTOR,
+                                          f"motor {self._not_on_bus_reason(unknown)}")
+        not_started = [i for i in wanted if i not in self._started]
+        if not_started:
+            return [], CommandResult.nack(
+                Status.UNKNOWN_MOTOR, f"motor(s) {_names(not_started)} not started "
+                                      f"(started: {_names(self._started) or 'none'})")
+        return wanted, None
+
+    # --- limits -------------------------------------------------------------------
+
+    def read_limits(self, node_ids: Iterable[int] | None = None) -> None:
+        """Read the joint limits 0x2010:1..5 and the encoder offset 0x2011:1 by SDO:
+        one expedited upload per object to all drives at once (six bus round trips
+        whatever the number of drives); a drive that does not answer one of them is
+        read again object by object, which raises the precise error.
+
+        :raises SdoError: a read failed (the cache of that drive stays invalid).
+        """
+        ids = list(self.drive_ids if node_ids is None else node_ids)
+        if not ids:
+            return
+        table: dict[int, list[float]] = {n: [] for n in ids}
+        retry: set[int] = set()
+        with self._sdo_lock:
+            for obj in _LIMIT_OBJECTS:
+                asked = [n for n in ids if n not in retry]
+                try:
+                    answers = parallel_upload(self.master.network, dict.fromkeys(asked, obj),
+                                              timeout_s=self.master.sdo.timeout_s)
+                except Exception as exc:  # can.CanError and the like: read one by one
+                    answers = {}
+                    LOG.debug("parallel SDO upload failed: %s", exc)
+                for n in asked:
+                    raw = answers.get(n)
+                    if not isinstance(raw, bytes):
+                        retry.add(n)
+                        continue
+                    try:
+                        table[n].append(float(decode(self.master.sdo.resolve(n, obj), raw)))
+                    except (SdoValidationError, ValueError, TypeError):
+                        retry.add(n)
+            for n in retry:
+                table[n] = [float(self._read_again(n, obj)) for obj in _LIMIT_OBJECTS]
+        for n in ids:
+            limits = JointLimits(*table[n])
+            self.limits[n] = limits
+            self._pos_min[n], self._pos_max[n] = limits.position_min_rad, \
+                limits.position_max_rad
+            self._vel_max[n] = limits.velocity_max_rad_s
+            self._tor_max[n] = limits.torque_max_Nm
+            self._cur_max[n] = limits.current_max_A
+            self._offset[n] = limits.encoder_offset_rad
+
+    def _read_again(self, node_id: int, obj: tuple[int, int]) -> Any:
+        """An SDO read tried twice: a late answer to an earlier parallel upload can arrive
+        in the middle of the first attempt (canopen then reports a mismatch)."""
+        try:
+            return self.master.sdo_read(node_id, obj)
+        except SdoTimeoutError:
+            return self.master.sdo_read(node_id, obj)
+
+    def invalidate_limits(self, node_id: int) -> None:
+        """Forget a drive's cached limits (re-read before its next start)."""
+        self.limits.pop(node_id, None)
+
+    # --- describe -----------------------------------------------------------------
+
+    def describe(self) -> CommandResult:
+        """GET_SLAVES_DESCRIPTION: discovery of the configured nodes (identity) and a
+        fresh read of the drives' limits. Nodes that do not answer are left out."""
+        try:
+            report: DiscoveryReport = self.master.discover(scan_unconfigured=False,
+                                                           timeout_s=0.3,
+                                                           probe_window_s=0.0)
+        except MasterError as exc:
+            return CommandResult.nack(Status.INTERNAL, f"discovery failed: {exc}")
+        found = {f.node_id: f for f in report.found}
+        order = {n.node_id: i for i, n in enumerate(self.config.nodes)}
+        slaves = []
+        for node in self.config.nodes:
+            f = found.get(node.node_id)
+            if f is None:
+                continue
+            ident = f.identity
+            slaves.append(SlaveInfo(node.node_id, node.device_class.value, node.name,
+                                    order[node.node_id], ident.vendor_id or 0,
+                                    ident.product_code or 0, ident.revision or 0,
+                                    ident.serial or 0))
+        try:
+            self.read_limits([n for n in self.drive_ids if n in found])
+        except SdoError as exc:
+            return CommandResult.nack(Status.SDO_ABORT if isinstance(exc, SdoAbortError)
+                                      else Status.TIMEOUT, f"reading joint limits: {exc}")
+        return CommandResult.ok(SlavesDescription(tuple(slaves), stream_layouts()))
+
+    # --- start / stop -------------------------------------------------------------
+
+    def start_timeout(self, count: int) -> float:
+        """The OPERATION ENABLED wait for ``count`` motors."""
+        return self.start_timeout_s + self.start_timeout_per_10_s * count / 10.0
+
+    def check_start(self, motors: Sequence[MotorStart]) -> CommandResult | None:
+        """Refusals of a START_MOTORS that need no bus traffic (None: fine)."""
+        ids = [m.motor_id for m in motors]
+        if len(set(ids)) != len(ids):
+            dup = sorted({i for i in ids if ids.count(i) > 1})
+            return CommandResult.nack(Status.BAD_REQUEST, f"motor(s) {_names(dup)} listed "
+                                                          "more than once")
+        unknown = self._unknown(ids)
+        if unknown:
+            return CommandResult.nack(Status.UNKNOWN_MOTOR,
+                                      f"motor {self._not_on_bus_reason(unknown)}")
+        idle = [m.motor_id for m in motors if m.control_mode == ControlMode.IDLE]
+        if idle:
+            return CommandResult.nack(Status.OUT_OF_RANGE,
+                                      f"motor(s) {_names(idle)}: control mode IDLE cannot "
+                                      "be started")
+        for m in motors:
+            if not all(math.isfinite(g) for g in m.gains):
+                return CommandResult.nack(Status.OUT_OF_RANGE,
+                                          f"motor {m.motor_id}: gains must be finite")
+        return None
+
+    def start_motors(self, motors: Sequence[MotorStart]) -> CommandResult:
+        """START_MOTORS: control mode and gains in the outputs, brakes kept engaged,
+        position reference = the measured position, then the CiA 402 walk until every
+        listed drive reports OPERATION ENABLED (see :meth:`start_timeout`). On a
+        timeout the listed drives are brought back to SWITCH ON DISABLED."""
+        refusal = self.check_start(motors)
+        if refusal is not None:
+            return refusal
+        gen = self._gen
+        ids = [m.motor_id for m in motors]
+        stale = [n for n in ids if n not in self.limits]
+        try:
+            self.read_limits(stale)
+        except SdoError as exc:
+            return CommandResult.nack(Status.SDO_ABORT if isinstance(exc, SdoAbortError)
+                                      else Status.TIMEOUT, f"reading joint limits: {exc}")
+        try:
+            image = self._image()
+        except MasterError as exc:
+            return CommandResult.nack(Status.INTERNAL, f"no process image: {exc}")
+        outputs = self.cyclic.outputs
+        rows = outputs.rows()
+        with outputs.lock:
+            if gen != self._gen:
+                return self._aborted("START_MOTORS")
+            for m in motors:
+                rp, tp = self._rp[m.motor_id], self._tp[m.motor_id]
+                row = rows[m.motor_id]
+                row[rp.control_mode] = int(m.control_mode)
+                for pos, gain in zip(rp.gains, m.gains, strict=True):
+                    row[pos] = float(gain)
+                row[rp.brake] = BRAKE_ENGAGE
+                measured = 0.0
+                if tp.link_position is not None:
+                    measured = float(image.values[tp.slot][tp.link_position])
+                row[rp.position] = measured
+                row[rp.velocity] = 0.0
+                row[rp.torque] = 0.0
+        timeout = self.start_timeout(len(ids))
+        try:
+            ok, image = self._walk(ids, DriveState.OPERATION_ENABLED, timeout, gen)
+        except _Aborted:
+            return self._aborted("START_MOTORS")
+        if not ok:
+            bad = [n for n in ids
+                   if drive_state(self.statusword(image, n)) is not DriveState.OPERATION_ENABLED]
+            self._disable(ids, gen, CW_DISABLE_VOLTAGE)
+            return CommandResult.nack(
+                Status.TIMEOUT, f"drive(s) did not reach operation enabled within "
+                                f"{timeout:.1f} s: "
+                                + "; ".join(self._describe_drive(image, n) for n in bad))
+        with outputs.lock:
+            if gen != self._gen:
+                return self._aborted("START_MOTORS")
+            self._started_mode[:] = 0
+            for m in motors:
+                self._started_mode[m.motor_id] = int(m.control_mode)
+            self._tor_limit[:] = np.where(self._started_mode == int(ControlMode.CURRENT),
+                                          self._cur_max, self._tor_max)
+            self._started = tuple(ids)
+        return CommandResult.ok()
+
+    def _walk(self, ids: Sequence[int], target: DriveState, timeout_s: float,
+              gen: int) -> tuple[bool, ProcessImage]:
+        """Step the listed drives' controlwords towards ``target`` every new image."""
+        outputs = self.cyclic.outputs
+        rows = outputs.rows()
+
+        def step(image: ProcessImage) -> bool:
+            done = True
+            with outputs.lock:
+                if gen != self._gen:
+                    raise _Aborted
+                for n in ids:
+                    state = drive_state(self.statusword(image, n))
+                    if state is target:
+                        continue
+                    done = False
+                    row = rows[n]
+                    pos = self._rp[n].controlword
+                    row[pos] = controlword_towards(state, target, int(row[pos]))
+            return done
+
+        return self._wait(step, timeout_s, gen)
+
+    def _wait(self, predicate: Callable[[ProcessImage], bool], timeout_s: float, gen: int,
+              min_cycles: int = 0) -> tuple[bool, ProcessImage]:
+        """Call ``predicate`` on every new process image until it is true (True) or the
+        timeout (False); images of fewer than ``min_cycles`` cycles after the call are
+        not shown to it.
+
+        :raises _Aborted: a safety stop happened meanwhile.
+        """
+        deadline = time.monotonic() + timeout_s
+        image = self._image()
+        first = image.cycle + min_cycles
+        after = image.cycle
+        if min_cycles == 0 and predicate(image):
+            return True, image
+        while True:
+            if gen != self._gen:
+                raise _Aborted
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False, image
+            try:
+                image = self.cyclic.wait_image(after, min(remaining, 0.2))
+            except MasterError:
+                continue
+            after = image.cycle
+            if image.cycle >= first and predicate(image):
+                if gen != self._gen:
+                    raise _Aborted
+                return True, image
+
+    def _aborted(self, what: str) -> CommandResult:
+        return CommandResult.nack(Status.SAFETY_STOP,
+                                  f"{what} interrupted by a safety stop")
+
+    def _disable(self, ids: Iterable[int], gen: int | None, controlword: int) -> None:
+        """Idle control mode, brake engaged and ``controlword`` for ``ids``."""
+        outputs = self.cyclic.outputs
+        rows = outputs.rows()
+        with outputs.lock:
+            if gen is not None and gen != self._gen:
+                return
+            for n in ids:
+                rp = self._rp[n]
+                row = rows[n]
+                row[rp.control_mode] = int(ControlMode.IDLE)
+                row[rp.brake] = BRAKE_ENGAGE
+                row[rp.controlword] = controlword
+
+    def check_stop(self, ids: Sequence[int]) -> tuple[list[int], CommandResult | None]:
+        """The motors STOP_MOTORS acts on, or its refusal. A subset of the started motors
+        is refused: the state machine has no 'some motors stopped' state."""
+        wanted, refusal = self._motor_set(ids)
+        if refusal is not None:
+            return wanted, refusal
+        rest = [n for n in self._started if n not in wanted]
+        if rest:
+            return wanted, CommandResult.nack(
+                Status.OUT_OF_RANGE, f"stopping only some motors would leave motor(s) "
+                                     f"{_names(rest)} running in MOTORS_STOPPED; stop every "
+                                     "started motor (an empty list does)")
+        return wanted, None
+
+    def stop_motors(self, ids: Sequence[int]) -> CommandResult:
+        """STOP_MOTORS: control mode idle, brake engaged, disable operation, then wait
+        until no listed drive is OPERATION ENABLED."""
+        wanted, refusal = self.check_stop(ids)
+        if refusal is not None:
+            return refusal
+        gen = self._gen
+        self._disable(wanted, gen, CW_DISABLE_OPERATION)
+
+        def stopped(image: ProcessImage) -> bool:
+            return all(drive_state(self.statusword(image, n)) is not
+                       DriveState.OPERATION_ENABLED for n in wanted)
+
+        try:
+            ok, image = self._wait(stopped, self.stop_timeout_s, gen)
+        except _Aborted:
+            return self._aborted("STOP_MOTORS")
+        if not ok:
+            bad = [n for n in wanted if drive_state(self.statusword(image, n))
+                   is DriveState.OPERATION_ENABLED]
+            return CommandResult.nack(
+                Status.TIMEOUT, f"drive(s) still operation enabled after "
+                                f"{self.stop_timeout_s:.1f} s: {_names(bad)}")
+        return CommandResult.ok()
+
+    def safe_stop(self) -> list[int]:
+        """The safety recovery's outputs, for the NEXT RPDOs: every drive to idle control
+        mode with its brake engaged; started drives get disable operation, the others
+        disable voltage. Interrupts any waiting command. Any thread, non-blocking.
+
+        :return: the drives that were started.
+        """
+        outputs = self.cyclic.outputs
+        rows = outputs.rows()
+        started = set(self._started)
+        with outputs.lock:
+            self._gen += 1
+            for n in self.drive_ids:
+                rp = self._rp[n]
+                row = rows[n]
+                row[rp.control_mode] = int(ControlMode.IDLE)
+                row[rp.brake] = BRAKE_ENGAGE
+                row[rp.controlword] = (CW_DISABLE_OPERATION if n in started
+                                       else CW_DISABLE_VOLTAGE)
+        return sorted(started)
+
+    def all_idle(self) -> None:
+        """Every drive to disable voltage, idle mode, brake engaged (start-up state)."""
+        self._disable(self.drive_ids, None, CW_DISABLE_VOLTAGE)
+
+    # --- brakes -------------------------------------------------------------------
+
+    def set_brakes(self, ids: Sequence[int], release: bool) -> CommandResult:
+        """RELEASE_BRAKES / ENGAGE_BRAKES: set the demand (0x2006) and wait until every
+        listed brake status confirms it. A release that is not confirmed in time is
+        taken back (brakes engaged again) and NACKed TIMEOUT with each drive's status."""
+        wanted, refusal = self._motor_set(ids)
+        if refusal is not None:
+            return refusal
+        gen = self._gen
+        demand, expected = ((BRAKE_RELEASE, BrakeStatus.RELEASED) if release
+                            else (BRAKE_ENGAGE, BrakeStatus.ENGAGED))
+        what = "release" if release else "engage"
+        outputs = self.cyclic.outputs
+        rows = outputs.rows()
+        with outputs.lock:
+            if gen != self._gen:
+                return self._aborted(f"brake {what}")
+            for n in wanted:
+                rows[n][self._rp[n].brake] = demand
+
+        def confirmed(image: ProcessImage) -> bool:
+            return all(self.brake_status(image, n) is expected for n in wanted)
+
+        try:
+            ok, image = self._wait(confirmed, self.brake_timeout_s, gen,
+                                   min_cycles=CONFIRM_CYCLES)
+        except _Aborted:
+            return self._aborted(f"brake {what}")
+        if ok:
+            return CommandResult.ok()
+        bad = [n for n in wanted if self.brake_status(image, n) is not expected]
+        if release:
+            with outputs.lock:
+                if gen == self._gen:
+                    for n in wanted:
+                        rows[n][self._rp[n].brake] = BRAKE_ENGAGE
+        details = "; ".join(f"{n} {self.brake_status(image, n).name}" for n in bad)
+        return CommandResult.nack(
+            Status.TIMEOUT, f"brake {what} not confirmed within {self.brake_timeout_s:.1f} s "
+                            f"by drive(s): {details}"
+                            + ("; brakes engaged again" if release else ""))
+
+    # --- gains, LEDs ----------------------------------------------------------------
+
+    def set_gains(self, motors: Sequence[MotorGains]) -> CommandResult:
+        """SET_GAINS: new gains for started motors (the next RPDO carries them)."""
+        wanted, refusal = self._motor_set([m.motor_id for m in motors])
+        if refusal is not None:
+            return refusal
+        if len(set(wanted)) != len(wanted):
+            return CommandResult.nack(Status.BAD_REQUEST, "a motor is listed more than once")
+        for m in motors:
+            if not all(math.isfinite(g) for g in m.gains):
+                return CommandResult.nack(Status.OUT_OF_RANGE,
+                                          f"motor {m.motor_id}: gains must be finite")
+        outputs = self.cyclic.outputs
+        rows = outputs.rows()
+        with outputs.lock:
+            for m in motors:
+                row = rows[m.motor_id]
+                for pos, gain in zip(self._rp[m.motor_id].gains, m.gains, strict=True):
+                    row[pos] = float(gain)
+        return CommandResult.ok()
+
+    def set_leds(self, node_ids: Sequence[int], on: bool) -> CommandResult:
+        """SET_LEDS: the 0x2008 led of drives (empty: every drive)."""
+        wanted = list(node_ids) if node_ids else list(self._led_ids)
+        bad = [n for n in wanted if n not in self._led_ids]
+        if bad:
+            return CommandResult.nack(Status.UNKNOWN_MOTOR,
+                                      f"node(s) {_names(bad)} have no LED on the bus "
+                                      f"(LEDs: drives {_names(self._led_ids)})")
+        outputs = self.cyclic.outputs
+        rows = outputs.rows()
+        with outputs.lock:
+            for n in wanted:
+                pos = self._rp[n].led
+                if pos is not None:
+                    rows[n][pos] = 1 if on else 0
+        return CommandResult.ok()
+
+    # --- references -----------------------------------------------------------------
+
+    def apply_references(self, refs: SetMotorRefs) -> str | None:
+        """Validate a reference message and store it for the next RPDOs.
+
+        :return: None when applied, else why the whole message was rejected (nothing of
+            it is applied).
+        """
+        rec = refs.records
+        ids = rec["motor_id"].astype(np.intp)
+        if not self._known[ids].all():
+            bad = [int(i) for i in ids if not self._known[i]]
+            return f"motor {self._not_on_bus_reason(bad)}"
+        started = self._started_mode[ids]
+        modes = rec["control_mode"].astype(np.int16)
+        if not (modes == started).all():
+            i = int(np.flatnonzero(modes != started)[0])
+            if started[i] == 0:
+                return f"motor {int(ids[i])} is not started"
+            return (f"motor {int(ids[i])}: reference for control mode "
+                    f"{_mode_name(int(modes[i]))}, started in {_mode_name(int(started[i]))}")
+        pos = rec["position_ref_rad"].astype(np.float64)
+        vel = rec["velocity_ref_rad_s"].astype(np.float64)
+        tor = rec["torque_ref_Nm"].astype(np.float64)
+        gains = rec["gains"]
+        if not (np.isfinite(pos).all() and np.isfinite(vel).all() and np.isfinite(tor).all()
+                and np.isfinite(gains).all()):
+            return "NaN or infinite reference or gain"
+        phys = pos - self._offset[ids]
+        lo, hi = self._pos_min[ids], self._pos_max[ids]
+        bad_pos = ~((phys >= lo) & (phys <= hi))
+        if bad_pos.any():
+            i = int(np.flatnonzero(bad_pos)[0])
+            off = self._offset[ids[i]]
+            return (f"motor {int(ids[i])}: position_ref_rad {pos[i]:.4f} outside the joint "
+                    f"limits {lo[i] + off:.4f}..{hi[i] + off:.4f}")
+        vmax = self._vel_max[ids]
+        bad_vel = ~(np.abs(vel) <= vmax)
+        if bad_vel.any():
+            i = int(np.flatnonzero(bad_vel)[0])
+            return (f"motor {int(ids[i])}: velocity_ref_rad_s {vel[i]:.4f} beyond the limit "
+                    f"{vmax[i]:.4f}")
+        tmax = self._tor_limit[ids]
+        bad_tor = ~(np.abs(tor) <= tmax)
+        if bad_tor.any():
+            i = int(np.flatnonzero(bad_tor)[0])
+            unit = "A" if started[i] == int(ControlMode.CURRENT) else "Nm"
+            return (f"motor {int(ids[i])}: torque_ref {tor[i]:.4f} beyond the limit "
+                    f"{tmax[i]:.4f} {unit}")
+        self._store(ids.tolist(), pos.tolist(), vel.tolist(), tor.tolist(), gains.tolist(),
+                    rec["aux_op"])
+        return None
+
+    def _store(self, ids: list[int], pos: list[float], vel: list[float], tor: list[float],
+               gains: list[list[float]], aux: npt.NDArray[Any]) -> None:
+        outputs = self.cyclic.outputs
+        rows = outputs.rows()
+        rp_of = self._rp
+        any_aux = bool(aux.any())
+        with outputs.lock:
+            for i, n in enumerate(ids):
+                rp = rp_of[n]
+                row = rows[n]
+                row[rp.position] = pos[i]
+                row[rp.velocity] = vel[i]
+                row[rp.torque] = tor[i]
+                g = gains[i]
+                p = rp.gains
+                row[p[0]], row[p[1]], row[p[2]], row[p[3]], row[p[4]] = g[0], g[1], g[2], \
+                    g[3], g[4]
+            if any_aux:
+                for i, n in enumerate(ids):
+                    op = int(aux[i])
+                    rp = rp_of[n]
+                    if op == AuxOp.BRAKE_RELEASE:
+                        rows[n][rp.brake] = BRAKE_RELEASE
+                    elif op == AuxOp.BRAKE_ENGAGE:
+                        rows[n][rp.brake] = BRAKE_ENGAGE
+                    elif op in (AuxOp.LED_ON, AuxOp.LED_OFF) and rp.led is not None:
+                        rows[n][rp.led] = 1 if op == AuxOp.LED_ON else 0
+
+    # --- SDO ----------------------------------------------------------------------
+
+    def _check_nodes(self, node_ids: Iterable[int]) -> CommandResult | None:
+        configured = {n.node_id for n in self.config.nodes}
+        bad = sorted({n for n in node_ids if n not in configured})
+        if bad:
+            return CommandResult.nack(Status.UNKNOWN_MOTOR,
+                                      f"node(s) {_names(bad)} not configured "
+                                      f"(configured: {_names(sorted(configured))})")
+        return None
+
+    def sdo_read(self, items: Sequence[SdoKey]) -> CommandResult:
+        """SDO_READ of several objects: every object is read; NACK SDO_ABORT (with every
+        result) if one aborted or timed out (abort code 0x05040000). Names that do not
+        resolve, or write-only objects, refuse the whole request (nothing is read)."""
+        refusal = self._check_nodes(i.node_id for i in items)
+        if refusal is not None:
+            return refusal
+        entries = []
+        for item in items:
+            try:
+                entry = self.master.sdo.resolve(item.node_id, item.obj)
+                self.master.dictionaries[item.node_id].check_read(entry)
+            except SdoValidationError as exc:
+                return CommandResult.nack(Status.BAD_REQUEST, _node_text(item.node_id, exc))
+            entries.append(entry)
+        results = []
+        failed = False
+        with self._sdo_lock:
+            for item, entry in zip(items, entries, strict=True):
+                try:
+                    value = self.master.sdo_read(item.node_id, (entry.index, entry.sub))
+                    results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
+                                             _wire_value(value), 0, ""))
+                except SdoAbortError as exc:
+                    failed = True
+                    results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
+                                             None, exc.code, exc.text[:512]))
+                except (SdoTimeoutError, SdoError) as exc:
+                    failed = True
+                    results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
+                                             None, SDO_TIMEOUT_ABORT,
+                                             f"{_SDO_TIMEOUT_TEXT}: {exc}"[:512]))
+        reply = SdoReadReply(tuple(results))
+        if failed:
+            return CommandResult(Status.SDO_ABORT, "an SDO read failed", reply)
+        return CommandResult.ok(reply)
+
+    def sdo_write(self, items: Sequence[SdoAssignment]) -> CommandResult:
+        """SDO_WRITE of several objects, in order, stopping at the first abort. Every
+        item is checked first (name, access, type, EDS limits; objects the RPDO carries
+        are refused: the server drives them every cycle): a refusal writes nothing."""
+        refusal = self._check_nodes(i.node_id for i in items)
+        if refusal is not None:
+            return refusal
+        staged = []
+        for item in items:
+            try:
+                entry = self.master.sdo.resolve(item.node_id, item.obj)
+            except SdoValidationError as exc:
+                return CommandResult.nack(Status.BAD_REQUEST, _node_text(item.node_id, exc))
+            try:
+                self.master.dictionaries[item.node_id].check_write(entry, item.value)
+            except SdoValidationError as exc:
+                return CommandResult.nack(Status.OUT_OF_RANGE, _node_text(item.node_id, exc))
+            codec = self.cyclic.outputs.codecs.get(item.node_id)
+            if codec is not None and any(e.index == entry.index and e.sub == entry.sub
+                                         for e in codec.entries):
+                return CommandResult.nack(
+                    Status.NOT_ALLOWED, f"node {item.node_id}: {entry.describe()} is process "
+                                        "data (RPDO): the server writes it every cycle; use "
+                                        "the motor commands")
+            staged.append((item, entry))
+        results = []
+        with self._sdo_lock:
+            for item, entry in staged:
+                if entry.index in _LIMIT_INDICES:
+                    self.invalidate_limits(item.node_id)
+                try:
+                    value = self.master.sdo_write(item.node_id, (entry.index, entry.sub),
+                                                  item.value)
+                    results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
+                                             _wire_value(value), 0, ""))
+                except SdoAbortError as exc:
+                    results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
+                                             None, exc.code, exc.text[:512]))
+                    return CommandResult(Status.SDO_ABORT,
+                                         f"node {item.node_id} aborted the write of {item.obj}",
+                                         SdoWriteReply(tuple(results)))
+                except SdoError as exc:
+                    results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
+                                             None, SDO_TIMEOUT_ABORT,
+                                             f"{_SDO_TIMEOUT_TEXT}: {exc}"[:512]))
+                    return CommandResult(Status.SDO_ABORT,
+                                         f"node {item.node_id}: the write of {item.obj} "
+                                         "timed out", SdoWriteReply(tuple(results)))
+        return CommandResult.ok(SdoWriteReply(tuple(results)))
+
+    def sdo_info(self, node_id: int) -> CommandResult:
+        """SDO_INFO: a node's object dictionary from its EDS."""
+        try:
+            infos = self.master.sdo_info(node_id)
+        except UnknownNodeError as exc:
+            return CommandResult.nack(Status.UNKNOWN_MOTOR, str(exc))
+        objects = tuple(
+            SdoObjectInfo(i.index, i.sub, i.name[:128], i.data_type, i.access,
+                          _opt_value(i.low), _opt_value(i.high), _opt_value(i.default),
+                          i.pdo_mappable, i.stored)
+            for i in infos[:1024])
+        return CommandResult.ok(SdoInfoReply(node_id, objects))
+
+    # --- helpers for the core -------------------------------------------------------
+
+    def operation_enabled(self, image: ProcessImage) -> list[int]:
+        """Drives whose statusword says OPERATION ENABLED."""
+        return [n for n in self.drive_ids
+                if drive_state(self.statusword(image, n)) is DriveState.OPERATION_ENABLED]
+
+
+def _node_text(node_id: int, exc: Exception) -> str:
+    text = str(exc)
+    return text if text.startswith(f"node {node_id}") else f"node {node_id}: {text}"
+
+
+def _mode_name(value: int) -> str:
+    try:
+        return ControlMode(value).name
+    except ValueError:
+        return f"0x{value:02X}"
+
+
+def _wire_value(value: Any) -> int | float | bool | str | bytes:
+    if isinstance(value, (bool, int, float, str, bytes)):
+        return value
+    if isinstance(value, bytearray):
+        return bytes(value)
+    return str(value)
+
+
+def _opt_value(value: Any) -> int | float | bool | str | bytes | None:
+    return None if value is None else _wire_value(value)

@@ -1,0 +1,418 @@
+"""Testing helpers for MARM applications: a pytest plugin and a simulated robot.
+
+The pytest plugin (:mod:`marmctl.testing.plugin`) is registered through the ``pytest11``
+entry point, so installing marmctl is enough: every pytest run gets the fixtures
+``marm_server``, ``marm_client``, ``marm_target`` and ``marm_bench`` and the option
+``--marm-target udp://HOST:PORT`` (run the same tests against a real server). See
+``docs/testing.md`` and ``examples/test_marm_example.py``.
+
+Outside pytest, :class:`SimServerProcess` starts the same simulated robot as the
+``marm_server`` fixture: a lockstep emulated MARM with its server (``MarmServer(sim=True)``)
+on a free UDP port, in a child process of its own; :func:`start_sim_server` starts one
+in the calling process.
+
+Why a child process: the server, its cyclic loop and the physics are Python threads;
+in the test's process they would share one interpreter lock with the test's own
+reference stream. On a loaded two-core machine that sharing alone makes the stream miss
+its period (we measured rolling means of 4.5 ms at a 4 ms period, and the server rightly
+stopped the robot). In its own process, like a real server, the server keeps its
+period and the test keeps its own. Fault injection still works: ``server.bench.faults``
+forwards the calls to the child (``server.bench.faults.brake_fails(12)``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import select
+import subprocess
+import sys
+import threading
+import warnings
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import TYPE_CHECKING, Any, TypeVar
+from urllib.parse import urlparse
+
+if TYPE_CHECKING:
+    from marmctl.protocol.messages import SafetyEvent
+    from marmctl.server.core import MarmServer
+
+__all__ = [
+    "DEFAULT_TEST_COMM_BREAK_S",
+    "MarmTarget",
+    "SimServerProcess",
+    "parse_target",
+    "retry_on_stall",
+    "scheduling_stall",
+    "start_sim_server",
+]
+
+#: The comm-break threshold of the simulated server in tests. The server's default is
+#: 10 ms beyond the period; a test process shares its interpreter (one GIL) between the
+#: test, the client, the server and the physics, and a shared CI machine can hold a
+#: thread up for more than 10 ms: 50 ms keeps the safety check meaningful without
+#: stopping the robot on a scheduling hiccup. (The server's own tests use the default.)
+DEFAULT_TEST_COMM_BREAK_S = 0.05
+_FIFO_PRIORITY = 20
+_R = TypeVar("_R")
+
+
+@dataclass(frozen=True)
+class MarmTarget:
+    """Where the tests' server is: ``udp://HOST:PORT``."""
+
+    host: str
+    port: int
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """``(host, port)``."""
+        return self.host, self.port
+
+    def __str__(self) -> str:
+        return f"udp://{self.host}:{self.port}"
+
+
+def parse_target(text: str) -> MarmTarget:
+    """``udp://HOST:PORT`` (or ``HOST:PORT``) -> :class:`MarmTarget`.
+
+    :raises ValueError: not of that form, or a port outside 1..65535.
+    """
+    spec = text.strip()
+    if "://" not in spec:
+        spec = "udp://" + spec
+    url = urlparse(spec)
+    if url.scheme != "udp" or not url.hostname or url.path not in ("", "/"):
+        raise ValueError(f"--marm-target {text!r}: expected udp://HOST:PORT")
+    try:
+        port = url.port
+    except ValueError:
+        port = None
+    if port is None or not 1 <= port <= 65535:
+        raise ValueError(f"--marm-target {text!r}: expected a port 1..65535")
+    return MarmTarget(url.hostname, port)
+
+
+def start_sim_server(config_path: Path | str | None = None, *,
+                     comm_break_threshold_s: float = DEFAULT_TEST_COMM_BREAK_S,
+                     realtime: bool = True, **kwargs: Any) -> MarmServer:
+    """Start ``MarmServer(sim=True)`` (a lockstep emulated MARM) on a free UDP port.
+
+    The server is started from a short-lived helper thread that tries SCHED_FIFO first
+    (falling back silently): the server's threads inherit the policy, so a busy machine
+    does not hold up its receive thread while the robot is controlled. Close it with
+    ``server.close()`` (or use it as a context manager).
+
+    :param config_path: the robot topology (default: ``$MARM_CONFIG`` or
+        ``configs/marm.yaml``).
+    :param comm_break_threshold_s: see :data:`DEFAULT_TEST_COMM_BREAK_S`.
+    :param realtime: try SCHED_FIFO for the server's threads.
+    :param kwargs: more :class:`~marmctl.server.core.MarmServer` keyword arguments
+        (``port`` defaults to 0, ``switch_interval_s`` to 0.5 ms).
+    :raises ConfigError: the topology cannot be loaded.
+    :raises MarmError: the server or the emulator failed to start.
+    """
+    from marmctl.config import load_robot_config
+    from marmctl.server.core import MarmServer
+
+    config = load_robot_config(config_path)
+    kwargs.setdefault("port", 0)
+    kwargs.setdefault("switch_interval_s", 0.0005)
+    server = MarmServer(config, sim=True, comm_break_threshold_s=comm_break_threshold_s,
+                        **kwargs)
+    outcome: list[BaseException] = []
+
+    def start() -> None:
+        if realtime:
+            with contextlib.suppress(AttributeError, OSError, ValueError):
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(_FIFO_PRIORITY))
+        try:
+            server.start()
+        except BaseException as exc:  # re-raised in the caller's thread
+            outcome.append(exc)
+
+    helper = threading.Thread(target=start, name="marmctl-testing-start", daemon=True)
+    helper.start()
+    helper.join()
+    if outcome:
+        raise outcome[0]
+    return server
+
+
+# --------------------------------------------------------------------------- flakiness
+def _streams(report: Any) -> Iterable[Mapping[str, Any]]:
+    """Every reference-stream figure set a job or procedure report carries."""
+    stream = getattr(report, "stream", None)
+    if stream is not None and hasattr(stream, "to_dict"):
+        yield stream.to_dict()
+    details = getattr(report, "details", None)
+    if isinstance(details, Mapping) and isinstance(details.get("stream"), Mapping):
+        yield details["stream"]
+    for step in getattr(report, "steps", ()) or ():
+        figures = getattr(step, "details", {}).get("stream")
+        if isinstance(figures, Mapping):
+            yield figures
+
+
+def scheduling_stall(report: Any, threshold_s: float = 0.9 * DEFAULT_TEST_COMM_BREAK_S
+                     ) -> str | None:
+    """Why a failed robot test is the machine's fault rather than the code's, or None.
+
+    The test process's *own* figures of its reference stream decide: a gap between two
+    references longer than ``threshold_s`` (the process was not scheduled: the streaming
+    thread sleeps to absolute deadlines and catches up, so only a hold-up of the whole
+    process makes such a gap), or a rolling-mean rate outside 225-500 Hz measured at the
+    sender. A server that trips while the sender's stream was in band is *not* a stall.
+    """
+    for figures in _streams(report):
+        gap = float(figures.get("max_gap_s", 0.0))
+        if gap > threshold_s:
+            return f"the test process was held up {gap * 1e3:.0f} ms between two references"
+        if figures.get("within_band") is False:
+            return (f"the sender's own rolling-mean rate left 225-500 Hz "
+                    f"({figures.get('rolling_min_hz', 0):.0f}-"
+                    f"{figures.get('rolling_max_hz', 0):.0f} Hz)")
+    return None
+
+
+def retry_on_stall(run: Callable[[], _R], attempts: int = 3) -> _R:
+    """Run a robot job, again (up to ``attempts`` times) while it failed because of a
+    scheduling stall of the machine (:func:`scheduling_stall`); a warning names each
+    retry. Any other outcome is returned as it is.
+
+    For shared CI machines and laptops under load: a soft-realtime Python loop at 4 ms
+    can be held up for 100 ms by the machine, and the server then rightly stops the
+    robot. That is no verdict on the code under test.
+    """
+    for attempt in range(1, attempts + 1):
+        report = run()
+        ok = getattr(report, "ok", True)
+        why = None if ok else scheduling_stall(report)
+        if why is None or attempt == attempts:
+            return report
+        warnings.warn(f"robot job attempt {attempt} failed on a scheduling stall ({why}); "
+                      "running it again", RuntimeWarning, stacklevel=2)
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+# --------------------------------------------------------------------------- child process
+class SimServerProcess:
+    """``MarmServer(sim=True)`` in a child process (see the module docstring).
+
+    ::
+
+        with SimServerProcess() as server:
+            server.bench.faults.brake_fails(12)     # runs in the child
+            client = MarmClient(*server.address)
+
+    The child is ``python -c "from marmctl.testing import _child_main; _child_main()"``:
+    it talks JSON lines on its stdin/stdout (requests: fault calls, the safety events,
+    quit) and leaves stderr to the server's log. Closing (or the parent dying: its stdin
+    closes) makes it safe-stop the robot and exit.
+
+    :param config_path: the robot topology (default ``$MARM_CONFIG`` or the default).
+    :param startup_timeout_s: how long the child may take to be ready.
+    :param kwargs: :func:`start_sim_server` keyword arguments (JSON values).
+    """
+
+    def __init__(self, config_path: Path | str | None = None, *,
+                 startup_timeout_s: float = 60.0, **kwargs: Any) -> None:
+        self.config_path = None if config_path is None else str(config_path)
+        self.startup_timeout_s = startup_timeout_s
+        self.kwargs = kwargs
+        self.sim = True
+        self._address: tuple[str, int] | None = None
+        self._proc: subprocess.Popen[str] | None = None
+        self._lock = threading.Lock()
+        self.bench = _BenchProxy(self)
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """``(host, port)`` of the server.
+
+        :raises RuntimeError: not started.
+        """
+        if self._address is None:
+            raise RuntimeError("the simulated server is not started")
+        return self._address
+
+    @property
+    def pid(self) -> int | None:
+        """The child's process id (None before start)."""
+        return None if self._proc is None else self._proc.pid
+
+    def start(self) -> SimServerProcess:
+        """Start the child and wait until its server listens.
+
+        :raises RuntimeError: the child failed or stayed silent (its error message).
+        """
+        spec = json.dumps({"config": self.config_path, "kwargs": self.kwargs})
+        self._proc = subprocess.Popen(
+            [sys.executable, "-c",
+             "from marmctl.testing import _child_main; _child_main()", spec],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        reply = self._read(self.startup_timeout_s)
+        if reply is None:
+            self.close()
+            raise RuntimeError(f"the simulated server did not start within "
+                               f"{self.startup_timeout_s:g} s (or its process died)")
+        if "error" in reply:
+            self.close()
+            raise RuntimeError(f"the simulated server failed to start: {reply['error']}")
+        host, port = reply["ready"]
+        self._address = (str(host), int(port))
+        return self
+
+    def _read(self, timeout_s: float) -> dict[str, Any] | None:
+        proc = self._proc
+        if proc is None or proc.stdout is None:
+            return None
+        ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
+        if not ready:
+            return None
+        line = proc.stdout.readline()
+        if not line:
+            return None
+        reply: dict[str, Any] = json.loads(line)
+        return reply
+
+    def call(self, op: str, **fields: Any) -> Any:
+        """Send one request to the child and return its answer.
+
+        :raises RuntimeError: the child is gone, or the call raised there (its message).
+        """
+        with self._lock:
+            proc = self._proc
+            if proc is None or proc.stdin is None:
+                raise RuntimeError("the simulated server is not running")
+            try:
+                proc.stdin.write(json.dumps({"op": op, **fields}) + "\n")
+                proc.stdin.flush()
+            except (BrokenPipeError, OSError) as exc:
+                raise RuntimeError(f"the simulated server process is gone ({exc})") \
+                    from None
+            reply = self._read(30.0)
+        if reply is None:
+            raise RuntimeError("the simulated server process did not answer")
+        if "error" in reply:
+            raise RuntimeError(str(reply["error"]))
+        return reply.get("ok")
+
+    @property
+    def safety_events(self) -> list[SafetyEvent]:
+        """Every safety event of the server so far, oldest first.
+
+        :raises RuntimeError: the child is gone.
+        """
+        from marmctl.protocol.messages import (
+            SafetyAction,
+            SafetyCause,
+            SafetyEvent,
+        )
+        from marmctl.protocol.states import ServerState
+
+        return [SafetyEvent(SafetyCause(e["cause"]), SafetyAction(e["action"]),
+                            ServerState(e["state"]), e["node_id"], e["emcy_code"],
+                            e["detail"], dict(e["figures"]))
+                for e in self.call("safety_events")]
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Stop the server (safe stop) and the child; kill it if it does not exit."""
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        with contextlib.suppress(Exception), self._lock:
+            if proc.stdin is not None:
+                proc.stdin.write(json.dumps({"op": "quit"}) + "\n")
+                proc.stdin.close()
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.terminate()
+            try:
+                proc.wait(3.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(3.0)
+        if proc.stdout is not None:
+            proc.stdout.close()
+
+    def __enter__(self) -> SimServerProcess:
+        return self.start()
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+class _FaultsProxy:
+    """``bench.faults`` of the child: every method call is forwarded."""
+
+    def __init__(self, owner: SimServerProcess) -> None:
+        self._owner = owner
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("_"):
+            raise AttributeError(name)
+
+        def forward(*args: Any, **kwargs: Any) -> Any:
+            return self._owner.call("fault", name=name, args=list(args), kwargs=kwargs)
+
+        forward.__name__ = name
+        return forward
+
+
+class _BenchProxy:
+    """The child's ``server.bench`` (fault injection only)."""
+
+    def __init__(self, owner: SimServerProcess) -> None:
+        self.faults = _FaultsProxy(owner)
+
+
+def _child_main() -> None:
+    """The child of :class:`SimServerProcess` (argv[1]: ``{"config", "kwargs"}`` JSON)."""
+    import gc
+
+    spec = json.loads(sys.argv[1])
+    out = sys.stdout
+
+    def reply(**fields: Any) -> None:
+        out.write(json.dumps(fields) + "\n")
+        out.flush()
+
+    try:
+        server = start_sim_server(spec.get("config"), **spec.get("kwargs", {}))
+    except BaseException as exc:  # reported to the parent
+        reply(error=f"{type(exc).__name__}: {exc}")
+        return
+    gc.freeze()  # the long-lived heap (models, dictionaries) leaves the GC's scans
+    try:
+        reply(ready=list(server.address))
+        for line in sys.stdin:
+            try:
+                request = json.loads(line)
+                op = request.get("op")
+                if op == "quit":
+                    break
+                if op == "fault":
+                    value = getattr(server.bench.faults, request["name"])(
+                        *request.get("args", []), **request.get("kwargs", {}))
+                elif op == "safety_events":
+                    value = [{"cause": int(e.cause), "action": int(e.action),
+                              "state": int(e.state), "node_id": e.node_id,
+                              "emcy_code": e.emcy_code, "detail": e.detail,
+                              "figures": dict(e.figures)} for e in server.safety_events]
+                elif op == "ping":
+                    value = "pong"
+                else:
+                    raise ValueError(f"unknown request {op!r}")
+                reply(ok=value)
+            except Exception as exc:
+                reply(error=f"{type(exc).__name__}: {exc}")
+    finally:
+        server.close()

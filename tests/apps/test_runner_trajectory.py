@@ -1,0 +1,176 @@
+"""The trajectory generator on the emulated MARM (``marm_server``: lockstep emulator and
+its server on a free port, in a process of its own).
+
+Stated bound (position mode, the default gains Kp 200 / Ki 0 / Kd 10, the shipped
+configs/trajectory.yaml: 3 s quintic moves, 4 ms, gravity feed-forward): the drive's
+tracking error (reference applied minus measured position) stays below 0.15 rad max and
+0.06 rad RMS on the shoulder and elbow joints (j1..j3) and below 0.04 rad max and
+0.01 rad RMS on the wrists (j4..j6). Measured on the emulator: max 0.096 rad (arm
+shoulders j2), 0.05-0.07 rad (j1, j3), 0.007-0.026 rad (wrists); RMS 0.045 / 0.022 /
+0.003 rad. Kp 200 on a 3 kg.m^2 shoulder is soft: the bound is the gains' honest figure,
+not the streaming's. The reference stream stays between 225 and 500 Hz (rolling mean over
+the server's window of 100) and the server never trips.
+
+Robot jobs run through :func:`marmctl.testing.retry_on_stall`: a run is repeated (with a
+warning) only when the test process's *own* stream figures show that the machine held it
+up (a gap > 45 ms, or its sender-side rate out of band); a server that trips on an
+in-band stream fails the test.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+import pytest
+
+from marmctl import MarmClient
+from marmctl.apps import load_trajectory_config
+from marmctl.apps.model import JointLimits
+from marmctl.apps.runner import (
+    RATE_MAX_HZ,
+    RATE_MIN_HZ,
+    JobProgress,
+    RefBuilder,
+    ReferenceStream,
+    run_trajectory,
+    snapshot,
+)
+from marmctl.protocol.messages import AuxOp, BrakeStatus, Cia402State, ControlMode
+from marmctl.testing import retry_on_stall
+
+pytestmark = pytest.mark.timeout(60)
+
+#: (max, RMS) bound of the drive's tracking error, by joint index within the arm
+BOUND_RAD = {1: (0.15, 0.06), 2: (0.15, 0.06), 3: (0.15, 0.06),
+             4: (0.04, 0.01), 5: (0.04, 0.01), 6: (0.04, 0.01)}
+
+
+def test_trajectory_tracks_within_the_bound_and_the_rate_stays_in_band(
+        marm_server: Any) -> None:
+    cfg = dataclasses.replace(load_trajectory_config(), repeat_trj=1)  # 9 s of motion
+    seen: list[JobProgress] = []
+    after: list[Any] = []
+
+    def job() -> Any:
+        seen.clear()
+        with MarmClient(*marm_server.address) as client:
+            report = run_trajectory(client, cfg, progress=seen.append)
+            after[:] = [snapshot(client)]
+        return report
+
+    report = retry_on_stall(job)
+    assert report.error is None, report.error
+    assert report.ok, report.to_dict()
+    # every joint under its stated bound
+    for jid in cfg.joint_ids:
+        max_bound, rms_bound = BOUND_RAD[jid % 10]
+        assert report.max_error_rad[jid] < max_bound, (jid, report.max_error_rad[jid])
+        assert report.rms_error_rad[jid] < rms_bound, (jid, report.rms_error_rad[jid])
+        assert abs(report.final_error_rad[jid]) < 0.02, (jid, report.final_error_rad[jid])
+    # the whole plan was streamed, at 225-500 Hz throughout, and the server never tripped
+    assert report.samples_sent == report.samples_planned == 2250
+    stream = report.stream
+    assert stream is not None
+    assert stream.rolling_min_hz >= RATE_MIN_HZ and stream.rolling_max_hz <= RATE_MAX_HZ
+    assert stream.rolling_window == 100
+    assert report.server["rate_violations"] == 0 and report.server["comm_breaks"] == 0
+    assert report.server["refs_rejected"] == 0
+    assert report.safety_events == []
+    # brakes engaged, motors stopped
+    end = after[0]
+    assert end is not None
+    assert all(end.brakes[j] == BrakeStatus.ENGAGED for j in cfg.joint_ids)
+    assert all(end.states[j] != Cia402State.OPERATION_ENABLED for j in cfg.joint_ids)
+    assert [s.kind for s in report.steps] == ["prepare", "plan", "start_motors", "set_leds",
+                                             "release_brakes", "stream", "settle",
+                                             "engage_brakes", "stop_motors", "set_leds"]
+    # live progress: every phase of the plan reported
+    phases = [p.phase for p in seen]
+    assert phases[0] == "homing"
+    assert {"to trajectory 1/1", "back to homing 1/1"} <= set(phases)
+
+
+def test_ref_builder_clamps_to_the_limits() -> None:
+    limits = {16: JointLimits(16, "arm1_joint6", -1.0, 1.0, 2.0, 5.0)}
+    builder = RefBuilder([16, 26], ControlMode.POSITION, (200, 0, 10, 0, 0), limits)
+    rec = builder.build([3.0, 3.0], [9.0, 9.0], [-9.0, -9.0], aux_op=AuxOp.BRAKE_RELEASE)
+    assert rec["position_ref_rad"][0] == pytest.approx(1.0 - 1e-3)
+    assert rec["position_ref_rad"][1] == pytest.approx(3.0)  # no limits known
+    assert rec["velocity_ref_rad_s"][0] == pytest.approx(2.0)
+    assert rec["torque_ref_Nm"][0] == pytest.approx(-5.0)
+    assert list(rec["aux_op"]) == [AuxOp.BRAKE_RELEASE] * 2
+    assert list(rec["control_mode"]) == [ControlMode.POSITION] * 2
+    gains = builder.build([0, 0], gains=np.array([[1, 2, 3, 4, 5], [6, 7, 8, 9, 10]]))
+    assert gains["gains"][1].tolist() == [6, 7, 8, 9, 10]
+
+
+class _FakeClient:
+    period_s = 0.004
+
+    def __init__(self) -> None:
+        self.sent = 0
+
+    def feed_motors(self, refs: Any, flag: Any) -> None:
+        self.sent += 1
+
+
+class _FakeTime:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def clock(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        assert seconds > 0
+        self.now += seconds
+
+
+def test_stream_keeps_absolute_deadlines_and_catches_up_gradually() -> None:
+    client = _FakeClient()
+    fake = _FakeTime()
+    stream = ReferenceStream(client, realtime=False, clock=fake.clock,  # type: ignore[arg-type]
+                             sleep=fake.sleep)
+    with stream:
+        for k in range(200):
+            stream.send(np.zeros(0))
+            fake.now += 0.0005  # the work of one period
+            if k == 100:
+                fake.now += 0.040  # the machine holds the loop up for 40 ms
+            stream.wait()
+    stats = stream.stats()
+    assert stats.sent == client.sent == 200
+    sent = np.asarray(stream._sent)
+    gaps = np.diff(sent)
+    assert gaps.max() == pytest.approx(0.0405)
+    # after the hold-up: never closer than 2.2 ms (55 % of 4 ms), then back on the grid
+    assert gaps[101:].min() >= 0.0022 - 1e-12
+    assert gaps[-20:] == pytest.approx(np.full(20, 0.004))
+    assert sent[-1] - sent[0] == pytest.approx(199 * 0.004, abs=1e-9)  # long-run rate kept
+    assert stats.late > 0 and stats.overruns == 0
+    assert stats.rolling_min_hz > 225 and stats.rolling_max_hz < 500 and stats.within()
+    # a hold-up longer than max_lag_periods (25 x 4 ms): the missed ticks are skipped
+    with stream:
+        stream.send(np.zeros(0))
+        fake.now += 0.5
+        stream.wait()
+    assert stream.overruns >= 100
+
+
+def test_at_2_ms_the_stream_never_bursts() -> None:
+    client = _FakeClient()
+    client.period_s = 0.002
+    fake = _FakeTime()
+    stream = ReferenceStream(client, realtime=False, clock=fake.clock,  # type: ignore[arg-type]
+                             sleep=fake.sleep)
+    assert stream.min_interval_s == pytest.approx(0.00198)
+    with stream:
+        for k in range(300):
+            stream.send(np.zeros(0))
+            fake.now += 0.0003 + (0.010 if k == 150 else 0.0)
+            stream.wait()
+    gaps = np.diff(np.asarray(stream._sent))
+    assert gaps.min() >= 0.00198 - 1e-12  # the server's window never sees > 505 Hz
+    assert stream.stats().rolling_max_hz < 500 * 1.02

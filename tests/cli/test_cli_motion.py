@@ -1,0 +1,200 @@
+"""``marmctl motors|brakes|leds|move`` through click's runner against an in-process
+simulated MARM: one-shot sequences, safe stops on Ctrl-C and safety stops, error paths."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from cli_fixtures import COMM_BREAK_S, in_process_server, ready_port, run_cli, wait_idle
+
+import marmctl.client
+from marmctl.protocol.messages import BrakeStatus, Cia402State
+from marmctl.protocol.states import ServerState
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture(scope="module")
+def sim_server() -> Iterator[Any]:
+    with in_process_server() as srv:
+        yield srv
+
+
+@pytest.fixture
+def port(sim_server: Any) -> int:
+    return ready_port(sim_server)
+
+
+def _motor_status(port: int, ids: str) -> list[dict[str, Any]]:
+    r = run_cli(port, "--json", "motors", "status", ids)
+    assert r.code == 0, r.err
+    docs: list[dict[str, Any]] = r.json()
+    return docs
+
+
+def test_motors_start_one_shot_runs_the_whole_sequence(sim_server: Any, port: int) -> None:
+    r = run_cli(port, "motors", "start", "16,26", "--mode", "position")
+    assert r.code == 0, r.err
+    assert "motors started: 16, 26" in r.out and "POSITION" in r.out
+    assert "200, 0, 10, 0, 0" in r.out
+    assert "one-shot session: disconnecting stops the motors" in r.err
+    assert "session ends: motors stopped" in r.err
+    wait_idle(sim_server)
+    assert sim_server.safety_events == []
+    assert all(d["cia402_state"] != Cia402State.OPERATION_ENABLED.name and not d["started"]
+               for d in _motor_status(port, "16,26"))
+
+
+def test_motors_start_json_gains_and_hold(port: int) -> None:
+    t0 = time.monotonic()
+    r = run_cli(port, "--json", "motors", "start", "arm2", "--mode", "impedance",
+                "--gains", "800,8,1,0.5,0.01", "--hold", "0.3")
+    assert r.code == 0, r.err
+    assert time.monotonic() - t0 >= 0.3
+    doc = r.json()
+    assert doc["session"] == "one-shot" and doc["hold_s"] == 0.3
+    assert [d["motor_id"] for d in doc["started"]] == [21, 22, 23, 24, 25, 26]
+    assert all(d["mode"] == "IMPEDANCE" and d["gains"] == [800, 8, 1, 0.5, 0.01]
+               for d in doc["started"])
+
+
+def test_motors_start_bad_gains_and_idle_mode(port: int) -> None:
+    r = run_cli(port, "motors", "start", "16", "--mode", "position", "--gains", "1,2,3")
+    assert r.code == 2 and "gains are 5 finite numbers" in r.err
+    r = run_cli(port, "motors", "start", "16", "--mode", "position", "--gains", "1,2,x,4,5")
+    assert r.code == 2 and "gains are 5 numbers" in r.err
+    r = run_cli(port, "motors", "start", "16", "--mode", "idle")
+    assert r.code == 4
+    assert "control mode IDLE cannot be started" in r.err
+
+
+def test_motors_stop_without_started_motors(port: int) -> None:
+    r = run_cli(port, "motors", "stop")
+    assert r.code == 0, r.err
+    assert "nothing to stop" in r.out
+    r = run_cli(port, "--json", "motors", "stop", "11")
+    assert r.code == 0 and r.json() == {"stopped": []}
+
+
+def test_motors_status_json(port: int) -> None:
+    docs = _motor_status(port, "arm1")
+    assert [d["motor_id"] for d in docs] == [11, 12, 13, 14, 15, 16]
+    assert all(d["brake"] == BrakeStatus.ENGAGED.name and d["faults"] == [] for d in docs)
+    r = run_cli(port, "motors", "status", "11")
+    assert r.code == 0 and "arm1_joint1" in r.out and "ENGAGED" in r.out
+
+
+def test_brakes_outside_a_motor_session_is_wrong_state(port: int) -> None:
+    r = run_cli(port, "brakes", "release", "11")
+    assert r.code == 4
+    assert r.err.startswith("marmctl: brakes release: not allowed in state CONNECTED "
+                            "(allowed in MOTORS_STARTED, MOTORS_CONTROLLED); start the "
+                            "motors first, in the same session: `marmctl shell`")
+    r = run_cli(port, "brakes", "engage", "arm1")
+    assert r.code == 4 and "not allowed in state CONNECTED" in r.err
+    assert "Traceback" not in r.err
+
+
+def test_leds_on_and_off(port: int) -> None:
+    r = run_cli(port, "leds", "on", "arm1")
+    assert r.code == 0 and r.out.strip() == "leds on: 11-16"
+    time.sleep(0.05)
+    r = run_cli(port, "--json", "sdo", "read", "13", "led")
+    assert r.json()[0]["value"] == 1
+    r = run_cli(port, "--json", "leds", "off", "11-16")
+    assert r.code == 0 and r.json() == {"leds": "off", "ids": [11, 12, 13, 14, 15, 16]}
+    time.sleep(0.05)
+    assert run_cli(port, "--json", "sdo", "read", "13", "led").json()[0]["value"] == 0
+
+
+def test_move_one_shot(sim_server: Any, port: int) -> None:
+    start = _motor_status(port, "16")[0]["position_rad"]
+    r = run_cli(port, "--json", "move", "16", "--by", "0.2", "--time", "0.6")
+    assert r.code == 0, r.err
+    assert "moving 16" in r.err
+    doc = r.json()
+    assert doc["settled"] and doc["motors_stopped"]
+    (joint,) = doc["joints"]
+    assert joint["start_rad"] == pytest.approx(start, abs=0.01)
+    assert joint["target_rad"] == pytest.approx(start + 0.2, abs=0.01)
+    assert abs(joint["error_rad"]) <= 0.02 and joint["settled"]
+    assert doc["refs_sent"] > 50  # streamed (at what rate depends on this machine)
+    wait_idle(sim_server)
+    assert sim_server.safety_events == []
+    after = _motor_status(port, "16")[0]
+    assert after["brake"] == "ENGAGED" and not after["started"]
+    assert after["position_rad"] == pytest.approx(joint["target_rad"], abs=0.02)
+    # and back, as a table
+    r = run_cli(port, "move", "16", "--to", str(start), "--time", "0.5")
+    assert r.code == 0, r.err
+    assert "move 16 in 0.5 s" in r.out and "arm1_joint6" in r.out
+
+
+def test_move_argument_errors(port: int) -> None:
+    r = run_cli(port, "move", "16", "--time", "1")
+    assert r.code == 2 and "give the target: --to RAD or --by RAD" in r.err
+    r = run_cli(port, "move", "16", "--to", "0", "--by", "0", "--time", "1")
+    assert r.code == 2
+    r = run_cli(port, "move", "16,26", "--to", "0,0,0", "--time", "1")
+    assert r.code == 2 and "3 values for 2 joints" in r.err
+    r = run_cli(port, "move", "16", "--to", "nan", "--time", "1")
+    assert r.code == 2 and "finite" in r.err
+
+
+def test_move_out_of_range_target_is_refused_before_moving(sim_server: Any,
+                                                           port: int) -> None:
+    r = run_cli(port, "move", "16", "--to", "50", "--time", "1")
+    assert r.code == 2
+    assert "target +50.0000 rad of joint 16 is outside its limits" in r.err
+    assert "nothing was moved" in r.err
+    r = run_cli(port, "move", "16", "--by", "2.0", "--time", "0.05")
+    assert r.code == 2
+    assert "above its velocity_max_rad_s" in r.err and "use --time" in r.err
+    wait_idle(sim_server)
+    assert sim_server.safety_events == []
+
+
+class _InterruptingRate(marmctl.client.Rate):
+    """A Rate whose 30th sleep raises KeyboardInterrupt (Ctrl-C in the middle of a move)."""
+
+    def sleep(self) -> float:
+        if self.ticks == 30:
+            raise KeyboardInterrupt
+        return super().sleep()
+
+
+def test_ctrl_c_during_a_one_shot_move_stops_safely(sim_server: Any, port: int,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(marmctl.client, "Rate", _InterruptingRate)
+    r = run_cli(port, "move", "26", "--by", "0.3", "--time", "5")
+    assert r.code == 130
+    assert "move interrupted: references stopped, brakes engaged (26), motors stopped" \
+        in r.err
+    assert r.err.strip().endswith("marmctl: interrupted")
+    wait_idle(sim_server)
+    assert sim_server.safety_events == []  # a clean LAST_REF, not a comm break
+    after = _motor_status(port, "26")[0]
+    assert after["brake"] == "ENGAGED" and not after["started"]
+
+
+class _StallingRate(marmctl.client.Rate):
+    """A Rate that stalls at its 20th sleep for longer than the comm-break threshold."""
+
+    def sleep(self) -> float:
+        if self.ticks == 20:
+            time.sleep(COMM_BREAK_S + 0.5)
+        return super().sleep()
+
+
+def test_a_safety_stop_during_a_move_exits_6(sim_server: Any, port: int,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(marmctl.client, "Rate", _StallingRate)
+    r = run_cli(port, "move", "36", "--by", "0.3", "--time", "3")
+    assert r.code == 6, r.err
+    assert "safety stop" in r.err and "Traceback" not in r.err
+    wait_idle(sim_server)
+    assert any(e.cause.name == "COMM_BREAK" for e in sim_server.safety_events)
+    assert sim_server.session.state == ServerState.IDLE

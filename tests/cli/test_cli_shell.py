@@ -1,0 +1,149 @@
+"""``marmctl shell`` scripted through click's runner against an in-process simulated
+MARM (the interactive shell through a pseudo-terminal: test_cli_shell_pty.py)."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from cli_fixtures import (
+    CONFIG,
+    in_process_server,
+    ready_port,
+    run_cli,
+    wait_idle,
+)
+
+import marmctl.client
+from marmctl.cli.app import cli
+from marmctl.cli.context import CliContext
+from marmctl.cli.shell import Shell
+
+pytestmark = pytest.mark.timeout(90)
+
+
+@pytest.fixture(scope="module")
+def sim_server() -> Iterator[Any]:
+    with in_process_server() as srv:
+        yield srv
+
+
+@pytest.fixture
+def port(sim_server: Any) -> int:
+    return ready_port(sim_server)
+
+
+def _json_docs(text: str) -> list[Any]:
+    """Every top-level JSON document (object or array) printed in ``text``."""
+    decoder = json.JSONDecoder()
+    docs, i = [], 0
+    while i < len(text):
+        if text[i] in "[{" and (i == 0 or text[i - 1] == "\n"):
+            doc, end = decoder.raw_decode(text, i)
+            docs.append(doc)
+            i = end
+        else:
+            i += 1
+    return docs
+
+
+SCRIPT = """\
+# a comment, then a blank line
+
+status
+motors start 16 --mode position
+sdo write 16 user_data.int8_value 1
+--json motors status 16
+move 16 --by 0.1 --time 0.4
+brakes release 16
+--json brakes engage 16
+motors stop
+sdo write 16 user_data.int8_value 0
+shell
+nosuch
+help
+"""
+
+
+def test_scripted_shell_keeps_one_session(sim_server: Any, port: int) -> None:
+    r = run_cli(port, "shell", "--history-file", os.devnull, input=SCRIPT)
+    assert r.code == 0, r.err  # the last line (help) succeeded
+    assert "CONNECTED" in r.out or "SLAVES_DESCRIBED" in r.out
+    assert "motors started: 16" in r.out
+    # the motors stayed started across lines: SDO writes are refused meanwhile
+    assert ("marmctl: sdo write: not allowed in state MOTORS_STARTED (allowed in "
+            "CONNECTED, SLAVES_MAPPED, MOTORS_STOPPED); SDO writes are allowed only while "
+            "no motors run: stop them first (`motors stop`)") in r.err
+    status, engaged = _json_docs(r.out)
+    assert status[0]["started"] and status[0]["cia402_state"] == "OPERATION_ENABLED"
+    assert engaged == {"brakes": "engaged", "ids": [16]}
+    assert "move 16 in 0.4 s" in r.out and "brakes released: 16" in r.out
+    assert "motors stopped: 16 (brakes engaged)" in r.out
+    assert "node 16: written" in r.out  # after motors stop, writes are fine again
+    assert "'shell' is not available inside the shell" in r.err
+    assert "No such command 'nosuch'" in r.err
+    assert "commands (as in marmctl" in r.out
+    wait_idle(sim_server)
+    assert sim_server.safety_events == []
+
+
+def test_shell_exit_status_is_the_last_command(port: int) -> None:
+    r = run_cli(port, "shell", "--history-file", os.devnull,
+                input="ping -n 1\nsdo write 11 calibration.torque_sensor_gain 7\n")
+    assert r.code == 1
+    assert "must be within 0.5..2.0 per marm_drive.eds" in r.err
+    r = run_cli(port, "shell", "--history-file", os.devnull,
+                input="brakes release 11\n")
+    assert r.code == 4
+
+
+def test_leaving_the_shell_stops_the_motors(sim_server: Any, port: int) -> None:
+    r = run_cli(port, "shell", "--history-file", os.devnull,
+                input="motors start 26 --mode position\nbrakes release 26\n")
+    assert r.code == 0, r.err
+    assert "session ends: brakes engaged (26), motors stopped" in r.err
+    wait_idle(sim_server)
+    status = run_cli(port, "--json", "motors", "status", "26").json()[0]
+    assert status["brake"] == "ENGAGED" and not status["started"]
+
+
+class _InterruptingRate(marmctl.client.Rate):
+    def sleep(self) -> float:
+        if self.ticks == 25:
+            raise KeyboardInterrupt
+        return super().sleep()
+
+
+def test_ctrl_c_in_a_scripted_shell_keeps_the_shell(sim_server: Any, port: int,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(marmctl.client, "Rate", _InterruptingRate)
+    r = run_cli(port, "shell", "--history-file", os.devnull, input=(
+        "motors start 36 --mode position\nmove 36 --by 0.3 --time 5\n"
+        "--json motors status 36\nmotors stop\n"))
+    assert r.code == 0, r.err
+    assert "move interrupted: references stopped, brakes engaged (36)" in r.err
+    assert "motors stopped" not in r.err.split("move interrupted")[1].split("\n")[0]
+    assert "marmctl: interrupted" in r.err
+    (status,) = _json_docs(r.out)
+    assert status[0]["started"] and status[0]["brake"] == "ENGAGED"
+    assert "motors stopped: 36" in r.out
+    wait_idle(sim_server)
+    assert sim_server.safety_events == []
+
+
+def test_shell_completions() -> None:
+    shell = Shell(cli, CliContext(config_path=CONFIG), client=None,  # type: ignore[arg-type]
+                  history_file=None)
+    assert {"motors", "move", "sdo", "help", "exit", "reconnect"} <= \
+        set(shell.completions(""))
+    assert "server" not in shell.completions("") and "shell" not in shell.completions("")
+    assert shell.completions("mo") == ["motors", "move"]
+    assert set(shell.completions("motors st")) == {"start", "status", "stop"}
+    assert shell.completions("brakes release arm") == ["arm1", "arm2", "arm3"]
+    assert shell.completions("sdo read 11 Statusw") == ["Statusword"]
+    assert shell.completions("--json sdo read 11 statusw") == ["Statusword"]
+    assert "--filter" in shell.completions("sdo info 11 --fi")
+    assert shell.completions("help mo") == ["motors", "move"]

@@ -1,0 +1,204 @@
+"""The paper's figure 6 through MarmClient only, against the real server on the emulated
+MARM (``MarmServer(sim=True)``) over UDP on 127.0.0.1.
+
+Everything shares one process here (client, server, cyclic loop, physics): the server
+runs with the CLI's short GIL switch interval and a comm-break threshold of 50 ms
+instead of 10 ms, and the period is 3 ms (in the paper's 2.0-4.44 ms band, with room
+below the 4.44 ms limit of the rolling mean), so that the scheduling hiccups of this
+shared process on a loaded test machine do not stop the robot; commands wait 3 s per
+attempt instead of 1 s (describing 18 drives is many SDO reads, slow on a loaded
+machine). The safety thresholds and the paper's timings are the server's and the unit
+tests' business; here the client's figure-6 sequence is under test.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from marmctl import (
+    BrakeStatus,
+    ClientState,
+    ControlMode,
+    MarmClient,
+    MessageType,
+    Rate,
+    RefFlag,
+    ServerState,
+)
+from marmctl.config import load_robot_config
+from marmctl.protocol.messages import Cia402State, DeviceClass
+from marmctl.protocol.session import StateChanged
+
+pytestmark = pytest.mark.timeout(30)
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG = ROOT / "configs" / "marm.yaml"
+JOINT = 16  # the wrist of arm 1
+DELTA_RAD = 0.2
+MOVE_S = 1.0
+TOLERANCE_RAD = 0.01
+PERIOD_S = 0.003
+TIMEOUT_S = 3.0
+
+core = pytest.importorskip("marmctl.server.core")
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[Any]:
+    """One simulated robot for the module (each test connects and disconnects)."""
+    config = load_robot_config(CONFIG)
+    srv = core.MarmServer(config, sim=True, port=0, switch_interval_s=0.0005,
+                          comm_break_threshold_s=0.05)
+    with srv:
+        yield srv
+
+
+@pytest.fixture(autouse=True)
+def idle_server(server: Any) -> Iterator[None]:
+    """Every test starts and ends with the server idle (no controller)."""
+    wait_for(lambda: server.session.state == ServerState.IDLE)
+    yield
+    wait_for(lambda: server.session.state == ServerState.IDLE)
+
+
+def wait_for(cond: Callable[[], bool], timeout_s: float = 5.0) -> None:
+    end = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError("condition not met in time")
+        time.sleep(0.005)
+
+
+def min_jerk(u: float) -> float:
+    u = min(max(u, 0.0), 1.0)
+    return u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+
+
+def test_figure_6_sequence_through_marm_client(server: Any) -> None:
+    address = server.address
+    safety_before = len(server.safety_events)
+    states: list[tuple[ClientState, ClientState]] = []
+    motor_messages = [0]
+    with MarmClient(*address, client_name="pytest-e2e", timeout_s=TIMEOUT_S) as client:
+        client.register_handler(StateChanged, lambda ev: states.append((ev.old, ev.new)))
+        client.register_handler(MessageType.MOTOR_STATUS, lambda ev: motor_messages.
+                                __setitem__(0, motor_messages[0] + 1))
+        client.set_period(PERIOD_S)
+        info = client.connect()
+        assert info.period_s == pytest.approx(PERIOD_S)
+        assert client.state == ClientState.CONNECTED
+
+        desc = client.retrieve_slave_info()
+        drives = [s.node_id for s in desc.slaves if s.device_class == DeviceClass.DRIVE]
+        assert drives == [11, 12, 13, 14, 15, 16, 21, 22, 23, 24, 25, 26,
+                          31, 32, 33, 34, 35, 36]
+        assert client.state == ClientState.SLAVES_MAPPED
+        wait_for(lambda: client.motor(JOINT) is not None)  # telemetry flows
+
+        client.start_motors({JOINT: ControlMode.POSITION})
+        assert client.state == ClientState.MOTORS_STARTED
+        client.release_brakes([JOINT])
+        wait_for(lambda: (s := client.motor(JOINT)) is not None
+                 and s.brake_status == BrakeStatus.RELEASED
+                 and s.cia402_state == Cia402State.OPERATION_ENABLED)
+
+        start = client.motor(JOINT)
+        assert start is not None
+        q0 = start.link_position_rad
+        target = q0 + DELTA_RAD
+        rate = Rate(client.period_s)
+        t0 = time.monotonic()
+        reached = False
+        while time.monotonic() - t0 < MOVE_S + 4.0:
+            t = time.monotonic() - t0
+            client.feed_motors({JOINT: q0 + DELTA_RAD * min_jerk(t / MOVE_S)})
+            assert client.state == ClientState.MOTORS_CONTROLLED
+            now = client.motor(JOINT)
+            assert now is not None
+            if t >= MOVE_S and abs(now.link_position_rad - target) <= TOLERANCE_RAD:
+                reached = True
+                break
+            rate.sleep()
+        assert reached, f"joint {JOINT} at {client.motor(JOINT)}, target {target}"
+        client.feed_motors({JOINT: target}, RefFlag.LAST_REF)
+        assert client.state == ClientState.MOTORS_STARTED
+
+        client.engage_brakes([JOINT])
+        wait_for(lambda: (s := client.motor(JOINT)) is not None
+                 and s.brake_status == BrakeStatus.ENGAGED)
+        client.stop_motors()
+        assert client.state == ClientState.MOTORS_STOPPED
+        wait_for(lambda: (s := client.server_status()) is not None
+                 and s.state == ServerState.MOTORS_STOPPED)
+        status = client.get_server_status()
+        assert status.refs_received >= MOVE_S / PERIOD_S * 0.8
+        assert status.rate_violations == 0 and status.comm_breaks == 0
+    assert client.state == ClientState.IDLE and not client.running
+    wait_for(lambda: server.session.state == ServerState.IDLE)
+    assert server.safety_events[safety_before:] == []
+    assert states == [
+        (ClientState.IDLE, ClientState.CONNECTED),
+        (ClientState.CONNECTED, ClientState.SLAVES_MAPPED),
+        (ClientState.SLAVES_MAPPED, ClientState.MOTORS_STARTED),
+        (ClientState.MOTORS_STARTED, ClientState.MOTORS_CONTROLLED),
+        (ClientState.MOTORS_CONTROLLED, ClientState.MOTORS_STARTED),
+        (ClientState.MOTORS_STARTED, ClientState.MOTORS_STOPPED),
+        (ClientState.MOTORS_STOPPED, ClientState.IDLE),
+    ]
+    assert motor_messages[0] > 100
+
+
+def test_leaving_the_with_block_while_motors_run_stops_them_safely(server: Any) -> None:
+    address = server.address
+    with MarmClient(*address, period_s=PERIOD_S, timeout_s=TIMEOUT_S) as client:
+        client.connect()
+        client.retrieve_slave_info()
+        client.start_motors({JOINT: ControlMode.POSITION})
+        client.release_brakes([JOINT])
+        q = client.motor(JOINT)
+        assert q is not None
+        rate = Rate(client.period_s)
+        for _ in range(50):
+            client.feed_motors({JOINT: q.link_position_rad})
+            rate.sleep()
+        assert client.state == ClientState.MOTORS_CONTROLLED
+    # DISCONNECT while Motors Controlled: the server stops the motors first
+    wait_for(lambda: server.session.state == ServerState.IDLE)
+    with MarmClient(*address, timeout_s=TIMEOUT_S) as client:
+        client.connect()
+        client.retrieve_slave_info()
+        wait_for(lambda: (s := client.motor(JOINT)) is not None
+                 and s.brake_status == BrakeStatus.ENGAGED
+                 and s.cia402_state != Cia402State.OPERATION_ENABLED)
+
+
+def test_keepalive_keeps_the_session_while_the_application_pauses(server: Any) -> None:
+    address = server.address
+    safety_before = len(server.safety_events)
+    with MarmClient(*address, timeout_s=TIMEOUT_S) as client:
+        client.connect()
+        client.retrieve_slave_info()
+        client.start_motors({JOINT: ControlMode.POSITION})
+        time.sleep(1.5)  # longer than the server's client_silence_s (1 s)
+        assert client.state == ClientState.MOTORS_STARTED and client.alive
+        assert server.safety_events[safety_before:] == []
+        assert client.rtt_s is not None
+        client.stop_motors()
+
+
+def test_the_example_program_runs(server: Any) -> None:
+    spec = importlib.util.spec_from_file_location("figure6", ROOT / "examples" / "figure6.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    host, port = server.address
+    assert module.main(["--host", host, "--port", str(port), "--period-ms", "3",
+                        "--timeout-ms", str(TIMEOUT_S * 1000),
+                        "--joint", "26",
+                        "--delta", "-0.15", "--duration", "0.8"]) == 0

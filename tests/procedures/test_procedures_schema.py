@@ -1,0 +1,163 @@
+"""The procedure file format: shipped examples are valid; every mistake is refused with
+the file, the line and the key; the step sequence is checked against figure 5."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from marmctl.errors import ConfigError
+from marmctl.procedures.schema import (
+    BrakesCheck,
+    ExpectStep,
+    FtCheck,
+    GravityCompStep,
+    MoveToStep,
+    NoFaultsCheck,
+    ReleaseBrakesStep,
+    SdoExpectation,
+    SdoReadStep,
+    StartMotorsStep,
+    TorqueTrajectoryStep,
+    WaitStep,
+    load_procedure,
+)
+from marmctl.protocol.messages import BrakeStatus, ControlMode
+
+ROOT = Path(__file__).resolve().parents[2]
+PROCEDURES = ROOT / "configs" / "procedures"
+DRIVES = tuple(10 * a + j for a in (1, 2, 3) for j in range(1, 7))
+
+HEAD = "name: t\nsteps:\n  - connect\n  - discover\n"
+
+
+def write(tmp_path: Path, text: str, name: str = "p.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize("name", ["smoke", "calibration_check", "gmv"])
+def test_shipped_procedures_are_valid(name: str) -> None:
+    proc = load_procedure(PROCEDURES / f"{name}.yaml")
+    assert proc.steps and proc.steps[0].kind == "connect"
+    assert all(s.line > 0 for s in proc.steps)
+    assert proc.period_ms == 4
+
+
+def test_steps_are_parsed_into_typed_parameters(tmp_path: Path) -> None:
+    path = write(tmp_path, HEAD + """\
+  - start_motors: {joints: all, mode: impedance, gains: [500, 5, 1.0, 0.7, 0.007]}
+  - release_brakes: {confirm: telemetry, timeout_s: 0.3}
+  - name: arm 1 wrist
+    move_to: {positions: {16: 0.1}, relative: true, duration_s: 0.5, tolerance_rad: null}
+  - torque_trajectory: {duration_s: 1, offsets: {16: {amplitude_Nm: 0.2, frequency_hz: 1}}}
+  - gravity_comp: {duration_s: 2, ramp_s: 0.5}
+  - wait: 0.25
+  - expect: {no_faults: true, brakes: released, ft: {nodes: [17], force_N: [-10, 10]},
+             within_s: 1}
+  - sdo_read: {node: 11, object: 0x1017, expect: {min: 50, max: 200}}
+""")
+    proc = load_procedure(path)
+    start = proc.steps[2]
+    assert isinstance(start, StartMotorsStep)
+    assert start.joints == DRIVES and start.mode is ControlMode.IMPEDANCE
+    assert start.gains == (500.0, 5.0, 1.0, 0.7, 0.007)
+    release = proc.steps[3]
+    assert isinstance(release, ReleaseBrakesStep)
+    assert release.confirm == "telemetry" and release.timeout_s == 0.3
+    move = proc.steps[4]
+    assert isinstance(move, MoveToStep) and move.name == "arm 1 wrist"
+    assert move.relative and move.tolerance_rad is None and dict(move.positions) == {16: 0.1}
+    torque = proc.steps[5]
+    assert isinstance(torque, TorqueTrajectoryStep) and dict(torque.offsets) == {16: (0.2, 1.0)}
+    grav = proc.steps[6]
+    assert isinstance(grav, GravityCompStep) and grav.drift_limit_rad == 0.02
+    assert isinstance(proc.steps[7], WaitStep) and proc.steps[7].seconds == 0.25
+    expect = proc.steps[8]
+    assert isinstance(expect, ExpectStep) and expect.within_s == 1
+    kinds = {type(c) for c in expect.checks}
+    assert kinds == {NoFaultsCheck, BrakesCheck, FtCheck}
+    brakes = next(c for c in expect.checks if isinstance(c, BrakesCheck))
+    assert brakes.status is BrakeStatus.RELEASED and brakes.joints == DRIVES
+    sdo = proc.steps[9]
+    assert isinstance(sdo, SdoReadStep) and sdo.object == "0x1017"
+    assert sdo.expect == SdoExpectation(min=50, max=200)
+    assert [s.line for s in proc.steps] == [3, 4, 5, 6, 7, 9, 10, 11, 12, 14]
+
+
+@pytest.mark.parametrize(("body", "line", "fragment"), [
+    ("  - jump: {}\n", 5, "unknown step 'jump'"),
+    ("  - start_motors: {joints: [17]}\n", 5, "node 17 is the ft6 arm1_wrist_ft, not a drive"),
+    ("  - start_motors: {joints: [99]}\n", 5, "node 99 is not in the robot topology"),
+    ("  - start_motors: {joints: [11], mode: fast}\n", 5, "'fast' is not one of"),
+    ("  - start_motors: {joints: [11], gains: [1, 2]}\n", 5, "expected 5 gains"),
+    ("  - start_motors: {joints: [11], speed: 1}\n", 5, "steps[2].start_motors.speed: "
+                                                      "unknown key"),
+    ("  - start_motors: {joints: [11]}\n  - release_brakes: {timeout_s: -1}\n", 6,
+     "must be a finite number > 0"),
+    ("  - wait: {seconds: 1, extra: 2}\n", 5, "unknown key"),
+    ("  - sdo_read: {node: 11}\n", 5, "missing key 'object'"),
+    ("  - record: {path: out.txt}\n", 5, "the suffix must be .mcap or .csv"),
+    ("  - expect: {}\n", 5, "at least one check"),
+    ("  - expect: {ft: {nodes: [11], force_N: [1, 2]}}\n", 5, "not a ft6"),
+    ("  - expect: {ft: {force_N: [3, 2]}}\n", 5, "low 3 > high 2"),
+    ("  - {start_motors: {joints: [11]}, stop_motors: null}\n", 5, "exactly one of"),
+])
+def test_mistakes_are_refused_with_file_line_and_key(tmp_path: Path, body: str, line: int,
+                                                     fragment: str) -> None:
+    path = write(tmp_path, HEAD + body)
+    with pytest.raises(ConfigError) as info:
+        load_procedure(path)
+    text = str(info.value)
+    assert text.startswith(f"{path}:{line}: "), text
+    assert fragment in text
+
+
+@pytest.mark.parametrize(("text", "line", "fragment"), [
+    ("steps:\n  - discover\n", 2, "put a 'connect' step first"),
+    ("steps:\n  - connect\n  - start_motors: {joints: [11]}\n", 3,
+     "put a 'discover' step before"),
+    (HEAD + "  - release_brakes\n", 5, "no motor is started"),
+    (HEAD + "  - start_motors: {joints: [11]}\n  - move_to: {positions: {12: 0.1}}\n", 6,
+     "joint(s) [12] are not started"),
+    (HEAD + "  - start_motors: {joints: [11], mode: position}\n"
+     "  - gravity_comp: {duration_s: 1}\n", 6, "not in impedance mode"),
+    (HEAD + "  - start_motors: {joints: [11], mode: velocity}\n"
+     "  - move_to: {positions: {11: 0.1}}\n", 6, "not in position or impedance mode"),
+    (HEAD + "  - start_motors: {joints: [11]}\n  - sdo_write: {node: 11, values: "
+     "{user_data.uint8_value: 1}}\n", 6, "SDO writes are refused while motors are started"),
+    (HEAD + "  - start_motors: {joints: [11]}\n  - start_motors: {joints: [12]}\n", 6,
+     "already started"),
+    ("steps:\n  - connect\n  - connect\n", 3, "already connected"),
+])
+def test_the_sequence_follows_the_client_state_machine(tmp_path: Path, text: str,
+                                                       line: int, fragment: str) -> None:
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        load_procedure(path)
+    assert str(info.value).startswith(f"{path}:{line}: "), str(info.value)
+    assert fragment in str(info.value)
+
+
+def test_bad_yaml_and_empty_files(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"p\.yaml:\d+: invalid YAML"):
+        load_procedure(write(tmp_path, "steps:\n  - [unclosed\n"))
+    with pytest.raises(ConfigError, match="no steps"):
+        load_procedure(write(tmp_path, "steps: []\n"))
+    with pytest.raises(ConfigError, match="missing key 'steps'"):
+        load_procedure(write(tmp_path, "name: x\n"))
+    with pytest.raises(ConfigError, match=r"outside 2\.00\.\.4\.44 ms"):
+        load_procedure(write(tmp_path, "period_ms: 5\nsteps: [connect]\n"))
+
+
+def test_sdo_expectations() -> None:
+    assert SdoExpectation(equals=1.0, tolerance=0.1).check(1.05) is None
+    assert "!=" in (SdoExpectation(equals=1.0, tolerance=0.01).check(1.05) or "")
+    assert SdoExpectation(equals="marm-fw 1.0.0").check("marm-fw 1.0.0") is None
+    assert SdoExpectation(min=1).check(0) == "0 < min 1"
+    assert SdoExpectation(max=1).check(2) == "2 > max 1"
+    assert SdoExpectation(one_of=(1, 2)).check(3) == "3 not one of [1, 2]"
+    assert SdoExpectation(min=0).check("text") is not None  # not a number
+    assert SdoExpectation(equals=5, tolerance=0.5).describe() == "== 5 ± 0.5"

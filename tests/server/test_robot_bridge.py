@@ -1,0 +1,325 @@
+"""RobotBridge and TelemetryEncoder against the emulated bench (lockstep, on a virtual
+bus) with the master's realtime cyclic loop at 4 ms: references validated before they
+reach a drive, the CiA 402 walk, brakes acknowledged only when the status confirms, the
+safe stop, SDO, describe; telemetry records equal to the process image."""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+
+from marmctl.config import RobotConfig, load_robot_config
+from marmctl.master import CyclicExchange, Master
+from marmctl.protocol import messages as m
+from marmctl.protocol.codec import Codec
+from marmctl.protocol.messages import AuxOp, BrakeStatus, Cia402State, ControlMode, RefFlag, Status
+from marmctl.server.robot import BRAKE_ENGAGE, BRAKE_RELEASE, RobotBridge
+from marmctl.server.telemetry import TelemetryEncoder
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG_PATH = ROOT / "configs" / "marm.yaml"
+ARM1 = (11, 12, 13, 14, 15, 16)
+PERIOD = 0.004
+GAINS = (200.0, 0.0, 10.0, 0.0, 0.0)
+
+
+@dataclass
+class Rig:
+    bench: Any
+    master: Master
+    cyclic: CyclicExchange
+    bridge: RobotBridge
+
+    def store(self, node: int, key: tuple[int, int]) -> Any:
+        return self.bench.nodes[node].store.get(key)
+
+    def state(self, node: int) -> str:
+        return str(self.bench.nodes[node].device.state.name)
+
+    def brake(self, node: int) -> BrakeStatus:
+        return BrakeStatus(int(self.bench.physics.joint_state(node).brake_status))
+
+    def row(self, node: int) -> list[Any]:
+        return list(self.cyclic.outputs.row(node))
+
+
+@pytest.fixture(scope="module")
+def config() -> RobotConfig:
+    return load_robot_config(CONFIG_PATH)
+
+
+@pytest.fixture
+def rig(config: RobotConfig) -> Iterator[Rig]:
+    from slave_emulators.bench import Bench
+
+    channel = f"bridge-test-{uuid.uuid4().hex[:10]}"
+    bench_bus = can.Bus(interface="virtual", channel=channel, fd=True)
+    master_bus = can.Bus(interface="virtual", channel=channel, fd=True)
+    bench = Bench(CONFIG_PATH, bench_bus, mode="lockstep").start()
+    master = Master(config, master_bus, sdo_timeout_s=1.0)
+    cyclic = None
+    try:
+        present = [f.node_id for f in master.discover().found]
+        master.start_operational()
+        for n in present:  # lockstep physics: 4 ms per SYNC, as the loop runs
+            master.sdo_write(n, 0x1006, round(PERIOD * 1e6))
+        tpdos, rpdos = master.compile_pdos()
+        cyclic = CyclicExchange(master.network, tpdos, rpdos, period_s=PERIOD)
+        cyclic.install()
+        bridge = RobotBridge(master, cyclic, config, present, brake_timeout_s=0.5)
+        bridge.read_limits()
+        bridge.all_idle()
+        cyclic.start()
+        cyclic.wait_image(2, 2.0)
+        yield Rig(bench, master, cyclic, bridge)
+    finally:
+        if cyclic is not None:
+            cyclic.stop()
+        master.close()
+        bench.stop()
+        master_bus.shutdown()
+        bench_bus.shutdown()
+
+
+def start(rig: Rig, ids: tuple[int, ...] = ARM1, mode: ControlMode = ControlMode.POSITION
+          ) -> None:
+    result = rig.bridge.start_motors([m.MotorStart(i, mode, GAINS) for i in ids])
+    assert result.status == Status.OK, result.reason
+
+
+def refs(ids: list[int], mode: int = ControlMode.POSITION, **cols: Any) -> m.SetMotorRefs:
+    rec = m.make_records(m.MOTOR_REF_DTYPE, len(ids), motor_id=ids, control_mode=mode,
+                         gains=[GAINS] * len(ids), **cols)
+    return m.SetMotorRefs(RefFlag.MULTI_REF, rec)
+
+
+def test_start_walks_cia402_and_holds_the_measured_position(rig: Rig) -> None:
+    before = {n: float(rig.store(n, (0x2004, 1))) for n in ARM1}
+    start(rig)
+    assert {rig.state(n) for n in ARM1} == {"OPERATION_ENABLED"}
+    assert {rig.state(n) for n in (21, 31)} == {"SWITCH_ON_DISABLED"}  # not listed
+    for n in ARM1:
+        assert int(rig.store(n, (0x2000, 0))) == ControlMode.POSITION
+        assert float(rig.store(n, (0x2002, 1))) == 200.0
+        assert float(rig.store(n, (0x2003, 1))) == pytest.approx(before[n], abs=1e-3)
+        assert rig.brake(n) == BrakeStatus.ENGAGED  # starting does not release
+    assert rig.bridge.started == ARM1
+    assert rig.bridge.started_mode(11) == ControlMode.POSITION
+
+
+def test_references_are_validated_before_anything_is_written(rig: Rig) -> None:
+    bridge = rig.bridge
+    # an encoder offset shifts the drive's own position check: bridge and drive agree
+    assert rig.master.sdo_write(12, "calibration.encoder_offset_rad", 0.5) == 0.5
+    bridge.invalidate_limits(12)
+    start(rig, (11, 12))
+    result = bridge.start_motors([m.MotorStart(11, ControlMode.POSITION, GAINS),
+                                  m.MotorStart(12, ControlMode.POSITION, GAINS),
+                                  m.MotorStart(13, ControlMode.CURRENT, GAINS)])
+    assert result.status == Status.OK, result.reason
+    limits = bridge.limits
+    assert limits[12].encoder_offset_rad == pytest.approx(0.5)
+    snapshot = {n: rig.row(n) for n in (11, 12, 13)}
+    pos_max = limits[11].position_max_rad
+    max12 = limits[12].position_max_rad  # physical: in measured coordinates + 0.5
+    bad = [
+        (refs([11], position_ref_rad=[pos_max + 0.1]), "outside the joint limits"),
+        (refs([11], velocity_ref_rad_s=[limits[11].velocity_max_rad_s * 1.1]),
+         "velocity_ref_rad_s"),
+        (refs([11], torque_ref_Nm=[-limits[11].torque_max_Nm * 1.1]), "torque_ref"),
+        (refs([13], mode=ControlMode.CURRENT,
+              torque_ref_Nm=[limits[13].current_max_A * 1.1]), " A"),
+        (refs([11], mode=ControlMode.IMPEDANCE), "started in POSITION"),
+        (refs([21]), "not started"),
+        (refs([40]), "40 is not a configured drive"),
+        (refs([11, 12], position_ref_rad=[0.0, max12 + 0.6]), "motor 12"),  # all or nothing
+    ]
+    for message, why in bad:
+        problem = bridge.apply_references(message)
+        assert problem is not None and why in problem, (why, problem)
+    nan = refs([11])
+    nan.records["position_ref_rad"][0] = np.nan  # the codec refuses it; the bridge too
+    assert "NaN" in (bridge.apply_references(nan) or "")
+    assert {n: rig.row(n) for n in (11, 12, 13)} == snapshot  # nothing written
+    # in range for 12 only thanks to its offset; the drive accepts it as well
+    ok = refs([11, 12], position_ref_rad=[0.1, max12 + 0.4], velocity_ref_rad_s=[0.0, 0.1],
+              torque_ref_Nm=[1.0, 0.0], aux_op=[AuxOp.LED_ON, AuxOp.BRAKE_RELEASE])
+    assert bridge.apply_references(ok) is None
+    row = rig.row(12)
+    out = rig.cyclic.outputs
+    assert row[out.field(12, "references.position_ref_rad")] == pytest.approx(max12 + 0.4)
+    assert row[out.field(12, "brake_command")] == BRAKE_RELEASE
+    assert rig.row(11)[out.field(11, "led")] == 1
+    wanted = np.float32(max12 + 0.4)
+    deadline = time.monotonic() + 2.0
+    image = rig.cyclic.wait_image(rig.cyclic.image.cycle + 3)
+    while image.get(12, "reference_feedback.position_ref_rad") != wanted:
+        assert time.monotonic() < deadline, "the drive did not report the reference"
+        image = rig.cyclic.wait_image(image.cycle)
+    assert image.get(12, "fault_bits") & 0x7 == 0  # not rejected by the drive either
+    assert image.get(11, "reference_feedback.torque_ref_Nm") == pytest.approx(1.0)
+
+
+def test_a_drive_that_does_not_enable_is_named_and_the_others_go_back(rig: Rig) -> None:
+    rig.bench.faults.encoder_fault(14)
+    result = rig.bridge.start_motors([m.MotorStart(i, ControlMode.POSITION, GAINS)
+                                      for i in ARM1])
+    assert result.status == Status.TIMEOUT
+    assert "14 fault" in result.reason and "LINK_ENCODER" in result.reason
+    assert "; 1" not in result.reason  # no other drive is named
+    time.sleep(0.1)
+    assert "OPERATION_ENABLED" not in {rig.state(n) for n in ARM1}
+    assert rig.bridge.started == ()
+
+
+def test_brakes_are_acknowledged_only_when_the_status_confirms(rig: Rig) -> None:
+    start(rig)
+    t0 = time.monotonic()
+    assert rig.bridge.set_brakes((), release=True).status == Status.OK
+    released_after = time.monotonic() - t0
+    assert {rig.brake(n) for n in ARM1} == {BrakeStatus.RELEASED}
+    assert released_after >= 0.06  # the emulated release time: the ACK waited for it
+    t0 = time.monotonic()
+    assert rig.bridge.set_brakes((), release=False).status == Status.OK
+    assert time.monotonic() - t0 >= 0.04
+    assert {rig.brake(n) for n in ARM1} == {BrakeStatus.ENGAGED}
+    wrong = rig.bridge.set_brakes((21,), release=True)
+    assert wrong.status == Status.UNKNOWN_MOTOR and "not started" in wrong.reason
+
+
+def test_a_brake_that_does_not_release_is_nacked_and_engaged_again(rig: Rig) -> None:
+    start(rig)
+    rig.bench.faults.brake_fails(13)
+    result = rig.bridge.set_brakes((), release=True)
+    assert result.status == Status.TIMEOUT
+    assert "13 ENGAGED" in result.reason and "engaged again" in result.reason
+    assert "11 " not in result.reason.split("drive(s):")[1]
+    out = rig.cyclic.outputs
+    assert {rig.row(n)[out.field(n, "brake_command")] for n in ARM1} == {BRAKE_ENGAGE}
+    deadline = time.monotonic() + 1.0
+    while {rig.brake(n) for n in ARM1} != {BrakeStatus.ENGAGED}:
+        assert time.monotonic() < deadline, "brakes not engaged again"
+        time.sleep(0.01)
+
+
+def test_the_safe_stop_interrupts_a_waiting_command(rig: Rig) -> None:
+    start(rig)
+    rig.bench.faults.brake_fails(13)
+    box: list[Any] = []
+    waiter = threading.Thread(target=lambda: box.append(rig.bridge.set_brakes((), True)))
+    waiter.start()
+    time.sleep(0.1)
+    t0 = time.monotonic()
+    assert rig.bridge.safe_stop() == sorted(ARM1)
+    waiter.join(1.0)
+    assert box and box[0].status == Status.SAFETY_STOP
+    assert time.monotonic() - t0 < 0.2
+    out = rig.cyclic.outputs
+    for n in ARM1:
+        row = rig.row(n)
+        assert row[out.field(n, "control_mode")] == 0
+        assert row[out.field(n, "brake_command")] == BRAKE_ENGAGE
+        assert row[out.field(n, "Controlword")] == 0x07  # disable operation
+    time.sleep(0.05)
+    assert "OPERATION_ENABLED" not in {rig.state(n) for n in ARM1}
+
+
+def test_stop_motors_stops_all_started_motors(rig: Rig) -> None:
+    start(rig)
+    partial = rig.bridge.stop_motors((11,))
+    assert partial.status == Status.OUT_OF_RANGE and "12, 13, 14, 15, 16" in partial.reason
+    assert rig.bridge.stop_motors(()).status == Status.OK
+    assert {rig.state(n) for n in ARM1} == {"SWITCHED_ON"}
+    for n in ARM1:
+        assert int(rig.store(n, (0x2000, 0))) == 0  # idle
+
+
+def test_sdo_read_write_info(rig: Rig) -> None:
+    bridge = rig.bridge
+    ok = bridge.sdo_read([m.SdoKey(11, "gains.gain_3"), m.SdoKey(40, "0x1008"),
+                          m.SdoKey(41, "power_status")])
+    assert ok.status == Status.OK
+    assert [(r.index, r.sub, r.value) for r in ok.data.results] == [
+        (0x2002, 3, 10.0), (0x1008, 0, "MARM IMU"), (0x2301, 0, 0)]
+    assert bridge.sdo_read([m.SdoKey(99, "Statusword")]).status == Status.UNKNOWN_MOTOR
+    assert bridge.sdo_read([m.SdoKey(11, "nope")]).status == Status.BAD_REQUEST
+    # a refusal before sending writes nothing, not even the good items before it
+    refused = bridge.sdo_write([m.SdoAssignment(11, "user_data.int16_value", 7),
+                                m.SdoAssignment(11, "calibration.torque_sensor_gain", 9.0)])
+    assert refused.status == Status.OUT_OF_RANGE
+    assert int(rig.store(11, (0x2030, 3))) == 0
+    mapped = bridge.sdo_write([m.SdoAssignment(11, "brake_command", 1)])
+    assert mapped.status == Status.NOT_ALLOWED and "RPDO" in mapped.reason
+    # the device aborts the second item: the first is written, the third is not tried
+    aborted = bridge.sdo_write([m.SdoAssignment(11, "user_data.int16_value", 7),
+                                m.SdoAssignment(11, "Modes of operation", 5),
+                                m.SdoAssignment(11, "user_data.int32_value", 9)])
+    assert aborted.status == Status.SDO_ABORT
+    results = aborted.data.results
+    assert [r.abort_code for r in results] == [0, 0x06090030]
+    assert int(rig.store(11, (0x2030, 3))) == 7 and int(rig.store(11, (0x2030, 4))) == 0
+    rig.bench.faults.sdo_timeout(12, 0x2030)
+    timed_out = bridge.sdo_read([m.SdoKey(12, "user_data.int8_value"),
+                                 m.SdoKey(12, "gains.gain_1")])
+    assert timed_out.status == Status.SDO_ABORT
+    assert [r.abort_code for r in timed_out.data.results] == [0x05040000, 0]
+    # limits written by SDO are re-read before the next start
+    assert bridge.sdo_write([m.SdoAssignment(15, "joint_limits.velocity_max_rad_s",
+                                             1.25)]).status == Status.OK
+    assert 15 not in bridge.limits
+    start(rig, (15,))
+    assert bridge.limits[15].velocity_max_rad_s == 1.25
+    info = bridge.sdo_info(41)
+    assert info.status == Status.OK
+    names = {o.name: o for o in info.data.objects}
+    assert names["thresholds.undervoltage_V"].stored
+    assert bridge.sdo_info(99).status == Status.UNKNOWN_MOTOR
+
+
+def test_describe_lists_every_slave_with_its_identity(rig: Rig, config: RobotConfig) -> None:
+    result = rig.bridge.describe()
+    assert result.status == Status.OK
+    slaves = result.data.slaves
+    assert [s.node_id for s in slaves] == [n.node_id for n in config.nodes]
+    assert [s.bus_position for s in slaves] == list(range(len(config.nodes)))
+    imu = next(s for s in slaves if s.node_id == 40)
+    assert (imu.device_class, imu.name, imu.product_code, imu.serial_number) == (
+        "imu", "base_imu", 0x00030009, 0x4D000028)
+    assert len(rig.bridge.limits) == 18
+
+
+def test_telemetry_records_equal_the_process_image(rig: Rig, config: RobotConfig) -> None:
+    start(rig, (11,))
+    image = rig.cyclic.wait_image(rig.cyclic.image.cycle + 1)
+    encoder = TelemetryEncoder(config, rig.cyclic.tpdo_codecs, rig.cyclic.node_ids)
+    motors, ft6, imu, power = encoder.build(image, 77)
+    assert encoder.motor_ids == tuple(config.drive_ids)
+    for rec in motors.records:
+        row = image.as_dict(int(rec["motor_id"]))
+        assert rec["statusword"] == row["Statusword"]
+        assert rec["cia402_state"] == Cia402State.from_statusword(row["Statusword"])
+        assert rec["brake_status"] == row["brake_status"]
+        assert rec["control_mode"] == row["control_mode_actual"]
+        assert rec["link_position_rad"] == np.float32(row["measurements.link_position_rad"])
+        assert rec["torque_ref_fb_Nm"] == np.float32(row["reference_feedback.torque_ref_Nm"])
+    assert motors.records["cia402_state"][0] == Cia402State.OPERATION_ENABLED
+    assert [int(r["node_id"]) for r in ft6.records] == [17, 27, 37]
+    assert ft6.records["force_z_N"][0] == np.float32(image.get(17, "wrench.force_z_N"))
+    assert imu.records["acceleration_m_s2"][0][2] == pytest.approx(9.81, abs=0.05)
+    assert imu.records["orientation_wxyz"][0][0] == np.float32(image.get(40, "orientation.qw"))
+    assert power.records["battery_voltage_V"][0] == np.float32(
+        image.get(41, "power.battery_voltage_V"))
+    # what the server sends passes the client's schema checks
+    codec = Codec()
+    for body in (motors, ft6, imu, power):
+        decoded = codec.decode(codec.encode(body, seq=1, session_id=1, timestamp_s=0.0))
+        assert decoded.body == body and decoded.body.cycle == 77

@@ -1,0 +1,97 @@
+"""The pytest plugin (marmctl.testing, pytest11 entry point): its option, its fixtures,
+and the example test users copy -- run here in a pytest of its own, once against the
+plugin's simulated MARM and once against a "real" server given with --marm-target.
+This is how ``make test`` runs ``examples/test_marm_example.py``."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from marmctl import ClientState, MarmClient
+from marmctl.testing import MarmTarget, SimServerProcess, parse_target, scheduling_stall
+
+pytestmark = pytest.mark.timeout(90)
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLE = ROOT / "examples" / "test_marm_example.py"
+
+
+def run_pytest(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider",
+                           "-W", "ignore::pytest.PytestUnraisableExceptionWarning", *args],
+                          capture_output=True, text=True, timeout=80, cwd=ROOT,
+                          env={**os.environ, "NO_COLOR": "1"})
+
+
+def test_the_plugin_is_registered_through_the_entry_point() -> None:
+    eps = metadata.entry_points(group="pytest11")
+    assert any(ep.name == "marmctl" and ep.value == "marmctl.testing.plugin" for ep in eps)
+
+
+def test_parse_target() -> None:
+    assert parse_target("udp://10.0.0.5:54321") == MarmTarget("10.0.0.5", 54321)
+    assert parse_target("localhost:1234").address == ("localhost", 1234)
+    assert str(MarmTarget("h", 1)) == "udp://h:1"
+    for bad in ("tcp://h:1", "udp://h", "udp://h:0", "udp://h:1/x", "udp://:5"):
+        with pytest.raises(ValueError, match="--marm-target"):
+            parse_target(bad)
+
+
+def test_the_fixtures_give_a_connected_client(marm_server: Any, marm_client: MarmClient,
+                                              marm_bench: Any) -> None:
+    assert marm_client.state == ClientState.SLAVES_MAPPED
+    assert marm_client.slaves is not None and len(marm_client.slaves.slaves) == 23
+    assert marm_client.motor_status() is not None
+    assert marm_client.period_s == pytest.approx(0.004)
+    assert (marm_client.host, marm_client.port) == marm_server.address
+    marm_bench.faults.brake_fails(12)  # forwarded to the server's process
+    marm_bench.faults.brake_fails(12, False)
+    with pytest.raises(RuntimeError, match="no node 99"):
+        marm_bench.faults.brake_fails(99)
+    assert marm_server.safety_events == []
+
+
+def test_the_example_passes_on_the_simulated_marm() -> None:
+    done = run_pytest(str(EXAMPLE))
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "1 passed" in done.stdout
+
+
+def test_the_example_passes_against_a_target_server(tmp_path: Path) -> None:
+    with SimServerProcess() as server:  # stands in for a real robot's server
+        host, port = server.address
+        done = run_pytest(str(EXAMPLE), f"--marm-target=udp://{host}:{port}")
+        assert done.returncode == 0, done.stdout + done.stderr
+        assert "1 passed" in done.stdout
+        assert f"marmctl: tests against the real server udp://{host}:{port}" in done.stdout
+        # fault injection needs the simulator: skipped against a target
+        probe = tmp_path / "test_probe.py"
+        probe.write_text("def test_needs_bench(marm_bench):\n    pass\n", encoding="utf-8")
+        skipped = run_pytest(str(probe), f"--marm-target=udp://{host}:{port}",
+                             "--rootdir", str(tmp_path))
+        assert "1 skipped" in skipped.stdout, skipped.stdout + skipped.stderr
+
+
+def test_scheduling_stall_reads_the_senders_own_figures() -> None:
+    class Report:
+        ok = False
+        steps: tuple[Any, ...] = ()
+
+        def __init__(self, details: dict[str, Any]) -> None:
+            self.details = details
+
+    assert scheduling_stall(Report({})) is None
+    assert scheduling_stall(Report({"stream": {"max_gap_s": 0.01, "within_band": True}})) \
+        is None
+    assert "held up 90 ms" in (scheduling_stall(Report({"stream": {"max_gap_s": 0.09}}))
+                               or "")
+    assert "left 225-500 Hz" in (scheduling_stall(Report(
+        {"stream": {"max_gap_s": 0.01, "within_band": False, "rolling_min_hz": 210,
+                    "rolling_max_hz": 260}})) or "")
