@@ -5,6 +5,8 @@
   and, in the same run and with the same client loop, against a bare msgpack UDP echo in
   a subprocess: p50/p99. The client loop and the echo run SCHED_FIFO when permitted, as
   the server's receive thread does.
+* **ping, emulator elsewhere**: the same pings against the server of the rig below (the
+  emulator in its own process), to separate the server from the embedded emulator.
 * **comm-break reaction**: the realtime emulator in its own process
   (``python -m slave_emulators``), ``marmctl server --bus marmsim:...`` in another, a CAN
   listener here on the same marmsim bus and a MarmClient. The client streams references
@@ -290,6 +292,13 @@ def run_rig(results: dict[str, Any]) -> None:
         listener = _BrakeListener(bench.join())
         fifo = _realtime(30)  # the client threads inherit it
         try:
+            # the same pings against a server whose emulator runs in another process
+            rtts = _rtts_marmctl((host, port), PINGS)
+            results["link.ping_marmsim_p50_us"] = _pct(rtts, 0.5) * 1e6
+            results["link.ping_marmsim_p99_us"] = _pct(rtts, 0.99) * 1e6
+            print(f"   ping vs marmctl server --bus marmsim (emulator in its own process): "
+                  f"p50 {results['link.ping_marmsim_p50_us']:.0f} us, p99 "
+                  f"{results['link.ping_marmsim_p99_us']:.0f} us")
             client = MarmClient(host, port, period_s=REACTION_PERIOD_S,
                                 client_name="bench-link")
             safety: list[Any] = []

@@ -373,7 +373,7 @@ class RobotBridge:
                     except (SdoValidationError, ValueError, TypeError):
                         retry.add(n)
             for n in retry:
-                table[n] = [float(self._read_again(n, obj)) for obj in _LIMIT_OBJECTS]
+                table[n] = [float(self.master.sdo_read(n, obj)) for obj in _LIMIT_OBJECTS]
         for n in ids:
             limits = JointLimits(*table[n])
             self.limits[n] = limits
@@ -383,14 +383,6 @@ class RobotBridge:
             self._tor_max[n] = limits.torque_max_Nm
             self._cur_max[n] = limits.current_max_A
             self._offset[n] = limits.encoder_offset_rad
-
-    def _read_again(self, node_id: int, obj: tuple[int, int]) -> Any:
-        """An SDO read tried twice: a late answer to an earlier parallel upload can arrive
-        in the middle of the first attempt (canopen then reports a mismatch)."""
-        try:
-            return self.master.sdo_read(node_id, obj)
-        except SdoTimeoutError:
-            return self.master.sdo_read(node_id, obj)
 
     def invalidate_limits(self, node_id: int) -> None:
         """Forget a drive's cached limits (re-read before its next start)."""
