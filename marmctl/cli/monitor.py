@@ -151,6 +151,9 @@ _BRAKE_STYLE = {BrakeStatus.RELEASED: "green", BrakeStatus.ENGAGED: "yellow",
                 BrakeStatus.ERROR: "bold white on red", BrakeStatus.UNKNOWN: "dim"}
 
 
+_NUMERIC = frozenset({"id", "pos rad", "vel rad/s", "torque Nm", "T motor °C"})
+
+
 def fault_names(bits: int) -> str:
     """``LINK_ENCODER|HARDWARE`` (empty for 0)."""
     return "|".join(str(f.name) for f in FaultBits if bits & f)
@@ -160,24 +163,24 @@ def _motors_table(snap: Snapshot) -> RenderableType:
     t = snap.motors
     table = Table(title="joints" + (f" (cycle {t.cycle})" if t is not None else ""),
                   title_justify="left")
-    for col in ("id", "name", "CiA 402", "mode", "pos rad", "vel rad/s", "torque Nm",
-                "T motor °C", "brake", "faults"):
-        table.add_column(col, justify="right" if col in ("id",) or " " in col else "left")
-    if t is None:
-        table.add_row("—", "no telemetry yet", *[""] * 8)
-        return table
     names = dict(snap.names)
+    for col in ("id", *(("name",) if names else ()), "CiA 402", "mode", "pos rad",
+                "vel rad/s", "torque Nm", "T motor °C", "brake", "faults"):
+        table.add_column(col, justify="right" if col in _NUMERIC else "left")
+    if t is None:
+        table.add_row("—", "no telemetry yet", *[""] * (8 if names else 7))
+        return table
     for r in t.records:
         mid = int(r["motor_id"])
         state = _enum_name(Cia402State, int(r["cia402_state"]))
-        state_style = _STATE_STYLE.get(Cia402State(int(r["cia402_state"])), "") if \
-            int(r["cia402_state"]) in Cia402State._value2member_map_ else "red"
+        state_style = _STATE_STYLE.get(Cia402State[state], "") if \
+            state in Cia402State.__members__ else "red"
         brake_v = int(r["brake_status"]) & 0b11
         bits = int(r["fault_bits"])
         faults = Text(f"0x{bits:04X} {fault_names(bits)}", style="bold white on red") if \
             bits else Text("—", style="dim")
         table.add_row(
-            str(mid), names.get(mid, ""), Text(state, style=state_style),
+            str(mid), *((names.get(mid, ""),) if names else ()), Text(state, style=state_style),
             _enum_name(ControlMode, int(r["control_mode"])),
             _num(r["link_position_rad"], "{:+.4f}"), _num(r["link_velocity_rad_s"]),
             _num(r["torque_Nm"], "{:+.2f}"), _num(r["motor_temperature_degC"], "{:.1f}"),
