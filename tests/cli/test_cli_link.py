@@ -57,14 +57,15 @@ def test_ping_json(port: int) -> None:
 def test_status_table_and_json(port: int) -> None:
     r = run_cli(port, "status")
     assert r.code == 0, r.err
-    for label in ("state", "CONNECTED", "reference period (mean)", "rolling window",
+    # status connects as an observer: with no controller the server is IDLE.
+    for label in ("state", "IDLE", "reference period (mean)", "rolling window",
                   "rate violations", "comm breaks", "references received",
                   "decode errors"):
         assert label in r.out
     r = run_cli(port, "--json", "status")
     assert r.code == 0, r.err
     doc = r.json()
-    assert doc["state"] == "CONNECTED"
+    assert doc["state"] == "IDLE"
     assert doc["period_ms"] == pytest.approx(4.0)
     assert doc["safety"]["ref_window"] == RATE_WINDOW
     assert doc["safety"]["allowed_period_ms"] == [2.0, 4.44]
@@ -130,9 +131,12 @@ def test_bad_host_is_an_error_not_a_traceback() -> None:
 def test_busy_when_another_client_controls(sim_server: Any, port: int) -> None:
     with MarmClient("127.0.0.1", port, client_name="pytest-holder") as holder:
         holder.connect()
-        r = run_cli(port, "status")
+        r = run_cli(port, "slaves")  # needs control: refused
+        observed = run_cli(port, "--json", "status")  # an observer: allowed
     assert r.code == 4
     assert "BUSY" in r.err and "another client controls the robot" in r.err
+    assert observed.code == 0, observed.err
+    assert observed.json()["state"] == "CONNECTED"
 
 
 def test_env_vars_give_the_global_options(port: int) -> None:

@@ -140,10 +140,10 @@ def test_shell_completions() -> None:
     assert {"motors", "move", "sdo", "help", "exit", "reconnect"} <= \
         set(shell.completions(""))
     assert "server" not in shell.completions("") and "shell" not in shell.completions("")
-    assert shell.completions("mo") == ["motors", "move"]
+    assert shell.completions("mo") == ["monitor", "motors", "move"]
     assert set(shell.completions("motors st")) == {"start", "status", "stop"}
     assert shell.completions("brakes release arm") == ["arm1", "arm2", "arm3"]
     assert shell.completions("sdo read 11 Statusw") == ["Statusword"]
     assert shell.completions("--json sdo read 11 statusw") == ["Statusword"]
     assert "--filter" in shell.completions("sdo info 11 --fi")
-    assert shell.completions("help mo") == ["motors", "move"]
+    assert shell.completions("help mo") == ["monitor", "motors", "move"]

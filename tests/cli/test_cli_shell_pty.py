@@ -93,5 +93,5 @@ def test_interactive_shell_through_a_pty(server_port: int, tmp_path: Path) -> No
     # the server is free again: the shell disconnected
     r = run_cli(server_port, "--json", "status")
     assert r.code == 0, r.err
-    assert r.json()["state"] == "CONNECTED"
+    assert r.json()["state"] == "IDLE"  # status observes; nobody controls any more
     assert re.search(r"comm_breaks\": 0", r.out)

@@ -50,7 +50,7 @@ def test_ping_status_json(port: int) -> None:
     assert json.loads(out)["received"] == 3
     code, out, err = m(port, "--json", "status")
     assert code == 0, err
-    assert json.loads(out)["state"] == "CONNECTED"
+    assert json.loads(out)["state"] == "IDLE"  # status is an observer: nobody controls
 
 
 def test_tables_are_plain_off_a_terminal(port: int) -> None:
