@@ -22,7 +22,8 @@ the SYNC to the objects (the outputs actuated at the SYNC). Then:
   moves ONLY on SYNC, so the same frame sequence gives bit-identical TPDOs whatever the
   wall clock does (brake timings are simulated time too).
 * **realtime**: the physics advances with wall-clock time, one step per ``period_s``
-  (``dt`` = the measured time since the last step, clamped to ``2 * period_s``), whether
+  (``dt`` = the measured time since the last step, at most ``MAX_CATCH_UP_PERIODS``
+  periods), whether
   or not SYNCs come. While a master sends SYNC at least at the physics rate, the receive
   thread itself does the step right after it has answered a SYNC, when one is due (a
   period, less a quarter of jitter, since the last): the physics then never competes with
@@ -74,6 +75,8 @@ DEFAULT_PERIOD_S = 0.002
 #: Realtime: a SYNC steps the physics if at least this fraction of a period has passed
 #: since the last step (SYNC jitter tolerated; a faster master steps it every n-th SYNC).
 SYNC_STEP_FRACTION = 0.75
+#: a late realtime physics step covers at most this many periods of wall-clock time
+MAX_CATCH_UP_PERIODS = 4
 #: Realtime: SYNCs drive the physics while their mean period is below this many physics
 #: periods (else the physics thread steps in between).
 SYNC_DRIVES_BELOW = 1.25
@@ -415,7 +418,9 @@ class Bench:
                 self.counters.sync_steps += 1
             if elapsed > 2 * period:
                 self.counters.late_steps += 1
-            dt = min(elapsed, 2 * period)
+            # Catch up on a late step (the implicit integrator is stable for substeps up
+            # to 2 ms); only a stall longer than MAX_CATCH_UP_PERIODS loses time.
+            dt = min(elapsed, MAX_CATCH_UP_PERIODS * period)
             with self.lock, self.physics_lock:
                 self._control()
             with self.physics_lock:
