@@ -293,7 +293,10 @@ class Driver:
             rec = m.make_records(m.MOTOR_REF_DTYPE, len(ids), motor_id=ids,
                                  control_mode=mode_col,
                                  position_ref_rad=[q[i] for i in ids], gains=gain_rows)
-            self.refs(m.SetMotorRefs(RefFlag.LAST_REF, rec))
+            try:
+                self.refs(m.SetMotorRefs(RefFlag.LAST_REF, rec))
+            except IllegalTransition:  # stopped (safety) after the last MULTI_REF
+                return times
             times.append(time.time())
         return times
 
