@@ -22,8 +22,8 @@ Realtime, with the emulated bench in its own process
   plus one participant answering each SYNC with 23 canned TPDOs), i.e. the capacity of
   each master path when the nodes are not the bottleneck.
 
-Lockstep, in process on a ``virtual`` bus: the realtime factor (simulated time = cycles
-× 0x1006 over wall time).
+Lockstep, in process on a ``marmlocal`` bus (python-can virtual's semantics, cheaper
+frames): the realtime factor (simulated time = cycles × 0x1006 over wall time).
 
 The master process tries SCHED_FIFO before opening its bus (its threads inherit it, the
 cyclic thread runs above them), as a deployed master would; the bench process is started
@@ -453,13 +453,13 @@ def responder_main() -> None:
 
 
 def lockstep_factor(config: Any, cycles: int) -> dict[str, float]:
-    """Realtime factor of the in-process lockstep bench + master on a virtual bus."""
+    """Realtime factor of the in-process lockstep bench + master on a marmlocal bus."""
     from marmctl.master import Master
     from slave_emulators.bench import Bench
 
     channel = f"bench-lockstep-{uuid.uuid4().hex[:8]}"
-    bench_bus = can.Bus(interface="virtual", channel=channel, fd=True)
-    master_bus = can.Bus(interface="virtual", channel=channel, fd=True)
+    bench_bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
+    master_bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
     try:
         with Bench(CONFIG, bench_bus, mode="lockstep"), Master(config, master_bus) as master:
             master.discover(scan_unconfigured=False)
