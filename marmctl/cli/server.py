@@ -70,11 +70,16 @@ def _configure_logging(verbosity: int) -> None:
 @click.option("--sim", is_flag=True,
               help="Embed the emulated MARM (lockstep physics, real time): one process is "
                    "a complete robot.")
+@click.option("--can-trace", "can_trace", metavar="FILE.blf|.asc|.log",
+              type=click.Path(dir_okay=False, writable=True, path_type=Path),
+              help="Write every CAN frame the master sends and receives (SYNC, PDOs, SDO, "
+                   "NMT, heartbeats, EMCY) to a python-can log, without ever blocking the "
+                   "cyclic loop.")
 @click.pass_obj
 def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
            bus_spec: str | None, rolling_window: int, comm_break_ms: float,
            status_period_ms: float, client_silence_ms: float, allow_quit: bool,
-           sim: bool) -> None:
+           sim: bool, can_trace: Path | None) -> None:
     """Run the MARM server: UDP + msgpack protocol, CANopen master, safety checks.
 
     The cyclic loop (SYNC -> TPDOs -> safety -> RPDOs -> telemetry) runs at the client's
@@ -84,6 +89,8 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
     requests and the mean reference period (figure 8 of the paper), -vv every reference.
     Ctrl-C or SIGTERM stops the motors safely and exits. With a shared key (the global
     --key-file, MARM_KEY_FILE or MARM_KEY) every datagram is signed and verified.
+    --can-trace keeps the bus traffic for the usual CAN tools (python-can's reader,
+    Vector's .blf/.asc, can-utils' .log).
     """
     from marmctl.server.core import MarmServer, bus_config_from_spec
 
@@ -92,6 +99,13 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
     config = load_robot_config(path)
     if sim and bus_spec is not None:
         raise click.UsageError("--sim embeds its own bus; do not combine it with --bus")
+    if can_trace is not None:
+        from marmctl.recording.can_trace import check_trace_path
+
+        try:
+            check_trace_path(can_trace)
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="--can-trace") from None
     if bus_spec is not None:
         config = dataclasses.replace(config, bus=bus_config_from_spec(bus_spec, config.bus))
     from marmctl.protocol.auth import HmacAuthenticator, load_key
@@ -102,7 +116,7 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
                      sim=sim, status_period_s=status_period_ms / 1e3,
                      client_silence_s=client_silence_ms / 1e3,
                      authenticator=HmacAuthenticator(key) if key is not None else None,
-                     switch_interval_s=0.0005)
+                     switch_interval_s=0.0005, can_trace=can_trace)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -120,3 +134,9 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
         srv.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        trace = srv.can_trace_stats
+        if trace is not None:
+            problem = f"; {trace.error}" if trace.error else ""
+            click.echo(f"CAN trace {can_trace}: {trace.written} frames ({trace.received} "
+                       f"received, {trace.sent} sent, {trace.dropped} dropped){problem}",
+                       err=True)

@@ -7,7 +7,8 @@ and never starts canopen's ``can.Notifier``. One receiver thread (:meth:`start`)
 ``bus.recv``; each frame goes either to a *fast handler* registered for its CAN id (the
 cyclic path's TPDO slots: one dict lookup, no canopen code) or to canopen's subscriber
 table (:meth:`canopen.Network.notify`: SDO responses, heartbeats, EMCY, ...). *Taps*
-(:meth:`add_tap`) see every frame (discovery's boot-up listener, recorders).
+(:meth:`add_tap`) see every frame received (discovery's boot-up listener, recorders);
+*send taps* (:meth:`add_tx_tap`) every frame sent (the CAN trace).
 
 :meth:`send_message` (which canopen's SDO/NMT/SYNC code calls) is overridden for CAN FD:
 with ``fd=True`` every frame is sent with ``is_fd``/``bitrate_switch`` set and its data
@@ -87,6 +88,7 @@ class MasterNetwork(canopen.Network):
         self.send_timeout_s = send_timeout_s
         self.fast_handlers: dict[int, FrameHandler] = {}
         self._taps: list[FrameHandler] = []
+        self._tx_taps: list[FrameHandler] = []
         self._rx_thread: threading.Thread | None = None
         self._running = threading.Event()
         self._pause_request = threading.Event()
@@ -128,7 +130,26 @@ class MasterNetwork(canopen.Network):
 
     def remove_tap(self, tap: FrameHandler) -> None:
         """Stop calling ``tap`` (no error if it was not added)."""
-        self._taps = [t for t in self._taps if t is not tap]
+        self._taps = [t for t in self._taps if t != tap]  # bound methods: equal, not identical
+
+    def add_tx_tap(self, tap: FrameHandler) -> None:
+        """Call ``tap(msg)`` for every frame sent (in the sender's thread, after the send;
+        the cyclic loop reuses its RPDO messages: a tap that keeps one must copy it)."""
+        self._tx_taps = [*self._tx_taps, tap]
+
+    def remove_tx_tap(self, tap: FrameHandler) -> None:
+        """Stop calling ``tap`` for sent frames (no error if it was not added)."""
+        self._tx_taps = [t for t in self._tx_taps if t != tap]
+
+    def _tapped_sent(self, msgs: Sequence[can.Message]) -> None:
+        for tap in self._tx_taps:
+            for msg in msgs:
+                try:
+                    tap(msg)
+                except Exception:
+                    self.handler_errors += 1
+                    if self.handler_errors == 1:
+                        LOG.exception("send tap failed on 0x%X", msg.arbitration_id)
 
     def pause_rx(self, timeout_s: float = 1.0) -> bool:
         """Park the receiver thread so that the caller can own ``bus.recv`` (the realtime
@@ -224,6 +245,8 @@ class MasterNetwork(canopen.Network):
             msg = self.make_message(can_id, data)
         with self.send_lock:
             self.bus.send(msg, timeout=self.send_timeout_s)
+        if self._tx_taps:
+            self._tapped_sent((msg,))
 
     def send_batch(self, msgs: Sequence[can.Message]) -> None:
         """Send several frames, in one write when the bus supports ``send_batch``.
@@ -241,3 +264,5 @@ class MasterNetwork(canopen.Network):
                 timeout = self.send_timeout_s
                 for msg in msgs:
                     send(msg, timeout=timeout)
+        if self._tx_taps:
+            self._tapped_sent(msgs)

@@ -83,7 +83,11 @@ class CanTraceStats:
                 "error": self.error}
 
 
-def _check_suffix(path: Path) -> None:
+def check_trace_path(path: Path) -> None:
+    """Refuse a CAN trace path whose suffix python-can cannot write here.
+
+    :raises ValueError: the suffix is not one of :data:`TRACE_SUFFIXES`.
+    """
     if path.suffix.lower() not in TRACE_SUFFIXES:
         raise ValueError(f"{path}: a CAN trace is a {', '.join(TRACE_SUFFIXES)} file, "
                          f"got {path.suffix!r}")
@@ -157,7 +161,7 @@ class CanTraceRecorder:
                  channel: str | int | None = None, restamp: bool = False,
                  start_timeout_s: float = 30.0) -> None:
         self.path = Path(path)
-        _check_suffix(self.path)
+        check_trace_path(self.path)
         if writer not in ("process", "thread"):
             raise ValueError(f"writer must be 'process' or 'thread', got {writer!r}")
         if queue_size < 1 or not flush_interval_s > 0:
@@ -417,7 +421,7 @@ def read_can_trace(path: Path | str) -> tuple[list[can.Message], str | None]:
     :raises OSError: the file cannot be read.
     """
     p = Path(path)
-    _check_suffix(p)
+    check_trace_path(p)
     frames: list[can.Message] = []
     try:
         for msg in can.LogReader(str(p)):

@@ -36,7 +36,7 @@ off) loses it after ``idle_timeout_s``. A DISCONNECT while motors run stops them
 
 ``sim=True`` embeds the emulated MARM (:class:`slave_emulators.bench.Bench`, lockstep:
 its physics advances by 0x1006 per SYNC, so SYNCs at the wall-clock period make it real
-time) on a private in-process ``virtual`` channel: one process is a whole robot.
+time) on a private in-process ``marmlocal`` channel: one process is a whole robot.
 """
 
 from __future__ import annotations
@@ -57,6 +57,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator
 from importlib import metadata
+from pathlib import Path
 from types import TracebackType
 from typing import Any
 
@@ -121,6 +122,7 @@ from marmctl.protocol.session import (
     StateChanged,
 )
 from marmctl.protocol.states import ServerEvent, ServerState
+from marmctl.recording.can_trace import CanTraceRecorder, CanTraceStats, check_trace_path
 from marmctl.server.robot import RobotBridge
 from marmctl.server.safety import (
     DEFAULT_COMM_BREAK_THRESHOLD_S,
@@ -210,14 +212,14 @@ class MarmServer:
 
     :param config: the robot configuration.
     :param bus: the fieldbus (python-can); ``None`` opens ``config.bus`` (or, with
-        ``sim``, a private virtual channel shared with the embedded emulator).
+        ``sim``, a private marmlocal channel shared with the embedded emulator).
     :param bind: UDP address to bind (default loopback only).
     :param port: UDP port (0: any free port; see :attr:`address`).
     :param rolling_window: samples of the reference-rate rolling mean (>= 2).
     :param comm_break_threshold_s: a comm break is a silence longer than the period plus
         this.
     :param allow_quit: accept QUIT_SERVER.
-    :param sim: embed the emulated MARM (lockstep) on a private virtual bus.
+    :param sim: embed the emulated MARM (lockstep) on a private in-process (marmlocal) bus.
     :param status_period_s: SERVER_STATUS period (the heartbeat).
     :param client_silence_s: while motors run, a controller that sends nothing for this
         long (and has no command in progress) is lost: recovery, then CLIENT_LOST
@@ -232,6 +234,10 @@ class MarmServer:
     :param switch_interval_s: if given, ``sys.setswitchinterval`` for the server's
         lifetime (a short one lets the cyclic thread take the GIL sooner; the CLI uses
         0.5 ms).
+    :param can_trace: write every frame the master sends and receives (from discovery
+        on) to this python-can log (``.blf``, ``.asc`` or ``.log``), formatted in a
+        writer process so that the cyclic loop never waits for the disk.
+    :raises ValueError: a bad parameter (e.g. a CAN trace that is not .blf/.asc/.log).
     """
 
     def __init__(self, config: RobotConfig, bus: can.BusABC | None = None, *,
@@ -242,7 +248,10 @@ class MarmServer:
                  client_silence_s: float = 1.0, idle_timeout_s: float = 30.0,
                  brake_timeout_s: float = 1.0, idle_period_s: float = 0.010,
                  authenticator: Authenticator | None = None,
-                 switch_interval_s: float | None = None) -> None:
+                 switch_interval_s: float | None = None,
+                 can_trace: Path | str | None = None) -> None:
+        if can_trace is not None:
+            check_trace_path(Path(can_trace))
         if status_period_s <= 0 or not math.isfinite(status_period_s):
             raise ValueError("status_period_s must be > 0")
         if comm_break_threshold_s <= 0:
@@ -257,6 +266,11 @@ class MarmServer:
         self.brake_timeout_s = brake_timeout_s
         self.idle_period_s = idle_period_s
         self.switch_interval_s = switch_interval_s
+        self.can_trace_path = None if can_trace is None else Path(can_trace)
+        #: the CAN trace recorder while the server runs (``can_trace``)
+        self.can_trace: CanTraceRecorder | None = None
+        #: its figures once the server is closed
+        self.can_trace_stats: CanTraceStats | None = None
         self.rate = ReferenceRateMonitor(rolling_window)
         self.watchdog = CommBreakWatchdog(idle_period_s, comm_break_threshold_s)
         self.session = ServerSession(self, server_version=server_version(),
@@ -265,7 +279,9 @@ class MarmServer:
         self._given_bus = bus
         self._owned_buses: list[can.BusABC] = []
         self.bench: Any = None  #: the embedded emulator (``sim``), else None
-        self.sim_channel: str | None = None  #: its virtual channel name (``sim``)
+        #: the ``marmlocal`` channel of the embedded emulator (``sim``): another
+        #: ``can.Bus(interface="marmlocal", channel=...)`` in this process joins its bus
+        self.sim_channel: str | None = None
         self.master: Master | None = None
         self.cyclic: CyclicExchange | None = None
         self.bridge: RobotBridge | None = None
@@ -348,7 +364,8 @@ class MarmServer:
             from slave_emulators.bench import Bench  # --sim only: embed the emulator
 
             self.sim_channel = f"marmctl-sim-{uuid.uuid4().hex[:12]}"
-            bench_bus = can.Bus(interface="virtual", channel=self.sim_channel,
+            # marmlocal: python-can virtual's semantics at a lower cost per frame
+            bench_bus = can.Bus(interface="marmlocal", channel=self.sim_channel,
                                 fd=config.bus.fd)
             self._owned_buses.append(bench_bus)
             self.bench = Bench(config.source_path, bench_bus, mode="lockstep")
@@ -359,7 +376,8 @@ class MarmServer:
             with _inherited_fifo(_SIM_FIFO_PRIORITY):
                 self.bench.start()
             if bus is None:
-                bus = can.Bus(interface="virtual", channel=self.sim_channel, fd=config.bus.fd)
+                bus = can.Bus(interface="marmlocal", channel=self.sim_channel,
+                              fd=config.bus.fd)
                 self._owned_buses.append(bus)
         if bus is None:
             bus = open_bus(config.bus)
@@ -367,6 +385,9 @@ class MarmServer:
         # the embedded lockstep emulator shares this process: under load it answers later
         master = Master(config, bus, sdo_timeout_s=1.0 if self.sim else 0.5)
         self.master = master
+        if self.can_trace_path is not None:
+            self.can_trace = CanTraceRecorder(self.can_trace_path)
+            self.can_trace.attach(master.network)
         master.subscribe_heartbeat(self._on_heartbeat)
         master.subscribe_emcy(self._on_emcy)
         report = master.discover()
@@ -465,6 +486,12 @@ class MarmServer:
             self._sock.close()
         if self.master is not None:
             self.master.close()
+        if self.can_trace is not None:
+            self.can_trace_stats = stats = self.can_trace.close()
+            self.can_trace = None
+            LOG.info("CAN trace %s: %d frames written (%d received, %d sent, %d dropped)",
+                     self.can_trace_path, stats.written, stats.received, stats.sent,
+                     stats.dropped)
         if self.bench is not None:
             self.bench.stop()
         for bus in self._owned_buses:

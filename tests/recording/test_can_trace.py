@@ -107,14 +107,14 @@ def test_a_master_network_tap_records_what_the_bus_delivers(tmp_path: Path) -> N
         with CanTraceRecorder(path, writer="thread") as rec:
             rec.attach(network)
             for i in range(50):
-                network.send_message(0x80, b"")  # SYNC (master side: recorded by on_sent)
-                rec.on_sent(network.make_message(0x80, b""))
+                network.send_message(0x80, b"")  # SYNC: recorded through add_tx_tap
                 slave_bus.send(can.Message(arbitration_id=0x18B, is_fd=True,
                                            is_extended_id=False, data=bytes([i]) * 64))
             deadline = time.monotonic() + 5
             while rec.stats().received < 50 and time.monotonic() < deadline:
                 time.sleep(0.01)
             rec.detach(network)
+            network.send_message(0x80, b"")  # detached: not recorded
     finally:
         network.disconnect()
         master_bus.shutdown()
@@ -206,7 +206,7 @@ def test_the_real_servers_bus_traffic_in_a_blf_trace(tmp_path: Path) -> None:
                           port=0, switch_interval_s=0.0005, comm_break_threshold_s=0.05)
     path = tmp_path / "server.blf"
     with srv:
-        sniffer = can.Bus(interface="virtual", channel=srv.sim_channel, fd=True)
+        sniffer = can.Bus(interface="marmlocal", channel=srv.sim_channel, fd=True)
         rec = CanTraceRecorder(path)
         stop = threading.Event()
         seen: Counter[int] = Counter()
@@ -243,3 +243,48 @@ def test_the_real_servers_bus_traffic_in_a_blf_trace(tmp_path: Path) -> None:
     times = [m.timestamp for m in frames]
     assert 0.5 < times[-1] - times[0] < 10.0  # about the second recorded (a loaded machine
     # delays the sniffer, not the senders' timestamps)
+
+
+def test_server_can_trace_option_records_both_directions_from_discovery_on(
+        tmp_path: Path) -> None:
+    """``MarmServer(can_trace=...)`` (``marmctl server --can-trace``): the master's own
+    frames are Tx (SYNC, RPDOs, SDO requests, NMT), the nodes' frames Rx (TPDOs, SDO
+    answers, heartbeats, boot-ups), from discovery until close."""
+    core = pytest.importorskip("marmctl.server.core")
+    from marmctl.config import load_robot_config
+
+    root = Path(__file__).resolve().parents[2]
+    path = tmp_path / "server.log"
+    srv = core.MarmServer(load_robot_config(root / "configs" / "marm.yaml"), sim=True,
+                          port=0, switch_interval_s=0.0005, can_trace=path)
+    with srv:
+        assert srv.can_trace is not None
+        time.sleep(0.5)
+    stats = srv.can_trace_stats
+    assert stats is not None and stats.error is None and stats.dropped == 0
+    frames, problem = read_can_trace(path)
+    assert problem is None and len(frames) == stats.written == stats.received + stats.sent
+    tx = Counter(m.arbitration_id for m in frames if not m.is_rx)
+    rx = Counter(m.arbitration_id for m in frames if m.is_rx)
+    drives = [a * 10 + j for a in (1, 2, 3) for j in range(1, 7)]
+    assert tx[0x80] > 20 and tx[0x000] >= 1  # SYNCs at the idle period, NMT start
+    for node in drives:
+        assert tx[0x600 + node] >= 2 and rx[0x580 + node] >= 2, node  # discovery's SDOs
+        assert tx[0x200 + node] >= tx[0x80] - 2, node  # an RPDO after every SYNC
+        assert rx[0x180 + node] > tx[0x80] // 2, node  # its TPDOs
+        assert rx[0x700 + node] >= 1, node  # heartbeats
+    assert not any(0x180 < a < 0x200 for a in tx)  # nothing of the nodes' as Tx
+    sent_times = [m.timestamp for m in frames if m.arbitration_id == 0x80]
+    assert sent_times == sorted(sent_times)
+
+
+def test_server_refuses_a_can_trace_it_cannot_write(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from marmctl.cli.app import cli
+
+    result = CliRunner().invoke(cli, ["server", "--sim", "--port", "0",
+                                       "--can-trace", str(tmp_path / "trace.txt")])
+    assert result.exit_code == 2, result.output
+    assert "--can-trace" in result.output and ".blf" in result.output
+    assert not (tmp_path / "trace.txt").exists()
