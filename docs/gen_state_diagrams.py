@@ -205,7 +205,7 @@ def _collect(spec: Any, acc: list[type]) -> None:
 def render_enums() -> str:
     out = []
     for e in (m.MessageType, m.Status, states.ServerState, m.Role, m.ControlMode, m.RefFlag,
-              m.AuxOp, m.BrakeStatus, m.Cia402State, m.FaultBits, m.SafetyCause,
+              m.AuxOp, m.BrakeStatus, m.NmtState, m.Cia402State, m.FaultBits, m.SafetyCause,
               m.SafetyAction, m.DeviceClass):
         notes = _comments(e)
         out += [f"#### `{e.__name__}`", "", _doc(e), "", "| value | name | notes |",
@@ -214,7 +214,7 @@ def render_enums() -> str:
             v = member.value
             shown = f"`{v!r}`" if isinstance(v, str) else (
                 f"0x{v:04X}" if issubclass(e, enum.IntFlag) and e is m.FaultBits else
-                f"0x{v:02X}" if e in (m.ControlMode, m.MessageType) else str(v))
+                f"0x{v:02X}" if e in (m.ControlMode, m.MessageType, m.NmtState) else str(v))
             note = notes.get(str(member.name), "")
             out.append(f"| {shown} | `{member.name}` | {note} |")
         out.append("")

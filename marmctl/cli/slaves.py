@@ -6,11 +6,12 @@ server's discovery read it), NMT state, the age of its latest data and its fault
 the power-board status from the telemetry). Configured nodes that did not answer the
 discovery are listed as ``ABSENT``.
 
-The protocol's ``SlaveInfo`` carries no NMT state or heartbeat age yet: when the server
-sends them (fields ``nmt_state``, ``heartbeat_age_s``) they are shown as is; until then
-the NMT state is inferred from the process data (a node whose PDO telemetry is fresh is
-``OPERATIONAL``) and the age is that of its latest telemetry sample
-(``"age_source": "telemetry"`` in the JSON).
+The NMT state and the heartbeat age come from the server's heartbeat consumer
+(``SlaveInfo.nmt_state``, ``heartbeat_age_s``; ``"nmt_source": "server"``,
+``"age_source": "heartbeat"`` in the JSON). A node the server has heard no heartbeat from
+yet (``UNKNOWN``) falls back to the process data: a node whose PDO telemetry is fresh is
+``OPERATIONAL``, and the age is that of its latest telemetry sample
+(``"age_source": "telemetry"``).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from typing import Any
 import click
 
 from marmctl.cli.context import CliContext
+from marmctl.protocol.messages import NmtState
 from marmctl.cli.session import (
     emit,
     make_progress,
@@ -129,16 +131,17 @@ def slaves(obj: CliContext, no_sdo: bool) -> None:
             "serial_number": s.serial_number if s else None,
         }
         faults: list[str] = []
-        nmt = getattr(s, "nmt_state", None) if s else None
-        hb_age = getattr(s, "heartbeat_age_s", None) if s else None
+        nmt = s.nmt_state if s else None
+        hb_age = s.heartbeat_age_s if s else None
         tel = telemetry.get(node.node_id)
         age = round(now - tel[2], 4) if tel is not None else None
         if s is None:
             row.update(nmt_state="ABSENT", nmt_source="discovery", age_s=None,
                        age_source=None)
-        elif nmt is not None:
-            row.update(nmt_state=getattr(nmt, "name", str(nmt)), nmt_source="server",
-                       age_s=hb_age, age_source="heartbeat")
+        elif nmt is not None and nmt != NmtState.UNKNOWN:
+            row.update(nmt_state=NmtState(nmt).name, nmt_source="server",
+                       age_s=None if hb_age is None else round(hb_age, 4),
+                       age_source="heartbeat" if hb_age is not None else None)
         else:
             fresh = age is not None and age <= _FRESH_S
             row.update(nmt_state="OPERATIONAL" if fresh else "UNKNOWN",
@@ -176,7 +179,7 @@ def slaves(obj: CliContext, no_sdo: bool) -> None:
                           *hexed, nmt, age, ", ".join(r["faults"]) or "none", style=style)
         print_table(obj, table)
         if any(r["nmt_source"] == "telemetry" for r in rows):
-            obj.progress("(NMT state and age from the PDO telemetry: this server does not "
-                         "report heartbeats)")
+            obj.progress("(NMT state and age from the PDO telemetry where the server has "
+                         "heard no heartbeat)")
 
     emit(obj, {"server": f"{obj.host}:{obj.port}", "slaves": rows}, render)

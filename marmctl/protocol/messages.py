@@ -219,6 +219,16 @@ class BrakeStatus(IntEnum):
     ERROR = 0b11
 
 
+class NmtState(IntEnum):
+    """CiA 301 NMT state of a node, as its latest heartbeat showed it (the heartbeat byte)."""
+
+    INITIALISING = 0x00  #: boot-up
+    STOPPED = 0x04
+    OPERATIONAL = 0x05
+    PRE_OPERATIONAL = 0x7F
+    UNKNOWN = 0xFF  #: no heartbeat heard yet
+
+
 class Cia402State(IntEnum):
     """CiA 402 power state machine state, decoded from the statusword."""
 
@@ -937,6 +947,10 @@ class SlaveInfo:
     product_code: U32  #: identity 0x1018:2
     revision: U32  #: identity 0x1018:3
     serial_number: U32  #: identity 0x1018:4
+    #: the state its latest heartbeat showed (UNKNOWN: none heard yet)
+    nmt_state: Annotated[NmtState, EnumS(NmtState)] = NmtState.UNKNOWN
+    #: seconds since its latest heartbeat, when the description was made (nil: none heard)
+    heartbeat_age_s: Annotated[float | None, OptS(FloatS(lo=0.0))] = None
 
 
 @dataclass(frozen=True)

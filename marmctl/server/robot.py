@@ -72,6 +72,7 @@ from marmctl.protocol.messages import (
     FaultBits,
     MotorGains,
     MotorStart,
+    NmtState,
     SdoAssignment,
     SdoInfoReply,
     SdoKey,
@@ -401,16 +402,18 @@ class RobotBridge:
             return CommandResult.nack(Status.INTERNAL, f"discovery failed: {exc}")
         found = {f.node_id: f for f in report.found}
         order = {n.node_id: i for i, n in enumerate(self.config.nodes)}
+        now = time.monotonic()
         slaves = []
         for node in self.config.nodes:
             f = found.get(node.node_id)
             if f is None:
                 continue
             ident = f.identity
+            nmt, age = self._heartbeat_of(node.node_id, now)
             slaves.append(SlaveInfo(node.node_id, node.device_class.value, node.name,
                                     order[node.node_id], ident.vendor_id or 0,
                                     ident.product_code or 0, ident.revision or 0,
-                                    ident.serial or 0))
+                                    ident.serial or 0, nmt, age))
         try:
             self.read_limits([n for n in self.drive_ids if n in found])
         except SdoError as exc:
@@ -419,6 +422,15 @@ class RobotBridge:
         return CommandResult.ok(SlavesDescription(tuple(slaves), stream_layouts()))
 
     # --- start / stop -------------------------------------------------------------
+
+    def _heartbeat_of(self, node_id: int, now: float) -> tuple[NmtState, float | None]:
+        """The NMT state of the node's latest heartbeat and its age (UNKNOWN, None: none
+        heard)."""
+        heartbeat = self.master.heartbeat
+        state = heartbeat.state(node_id)
+        seen = heartbeat.last_seen(node_id)
+        age = None if seen is None else max(0.0, now - seen)
+        return (NmtState.UNKNOWN if state is None else NmtState(int(state))), age
 
     def start_timeout(self, count: int) -> float:
         """The OPERATION ENABLED wait for ``count`` motors."""

@@ -98,6 +98,8 @@ def test_slaves_json(port: int) -> None:
     assert all(s["present"] and s["nmt_state"] == "OPERATIONAL" for s in rows)
     assert all(s["error_register"] == 0 and s["faults"] == [] for s in rows)
     assert all(s["age_s"] is not None and s["age_s"] < 1.0 for s in rows)
+    # the state and the age come from the server's heartbeat consumer (not inferred)
+    assert all(s["nmt_source"] == "server" and s["age_source"] == "heartbeat" for s in rows)
 
 
 def test_server_absent_is_one_line_and_exit_3() -> None:
