@@ -22,7 +22,6 @@ from typing import Any
 import click
 
 from marmctl.cli.context import CliContext
-from marmctl.protocol.messages import NmtState
 from marmctl.cli.session import (
     emit,
     make_progress,
@@ -32,6 +31,7 @@ from marmctl.cli.session import (
     sdo_read,
 )
 from marmctl.errors import CommandRejected, CommandTimeout, SdoAbortError
+from marmctl.protocol.messages import NmtState
 
 #: Error register (0x1001) bits, CiA 301.
 _ERROR_REGISTER_BITS = {0: "generic", 1: "current", 2: "voltage", 3: "temperature",
