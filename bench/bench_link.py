@@ -19,10 +19,16 @@
   server CPU % of one core (``/proc/PID/stat`` of the server process), cycle jitter p99
   (the server status figure ``cycle_jitter_p99_s``, last 8192 cycles), telemetry gaps %
   (MOTOR_STATUS messages missing against one per period of the run).
+* **an observer next to the controller**: the same 500 Hz loop for
+  ``MARM_BENCH_OBSERVER_SECONDS`` (default 17: more than the server's 8192-cycle jitter
+  window) without, then with a read-only MarmClient observer receiving the streams: cycle
+  jitter p99, safety events, server CPU and the controller's telemetry gaps side by side.
 
 Keys: ``link.ping_p50_us``, ``link.ping_p99_us``, ``link.bare_echo_p99_us``,
 ``link.comm_break_reaction_ms``, ``link.server_cpu_pct``, ``link.cycle_jitter_p99_us``,
-``link.telemetry_gap_pct`` (and a few more ``link.*`` details). Targets (the issue): ping
+``link.telemetry_gap_pct``, ``link.observer_cycle_jitter_p99_us`` next to
+``link.no_observer_cycle_jitter_p99_us``, ``link.observer_safety_events`` (and a few more
+``link.*`` details). Targets (the issue): ping
 p99 <= 500 us and <= 2x the bare echo; reaction <= period + threshold + 2 periods; server
 <= 50 % of a core; <= 0.1 % telemetry gaps.
 """
@@ -50,6 +56,9 @@ ROOT = Path(__file__).resolve().parent.parent
 SECONDS = float(os.environ.get("MARM_BENCH_LINK_SECONDS", "30"))
 PINGS = int(os.environ.get("MARM_BENCH_PINGS", "3000"))
 TRIALS = int(os.environ.get("MARM_BENCH_LINK_TRIALS", "5"))
+#: each of the two stretches of the observer figure (> 8192 cycles at 500 Hz: the server's
+#: jitter window then holds that stretch only)
+OBSERVER_SECONDS = float(os.environ.get("MARM_BENCH_OBSERVER_SECONDS", "17"))
 IDS = (11, 12, 13, 14, 15, 16, 21, 22, 23, 24, 25, 26, 31, 32, 33, 34, 35, 36)
 REACTION_PERIOD_S = 0.004
 THRESHOLD_S = 0.010
@@ -375,43 +384,89 @@ def run_rig(results: dict[str, Any]) -> None:
                 client.release_brakes()
 
             _feed(client, LOOP_PERIOD_S, 1.0, q0, restart)  # warm-up
-            safety.clear()
-            restarts.clear()
-            for c in counts.values():
-                c.clear()
-            first = client.server_status()
-            cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
-            _feed(client, LOOP_PERIOD_S, SECONDS, q0, restart)
-            cpu1, wall1 = _cpu_s(proc.pid), time.monotonic()
-            client.feed_motors(q0, RefFlag.LAST_REF)
-            time.sleep(0.15)
-            last_status = client.server_status()
-            elapsed = wall1 - wall0
-            expected = elapsed / LOOP_PERIOD_S
-            motor = counts[MessageType.MOTOR_STATUS]
-            gap = 100.0 * max(0.0, 1.0 - len(motor) / expected)
-            span = (max(motor) - min(motor) + 1) if motor else 0
-            lost = 100.0 * max(0.0, 1.0 - len(set(motor)) / span) if span else 100.0
-            cpu = 100.0 * (cpu1 - cpu0) / elapsed
-            jitter = last_status.cycle_jitter_p99_s * 1e6 if last_status else float("nan")
-            overruns = (last_status.overruns - first.overruns) if last_status and first else -1
+
+            def segment(seconds: float) -> dict[str, float]:
+                """Feed for ``seconds``; the figures of that stretch."""
+                safety.clear()
+                restarts.clear()
+                for c in counts.values():
+                    c.clear()
+                first = client.server_status()
+                cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
+                _feed(client, LOOP_PERIOD_S, seconds, q0, restart)
+                cpu1, wall1 = _cpu_s(proc.pid), time.monotonic()
+                client.feed_motors(q0, RefFlag.LAST_REF)  # no comm break while we look
+                time.sleep(0.15)  # the status of the last cycles
+                last_status = client.server_status()
+                elapsed = wall1 - wall0
+                expected = elapsed / LOOP_PERIOD_S
+                motor = counts[MessageType.MOTOR_STATUS]
+                span = (max(motor) - min(motor) + 1) if motor else 0
+                return {
+                    "elapsed_s": elapsed,
+                    "cpu_pct": 100.0 * (cpu1 - cpu0) / elapsed,
+                    "jitter_p99_us": (last_status.cycle_jitter_p99_s * 1e6 if last_status
+                                      else float("nan")),
+                    "gap_pct": 100.0 * max(0.0, 1.0 - len(motor) / expected),
+                    "lost_pct": (100.0 * max(0.0, 1.0 - len(set(motor)) / span) if span
+                                 else 100.0),
+                    "overruns": float((last_status.overruns - first.overruns)
+                                      if last_status and first else -1),
+                    "safety_events": float(len(safety)),
+                    "restarts": float(len(restarts)),
+                    **{f"rate_{t.name}": len(c) / elapsed for t, c in counts.items()},
+                }
+
+            loop = segment(SECONDS)
             results.update({
-                "link.server_cpu_pct": cpu,
-                "link.cycle_jitter_p99_us": jitter,
-                "link.telemetry_gap_pct": gap,
-                "link.telemetry_lost_pct": lost,
-                "link.loop_overruns": overruns,
-                "link.loop_safety_events": len(safety),
-                "link.loop_restarts": len(restarts),
+                "link.server_cpu_pct": loop["cpu_pct"],
+                "link.cycle_jitter_p99_us": loop["jitter_p99_us"],
+                "link.telemetry_gap_pct": loop["gap_pct"],
+                "link.telemetry_lost_pct": loop["lost_pct"],
+                "link.loop_overruns": loop["overruns"],
+                "link.loop_safety_events": loop["safety_events"],
+                "link.loop_restarts": loop["restarts"],
             })
-            per_stream = ", ".join(f"{t.name} {len(c) / elapsed:.1f}/s"
-                                   for t, c in counts.items())
-            print(f"   500 Hz loop, 18 motors, {elapsed:.0f} s (client SCHED_FIFO: {fifo}): "
-                  f"server CPU {cpu:.1f} % of a core (target <= 50 %), cycle jitter p99 "
-                  f"{jitter:.0f} us, skipped slots {overruns}")
-            print(f"   telemetry: {per_stream}; MOTOR_STATUS gaps {gap:.3f} % of the periods "
-                  f"(target <= 0.1 %), lost datagrams {lost:.3f} %; safety events "
-                  f"{[e.cause.name for e in safety]} ({len(restarts)} restarts)")
+            per_stream = ", ".join(f"{t.name} {loop['rate_' + t.name]:.1f}/s" for t in counts)
+            print(f"   500 Hz loop, 18 motors, {loop['elapsed_s']:.0f} s (client SCHED_FIFO: "
+                  f"{fifo}): server CPU {loop['cpu_pct']:.1f} % of a core (target <= 50 %), "
+                  f"cycle jitter p99 {loop['jitter_p99_us']:.0f} us, skipped slots "
+                  f"{loop['overruns']:.0f}")
+            print(f"   telemetry: {per_stream}; MOTOR_STATUS gaps {loop['gap_pct']:.3f} % of "
+                  f"the periods (target <= 0.1 %), lost datagrams {loop['lost_pct']:.3f} %; "
+                  f"safety events {[e.cause.name for e in safety]} ({len(restarts)} "
+                  "restarts)")
+            # --- an observer next to the controller: the same loop without and with it
+            # (each stretch longer than the server's 8192-cycle jitter window)
+            alone = segment(OBSERVER_SECONDS)
+            seen: list[int] = []
+            observer = MarmClient(host, port, period_s=LOOP_PERIOD_S, role="observer",
+                                  client_name="bench-observer")
+            observer.register_handler(MessageType.MOTOR_STATUS,
+                                      lambda ev: seen.append(ev.body.cycle))
+            try:
+                observer.connect()
+                observed = segment(OBSERVER_SECONDS)
+            finally:
+                observer.stop_client()
+            results.update({
+                "link.observer_cycle_jitter_p99_us": observed["jitter_p99_us"],
+                "link.no_observer_cycle_jitter_p99_us": alone["jitter_p99_us"],
+                "link.observer_safety_events": observed["safety_events"],
+                "link.no_observer_safety_events": alone["safety_events"],
+                "link.observer_server_cpu_pct": observed["cpu_pct"],
+                "link.observer_telemetry_gap_pct": observed["gap_pct"],
+                "link.observer_received_pct": (100.0 * len(seen) * LOOP_PERIOD_S
+                                               / observed["elapsed_s"]),
+            })
+            print(f"   observer next to the controller, {OBSERVER_SECONDS:.0f} s each: cycle "
+                  f"jitter p99 {alone['jitter_p99_us']:.0f} us alone -> "
+                  f"{observed['jitter_p99_us']:.0f} us with it; safety events "
+                  f"{alone['safety_events']:.0f} -> {observed['safety_events']:.0f}; server "
+                  f"CPU {alone['cpu_pct']:.1f} -> {observed['cpu_pct']:.1f} %; controller's "
+                  f"MOTOR_STATUS gaps {alone['gap_pct']:.3f} -> {observed['gap_pct']:.3f} %; "
+                  f"the observer got {results['link.observer_received_pct']:.1f} % of the "
+                  "periods")
             client.engage_brakes()
             client.stop_motors()
             client.stop_client()
