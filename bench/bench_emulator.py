@@ -35,7 +35,6 @@ import json
 import math
 import os
 import struct
-import subprocess
 import sys
 import threading
 import time
@@ -44,6 +43,8 @@ from pathlib import Path
 from typing import Any
 
 import can
+
+from marmctl.sim_process import SimProcess
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "configs" / "marm.yaml"
@@ -191,63 +192,11 @@ def _response_figures(master: LeanMaster, all_stamps: list[float]) -> dict[str, 
             "late": float(late)}
 
 
-class BenchProcess:
-    """``python -m slave_emulators --port 0`` in its own process."""
-
-    def __init__(self, timeout_s: float = 30.0) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "slave_emulators", "--config", str(CONFIG), "--port", "0"],
-            cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL, text=True, bufsize=1,
-        )
-        assert self.proc.stdout is not None
-        deadline = time.monotonic() + timeout_s
-        self.channel = ""
-        while time.monotonic() < deadline:
-            line = self.proc.stdout.readline()
-            if not line:
-                break
-            if line.startswith("marmsim ready:"):
-                fields = dict(w.split("=", 1) for w in line.split()[2:] if "=" in w)
-                self.channel = fields["channel"]
-                return
-        self.close()
-        raise RuntimeError("the emulated bench did not start (python -m slave_emulators)")
-
-    def cpu_s(self) -> float:
-        """CPU time the bench process has used so far (Linux; NaN elsewhere)."""
-        try:
-            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            return math.nan
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-    def stats(self) -> dict[str, Any]:
-        assert self.proc.stdin is not None and self.proc.stdout is not None
-        self.proc.stdin.write("stats\n")
-        self.proc.stdin.flush()
-        line = self.proc.stdout.readline().strip()
-        return dict(json.loads(line.split(" ", 1)[1])) if line.startswith("stats ") else {}
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        for stream in (self.proc.stdin, self.proc.stdout):
-            if stream is not None:
-                with contextlib.suppress(OSError):
-                    stream.close()
-
-
 def realtime(seconds: float = SECONDS) -> dict[str, Any]:
     """The bench in its own process, 500 Hz for ``seconds``."""
-    bench = BenchProcess()
+    bench = SimProcess(CONFIG).start()
     try:
-        bus = can.Bus(interface="marmsim", channel=bench.channel, fd=True, reconnect=False)
+        bus = bench.join(reconnect=False)
         try:
             result: dict[str, Any] = {}
 
@@ -304,11 +253,12 @@ def realtime(seconds: float = SECONDS) -> dict[str, Any]:
             thread = threading.Thread(target=loop, name="lean-master")
             thread.start()
             thread.join()
-            stats = bench.stats()
+            reply = bench.inject("stats")
+            stats = dict(json.loads(reply.split(" ", 1)[1])) if reply.startswith("stats ") else {}
         finally:
             bus.shutdown()
     finally:
-        bench.close()
+        bench.stop()
     resp = result["resp"]
     return {
         "sync_to_last_tpdo_p50_us": resp["p50_us"],

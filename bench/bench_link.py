@@ -50,7 +50,7 @@ import can
 import msgpack
 import numpy as np
 
-from bench.bench_master import BenchProcess
+from marmctl.sim_process import SimProcess
 
 ROOT = Path(__file__).resolve().parent.parent
 SECONDS = float(os.environ.get("MARM_BENCH_LINK_SECONDS", "30"))
@@ -296,9 +296,9 @@ def run_rig(results: dict[str, Any]) -> None:
     from marmctl.protocol.messages import ControlMode, MessageType, RefFlag
     from marmctl.protocol.states import ClientState
 
-    with BenchProcess() as bench, _server("--bus", f"marmsim:{bench.channel}") as (
-            proc, (host, port)):
-        listener = _BrakeListener(bench.join())
+    with SimProcess(ROOT / "configs" / "marm.yaml") as bench, _server(
+            "--bus", bench.bus_spec) as (proc, (host, port)):
+        listener = _BrakeListener(bench.join(reconnect=False))
         fifo = _realtime(30)  # the client threads inherit it
         try:
             # the same pings against a server whose emulator runs in another process

@@ -40,7 +40,6 @@ import contextlib
 import dataclasses
 import itertools
 import os
-import subprocess
 import sys
 import threading
 import time
@@ -50,6 +49,8 @@ from pathlib import Path
 from typing import Any
 
 import can
+
+from marmctl.sim_process import SimProcess
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "configs" / "marm.yaml"
@@ -61,71 +62,6 @@ LOCKSTEP_CYCLES = int(os.environ.get("MARM_BENCH_LOCKSTEP_CYCLES", "2000"))
 OUR_RATES = (500, 750, 1000, 1250, 1500, 1750, 2000, 2500, 3000)
 BASELINE_RATES = (100, 150, 200, 250, 300, 350, 400, 450, 500, 600, 750)
 LEAN_RATES = (500, 750, 1000, 1250, 1500, 1750, 2000, 2500, 3000, 4000)
-
-
-class BenchProcess:
-    """The emulated bench in its own process (``python -m slave_emulators``) serving a
-    marmsim hub; :attr:`channel` is ``127.0.0.1:PORT``; :meth:`command` injects faults."""
-
-    def __init__(self, config: Path = CONFIG, timeout_s: float = 30.0,
-                 argv: list[str] | None = None, fifo_priority: int | None = None) -> None:
-        argv = argv or ["-m", "slave_emulators", "--config", str(config), "--port", "0"]
-
-        def realtime() -> None:  # in the child, before exec: its threads inherit it
-            if fifo_priority is not None:
-                with contextlib.suppress(OSError):
-                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
-
-        self.proc = subprocess.Popen(
-            [sys.executable, *argv],
-            cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL, text=True, bufsize=1,
-            preexec_fn=realtime if fifo_priority is not None else None,
-        )
-        self.channel = ""
-        deadline = time.monotonic() + timeout_s
-        assert self.proc.stdout is not None
-        while time.monotonic() < deadline:
-            line = self.proc.stdout.readline()
-            if not line:
-                break
-            if line.startswith("marmsim ready:"):
-                fields = dict(w.split("=", 1) for w in line.split()[2:] if "=" in w)
-                self.channel = fields["channel"]
-                return
-        self.close()
-        raise RuntimeError("the emulated bench did not start (python -m slave_emulators)")
-
-    def command(self, line: str) -> str:
-        """Send one fault-injection command; return the bench's reply line."""
-        assert self.proc.stdin is not None and self.proc.stdout is not None
-        self.proc.stdin.write(line + "\n")
-        self.proc.stdin.flush()
-        return self.proc.stdout.readline().strip()
-
-    def join(self) -> can.BusABC:
-        """A new marmsim bus joined to the bench's hub."""
-        return can.Bus(interface="marmsim", channel=self.channel, fd=True, reconnect=False)
-
-    def close(self) -> None:
-        """Stop the bench process."""
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        for stream in (self.proc.stdin, self.proc.stdout):
-            if stream is not None:
-                with contextlib.suppress(OSError):
-                    stream.close()
-
-    def __enter__(self) -> BenchProcess:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def _percentiles(values: list[float]) -> dict[str, float]:
@@ -495,12 +431,12 @@ def run(results: dict[str, Any]) -> None:
     # is opened, so that the bus's and the master's threads inherit it; the cyclic thread
     # runs above them. The bench process is started as is.
     results["master.process_fifo"] = try_realtime_scheduling(10)
-    with BenchProcess() as bench:
+    with SimProcess(CONFIG) as bench:
         rt_config = dataclasses.replace(
             config, bus=dataclasses.replace(config.bus, interface="marmsim",
                                             channel=bench.channel))
         print(f"   realtime: bench in its own process, marmsim {bench.channel}", flush=True)
-        bus = bench.join()
+        bus = bench.join(reconnect=False)
         try:
             with Master(rt_config, bus) as master:
                 time.sleep(0.3)
@@ -567,7 +503,7 @@ def run(results: dict[str, Any]) -> None:
             bus.shutdown()
 
         print("   baseline (canopen PDO variable API), maximum sustained rate:", flush=True)
-        bus = bench.join()
+        bus = bench.join(reconnect=False)
         try:
             network = make_baseline_network(bus, config)
             try:
@@ -589,11 +525,11 @@ def run(results: dict[str, Any]) -> None:
 
     print("   the same two searches against a lean responder (23 canned TPDOs per SYNC, "
           "in its own process): the masters' own capacity", flush=True)
-    with BenchProcess(argv=["-m", "bench.bench_master", "--responder"]) as lean:
+    with SimProcess(CONFIG, module="bench.bench_master", extra_args=["--responder"]) as lean:
         lean_config = dataclasses.replace(
             config, bus=dataclasses.replace(config.bus, interface="marmsim",
                                             channel=lean.channel))
-        bus = lean.join()
+        bus = lean.join(reconnect=False)
         try:
             with Master(lean_config, bus) as master:
 
@@ -603,7 +539,7 @@ def run(results: dict[str, Any]) -> None:
                 lean_ours, _, _ = max_rate(ours_lean, LEAN_RATES)
         finally:
             bus.shutdown()
-        bus = lean.join()
+        bus = lean.join(reconnect=False)
         try:
             network = make_baseline_network(bus, config)
             try:

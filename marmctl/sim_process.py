@@ -8,7 +8,9 @@ and the fault-injection lines on stdin — so marmctl never imports the emulator
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import math
 import os
 import queue
 import re
@@ -16,8 +18,12 @@ import signal
 import subprocess
 import sys
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
+from typing import Any
+
+import can
 
 from marmctl.errors import MarmError
 
@@ -35,6 +41,11 @@ class SimProcess:
     :param port: marmsim hub TCP port on 127.0.0.1 (0 = pick a free one).
     :param state_dir: where the emulated nodes store parameters.
     :param startup_timeout_s: how long to wait for the ready line.
+    :param module: the module run with ``python -m`` (another program that prints the
+        same ready line, e.g. a benchmark's lean responder).
+    :param extra_args: more arguments for it.
+    :param fifo_priority: start the child under SCHED_FIFO at this priority when the OS
+        allows it (its threads inherit it), silently as is otherwise.
     """
 
     def __init__(
@@ -43,26 +54,43 @@ class SimProcess:
         port: int = 0,
         state_dir: Path | None = None,
         startup_timeout_s: float = 30.0,
+        module: str = "slave_emulators",
+        extra_args: Sequence[str] = (),
+        fifo_priority: int | None = None,
     ) -> None:
         self.config_path = config_path
         self.port = port
         self.state_dir = state_dir
         self.startup_timeout_s = startup_timeout_s
+        self.module = module
+        self.extra_args = tuple(extra_args)
+        self.fifo_priority = fifo_priority
         self.channel = ""
         self._proc: subprocess.Popen[str] | None = None
         self._lines: queue.Queue[str] = queue.Queue()
         self._reader: threading.Thread | None = None
+        # the child's stderr is drained all the time (a full pipe would stall it); the
+        # tail is kept for the error messages
+        self._stderr: collections.deque[str] = collections.deque(maxlen=100)
+        self._stderr_reader: threading.Thread | None = None
 
     def start(self) -> SimProcess:
         """Start the child and wait until every emulated node has booted.
 
         :raises SimulatorError: the process exited or stayed silent.
         """
-        cmd = [sys.executable, "-m", "slave_emulators", "--port", str(self.port)]
+        cmd = [sys.executable, "-m", self.module, "--port", str(self.port)]
         if self.config_path is not None:
             cmd += ["--config", str(self.config_path)]
         if self.state_dir is not None:
             cmd += ["--state-dir", str(self.state_dir)]
+        cmd += self.extra_args
+        priority = self.fifo_priority
+
+        def realtime() -> None:  # in the child, before exec
+            with contextlib.suppress(AttributeError, OSError):
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority or 1))
+
         self._proc = subprocess.Popen(
             cmd,
             stdin=subprocess.PIPE,
@@ -71,9 +99,12 @@ class SimProcess:
             text=True,
             bufsize=1,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            preexec_fn=realtime if priority is not None else None,
         )
         self._reader = threading.Thread(target=self._read_stdout, daemon=True)
         self._reader.start()
+        self._stderr_reader = threading.Thread(target=self._read_stderr, daemon=True)
+        self._stderr_reader.start()
         while True:
             try:
                 line = self._lines.get(timeout=self.startup_timeout_s)
@@ -97,13 +128,40 @@ class SimProcess:
             self._lines.put(line.rstrip("\n"))
         self._lines.put("")
 
+    def _read_stderr(self) -> None:
+        assert self._proc is not None and self._proc.stderr is not None
+        with contextlib.suppress(ValueError, OSError):  # closed by stop()
+            for line in self._proc.stderr:
+                self._stderr.append(line.rstrip("\n"))
+
     def _stderr_tail(self) -> str:
-        if self._proc is None or self._proc.stderr is None:
-            return "no output"
-        with contextlib.suppress(Exception):
-            self._proc.wait(timeout=2)
-            return (self._proc.stderr.read() or "").strip()[-2000:] or "no output"
-        return "no output"
+        if self._proc is not None:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self._proc.wait(timeout=2)
+        if self._stderr_reader is not None:
+            self._stderr_reader.join(2.0)
+        return "\n".join(self._stderr).strip()[-2000:] or "no output"
+
+    @property
+    def pid(self) -> int | None:
+        """The child's process id (None when not running)."""
+        return None if self._proc is None else self._proc.pid
+
+    def cpu_s(self) -> float:
+        """CPU time the child has used so far, user + system (Linux; NaN elsewhere)."""
+        if self._proc is None:
+            return math.nan
+        try:
+            stat = Path(f"/proc/{self._proc.pid}/stat").read_text()
+        except OSError:
+            return math.nan
+        fields = stat.rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+    def join(self, **kwargs: Any) -> can.BusABC:
+        """A new python-can bus joined to the simulator's hub (``kwargs`` override
+        :attr:`bus_kwargs`, e.g. ``reconnect=False``)."""
+        return can.Bus(**{**self.bus_kwargs, **kwargs})
 
     @property
     def bus_kwargs(self) -> dict[str, object]:

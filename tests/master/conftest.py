@@ -7,10 +7,12 @@ from collections.abc import Iterator
 
 import can
 import pytest
-from master_helpers import CONFIG_PATH, RealtimeBench, Rig, Sniffer
+from master_helpers import CONFIG_PATH, Rig, Sniffer
+from master_helpers import realtime_bench as start_realtime_bench
 
 from marmctl.config import RobotConfig, load_robot_config
 from marmctl.master import Master
+from marmctl.sim_process import SimProcess
 
 
 @pytest.fixture(scope="session")
@@ -52,9 +54,9 @@ def sniffer(channel: str) -> Iterator[Sniffer]:
 
 
 @pytest.fixture
-def realtime_bench() -> Iterator[RealtimeBench]:
-    bench = RealtimeBench()
+def realtime_bench() -> Iterator[SimProcess]:
+    bench = start_realtime_bench()
     try:
         yield bench
     finally:
-        bench.close()
+        bench.stop()

@@ -11,6 +11,7 @@ from pathlib import Path
 import can
 
 from marmctl.master import Master
+from marmctl.sim_process import SimProcess
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG_PATH = ROOT / "configs" / "marm.yaml"
@@ -74,51 +75,9 @@ class RawResponder:
         self.bus.shutdown()
 
 
-class RealtimeBench:
-    """The emulated bench in its own process (``python -m slave_emulators --port 0``) on a
-    marmsim hub; :meth:`command` injects faults through its stdin."""
+def realtime_bench() -> SimProcess:
+    """The emulated bench in its own process (``python -m slave_emulators``) on a marmsim
+    hub, started; :meth:`SimProcess.inject` injects faults through its stdin."""
+    return SimProcess(CONFIG_PATH).start()
 
-    def __init__(self, timeout_s: float = 30.0) -> None:
-        import subprocess
-        import sys
-        import time
 
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "slave_emulators", "--config", str(CONFIG_PATH),
-             "--port", "0"],
-            cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL, text=True, bufsize=1,
-        )
-        self.channel = ""
-        assert self.proc.stdout is not None
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            line = self.proc.stdout.readline()
-            if not line:
-                break
-            if line.startswith("marmsim ready:"):
-                fields = dict(w.split("=", 1) for w in line.split()[2:] if "=" in w)
-                self.channel = fields["channel"]
-                return
-        self.close()
-        raise RuntimeError("python -m slave_emulators did not start")
-
-    def command(self, line: str) -> str:
-        assert self.proc.stdin is not None and self.proc.stdout is not None
-        self.proc.stdin.write(line + "\n")
-        self.proc.stdin.flush()
-        return self.proc.stdout.readline().strip()
-
-    def close(self) -> None:
-        import subprocess
-
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        for stream in (self.proc.stdin, self.proc.stdout):
-            if stream is not None:
-                stream.close()

@@ -7,7 +7,6 @@ import threading
 import time
 
 import can
-from master_helpers import RealtimeBench
 
 from marmctl.config import RobotConfig
 from marmctl.master import (
@@ -18,10 +17,11 @@ from marmctl.master import (
     drive_state,
     open_bus,
 )
+from marmctl.sim_process import SimProcess
 
 
 def test_realtime_discovery_heartbeat_and_cyclic(config: RobotConfig,
-                                                 realtime_bench: RealtimeBench) -> None:
+                                                 realtime_bench: SimProcess) -> None:
     rt_config = dataclasses.replace(config, bus=dataclasses.replace(
         config.bus, interface="marmsim", channel=realtime_bench.channel))
     bus = open_bus(rt_config.bus)  # the master opens whatever the config names
@@ -50,11 +50,11 @@ def test_realtime_discovery_heartbeat_and_cyclic(config: RobotConfig,
             master.subscribe_heartbeat(on_event)
             time.sleep(0.15)
             dropped_at = time.monotonic()
-            assert realtime_bench.command("drop_node 25") == "ok drop_node 25"
+            assert realtime_bench.inject("drop_node 25") == "ok drop_node 25"
             assert lost.wait(1.0)
             assert events[0].node_id == 25
             assert events[0].detected_at - dropped_at <= 3 * master.heartbeat_period_s(25)
-            assert realtime_bench.command("restore_node 25") == "ok restore_node 25"
+            assert realtime_bench.inject("restore_node 25") == "ok restore_node 25"
 
             # the realtime cyclic exchange enables the drives of arm 1 over the RPDOs
             cyclic = master.setup_cyclic(period_s=0.002)
