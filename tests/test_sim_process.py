@@ -38,5 +38,5 @@ def test_the_simulator_runs_answers_faults_and_leaves_nothing_behind() -> None:
 
 
 def test_a_program_that_cannot_start_is_reported_with_its_stderr() -> None:
-    with pytest.raises(SimulatorError, match="exited during start-up: .*No module named"):
+    with pytest.raises(SimulatorError, match=r"exited during start-up: .*No module named"):
         SimProcess(module="no_such_module_here", startup_timeout_s=20.0).start()
