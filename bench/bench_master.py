@@ -344,17 +344,11 @@ def make_baseline_network(bus: can.BusABC, config: Any) -> Any:
 # --- a lean responder: the master's capacity without the emulator's cost ----------------
 
 
-def responder_main() -> None:
-    """``python -m bench.bench_master --responder``: a marmsim hub plus one participant that
-    answers every SYNC with the 23 TPDOs of the MARM (EDS-default contents, one batch) and
-    ignores everything else. Not an emulator: a load generator whose own cost is small, to
-    measure how fast each master path can go when the nodes are not the bottleneck."""
-    from marmctl.config import load_robot_config
+def canned_tpdos(config: Any) -> list[can.Message]:
+    """The 23 TPDOs of the MARM with their EDS-default contents (one SYNC's answer)."""
     from marmctl.master.od import load_eds
     from marmctl.master.pdo import PdoDirection, compile_default_pdo
-    from slave_emulators.marmsim import Hub
 
-    config = load_robot_config(CONFIG)
     frames = []
     for node in config.nodes:
         codec = compile_default_pdo(load_eds(node.eds_path), node.node_id, PdoDirection.TPDO)
@@ -362,6 +356,41 @@ def responder_main() -> None:
         frames.append(can.Message(arbitration_id=codec.cob_id,
                                   data=codec.pack(*codec.defaults()), is_extended_id=False,
                                   is_fd=True, bitrate_switch=True))
+    return frames
+
+
+@contextlib.contextmanager
+def inprocess_responder(config: Any) -> Any:
+    """The lean responder in this process on a ``marmlocal`` channel, answering in the
+    sender's thread (``attach_receiver``): no transport latency at all, so a maximum rate
+    is the master path's own capacity. Yields the channel name."""
+    channel = f"bench-lean-{uuid.uuid4().hex[:8]}"
+    bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
+    frames = canned_tpdos(config)
+    sync = config.bus.sync_cob_id
+    send_batch = bus.send_batch  # type: ignore[attr-defined]
+
+    def answer(msg: can.Message) -> None:
+        if msg.arbitration_id == sync:
+            send_batch(frames)
+
+    bus.attach_receiver(answer)  # type: ignore[attr-defined]
+    try:
+        yield channel
+    finally:
+        bus.shutdown()
+
+
+def responder_main() -> None:
+    """``python -m bench.bench_master --responder``: a marmsim hub plus one participant that
+    answers every SYNC with the 23 TPDOs of the MARM (EDS-default contents, one batch) and
+    ignores everything else. Not an emulator: a load generator whose own cost is small, to
+    measure how fast each master path can go when the nodes are not the bottleneck."""
+    from marmctl.config import load_robot_config
+    from slave_emulators.marmsim import Hub
+
+    config = load_robot_config(CONFIG)
+    frames = canned_tpdos(config)
     hub = Hub(host="127.0.0.1", port=0)
     hub.start()
     bus = hub.local_bus()
@@ -556,6 +585,39 @@ def run(results: dict[str, Any]) -> None:
     results["ours.vs_baseline_lean"] = lean_ours / lean_base if lean_base else float("inf")
     print(f"   lean responder, max sustained rate (0 missed): ours {lean_ours:.0f} Hz, "
           f"baseline {lean_base:.0f} Hz ({results['ours.vs_baseline_lean']:.1f}×)", flush=True)
+
+    print("   and against the lean responder in this process (marmlocal, answering in the "
+          "sender's thread: no transport latency)", flush=True)
+    with inprocess_responder(config) as channel:
+        local_config = dataclasses.replace(
+            config, bus=dataclasses.replace(config.bus, interface="marmlocal",
+                                            channel=channel))
+        bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
+        try:
+            with Master(local_config, bus) as master:
+                local_ours, _, _ = max_rate(
+                    lambda r: run_ours(master, r, RATE_SECONDS, setup_sdo=False), LEAN_RATES)
+        finally:
+            bus.shutdown()
+        bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
+        try:
+            network = make_baseline_network(bus, config)
+            try:
+                local_base, _, _ = max_rate(
+                    lambda r: run_baseline(bus, config, r, RATE_SECONDS, network),
+                    BASELINE_RATES)
+            finally:
+                network.disconnect()
+        finally:
+            with contextlib.suppress(Exception):
+                bus.shutdown()
+    results["ours.max_rate_inprocess_hz"] = local_ours
+    results["baseline.max_rate_inprocess_hz"] = local_base
+    results["ours.vs_baseline_inprocess"] = (local_ours / local_base if local_base
+                                             else float("inf"))
+    print(f"   in-process lean responder, max sustained rate (0 missed): ours "
+          f"{local_ours:.0f} Hz, baseline {local_base:.0f} Hz "
+          f"({results['ours.vs_baseline_inprocess']:.1f}×)", flush=True)
 
     # lockstep in this process: back to normal scheduling (the in-process bench's threads
     # would inherit FIFO, which only adds scheduling overhead to a run-as-fast-as-possible)

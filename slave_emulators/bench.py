@@ -10,6 +10,9 @@ on the ``virtual`` interface). Threads:
 * **receive** - the only reader of the bus (optionally SCHED_FIFO); dispatches by
   COB-ID: 0x000 NMT, the SYNC COB-ID, 0x600 + id SDO requests, the RPDO COB-IDs of the
   nodes (re-routed whenever a node recompiles its PDOs). Everything else is ignored.
+  In lockstep on a bus that can deliver frames directly (``attach_receiver``: the
+  in-process ``marmlocal`` bus) there is no receive thread: the sender's thread runs the
+  same dispatch, so a master's SYNC returns with the TPDOs queued and the physics stepped.
 * **timer** - heartbeats by wall clock (both modes) and the SDO transfer timeout.
 * **physics** (realtime mode only) - advances the physics with wall-clock time.
 
@@ -202,6 +205,7 @@ class Bench:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._started = False
+        self._direct = False  # frames delivered by the bus in the sender's thread
         self._last_sync: float | None = None
         self._sync_interval = math.inf  # running mean of the SYNC period (realtime)
         # realtime stepping (monotonic times): the last step, the last one a SYNC drove
@@ -251,7 +255,16 @@ class Bench:
             return self
         self._started = True
         self._stop.clear()
-        self._spawn(self._receive_loop, "bench-rx")
+        # lockstep on an in-process bus that can deliver directly (marmlocal): the frames
+        # are handled in the sender's thread, so a SYNC returns with the TPDOs queued and
+        # the physics stepped: no thread hop per frame, the lockstep runs at CPU speed
+        attach = getattr(self.bus, "attach_receiver", None) if self.mode == "lockstep" \
+            else None
+        self._direct = callable(attach)
+        if attach is not None and self._direct:
+            attach(self._handle)
+        else:
+            self._spawn(self._receive_loop, "bench-rx")
         with self.lock, self.physics_lock:
             for node in self._slaves:
                 node.boot()
@@ -265,6 +278,9 @@ class Bench:
         if not self._started:
             return
         self._stop.set()
+        if self._direct:
+            self.bus.attach_receiver(None)  # type: ignore[attr-defined]
+            self._direct = False
         for thread in self._threads:
             thread.join(timeout)
         self._threads.clear()
@@ -314,9 +330,7 @@ class Bench:
         if self._fifo:
             try_realtime_priority(RECEIVE_PRIORITY)
         bus = self.bus
-        sync_cob = self.topology.sync_cob_id
-        nodes = self.nodes
-        counters = self.counters
+        handle = self._handle
         while not self._stop.is_set():
             try:
                 message = bus.recv(timeout=0.05)
@@ -325,31 +339,36 @@ class Bench:
                     return
                 time.sleep(0.01)
                 continue
-            if message is None:
-                continue
-            if message.is_error_frame or message.is_remote_frame or message.is_extended_id:
-                continue
-            counters.frames_received += 1
-            cob = message.arbitration_id
-            try:
-                if cob == sync_cob:
-                    self._on_sync()
-                elif cob == 0x000:
-                    self._on_nmt(bytes(message.data))
-                elif 0x600 < cob < 0x680:
-                    node = nodes.get(cob - 0x600)
-                    if node is not None:
-                        counters.sdo_requests += 1
-                        with self.lock:
-                            node.on_sdo(bytes(message.data))
-                else:
-                    target = self._rpdo_routes.get(cob)
-                    if target is not None:
-                        counters.rpdos_received += 1
-                        with self.lock:
-                            target.on_rpdo(cob, bytes(message.data))
-            except Exception:  # a bad frame must not kill the bench
-                LOG.exception("bench: error handling frame 0x%03X", cob)
+            if message is not None:
+                handle(message)
+
+    def _handle(self, message: can.Message) -> None:
+        """One received frame (the receive thread's, or the sender's thread when the bus
+        delivers directly: see :meth:`start`)."""
+        if message.is_error_frame or message.is_remote_frame or message.is_extended_id:
+            return
+        counters = self.counters
+        counters.frames_received += 1
+        cob = message.arbitration_id
+        try:
+            if cob == self.topology.sync_cob_id:
+                self._on_sync()
+            elif cob == 0x000:
+                self._on_nmt(bytes(message.data))
+            elif 0x600 < cob < 0x680:
+                node = self.nodes.get(cob - 0x600)
+                if node is not None:
+                    counters.sdo_requests += 1
+                    with self.lock:
+                        node.on_sdo(bytes(message.data))
+            else:
+                target = self._rpdo_routes.get(cob)
+                if target is not None:
+                    counters.rpdos_received += 1
+                    with self.lock:
+                        target.on_rpdo(cob, bytes(message.data))
+        except Exception:  # a bad frame must not kill the bench
+            LOG.exception("bench: error handling frame 0x%03X", cob)
 
     def _on_nmt(self, data: bytes) -> None:
         if len(data) < 2:

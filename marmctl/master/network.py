@@ -204,6 +204,10 @@ class MasterNetwork(canopen.Network):
                 self._parked.set()
                 while self._pause_request.is_set() and self._running.is_set():
                     self._resume.wait(0.1)
+                    # a new pause may have come before this thread woke from the resume
+                    # (resume_rx cleared the flag): it is still parked, say so again
+                    if self._pause_request.is_set():
+                        self._parked.set()
                 self._parked.clear()
                 continue
             try:

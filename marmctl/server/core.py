@@ -146,7 +146,6 @@ _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _TIMESPEC = struct.Struct("@qq")
 _ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size)
 _RECV_TIMEOUT_S = 0.05
-_RESTART_PAUSE_S = 0.03
 _RX_FIFO_PRIORITY = 40
 _SIM_FIFO_PRIORITY = 30
 #: cycle-period deviations kept for the jitter figure (16 s at 500 Hz)
@@ -533,10 +532,6 @@ class MarmServer:
         self.watchdog.period_s = period_s
         if abs(cyclic.period_s - period_s) > 1e-9:
             cyclic.stop()
-            # let the master's receiver thread leave its park before the loop parks it
-            # again: a pause right after the resume can miss it and leave the bus unread
-            # for the pause timeout (1 s)
-            time.sleep(_RESTART_PAUSE_S)
             cyclic.period_s = period_s
             self._last_sync = None
             self._jitter_n = 0

@@ -16,6 +16,10 @@ lockstep simulation spends most of its bus time on:
   receiver (the master's SYNC + RPDOs, the emulator's TPDOs), so a receiver does not
   wake up once per frame while the sender still holds the GIL.
 
+* ``attach_receiver(handler)`` makes a bus deliver by calling ``handler(msg)`` in the
+  sender's thread instead of queueing (what the lockstep emulator does: no thread hop at
+  all, a SYNC returns once the emulator has answered it).
+
 Queues are unbounded by default, as ``virtual``'s: a lockstep simulation must never
 lose a frame. With ``rx_queue_size`` the oldest frames are dropped (and counted in
 :attr:`LocalBus.dropped`) when a receiver falls behind.
@@ -26,7 +30,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import can
@@ -65,6 +69,7 @@ class LocalBus(can.BusABC):
             maxlen=rx_queue_size or None)
         self._cond = threading.Condition(threading.Lock())
         self._open = True
+        self._handler: Callable[[can.Message], None] | None = None
         #: frames dropped because the receive queue was full (``rx_queue_size``)
         self.dropped = 0
         with _channels_lock:
@@ -92,7 +97,20 @@ class LocalBus(can.BusABC):
                 return queue.popleft(), False
         return None, False
 
+    def attach_receiver(self, handler: Callable[[can.Message], None] | None) -> None:
+        """Deliver this bus's frames by calling ``handler(msg)`` in the sender's thread
+        (after the filters) instead of queueing them for :meth:`recv`; ``None`` goes back
+        to the queue. The handler must not block: the sender waits for it."""
+        self._check_open()
+        self._handler = handler
+
     def _deliver(self, frames: list[can.Message]) -> None:
+        handler = self._handler
+        if handler is not None:
+            for frame in frames:
+                if self._matches_filters(frame):
+                    handler(frame)
+            return
         queue = self._queue
         with self._cond:
             if queue.maxlen is not None:

@@ -152,7 +152,10 @@ def test_realtime_loop_on_virtual_bus(rig: Rig) -> None:
         with pytest.raises(MasterError, match="running"):
             cyclic.step()
         first = cyclic.wait_image(0, 1.0)
-        time.sleep(0.3)
+        # a loaded machine slows the loop down (skipped slots), it does not stop it
+        deadline = time.monotonic() + 10.0
+        while cyclic.stats.cycles < first.cycle + 70 and time.monotonic() < deadline:
+            time.sleep(0.05)
         last = cyclic.wait_image(first.cycle, 1.0)
         assert last.cycle > first.cycle + 30
     finally:
