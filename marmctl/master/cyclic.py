@@ -422,17 +422,21 @@ class CyclicExchange:
         monotonic = time.monotonic
         dispatch = self.network.dispatch
         while done is None or not done.is_set():
-            remaining = end - monotonic()
-            if remaining <= 0:
-                return
+            # past the end, still take what is already queued (a master thread that was
+            # preempted must not count frames that came in time as missing)
+            remaining = max(0.0, end - monotonic())
             try:
                 msg = receive(remaining)
             except (can.CanError, OSError, ValueError) as exc:
                 self.stats.last_error = f"receive: {exc}"
-                time.sleep(max(0.0, min(remaining, 0.001)))
+                if remaining <= 0.0:
+                    return
+                time.sleep(min(remaining, 0.001))
                 continue
             if msg is not None:
                 dispatch(msg)
+            elif remaining <= 0.0:
+                return
 
     def _cycle(self, tpdo_timeout: float,
                receive: Callable[[float], can.Message | None] | None = None,

@@ -164,3 +164,36 @@ def test_realtime_loop_on_virtual_bus(rig: Rig) -> None:
     assert cyclic.stats.cycles >= 60
     jitter = cyclic.sync_jitter_us()
     assert jitter["n"] > 50
+
+
+def test_tpdos_queued_in_time_count_even_when_the_master_looks_late(config) -> None:
+    """On marmlocal the lockstep bench answers a SYNC before the send returns: with a TPDO
+    timeout of 0 the master looks only after its deadline, and must still take the TPDOs
+    already queued instead of counting every node as missing. (The same holds for a
+    master thread preempted past the TPDO deadline.) Also: the marmlocal lockstep rig
+    itself - discovery, NMT, cyclic exchange - works like the virtual one."""
+    import uuid
+
+    import can
+    from master_helpers import CONFIG_PATH
+
+    from marmctl.master import Master
+    from slave_emulators.bench import Bench
+
+    channel = f"master-local-{uuid.uuid4().hex[:8]}"
+    bench_bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
+    master_bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
+    try:
+        with Bench(CONFIG_PATH, bench_bus, mode="lockstep"), \
+                Master(config, master_bus, sdo_timeout_s=0.3) as master:
+            assert len(master.discover(scan_unconfigured=False).found) == 23
+            cyclic = master.setup_cyclic()
+            master.start_operational()
+            cyclic.run_lockstep(3)
+            cyclic.reset_stats()
+            image = cyclic.run_lockstep(20, timeout_s=0.0)
+            assert image.missing == ()
+            assert cyclic.stats.cycles == 20 and cyclic.stats.incomplete_cycles == 0
+    finally:
+        master_bus.shutdown()
+        bench_bus.shutdown()
