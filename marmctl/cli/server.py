@@ -4,6 +4,7 @@ robot in one process with ``--sim``)."""
 from __future__ import annotations
 
 import dataclasses
+import gc
 import logging
 import signal
 import sys
@@ -125,6 +126,9 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         srv.start()
+        # the long-lived heap (EDS dictionaries, the model, compiled codecs) leaves the
+        # collector's scans: a full collection of it pauses every thread for milliseconds
+        gc.freeze()
         host, bound = srv.address
         what = f"sim: {len(srv.present)} nodes" if sim else (
             f"bus {config.bus.interface}:{config.bus.channel}: {len(srv.present)} nodes")
