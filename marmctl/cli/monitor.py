@@ -41,7 +41,8 @@ if TYPE_CHECKING:
     from marmctl.client.client import Telemetry
     from marmctl.protocol.session import StatusReceived, TelemetryReceived
 
-__all__ = ["MonitorFeed", "Snapshot", "monitor", "render_frame"]
+__all__ = ["MOTOR_COLUMNS", "MonitorFeed", "Snapshot", "link_summary", "monitor", "motor_cells",
+           "render_frame", "sensor_tables"]
 
 _RATE_WINDOW_S = 1.0  #: the reference rate is measured over this much server uptime
 
@@ -159,37 +160,49 @@ def fault_names(bits: int) -> str:
     return "|".join(str(f.name) for f in FaultBits if bits & f)
 
 
+#: The per-joint columns after ``id`` (and ``name`` when names are known).
+MOTOR_COLUMNS = ("CiA 402", "mode", "pos rad", "vel rad/s", "torque Nm", "T motor °C",
+                 "brake", "faults")
+
+
+def motor_cells(r: Any) -> tuple[Text | str, ...]:
+    """The :data:`MOTOR_COLUMNS` cells of one MOTOR_STATUS record, styled: the CiA 402
+    state and the brake in colour, fault bits as ``0xHHHH NAME|NAME`` on red."""
+    state = _enum_name(Cia402State, int(r["cia402_state"]))
+    state_style = _STATE_STYLE.get(Cia402State[state], "") if \
+        state in Cia402State.__members__ else "red"
+    brake_v = int(r["brake_status"]) & 0b11
+    bits = int(r["fault_bits"])
+    faults = Text(f"0x{bits:04X} {fault_names(bits)}", style="bold white on red") if \
+        bits else Text("—", style="dim")
+    return (Text(state, style=state_style),
+            _enum_name(ControlMode, int(r["control_mode"])),
+            _num(r["link_position_rad"], "{:+.4f}"), _num(r["link_velocity_rad_s"]),
+            _num(r["torque_Nm"], "{:+.2f}"), _num(r["motor_temperature_degC"], "{:.1f}"),
+            Text(BrakeStatus(brake_v).name, style=_BRAKE_STYLE[BrakeStatus(brake_v)]),
+            faults)
+
+
 def _motors_table(snap: Snapshot) -> RenderableType:
     t = snap.motors
     table = Table(title="joints" + (f" (cycle {t.cycle})" if t is not None else ""),
                   title_justify="left")
     names = dict(snap.names)
-    for col in ("id", *(("name",) if names else ()), "CiA 402", "mode", "pos rad",
-                "vel rad/s", "torque Nm", "T motor °C", "brake", "faults"):
+    for col in ("id", *(("name",) if names else ()), *MOTOR_COLUMNS):
         table.add_column(col, justify="right" if col in _NUMERIC else "left")
     if t is None:
         table.add_row("—", "no telemetry yet", *[""] * (8 if names else 7))
         return table
     for r in t.records:
         mid = int(r["motor_id"])
-        state = _enum_name(Cia402State, int(r["cia402_state"]))
-        state_style = _STATE_STYLE.get(Cia402State[state], "") if \
-            state in Cia402State.__members__ else "red"
-        brake_v = int(r["brake_status"]) & 0b11
         bits = int(r["fault_bits"])
-        faults = Text(f"0x{bits:04X} {fault_names(bits)}", style="bold white on red") if \
-            bits else Text("—", style="dim")
-        table.add_row(
-            str(mid), *((names.get(mid, ""),) if names else ()), Text(state, style=state_style),
-            _enum_name(ControlMode, int(r["control_mode"])),
-            _num(r["link_position_rad"], "{:+.4f}"), _num(r["link_velocity_rad_s"]),
-            _num(r["torque_Nm"], "{:+.2f}"), _num(r["motor_temperature_degC"], "{:.1f}"),
-            Text(BrakeStatus(brake_v).name, style=_BRAKE_STYLE[BrakeStatus(brake_v)]),
-            faults, style="on grey15" if bits else "")
+        table.add_row(str(mid), *((names.get(mid, ""),) if names else ()), *motor_cells(r),
+                      style="on grey15" if bits else "")
     return table
 
 
-def _sensors(snap: Snapshot) -> list[RenderableType]:
+def sensor_tables(snap: Snapshot) -> list[RenderableType]:
+    """The FT6, IMU and power-board tables of a snapshot (those with data)."""
     out: list[RenderableType] = []
     if snap.ft6 is not None and len(snap.ft6.records):
         ft = Table(title="FT6 wrenches", title_justify="left")
@@ -233,7 +246,8 @@ def _sensors(snap: Snapshot) -> list[RenderableType]:
     return out
 
 
-def _link(snap: Snapshot) -> RenderableType:
+def link_summary(snap: Snapshot) -> Text:
+    """Server state, reference rate and rolling mean, telemetry gaps and RTT."""
     st = snap.status
     line = Text()
     if st is None:
@@ -264,7 +278,7 @@ def _link(snap: Snapshot) -> RenderableType:
 
 def render_frame(snapshot: Snapshot) -> RenderableType:
     """One frame of the monitor (pure: depends on ``snapshot`` only)."""
-    return Group(_link(snapshot), _motors_table(snapshot), *_sensors(snapshot))
+    return Group(link_summary(snapshot), _motors_table(snapshot), *sensor_tables(snapshot))
 
 
 def snapshot_document(snap: Snapshot) -> dict[str, Any]:
