@@ -11,6 +11,7 @@ import click
 
 from marmctl.cli.chaos import chaos
 from marmctl.cli.context import DEFAULT_PORT, CliContext
+from marmctl.cli.gui import gui
 from marmctl.cli.link import ping, status
 from marmctl.cli.monitor import monitor
 from marmctl.cli.motion import brakes, leds, motors, move
@@ -92,6 +93,7 @@ cli.add_command(move)
 cli.add_command(shell)
 cli.add_command(record)
 cli.add_command(monitor)
+cli.add_command(gui)
 cli.add_command(plot)
 cli.add_command(chaos)
 cli.add_command(run)

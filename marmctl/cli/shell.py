@@ -44,7 +44,7 @@ if TYPE_CHECKING:
     from marmctl.client import MarmClient
 
 #: Commands that make no sense inside the shell.
-NOT_IN_SHELL = frozenset({"shell", "server", "sim", "chaos"})
+NOT_IN_SHELL = frozenset({"shell", "server", "sim", "chaos", "gui"})
 BUILTINS = ("help", "exit", "quit", "reconnect")
 DEFAULT_HISTORY = Path("~/.marmctl_history")
 _PROMPT_STATES = {"SLAVES_MAPPED": "SLAVES_DESCRIBED", "IDLE": "DISCONNECTED"}
