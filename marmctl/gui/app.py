@@ -122,10 +122,12 @@ class MarmGui(App[None]):
     def on_mount(self) -> None:
         """Start the redraw timer."""
         c = self.model.client
-        self.call_after_refresh(self.say, "info", f"connected to {self.server or f'{c.host}:{c.port}'} as "
-                         f"{c.role.name.lower()} (period {c.period_s * 1e3:.2f} ms); "
-                         "F1-F3 switch pages, Ctrl+Q quits (references stopped, brakes "
-                                         "engaged, controllers stopped)")
+        where = self.server or f"{c.host}:{c.port}"
+        # after the first layout: the message area then wraps at its real width
+        self.call_after_refresh(
+            self.say, "info", f"connected to {where} as {c.role.name.lower()} (period "
+            f"{c.period_s * 1e3:.2f} ms); F1-F3 switch pages, Ctrl+Q quits (references "
+            "stopped, brakes engaged, controllers stopped)")
         self.set_interval(self.refresh_s, self.tick)
         self.tick()
 

@@ -27,9 +27,13 @@ and ``on_error`` is called once from the thread.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import math
+import sys
 import threading
-from collections.abc import Callable, Iterable, Mapping
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -43,6 +47,8 @@ __all__ = ["DEFAULT_ACCEL_RAD_S2", "DEFAULT_SPEED_RAD_S", "JointTracker", "Refer
 DEFAULT_SPEED_RAD_S = 0.5  #: default speed limit of a GUI move
 DEFAULT_ACCEL_RAD_S2 = 2.0  #: default acceleration limit of a GUI move
 _ARRIVED_RAD = 1e-9
+_SWITCH_INTERVAL_S = 0.0005  #: the interpreter switches threads at least this often
+_NO_FULL_COLLECTION = 1_000_000  #: gen-2 threshold while streaming (never reached)
 
 
 @dataclass
@@ -155,6 +161,7 @@ class ReferenceStreamer:
         self.trackers = {i: JointTracker(found[i][0]) for i in self.ids}
         self._thread: threading.Thread | None = None
         self.late_ticks = 0
+        self.max_gap_s = 0.0  #: the longest time between two sends (a stall shows here)
 
     # -- control (any thread) ---------------------------------------------------------
 
@@ -225,6 +232,10 @@ class ReferenceStreamer:
     # -- the thread -------------------------------------------------------------------
 
     def _run(self) -> None:
+        with _realtime():
+            self._stream()
+
+    def _stream(self) -> None:
         from marmctl.cli.motion import _max_lag_periods
         from marmctl.client import Rate
         from marmctl.protocol.messages import BrakeStatus
@@ -234,6 +245,7 @@ class ReferenceStreamer:
         window = status.ref_window if status is not None and status.ref_window else 100
         rate = Rate(period, max_lag_periods=_max_lag_periods(period, window))
         released = int(BrakeStatus.RELEASED)
+        last = time.monotonic()
         try:
             while not self._stop.is_set():
                 measured = self._measured.read(self.ids)
@@ -247,6 +259,9 @@ class ReferenceStreamer:
                         else:
                             refs[i] = tr.step(period)
                 self.client.feed_motors(refs)
+                now = time.monotonic()
+                self.max_gap_s = max(self.max_gap_s, now - last)
+                last = now
                 self.sent += 1
                 rate.sleep()
         except MarmError as exc:
@@ -256,3 +271,32 @@ class ReferenceStreamer:
         finally:
             self.late_ticks = rate.late
 
+
+
+@contextlib.contextmanager
+def _realtime() -> Iterator[None]:
+    """While the stream runs: SCHED_FIFO for its thread (when allowed), a short switch
+    interval, and no full garbage collection.
+
+    The GUI shares this process: a full collection of textual's heap (hundreds of
+    thousands of objects: cached segments and strips) holds the interpreter lock for
+    200-500 ms on a loaded machine, longer than the server's comm-break threshold. The
+    heap is frozen (``gc.freeze``) and the oldest generation's threshold raised, so
+    only the cheap young collections run; garbage cycles that reach the old generation
+    meanwhile are collected after the stream ends. (``marmctl.apps.runner``'s
+    ``ReferenceStream`` freezes the heap for the same reason.)
+    """
+    from marmctl.apps.runner import realtime_scope
+
+    with realtime_scope():
+        old_switch = sys.getswitchinterval()
+        old_threshold = gc.get_threshold()
+        sys.setswitchinterval(min(old_switch, _SWITCH_INTERVAL_S))
+        gc.freeze()
+        gc.set_threshold(old_threshold[0], old_threshold[1], _NO_FULL_COLLECTION)
+        try:
+            yield
+        finally:
+            gc.set_threshold(*old_threshold)
+            gc.unfreeze()
+            sys.setswitchinterval(old_switch)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
@@ -34,7 +35,7 @@ def test_it_arrives_within_its_limits_without_overshoot(distance: float) -> None
     vs = [0.0, *(v for _, v in trace)]
     assert tr.q == tr.target and tr.v == 0.0 and not tr.moving
     assert max(abs(v) for v in vs) <= 0.5 + 1e-12
-    assert max(abs(b - a) for a, b in zip(vs, vs[1:], strict=False)) <= 2.0 * DT + 1e-12
+    assert max(abs(b - a) for a, b in itertools.pairwise(vs)) <= 2.0 * DT + 1e-12
     lo, hi = sorted((0.1, 0.1 + distance))
     # never beyond the target (by more than the discrete braking's few microradians)
     assert all(lo - 1e-5 <= q <= hi + 1e-5 for q in qs)
@@ -54,7 +55,7 @@ def test_a_new_target_mid_move_keeps_position_and_velocity_continuous() -> None:
     assert abs(q_next - q_mid) <= v_mid * DT + 2.0 * DT * DT + 1e-12
     assert abs(v_next - v_mid) <= 2.0 * DT + 1e-12
     vs = [v for _, v in first + second]
-    assert max(abs(b - a) for a, b in zip(vs, vs[1:], strict=False)) <= 2.0 * DT + 1e-12
+    assert max(abs(b - a) for a, b in itertools.pairwise(vs)) <= 2.0 * DT + 1e-12
     assert tr.q == -0.5 and tr.v == 0.0
 
 
