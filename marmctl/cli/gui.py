@@ -69,4 +69,5 @@ def gui(obj: CliContext, period_ms: float, observer: bool, refresh_ms: float) ->
         try:
             app.run()
         finally:
-            app.shutdown()
+            for line in app.shutdown():
+                obj.progress(f"gui: {line}")

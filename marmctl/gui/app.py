@@ -105,6 +105,7 @@ class MarmGui(App[None]):
         self._action_lock = threading.Lock()
         self._closed = False
         self._redraw_error = ""
+        self.closing: list[str] = []  #: what :meth:`shutdown` did
 
     def compose(self) -> ComposeResult:
         """Status line, the three pages, messages, key bar."""
@@ -263,13 +264,14 @@ class MarmGui(App[None]):
         self.shutdown()
         self.exit()
 
-    def shutdown(self) -> None:
-        """Stop the stream and the collectors (once)."""
-        if self._closed:
-            return
-        self._closed = True
-        for line in self.model.close():
-            self.messages.append(Said("info", line, time.monotonic()))
+    def shutdown(self) -> list[str]:
+        """Stop the stream (LAST_REF) and the collectors (once); what was done."""
+        if not self._closed:
+            self._closed = True
+            self.closing = self.model.close()
+            for line in self.closing:
+                self.messages.append(Said("info", line, time.monotonic()))
+        return self.closing
 
     def on_unmount(self) -> None:
         """Whatever ended the app, stop the stream."""

@@ -205,13 +205,16 @@ class GuiModel:
 
     def _on_safety(self, event: SafetyEventReceived) -> None:
         ev = event.event
-        node = f" node {ev.node_id}" if ev.node_id else ""
         level = "error" if ev.action == SafetyAction.RECOVERY else \
             "info" if ev.cause.name == "RATE_RECOVERED" else "warning"
-        what = "robot stopped (brakes engaged, actuators idle)" if \
-            ev.action == SafetyAction.RECOVERY else ev.action.name.lower().replace("_", " ")
-        self._notices.append(Notice(level, f"safety event {ev.cause.name}{node}: "
-                                           f"{ev.detail or '—'} — {what}"))
+        what = {SafetyAction.RECOVERY: "robot stopped (brakes engaged, actuators idle)",
+                SafetyAction.REFERENCE_DROPPED: "reference dropped"}.get(ev.action,
+                                                                       "reported")
+        detail = ev.detail or "—"
+        if ev.node_id and f"node {ev.node_id}" not in detail:
+            detail = f"node {ev.node_id}: {detail}"
+        self._notices.append(Notice(level, f"safety event {ev.cause.name}: {detail} — "
+                                           f"{what}"))
 
     def _on_stream_error(self, exc: MarmError) -> None:
         self._notices.append(Notice("error", f"reference stream stopped: {exc}"))

@@ -86,12 +86,14 @@ def wait_for(cond: Callable[[], Any], timeout_s: float = 20.0) -> None:
 async def until(pilot: Any, cond: Callable[[], Any], timeout_s: float = 30.0,
                 what: str = "condition") -> None:
     """Let the app run until ``cond()`` is truthy (bounded, generous)."""
+    from textual.css.query import QueryError
+
     end = time.monotonic() + timeout_s
     while True:
         try:
             if cond():
                 return
-        except (LookupError, AttributeError, TypeError):  # not there yet
+        except (LookupError, AttributeError, TypeError, QueryError):  # not there yet
             pass
         if time.monotonic() > end:
             app = pilot.app
