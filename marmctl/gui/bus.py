@@ -142,7 +142,7 @@ class BusPage(Widget):
             tel = telemetry.get(nid)
             age = None if tel is None else now - tel[2]
             faults = _faults(tel[0], tel[1]) if tel is not None else []
-            if s is None:
+            if s is None and desc is not None:
                 nmt = Text("ABSENT", style="bold red")
             elif age is not None and age <= _FRESH_S:
                 nmt = Text("OPERATIONAL", style="green")
@@ -161,9 +161,10 @@ class BusPage(Widget):
             else:
                 for col, cell in zip(_SLAVE_COLUMNS[8:], row[8:], strict=True):
                     table.update_cell(key, col, cell)
-        present = len(found)
-        self.query_one("#slaves-title", Label).update(
-            f"Slaves: {present} of {len(ids)} nodes on the bus")
+        title = f"Slaves: {len(found)} of {len(ids)} nodes on the bus" if desc is not None \
+            else "Slaves: as configured (an observer gets no bus description; NMT state " \
+                 "from the telemetry)"
+        self.query_one("#slaves-title", Label).update(title)
 
     # -- SDO --------------------------------------------------------------------------
 

@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 from gui_kit import JOINT, Recorder, controller, run, said, start_server, until
-from textual.widgets import Input, SelectionList
+from textual.widgets import DataTable, Input, SelectionList
 
 from marmctl.gui.app import MarmGui
 from marmctl.gui.measured import MeasuredPage
@@ -120,6 +120,12 @@ def test_gui_starts_moves_brakes_and_stops_a_joint(sim: Any) -> None:
             await until(pilot, lambda: max(trace.values) - min(trace.values) > 0.2,
                         what="the position plot spans the moves")
             assert JOINT in page.plotted  # started joints are plotted by default
+            table = app.query_one("#joint-table", DataTable)  # Enter on a row: its plots
+            table.focus()
+            table.move_cursor(row=table.get_row_index("11"))
+            await pilot.press("enter")
+            await until(pilot, lambda: app.query_one("#plots-11"), what="plots of 11")
+            assert page.plotted == [JOINT, 11] and not page.auto_plots
 
             # stop the references (LAST_REF), engage the brake, stop the controller
             await pilot.press("f1")
