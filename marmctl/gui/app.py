@@ -44,6 +44,7 @@ from marmctl.gui.reference import ReferencePage
 __all__ = ["ActionDone", "MarmGui"]
 
 _LEVEL_STYLE = {"ok": "green", "info": "", "warning": "yellow", "error": "bold red"}
+_REPEAT_S = 2.0  #: a message repeated within this long is shown once
 
 
 class ActionDone(Message):
@@ -137,7 +138,11 @@ class MarmGui(App[None]):
     def say(self, level: str, text: str) -> None:
         """Add one line to the message area (``ok``, ``info``, ``warning``, ``error``);
         errors and warnings also pop up as a toast."""
-        self.messages.append(Said(level, text, time.monotonic()))
+        now = time.monotonic()
+        last = self.messages[-1] if self.messages else None
+        self.messages.append(Said(level, text, now))
+        if last is not None and last.text == text and now - last.at_s < _REPEAT_S:
+            return  # the same line again (a key held down): shown once
         stamp = time.strftime("%H:%M:%S")
         line = Text(f"{stamp} ", style="dim")
         line.append(text, style=_LEVEL_STYLE.get(level, ""))
@@ -198,6 +203,9 @@ class MarmGui(App[None]):
                 message.fail(message.text)
         except MarmError as exc:
             self.say("error", f"{message.label}: {exc}")
+        except Exception as exc:  # a bug: say it, keep the GUI alive
+            self.say("error", f"{message.label}: internal error: {type(exc).__name__}: "
+                              f"{exc}")
         self.tick()
 
     def action_page(self, page: str) -> None:

@@ -55,11 +55,11 @@ class JointPlots(Horizontal):
         for field, title, unit, fmt in _FIELDS:
             yield Trace(title, unit, fmt=fmt, id=f"trace-{self.joint}-{field}")
 
-    def update_from(self, history: Any) -> None:
-        """Redraw from the model's :class:`~marmctl.gui.model.TelemetryHistory`."""
+    def update_from(self, series: dict[tuple[int, str], list[float]]) -> None:
+        """Redraw from :meth:`~marmctl.gui.model.TelemetryHistory.series_many`."""
         for field, *_ in _FIELDS:
             self.query_one(f"#trace-{self.joint}-{field}", Trace).update_values(
-                history.series(self.joint, field))
+                series.get((self.joint, field), []))
 
 
 class MeasuredPage(Widget):
@@ -131,8 +131,12 @@ class MeasuredPage(Widget):
         self._update_table(snap, model.names)
         if self.auto_plots:
             self._set_plots(sorted(model.client.started_motors)[:_AUTO_PLOTS])
-        for plots in self.query(JointPlots):
-            plots.update_from(model.history)
+        shown = list(self.query(JointPlots))
+        if shown:
+            series = model.history.series_many([p.joint for p in shown],
+                                               [f for f, *_ in _FIELDS])
+            for plots in shown:
+                plots.update_from(series)
         sensors = sensor_tables(snap)
         self.query_one("#sensors", Static).update(Group(*sensors) if sensors else "")
 

@@ -117,13 +117,27 @@ class TelemetryHistory:
 
     def series(self, joint: int, field: str) -> list[float]:
         """The sampled values of one field of one joint, oldest first."""
+        return self.series_many([joint], [field]).get((joint, field), [])
+
+    def series_many(self, joints: Sequence[int], fields: Sequence[str]
+                    ) -> dict[tuple[int, str], list[float]]:
+        """``{(joint, field): values}``, oldest first (one stacked array per field: cheap
+        enough for every redraw)."""
+        import numpy as np
+
         with self._lock:
-            samples = list(self._samples)
-        out: list[float] = []
-        for _, rec in samples:
-            rows = rec[rec["motor_id"] == joint]
-            if len(rows):
-                out.append(float(rows[0][field]))
+            samples = [rec for _, rec in self._samples]
+        if not samples:
+            return {}
+        ids = samples[-1]["motor_id"]
+        same = [r for r in samples if len(r) == len(ids) and np.array_equal(r["motor_id"], ids)]
+        column = {int(m): k for k, m in enumerate(ids)}
+        out: dict[tuple[int, str], list[float]] = {}
+        for field in fields:
+            stacked = np.stack([r[field] for r in same]).astype(float)  # (samples, motors)
+            for j in joints:
+                k = column.get(j)
+                out[(j, field)] = [] if k is None else stacked[:, k].tolist()
         return out
 
 

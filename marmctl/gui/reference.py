@@ -237,7 +237,10 @@ class ReferencePage(Widget):
         if iid.startswith("target-"):
             self._send_typed(int(iid.removeprefix("target-")))
         elif iid == "speed":
-            self._read_speed()
+            try:
+                self._read_speed()
+            except MarmError as exc:
+                _gui(self).say("error", str(exc))
 
     def _read_speed(self) -> None:
         text = self.query_one("#speed", Input).value
@@ -273,6 +276,14 @@ class ReferencePage(Widget):
         joint = int(sid.removeprefix("slider-"))
         if self._target(joint, event.value, quiet=True):
             self.query_one(f"#target-{joint}", Input).value = f"{event.value:+.4f}"
+            return
+        # refused: the slider shows where the joint goes (or is) again
+        streamer = _gui(self).model.streamer
+        targets = streamer.targets() if streamer is not None and streamer.running else {}
+        status = _gui(self).model.client.motor(joint)
+        back = targets.get(joint, status.link_position_rad if status is not None else None)
+        if back is not None:
+            event.slider.set_value(float(back), notify=False)
 
     def _target(self, joint: int, target: float, *, quiet: bool) -> bool:
         """Set a target now (it never waits for the network); False if refused."""

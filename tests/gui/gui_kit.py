@@ -14,7 +14,7 @@ import asyncio
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 from marmctl.client import MarmClient
@@ -62,15 +62,6 @@ def controller(port: int, period_s: float = 0.003) -> MarmClient:
     client.connect()
     client.retrieve_slave_info()
     wait_for(lambda: client.motor_status() is not None and client.motor(JOINT) is not None)
-    return client
-
-
-def observer(port: int) -> MarmClient:
-    """A connected observer: reads the robot back independently of the GUI's client
-    (connect it after the controller: the streams start with the slaves description)."""
-    client = MarmClient("127.0.0.1", port, role="observer", client_name="pytest observer")
-    client.connect()
-    wait_for(lambda: client.motor(JOINT) is not None)
     return client
 
 
@@ -155,11 +146,3 @@ def free_udp_port() -> int:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
-
-def closing(*clients: MarmClient) -> Iterator[None]:
-    """Stop the clients at the end (a generator for contextlib)."""
-    try:
-        yield
-    finally:
-        for c in clients:
-            c.stop_client()
