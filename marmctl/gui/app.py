@@ -125,11 +125,13 @@ class MarmGui(App[None]):
         """Start the redraw timer."""
         c = self.model.client
         where = self.server or f"{c.host}:{c.port}"
-        # after the first layout: the message area then wraps at its real width
+        # after the first layout (the message area knows its width)
         self.call_after_refresh(
-            self.say, "info", f"connected to {where} as {c.role.name.lower()} (period "
-            f"{c.period_s * 1e3:.2f} ms); F1-F3 switch pages, Ctrl+Q quits (references "
-            "stopped, brakes engaged, controllers stopped)")
+            self.say, "info", f"connected to {where} as {c.role.name.lower()}, period "
+            f"{c.period_s * 1e3:.2f} ms")
+        self.call_after_refresh(
+            self.say, "info", "F1-F3: pages · Ctrl+Q: quit (stops references, brakes, "
+            "controllers)")
         self.set_interval(self.refresh_s, self.tick)
         self.tick()
 

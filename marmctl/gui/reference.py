@@ -48,16 +48,17 @@ def _gui(widget: Widget) -> MarmGui:
     return cast("MarmGui", widget.app)
 
 
-class JointRow(Horizontal):
-    """One started joint: name, measured position and brake, slider, target, send."""
+class JointRow(Vertical):
+    """One started joint: name, measured position and brake, target, send; a slider."""
 
     DEFAULT_CSS = """
-    JointRow { height: 1; margin: 0 0 1 0; }
-    JointRow > .name { width: 16; }
-    JointRow > .measured { width: 26; }
-    JointRow > Slider { margin: 0 1; }
-    JointRow > Input { width: 12; }
-    JointRow > Button { width: 8; margin: 0 0 0 1; }
+    JointRow { height: 2; margin: 0 0 1 0; }
+    JointRow > Horizontal { height: 1; }
+    JointRow .name { width: 16; }
+    JointRow .measured { width: 1fr; height: 1; }
+    JointRow Input { width: 12; }
+    JointRow Button { width: 8; margin: 0 0 0 1; }
+    JointRow > Slider { width: 1fr; }
     """
 
     def __init__(self, joint: int, name: str, position: float, low: float,
@@ -70,13 +71,17 @@ class JointRow(Horizontal):
 
     def compose(self) -> ComposeResult:
         """The row's widgets."""
-        yield Label(f"{self.joint} {self.joint_name}", classes="name", markup=False)
-        yield Static("", id=f"measured-{self.joint}", classes="measured")
-        yield Slider(self.low, self.high, self.position, step=0.01,
-                     id=f"slider-{self.joint}")
-        yield Input(f"{self.position:+.4f}", id=f"target-{self.joint}", type="number",
-                    placeholder="rad", compact=True)
-        yield Button("send", id=f"send-{self.joint}", variant="primary", compact=True)
+        with Horizontal():
+            yield Label(f"{self.joint} {self.joint_name}", classes="name", markup=False)
+            yield Static("", id=f"measured-{self.joint}", classes="measured")
+            yield Input(f"{self.position:+.4f}", id=f"target-{self.joint}", type="number",
+                        placeholder="rad", compact=True)
+            yield Button("send", id=f"send-{self.joint}", variant="primary", compact=True)
+        slider = Slider(self.low, self.high, self.position, step=0.01,
+                        id=f"slider-{self.joint}")
+        slider.tooltip = (f"{self.low:+.3f}..{self.high:+.3f} rad; arrows 0.01 rad, "
+                          "shift+arrows 0.1 rad, Home/End, click or drag")
+        yield slider
 
     def show(self, record: Any | None) -> None:
         """Show the joint's latest MOTOR_STATUS record."""
@@ -91,7 +96,7 @@ class JointRow(Horizontal):
             label.update(Text("no telemetry", style="dim"))
             return
         brake = BrakeStatus(int(record["brake_status"]) & 0b11)
-        text = Text(f"{float(record['link_position_rad']):+.4f} rad ")
+        text = Text(f"{float(record['link_position_rad']):+.4f} ")
         text.append(brake.name.lower(), style=_BRAKE_STYLE[brake])
         if int(record["fault_bits"]):
             text.append(" FAULT", style="bold white on red")
@@ -103,7 +108,7 @@ class ReferencePage(Widget):
 
     DEFAULT_CSS = """
     ReferencePage { layout: horizontal; height: 1fr; }
-    ReferencePage #ref-controls { width: 56; height: 1fr; padding: 0 1; }
+    ReferencePage #ref-controls { width: 52; height: 1fr; padding: 0 1; }
     ReferencePage #joints { height: 10; }
     ReferencePage #mode { width: 100%; layout: horizontal; }
     ReferencePage .gains { height: 2; }
