@@ -46,7 +46,7 @@ def gui(obj: CliContext, period_ms: float, observer: bool, refresh_ms: float) ->
     try:
         import textual  # noqa: F401
     except ImportError:  # pragma: no cover - textual is a dependency
-        raise MarmError("marmctl gui needs textual: pip install 'textual>=8.2'") from None
+        raise MarmError("marmctl gui needs textual: pip install 'textual>=8.2.8'") from None
     from marmctl.cli.session import open_client, robot_config
     from marmctl.gui.app import MarmGui
     from marmctl.gui.model import GuiModel
