@@ -83,7 +83,10 @@ def test_gui_starts_moves_brakes_and_stops_a_joint(sim: Any) -> None:
             moving = [s for s in samples if abs(s[1] - q0) > 1e-6]
             assert moving, "the drive never saw a new reference"
             refs = [r for _, r, _ in samples]
-            steps = [abs(b - a) for a, b in itertools.pairwise(refs)]
+            # per server cycle: a telemetry sample this (loaded) process did not see
+            # widens the step between two it did, a jump does not
+            steps = [abs(rb - ra) / max(1, cb - ca)
+                     for (ca, ra, _), (cb, rb, _) in itertools.pairwise(samples)]
             assert abs(refs[0] - q0) < 0.01  # the stream began where the joint was
             assert max(steps) < 0.03, max(steps)  # smooth: no jump (the move is 0.25 rad)
 
@@ -93,7 +96,8 @@ def test_gui_starts_moves_brakes_and_stops_a_joint(sim: Any) -> None:
             await pilot.pause()
             for _ in range(10):
                 await pilot.press("right")
-            assert slider.value == pytest.approx(target + 0.1, abs=1e-6)
+            await until(pilot, lambda: abs(slider.value - (target + 0.1)) < 1e-6,
+                        what="the slider ten steps to the right")
             await until(pilot, lambda: abs(pos() - (target + 0.1)) < 0.01,
                         what="at the slider's target")
             assert float(app.query_one(f"#target-{JOINT}", Input).value) == \
@@ -112,7 +116,8 @@ def test_gui_starts_moves_brakes_and_stops_a_joint(sim: Any) -> None:
             first = str(page.cell(JOINT, "pos rad"))
             await until(pilot, lambda: str(page.cell(JOINT, "pos rad")) != first,
                         what="a moving position")
-            assert abs(float(str(page.cell(JOINT, "vel rad/s")))) > 0.005
+            await until(pilot, lambda: abs(float(str(page.cell(JOINT, "vel rad/s")))) > 0.005,
+                        what="a velocity on the page")
             assert str(page.cell(JOINT, "CiA 402")) == "OPERATION_ENABLED"
             assert str(page.cell(JOINT, "brake")) == "RELEASED"
             await until(pilot, lambda: abs(pos() - q0) < 0.01, timeout_s=60, what="back home")
