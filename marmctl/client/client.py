@@ -1162,10 +1162,15 @@ class MarmClient:
                 if self._stopping.is_set():
                     break
                 events: list[Event] = []
+                now = time.monotonic()
+                # one datagram per hold of the lock: a backlog of telemetry decoded in one
+                # go would keep feed_motors() and the commands waiting (a waiting thread
+                # gets the lock as soon as it is released)
+                for data in datagrams:
+                    with self._lock:
+                        events.extend(self._session.receive(data, now))
                 with self._lock:
                     now = time.monotonic()
-                    for data in datagrams:
-                        events.extend(self._session.receive(data, now))
                     for item in self._session.poll(now):
                         if isinstance(item, bytes):
                             self._send(item)  # a retransmission
