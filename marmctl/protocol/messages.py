@@ -525,8 +525,12 @@ def _check_refs(rec: npt.NDArray[Any]) -> str | None:
     if not _MODE_AUX_OK.take(words[:, 1]).all():
         return "unknown control_mode or aux_op"
     # float32 words 1..9 (references, gains, aux_value): a float64 sum is finite iff
-    # every term is (no overflow for <= 64 x 9 float32 values)
-    if not math.isfinite(rec.view("<f4").reshape(n, 11)[:, 1:10].sum(dtype=np.float64)):
+    # every term is (no overflow for <= 64 x 9 float32 values). +inf plus -inf is NaN
+    # and numpy warns about it ("invalid value encountered"): the rejection is the
+    # answer, a warning on every hostile datagram is noise.
+    with np.errstate(invalid="ignore", over="ignore"):
+        total = rec.view("<f4").reshape(n, 11)[:, 1:10].sum(dtype=np.float64)
+    if not math.isfinite(total):
         return "NaN or infinite reference, gain or aux_value"
     return None
 
