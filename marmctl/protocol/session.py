@@ -939,11 +939,37 @@ class ServerSession:
             self.stats.record(RejectCategory.STALE)
             return [Rejected(RejectCategory.STALE, f"request {seq} is older than the "
                                                    "reply cache", peer)]
-        if cmd != MessageType.CONNECT and sid != ctl.session_id:
+        if cmd == MessageType.CONNECT:
+            return self._refuse_own_connect(ctl, cmd, seq, now)
+        if sid != ctl.session_id:
             self.stats.record(RejectCategory.BAD_SESSION)
             return self._nack_now(peer, seq, cmd, Status.BAD_SESSION,
                                   f"session {sid} is not the current one", 0, now)
         return self._dispatch(ctl, cmd, body, seq, digest, now)
+
+    def _refuse_own_connect(self, ctl: _PeerSession, cmd: MessageType, seq: int,
+                            now: float) -> list[Datagram | Event]:
+        """A new CONNECT from the controller's own address while its session exists.
+
+        It is answered but NOT cached and does not move the receive sequence: without a
+        key anyone can send datagrams that look as if they came from the controller, and
+        a stream of such CONNECTs with fresh sequence numbers would otherwise evict the
+        controller's reply cache (its retransmissions would go unanswered, then be
+        dropped as stale) and push ``rx_seq`` forward. The controller's own retransmission
+        of the CONNECT that opened the session is answered from the cache before this.
+        """
+        if ctl.connected:
+            state = self._state
+            allowed = allowed_states(SERVER_TABLE, ServerEvent(cmd.value))
+            where = ", ".join(s.name for s in allowed)
+            status, reason = Status.WRONG_STATE, (
+                f"{cmd.name} is not allowed in state {state.name} (allowed in: {where}): "
+                "this address already holds the controlling session; DISCONNECT first")
+        else:
+            status, reason, allowed = Status.IN_PROGRESS, (
+                f"{cmd.name} from this address is already being handled"), ()
+        return [Datagram(ctl.peer, self._reply_bytes(seq, cmd, status, reason, 0, now, None,
+                                                     allowed))]
 
     def _on_observer_request(self, obs: _PeerSession, cmd: MessageType, body: Any, seq: int,
                              sid: int, digest: int, now: float) -> list[Datagram | Event]:
