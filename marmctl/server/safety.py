@@ -11,6 +11,30 @@ read here) and polled once per cycle.
   samples says nothing about a rate.
 * :class:`CommBreakWatchdog` trips when the time since the last reference exceeds the
   client's period by more than a threshold (default 10 ms).
+* :class:`CommBreakLadder` is what the server runs: the watchdog's detection followed by
+  a configurable recovery ladder (:class:`CommBreakPolicy`). With ``t0`` the arrival of
+  the last reference, ``P`` the period and ``T`` the threshold:
+
+  ====================  ==========================================  ====================
+  stage                 entered at                                  the drives
+  ====================  ==========================================  ====================
+  ``HOLD``              ``t0 + P + T`` (the break is detected)      keep the last
+                                                                    reference
+  ``CONTROLLED_STOP``   ``t0 + P + T + N·P`` (``hold_periods`` N)   brought to rest at
+                                                                    the measured position
+  ``BRAKES``            the controlled stop's start + its duration  brakes engaged, idle
+  ====================  ==========================================  ====================
+
+  A reference that arrives during ``HOLD`` ends the break: the gap is *absorbed*
+  (:class:`GapAbsorbed`, counted by the caller) and nothing trips. Once the controlled
+  stop has begun the motion is over: references are ignored here (the caller refuses
+  them) and only the brakes follow. A stage of length zero is skipped, so the default
+  policy (no hold, no controlled stop) is exactly the paper's: brakes and idle at
+  ``t0 + P + T``. :meth:`CommBreakLadder.poll` is called once per cycle; when it runs
+  late it enters every stage that is due at once (a hold that elapsed while nobody
+  looked is not served again), and a controlled stop always gets its full duration from
+  the moment it really started. The times each stage was entered are kept
+  (:class:`LadderTimings`) for the safety event.
 
 A trip is reported once (the caller runs the recovery: brakes, idle, Motors Stopped) and
 the monitors are re-armed by :meth:`reset` when motors are started again.
@@ -18,8 +42,10 @@ the monitors are re-armed by :meth:`reset` when motors are started again.
 
 from __future__ import annotations
 
+import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from enum import IntEnum
 
 MIN_PERIOD_S = 1.0 / 500.0  # 2.0 ms: the fastest allowed reference rate
 MAX_PERIOD_S = 1.0 / 225.0  # 4.44 ms: the slowest allowed reference rate
@@ -171,3 +197,326 @@ class CommBreakWatchdog:
             self._last_reference = None
             return CommBreakTrip(silence, self.period_s, self.threshold_s)
         return None
+
+
+# --- the comm-break ladder ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CommBreakPolicy:
+    """How the server recovers from a communication break (the ladder's configuration).
+
+    The default is the paper's recovery: brakes engaged and drives idle as soon as the
+    silence exceeds the period plus ``threshold_s``.
+
+    :param threshold_s: a break is a silence longer than the period plus this.
+    :param hold_periods: after the detection, hold the last reference for up to this many
+        periods; references resuming within the hold absorb the gap (0: no hold).
+    :param controlled_stop_s: then bring the drives to rest at their measured position
+        over this long before the brakes (0: no controlled stop).
+    :raises ValueError: a threshold that is not > 0, a negative or non-integer hold, a
+        negative or non-finite controlled stop.
+    """
+
+    threshold_s: float = DEFAULT_COMM_BREAK_THRESHOLD_S
+    hold_periods: int = 0
+    controlled_stop_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.threshold_s) and self.threshold_s > 0):
+            raise ValueError(f"comm-break threshold must be > 0 s, got {self.threshold_s!r}")
+        if isinstance(self.hold_periods, bool) or not isinstance(self.hold_periods, int) \
+                or self.hold_periods < 0:
+            raise ValueError(f"hold_periods must be an integer >= 0, got "
+                             f"{self.hold_periods!r}")
+        if not (math.isfinite(self.controlled_stop_s) and self.controlled_stop_s >= 0):
+            raise ValueError(f"controlled_stop_s must be a finite time >= 0 s, got "
+                             f"{self.controlled_stop_s!r}")
+
+    @property
+    def is_paper(self) -> bool:
+        """No hold and no controlled stop: brakes and idle at the threshold."""
+        return self.hold_periods == 0 and self.controlled_stop_s == 0
+
+    def describe(self, period_s: float) -> str:
+        """One line: the stages and their thresholds at ``period_s``."""
+        detect = (period_s + self.threshold_s) * 1e3
+        if self.is_paper:
+            return f"brakes + idle at {detect:.1f} ms of silence"
+        parts = [f"detect at {detect:.1f} ms"]
+        if self.hold_periods:
+            parts.append(f"hold {self.hold_periods} periods "
+                         f"({self.hold_periods * period_s * 1e3:.1f} ms)")
+        if self.controlled_stop_s:
+            parts.append(f"controlled stop {self.controlled_stop_s * 1e3:.1f} ms")
+        parts.append("brakes + idle")
+        return " -> ".join(parts)
+
+
+class LadderStage(IntEnum):
+    """Where the comm-break ladder is."""
+
+    DISARMED = 0  #: no motion: nothing expected
+    STREAMING = 1  #: references are expected every period
+    HOLD = 2  #: break detected: the drives hold the last reference
+    CONTROLLED_STOP = 3  #: the drives are brought to rest at the measured position
+    BRAKES = 4  #: brakes engaged, drives idle (entered once, then DISARMED)
+
+
+@dataclass(frozen=True)
+class StageEntered:
+    """:meth:`CommBreakLadder.poll` entered ``stage`` at ``at_s`` (it was due at
+    ``due_s``); ``silence_s`` is the time since the last reference then."""
+
+    stage: LadderStage
+    at_s: float
+    due_s: float
+    silence_s: float
+
+
+@dataclass(frozen=True)
+class GapAbsorbed:
+    """References resumed during the hold: no trip. ``gap_s`` is the silence that ended,
+    ``held_s`` how long the hold had lasted."""
+
+    gap_s: float
+    held_s: float
+
+
+@dataclass
+class LadderTimings:
+    """When each stage of one break was entered (seconds on the caller's clock; None: the
+    stage was skipped or not reached)."""
+
+    last_reference_s: float
+    detected_s: float | None = None
+    hold_end_s: float | None = None  #: the controlled stop (or the brakes) began
+    brakes_s: float | None = None
+
+    def figures(self) -> dict[str, float]:
+        """The timings relative to the last reference, for the safety event (s)."""
+        out: dict[str, float] = {}
+        t0 = self.last_reference_s
+        for key, value in (("detected_after_s", self.detected_s),
+                           ("hold_end_after_s", self.hold_end_s),
+                           ("brakes_after_s", self.brakes_s)):
+            if value is not None:
+                out[key] = value - t0
+        return out
+
+
+@dataclass(frozen=True)
+class CommBreakTripStaged(CommBreakTrip):
+    """A comm break that went down the whole ladder (the brakes are due)."""
+
+    hold_periods: int = 0
+    controlled_stop_s: float = 0.0
+    timings: LadderTimings = field(default_factory=lambda: LadderTimings(0.0))
+
+    def describe(self) -> str:
+        """One line for logs and safety events."""
+        text = super().describe()
+        if self.hold_periods == 0 and self.controlled_stop_s == 0:
+            return text
+        f = self.timings.figures()
+        stages = []
+        if "detected_after_s" in f:
+            stages.append(f"detected at {f['detected_after_s'] * 1e3:.1f} ms")
+        if self.hold_periods and "hold_end_after_s" in f:
+            stages.append(f"held {self.hold_periods} periods to "
+                          f"{f['hold_end_after_s'] * 1e3:.1f} ms")
+        if self.controlled_stop_s and "hold_end_after_s" in f:
+            stages.append(f"controlled stop {self.controlled_stop_s * 1e3:.1f} ms")
+        if "brakes_after_s" in f:
+            stages.append(f"brakes at {f['brakes_after_s'] * 1e3:.1f} ms")
+        return f"{text}; " + ", ".join(stages)
+
+
+class CommBreakLadder:
+    """The comm-break watchdog with the staged recovery of :class:`CommBreakPolicy`.
+
+    Sans-IO: the caller passes ``now`` everywhere. Typical use, once per cycle::
+
+        for entered in ladder.poll(now):
+            if entered.stage is LadderStage.CONTROLLED_STOP: start the ramp
+            elif entered.stage is LadderStage.BRAKES: run the recovery with ladder.trip()
+
+    :param period_s: the client's period (settable: :attr:`period_s`).
+    :param policy: the ladder (default: the paper's recovery).
+    :raises ValueError: a period that is not > 0.
+    """
+
+    def __init__(self, period_s: float, policy: CommBreakPolicy | None = None) -> None:
+        if not period_s > 0:
+            raise ValueError("period must be positive")
+        self.policy = policy or CommBreakPolicy()
+        self._period_s = period_s
+        self._stage = LadderStage.DISARMED
+        self._last: float = 0.0
+        self._detect_due = 0.0  #: nominal detection time of the current silence
+        self._hold_end_due = 0.0
+        self._stop_end_due = 0.0
+        self._timings = LadderTimings(0.0)
+        self._trip: CommBreakTripStaged | None = None
+        self.gaps_absorbed = 0  #: references resumed within the hold (since creation)
+
+    # -- properties
+
+    @property
+    def period_s(self) -> float:
+        """The period the silence is measured against."""
+        return self._period_s
+
+    @period_s.setter
+    def period_s(self, value: float) -> None:
+        if not value > 0:
+            raise ValueError("period must be positive")
+        self._period_s = value
+
+    @property
+    def threshold_s(self) -> float:
+        """The detection threshold beyond the period."""
+        return self.policy.threshold_s
+
+    @property
+    def stage(self) -> LadderStage:
+        """The current stage."""
+        return self._stage
+
+    @property
+    def armed(self) -> bool:
+        """Whether references are expected (a motion is in progress, maybe on hold)."""
+        return self._stage in (LadderStage.STREAMING, LadderStage.HOLD)
+
+    @property
+    def stopping(self) -> bool:
+        """The controlled stop is in progress (references must be refused)."""
+        return self._stage is LadderStage.CONTROLLED_STOP
+
+    @property
+    def active(self) -> bool:
+        """Anything still to do (streaming, holding or stopping)."""
+        return self._stage in (LadderStage.STREAMING, LadderStage.HOLD,
+                               LadderStage.CONTROLLED_STOP)
+
+    @property
+    def timings(self) -> LadderTimings:
+        """The stage times of the current (or last) break."""
+        return self._timings
+
+    # -- feeding
+
+    def arm(self, now: float) -> None:
+        """Expect references from ``now`` (the first reference of a motion)."""
+        self._stage = LadderStage.STREAMING
+        self._last = now
+        self._timings = LadderTimings(now)
+        self._trip = None
+
+    def disarm(self) -> None:
+        """Nothing expected any more (LAST_REF, motors stopped, recovery done)."""
+        self._stage = LadderStage.DISARMED
+
+    def on_reference(self, now: float) -> GapAbsorbed | None:
+        """Record a reference arrival; a reference during the hold absorbs the gap.
+
+        Ignored while disarmed or during the controlled stop (the motion is over).
+        """
+        stage = self._stage
+        if stage is LadderStage.STREAMING:
+            self._last = now
+            return None
+        if stage is LadderStage.HOLD:
+            detected = self._timings.detected_s
+            gap = GapAbsorbed(now - self._last, now - (detected if detected is not None
+                                                        else now))
+            self.gaps_absorbed += 1
+            self._stage = LadderStage.STREAMING
+            self._last = now
+            self._timings = LadderTimings(now)
+            return gap
+        return None
+
+    # -- timers
+
+    def deadline(self) -> float | None:
+        """When :meth:`poll` has something to do next (None: nothing timed)."""
+        stage = self._stage
+        if stage is LadderStage.STREAMING:
+            return self._last + self._period_s + self.policy.threshold_s
+        if stage is LadderStage.HOLD:
+            return self._hold_end_due
+        if stage is LadderStage.CONTROLLED_STOP:
+            return self._stop_end_due
+        return None
+
+    def next_stage(self) -> LadderStage | None:
+        """The stage the next deadline leads to (None: disarmed). HOLD does nothing to the
+        drives; CONTROLLED_STOP and BRAKES do."""
+        stage = self._stage
+        if stage is LadderStage.STREAMING:
+            if self.policy.hold_periods:
+                return LadderStage.HOLD
+            return LadderStage.CONTROLLED_STOP if self.policy.controlled_stop_s else \
+                LadderStage.BRAKES
+        if stage is LadderStage.HOLD:
+            return LadderStage.CONTROLLED_STOP if self.policy.controlled_stop_s else \
+                LadderStage.BRAKES
+        if stage is LadderStage.CONTROLLED_STOP:
+            return LadderStage.BRAKES
+        return None
+
+    def poll(self, now: float) -> list[StageEntered]:
+        """Enter every stage that is due at ``now`` (in order); after BRAKES the ladder
+        is disarmed and :meth:`trip` describes the break."""
+        out: list[StageEntered] = []
+        policy = self.policy
+        while True:
+            stage = self._stage
+            if stage is LadderStage.STREAMING:
+                due = self._last + self._period_s + policy.threshold_s
+                if not now > due:
+                    return out
+                self._detect_due = due
+                self._timings = LadderTimings(self._last, detected_s=now)
+                self._hold_end_due = due + policy.hold_periods * self._period_s
+                if policy.hold_periods:
+                    self._enter(LadderStage.HOLD, now, due, out)
+                    continue
+                self._start_stop(now, due, out)
+            elif stage is LadderStage.HOLD:
+                if not now >= self._hold_end_due:
+                    return out
+                self._start_stop(now, self._hold_end_due, out)
+            elif stage is LadderStage.CONTROLLED_STOP:
+                if not now >= self._stop_end_due:
+                    return out
+                self._brakes(now, self._stop_end_due, out)
+            else:
+                return out
+
+    def _enter(self, stage: LadderStage, now: float, due: float,
+               out: list[StageEntered]) -> None:
+        self._stage = stage
+        out.append(StageEntered(stage, now, due, now - self._last))
+
+    def _start_stop(self, now: float, due: float, out: list[StageEntered]) -> None:
+        self._timings.hold_end_s = now
+        if self.policy.controlled_stop_s:
+            self._stop_end_due = now + self.policy.controlled_stop_s
+            self._enter(LadderStage.CONTROLLED_STOP, now, due, out)
+        else:
+            self._brakes(now, due, out)
+
+    def _brakes(self, now: float, due: float, out: list[StageEntered]) -> None:
+        self._timings.brakes_s = now
+        policy = self.policy
+        self._trip = CommBreakTripStaged(
+            now - self._last, self._period_s, policy.threshold_s, policy.hold_periods,
+            policy.controlled_stop_s, self._timings)
+        self._enter(LadderStage.BRAKES, now, due, out)
+        self._stage = LadderStage.DISARMED
+
+    def trip(self) -> CommBreakTripStaged | None:
+        """The break that reached the brakes (None: none since the last :meth:`arm`)."""
+        return self._trip
