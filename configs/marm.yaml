@@ -60,3 +60,12 @@ simulation:
   brake_release_time_ms: 60    # time from release command to "released"
   brake_engage_time_ms: 40
   ambient_temperature_degC: 25.0
+
+# Server safety settings (docs/safety.md). Optional, as is every key; the defaults are the
+# paper's behaviour. `marmctl server` options override them.
+safety:
+  rolling_window: 100               # samples of the reference-rate rolling mean
+  comm_break_threshold_ms: 10       # comm break: no reference for the period + this
+  comm_break_hold_periods: 0        # then hold the last reference N periods (0: no hold)
+  comm_break_controlled_stop_ms: 0  # then come to rest at the measured position (0: none)
+  first_ref_max_jump_rad: 0.1       # first reference after START_MOTORS vs measured (0: off)

@@ -36,6 +36,7 @@ __all__ = [
     "DeviceClass",
     "NodeConfig",
     "RobotConfig",
+    "SafetyConfig",
     "SimulationConfig",
     "YamlReader",
     "load_robot_config",
@@ -110,6 +111,38 @@ class SimulationConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """The server's safety settings: the ``safety`` section (optional, as is every key in
+    it; the defaults are the paper's behaviour). ``marmctl server`` options override
+    them. See ``docs/safety.md`` for what each one does.
+    """
+
+    #: samples of the reference-rate rolling mean (paper: 100)
+    rolling_window: int = 100
+    #: a comm break is a silence longer than the period plus this (paper: 10 ms)
+    comm_break_threshold_ms: float = 10.0
+    #: after the detection, hold the last reference this many periods; references
+    #: resuming within the hold absorb the gap (0: no hold, the paper)
+    comm_break_hold_periods: int = 0
+    #: then bring the drives to rest at their measured position over this long before
+    #: the brakes (0: no controlled stop, the paper)
+    comm_break_controlled_stop_ms: float = 0.0
+    #: after START_MOTORS, a motor's first position reference may be at most this far
+    #: from its measured position (position and impedance modes; 0: no check)
+    first_ref_max_jump_rad: float = 0.1
+
+
+#: The keys of the ``safety`` section and their ranges (inclusive).
+SAFETY_RANGES: Mapping[str, tuple[float, float]] = MappingProxyType({
+    "rolling_window": (2, 100_000),
+    "comm_break_threshold_ms": (0.1, 10_000.0),
+    "comm_break_hold_periods": (0, 100_000),
+    "comm_break_controlled_stop_ms": (0.0, 10_000.0),
+    "first_ref_max_jump_rad": (0.0, 10.0),
+})
+
+
+@dataclass(frozen=True)
 class RobotConfig:
     """The whole robot topology, as read from the YAML file.
 
@@ -124,6 +157,7 @@ class RobotConfig:
     actuators: Mapping[int, ActuatorConfig]
     simulation: SimulationConfig
     source_path: Path
+    safety: SafetyConfig = SafetyConfig()
 
     @property
     def drive_ids(self) -> tuple[int, ...]:
@@ -212,13 +246,16 @@ class _Reader:
             items.append((key, key_node, value_node))
         return items
 
-    def fields(self, node: _Node, where: str, names: tuple[str, ...]) -> dict[str, _Node]:
-        """The values of a mapping with exactly these string keys."""
+    def fields(self, node: _Node, where: str, names: tuple[str, ...],
+               optional: tuple[str, ...] = ()) -> dict[str, _Node]:
+        """The values of a mapping with exactly these string keys (and, if present, some
+        of the ``optional`` ones)."""
         values: dict[str, _Node] = {}
+        known = names + optional
         for key, key_node, value_node in self.mapping(node, where):
-            if key not in names:
+            if key not in known:
                 raise self.error(key_node, self.join(where, key),
-                                 f"unknown key (expected one of: {', '.join(names)})")
+                                 f"unknown key (expected one of: {', '.join(known)})")
             values[str(key)] = value_node
         missing = [n for n in names if n not in values]
         if missing:
@@ -310,7 +347,10 @@ class _Reader:
 
     def read(self) -> RobotConfig:
         root = self.compose()
-        top = self.fields(root, "", ("robot", "bus", "nodes", "actuators", "simulation"))
+        # `safety` is optional (the paper's behaviour without it); the others are required
+        top = self.fields(root, "", ("robot", "bus", "nodes", "actuators", "simulation"),
+                          optional=("safety",))
+        safety_node = top.get("safety")
 
         robot = self.fields(top["robot"], "robot", ("name", "urdf"))
         nodes = self.nodes(top["nodes"])
@@ -330,6 +370,7 @@ class _Reader:
             actuators=MappingProxyType(actuators),
             simulation=self.simulation(top["simulation"]),
             source_path=self.path,
+            safety=self.safety(safety_node) if safety_node is not None else SafetyConfig(),
         )
 
     def bus(self, node: _Node) -> BusConfig:
@@ -406,6 +447,21 @@ class _Reader:
                                                  "simulation.ambient_temperature_degC",
                                                  -50.0, 150.0),
         )
+
+
+    def safety(self, node: _Node) -> SafetyConfig:
+        if isinstance(node, yaml.ScalarNode) and node.tag.endswith(":null"):
+            return SafetyConfig()  # `safety:` with nothing under it
+        f = self.fields(node, "safety", (), optional=tuple(SAFETY_RANGES))
+        values: dict[str, float | int] = {}
+        for name, value_node in f.items():
+            low, high = SAFETY_RANGES[name]
+            where = f"safety.{name}"
+            if name in ("rolling_window", "comm_break_hold_periods"):
+                values[name] = self.integer(value_node, where, int(low), int(high))
+            else:
+                values[name] = self.number(value_node, where, low, high)
+        return SafetyConfig(**values)  # type: ignore[arg-type]
 
 
 class YamlReader(_Reader):

@@ -1,0 +1,66 @@
+"""The ``safety`` section of the robot configuration: optional, validated, units in names."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from marmctl.config import SafetyConfig, load_robot_config
+from marmctl.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parent.parent
+TEXT = (ROOT / "configs" / "marm.yaml").read_text(encoding="utf-8").replace(
+    "../eds/", f"{ROOT / 'eds'}/")
+BASE = TEXT.split("\nsafety:")[0] + "\n"
+
+
+def _load(tmp_path: Path, text: str) -> SafetyConfig:
+    path = tmp_path / "robot.yaml"
+    path.write_text(text, encoding="utf-8")
+    return load_robot_config(path).safety
+
+
+def _line_of(text: str, needle: str) -> int:
+    return next(n for n, line in enumerate(text.splitlines(), 1) if needle in line)
+
+
+def test_the_packaged_config_has_the_papers_defaults() -> None:
+    safety = load_robot_config().safety
+    assert safety == SafetyConfig()
+    assert (safety.rolling_window, safety.comm_break_threshold_ms) == (100, 10.0)
+    assert (safety.comm_break_hold_periods, safety.comm_break_controlled_stop_ms) == (0, 0.0)
+
+
+def test_the_section_and_each_key_are_optional(tmp_path: Path) -> None:
+    assert "safety:" not in BASE
+    assert _load(tmp_path, BASE) == SafetyConfig()
+    assert _load(tmp_path, BASE + "safety:\n") == SafetyConfig()
+    got = _load(tmp_path, BASE + "safety:\n  comm_break_hold_periods: 5\n"
+                                 "  comm_break_controlled_stop_ms: 40\n")
+    assert got == SafetyConfig(comm_break_hold_periods=5, comm_break_controlled_stop_ms=40.0)
+
+
+@pytest.mark.parametrize(("line", "key", "needle"), [
+    ("  rolling_window: 1", "safety.rolling_window", "outside 2..100000"),
+    ("  rolling_window: 10.5", "safety.rolling_window", "expected an integer"),
+    ("  comm_break_threshold_ms: 0", "safety.comm_break_threshold_ms", "outside 0.1..10000"),
+    ("  comm_break_hold_periods: -1", "safety.comm_break_hold_periods", "outside 0..100000"),
+    ("  comm_break_controlled_stop_ms: soon", "safety.comm_break_controlled_stop_ms",
+     "expected a number"),
+    ("  first_ref_max_jump_rad: -0.1", "safety.first_ref_max_jump_rad", "outside 0.0..10.0"),
+    ("  hold_ms: 3", "safety.hold_ms", "unknown key"),
+])
+def test_bad_values_name_the_file_line_and_key(tmp_path: Path, line: str, key: str,
+                                               needle: str) -> None:
+    text = BASE + "safety:\n" + line + "\n"
+    with pytest.raises(ConfigError) as info:
+        _load(tmp_path, text)
+    message = str(info.value)
+    assert f":{_line_of(text, line.strip())}: {key}: " in message, message
+    assert needle in message, message
+
+
+def test_an_unknown_top_level_key_lists_safety_as_known(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"expected one of: .*simulation, safety"):
+        _load(tmp_path, BASE + "extras: 1\n")
