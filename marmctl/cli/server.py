@@ -16,7 +16,6 @@ import click
 from marmctl.cli.context import CliContext
 from marmctl.config import load_robot_config
 from marmctl.protocol.messages import DEFAULT_PORT
-from marmctl.server.safety import DEFAULT_COMM_BREAK_THRESHOLD_S, DEFAULT_WINDOW
 
 #: The log format of the paper's figure 8: ``10:30:43.467 [server] [info] ...``.
 LOG_FORMAT = "%(asctime)s.%(msecs)03d [server] [%(levelname)s] %(message)s"
@@ -55,11 +54,24 @@ def _configure_logging(verbosity: int) -> None:
 @click.option("--bus", "bus_spec", metavar="INTERFACE[:CHANNEL]",
               help="Fieldbus: virtual[:NAME], marmsim:HOST:PORT (a `marmctl sim`), "
                    "socketcan:can0, pcan:PCAN_USBBUS1, ... (default: the config's bus).")
-@click.option("--rolling-window", type=click.IntRange(2, 100000), default=DEFAULT_WINDOW,
-              show_default=True, help="Samples of the reference-rate rolling mean.")
+@click.option("--rolling-window", type=click.IntRange(2, 100000),
+              help="Samples of the reference-rate rolling mean [default: the config's "
+                   "safety.rolling_window, 100].")
 @click.option("--comm-break-ms", type=click.FloatRange(0.1, 10000.0),
-              default=DEFAULT_COMM_BREAK_THRESHOLD_S * 1e3, show_default=True,
-              help="Comm break: no reference for the period plus this long.")
+              help="Comm break: no reference for the period plus this long [default: "
+                   "safety.comm_break_threshold_ms, 10].")
+@click.option("--comm-break-hold-periods", type=click.IntRange(0, 100000),
+              help="Comm-break ladder, stage 1: hold the last reference up to N periods; "
+                   "references resuming within the hold absorb the gap (counted, no trip) "
+                   "[default: safety.comm_break_hold_periods, 0 = no hold].")
+@click.option("--comm-break-stop-ms", type=click.FloatRange(0.0, 10000.0),
+              help="Comm-break ladder, stage 2: bring the drives to rest at their measured "
+                   "position over this long (velocity ramped to zero), then brakes + idle "
+                   "[default: safety.comm_break_controlled_stop_ms, 0 = none: the paper].")
+@click.option("--first-ref-max-jump-rad", type=click.FloatRange(0.0, 10.0),
+              help="After START_MOTORS, refuse a first position reference farther than "
+                   "this from the measured position [default: "
+                   "safety.first_ref_max_jump_rad, 0.1; 0 = no check].")
 @click.option("--status-period-ms", type=click.FloatRange(10.0, 1000.0), default=100.0,
               show_default=True, help="Server status (heartbeat) period.")
 @click.option("--client-silence-ms", type=click.FloatRange(0.0, 600000.0), default=1000.0,
@@ -72,15 +84,19 @@ def _configure_logging(verbosity: int) -> None:
                    "a complete robot.")
 @click.pass_obj
 def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
-           bus_spec: str | None, rolling_window: int, comm_break_ms: float,
-           status_period_ms: float, client_silence_ms: float, allow_quit: bool,
-           sim: bool) -> None:
+           bus_spec: str | None, rolling_window: int | None, comm_break_ms: float | None,
+           comm_break_hold_periods: int | None, comm_break_stop_ms: float | None,
+           first_ref_max_jump_rad: float | None, status_period_ms: float,
+           client_silence_ms: float, allow_quit: bool, sim: bool) -> None:
     """Run the MARM server: UDP + msgpack protocol, CANopen master, safety checks.
 
     The cyclic loop (SYNC -> TPDOs -> safety -> RPDOs -> telemetry) runs at the client's
     period. Safety: a rolling mean of the reference period outside 2.0-4.44 ms (once the
     window is full), a comm break, a lost node or a drive fault engage the brakes, idle
-    the drives and stop the motors; nothing resumes by itself. Quiet by default; -v logs
+    the drives and stop the motors; nothing resumes by itself (START_MOTORS again). A comm
+    break can first hold the last reference and then stop the drives in a controlled way
+    (--comm-break-hold-periods, --comm-break-stop-ms; the safety section of the config
+    sets the defaults, docs/safety.md has the stages and their timings). Quiet by default; -v logs
     requests and the mean reference period (figure 8 of the paper), -vv every reference.
     Ctrl-C or SIGTERM stops the motors safely and exits. With a shared key (the global
     --key-file, MARM_KEY_FILE or MARM_KEY) every datagram is signed and verified.
@@ -98,7 +114,12 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
 
     key = load_key(obj.key_file if obj is not None else None)  # --key-file / MARM_KEY
     srv = MarmServer(config, bind=bind, port=port, rolling_window=rolling_window,
-                     comm_break_threshold_s=comm_break_ms / 1e3, allow_quit=allow_quit,
+                     comm_break_threshold_s=None if comm_break_ms is None
+                     else comm_break_ms / 1e3,
+                     comm_break_hold_periods=comm_break_hold_periods,
+                     comm_break_controlled_stop_s=None if comm_break_stop_ms is None
+                     else comm_break_stop_ms / 1e3,
+                     first_ref_max_jump_rad=first_ref_max_jump_rad, allow_quit=allow_quit,
                      sim=sim, status_period_s=status_period_ms / 1e3,
                      client_silence_s=client_silence_ms / 1e3,
                      authenticator=HmacAuthenticator(key) if key is not None else None,
@@ -115,6 +136,9 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
         what = f"sim: {len(srv.present)} nodes" if sim else (
             f"bus {config.bus.interface}:{config.bus.channel}: {len(srv.present)} nodes")
         click.echo(f"marmctl server listening on udp://{host}:{bound} ({what})", err=True)
+        if not srv.policy.is_paper:
+            click.echo(f"comm-break ladder: {srv.policy.describe(0.002)} (at 500 Hz)",
+                       err=True)
         srv.serve_forever(stop)
     finally:
         srv.close()

@@ -1040,6 +1040,8 @@ class StatusFigures:
     comm_breaks: U64 = 0
     overruns: U64 = 0  #: cycles that missed their deadline
     cycle_jitter_p99_s: Seconds = 0.0  #: p99 of |cycle period - period| (recent cycles)
+    comm_gaps_absorbed: U64 = 0  #: comm breaks whose references resumed within the hold
+    refs_jump_refused: U64 = 0  #: first references refused: too far from the measured position
 
 
 @dataclass(frozen=True)
@@ -1062,6 +1064,10 @@ class ServerStatus:
     comm_breaks: U64  #: comm-break recoveries
     overruns: U64  #: cycles that missed their deadline
     cycle_jitter_p99_s: Seconds = 0.0  #: p99 of |cycle period - period| (recent cycles)
+    #: comm breaks whose references resumed within the hold (nothing tripped)
+    comm_gaps_absorbed: U64 = 0
+    #: first references after START_MOTORS refused: too far from the measured position
+    refs_jump_refused: U64 = 0
 
     @classmethod
     def make(cls, state: ServerState, rx_seq: int, period_s: float, decode_errors: int,
@@ -1070,7 +1076,8 @@ class ServerStatus:
         return cls(state, rx_seq, period_s, decode_errors, figures.cycle, figures.uptime_s,
                    figures.ref_period_mean_s, figures.ref_window, figures.refs_received,
                    figures.refs_rejected, figures.rate_violations, figures.comm_breaks,
-                   figures.overruns, figures.cycle_jitter_p99_s)
+                   figures.overruns, figures.cycle_jitter_p99_s, figures.comm_gaps_absorbed,
+                   figures.refs_jump_refused)
 
 
 @dataclass(frozen=True, eq=False)

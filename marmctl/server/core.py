@@ -23,8 +23,12 @@ the world. Three threads of its own plus the master's:
 
 Safety (paper section 3). Every accepted reference feeds a
 :class:`~marmctl.server.safety.ReferenceRateMonitor` (rolling mean over the window) and a
-:class:`~marmctl.server.safety.CommBreakWatchdog`, both re-armed by the first reference
-of a motion and reset by LAST_REF. The recovery runs, in the cyclic thread, on a rate
+:class:`~marmctl.server.safety.CommBreakLadder` (the comm-break watchdog and its staged
+recovery: hold the last reference for N periods, a controlled stop at the measured
+positions, then the recovery; the default is the paper's, recovery at the threshold),
+both re-armed by the first reference of a motion and reset by LAST_REF. A reference that
+arrives during the hold absorbs the gap (counted, nothing trips); during the controlled
+stop references are refused. The recovery runs, in the cyclic thread, on a rate
 trip, a comm break, a lost node (heartbeat), a node leaving OPERATIONAL, an EMCY of a
 drive or a drive reporting FAULT while motors are started or controlled: brakes engaged,
 control mode idle and disable operation in the output image (so the very next RPDOs carry
@@ -63,7 +67,7 @@ from typing import Any
 import can
 import numpy as np
 
-from marmctl.config import BusConfig, RobotConfig
+from marmctl.config import BusConfig, RobotConfig, SafetyConfig
 from marmctl.errors import MarmError, ServerError
 from marmctl.master.cyclic import (
     CyclicExchange,
@@ -121,12 +125,11 @@ from marmctl.protocol.session import (
     StateChanged,
 )
 from marmctl.protocol.states import ServerEvent, ServerState
-from marmctl.server.robot import RobotBridge
+from marmctl.server.robot import RobotBridge, StopPlan
 from marmctl.server.safety import (
-    DEFAULT_COMM_BREAK_THRESHOLD_S,
-    DEFAULT_WINDOW,
-    CommBreakTrip,
-    CommBreakWatchdog,
+    CommBreakLadder,
+    CommBreakPolicy,
+    LadderStage,
     RateTrip,
     ReferenceRateMonitor,
 )
@@ -213,9 +216,18 @@ class MarmServer:
         ``sim``, a private virtual channel shared with the embedded emulator).
     :param bind: UDP address to bind (default loopback only).
     :param port: UDP port (0: any free port; see :attr:`address`).
-    :param rolling_window: samples of the reference-rate rolling mean (>= 2).
+    :param rolling_window: samples of the reference-rate rolling mean (>= 2); None: the
+        robot configuration's ``safety.rolling_window``.
     :param comm_break_threshold_s: a comm break is a silence longer than the period plus
-        this.
+        this (None: ``safety.comm_break_threshold_ms``).
+    :param comm_break_hold_periods: after the detection, hold the last reference up to
+        this many periods; references resuming absorb the gap (None: the configuration's;
+        0: no hold, the paper).
+    :param comm_break_controlled_stop_s: then bring the drives to rest at their measured
+        position over this long before the brakes (None: the configuration's; 0: none).
+    :param first_ref_max_jump_rad: the first position reference of a motor after
+        START_MOTORS may be at most this far from its measured position (None: the
+        configuration's; 0: no check).
     :param allow_quit: accept QUIT_SERVER.
     :param sim: embed the emulated MARM (lockstep) on a private virtual bus.
     :param status_period_s: SERVER_STATUS period (the heartbeat).
@@ -236,8 +248,11 @@ class MarmServer:
 
     def __init__(self, config: RobotConfig, bus: can.BusABC | None = None, *,
                  bind: str = "127.0.0.1", port: int = DEFAULT_PORT,
-                 rolling_window: int = DEFAULT_WINDOW,
-                 comm_break_threshold_s: float = DEFAULT_COMM_BREAK_THRESHOLD_S,
+                 rolling_window: int | None = None,
+                 comm_break_threshold_s: float | None = None,
+                 comm_break_hold_periods: int | None = None,
+                 comm_break_controlled_stop_s: float | None = None,
+                 first_ref_max_jump_rad: float | None = None,
                  allow_quit: bool = False, sim: bool = False, status_period_s: float = 0.1,
                  client_silence_s: float = 1.0, idle_timeout_s: float = 30.0,
                  brake_timeout_s: float = 1.0, idle_period_s: float = 0.010,
@@ -245,8 +260,24 @@ class MarmServer:
                  switch_interval_s: float | None = None) -> None:
         if status_period_s <= 0 or not math.isfinite(status_period_s):
             raise ValueError("status_period_s must be > 0")
+        safety: SafetyConfig = config.safety
+        if rolling_window is None:
+            rolling_window = safety.rolling_window
+        if comm_break_threshold_s is None:
+            comm_break_threshold_s = safety.comm_break_threshold_ms / 1e3
+        if comm_break_hold_periods is None:
+            comm_break_hold_periods = safety.comm_break_hold_periods
+        if comm_break_controlled_stop_s is None:
+            comm_break_controlled_stop_s = safety.comm_break_controlled_stop_ms / 1e3
+        if first_ref_max_jump_rad is None:
+            first_ref_max_jump_rad = safety.first_ref_max_jump_rad
         if comm_break_threshold_s <= 0:
             raise ValueError("comm_break_threshold_s must be > 0")
+        if not (math.isfinite(first_ref_max_jump_rad) and first_ref_max_jump_rad >= 0):
+            raise ValueError("first_ref_max_jump_rad must be >= 0")
+        self.policy = CommBreakPolicy(comm_break_threshold_s, comm_break_hold_periods,
+                                      comm_break_controlled_stop_s)
+        self.first_ref_max_jump_rad = first_ref_max_jump_rad
         self.config = config
         self.bind = bind
         self.port = port
@@ -258,7 +289,9 @@ class MarmServer:
         self.idle_period_s = idle_period_s
         self.switch_interval_s = switch_interval_s
         self.rate = ReferenceRateMonitor(rolling_window)
-        self.watchdog = CommBreakWatchdog(idle_period_s, comm_break_threshold_s)
+        #: the comm-break watchdog and its recovery ladder
+        self.ladder = CommBreakLadder(idle_period_s, self.policy)
+        self._stop_plan: StopPlan | None = None
         self.session = ServerSession(self, server_version=server_version(),
                                      allow_quit=allow_quit, status_period_s=status_period_s,
                                      authenticator=authenticator, pending_timeout_s=20.0)
@@ -292,6 +325,7 @@ class MarmServer:
         self._refs_accepted = 0
         self._rate_violations = 0
         self._comm_breaks = 0
+        self._last_gap_log = -math.inf
         self._lost: set[int] = set()
         self._rx_busy = False
         self._old_switch: float | None = None
@@ -391,7 +425,8 @@ class MarmServer:
         self.cyclic = cyclic
         self._write_cycle_period(self.idle_period_s)
         bridge = RobotBridge(master, cyclic, config, self.present,
-                             brake_timeout_s=self.brake_timeout_s)
+                             brake_timeout_s=self.brake_timeout_s,
+                             first_ref_max_jump_rad=self.first_ref_max_jump_rad)
         self.bridge = bridge
         try:
             bridge.read_limits()
@@ -503,7 +538,7 @@ class MarmServer:
         """Run the cyclic exchange at ``period_s`` (worker thread)."""
         cyclic = self.cyclic
         assert cyclic is not None
-        self.watchdog.period_s = period_s
+        self.ladder.period_s = period_s
         if abs(cyclic.period_s - period_s) > 1e-9:
             cyclic.stop()
             # let the master's receiver thread leave its park before the loop parks it
@@ -540,13 +575,13 @@ class MarmServer:
         if isinstance(event, StateChanged):
             LOG.info("state %s -> %s (%s)", event.old.name, event.new.name, event.event.name)
             if event.new not in _MOTORS_ON:
-                self.watchdog.disarm()
+                self._disarm()
         elif isinstance(event, ClientConnected):
             self._last_rx = now
             LOG.info("client %r connected from %s (session %d)", event.client_name,
                      _peer(event.peer), event.session_id)
         elif isinstance(event, ClientDisconnected):
-            self.watchdog.disarm()
+            self._disarm()
             self.rate.reset()
             LOG.info("client %s disconnected: %s", _peer(event.peer), event.reason)
             idle = self.idle_period_s
@@ -691,15 +726,20 @@ class MarmServer:
         result = bridge.start_motors(motors)
         if result.status == Status.OK:
             self.rate.reset()
-            self.watchdog.disarm()
+            self._disarm()
         return result
+
+    def _disarm(self) -> None:
+        """No motion: the comm-break ladder idle, any controlled stop abandoned."""
+        self.ladder.disarm()
+        self._stop_plan = None
 
     def _stop_for_disconnect(self) -> CommandResult:
         bridge = self.bridge
         cyclic = self.cyclic
         assert bridge is not None and cyclic is not None
         started = bridge.safe_stop()
-        self.watchdog.disarm()
+        self._disarm()
         LOG.info("disconnect while motors run: motors %s stopped, brakes engaged",
                  ", ".join(map(str, started)))
         deadline = time.monotonic() + bridge.stop_timeout_s
@@ -741,21 +781,30 @@ class MarmServer:
         :class:`~marmctl.protocol.session.CommandHandler`)."""
         bridge = self.bridge
         assert bridge is not None
+        ladder = self.ladder
+        if ladder.stopping:
+            return ("references refused: the comm-break controlled stop is in progress "
+                    "(the motion is over; start the motors again when it has ended)")
         problem = bridge.apply_references(refs)
         if problem is not None:
             return problem
-        rate, watchdog = self.rate, self.watchdog
+        rate = self.rate
         if self.session.state == ServerState.MOTORS_STARTED:  # first reference of a motion
             rate.reset()
-            watchdog.arm(now)
+            ladder.arm(now)
         self._refs_accepted += 1
-        watchdog.on_reference(now)
+        gap = ladder.on_reference(now)
+        if gap is not None and now - self._last_gap_log >= 1.0:
+            self._last_gap_log = now
+            LOG.warning("comm gap of %.1f ms absorbed by the hold (held %.1f ms of %d "
+                        "periods; %d gaps absorbed so far)", gap.gap_s * 1e3,
+                        gap.held_s * 1e3, self.policy.hold_periods, ladder.gaps_absorbed)
         trip = rate.on_reference(now)
         if trip is not None:
             rate.reset()  # one trip per window
             self._trips.append(("rate", trip, now))
         if refs.flags != RefFlag.MULTI_REF:
-            watchdog.disarm()
+            ladder.disarm()
             rate.reset()
         if self._debug:
             mean = rate.mean_period_s
@@ -785,9 +834,12 @@ class MarmServer:
         state = session.state
         motors_on = state in _MOTORS_ON
         if motors_on:
-            deadline = self.watchdog.deadline()
-            if deadline is not None and now > deadline:
-                self._check_comm_break(now)
+            deadline = self.ladder.deadline()
+            if deadline is not None and now >= deadline:
+                self._check_comm_break(now, image)
+            plan = self._stop_plan
+            if plan is not None and self.bridge is not None:
+                self.bridge.controlled_stop_step(plan, now)
             bridge = self.bridge
             assert bridge is not None
             faulted = bridge.faulted(image, bridge.started)
@@ -813,7 +865,7 @@ class MarmServer:
         figures = self.figures(now)
         with self._lock:
             self._dispatch(self.session.send_status(now, figures), now)
-        if self._info and figures.ref_period_mean_s and self.watchdog.armed:
+        if self._info and figures.ref_period_mean_s and self.ladder.armed:
             LOG.info("mean refs freq mean %.9f", figures.ref_period_mean_s)
         if self._debug and self._jitter_n:
             i = (self._jitter_n - 1) % _JITTER_HISTORY
@@ -842,7 +894,9 @@ class MarmServer:
             refs_received=self._refs_accepted + rejected, refs_rejected=rejected,
             rate_violations=self._rate_violations, comm_breaks=self._comm_breaks,
             overruns=cyclic.stats.missed_cycles if cyclic is not None else 0,
-            cycle_jitter_p99_s=self.cycle_jitter_s())
+            cycle_jitter_p99_s=self.cycle_jitter_s(),
+            comm_gaps_absorbed=self.ladder.gaps_absorbed,
+            refs_jump_refused=self.bridge.refs_jump_refused if self.bridge else 0)
 
     # --- safety -----------------------------------------------------------------------
 
@@ -866,15 +920,16 @@ class MarmServer:
             "min_period_s": trip.min_period_s, "max_period_s": trip.max_period_s,
         }, now)
 
-    def _check_comm_break(self, now: float) -> None:
+    def _check_comm_break(self, now: float, image: ProcessImage) -> None:
+        ladder = self.ladder
         sock = self._sock
-        watchdog = self.watchdog
-        deadline = watchdog.deadline()
-        if sock is not None and deadline is not None and \
-                now < deadline + watchdog.threshold_s:
+        deadline = ladder.deadline()
+        acts = ladder.next_stage() in (LadderStage.CONTROLLED_STOP, LadderStage.BRAKES)
+        if acts and sock is not None and deadline is not None and \
+                now < deadline + ladder.threshold_s:
             # a datagram is waiting in the socket, or received and waiting for the GIL or
             # the lock: the receive thread is late, not the client; wait for it (at most
-            # one more threshold)
+            # one more threshold) before acting on the drives
             if self._rx_busy:
                 return
             with contextlib.suppress(OSError, ValueError):
@@ -882,16 +937,39 @@ class MarmServer:
                     return
         with self._lock:
             if self.session.state != ServerState.MOTORS_CONTROLLED:
-                self.watchdog.disarm()
+                self._disarm()
                 return
-            trip: CommBreakTrip | None = self.watchdog.poll(now)
-            if trip is None:
-                return
+            for entered in ladder.poll(now):
+                self._ladder_stage(entered.stage, entered.silence_s, image, now)
+
+    def _ladder_stage(self, stage: LadderStage, silence_s: float, image: ProcessImage,
+                      now: float) -> None:
+        """Act on a stage of the comm-break ladder (cyclic thread, lock held)."""
+        bridge = self.bridge
+        assert bridge is not None
+        policy = self.policy
+        if stage is LadderStage.HOLD:
+            LOG.warning("comm break: no reference for %.1f ms: holding the last reference "
+                        "for up to %d periods (%.1f ms)", silence_s * 1e3,
+                        policy.hold_periods, policy.hold_periods * self.ladder.period_s * 1e3)
+        elif stage is LadderStage.CONTROLLED_STOP:
+            self._stop_plan = bridge.begin_controlled_stop(image, now,
+                                                           policy.controlled_stop_s)
+            bridge.controlled_stop_step(self._stop_plan, now)
+            LOG.warning("comm break: no reference for %.1f ms: controlled stop of %.1f ms "
+                        "at the measured positions (%d drives)", silence_s * 1e3,
+                        policy.controlled_stop_s * 1e3, len(self._stop_plan.motors))
+        elif stage is LadderStage.BRAKES:
+            trip = self.ladder.trip()
+            assert trip is not None
+            self._stop_plan = None
             self._comm_breaks += 1
-            self._recover(SafetyCause.COMM_BREAK, trip.describe(), {
-                "silence_s": trip.silence_s, "period_s": trip.period_s,
-                "threshold_s": trip.threshold_s,
-            }, now)
+            figures = {"silence_s": trip.silence_s, "period_s": trip.period_s,
+                       "threshold_s": trip.threshold_s,
+                       "hold_periods": float(trip.hold_periods),
+                       "controlled_stop_s": trip.controlled_stop_s,
+                       **trip.timings.figures()}
+            self._recover(SafetyCause.COMM_BREAK, trip.describe(), figures, now)
 
     def _heartbeat_event(self, event: HeartbeatEvent, now: float) -> None:
         if isinstance(event, NodeRecovered):
@@ -958,7 +1036,7 @@ class MarmServer:
             out: list[Datagram | Event] = []
             if stop and session.state in _MOTORS_ON:
                 started = bridge.safe_stop()
-                self.watchdog.disarm()
+                self._disarm()
                 self.rate.reset()
                 out.extend(session.fire(ServerEvent.SAFETY_STOP, now, detail))
                 action = SafetyAction.RECOVERY

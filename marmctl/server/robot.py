@@ -35,6 +35,27 @@ A message with one bad record is rejected whole: a partial set of references for
 multi-arm robot is not a safe motion. The limits are read by SDO when the slaves are
 described and, for drives whose cached limits were invalidated by an SDO write, when
 motors start.
+
+No jump after a start. START_MOTORS sets every started drive's position reference to its
+measured position before enabling it (so the drive holds where it is), and the first
+position reference of each motor after the start (position and impedance modes) must be
+within ``first_ref_max_jump_rad`` of that position: the reference the drive holds. A
+client that resumes a trajectory after a trip, where the robot no longer is, is refused
+with the distance in the reason (counted in :attr:`RobotBridge.refs_jump_refused`)
+instead of jerking the arm back onto its path. (The comparison is with the held
+reference, not with the position measured when the reference arrives: once the brakes
+open, a soft position loop lets a loaded joint sag away from its reference, and
+re-sending the held reference is no jump for the drive.)
+
+Controlled stop (the comm-break ladder, :mod:`marmctl.server.safety`).
+:meth:`RobotBridge.begin_controlled_stop` samples each started drive's measured position
+and velocity; :meth:`RobotBridge.controlled_stop_step`, once per cycle, ramps the velocity
+reference linearly to zero over the stop's duration and moves the position reference
+along the matching braking curve from the measured position (position and impedance
+modes: ``q(t) = q0 + v0 (t - t^2 / 2D)``, clamped to the joint limits; velocity mode: the
+velocity reference alone). Torque and current references are left as they are: the server
+has no position loop in those modes, so those drives keep their last reference until the
+brakes. A safety stop (generation change) ends the ramp at once.
 """
 
 from __future__ import annotations
@@ -93,6 +114,7 @@ __all__ = [
     "CONFIRM_CYCLES",
     "JointLimits",
     "RobotBridge",
+    "StopPlan",
 ]
 
 #: 0x2006 brake_command values
@@ -114,6 +136,12 @@ LOG = logging.getLogger("marmctl.server")
 _LIMIT_OBJECTS = ((0x2010, 1), (0x2010, 2), (0x2010, 3), (0x2010, 4), (0x2010, 5),
                   (0x2011, 1))
 _LIMIT_INDICES = frozenset({0x2010, 0x2011})
+#: modes whose first reference after a start is checked against the measured position
+_POSITION_MODES = frozenset({ControlMode.POSITION, ControlMode.IMPEDANCE})
+#: modes a controlled stop ramps (position-like: position and velocity; velocity: velocity)
+_RAMPED_MODES = frozenset({int(ControlMode.POSITION), int(ControlMode.IMPEDANCE),
+                           int(ControlMode.VELOCITY)})
+_VELOCITY = int(ControlMode.VELOCITY)
 
 
 class _Aborted(Exception):
@@ -155,6 +183,20 @@ class _Tpdo:
     brake_status: int | None
     link_position: int | None
     fault_bits: int | None
+    link_velocity: int | None = None
+
+
+@dataclass
+class StopPlan:
+    """A controlled stop in progress (see :meth:`RobotBridge.begin_controlled_stop`)."""
+
+    started_s: float  #: when the stop began (the caller's clock)
+    duration_s: float
+    generation: int  #: the bridge generation it belongs to (a safety stop ends it)
+    #: (motor id, control mode, measured position, measured velocity, position bounds)
+    motors: list[tuple[int, int, float, float, float, float]]
+    steps: int = 0  #: cycles written so far
+    done: bool = False  #: the velocity reached zero
 
 
 def _names(ids: Iterable[int]) -> str:
@@ -174,14 +216,20 @@ class RobotBridge:
     :param start_timeout_s: START_MOTORS waits this long plus ``start_timeout_per_10_s``
         per (started) 10 motors for OPERATION ENABLED.
     :param start_timeout_per_10_s: see ``start_timeout_s``.
+    :param first_ref_max_jump_rad: the first position reference of a motor after
+        START_MOTORS may be at most this far from its measured position (0: no check).
     :raises MasterError: a configured drive lacks a mandatory object in its PDOs.
     """
 
     def __init__(self, master: Master, cyclic: CyclicExchange, config: RobotConfig,
                  present: Iterable[int], *, brake_timeout_s: float = 1.0,
                  stop_timeout_s: float = 1.0, start_timeout_s: float = 1.0,
-                 start_timeout_per_10_s: float = 1.0) -> None:
+                 start_timeout_per_10_s: float = 1.0,
+                 first_ref_max_jump_rad: float = 0.0) -> None:
         self.master = master
+        self.first_ref_max_jump_rad = first_ref_max_jump_rad
+        #: first references refused for starting too far from the measured position
+        self.refs_jump_refused = 0
         self.cyclic = cyclic
         self.config = config
         self.present = frozenset(present)
@@ -212,6 +260,10 @@ class RobotBridge:
         self._known = np.zeros(128, dtype=bool)
         for n in self.drive_ids:
             self._known[n] = True
+        #: motors whose first position reference after START_MOTORS is still to come
+        self._jump_armed = np.zeros(128, dtype=bool)
+        #: the position reference START_MOTORS gave each drive (its measured position)
+        self._start_pos = np.full(128, np.nan)
         self.limits: dict[int, JointLimits] = {}
         self._started: tuple[int, ...] = ()
         self._gen = 0
@@ -247,7 +299,8 @@ class RobotBridge:
         if statusword is None:
             raise MasterError(f"drive {node_id}: its TPDO must map the Statusword")
         return _Tpdo(slot, statusword, opt("brake_status"),
-                     opt("measurements.link_position_rad"), opt("fault_bits"))
+                     opt("measurements.link_position_rad"), opt("fault_bits"),
+                     opt("measurements.link_velocity_rad_s"))
 
     # --- state --------------------------------------------------------------------
 
@@ -482,6 +535,8 @@ class RobotBridge:
                 if tp.link_position is not None:
                     measured = float(image.values[tp.slot][tp.link_position])
                 row[rp.position] = measured
+                self._start_pos[m.motor_id] = measured if tp.link_position is not None \
+                    else math.nan
                 row[rp.velocity] = 0.0
                 row[rp.torque] = 0.0
         timeout = self.start_timeout(len(ids))
@@ -501,8 +556,11 @@ class RobotBridge:
             if gen != self._gen:
                 return self._aborted("START_MOTORS")
             self._started_mode[:] = 0
+            self._jump_armed[:] = False
             for m in motors:
                 self._started_mode[m.motor_id] = int(m.control_mode)
+                if m.control_mode in _POSITION_MODES and self.first_ref_max_jump_rad > 0:
+                    self._jump_armed[m.motor_id] = True
             self._tor_limit[:] = np.where(self._started_mode == int(ControlMode.CURRENT),
                                           self._cur_max, self._tor_max)
             self._started = tuple(ids)
@@ -774,9 +832,83 @@ class RobotBridge:
             unit = "A" if started[i] == int(ControlMode.CURRENT) else "Nm"
             return (f"motor {int(ids[i])}: torque_ref {tor[i]:.4f} beyond the limit "
                     f"{tmax[i]:.4f} {unit}")
+        armed = self._jump_armed[ids]
+        if armed.any():
+            problem = self._first_ref_jump(ids, pos, armed)
+            if problem is not None:
+                self.refs_jump_refused += 1
+                return problem
+            self._jump_armed[ids] = False
         self._store(ids.tolist(), pos.tolist(), vel.tolist(), tor.tolist(), gains.tolist(),
                     rec["aux_op"])
         return None
+
+    def _first_ref_jump(self, ids: npt.NDArray[np.intp], pos: npt.NDArray[np.float64],
+                        armed: npt.NDArray[np.bool_]) -> str | None:
+        """Why the first reference of some motor jumps away from the held position."""
+        held = self._start_pos[ids]
+        jump = np.abs(pos - held)
+        bad = armed & (jump > self.first_ref_max_jump_rad)  # NaN (unknown): no check
+        if not bad.any():
+            return None
+        k = int(np.flatnonzero(bad)[0])
+        return (f"motor {int(ids[k])}: first position reference after START_MOTORS "
+                f"{float(pos[k]):.4f} rad is {float(jump[k]):.4f} rad from the position the "
+                f"drive holds since the start (its measured position then, "
+                f"{float(held[k]):.4f} rad; at most {self.first_ref_max_jump_rad:g} rad): "
+                "start the motion from the measured position")
+
+    # --- controlled stop (comm-break ladder) -------------------------------------------
+
+    def begin_controlled_stop(self, image: ProcessImage, now: float,
+                              duration_s: float) -> StopPlan:
+        """Sample the started drives' measured position and velocity for a controlled
+        stop of ``duration_s`` from ``now``; :meth:`controlled_stop_step` applies it."""
+        motors = []
+        for n in self._started:
+            mode = int(self._started_mode[n])
+            tp = self._tp[n]
+            if mode not in _RAMPED_MODES or tp.link_position is None:
+                continue
+            row = image.values[tp.slot]
+            q0 = float(row[tp.link_position])
+            v0 = float(row[tp.link_velocity]) if tp.link_velocity is not None else 0.0
+            vmax = float(self._vel_max[n])
+            if math.isfinite(vmax):
+                v0 = max(-vmax, min(vmax, v0))
+            if not (math.isfinite(q0) and math.isfinite(v0)):
+                q0, v0 = (q0 if math.isfinite(q0) else 0.0), 0.0
+            lo = float(self._pos_min[n] + self._offset[n])
+            hi = float(self._pos_max[n] + self._offset[n])
+            motors.append((n, mode, q0, v0, lo if math.isfinite(lo) else -math.inf,
+                           hi if math.isfinite(hi) else math.inf))
+        return StopPlan(now, duration_s, self._gen, motors)
+
+    def controlled_stop_step(self, plan: StopPlan, now: float) -> bool:
+        """Write this cycle's references of a controlled stop (next RPDOs).
+
+        :return: False once a safety stop ended the plan (nothing written).
+        """
+        if plan.generation != self._gen:
+            return False
+        d = plan.duration_s
+        tau = min(max(now - plan.started_s, 0.0), d) if d > 0 else 0.0
+        scale = 1.0 - tau / d if d > 0 else 0.0
+        travel = tau - tau * tau / (2.0 * d) if d > 0 else 0.0
+        outputs = self.cyclic.outputs
+        rows = outputs.rows()
+        with outputs.lock:
+            if plan.generation != self._gen:
+                return False
+            for n, mode, q0, v0, lo, hi in plan.motors:
+                rp = self._rp[n]
+                row = rows[n]
+                row[rp.velocity] = v0 * scale
+                if mode != _VELOCITY:
+                    row[rp.position] = min(hi, max(lo, q0 + v0 * travel))
+        plan.steps += 1
+        plan.done = scale == 0.0
+        return True
 
     def _store(self, ids: list[int], pos: list[float], vel: list[float], tor: list[float],
                gains: list[list[float]], aux: npt.NDArray[Any]) -> None:
