@@ -837,11 +837,13 @@ class MarmServer:
             deadline = self.ladder.deadline()
             if deadline is not None and now >= deadline:
                 self._check_comm_break(now, image)
-            plan = self._stop_plan
-            if plan is not None and self.bridge is not None:
-                self.bridge.controlled_stop_step(plan, now)
             bridge = self.bridge
             assert bridge is not None
+            plan = self._stop_plan
+            if plan is not None:
+                bridge.controlled_stop_step(plan, now)
+            if bridge.awaiting_first_refs:
+                bridge.track_measured(image)
             faulted = bridge.faulted(image, bridge.started)
             if faulted:
                 self._drive_fault(faulted, image, now)

@@ -37,15 +37,17 @@ described and, for drives whose cached limits were invalidated by an SDO write, 
 motors start.
 
 No jump after a start. START_MOTORS sets every started drive's position reference to its
-measured position before enabling it (so the drive holds where it is), and the first
-position reference of each motor after the start (position and impedance modes) must be
-within ``first_ref_max_jump_rad`` of that position: the reference the drive holds. A
-client that resumes a trajectory after a trip, where the robot no longer is, is refused
-with the distance in the reason (counted in :attr:`RobotBridge.refs_jump_refused`)
-instead of jerking the arm back onto its path. (The comparison is with the held
-reference, not with the position measured when the reference arrives: once the brakes
-open, a soft position loop lets a loaded joint sag away from its reference, and
-re-sending the held reference is no jump for the drive.)
+measured position, cycle after cycle until the drive is enabled (so the drive holds
+where it is when it is enabled, even if the joint was still coasting while its brake
+engaged), and the first position reference of each motor after the start (position and
+impedance modes) must lie within ``first_ref_max_jump_rad`` of the positions the joint
+has occupied since then (the held position, and wherever it has moved to since, as
+measured every cycle by :meth:`RobotBridge.track_measured`). A client that resumes a
+trajectory after a trip, where the robot no longer is, is refused with the distance in
+the reason (counted in :attr:`RobotBridge.refs_jump_refused`) instead of jerking the arm
+back onto its path; a client that starts from a position it read in the telemetry is
+accepted, also when a soft position loop lets a loaded joint sag away from its held
+position once the brakes open.
 
 Controlled stop (the comm-break ladder, :mod:`marmctl.server.safety`).
 :meth:`RobotBridge.begin_controlled_stop` samples each started drive's measured position
@@ -262,8 +264,9 @@ class RobotBridge:
             self._known[n] = True
         #: motors whose first position reference after START_MOTORS is still to come
         self._jump_armed = np.zeros(128, dtype=bool)
-        #: the position reference START_MOTORS gave each drive (its measured position)
-        self._start_pos = np.full(128, np.nan)
+        #: the range of positions measured since START_MOTORS (NaN: unknown)
+        self._seen_lo = np.full(128, np.nan)
+        self._seen_hi = np.full(128, np.nan)
         self.limits: dict[int, JointLimits] = {}
         self._started: tuple[int, ...] = ()
         self._gen = 0
@@ -501,9 +504,10 @@ class RobotBridge:
 
     def start_motors(self, motors: Sequence[MotorStart]) -> CommandResult:
         """START_MOTORS: control mode and gains in the outputs, brakes kept engaged,
-        position reference = the measured position, then the CiA 402 walk until every
-        listed drive reports OPERATION ENABLED (see :meth:`start_timeout`). On a
-        timeout the listed drives are brought back to SWITCH ON DISABLED."""
+        position reference = the measured position (refreshed every cycle until the
+        drive is enabled), then the CiA 402 walk until every listed drive reports
+        OPERATION ENABLED (see :meth:`start_timeout`). On a timeout the listed drives
+        are brought back to SWITCH ON DISABLED."""
         refusal = self.check_start(motors)
         if refusal is not None:
             return refusal
@@ -535,13 +539,14 @@ class RobotBridge:
                 if tp.link_position is not None:
                     measured = float(image.values[tp.slot][tp.link_position])
                 row[rp.position] = measured
-                self._start_pos[m.motor_id] = measured if tp.link_position is not None \
-                    else math.nan
+                self._seen_lo[m.motor_id] = self._seen_hi[m.motor_id] = \
+                    measured if tp.link_position is not None else math.nan
                 row[rp.velocity] = 0.0
                 row[rp.torque] = 0.0
         timeout = self.start_timeout(len(ids))
         try:
-            ok, image = self._walk(ids, DriveState.OPERATION_ENABLED, timeout, gen)
+            ok, image = self._walk(ids, DriveState.OPERATION_ENABLED, timeout, gen,
+                                   track_position=True)
         except _Aborted:
             return self._aborted("START_MOTORS")
         if not ok:
@@ -567,8 +572,13 @@ class RobotBridge:
         return CommandResult.ok()
 
     def _walk(self, ids: Sequence[int], target: DriveState, timeout_s: float,
-              gen: int) -> tuple[bool, ProcessImage]:
-        """Step the listed drives' controlwords towards ``target`` every new image."""
+              gen: int, *, track_position: bool = False) -> tuple[bool, ProcessImage]:
+        """Step the listed drives' controlwords towards ``target`` every new image.
+
+        ``track_position``: until a drive reaches ``target``, its position reference
+        follows its measured position in every image (a joint still coasting while its
+        brake engages after a trip is held where it is when it is enabled, not where it
+        was when START_MOTORS began)."""
         outputs = self.cyclic.outputs
         rows = outputs.rows()
 
@@ -583,7 +593,14 @@ class RobotBridge:
                         continue
                     done = False
                     row = rows[n]
-                    pos = self._rp[n].controlword
+                    rp = self._rp[n]
+                    if track_position:
+                        tp = self._tp[n]
+                        if tp.link_position is not None and n not in image.missing:
+                            measured = float(image.values[tp.slot][tp.link_position])
+                            row[rp.position] = measured
+                            self._seen_lo[n] = self._seen_hi[n] = measured
+                    pos = rp.controlword
                     row[pos] = controlword_towards(state, target, int(row[pos]))
             return done
 
@@ -843,20 +860,44 @@ class RobotBridge:
                     rec["aux_op"])
         return None
 
+    @property
+    def awaiting_first_refs(self) -> bool:
+        """Some started motor's first position reference is still to come."""
+        return bool(self._jump_armed.any())
+
+    def track_measured(self, image: ProcessImage) -> None:
+        """Widen each waiting motor's range of measured positions (cyclic thread, every
+        cycle while :attr:`awaiting_first_refs`)."""
+        armed = self._jump_armed
+        lo, hi = self._seen_lo, self._seen_hi
+        values = image.values
+        for n in self._started:
+            if not armed[n]:
+                continue
+            tp = self._tp[n]
+            if tp.link_position is None or n in image.missing:
+                continue
+            q = float(values[tp.slot][tp.link_position])
+            if q < lo[n]:
+                lo[n] = q
+            elif q > hi[n]:
+                hi[n] = q
+
     def _first_ref_jump(self, ids: npt.NDArray[np.intp], pos: npt.NDArray[np.float64],
                         armed: npt.NDArray[np.bool_]) -> str | None:
-        """Why the first reference of some motor jumps away from the held position."""
-        held = self._start_pos[ids]
-        jump = np.abs(pos - held)
-        bad = armed & (jump > self.first_ref_max_jump_rad)  # NaN (unknown): no check
+        """Why the first reference of some motor jumps away from where the joint is."""
+        lo, hi = self._seen_lo[ids], self._seen_hi[ids]
+        limit = self.first_ref_max_jump_rad
+        bad = armed & ((pos < lo - limit) | (pos > hi + limit))  # NaN (unknown): no check
         if not bad.any():
             return None
         k = int(np.flatnonzero(bad)[0])
+        q, a, b = float(pos[k]), float(lo[k]), float(hi[k])
+        where = f"{a:.4f} rad" if b - a < 5e-5 else f"{a:.4f}..{b:.4f} rad"
         return (f"motor {int(ids[k])}: first position reference after START_MOTORS "
-                f"{float(pos[k]):.4f} rad is {float(jump[k]):.4f} rad from the position the "
-                f"drive holds since the start (its measured position then, "
-                f"{float(held[k]):.4f} rad; at most {self.first_ref_max_jump_rad:g} rad): "
-                "start the motion from the measured position")
+                f"{q:.4f} rad is {max(a - q, q - b):.4f} rad from where the joint has been "
+                f"since the start ({where}; at most {limit:g} rad): start the motion from "
+                "the measured position")
 
     # --- controlled stop (comm-break ladder) -------------------------------------------
 

@@ -304,6 +304,7 @@ def test_references_at_225_and_500_hz_run_without_a_trip(rig: Rig, rig_driver: D
                        "the client in MOTORS_STOPPED")
             d.call(starts(POSITION_ONLY, POSITION_GAINS_ALL))
             d.call(m.ReleaseBrakes())
+            q0 = d.positions()  # resume from where the robot is (no jump after a trip)
         assert d.got.safety == [], (d.got.safety, f"largest send gap {gap * 1e3:.1f} ms",
                                     rig.log_tail())
         assert times[-1] - times[0] >= 1.5
@@ -336,6 +337,7 @@ def test_200_hz_trips_the_rate_check_once_the_window_is_full(rig: Rig,
                    "the client in MOTORS_STOPPED")
         d.call(starts(POSITION_ONLY, POSITION_GAINS_ALL))
         d.call(m.ReleaseBrakes())
+        q0 = d.positions()  # resume from where the robot is (no jump after a trip)
     ev = d.wait_safety(SafetyCause.RATE_DEGRADED)
     assert d.got.safety[0][1] is ev, d.got.safety
     assert ev.action == m.SafetyAction.RECOVERY and ev.state == ServerState.MOTORS_STOPPED
