@@ -79,6 +79,10 @@ def _configure_logging(verbosity: int) -> None:
               help="While motors run, a controller silent this long is lost (safe stop); "
                    "0 disables.")
 @click.option("--allow-quit", is_flag=True, help="Accept QUIT_SERVER from the client.")
+@click.option("--takeover/--no-takeover", "allow_takeover", default=True, show_default=True,
+              help="Grant TAKEOVER: another client may replace the controller while the "
+                   "motors are not started (the previous one is told and disconnected; "
+                   "every takeover is logged). --no-takeover refuses it (NOT_ALLOWED).")
 @click.option("--sim", is_flag=True,
               help="Embed the emulated MARM (lockstep physics, real time): one process is "
                    "a complete robot.")
@@ -87,7 +91,8 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
            bus_spec: str | None, rolling_window: int | None, comm_break_ms: float | None,
            comm_break_hold_periods: int | None, comm_break_stop_ms: float | None,
            first_ref_max_jump_rad: float | None, status_period_ms: float,
-           client_silence_ms: float, allow_quit: bool, sim: bool) -> None:
+           client_silence_ms: float, allow_quit: bool, allow_takeover: bool,
+           sim: bool) -> None:
     """Run the MARM server: UDP + msgpack protocol, CANopen master, safety checks.
 
     The cyclic loop (SYNC -> TPDOs -> safety -> RPDOs -> telemetry) runs at the client's
@@ -120,6 +125,7 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
                      comm_break_controlled_stop_s=None if comm_break_stop_ms is None
                      else comm_break_stop_ms / 1e3,
                      first_ref_max_jump_rad=first_ref_max_jump_rad, allow_quit=allow_quit,
+                     allow_takeover=allow_takeover,
                      sim=sim, status_period_s=status_period_ms / 1e3,
                      client_silence_s=client_silence_ms / 1e3,
                      authenticator=HmacAuthenticator(key) if key is not None else None,

@@ -96,6 +96,7 @@ __all__ = [
     "StatusFigures",
     "StopMotors",
     "StreamLayout",
+    "Takeover",
     "make_records",
     "stream_layouts",
 ]
@@ -117,7 +118,7 @@ MAX_MOTORS = 64
 
 class MessageType(IntEnum):
     """Envelope element 1. 0x01-0x3F client requests, 0x40 the reply, 0x80-0xBF server
-    streams. Unassigned values are rejected (0x12 is reserved for TAKEOVER)."""
+    streams. Unassigned values are rejected."""
 
     CONNECT = 0x01
     DISCONNECT = 0x02
@@ -136,6 +137,7 @@ class MessageType(IntEnum):
     SDO_WRITE = 0x0F
     SDO_INFO = 0x10
     SET_LEDS = 0x11
+    TAKEOVER = 0x12  #: become the controller in place of the current one
     REPLY = 0x40  #: ACK (status 0) or NACK of one request
     SERVER_STATUS = 0x80  #: periodic; also the heartbeat
     MOTOR_STATUS = 0x81
@@ -176,10 +178,11 @@ class Status(IntEnum):
 
 
 class Role(IntEnum):
-    """What a client asks to be in CONNECT (observers: a later issue)."""
+    """What a client asks to be in CONNECT: the one controller, or an observer (streams
+    only; PING, GET_SERVER_STATUS and DISCONNECT are all it may send)."""
 
-    CONTROLLER = 0
-    OBSERVER = 1
+    CONTROLLER = 0  #: commands the robot; at most one at a time
+    OBSERVER = 1  #: receives the streams next to the controller (up to 8)
 
 
 class ControlMode(IntEnum):
@@ -283,6 +286,7 @@ class SafetyCause(IntEnum):
     EMCY = 4  #: a node sent an emergency message
     REF_REJECTED = 5  #: a reference message was dropped (state, schema, limits)
     RATE_RECOVERED = 6  #: the reference rate is back in band
+    CONTROL_TAKEN_OVER = 7  #: another client took control (TAKEOVER): this session ended
 
 
 class SafetyAction(IntEnum):
@@ -713,18 +717,36 @@ _RECORD_TYPES: Mapping[tuple[str, str], Callable[[Any], Any]] = {
 
 @dataclass(frozen=True)
 class Connect:
-    """Become the controlling client. The server answers with a :class:`ConnectReply`.
+    """Become the controlling client (or an observer). The server answers with a
+    :class:`ConnectReply`.
 
     ``period_s`` is the period the client will stream references and wants telemetry at
-    (2.0-4.44 ms; otherwise NACK OUT_OF_RANGE). ``role`` OBSERVER is refused for now
-    (NOT_ALLOWED); a later issue accepts it.
+    (2.0-4.44 ms; otherwise NACK OUT_OF_RANGE). ``role`` OBSERVER joins next to the
+    controller: the streams only, the server state and period are not touched.
     """
 
     MSG_TYPE: ClassVar[MessageType] = MessageType.CONNECT
     period_s: Annotated[float, FloatS(lo=0.0, hi=1.0)]  #: s; must be 0.002..0.00444
     client_name: Name = "marmctl"  #: for logs and the BUSY reason others get
     client_version: Name = ""  #: free text
-    role: Role = Role.CONTROLLER  #: only CONTROLLER is accepted today
+    role: Role = Role.CONTROLLER  #: CONTROLLER, or OBSERVER (streams only)
+
+
+@dataclass(frozen=True)
+class Takeover:
+    """Become the controlling client in place of the current one (a CONNECT that does not
+    get BUSY). Granted while the motors are not started (states IDLE, CONNECTED,
+    SLAVES_DESCRIBED, MOTORS_STOPPED): the previous controller's session ends and it is
+    sent a SAFETY_EVENT CONTROL_TAKEN_OVER; the server state is kept. Refused with
+    WRONG_STATE while motors are started or controlled, IN_PROGRESS while the
+    controller's command runs, NOT_ALLOWED when the server refuses takeovers. The ACK
+    carries a :class:`ConnectReply`, as for CONNECT.
+    """
+
+    MSG_TYPE: ClassVar[MessageType] = MessageType.TAKEOVER
+    period_s: Annotated[float, FloatS(lo=0.0, hi=1.0)]  #: s; as in CONNECT
+    client_name: Name = "marmctl"  #: for logs and the notice the previous controller gets
+    client_version: Name = ""  #: free text
 
 
 @dataclass(frozen=True)
@@ -1170,6 +1192,7 @@ ReplyData = (ConnectReply | PingReply | ServerStatus | SlavesDescription | SdoRe
 #: cmd -> the type of the data of its ACK (``None``: an ACK carries nil)
 REPLY_DATA: Mapping[MessageType, type | None] = {
     MessageType.CONNECT: ConnectReply,
+    MessageType.TAKEOVER: ConnectReply,
     MessageType.PING: PingReply,
     MessageType.GET_SERVER_STATUS: ServerStatus,
     MessageType.GET_SLAVES_DESCRIPTION: SlavesDescription,
@@ -1211,7 +1234,8 @@ BODY_TYPES: Mapping[MessageType, type] = {
     for cls in (
         Connect, Disconnect, QuitServer, Ping, GetServerStatus, SetPeriod,
         GetSlavesDescription, StartMotors, StopMotors, ReleaseBrakes, EngageBrakes,
-        SetGains, SetMotorRefs, SdoRead, SdoWrite, SdoInfo, SetLeds, Reply, ServerStatus,
+        SetGains, SetMotorRefs, SdoRead, SdoWrite, SdoInfo, SetLeds, Takeover, Reply,
+        ServerStatus,
         MotorStatus, Ft6Status, ImuStatus, PowerStatus, SafetyEvent,
     )
 }
@@ -1219,7 +1243,7 @@ BODY_TYPES: Mapping[MessageType, type] = {
 RequestBody = (Connect | Disconnect | QuitServer | Ping | GetServerStatus | SetPeriod
                | GetSlavesDescription | StartMotors | StopMotors | ReleaseBrakes
                | EngageBrakes | SetGains | SetMotorRefs | SdoRead | SdoWrite | SdoInfo
-               | SetLeds)
+               | SetLeds | Takeover)
 StreamBody = ServerStatus | MotorStatus | Ft6Status | ImuStatus | PowerStatus | SafetyEvent
 Body = RequestBody | Reply | StreamBody
 

@@ -25,7 +25,16 @@ state-changing message (``status.rx_seq >= that seq``) or that message is older 
 ``sync_grace_s`` (it may have been lost).
 
 Server (:class:`ServerSession`). One controlling client at a time; anyone else gets a
-NACK (BUSY for a CONNECT, NOT_CONTROLLER otherwise). Next to it, up to ``max_observers``
+NACK (BUSY for a CONNECT, NOT_CONTROLLER otherwise) unless it asks for a TAKEOVER: that is
+granted while the motors are not started and no command of the controller is running
+(refused otherwise with WRONG_STATE / IN_PROGRESS, or NOT_ALLOWED when
+``allow_takeover`` is off); the previous controller is sent a SAFETY_EVENT
+CONTROL_TAKEN_OVER and its session ends (:class:`ControlTakenOver`; a refusal is
+:class:`TakeoverRefused`), the server state is kept. A CONNECT or TAKEOVER from the
+controller's own address while its session exists is NACKed without being cached and
+without moving ``rx_seq`` (spoofed copies must not evict the reply cache). On the client,
+that SAFETY_EVENT ends the session (:class:`ControlLost`; commands still waiting fail
+with NOT_CONTROLLER). Next to the controller, up to ``max_observers``
 observers (CONNECT with role OBSERVER) receive the same streams (SERVER_STATUS in every
 state, telemetry where it flows to the controller, SAFETY_EVENT); their CONNECT does not
 touch the server state or period. An observer may only send PING, GET_SERVER_STATUS and
@@ -95,6 +104,7 @@ from marmctl.protocol.messages import (
     Status,
     StatusFigures,
     StreamBody,
+    Takeover,
 )
 from marmctl.protocol.states import (
     CLIENT_TABLE,
@@ -118,6 +128,8 @@ __all__ = [
     "CommandHandler",
     "CommandRequest",
     "CommandResult",
+    "ControlLost",
+    "ControlTakenOver",
     "Datagram",
     "Event",
     "NotAlive",
@@ -131,6 +143,7 @@ __all__ = [
     "ServerSession",
     "StateChanged",
     "StatusReceived",
+    "TakeoverRefused",
     "TelemetryReceived",
     "seq_after",
 ]
@@ -269,6 +282,38 @@ class ObserverDisconnected(Event):
 
 
 @dataclass(frozen=True)
+class ControlTakenOver(Event):
+    """(server) A TAKEOVER was granted: the previous controller's session has ended (its
+    ClientDisconnected comes with this event) and the new one is being connected."""
+
+    previous_peer: Peer
+    previous_session_id: int
+    previous_name: str
+    peer: Peer
+    client_name: str
+    state: ServerState  #: the server state, kept
+
+
+@dataclass(frozen=True)
+class TakeoverRefused(Event):
+    """(server) A TAKEOVER was refused (the NACK is sent)."""
+
+    peer: Peer
+    client_name: str
+    status: Status
+    reason: str
+
+
+@dataclass(frozen=True)
+class ControlLost(Event):
+    """(client) Another client took control (SAFETY_EVENT CONTROL_TAKEN_OVER): this
+    session has ended; the client is IDLE."""
+
+    detail: str
+    event: SafetyEvent
+
+
+@dataclass(frozen=True)
 class QuitRequested(Event):
     """(server) The client asked the server to exit, and it is allowed to."""
 
@@ -394,6 +439,11 @@ class ClientSession:
         return self.request(Connect(period_s, self.client_name, self.client_version,
                                     self.role), now)
 
+    def takeover(self, period_s: float, now: float) -> Sent:
+        """The TAKEOVER request: CONNECT in place of the current controller (see
+        :meth:`request`; a controller's request only)."""
+        return self.request(Takeover(period_s, self.client_name, self.client_version), now)
+
     def request(self, body: RequestBody, now: float, *, timeout_s: float | None = None) -> Sent:
         """Build an acknowledged request; the caller sends ``Sent.data``.
 
@@ -414,7 +464,7 @@ class ClientSession:
                 timeout_s += self.start_timeout_per_10_motors_s * math.ceil(
                     len(body.motors) / 10)
         seq = self._take_seq()
-        sid = 0 if cmd == MessageType.CONNECT else self._sid
+        sid = 0 if cmd in _SESSION_OPENERS else self._sid
         data = self._codec.encode(body, seq=seq, session_id=sid, timestamp_s=now,
                                   validate=True)
         self._pending[seq] = _Pending(seq, cmd, data, timeout_s, now, now, now + timeout_s)
@@ -478,8 +528,24 @@ class ClientSession:
         if t == MessageType.SERVER_STATUS:
             return self._on_status(body, msg.seq, msg.timestamp_s, now)
         if t == MessageType.SAFETY_EVENT:
-            return [SafetyEventReceived(body, msg.seq, msg.timestamp_s)]
+            events: list[Event] = [SafetyEventReceived(body, msg.seq, msg.timestamp_s)]
+            if body.cause == SafetyCause.CONTROL_TAKEN_OVER and self.role == Role.CONTROLLER:
+                events.extend(self._control_lost(body))
+            return events
         return [TelemetryReceived(body, msg.seq, msg.timestamp_s)]
+
+    def _control_lost(self, notice: SafetyEvent) -> list[Event]:
+        """Another client took control: fail what is pending, end the session."""
+        events: list[Event] = []
+        state = self._last_status.state if self._last_status is not None else None
+        for p in self._pending.values():
+            events.append(CommandFailed(p.seq, p.cmd, CommandRejected(
+                p.cmd, Status.NOT_CONTROLLER, notice.detail, state, seq=p.seq)))
+        self._pending.clear()
+        self._change(ClientEvent.RESET, events)
+        self._end_session()
+        events.append(ControlLost(notice.detail, notice))
+        return events
 
     def _on_reply(self, reply: Reply, sid: int, reply_seq: int, now: float) -> list[Event]:
         p = self._pending.get(reply.re)
@@ -490,7 +556,7 @@ class ClientSession:
             return self._reject(RejectCategory.UNEXPECTED_REPLY,
                                 f"reply to {reply.re} names {reply.cmd.name}, "
                                 f"the request was {p.cmd.name}")
-        is_connect = p.cmd == MessageType.CONNECT
+        is_connect = p.cmd in _SESSION_OPENERS
         # a NACK from a server that does not know our session comes with session id 0
         if not is_connect and sid != self._sid and (sid != 0 or reply.ok):
             return self._reject(RejectCategory.BAD_SESSION,
@@ -514,6 +580,7 @@ class ClientSession:
         if is_connect:
             assert isinstance(reply.data, ConnectReply)
             self._sid, self._server = sid, reply.data
+            self.role = reply.data.role  # an observer's TAKEOVER makes it the controller
             self._last_status_at = now
             self._state_seq = reply_seq
         elif p.cmd in (MessageType.DISCONNECT, MessageType.QUIT_SERVER):
@@ -719,6 +786,8 @@ _TELEMETRY = (MotorStatus, Ft6Status, ImuStatus, PowerStatus)
 _TELEMETRY_STATES = frozenset({ServerState.SLAVES_DESCRIBED, ServerState.MOTORS_STARTED,
                                ServerState.MOTORS_CONTROLLED, ServerState.MOTORS_STOPPED})
 _NEVER_BLOCKED = frozenset({ServerEvent.DISCONNECT, ServerEvent.QUIT_SERVER})
+#: requests that open a session (sent with session id 0)
+_SESSION_OPENERS = frozenset({MessageType.CONNECT, MessageType.TAKEOVER})
 #: what an observer may send (answered by the session, never by the handler)
 _OBSERVER_COMMANDS = frozenset({MessageType.PING, MessageType.GET_SERVER_STATUS,
                                 MessageType.DISCONNECT})
@@ -745,6 +814,7 @@ class ServerSession:
     :param session_ids: source of new session ids (default: random 32-bit).
     :param max_observers: observers accepted at once (more: NACK BUSY).
     :param observer_timeout_s: an observer heard from for this long is dropped.
+    :param allow_takeover: grant TAKEOVER requests (otherwise NACK NOT_ALLOWED).
     """
 
     def __init__(self, handler: CommandHandler, *, server_version: str = "marmctl",
@@ -754,8 +824,13 @@ class ServerSession:
                  reply_cache_size: int = 64, closed_sessions_kept: int = 4,
                  pending_timeout_s: float = 30.0, ref_reject_report_interval_s: float = 0.1,
                  session_ids: Callable[[], int] | None = None, max_observers: int = 8,
-                 observer_timeout_s: float = 5.0) -> None:
+                 observer_timeout_s: float = 5.0, allow_takeover: bool = True) -> None:
         self.handler = handler
+        self.allow_takeover = allow_takeover
+        self.takeovers = 0  #: TAKEOVER requests granted
+        #: (peer, seq) -> (digest, NACK bytes) of refused TAKEOVERs, for their retries
+        self._refused_takeovers: OrderedDict[tuple[Peer, int], tuple[int, bytes]] = \
+            OrderedDict()
         self.max_observers = max(0, max_observers)
         self.observer_timeout_s = observer_timeout_s
         self._observers: dict[Peer, _PeerSession] = {}
@@ -928,6 +1003,8 @@ class ServerSession:
                 return self._from_cache(closed, closed.cache[seq], digest, peer)
             if cmd == MessageType.CONNECT:
                 return self._on_connect(body, seq, digest, peer, now)
+            if cmd == MessageType.TAKEOVER:
+                return self._on_takeover(body, seq, digest, peer, now)
             self.stats.record(RejectCategory.NOT_CONTROLLER)
             why = ("another client is the controller" if ctl is not None
                    else "not connected: send CONNECT first")
@@ -939,7 +1016,7 @@ class ServerSession:
             self.stats.record(RejectCategory.STALE)
             return [Rejected(RejectCategory.STALE, f"request {seq} is older than the "
                                                    "reply cache", peer)]
-        if cmd == MessageType.CONNECT:
+        if cmd in _SESSION_OPENERS:
             return self._refuse_own_connect(ctl, cmd, seq, now)
         if sid != ctl.session_id:
             self.stats.record(RejectCategory.BAD_SESSION)
@@ -958,16 +1035,21 @@ class ServerSession:
         dropped as stale) and push ``rx_seq`` forward. The controller's own retransmission
         of the CONNECT that opened the session is answered from the cache before this.
         """
-        if ctl.connected:
+        allowed: tuple[ServerState, ...] = ()
+        if cmd == MessageType.TAKEOVER:
+            status, reason = Status.NOT_ALLOWED, (
+                "TAKEOVER from the controller itself: this address already holds the "
+                "controlling session")
+        elif ctl.connected:
             state = self._state
             allowed = allowed_states(SERVER_TABLE, ServerEvent(cmd.value))
-            where = ", ".join(s.name for s in allowed)
+            where = ", ".join(st.name for st in allowed)
             status, reason = Status.WRONG_STATE, (
                 f"{cmd.name} is not allowed in state {state.name} (allowed in: {where}): "
                 "this address already holds the controlling session; DISCONNECT first")
         else:
-            status, reason, allowed = Status.IN_PROGRESS, (
-                f"{cmd.name} from this address is already being handled"), ()
+            status, reason = Status.IN_PROGRESS, (
+                f"{cmd.name} from this address is already being handled")
         return [Datagram(ctl.peer, self._reply_bytes(seq, cmd, status, reason, 0, now, None,
                                                      allowed))]
 
@@ -984,6 +1066,8 @@ class ServerSession:
             self._closed.pop(peer, None)
             out.extend(self._on_connect(body, seq, digest, peer, now))
             return out
+        if cmd == MessageType.TAKEOVER:  # the observer asks to become the controller
+            return self._on_takeover(body, seq, digest, peer, now, observer=obs)
         if sid != obs.session_id:
             self.stats.record(RejectCategory.BAD_SESSION)
             return self._nack_now(peer, seq, cmd, Status.BAD_SESSION,
@@ -1065,10 +1149,85 @@ class ServerSession:
         if body.role != Role.CONTROLLER:
             return self._nack_now(peer, seq, cmd, Status.NOT_ALLOWED,
                                   f"role {body.role.name} is not supported yet", 0, now)
+        return self._new_controller(cmd, body, seq, digest, peer, now)
+
+    def _new_controller(self, cmd: MessageType, body: Connect | Takeover, seq: int,
+                        digest: int, peer: Peer, now: float) -> list[Datagram | Event]:
         sid = self._session_ids() & _MAX_SEQ or 1
         self._ctl = _PeerSession(peer, sid, body.client_name)
         self._closed.pop(peer, None)
         return self._dispatch(self._ctl, cmd, body, seq, digest, now)
+
+    def _refuse_takeover(self, body: Takeover, seq: int, digest: int, peer: Peer,
+                         status: Status, reason: str, now: float,
+                         allowed: tuple[ServerState, ...] = ()) -> list[Datagram | Event]:
+        data = self._reply_bytes(seq, MessageType.TAKEOVER, status, reason, 0, now, None,
+                                 allowed)
+        # a retransmission (or a late duplicate) of this request gets this NACK again: it
+        # must never be granted later, once the client has been told it was refused
+        refused = self._refused_takeovers
+        refused[(peer, seq)] = (digest, data)
+        while len(refused) > self.reply_cache_size:
+            refused.popitem(last=False)
+        return [Datagram(peer, data), TakeoverRefused(peer, body.client_name, status,
+                                                      reason)]
+
+    def _on_takeover(self, body: Takeover, seq: int, digest: int, peer: Peer, now: float,
+                     observer: _PeerSession | None = None) -> list[Datagram | Event]:
+        """TAKEOVER from a client that is not the controller. A refusal is remembered
+        per (peer, seq): its retransmissions get the same NACK and are never granted
+        later; a grant is cached in the new controller's reply cache like a CONNECT."""
+        cmd = MessageType.TAKEOVER
+        earlier = self._refused_takeovers.get((peer, seq))
+        if earlier is not None:  # decided already: refused
+            if earlier[0] != digest:
+                self.stats.record(RejectCategory.SEQ_REUSED)
+                return [Rejected(RejectCategory.SEQ_REUSED,
+                                 f"sequence number {seq} reused for different bytes", peer)]
+            self.stats.record(RejectCategory.DUPLICATE)
+            return [Datagram(peer, earlier[1])]
+        if not self.allow_takeover:
+            return self._refuse_takeover(body, seq, digest, peer, Status.NOT_ALLOWED,
+                                         "this server does not grant TAKEOVER (it was "
+                                         "started with takeovers refused)", now)
+        lo, hi = self.period_range_s
+        if not lo <= body.period_s <= hi:
+            return self._refuse_takeover(
+                body, seq, digest, peer, Status.OUT_OF_RANGE,
+                f"period {body.period_s * 1e3:.3f} ms outside {lo * 1e3:.2f}–"
+                f"{hi * 1e3:.2f} ms ({1 / hi:.0f}–{1 / lo:.0f} Hz)", now)
+        ctl = self._ctl
+        state = self._state
+        if ctl is not None:
+            who = f"{ctl.client_name!r} ({_peer_text(ctl.peer)})"
+            if (state, ServerEvent.TAKEOVER) not in SERVER_TABLE:
+                allowed = allowed_states(SERVER_TABLE, ServerEvent.TAKEOVER)
+                return self._refuse_takeover(
+                    body, seq, digest, peer, Status.WRONG_STATE,
+                    f"TAKEOVER is not allowed in state {state.name} (allowed in: "
+                    f"{', '.join(s.name for s in allowed)}): the motors of {who} are "
+                    "running; it must stop them first", now, allowed)
+            running = [e.cmd.name for ps, e in self._pending.values() if ps is ctl]
+            if running or not ctl.connected:
+                what = running[0] if running else "CONNECT"
+                return self._refuse_takeover(
+                    body, seq, digest, peer, Status.IN_PROGRESS,
+                    f"TAKEOVER refused: the {what} of {who} is still running", now)
+        out: list[Datagram | Event] = []
+        if observer is not None:
+            self._drop_observer(observer, "became the controller (TAKEOVER)", out)
+        if ctl is not None:
+            detail = (f"control taken over by {body.client_name!r} from {_peer_text(peer)}"
+                      f" in state {state.name}: this session has ended")
+            out.extend(self.stream(SafetyEvent(
+                SafetyCause.CONTROL_TAKEN_OVER, SafetyAction.NONE, state, 0, 0,
+                detail[:512], {}), now))
+            self._close(ctl, f"taken over by {body.client_name!r} ({_peer_text(peer)})", out)
+            self.takeovers += 1
+            out.append(ControlTakenOver(ctl.peer, ctl.session_id, ctl.client_name, peer,
+                                        body.client_name, state))
+        out.extend(self._new_controller(cmd, body, seq, digest, peer, now))
+        return out
 
     def _dispatch(self, ps: _PeerSession, cmd: MessageType, body: Any, seq: int, digest: int,
                   now: float) -> list[Datagram | Event]:
@@ -1114,7 +1273,7 @@ class ServerSession:
         if cmd == MessageType.QUIT_SERVER and not self.allow_quit:
             return CommandResult.nack(Status.NOT_ALLOWED,
                                       "the server was not started with quit allowed")
-        if isinstance(body, (Connect, SetPeriod)):
+        if isinstance(body, (Connect, SetPeriod, Takeover)):
             lo, hi = self.period_range_s
             if not lo <= body.period_s <= hi:
                 return CommandResult.nack(
@@ -1150,7 +1309,7 @@ class ServerSession:
                     f"the state changed to {self._state.name} while {cmd.name} ran"), None
                 allowed = allowed_states(SERVER_TABLE, event)
             else:
-                if cmd == MessageType.CONNECT:
+                if cmd in _SESSION_OPENERS:
                     self._period_s = entry.body.period_s
                     data = ConnectReply(ps.session_id, self.server_version[:64],
                                         PROTOCOL_VERSION, Role.CONTROLLER, self._period_s,
@@ -1166,8 +1325,10 @@ class ServerSession:
         entry.reply = self._reply_bytes(entry.seq, cmd, status, reason, ps.session_id, now,
                                         data, allowed)
         out.insert(0, Datagram(ps.peer, entry.reply))
-        if ps is self._ctl and self._state == ServerState.IDLE and (
-                cmd != MessageType.CONNECT or status != Status.OK):
+        if ps is self._ctl and (
+                (self._state == ServerState.IDLE
+                 and (cmd not in _SESSION_OPENERS or status != Status.OK))
+                or (cmd == MessageType.TAKEOVER and status != Status.OK)):
             self._close(ps, f"{cmd.name} ({status.name})", out)
             if status == Status.OK and cmd == MessageType.QUIT_SERVER:
                 out.append(QuitRequested(ps.peer))
@@ -1282,3 +1443,11 @@ class ServerSession:
                     Status.TIMEOUT, f"{entry.cmd.name} did not complete within "
                                     f"{self.pending_timeout_s:.1f} s"), now))
         return out
+
+
+def _peer_text(peer: Peer) -> str:
+    """``host:port`` of a peer address (or its repr)."""
+    try:
+        return f"{peer[0]}:{peer[1]}"  # type: ignore[index]
+    except (TypeError, IndexError, KeyError):
+        return str(peer)

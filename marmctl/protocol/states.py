@@ -15,8 +15,10 @@ START_MOTORS leads to the operative states ``MOTORS_STARTED``; the first referen
 MULTI_REF to ``MOTORS_CONTROLLED``; LAST_REF back to ``MOTORS_STARTED``; STOP_MOTORS to
 ``MOTORS_STOPPED``, from where motors can be started again; DISCONNECT returns to
 ``IDLE`` from every connected state. SDO write is allowed only before the operative
-states or in ``MOTORS_STOPPED``; SDO read in every connected state. Two internal events
-come from the server itself, not from a message: ``SAFETY_STOP`` (comm break, rate
+states or in ``MOTORS_STOPPED``; SDO read in every connected state. TAKEOVER (another
+client replaces the controller) is allowed wherever the motors are not started and keeps
+the state (from ``IDLE`` it is a CONNECT). Two internal events come from the server
+itself, not from a message: ``SAFETY_STOP`` (comm break, rate
 degradation: brakes engaged, actuators idle, ``MOTORS_STOPPED``) and ``CLIENT_LOST``
 (the server drops the controlling client: ``IDLE``).
 
@@ -101,6 +103,7 @@ class ServerEvent(IntEnum):
     SDO_WRITE = 0x0F
     SDO_INFO = 0x10
     SET_LEDS = 0x11
+    TAKEOVER = 0x12
     REFS_MULTI = 0x0D  #: SET_MOTOR_REFS with MULTI_REF
     REFS_LAST = 0x10D  #: SET_MOTOR_REFS with LAST_REF
     SAFETY_STOP = 0x200  #: internal: a safety check ran the recovery
@@ -127,6 +130,7 @@ class ClientEvent(IntEnum):
     SDO_WRITE = 0x0F
     SDO_INFO = 0x10
     SET_LEDS = 0x11
+    TAKEOVER = 0x12
     REFS_MULTI = 0x0D
     REFS_LAST = 0x10D
     STATUS_TIMEOUT = 0x300  #: no server status for not_alive_after_s
@@ -155,6 +159,9 @@ def _stay(states: tuple[ServerState, ...], event: ServerEvent) -> dict[
 #: The server table of figure 4: ``(state, event) -> next state``.
 SERVER_TABLE: Mapping[tuple[ServerState, ServerEvent], ServerState] = {
     (S.IDLE, SE.CONNECT): S.CONNECTED,
+    # another client replaces the controller, never while the motors are started
+    (S.IDLE, SE.TAKEOVER): S.CONNECTED,
+    **_stay(_S_NOT_OPERATIVE, SE.TAKEOVER),
     **{(s, SE.DISCONNECT): S.IDLE for s in _S_CONNECTED},
     # Quitting the server remotely is refused while motors are on (and unless the server
     # was started with the flag that allows it at all).
@@ -221,6 +228,11 @@ CLIENT_TABLE: Mapping[tuple[ClientState, ClientEvent], ClientState] = {
     (C.IDLE, CE.CONNECT): C.CONNECTED,
     # reconnect after the server restarted (it no longer knows our session)
     (C.NOT_ALIVE, CE.CONNECT): C.CONNECTED,
+    # a new client takes control (IDLE), or an observer client becomes the controller
+    # (CONNECTED: observers stay there); a controller's own TAKEOVER is refused by the
+    # server, the states are listed so that the table mirrors the server's
+    (C.IDLE, CE.TAKEOVER): C.CONNECTED,
+    **_cstay(_C_NOT_OPERATIVE, CE.TAKEOVER),
     **{(s, CE.DISCONNECT): C.IDLE for s in (*_C_CONNECTED, C.NOT_ALIVE)},
     **{(s, CE.QUIT_SERVER): C.IDLE for s in _C_NOT_OPERATIVE},
     **_cstay((*_C_CONNECTED, C.NOT_ALIVE), CE.PING),

@@ -109,12 +109,14 @@ from marmctl.protocol.messages import (
     Status,
     StatusFigures,
     StopMotors,
+    Takeover,
 )
 from marmctl.protocol.session import (
     ClientConnected,
     ClientDisconnected,
     CommandRequest,
     CommandResult,
+    ControlTakenOver,
     Datagram,
     Event,
     ObserverConnected,
@@ -123,6 +125,7 @@ from marmctl.protocol.session import (
     Rejected,
     ServerSession,
     StateChanged,
+    TakeoverRefused,
 )
 from marmctl.protocol.states import ServerEvent, ServerState
 from marmctl.server.robot import RobotBridge, StopPlan
@@ -229,6 +232,8 @@ class MarmServer:
         START_MOTORS may be at most this far from its measured position (None: the
         configuration's; 0: no check).
     :param allow_quit: accept QUIT_SERVER.
+    :param allow_takeover: grant TAKEOVER (another client replacing the controller while
+        the motors are not started); otherwise NACK NOT_ALLOWED.
     :param sim: embed the emulated MARM (lockstep) on a private virtual bus.
     :param status_period_s: SERVER_STATUS period (the heartbeat).
     :param client_silence_s: while motors run, a controller that sends nothing for this
@@ -253,7 +258,8 @@ class MarmServer:
                  comm_break_hold_periods: int | None = None,
                  comm_break_controlled_stop_s: float | None = None,
                  first_ref_max_jump_rad: float | None = None,
-                 allow_quit: bool = False, sim: bool = False, status_period_s: float = 0.1,
+                 allow_quit: bool = False, allow_takeover: bool = True, sim: bool = False,
+                 status_period_s: float = 0.1,
                  client_silence_s: float = 1.0, idle_timeout_s: float = 30.0,
                  brake_timeout_s: float = 1.0, idle_period_s: float = 0.010,
                  authenticator: Authenticator | None = None,
@@ -294,7 +300,8 @@ class MarmServer:
         self._stop_plan: StopPlan | None = None
         self.session = ServerSession(self, server_version=server_version(),
                                      allow_quit=allow_quit, status_period_s=status_period_s,
-                                     authenticator=authenticator, pending_timeout_s=20.0)
+                                     authenticator=authenticator, pending_timeout_s=20.0,
+                                     allow_takeover=allow_takeover)
         self._given_bus = bus
         self._owned_buses: list[can.BusABC] = []
         self.bench: Any = None  #: the embedded emulator (``sim``), else None
@@ -591,6 +598,14 @@ class MarmServer:
             LOG.info("observer %s %s", _peer(event.peer),
                      f"{event.client_name!r} connected" if isinstance(
                          event, ObserverConnected) else f"left: {event.reason}")
+        elif isinstance(event, ControlTakenOver):
+            LOG.warning("TAKEOVER: %r from %s takes control from %r at %s (session %d "
+                        "ended) in state %s", event.client_name, _peer(event.peer),
+                        event.previous_name, _peer(event.previous_peer),
+                        event.previous_session_id, event.state.name)
+        elif isinstance(event, TakeoverRefused):
+            LOG.warning("TAKEOVER by %r from %s refused (%s): %s", event.client_name,
+                        _peer(event.peer), event.status.name, event.reason)
         elif isinstance(event, QuitRequested):
             LOG.info("quit requested by %s", _peer(event.peer))
             self._quit.set()
@@ -664,7 +679,7 @@ class MarmServer:
         assert bridge is not None
         body = request.body
         cmd = request.cmd
-        if isinstance(body, Connect):
+        if isinstance(body, (Connect, Takeover)):
             return self._later(request, lambda: self._set_period(body.period_s))
         if isinstance(body, SetPeriod):
             return self._later(request, lambda: self._set_period(body.period_s))

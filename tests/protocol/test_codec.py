@@ -106,6 +106,13 @@ SAMPLES: list[Any] = [
                                 True, False)))),
     m.Reply(15, MessageType.RELEASE_BRAKES, Status.TIMEOUT, "brake 11 not released",
             ServerState.MOTORS_STARTED),
+    # (TAKEOVER here: the tests above index SAMPLES from both ends)
+    m.Takeover(0.002, "gui", "0.1.0"),
+    m.Reply(16, MessageType.TAKEOVER, Status.OK, "", ServerState.SLAVES_DESCRIBED, (),
+            m.ConnectReply(0xC0FFEE, "marmctl 0.1.0", 1, m.Role.CONTROLLER, 0.002,
+                           m.PERIOD_MIN_S, m.PERIOD_MAX_S, 0.1)),
+    m.SafetyEvent(m.SafetyCause.CONTROL_TAKEN_OVER, m.SafetyAction.NONE,
+                  ServerState.SLAVES_DESCRIBED, 0, 0, "control taken over by 'gui'", {}),
     _STATUS,
     _motor_status(),
     m.Ft6Status(5, m.make_records(m.FT6_DTYPE, 3, node_id=(17, 27, 37), force_z_N=-9.81,

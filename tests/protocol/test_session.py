@@ -948,6 +948,7 @@ _COMMANDS: dict[ServerEvent, Any] = {
     ServerEvent.SDO_WRITE: m.SdoWrite((m.SdoAssignment(11, "led", 1),)),
     ServerEvent.SDO_INFO: m.SdoInfo(11),
     ServerEvent.SET_LEDS: m.SetLeds((16,), True),
+    ServerEvent.TAKEOVER: m.Takeover(0.004, "other"),
 }
 _WIRE_EVENTS = [e for e in ServerEvent if e not in (ServerEvent.SAFETY_STOP,
                                                     ServerEvent.CLIENT_LOST)]
@@ -976,7 +977,10 @@ def test_server_session_enforces_every_pair_of_the_table(state: ServerState,
     server, handler, seq, codec = _server_in(state)
     body = _COMMANDS[event]
     sid = server.session_id
-    out = server.receive(raw_request(codec, body, seq + 1, sid), CLIENT, 1.0)
+    # TAKEOVER comes from another client (from the controller itself it is refused:
+    # tests/protocol/test_session_takeover.py), with session id 0 like a CONNECT
+    peer, sid = (OTHER, 0) if event == ServerEvent.TAKEOVER else (CLIENT, sid)
+    out = server.receive(raw_request(codec, body, seq + 1, sid), peer, 1.0)
     target = SERVER_TABLE.get((state, event))
     if isinstance(body, m.SetMotorRefs):
         assert replies(out) == []  # never acknowledged
@@ -985,7 +989,7 @@ def test_server_session_enforces_every_pair_of_the_table(state: ServerState,
         else:
             assert server.state == target and len(handler.refs) == 1
         return
-    if state == ServerState.IDLE and event != ServerEvent.CONNECT:
+    if state == ServerState.IDLE and event not in (ServerEvent.CONNECT, ServerEvent.TAKEOVER):
         (r,) = replies(out)
         assert r.status == Status.NOT_CONTROLLER and server.state == state
         return
