@@ -41,6 +41,10 @@ from marmctl.cli.slaves import slaves
 @click.option("--key-file", envvar="MARM_KEY_FILE",
               type=click.Path(dir_okay=False, exists=True, path_type=Path),
               help="Shared-key file for signed datagrams (or MARM_KEY) [env MARM_KEY_FILE].")
+@click.option("--takeover", is_flag=True, envvar="MARM_TAKEOVER",
+              help="Connect with TAKEOVER: take control from the client that controls the "
+                   "robot now (granted only while its motors are not started; it is told "
+                   "and disconnected) [env MARM_TAKEOVER].")
 @click.option("-v", "--verbose", count=True, help="More log output (repeatable).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress output on stderr.")
 @click.option("--json", "json_output", is_flag=True, envvar="MARM_JSON",
@@ -56,6 +60,7 @@ def cli(
     config_path: Path | None,
     timeout_s: float,
     key_file: Path | None,
+    takeover: bool,
     verbose: int,
     quiet: bool,
     json_output: bool,
@@ -76,6 +81,7 @@ def cli(
         json=json_output,
         debug=debug,
         key_file=key_file,
+        takeover=takeover,
     )
 
 

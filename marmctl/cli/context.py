@@ -24,6 +24,7 @@ class CliContext:
     json: bool = False
     debug: bool = False
     key_file: Path | None = None
+    takeover: bool = False  #: connect with TAKEOVER (replace the current controller)
     out: Console = field(default_factory=lambda: make_consoles()[0])
     err: Console = field(default_factory=lambda: make_consoles()[1])
 

@@ -319,7 +319,7 @@ def _connect(obj: CliContext, role: str, name: str) -> MarmClient:
     client = MarmClient(obj.host, obj.port, timeout_s=obj.timeout_s,
                         authenticator=authenticator, role=role, client_name=name)
     try:
-        info = client.connect()
+        info = client.connect(takeover=obj.takeover and role == "controller")
     except CommandTimeout as exc:
         client.stop_client()
         raise ServerUnreachable(obj.host, obj.port, exc.attempts, exc.waited_s,
@@ -330,7 +330,9 @@ def _connect(obj: CliContext, role: str, name: str) -> MarmClient:
             return _connect(obj, "controller", name)  # this server has no observers yet
         if exc.status == Status.BUSY:
             exc.args = (f"{exc}; another client controls the robot: wait until it "
-                        "disconnects (or run this command in its `marmctl shell`)",)
+                        "disconnects, run this command in its `marmctl shell`, or take "
+                        "control with `marmctl --takeover ...` (its motors must be "
+                        "stopped)",)
         raise
     except OSError as exc:
         client.stop_client()

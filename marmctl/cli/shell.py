@@ -262,7 +262,7 @@ class Shell:
         try:
             safe_stop(client, self.obj, stop_motors=True, why="reconnect")
             client.stop_client()
-            client.connect()
+            client.connect(takeover=self.obj.takeover)
             client.retrieve_slave_info()
         except MarmError as exc:
             click.echo(f"marmctl: reconnect failed: {exc}", err=True)

@@ -97,11 +97,13 @@ from marmctl.protocol.messages import (
     StartMotors,
     Status,
     StopMotors,
+    Takeover,
     make_records,
 )
 from marmctl.protocol.session import (
     ClientSession,
     CommandFailed,
+    ControlLost,
     Event,
     Rejected,
     ReplyReceived,
@@ -149,9 +151,11 @@ _ZERO_GAINS = (0.0, 0.0, 0.0, 0.0, 0.0)
 _STREAMS = frozenset({MessageType.SERVER_STATUS, MessageType.MOTOR_STATUS,
                       MessageType.FT6_STATUS, MessageType.IMU_STATUS,
                       MessageType.POWER_STATUS, MessageType.SAFETY_EVENT})
-#: what an observer may send (a later issue lets observers connect)
+#: what an observer may send (TAKEOVER: to become the controller, :meth:`take_control`)
 _OBSERVER_COMMANDS = frozenset({MessageType.CONNECT, MessageType.DISCONNECT,
-                                MessageType.PING, MessageType.GET_SERVER_STATUS})
+                                MessageType.PING, MessageType.GET_SERVER_STATUS,
+                                MessageType.TAKEOVER})
+_SESSION_OPENERS = frozenset({MessageType.CONNECT, MessageType.TAKEOVER})
 _MAX_WAIT_S = 0.1  #: the receive thread re-checks its stop flag at least this often
 _RECV_BATCH = 64  #: datagrams read per wake-up before the timers run
 _RECV_SIZE = 65536
@@ -284,8 +288,8 @@ class MarmClient:
     :param client_name: sent in CONNECT (the server logs it; BUSY names it).
     :param authenticator: signs and verifies datagrams (the shared-key HMAC of a later
         issue); ``None``: no authentication.
-    :param role: ``"controller"`` (default) or ``"observer"`` (streams only; accepted
-        once the server supports it).
+    :param role: ``"controller"`` (default) or ``"observer"`` (streams only, next to the
+        controller; :meth:`take_control` makes it the controller).
     :param not_alive_after_s: NOT_ALIVE after this long without a server status.
     :param start_timeout_per_10_motors_s: START_MOTORS waits this much longer per
         attempt for every (started) 10 motors.
@@ -345,6 +349,7 @@ class MarmClient:
         self._server_status_at: float | None = None
         self._safety_event: SafetyEvent | None = None
         self._safety_stopped: SafetyEvent | None = None
+        self._control_lost: SafetyEvent | None = None
         self._slaves: SlavesDescription | None = None
         self._started: dict[int, MotorStart] = {}
         self._ref_template: Records = np.zeros(0, dtype=MOTOR_REF_DTYPE)
@@ -413,6 +418,13 @@ class MarmClient:
     def running(self) -> bool:
         """The receive thread (:meth:`run`) is running."""
         return not self._loop_done.is_set()
+
+    @property
+    def control_lost(self) -> SafetyEvent | None:
+        """The CONTROL_TAKEN_OVER notice if another client took control of the robot
+        since this one connected (the session has ended), else None."""
+        with self._lock:
+            return self._control_lost
 
     @property
     def last_safety_event(self) -> SafetyEvent | None:
@@ -557,16 +569,25 @@ class MarmClient:
                 return
         self._loop()
 
-    def connect(self, period_s: float | None = None, *,
+    def connect(self, period_s: float | None = None, *, takeover: bool = False,
                 timeout_s: float | None = None) -> ConnectReply:
         """CONNECT: become the controlling client (starts the receive thread first).
 
+        With ``takeover=True`` the request is a TAKEOVER: when another client controls
+        the robot and its motors are not started, this client replaces it (it is told,
+        and its session ends; the server logs it). While that client's motors run, the
+        takeover is refused (``CommandRejected`` WRONG_STATE, naming it).
+
         :param period_s: the period to use (default: :attr:`period_s`, see
             :meth:`set_period`).
+        :param takeover: take control from the current controller, if any.
         :returns: the server's answer: session id, server version, the period in force,
             the allowed period range and the status period.
-        :raises CommandRejected: BUSY (another client controls the robot), OUT_OF_RANGE
-            (period), NOT_ALLOWED (role), UNSUPPORTED_VERSION.
+        :raises CommandRejected: BUSY (another client controls the robot; see
+            ``takeover``), WRONG_STATE / IN_PROGRESS (takeover refused: motors running,
+            a command of the controller in progress), NOT_ALLOWED (takeovers refused by
+            the server, or an observer asking for one: see :meth:`take_control`),
+            OUT_OF_RANGE (period), UNSUPPORTED_VERSION.
         :raises CommandTimeout: no reply after every attempt (no server there?).
         :raises IllegalTransition: already connected.
         :raises OSError: the socket could not be created.
@@ -576,13 +597,57 @@ class MarmClient:
             period = float(period_s)
         else:
             period = self._period_s
+        if takeover and self.role == Role.OBSERVER:
+            raise CommandRejected(MessageType.TAKEOVER, Status.NOT_ALLOWED,
+                                  "an observer connects as an observer; connect, then "
+                                  "take_control() to become the controller")
         self.run()
         with self._lock:
             s = self._session
-            body = Connect(period, s.client_name, s.client_version, self.role)
+            body: Connect | Takeover = (
+                Takeover(period, s.client_name, s.client_version) if takeover
+                else Connect(period, s.client_name, s.client_version, self.role))
         reply = self._command(body, timeout_s)
         data = reply.data
         assert isinstance(data, ConnectReply)
+        self._period_s = data.period_s
+        return data
+
+    def take_control(self, period_s: float | None = None, *,
+                     timeout_s: float | None = None) -> ConnectReply:
+        """TAKEOVER: become the controller of the robot.
+
+        From an observer client (connected with ``role="observer"``): its observer
+        session becomes the controlling one (:attr:`role` is then ``CONTROLLER``). From a
+        client that is not connected: :meth:`connect` with ``takeover=True``. Refused
+        while the current controller's motors are started or controlled.
+
+        :raises CommandRejected: WRONG_STATE (motors running), IN_PROGRESS, NOT_ALLOWED
+            (the server refuses takeovers, or this client already is the controller).
+        :raises CommandTimeout: no reply after every attempt.
+        """
+        with self._lock:
+            state = self._session.state
+        if state == ClientState.IDLE:
+            role = self.role
+            self.role = self._session.role = Role.CONTROLLER
+            try:
+                return self.connect(period_s, takeover=True, timeout_s=timeout_s)
+            except BaseException:
+                self.role = self._session.role = role
+                raise
+        if self.role != Role.OBSERVER:
+            raise CommandRejected(MessageType.TAKEOVER, Status.NOT_ALLOWED,
+                                  "this client already is the controller")
+        period = self._period_s if period_s is None else float(period_s)
+        self._check_period(period)
+        with self._lock:
+            s = self._session
+            body = Takeover(period, s.client_name, s.client_version)
+        reply = self._command(body, timeout_s)
+        data = reply.data
+        assert isinstance(data, ConnectReply)
+        self.role = Role(data.role)
         self._period_s = data.period_s
         return data
 
@@ -955,6 +1020,11 @@ class MarmClient:
         if self.role == Role.OBSERVER and cmd not in _OBSERVER_COMMANDS:
             raise CommandRejected(cmd, Status.NOT_ALLOWED,
                                   "an observer receives streams only")
+        lost = self._control_lost
+        if lost is not None and cmd not in _SESSION_OPENERS:
+            raise CommandRejected(cmd, Status.NOT_CONTROLLER,
+                                  f"{lost.detail}; connect again (takeover=True) to take "
+                                  "control back")
 
     def _command(self, body: RequestBody, timeout_s: float | None) -> Reply:
         return self._command_event(body, timeout_s).reply
@@ -1033,8 +1103,9 @@ class MarmClient:
 
     def _on_ack(self, body: RequestBody, reply: Reply) -> None:
         """Client-side bookkeeping of an ACK (under the lock, before the caller wakes)."""
-        if isinstance(body, Connect):
+        if isinstance(body, (Connect, Takeover)):
             self._safety_stopped = None
+            self._control_lost = None
             self._started.clear()
             self._rebuild_ref_template()
         elif isinstance(body, StartMotors):  # the started set is exactly these motors
@@ -1229,6 +1300,10 @@ class MarmClient:
             elif isinstance(ev, SafetyEventReceived) and \
                     ev.event.action == SafetyAction.RECOVERY:
                 self._safety_stopped = ev.event
+            elif isinstance(ev, ControlLost):
+                self._control_lost = ev.event
+                self._started.clear()
+                self._rebuild_ref_template()
 
     def _dispatch(self, events: list[Event], now: float) -> None:
         """Update the stores and call the handlers (without the session lock)."""
@@ -1263,6 +1338,8 @@ class MarmClient:
             elif isinstance(ev, StateChanged):
                 log.info("client state %s -> %s (%s)", ev.old.name, ev.new.name,
                          ev.event.name)
+            elif isinstance(ev, ControlLost):
+                log.warning("control lost: %s", ev.detail)
             if key is not None:
                 for cb in handlers.get(key, ()):
                     self._call(cb, ev)
