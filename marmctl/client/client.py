@@ -299,8 +299,13 @@ class MarmClient:
         between commands. It does not replace references: while Motors Controlled the
         comm-break watchdog still wants one per period.
     :param limits: decoding limits (default: the codec's).
+    :param last_ref_copies: how many copies of a LAST_REF datagram are sent (the same
+        bytes: the server applies the first that arrives and drops the others as
+        duplicates). A lost LAST_REF would leave the server expecting references, and
+        its comm-break watchdog would stop the robot; 3 copies make that unlikely on a
+        lossy link (5 % loss: 1 in 8000).
     :raises ValueError: a parameter out of range (attempts < 1, timeouts <= 0, a role
-        that does not exist).
+        that does not exist, last_ref_copies < 1).
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
@@ -309,7 +314,7 @@ class MarmClient:
                  role: Role | str = Role.CONTROLLER, not_alive_after_s: float = 1.5,
                  start_timeout_per_10_motors_s: float = 1.0,
                  keepalive_s: float | None = 0.25,
-                 limits: Limits | None = None) -> None:
+                 limits: Limits | None = None, last_ref_copies: int = 3) -> None:
         if isinstance(role, str):
             try:
                 role = Role[role.upper()]
@@ -320,6 +325,10 @@ class MarmClient:
         if keepalive_s is not None and not (math.isfinite(keepalive_s) and keepalive_s > 0):
             raise ValueError(f"keepalive_s must be > 0 or None, got {keepalive_s!r}")
         self.keepalive_s = keepalive_s
+        if not (isinstance(last_ref_copies, int) and last_ref_copies >= 1):
+            raise ValueError(f"last_ref_copies must be an integer >= 1, got "
+                             f"{last_ref_copies!r}")
+        self.last_ref_copies = last_ref_copies
         self.host = host
         self.port = port
         self.role = Role(role)
@@ -938,7 +947,8 @@ class MarmClient:
           :func:`~marmctl.protocol.messages.make_records`).
 
         ``flag`` MULTI_REF for continuous control (Motors Started -> Motors Controlled),
-        LAST_REF for the last reference of a motion (back to Motors Started). Call it at
+        LAST_REF for the last reference of a motion (back to Motors Started; sent
+        :attr:`last_ref_copies` times, see the constructor). Call it at
         the period (:class:`~marmctl.client.rate.Rate`): the server's rate monitor stops
         the robot when the mean reference period leaves 2.0-4.44 ms, and its comm-break
         watchdog when references stop while Motors Controlled.
@@ -975,7 +985,8 @@ class MarmClient:
             message = self._refs_message(refs, flag)
             data = self._session.send_references(message, time.monotonic())
             new = self._session.state
-            self._send(data)
+            for _ in range(self.last_ref_copies if flag == RefFlag.LAST_REF else 1):
+                self._send(data)
         if new != old:
             self._dispatch([StateChanged(old, new, event)], time.monotonic())
 

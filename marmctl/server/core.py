@@ -150,6 +150,8 @@ _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _TIMESPEC = struct.Struct("@qq")
 _ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size)
 _RECV_TIMEOUT_S = 0.05
+#: how often the receive thread re-reads the wall-clock/monotonic offset (NTP slews it)
+_CLOCK_OFFSET_REFRESH_S = 0.5
 _RESTART_PAUSE_S = 0.03
 _RX_FIFO_PRIORITY = 40
 _SIM_FIFO_PRIORITY = 30
@@ -174,6 +176,24 @@ def _inherited_fifo(priority: int) -> Iterator[None]:
         if changed:
             with contextlib.suppress(OSError):
                 os.sched_setscheduler(0, policy, param)
+
+
+def _clock_offset() -> float:
+    """``time.time() - time.monotonic()``, read so that a preemption between the two
+    clock reads cannot bias it (the kernel's receive timestamps are wall-clock time; a
+    biased offset would date a reference earlier than it arrived and make a comm break
+    out of a silence that was shorter): the wall clock is read between two monotonic
+    reads, and again when they are more than 50 µs apart."""
+    best, spread = 0.0, math.inf
+    for _ in range(5):
+        m1 = time.monotonic()
+        w = time.time()
+        m2 = time.monotonic()
+        if m2 - m1 < spread:
+            best, spread = w - (m1 + m2) / 2, m2 - m1
+            if spread < 50e-6:
+                break
+    return best
 
 
 def _peer(peer: Any) -> str:
@@ -624,15 +644,24 @@ class MarmServer:
         session = self.session
         lock = self._lock
         monotonic = time.monotonic
-        wall = time.time
         unpack = _TIMESPEC.unpack
+        wait = select.select
+        offset, offset_at = _clock_offset(), monotonic()
         while not self._closing.is_set():
             try:
+                # Wait without taking the datagram, then flag it BEFORE taking it: once
+                # recvmsg has returned, the datagram is no longer visible to the cyclic
+                # thread's look into the socket, and this thread may still be waiting for
+                # the GIL; the flag covers that window (see _check_comm_break).
+                if not wait([sock], [], [], _RECV_TIMEOUT_S)[0]:
+                    raise TimeoutError
+                self._rx_busy = True  # arrived, not yet handled
                 data, ancillary, _flags, peer = sock.recvmsg(65536, _ANC_SIZE)
-                self._rx_busy = True  # received, not yet handled (see _check_comm_break)
             except TimeoutError:
+                self._rx_busy = False
                 data = None
-            except OSError:
+            except (OSError, ValueError):
+                self._rx_busy = False
                 if self._closing.is_set():
                     return
                 time.sleep(0.01)
@@ -643,8 +672,10 @@ class MarmServer:
                 for level, kind, cdata in ancillary:
                     if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and \
                             len(cdata) >= _TIMESPEC.size:
+                        if now - offset_at > _CLOCK_OFFSET_REFRESH_S:
+                            offset, offset_at = _clock_offset(), now
                         sec, nsec = unpack(cdata[:_TIMESPEC.size])
-                        arrival = min(now, sec + nsec * 1e-9 - (wall() - now))
+                        arrival = min(now, sec + nsec * 1e-9 - offset)
                 if self._info:
                     self._log_request(data)
                 with lock:

@@ -183,10 +183,13 @@ class Driver:
             raise result.error
         return result.reply
 
-    def refs(self, refs: m.SetMotorRefs) -> None:
+    def refs(self, refs: m.SetMotorRefs, copies: int = 1) -> None:
+        """Stream one reference message (``copies`` times the same datagram: the server
+        applies one, drops the others as duplicates)."""
         with self.cond:
             data = self.session.send_references(refs, time.monotonic())
-        self.sock.sendto(data, self.address)
+        for _ in range(copies):
+            self.sock.sendto(data, self.address)
 
     # -- waiting on streams
     def wait_for(self, predicate: Callable[[], bool], timeout_s: float = 5.0,
@@ -241,7 +244,7 @@ class Driver:
     def stream(self, period_s: float, duration_s: float,
                target: Callable[[float], dict[int, float]], modes: dict[int, ControlMode],
                gains: dict[int, Sequence[float]], last: bool = False,
-               stop: Callable[[], bool] | None = None) -> list[float]:
+               stop: Callable[[], bool] | None = None, last_copies: int = 1) -> list[float]:
         """Send MULTI_REF references every ``period_s`` for ``duration_s`` (LAST_REF at
         the end if ``last``); ``target(t)`` gives each motor's position at time t.
 
@@ -255,12 +258,13 @@ class Driver:
         :return: the send times (``time.time()``).
         """
         with realtime():
-            return self._stream(period_s, duration_s, target, modes, gains, last, stop)
+            return self._stream(period_s, duration_s, target, modes, gains, last, stop,
+                                last_copies)
 
     def _stream(self, period_s: float, duration_s: float,
                 target: Callable[[float], dict[int, float]], modes: dict[int, ControlMode],
                 gains: dict[int, Sequence[float]], last: bool,
-                stop: Callable[[], bool] | None) -> list[float]:
+                stop: Callable[[], bool] | None, last_copies: int = 1) -> list[float]:
         ids = sorted(modes)
         mode_col = [int(modes[i]) for i in ids]
         gain_rows = np.array([list(gains[i]) for i in ids], dtype=np.float32)
@@ -297,7 +301,7 @@ class Driver:
                                  control_mode=mode_col,
                                  position_ref_rad=[q[i] for i in ids], gains=gain_rows)
             try:
-                self.refs(m.SetMotorRefs(RefFlag.LAST_REF, rec))
+                self.refs(m.SetMotorRefs(RefFlag.LAST_REF, rec), copies=last_copies)
             except IllegalTransition:  # stopped (safety) after the last MULTI_REF
                 return times
             times.append(time.time())
@@ -554,9 +558,12 @@ class BusRecorder:
         self._rpdo: collections.deque[tuple[Any, ...]] = collections.deque(maxlen=keep)
         self._tpdo: collections.deque[tuple[Any, ...]] = collections.deque(maxlen=keep)
         self.syncs: collections.deque[float] = collections.deque(maxlen=keep // 10)
-        #: (t, node, ccs, index, sub) of every SDO request
-        self.sdo: collections.deque[tuple[float, int, int, int, int]] = \
+        #: (t, node, ccs, index, sub, data bytes 4..7 as uint32) of every SDO request
+        self.sdo: collections.deque[tuple[float, int, int, int, int, int]] = \
             collections.deque(maxlen=keep // 10)
+        #: record the drives' PDOs (False: only SYNC and SDO, a lighter load on this
+        #: process while a test streams at 500 Hz and needs no PDO timings)
+        self.pdos = True
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -578,8 +585,11 @@ class BusRecorder:
             node = cob & 0x7F
             base = cob - node
             data = msg.data
-            if base == 0x600 and len(data) >= 4:
-                self.sdo.append((msg.timestamp, node, *unpack_sdo(data)))
+            if base != 0x600 and not self.pdos:
+                continue
+            if base == 0x600 and len(data) >= 8:
+                self.sdo.append((msg.timestamp, node, *unpack_sdo(data),
+                                 int.from_bytes(data[4:8], "little")))
             elif node not in ids:
                 continue
             elif base == 0x200 and len(data) >= _RPDO.size:
@@ -651,10 +661,12 @@ class BusRecorder:
         ts = [t for t in list(self.syncs) if after <= t <= before]
         return max((b - a for a, b in itertools.pairwise(ts)), default=math.inf)
 
-    def sdo_downloads(self, node: int, index: int, sub: int, after: float = 0.0) -> int:
-        """Initiate-download requests (``ccs`` 1) for one object seen on the bus."""
-        return sum(1 for t, n, ccs, i, s in list(self.sdo)
-                   if n == node and i == index and s == sub and ccs >> 5 == 1 and t > after)
+    def sdo_downloads(self, node: int, index: int, sub: int, after: float = 0.0
+                      ) -> list[int]:
+        """The values (uint32 of the expedited payload) of every initiate-download
+        request (``ccs`` 1) for one object seen on the bus, in order."""
+        return [v for t, n, ccs, i, s, v in list(self.sdo)
+                if n == node and i == index and s == sub and ccs >> 5 == 1 and t > after]
 
     def close(self) -> None:
         self._stop.set()

@@ -68,11 +68,11 @@ def driver(rig: ServerRig) -> Iterator[Driver]:
     try:
         yield d
     finally:
-        state = d.session.state
-        if state != ClientState.IDLE:
+        if d.session.state in (ClientState.MOTORS_STARTED, ClientState.MOTORS_CONTROLLED):
             with contextlib.suppress(Exception):
-                if state in (ClientState.MOTORS_STARTED, ClientState.MOTORS_CONTROLLED):
-                    d.call(m.StopMotors())
+                d.call(m.StopMotors())
+        if d.session.state != ClientState.IDLE:
+            with contextlib.suppress(Exception):
                 d.call(m.Disconnect())
         d.close()
 
@@ -80,6 +80,8 @@ def driver(rig: ServerRig) -> Iterator[Driver]:
 def start(d: Driver) -> dict[int, float]:
     d.call(m.StartMotors(tuple(m.MotorStart(i, MODES[i], GAINS[i]) for i in IDS)))
     d.call(m.ReleaseBrakes())
+    with d.cond:
+        d.got.motor.clear()  # (the Driver keeps its first 2000 only)
     return d.positions()
 
 
