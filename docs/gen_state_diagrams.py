@@ -338,7 +338,7 @@ _NAMES: dict[str, Any] = {
     "msg_type": m.MessageType, ".cmd": m.MessageType, ".status": m.Status,
     ".state": states.ServerState, ".role": m.Role, ".flags": m.RefFlag,
     "control_mode": m.ControlMode, "aux_op": m.AuxOp, "cia402_state": m.Cia402State,
-    "brake_status": m.BrakeStatus,
+    "brake_status": m.BrakeStatus, ".cause": m.SafetyCause, ".action": m.SafetyAction,
 }
 
 
@@ -386,6 +386,27 @@ def _examples() -> list[tuple[str, str, bytes]]:
         torque_Nm=1.25, current_A=0.25, motor_temperature_degC=31.5,
         board_temperature_degC=30.0, position_ref_fb_rad=0.5))
     status_bytes = c.Codec().encode(status, seq=7, session_id=0x1A2B3C4D, timestamp_s=500.5)
+    # TAKEOVER: a second client takes control from the first (motors not started)
+    other = s.ClientSession(client_name="gui", client_version="2.0")
+    other_peer = ("192.168.1.20", 50001)
+    take = other.takeover(0.002, 30.0)
+    server2 = s.ServerSession(_ExampleHandler(), server_version="example 1.0",
+                              session_ids=iter((0x1A2B3C4D, 0x5E6F7081)).__next__)
+    (ack1,) = [d for d in server2.receive(connect.data, peer, 600.0)
+               if isinstance(d, s.Datagram)]
+    out = server2.receive(take.data, other_peer, 600.5)
+    notice = next(d for d in out if isinstance(d, s.Datagram) and d.peer == peer)
+    take_ack = next(d for d in out if isinstance(d, s.Datagram) and d.peer == other_peer)
+    # ... and a TAKEOVER refused while the new controller's motors run
+    server2.receive(c.Codec().encode(m.GetSlavesDescription(), seq=2, session_id=0x5E6F7081,
+                                     timestamp_s=30.1), other_peer, 600.6)
+    server2.receive(c.Codec().encode(m.StartMotors((m.MotorStart(
+        11, m.ControlMode.POSITION, (200, 0, 10, 0, 0)),)), seq=3, session_id=0x5E6F7081,
+        timestamp_s=30.2), other_peer, 600.7)
+    late = s.ClientSession(client_name="cli")
+    late_take = late.takeover(0.004, 40.0)
+    (refusal,) = [d for d in server2.receive(late_take.data, ("192.168.1.30", 50002), 601.0)
+                  if isinstance(d, s.Datagram)]
     return [
         ("CONNECT request (client → server)",
          "`ClientSession.connect(0.004, now=12.5)`: period 4 ms, session id 0 (none yet).",
@@ -399,6 +420,17 @@ def _examples() -> list[tuple[str, str, bytes]]:
          "Streamed, not acknowledged; `records` is 2 × 44 bytes.", refs_bytes),
         ("MOTOR_STATUS with one motor (server → client)", "`records` is 1 × 56 bytes.",
          status_bytes),
+        ("TAKEOVER request (client → server)",
+         "`ClientSession.takeover(0.002, now=30.0)` from a second client, \"gui\", while "
+         "\"demo\" controls the robot with its motors off; session id 0.", take.data),
+        ("SAFETY_EVENT CONTROL_TAKEN_OVER to the previous controller (server → client)",
+         "Sent in the previous controller's session just before it ends.", notice.data),
+        ("ACK of the TAKEOVER (server → client)",
+         "The new session id 0x5E6F7081; the server state is kept (CONNECTED here).",
+         take_ack.data),
+        ("NACK: TAKEOVER while the motors are started (server → client)",
+         "`WRONG_STATE` with the states where a TAKEOVER is granted; nothing changes.",
+         refusal.data),
     ]
 
 

@@ -327,7 +327,7 @@ def _connect(obj: CliContext, role: str, name: str) -> MarmClient:
     except CommandRejected as exc:
         client.stop_client()
         if role == "observer" and exc.status == Status.NOT_ALLOWED:
-            return _connect(obj, "controller", name)  # this server has no observers yet
+            return _connect(obj, "controller", name)  # an older server: no observers
         if exc.status == Status.BUSY:
             exc.args = (f"{exc}; another client controls the robot: wait until it "
                         "disconnects, run this command in its `marmctl shell`, or take "
@@ -361,7 +361,8 @@ def open_client(obj: CliContext, *, describe: bool = True,
     :param describe: retrieve the slave description first (needed for telemetry and for
         starting motors).
     :param role: ``"controller"`` or ``"observer"`` (streams only; falls back to the
-        controller role when the server does not accept observers).
+        controller role with a server that refuses observers). A controller connects
+        with TAKEOVER when the global ``--takeover`` is given.
     :raises ServerUnreachable: no reply to CONNECT (exit 3).
     :raises WrongState: the body sent a command the session's state does not allow.
     :raises CommandRejected: CONNECT refused (BUSY: another client controls the robot).

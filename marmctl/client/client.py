@@ -286,8 +286,8 @@ class MarmClient:
     :param timeout_s: how long each attempt waits for the reply.
     :param attempts: how many times a command is sent before CommandTimeout.
     :param client_name: sent in CONNECT (the server logs it; BUSY names it).
-    :param authenticator: signs and verifies datagrams (the shared-key HMAC of a later
-        issue); ``None``: no authentication.
+    :param authenticator: signs and verifies datagrams (a shared key:
+        :class:`~marmctl.protocol.auth.HmacAuthenticator`); ``None``: no authentication.
     :param role: ``"controller"`` (default) or ``"observer"`` (streams only, next to the
         controller; :meth:`take_control` makes it the controller).
     :param not_alive_after_s: NOT_ALIVE after this long without a server status.

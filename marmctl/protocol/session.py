@@ -1148,7 +1148,7 @@ class ServerSession:
                                   0, now)
         if body.role != Role.CONTROLLER:
             return self._nack_now(peer, seq, cmd, Status.NOT_ALLOWED,
-                                  f"role {body.role.name} is not supported yet", 0, now)
+                                  f"role {body.role.name} cannot connect here", 0, now)
         return self._new_controller(cmd, body, seq, digest, peer, now)
 
     def _new_controller(self, cmd: MessageType, body: Connect | Takeover, seq: int,

@@ -186,3 +186,16 @@ def test_policy_describes_itself() -> None:
     text = CommBreakPolicy(T, 5, 0.05).describe(0.002)
     assert text == ("detect at 12.0 ms -> hold 5 periods (10.0 ms) -> controlled stop "
                     "50.0 ms -> brakes + idle")
+
+
+def test_the_receive_clock_offset_is_read_without_bias() -> None:
+    """The kernel's receive timestamps are wall-clock time; the server maps them onto the
+    monotonic clock with this offset (a biased one would date references too early)."""
+    import time
+
+    from marmctl.server.core import _clock_offset
+
+    offsets = [_clock_offset() for _ in range(50)]
+    direct = time.time() - time.monotonic()
+    assert max(offsets) - min(offsets) < 1e-3
+    assert abs(offsets[-1] - direct) < 1e-3
