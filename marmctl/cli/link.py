@@ -93,6 +93,8 @@ def _status_doc(obj: CliContext, client: Any) -> dict[str, Any]:
             "ref_window": status.ref_window,
             "rate_violations": status.rate_violations,
             "comm_breaks": status.comm_breaks,
+            "comm_gaps_absorbed": status.comm_gaps_absorbed,
+            "refs_jump_refused": status.refs_jump_refused,
             "last_event": None if event is None else {
                 "cause": event.cause.name, "action": event.action.name,
                 "node_id": event.node_id, "detail": event.detail},
@@ -118,7 +120,8 @@ def _status_doc(obj: CliContext, client: Any) -> dict[str, Any]:
 @click.pass_obj
 def status(obj: CliContext) -> None:
     """Show the server state, its safety figures (reference rate, window, violations,
-    comm breaks, last safety event) and its counters."""
+    comm breaks, gaps absorbed by the comm-break hold, first references refused for a
+    jump, last safety event) and its counters."""
     with open_client(obj, describe=False, role="observer") as client:
         doc = _status_doc(obj, client)
 
@@ -142,6 +145,8 @@ def status(obj: CliContext) -> None:
             ("rolling window", f"{safety['ref_window']} samples"),
             ("rate violations", str(safety["rate_violations"])),
             ("comm breaks", str(safety["comm_breaks"])),
+            ("comm gaps absorbed (hold)", str(safety["comm_gaps_absorbed"])),
+            ("first references refused (jump)", str(safety["refs_jump_refused"])),
             ("last safety event", "none" if safety["last_event"] is None else
              "{cause} ({action}): {detail}".format(**safety["last_event"])),
             ("references received", str(counters["refs_received"])),

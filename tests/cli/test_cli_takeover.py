@@ -106,3 +106,12 @@ def test_a_cli_command_takes_control(server: UdpServer, how: str) -> None:
 def test_the_option_is_in_the_help() -> None:
     r = run_cli(None, "--help")
     assert r.code == 0 and "--takeover" in r.out and "MARM_TAKEOVER" in r.out
+
+
+def test_status_shows_the_new_safety_counters(server: UdpServer) -> None:
+    r = run_cli(server.port, "--json", "status")
+    assert r.code == 0, r.err
+    safety = r.json()["safety"]
+    assert safety["comm_gaps_absorbed"] == 0 and safety["refs_jump_refused"] == 0
+    r = run_cli(server.port, "status")
+    assert "comm gaps absorbed (hold)" in r.out and "first references refused" in r.out
