@@ -38,7 +38,8 @@ with NOT_CONTROLLER). Next to the controller, up to ``max_observers``
 observers (CONNECT with role OBSERVER) receive the same streams (SERVER_STATUS in every
 state, telemetry where it flows to the controller, SAFETY_EVENT); their CONNECT does not
 touch the server state or period. An observer may only send PING, GET_SERVER_STATUS and
-DISCONNECT, answered by the session itself: anything else is NACK NOT_CONTROLLER and its
+DISCONNECT, answered by the session itself, and TAKEOVER (to become the controller, the
+rules above): anything else is NACK NOT_CONTROLLER and its
 references are counted rejections; none of it reaches the handler (SDO reads are refused
 too: they would go through the controller's master and could disturb it). An observer
 silent for ``observer_timeout_s`` is dropped by :meth:`ServerSession.poll`.
@@ -1078,7 +1079,8 @@ class ServerSession:
                              peer),
                     *self._nack_now(peer, seq, cmd, Status.NOT_CONTROLLER,
                                     f"an observer may not send {cmd.name} (only PING, "
-                                    "GET_SERVER_STATUS, DISCONNECT)", obs.session_id, now)]
+                                    "GET_SERVER_STATUS, DISCONNECT, TAKEOVER)",
+                                    obs.session_id, now)]
         entry = _Entry(seq, cmd, ServerEvent(cmd.value), body, digest)
         self._cache(obs, entry)
         if cmd == MessageType.PING:
