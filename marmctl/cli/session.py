@@ -319,7 +319,7 @@ def _connect(obj: CliContext, role: str, name: str) -> MarmClient:
     client = MarmClient(obj.host, obj.port, timeout_s=obj.timeout_s,
                         authenticator=authenticator, role=role, client_name=name)
     try:
-        info = client.connect()
+        info = client.connect(takeover=obj.takeover and role == "controller")
     except CommandTimeout as exc:
         client.stop_client()
         raise ServerUnreachable(obj.host, obj.port, exc.attempts, exc.waited_s,
@@ -327,10 +327,12 @@ def _connect(obj: CliContext, role: str, name: str) -> MarmClient:
     except CommandRejected as exc:
         client.stop_client()
         if role == "observer" and exc.status == Status.NOT_ALLOWED:
-            return _connect(obj, "controller", name)  # this server has no observers yet
+            return _connect(obj, "controller", name)  # an older server: no observers
         if exc.status == Status.BUSY:
             exc.args = (f"{exc}; another client controls the robot: wait until it "
-                        "disconnects (or run this command in its `marmctl shell`)",)
+                        "disconnects, run this command in its `marmctl shell`, or take "
+                        "control with `marmctl --takeover ...` (its motors must be "
+                        "stopped)",)
         raise
     except OSError as exc:
         client.stop_client()
@@ -359,7 +361,8 @@ def open_client(obj: CliContext, *, describe: bool = True,
     :param describe: retrieve the slave description first (needed for telemetry and for
         starting motors).
     :param role: ``"controller"`` or ``"observer"`` (streams only; falls back to the
-        controller role when the server does not accept observers).
+        controller role with a server that refuses observers). A controller connects
+        with TAKEOVER when the global ``--takeover`` is given.
     :raises ServerUnreachable: no reply to CONNECT (exit 3).
     :raises WrongState: the body sent a command the session's state does not allow.
     :raises CommandRejected: CONNECT refused (BUSY: another client controls the robot).
