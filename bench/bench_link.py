@@ -268,7 +268,9 @@ def _feed(client: Any, period_s: float, seconds: float, q0: dict[int, float],
 
     Near 500 Hz a late tick is skipped (``max_lag_periods=0``: a catch-up burst would pull
     the server's rolling mean under 2.0 ms); at slower rates the Rate catches up. After
-    a safety stop, ``restart()`` (if given) starts the motors again and feeding goes on.
+    a safety stop, ``restart()`` (if given) starts the motors again and returns the
+    measured positions, from which feeding goes on (the server refuses a first reference
+    far from them).
     """
     from marmctl.client import Rate
     from marmctl.errors import SafetyStop
@@ -282,7 +284,7 @@ def _feed(client: Any, period_s: float, seconds: float, q0: dict[int, float],
         except SafetyStop:
             if restart is None:
                 raise
-            restart()
+            q0 = restart()
             rate.reset()
             continue
         last = time.time()
@@ -359,9 +361,14 @@ def run_rig(results: dict[str, Any]) -> None:
             client.set_period(LOOP_PERIOD_S)
             client.start_motors(motors)
             client.release_brakes()
-            status = client.motor_status()
-            assert status is not None
-            q0 = {int(r["motor_id"]): float(r["link_position_rad"]) for r in status.records}
+
+            def measured() -> dict[int, float]:
+                status = client.motor_status()
+                assert status is not None
+                return {int(r["motor_id"]): float(r["link_position_rad"])
+                        for r in status.records}
+
+            home = {"q": measured()}  # where the references hold (again after a restart)
             counts: dict[MessageType, list[int]] = {t: [] for t in (
                 MessageType.MOTOR_STATUS, MessageType.FT6_STATUS, MessageType.IMU_STATUS,
                 MessageType.POWER_STATUS)}
@@ -373,7 +380,7 @@ def run_rig(results: dict[str, Any]) -> None:
                 client.register_handler(t, count)
             restarts: list[float] = []
 
-            def restart() -> None:  # a safety stop (counted): start again, go on
+            def restart() -> dict[int, float]:  # a safety stop (counted): start again
                 restarts.append(time.monotonic())
                 deadline = time.monotonic() + 2.0  # the next status brings the client to
                 while client.state != ClientState.MOTORS_STOPPED:  # MOTORS_STOPPED
@@ -382,8 +389,10 @@ def run_rig(results: dict[str, Any]) -> None:
                     time.sleep(0.01)
                 client.start_motors(motors)
                 client.release_brakes()
+                home["q"] = measured()
+                return home["q"]
 
-            _feed(client, LOOP_PERIOD_S, 1.0, q0, restart)  # warm-up
+            _feed(client, LOOP_PERIOD_S, 1.0, home["q"], restart)  # warm-up
 
             def segment(seconds: float) -> dict[str, float]:
                 """Feed for ``seconds``; the figures of that stretch."""
@@ -393,9 +402,9 @@ def run_rig(results: dict[str, Any]) -> None:
                     c.clear()
                 first = client.server_status()
                 cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
-                _feed(client, LOOP_PERIOD_S, seconds, q0, restart)
+                _feed(client, LOOP_PERIOD_S, seconds, home["q"], restart)
                 cpu1, wall1 = _cpu_s(proc.pid), time.monotonic()
-                client.feed_motors(q0, RefFlag.LAST_REF)  # no comm break while we look
+                client.feed_motors(home["q"], RefFlag.LAST_REF)  # no comm break while we look
                 time.sleep(0.15)  # the status of the last cycles
                 last_status = client.server_status()
                 elapsed = wall1 - wall0
