@@ -40,6 +40,7 @@ from marmctl.protocol.session import (
     StatusReceived,
     TelemetryReceived,
 )
+from marmctl.sim_process import SimProcess
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG_PATH = ROOT / "configs" / "marm.yaml"
@@ -407,52 +408,21 @@ class Sniffer:
         self.bus.shutdown()
 
 
-class BenchProcess:
+class BenchProcess(SimProcess):
     """The realtime emulated bench in its own process (``python -m slave_emulators``) on a
-    marmsim hub; :attr:`channel` is ``127.0.0.1:PORT``; :meth:`command` injects faults."""
+    marmsim hub, started: the project's :class:`~marmctl.sim_process.SimProcess` with the
+    names these tests use (:meth:`command` injects a fault, :meth:`close` stops it)."""
 
     def __init__(self, timeout_s: float = 60.0) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "slave_emulators", "--config", str(CONFIG_PATH),
-             "--port", "0"], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL, text=True, bufsize=1)
-        self.channel = ""
-        deadline = time.monotonic() + timeout_s
-        assert self.proc.stdout is not None
-        while time.monotonic() < deadline:
-            line = self.proc.stdout.readline()
-            if not line:
-                break
-            if line.startswith("marmsim ready:"):
-                fields = dict(w.split("=", 1) for w in line.split()[2:] if "=" in w)
-                self.channel = fields["channel"]
-                return
-        self.close()
-        raise AssertionError("the emulated bench did not start (python -m slave_emulators)")
+        super().__init__(CONFIG_PATH, startup_timeout_s=timeout_s)
+        self.start()
 
     def command(self, line: str) -> str:
         """One fault-injection command; the bench's reply line."""
-        assert self.proc.stdin is not None and self.proc.stdout is not None
-        self.proc.stdin.write(line + "\n")
-        self.proc.stdin.flush()
-        return self.proc.stdout.readline().strip()
-
-    def join(self) -> can.BusABC:
-        """A new marmsim bus on the bench's hub."""
-        return can.Bus(interface="marmsim", channel=self.channel, fd=True, reconnect=False)
+        return self.inject(line)
 
     def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        for stream in (self.proc.stdin, self.proc.stdout):
-            if stream is not None:
-                with contextlib.suppress(OSError):
-                    stream.close()
+        self.stop()
 
 
 class ServerProcess(subprocess.Popen[str]):
