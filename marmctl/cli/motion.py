@@ -320,7 +320,7 @@ def leds_off(obj: CliContext, ids: tuple[int, ...]) -> None:
 _MAX_CATCH_UP_S = 0.1  #: never catch up on more than this (a longer stall is a break)
 
 
-def _max_lag_periods(period_s: float, window: int) -> float:
+def max_lag_periods_for(period_s: float, window: int) -> float:
     """How far the reference loop may fall behind and still catch up (in periods).
 
     The server checks the rolling mean of the reference period over ``window`` samples
@@ -482,7 +482,7 @@ def move(obj: CliContext, ids: tuple[int, ...], to: str | None, by: str | None,
             server = client.server_status()
             window = server.ref_window if server is not None and server.ref_window else 100
             rate = Rate(period_ms / 1e3,
-                        max_lag_periods=_max_lag_periods(period_ms / 1e3, window))
+                        max_lag_periods=max_lag_periods_for(period_ms / 1e3, window))
             refs_sent = 0
             settled_at: float | None = None
             path = ", ".join(f"{i} {a:+.4f} -> {b:+.4f} rad" for i, a, b in

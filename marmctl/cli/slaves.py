@@ -38,14 +38,14 @@ _ERROR_REGISTER_BITS = {0: "generic", 1: "current", 2: "voltage", 3: "temperatur
                         4: "communication", 5: "device profile", 7: "manufacturer"}
 _FT_STATUS_BITS = {0: "saturated", 1: "sensor fault"}
 _POWER_STATUS_BITS = {0: "undervoltage", 1: "overcurrent", 2: "overtemperature"}
-_FRESH_S = 0.5  #: telemetry younger than this: the node's PDOs flow (OPERATIONAL)
+FRESH_S = 0.5  #: telemetry younger than this: the node's PDOs flow (OPERATIONAL)
 
 
 def _bits(value: int, names: dict[int, str], what: str) -> list[str]:
     return [f"{what}: {names.get(b, f'bit {b}')}" for b in range(16) if value >> b & 1]
 
 
-def _telemetry_rows(client: Any) -> dict[int, tuple[str, Any, float]]:
+def telemetry_rows(client: Any) -> dict[int, tuple[str, Any, float]]:
     """{node id: (stream, record, received_at_s)} from the latest telemetry."""
     out: dict[int, tuple[str, Any, float]] = {}
     for stream, getter, key in (("motor", client.motor_status, "motor_id"),
@@ -60,7 +60,9 @@ def _telemetry_rows(client: Any) -> dict[int, tuple[str, Any, float]]:
     return out
 
 
-def _faults(stream: str, rec: Any) -> list[str]:
+def node_faults(stream: str, rec: Any) -> list[str]:
+    """The faults one telemetry record shows (drive fault bits and CiA 402 fault state,
+    FT6 and power-board status bits), as short texts; ``[]`` when there are none."""
     from marmctl.protocol.messages import Cia402State, FaultBits
 
     out: list[str] = []
@@ -115,7 +117,7 @@ def slaves(obj: CliContext, no_sdo: bool) -> None:
                     except (CommandRejected, CommandTimeout) as exc:
                         error_registers[nid] = str(exc)
                     progress.advance(task)
-        telemetry = _telemetry_rows(client)
+        telemetry = telemetry_rows(client)
         now = time.monotonic()
     rows: list[dict[str, Any]] = []
     found = {s.node_id: s for s in desc.slaves}
@@ -143,12 +145,12 @@ def slaves(obj: CliContext, no_sdo: bool) -> None:
                        age_s=None if hb_age is None else round(hb_age, 4),
                        age_source="heartbeat" if hb_age is not None else None)
         else:
-            fresh = age is not None and age <= _FRESH_S
+            fresh = age is not None and age <= FRESH_S
             row.update(nmt_state="OPERATIONAL" if fresh else "UNKNOWN",
                        nmt_source="telemetry", age_s=age,
                        age_source="telemetry" if age is not None else None)
         if tel is not None:
-            faults += _faults(tel[0], tel[1])
+            faults += node_faults(tel[0], tel[1])
         reg = error_registers.get(node.node_id)
         if isinstance(reg, int):
             faults += _bits(reg, _ERROR_REGISTER_BITS, "error register")

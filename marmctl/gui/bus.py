@@ -24,7 +24,7 @@ from textual.widget import Widget
 from textual.widgets import Button, DataTable, Input, Label, Select, Static
 
 from marmctl.cli.session import format_value
-from marmctl.cli.slaves import _FRESH_S, _faults, _telemetry_rows
+from marmctl.cli.slaves import FRESH_S, node_faults, telemetry_rows
 
 if TYPE_CHECKING:
     from marmctl.cli.monitor import Snapshot
@@ -130,7 +130,7 @@ class BusPage(Widget):
         found = {s.node_id: s for s in desc.slaves} if desc else {}
         configured = gui.configured or {i: (s.name, s.device_class, "")
                                         for i, s in found.items()}
-        telemetry = _telemetry_rows(client)
+        telemetry = telemetry_rows(client)
         now = time.monotonic()
         table = self.query_one("#slaves", DataTable)
         keys = {str(k.value) for k in table.rows}
@@ -141,10 +141,10 @@ class BusPage(Widget):
                                                     s.device_class if s else "", ""))
             tel = telemetry.get(nid)
             age = None if tel is None else now - tel[2]
-            faults = _faults(tel[0], tel[1]) if tel is not None else []
+            faults = node_faults(tel[0], tel[1]) if tel is not None else []
             if s is None and desc is not None:
                 nmt = Text("ABSENT", style="bold red")
-            elif age is not None and age <= _FRESH_S:
+            elif age is not None and age <= FRESH_S:
                 nmt = Text("OPERATIONAL", style="green")
             else:
                 nmt = Text("UNKNOWN", style="yellow")

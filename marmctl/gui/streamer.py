@@ -236,14 +236,14 @@ class ReferenceStreamer:
             self._stream()
 
     def _stream(self) -> None:
-        from marmctl.cli.motion import _max_lag_periods
+        from marmctl.cli.motion import max_lag_periods_for
         from marmctl.client import Rate
         from marmctl.protocol.messages import BrakeStatus
 
         period = self.period_s
         status = self.client.server_status()
         window = status.ref_window if status is not None and status.ref_window else 100
-        rate = Rate(period, max_lag_periods=_max_lag_periods(period, window))
+        rate = Rate(period, max_lag_periods=max_lag_periods_for(period, window))
         released = int(BrakeStatus.RELEASED)
         last = time.monotonic()
         try:
