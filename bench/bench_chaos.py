@@ -43,6 +43,8 @@ from typing import Any
 
 import can
 
+from bench.bench_link import server_process
+
 ROOT = Path(__file__).resolve().parent.parent
 TRIALS = int(os.environ.get("MARM_BENCH_CHAOS_TRIALS", "3"))
 SECONDS = float(os.environ.get("MARM_BENCH_CHAOS_SECONDS", "10"))
@@ -133,37 +135,6 @@ class _Listener:
         self._stop.set()
         self._thread.join(1.0)
         self.bus.shutdown()
-
-
-@contextlib.contextmanager
-def _server(bus_spec: str, *args: str) -> Iterator[tuple[str, int]]:
-    cmd = [sys.executable, "-c", "import sys; from marmctl.cli import main; sys.exit(main())",
-           "server", "--bus", bus_spec, "--port", "0", *args]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
-    try:
-        assert proc.stderr is not None
-        address = None
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            line = proc.stderr.readline()
-            if not line:
-                break
-            if "listening on udp://" in line:
-                host, port = line.split("udp://", 1)[1].split()[0].rsplit(":", 1)
-                address = (host, int(port))
-                break
-        if address is None:
-            raise RuntimeError("marmctl server did not start")
-        threading.Thread(target=proc.stderr.read, daemon=True).start()
-        yield address
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
 
 
 @contextlib.contextmanager
@@ -265,8 +236,8 @@ def run_ladder(sim: Any, listener: _Listener, results: dict[str, Any]) -> None:
     from marmctl.protocol.messages import MessageType, SafetyCause
 
     hold_end, brake_cmd, engaged = [], [], []
-    with _server(sim.bus_spec, "--comm-break-hold-periods", str(HOLD),
-                 "--comm-break-stop-ms", str(STOP_MS)) as (host, port), \
+    with server_process("--bus", sim.bus_spec, "--comm-break-hold-periods", str(HOLD),
+                        "--comm-break-stop-ms", str(STOP_MS)) as (_proc, (host, port)), \
             MarmClient(host, port, period_s=PERIOD_S, client_name="bench-chaos") as client:
         events: list[Any] = []
         client.register_handler(MessageType.SAFETY_EVENT, lambda ev: events.append(ev.event))
@@ -320,7 +291,7 @@ def run_loss(sim: Any, listener: _Listener, results: dict[str, Any]) -> None:
     from marmctl.protocol.messages import MessageType, RefFlag, SafetyAction, SdoAssignment
     from marmctl.protocol.session import ReplyReceived
 
-    with _server(sim.bus_spec) as server:
+    with server_process("--bus", sim.bus_spec) as (_proc, server):
         # --- the paper's recovery (the default policy), clean link
         cmd_ms, eng_ms = [], []
         with MarmClient(*server, period_s=PERIOD_S, client_name="bench-chaos") as client:

@@ -101,7 +101,7 @@ def _normal() -> None:
 
 
 @contextlib.contextmanager
-def _server(*args: str) -> Iterator[tuple[subprocess.Popen[str], tuple[str, int]]]:
+def server_process(*args: str) -> Iterator[tuple[subprocess.Popen[str], tuple[str, int]]]:
     """``marmctl server --port 0 ARGS`` in its own process: (process, address)."""
     cmd = [sys.executable, "-c", "import sys; from marmctl.cli import main; sys.exit(main())",
            "server", "--port", "0", *args]
@@ -196,7 +196,7 @@ def _rtts_echo(count: int) -> list[float]:
 def run_ping(results: dict[str, Any]) -> None:
     fifo = _realtime(30)  # the client loop, the same for both measurements
     try:
-        with _server("--sim") as (_proc, address):
+        with server_process("--sim") as (_proc, address):
             ours = _rtts_marmctl(address, PINGS)
         bare = _rtts_echo(PINGS)
     finally:
@@ -298,7 +298,7 @@ def run_rig(results: dict[str, Any]) -> None:
     from marmctl.protocol.messages import ControlMode, MessageType, RefFlag
     from marmctl.protocol.states import ClientState
 
-    with SimProcess(ROOT / "configs" / "marm.yaml") as bench, _server(
+    with SimProcess(ROOT / "configs" / "marm.yaml") as bench, server_process(
             "--bus", bench.bus_spec) as (proc, (host, port)):
         listener = _BrakeListener(bench.join(reconnect=False))
         fifo = _realtime(30)  # the client threads inherit it

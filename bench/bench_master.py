@@ -381,6 +381,36 @@ def inprocess_responder(config: Any) -> Any:
         bus.shutdown()
 
 
+def responder_capacity(config: Any, interface: str, channel: str,
+                       open_bus: Callable[[], can.BusABC]) -> tuple[float, float]:
+    """The maximum sustained rates (0 missed) of our path and of the baseline against a
+    lean responder on ``interface``/``channel`` (each on a fresh bus from ``open_bus``)."""
+    from marmctl.master import Master
+
+    responder_config = dataclasses.replace(
+        config, bus=dataclasses.replace(config.bus, interface=interface, channel=channel))
+    bus = open_bus()
+    try:
+        with Master(responder_config, bus) as master:
+            ours, _, _ = max_rate(
+                lambda r: run_ours(master, r, RATE_SECONDS, setup_sdo=False), LEAN_RATES)
+    finally:
+        bus.shutdown()
+    bus = open_bus()
+    try:
+        network = make_baseline_network(bus, config)
+        try:
+            baseline, _, _ = max_rate(
+                lambda r: run_baseline(bus, config, r, RATE_SECONDS, network),
+                BASELINE_RATES)
+        finally:
+            network.disconnect()
+    finally:
+        with contextlib.suppress(Exception):
+            bus.shutdown()
+    return ours, baseline
+
+
 def responder_main() -> None:
     """``python -m bench.bench_master --responder``: a marmsim hub plus one participant that
     answers every SYNC with the 23 TPDOs of the MARM (EDS-default contents, one batch) and
@@ -555,31 +585,8 @@ def run(results: dict[str, Any]) -> None:
     print("   the same two searches against a lean responder (23 canned TPDOs per SYNC, "
           "in its own process): the masters' own capacity", flush=True)
     with SimProcess(CONFIG, module="bench.bench_master", extra_args=["--responder"]) as lean:
-        lean_config = dataclasses.replace(
-            config, bus=dataclasses.replace(config.bus, interface="marmsim",
-                                            channel=lean.channel))
-        bus = lean.join(reconnect=False)
-        try:
-            with Master(lean_config, bus) as master:
-
-                def ours_lean(rate: float) -> dict[str, Any]:
-                    return run_ours(master, rate, RATE_SECONDS, setup_sdo=False)
-
-                lean_ours, _, _ = max_rate(ours_lean, LEAN_RATES)
-        finally:
-            bus.shutdown()
-        bus = lean.join(reconnect=False)
-        try:
-            network = make_baseline_network(bus, config)
-            try:
-                lean_base, _, _ = max_rate(
-                    lambda r: run_baseline(bus, config, r, RATE_SECONDS, network),
-                    BASELINE_RATES)
-            finally:
-                network.disconnect()
-        finally:
-            with contextlib.suppress(Exception):
-                bus.shutdown()
+        lean_ours, lean_base = responder_capacity(
+            config, "marmsim", lean.channel, lambda: lean.join(reconnect=False))
     results["ours.max_rate_lean_hz"] = lean_ours
     results["baseline.max_rate_lean_hz"] = lean_base
     results["ours.vs_baseline_lean"] = lean_ours / lean_base if lean_base else float("inf")
@@ -589,28 +596,9 @@ def run(results: dict[str, Any]) -> None:
     print("   and against the lean responder in this process (marmlocal, answering in the "
           "sender's thread: no transport latency)", flush=True)
     with inprocess_responder(config) as channel:
-        local_config = dataclasses.replace(
-            config, bus=dataclasses.replace(config.bus, interface="marmlocal",
-                                            channel=channel))
-        bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
-        try:
-            with Master(local_config, bus) as master:
-                local_ours, _, _ = max_rate(
-                    lambda r: run_ours(master, r, RATE_SECONDS, setup_sdo=False), LEAN_RATES)
-        finally:
-            bus.shutdown()
-        bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
-        try:
-            network = make_baseline_network(bus, config)
-            try:
-                local_base, _, _ = max_rate(
-                    lambda r: run_baseline(bus, config, r, RATE_SECONDS, network),
-                    BASELINE_RATES)
-            finally:
-                network.disconnect()
-        finally:
-            with contextlib.suppress(Exception):
-                bus.shutdown()
+        local_ours, local_base = responder_capacity(
+            config, "marmlocal", channel,
+            lambda: can.Bus(interface="marmlocal", channel=channel, fd=True))
     results["ours.max_rate_inprocess_hz"] = local_ours
     results["baseline.max_rate_inprocess_hz"] = local_base
     results["ours.vs_baseline_inprocess"] = (local_ours / local_base if local_base
