@@ -8,9 +8,7 @@ shared and noisy). ``python -m bench NAME…`` runs only the named modules
 
 from __future__ import annotations
 
-import contextlib
 import importlib
-import json
 import pkgutil
 import sys
 import time
@@ -18,7 +16,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-RESULTS_PATH = Path(".bench") / "results.json"
+from bench import RESULTS_PATH, write_results
 
 
 def _modules(selected: list[str]) -> list[str]:
@@ -37,10 +35,6 @@ def _modules(selected: list[str]) -> list[str]:
 
 def main(argv: list[str]) -> int:
     results: dict[str, Any] = {}
-    if RESULTS_PATH.exists():
-        # Keep figures of modules not run this time, so a partial run updates in place.
-        with contextlib.suppress(OSError, ValueError):
-            results.update(json.loads(RESULTS_PATH.read_text()))
     failed: list[str] = []
     for name in _modules(argv):
         print(f"== {name} ==", flush=True)
@@ -52,10 +46,7 @@ def main(argv: list[str]) -> int:
             traceback.print_exc()
             failed.append(name)
         print(f"   ({time.monotonic() - started:.1f} s)", flush=True)
-    RESULTS_PATH.parent.mkdir(parents=True, exist_ok=True)
-    tmp = RESULTS_PATH.with_suffix(".tmp")
-    tmp.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
-    tmp.replace(RESULTS_PATH)
+    write_results(results)  # figures of modules not run this time are kept
     print(f"figures written to {RESULTS_PATH}")
     if failed:
         print(f"benchmarks that failed: {', '.join(failed)}", file=sys.stderr)

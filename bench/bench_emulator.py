@@ -30,7 +30,6 @@ Run: ``python -m bench.bench_emulator [--realtime-only | --lockstep-only]`` (or
 from __future__ import annotations
 
 import bisect
-import contextlib
 import json
 import math
 import os
@@ -44,6 +43,7 @@ from typing import Any
 
 import can
 
+from bench import write_results
 from marmctl.sim_process import SimProcess
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -373,14 +373,7 @@ def main(argv: list[str]) -> None:
     results: dict[str, Any] = {}
     run(results, do_realtime="--lockstep-only" not in argv,
         do_lockstep="--realtime-only" not in argv)
-    out = ROOT / ".bench" / "results.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    merged: dict[str, Any] = {}
-    if out.exists():
-        with contextlib.suppress(ValueError, OSError):
-            merged = json.loads(out.read_text())
-    merged.update(results)
-    out.write_text(json.dumps(merged, indent=2, sort_keys=True) + "\n")
+    write_results(results)
     print(json.dumps(results, indent=2, sort_keys=True))
 
 

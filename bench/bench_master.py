@@ -50,6 +50,7 @@ from typing import Any
 
 import can
 
+from bench import write_results
 from marmctl.sim_process import SimProcess
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -631,14 +632,7 @@ def main() -> None:
 
     results: dict[str, Any] = {}
     run(results)
-    out = ROOT / ".bench" / "results.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    merged: dict[str, Any] = {}
-    if out.exists():
-        with contextlib.suppress(ValueError, OSError):
-            merged = json.loads(out.read_text())
-    merged.update(results)
-    out.write_text(json.dumps(merged, indent=2, sort_keys=True) + "\n")
+    write_results(results)
     print(json.dumps(results, indent=2, sort_keys=True))
 
 
