@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import re
@@ -26,12 +27,20 @@ def server_port() -> int:
 PROMPT = r"marm\[{}\]> "
 
 
+def default_sigint() -> None:
+    """In the child before exec: Ctrl-C back to its default. A test run started in the
+    background by a shell without job control ignores SIGINT, and children inherit that."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_interactive_shell_through_a_pty(server_port: int, tmp_path: Path) -> None:
     history = tmp_path / "history"
+    # faulthandler: on a hang the test sends SIGABRT and the log shows every thread's stack
     env = dict(os.environ, NO_COLOR="1", TERM="dumb", HOME=str(tmp_path),
-               MARM_HISTORY=str(history))
+               MARM_HISTORY=str(history), PYTHONFAULTHANDLER="1")
     child = pexpect.spawn(str(MARMCTL), ["--port", str(server_port), "shell"], cwd=ROOT,
-                          env=env, encoding="utf-8", timeout=20, dimensions=(50, 200))
+                          env=env, encoding="utf-8", timeout=20, dimensions=(50, 200),
+                          preexec_fn=default_sigint)
     log = io.StringIO()
     child.logfile_read = log
     try:
@@ -80,6 +89,10 @@ def test_interactive_shell_through_a_pty(server_port: int, tmp_path: Path) -> No
         child.sendeof()
         child.expect(pexpect.EOF)
     except (pexpect.TIMEOUT, pexpect.EOF) as exc:
+        if child.isalive():  # where it hangs: faulthandler's dump of every thread
+            child.kill(signal.SIGABRT)
+            with contextlib.suppress(pexpect.TIMEOUT, pexpect.EOF):
+                child.expect(pexpect.EOF, timeout=5)
         raise AssertionError(f"shell session failed:\n{log.getvalue()}") from exc
     finally:
         if child.isalive():

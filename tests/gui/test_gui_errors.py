@@ -87,8 +87,8 @@ def test_gui_shows_errors_as_messages_and_highlights_faults(sim: Any) -> None:
                 await until(pilot, lambda: said(app, "safety event EMCY: node 16", "error"))
                 await until(pilot, lambda: client.state == ClientState.MOTORS_STOPPED)
                 assert any("robot stopped" in e for e in app.errors())
-                status = str(app.query_one("#status", Static).render())
-                assert "MOTORS_STOPPED" in status
+                await until(pilot, lambda: "MOTORS_STOPPED" in str(
+                    app.query_one("#status", Static).render()), what="status bar stopped")
             finally:
                 faults.brake_fails(JOINT, active=False)
             # nothing moves any more: the stream refuses, with a message

@@ -29,6 +29,12 @@ REPO = Path(__file__).resolve().parents[2]
 # ---------------------------------------------------------------------- helpers
 
 
+def default_sigint() -> None:
+    """In a child before exec: SIGINT back to its default. A test run started in the
+    background by a shell without job control ignores SIGINT, and children inherit that."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def msg(
     arbitration_id: int,
     data: bytes = b"",
@@ -121,6 +127,7 @@ def hub_process(port: int = 0) -> Iterator[tuple[subprocess.Popen[str], int]]:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=default_sigint,  # stopped with Ctrl-C below
     )
     try:
         assert proc.stdout is not None
@@ -648,6 +655,7 @@ def test_can_logger_joins_and_records(hub: Hub, tmp_path: Path) -> None:
         [sys.executable, "-m", "can.logger", "-i", "marmsim", "-c", hub.address, "--fd",
          "-f", str(log_file)],
         cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        preexec_fn=default_sigint,  # Ctrl-C is how can.logger stops
     )
     try:
         wait_for(lambda: len(hub.stats()) == 1 or proc.poll() is not None, timeout=20,
