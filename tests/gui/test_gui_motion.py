@@ -109,7 +109,7 @@ def test_gui_starts_moves_brakes_and_stops_a_joint(sim: Any) -> None:
             page = app.query_one(MeasuredPage)
             await until(pilot, lambda: page.cell(JOINT, "pos rad"), what="telemetry row")
             await pilot.press("f1")
-            app.query_one("#speed", Input).value = "0.05"
+            app.query_one("#speed", Input).value = "0.1"
             app.query_one(f"#target-{JOINT}", Input).value = f"{q0:.4f}"
             await pilot.click(f"#send-{JOINT}")
             await pilot.press("f2")
