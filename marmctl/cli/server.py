@@ -22,6 +22,12 @@ from marmctl.protocol.messages import DEFAULT_PORT
 LOG_FORMAT = "%(asctime)s.%(msecs)03d [server] [%(levelname)s] %(message)s"
 LOG_DATEFMT = "%H:%M:%S"
 
+#: ``sys.setswitchinterval`` of ``marmctl server``: a datagram that arrives while the
+#: cyclic thread holds the interpreter lock waits at most about this long. Measured with
+#: ``bench/bench_link.py`` on 2 cores: ping p99 ~1.3 ms -> ~0.85 ms (``--sim``) and ~0.7
+#: -> ~0.5 ms (emulator elsewhere) from 0.5 ms to 0.1 ms, server CPU and jitter unchanged.
+SERVER_SWITCH_INTERVAL_S = 0.0001
+
 
 class _LowerLevel(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
@@ -144,7 +150,7 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
                      sim=sim, status_period_s=status_period_ms / 1e3,
                      client_silence_s=client_silence_ms / 1e3,
                      authenticator=HmacAuthenticator(key) if key is not None else None,
-                     switch_interval_s=0.0005, can_trace=can_trace)
+                     switch_interval_s=SERVER_SWITCH_INTERVAL_S, can_trace=can_trace)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
