@@ -10,11 +10,7 @@ Realtime, with the emulated bench in its own process
 * the full 23-node cyclic exchange at 500 Hz for ``MARM_BENCH_SECONDS`` (default 30) s:
   missed cycles (skipped slots + cycles with a TPDO missing), master CPU % of one core
   (the whole master process, ``time.process_time``; and the loop thread alone,
-  ``time.thread_time``), SYNC period jitter p50/p99/max. The cyclic thread sleeps to
-  ``MARM_BENCH_SPIN_US`` (default 300) µs before each SYNC and spins the rest, as a master
-  process of its own would run (``bus.cyclic_spin_us``): the spin absorbs the OS's late
-  wake-ups that make the bare loop's tail. ``MARM_BENCH_SLEEP_ONLY_SECONDS`` (default 10)
-  s of the same exchange sleeping only follow (``master.sleep_only_*``);
+  ``time.thread_time``), SYNC period jitter p50/p99/max;
 * the maximum sustained rate (0 missed cycles for ``MARM_BENCH_RATE_SECONDS`` s) of our
   path and of the naive baseline: the same load through canopen's PDO variable API
   (``node.tpdo[1][name].raw`` for every mapped variable, ``node.rpdo[1][name].raw = v``
@@ -64,10 +60,6 @@ SECONDS = float(os.environ.get("MARM_BENCH_SECONDS", "30"))
 RATE_SECONDS = float(os.environ.get("MARM_BENCH_RATE_SECONDS", "3"))
 BARE_SECONDS = float(os.environ.get("MARM_BENCH_BARE_SECONDS", "10"))
 LOCKSTEP_CYCLES = int(os.environ.get("MARM_BENCH_LOCKSTEP_CYCLES", "2000"))
-#: the cyclic thread's spin before each SYNC in the main run (a master process of its
-#: own; the server, which shares its process with the UDP side, does not spin)
-SPIN_US = int(os.environ.get("MARM_BENCH_SPIN_US", "300"))
-SLEEP_ONLY_SECONDS = float(os.environ.get("MARM_BENCH_SLEEP_ONLY_SECONDS", "10"))
 OUR_RATES = (500, 750, 1000, 1250, 1500, 1750, 2000, 2500, 3000)
 BASELINE_RATES = (100, 150, 200, 250, 300, 350, 400, 450, 500, 600, 750)
 LEAN_RATES = (500, 750, 1000, 1250, 1500, 1750, 2000, 2500, 3000, 4000)
@@ -128,16 +120,15 @@ def _drive_hook(drive_ids: tuple[int, ...]) -> Callable[[Any, Any], None]:
 
 
 def run_ours(master: Any, rate_hz: float, seconds: float, warmup_s: float = 0.5,
-             setup_sdo: bool = True, spin_s: float = 0.0) -> dict[str, Any]:
+             setup_sdo: bool = True) -> dict[str, Any]:
     """Run our cyclic exchange at ``rate_hz`` for ``seconds``; return its figures.
 
     :param setup_sdo: write 0x1006 and prime the outputs over SDO (not with the lean
         responder, which answers no SDO).
-    :param spin_s: the cyclic thread's spin before each SYNC (0: sleep only).
     """
     period = 1.0 / rate_hz
     cyclic = master.setup_cyclic(period_s=period, prime_outputs=setup_sdo,
-                                 write_cycle_period=setup_sdo, spin_s=spin_s)
+                                 write_cycle_period=setup_sdo)
     cyclic.add_hook(_drive_hook(master.config.drive_ids))
     cyclic.start()
     try:
@@ -520,9 +511,8 @@ def run(results: dict[str, Any]) -> None:
 
                 # the bare loop runs right before and right after our run (half each)
                 bare_before = bare_loop(PERIOD_S, BARE_SECONDS / 2)
-                figures = run_ours(master, 1 / PERIOD_S, SECONDS, spin_s=SPIN_US * 1e-6)
+                figures = run_ours(master, 1 / PERIOD_S, SECONDS)
                 bare_after = bare_loop(PERIOD_S, BARE_SECONDS / 2)
-                sleeping = run_ours(master, 1 / PERIOD_S, SLEEP_ONLY_SECONDS)
                 dev = [abs(b - a - PERIOD_S) * 1e6 for t in (bare_before, bare_after)
                        for a, b in itertools.pairwise(t)]
                 bare = _percentiles(dev)
@@ -538,17 +528,12 @@ def run(results: dict[str, Any]) -> None:
                             "sync_jitter_max_us", "cycle_time_p50_us", "cycle_time_p99_us",
                             "incomplete_cycles", "skipped_slots", "missing_tpdos"):
                     results[f"master.{key}"] = figures[key]
-                for key in ("cycles", "missed_cycles", "cpu_pct", "sync_jitter_p50_us",
-                            "sync_jitter_p99_us", "sync_jitter_max_us"):
-                    results[f"master.sleep_only_{key}"] = sleeping[key]
-                results["master.spin_us"] = SPIN_US
                 results["master.rate_hz"] = 1 / PERIOD_S
                 results["master.seconds"] = SECONDS
                 results["master.sched_fifo"] = figures["sched_fifo"]
                 ratio = figures["sync_jitter_p99_us"] / max(bare["p99"], 1e-9)
                 results["master.jitter_vs_bare"] = ratio
-                print(f"   ours, 23 nodes at {1 / PERIOD_S:.0f} Hz for {SECONDS:g} s, spin "
-                      f"{SPIN_US} µs before each SYNC: "
+                print(f"   ours, 23 nodes at {1 / PERIOD_S:.0f} Hz for {SECONDS:g} s: "
                       f"{figures['missed_cycles']} missed of {figures['cycles']} cycles, "
                       f"master CPU {figures['cpu_pct']:.1f}% of one core (loop thread "
                       f"{figures['loop_thread_cpu_pct']:.1f}%), SYNC jitter p50 "
@@ -556,12 +541,6 @@ def run(results: dict[str, Any]) -> None:
                       f"{figures['sync_jitter_p99_us']:.0f} µs max "
                       f"{figures['sync_jitter_max_us']:.0f} µs ({ratio:.2f}× bare p99), "
                       f"cycle p99 {figures['cycle_time_p99_us']:.0f} µs", flush=True)
-                print(f"   the same, sleep only (no spin), {SLEEP_ONLY_SECONDS:g} s: "
-                      f"{sleeping['missed_cycles']} missed of {sleeping['cycles']}, CPU "
-                      f"{sleeping['cpu_pct']:.1f}%, SYNC jitter p50 "
-                      f"{sleeping['sync_jitter_p50_us']:.0f} µs p99 "
-                      f"{sleeping['sync_jitter_p99_us']:.0f} µs max "
-                      f"{sleeping['sync_jitter_max_us']:.0f} µs", flush=True)
 
                 resp = bench_response(master, 10.0)
                 results["bench.tpdo_response_p50_us"] = resp["p50_us"]

@@ -14,11 +14,6 @@ bus:
   fd: true
   sync_cob_id: 0x80
   heartbeat_period_ms: 100
-  # The cyclic thread sleeps to this many µs before each SYNC, then spins: that absorbs
-  # the OS's late wake-ups (the SYNC jitter's tail) for about spin / period of a core.
-  # 0 here: the server shares its process (and GIL) with the UDP side, whose replies a
-  # spinning cyclic thread would delay. A master process of its own: ~300 (make bench).
-  cyclic_spin_us: 0
 
 nodes:
   # arm 1

@@ -70,9 +70,6 @@ class BusConfig:
     fd: bool
     sync_cob_id: int
     heartbeat_period_ms: int
-    #: the cyclic thread sleeps to this much before each SYNC deadline, then spins (µs;
-    #: 0 = sleep only). A spin absorbs the OS's late wake-ups at the cost of CPU.
-    cyclic_spin_us: int = 0
 
 
 @dataclass(frozen=True)
@@ -378,9 +375,7 @@ class _Reader:
 
     def bus(self, node: _Node) -> BusConfig:
         f = self.fields(node, "bus",
-                        ("interface", "channel", "fd", "sync_cob_id", "heartbeat_period_ms"),
-                        optional=("cyclic_spin_us",))
-        spin = f.get("cyclic_spin_us")
+                        ("interface", "channel", "fd", "sync_cob_id", "heartbeat_period_ms"))
         return BusConfig(
             interface=self.string(f["interface"], "bus.interface"),
             channel=str(self.scalar(f["channel"], "bus.channel")),
@@ -388,9 +383,6 @@ class _Reader:
             sync_cob_id=self.integer(f["sync_cob_id"], "bus.sync_cob_id", 1, 0x7FF),
             heartbeat_period_ms=self.integer(f["heartbeat_period_ms"],
                                              "bus.heartbeat_period_ms", 0, 0xFFFF),
-            # below half the shortest period the server allows (2 ms)
-            cyclic_spin_us=0 if spin is None else self.integer(spin, "bus.cyclic_spin_us",
-                                                               0, 999),
         )
 
     def nodes(self, node: _Node) -> list[tuple[NodeConfig, _Node]]:

@@ -46,9 +46,6 @@ class SimProcess:
     :param extra_args: more arguments for it.
     :param fifo_priority: start the child under SCHED_FIFO at this priority when the OS
         allows it (its threads inherit it), silently as is otherwise.
-    :param cpus: run the child on these CPUs only (``os.sched_setaffinity``; ignored where
-        unsupported), e.g. to keep the emulator — the stand-in for the drives' own
-        hardware — off the cores a benchmark measures the master on.
     """
 
     def __init__(
@@ -60,7 +57,6 @@ class SimProcess:
         module: str = "slave_emulators",
         extra_args: Sequence[str] = (),
         fifo_priority: int | None = None,
-        cpus: Sequence[int] | None = None,
     ) -> None:
         self.config_path = config_path
         self.port = port
@@ -69,7 +65,6 @@ class SimProcess:
         self.module = module
         self.extra_args = tuple(extra_args)
         self.fifo_priority = fifo_priority
-        self.cpus = tuple(cpus) if cpus is not None else None
         self.channel = ""
         self._proc: subprocess.Popen[str] | None = None
         self._lines: queue.Queue[str] = queue.Queue()
@@ -90,15 +85,11 @@ class SimProcess:
         if self.state_dir is not None:
             cmd += ["--state-dir", str(self.state_dir)]
         cmd += self.extra_args
-        priority, cpus = self.fifo_priority, self.cpus
+        priority = self.fifo_priority
 
-        def before_exec() -> None:  # in the child: inherited by every thread it starts
-            if priority is not None:
-                with contextlib.suppress(AttributeError, OSError):
-                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority or 1))
-            if cpus:
-                with contextlib.suppress(AttributeError, OSError):
-                    os.sched_setaffinity(0, cpus)
+        def realtime() -> None:  # in the child, before exec
+            with contextlib.suppress(AttributeError, OSError):
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority or 1))
 
         self._proc = subprocess.Popen(
             cmd,
@@ -108,7 +99,7 @@ class SimProcess:
             text=True,
             bufsize=1,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            preexec_fn=before_exec if priority is not None or cpus else None,
+            preexec_fn=realtime if priority is not None else None,
         )
         self._reader = threading.Thread(target=self._read_stdout, daemon=True)
         self._reader.start()

@@ -287,22 +287,3 @@ def test_drive_without_actuator(tmp_path: Path) -> None:
     text = _text().replace("{id: 16,", "{id: 18,")
     message = _error(tmp_path, text)
     assert f":{_line_of(text, 'id: 18')}: nodes[5].id: drive 18 has joint index 8" in message
-
-
-def test_cyclic_spin_is_optional_and_checked(tmp_path: Path) -> None:
-    assert load_robot_config().bus.cyclic_spin_us == 0  # the server's: sleep only
-    line_0 = "  cyclic_spin_us: 0\n"
-    text = _text()
-    assert line_0 in text
-    absent = load_robot_config(_write(tmp_path, text.replace(line_0, "", 1)))
-    assert absent.bus.cyclic_spin_us == 0  # optional
-    cfg = load_robot_config(_write(tmp_path, text.replace(
-        line_0, "  cyclic_spin_us: 300\n", 1)))
-    assert cfg.bus.cyclic_spin_us == 300
-    for bad, needle in (("1000", "outside 0..999"), ("-1", "outside 0..999"),
-                        ("fast", "expected an integer")):
-        bad_text = text.replace(line_0, f"  cyclic_spin_us: {bad}\n", 1)
-        message = _error(tmp_path, bad_text)
-        line = _line_of(bad_text, f"cyclic_spin_us: {bad}")
-        assert f":{line}: bus.cyclic_spin_us: " in message, message
-        assert needle in message, message

@@ -17,8 +17,7 @@ One cycle (:meth:`CyclicExchange._cycle`):
 Two ways to run it:
 
 * **realtime** (:meth:`CyclicExchange.start`): a thread sleeps to absolute deadlines
-  (``time.sleep(deadline - now)``; with ``spin_s`` > 0 it wakes that much early and spins
-  to the deadline, which absorbs the OS's late wake-ups), tries ``SCHED_FIFO`` and silently
+  (``time.sleep(deadline - now)``, never a busy spin), tries ``SCHED_FIFO`` and silently
   falls back when not permitted; a cycle that overruns its slot by a whole period skips
   the slot and counts it as missed. While it runs, this thread owns ``bus.recv``
   (:meth:`~marmctl.master.network.MasterNetwork.pause_rx`): at each SYNC it first
@@ -78,8 +77,8 @@ def try_realtime_scheduling(priority: int = 10) -> bool:
     master process that calls this before opening its bus also gets the bus's own
     threads (e.g. the TCP reader of a ``marmsim`` bus) and the master's receiver thread
     scheduled ahead of ordinary load. The cyclic thread itself runs at a higher priority
-    (``CyclicExchange(fifo_priority=50)``). Only the cyclic thread may spin, and only for
-    its bounded ``spin_s`` per cycle, so FIFO cannot starve the machine.
+    (``CyclicExchange(fifo_priority=50)``). None of these threads spins, so FIFO cannot
+    starve the machine.
 
     :return: True if SCHED_FIFO was obtained.
     """
@@ -282,9 +281,6 @@ class CyclicExchange:
         the TPDOs (the rest is for hooks and RPDOs).
     :param history: SYNC/cycle times kept for the statistics (ring buffer length).
     :param fifo_priority: SCHED_FIFO priority tried for the realtime thread.
-    :param spin_s: the realtime thread sleeps to this much before each deadline and spins
-        the rest (holding the GIL): a late wake-up within it no longer delays the SYNC.
-        Costs about ``spin_s / period_s`` of a core. 0: sleep only.
     """
 
     def __init__(
@@ -297,13 +293,9 @@ class CyclicExchange:
         tpdo_deadline: float = 0.8,
         history: int = 1 << 16,
         fifo_priority: int = 50,
-        spin_s: float = 0.0,
     ) -> None:
         if period_s <= 0:
             raise ValueError("period_s must be > 0")
-        if not 0.0 <= spin_s < period_s / 2:
-            raise ValueError("spin_s must be within [0, period_s / 2)")
-        self.spin_s = spin_s
         if not 0.0 < tpdo_deadline < 1.0:
             raise ValueError("tpdo_deadline must be within (0, 1)")
         self.network = network
@@ -611,7 +603,6 @@ class CyclicExchange:
         self.stats.sched_fifo = self._try_sched_fifo()
         period = self.period_s
         tpdo_wait = period * self.tpdo_deadline
-        spin = self.spin_s
         monotonic = time.monotonic
         sleep = time.sleep
         running = self._running.is_set
@@ -632,11 +623,9 @@ class CyclicExchange:
                     self._do_reset()
                     cpu0, wall0 = time.thread_time(), monotonic()
                 stats = self.stats
-                delay = deadline - spin - monotonic()
+                delay = deadline - monotonic()
                 if delay > 0:
                     sleep(delay)
-                while monotonic() < deadline:  # the last spin_s (0 by default)
-                    pass
                 # wait for the TPDOs until the TPDO deadline of this slot
                 self._cycle(max(0.0, deadline + tpdo_wait - monotonic()), receive)
                 deadline += period

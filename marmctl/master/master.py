@@ -258,7 +258,6 @@ class Master:
         write_cycle_period: bool = True,
         prime_outputs: bool = True,
         tpdo_deadline: float = 0.8,
-        spin_s: float | None = None,
     ) -> CyclicExchange:
         """Build (or rebuild) the cyclic exchange.
 
@@ -269,8 +268,6 @@ class Master:
         :param write_cycle_period: write 0x1006 (µs) to every node that has it.
         :param prime_outputs: initialise each RPDO row from an SDO read of the mapped
             objects, so that starting the exchange does not overwrite them.
-        :param spin_s: spin this long before each SYNC deadline (see
-            :class:`CyclicExchange`); default: the configuration's ``bus.cyclic_spin_us``.
         :raises PdoError: a mapping is invalid or configuring it failed.
         :raises SdoError: writing 0x1006 or priming the outputs failed.
         """
@@ -294,9 +291,7 @@ class Master:
             self._cyclic.uninstall()
         cyclic = CyclicExchange(self.network, tpdos, rpdos, period_s=period_s,
                                 sync_cob_id=self.config.bus.sync_cob_id,
-                                tpdo_deadline=tpdo_deadline,
-                                spin_s=self.config.bus.cyclic_spin_us * 1e-6
-                                if spin_s is None else spin_s)
+                                tpdo_deadline=tpdo_deadline)
         if prime_outputs:
             for node_id, codec in rpdos.items():
                 row = cyclic.outputs.row(node_id)

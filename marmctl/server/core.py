@@ -467,8 +467,7 @@ class MarmServer:
                                 {n: c for n, c in tpdos.items() if n in keep},
                                 {n: c for n, c in rpdos.items() if n in keep},
                                 period_s=self.idle_period_s,
-                                sync_cob_id=config.bus.sync_cob_id,
-                                spin_s=config.bus.cyclic_spin_us * 1e-6)
+                                sync_cob_id=config.bus.sync_cob_id)
         cyclic.install()
         self.cyclic = cyclic
         self._write_cycle_period(self.idle_period_s)

@@ -166,30 +166,6 @@ def test_realtime_loop_on_virtual_bus(rig: Rig) -> None:
     assert jitter["n"] > 50
 
 
-def test_realtime_loop_with_a_spin_before_each_sync(rig: Rig) -> None:
-    master = rig.master
-    for bad in (-0.001, 0.002, 0.003):  # negative, or half the period and more
-        with pytest.raises(ValueError, match="spin_s"):
-            master.setup_cyclic(period_s=0.004, spin_s=bad)
-    assert master.setup_cyclic(period_s=0.004).spin_s == 0.0  # the configuration's
-    cyclic = master.setup_cyclic(period_s=0.004, spin_s=0.0005)
-    assert cyclic.spin_s == 0.0005
-    master.start_operational()
-    cyclic.start()
-    try:
-        first = cyclic.wait_image(0, 1.0)
-        deadline = time.monotonic() + 10.0
-        while cyclic.stats.cycles < first.cycle + 50 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        # the spin ends at each deadline: the loop goes on with images from the drives
-        last = cyclic.wait_image(first.cycle, 1.0)
-        assert last.cycle > first.cycle + 30
-        assert last.row(11)[cyclic.tpdo_codecs[11].field("Statusword")] != 0
-    finally:
-        cyclic.stop()
-    assert not cyclic.running
-
-
 def test_tpdos_queued_in_time_count_even_when_the_master_looks_late(config) -> None:
     """On marmlocal the lockstep bench answers a SYNC before the send returns: with a TPDO
     timeout of 0 the master looks only after its deadline, and must still take the TPDOs
