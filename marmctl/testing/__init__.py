@@ -49,6 +49,7 @@ __all__ = [
     "retry_on_stall",
     "scheduling_stall",
     "start_sim_server",
+    "wait_until_described",
 ]
 
 #: The comm-break threshold of the simulated server in tests. The server's default is
@@ -141,6 +142,38 @@ def start_sim_server(config_path: Path | str | None = None, *,
     if outcome:
         raise outcome[0]
     return server
+
+
+def wait_until_described(address: tuple[str, int], nodes: int, timeout_s: float = 30.0,
+                         client_name: str = "marmctl-testing-warm-up") -> None:
+    """Connect, retrieve the slaves and leave, until the server describes ``nodes`` nodes.
+
+    A server that has just started on a loaded machine can answer its first
+    GET_SLAVES_DESCRIPTION before every node has booted and been found; a test that
+    counts on the whole robot waits here first. The server is left idle (disconnected).
+
+    :raises TimeoutError: still fewer (or more) nodes after ``timeout_s``; the message
+        gives the last count.
+    """
+    import time
+
+    from marmctl.client import MarmClient
+
+    end = time.monotonic() + timeout_s
+    found = -1
+    while True:
+        with MarmClient(address[0], address[1], client_name=client_name) as client:
+            try:
+                client.connect()
+                found = len(client.retrieve_slave_info().slaves)
+            except Exception:  # not ready yet: starting, or a discovery still short
+                found = -1
+        if found == nodes:
+            return
+        if time.monotonic() >= end:
+            raise TimeoutError(f"the server at {address[0]}:{address[1]} describes "
+                               f"{found} of {nodes} nodes after {timeout_s:g} s")
+        time.sleep(0.2)
 
 
 # --------------------------------------------------------------------------- flakiness

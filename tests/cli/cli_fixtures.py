@@ -67,23 +67,10 @@ RATE_WINDOW = 10_000
 
 
 def warm_up(port: int, timeout_s: float = 30.0) -> None:
-    """Wait until the server describes every configured node (its first discoveries on
-    a loaded machine can come back short), then leave it idle."""
-    from marmctl.client import MarmClient
+    """Wait until the server on ``port`` describes all 23 nodes, then leave it idle."""
+    from marmctl.testing import wait_until_described
 
-    end = time.monotonic() + timeout_s
-    found = -1
-    while time.monotonic() < end:
-        with MarmClient("127.0.0.1", port, client_name="pytest-warm-up") as client:
-            try:
-                client.connect()
-                found = len(client.retrieve_slave_info().slaves)
-            except Exception:  # not ready yet
-                found = -1
-        if found == 23:
-            return
-        time.sleep(0.2)
-    raise AssertionError(f"the server describes {found} of 23 nodes")
+    wait_until_described(("127.0.0.1", port), 23, timeout_s)
 
 
 @contextlib.contextmanager

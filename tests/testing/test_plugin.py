@@ -15,7 +15,13 @@ from typing import Any
 import pytest
 
 from marmctl import ClientState, MarmClient
-from marmctl.testing import MarmTarget, SimServerProcess, parse_target, scheduling_stall
+from marmctl.testing import (
+    MarmTarget,
+    SimServerProcess,
+    parse_target,
+    scheduling_stall,
+    wait_until_described,
+)
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -95,3 +101,12 @@ def test_scheduling_stall_reads_the_senders_own_figures() -> None:
     assert "left 225-500 Hz" in (scheduling_stall(Report(
         {"stream": {"max_gap_s": 0.01, "within_band": False, "rolling_min_hz": 210,
                     "rolling_max_hz": 260}})) or "")
+
+
+def test_wait_until_described_counts_the_nodes(marm_server: Any) -> None:
+    wait_until_described(marm_server.address, 23)  # the whole robot: returns
+    with pytest.raises(TimeoutError, match=r"describes 23 of 24 nodes after 0\.2 s"):
+        wait_until_described(marm_server.address, 24, timeout_s=0.2)
+    with MarmClient(*marm_server.address, client_name="after the wait") as client:
+        client.connect()  # it left the server idle: a new controller gets it
+        assert client.state == ClientState.CONNECTED
