@@ -20,7 +20,7 @@ from marmctl import MarmClient
 from marmctl.apps import load_gravity_config
 from marmctl.apps.runner import GravityReport, run_gravity_comp, snapshot
 from marmctl.protocol.messages import BrakeStatus, Cia402State
-from marmctl.testing import retry_on_stall
+from marmctl.testing import SimServerProcess, retry_on_stall, wait_until_described
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -33,15 +33,24 @@ def config(ramp_s: float) -> Any:
     return dataclasses.replace(load_gravity_config(), ramp_time_s=ramp_s, period_ms=4.0)
 
 
-def run(server: Any, duration_s: float, gravity: bool, ramp_s: float) -> tuple[
+def run(server: Any | None, duration_s: float, gravity: bool, ramp_s: float) -> tuple[
         GravityReport, Any]:
+    """The job on ``server``; ``None``: on a new simulated MARM for every attempt (a run
+    that lets the arms fall leaves them fallen: a retry must start from the same pose)."""
     after: list[Any] = []
 
-    def job() -> GravityReport:
-        with MarmClient(*server.address) as client:
+    def on(address: tuple[str, int]) -> GravityReport:
+        with MarmClient(*address) as client:
             report = run_gravity_comp(client, config(ramp_s), duration_s, gravity=gravity)
             after[:] = [snapshot(client)]
         return report
+
+    def job() -> GravityReport:
+        if server is not None:
+            return on(server.address)
+        with SimServerProcess() as fresh:
+            wait_until_described(fresh.address, 23)
+            return on(fresh.address)
 
     return retry_on_stall(job), after[0]
 
@@ -67,8 +76,8 @@ def test_zero_gains_and_gravity_torques_hold_every_joint(marm_server: Any) -> No
     assert_stopped_safely(report, end)
 
 
-def test_without_the_gravity_torque_the_arm_falls(marm_server: Any) -> None:
-    report, end = run(marm_server, 1.0, gravity=False, ramp_s=0.5)
+def test_without_the_gravity_torque_the_arm_falls() -> None:
+    report, end = run(None, 1.0, gravity=False, ramp_s=0.5)
     assert report.error is None, report.error
     assert report.compensating_s >= 0.95
     falls = {j: report.drift_rad[j] for j in (12, 22, 32)}
