@@ -13,8 +13,9 @@ emulator in its own process, ``marmctl server`` in another, a recorder on the bu
 The proxy runs in its own process (``chaoskit.py``) and reports when it forwarded each
 datagram upstream, so a run is judged against the link the server really saw. A run
 disturbed by a stall of this shared machine (the client's own send gaps, the master's
-SYNC gaps, the proxy's forwarding gaps) is done again, at most ``ATTEMPTS`` times; the
-safety bounds are never loosened.
+SYNC gaps, the proxy's forwarding gaps) is done again, at most ``ATTEMPTS`` times
+(the no-trip run: ``LOSSY_ATTEMPTS`` shorter runs, and no verdict — a skip that gives the
+figures — if the machine stalled in every one); the safety bounds are never loosened.
 """
 
 from __future__ import annotations
