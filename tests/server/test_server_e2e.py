@@ -349,8 +349,11 @@ def test_200_hz_trips_the_rate_check_once_the_window_is_full(rig: Rig,
     assert [e.cause for _, e in d.got.safety
             if e.cause != SafetyCause.REF_REJECTED] == [SafetyCause.RATE_DEGRADED]
     # on the bus: every drive commanded to engage, then every brake status ENGAGED
+    # (the client may hear of the trip before the sniffer's thread has read the frames)
+    wait_until(lambda: rig.sniffer.first(0x200, 2, after=times[99]) is not None, 1.0,
+               "a brake engage command for every drive on the bus")
     t_cmd = rig.sniffer.first(0x200, 2, after=times[99])
-    assert t_cmd is not None, "no brake engage command on the bus"
+    assert t_cmd is not None
     wait_until(lambda: rig.sniffer.first(0x180, 2, after=t_cmd) is not None, 1.0,
                "brake status ENGAGED on the bus")
     words = sdo_values(d, "Statusword")
