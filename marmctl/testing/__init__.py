@@ -29,6 +29,7 @@ import select
 import subprocess
 import sys
 import threading
+import time
 import warnings
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
@@ -155,8 +156,6 @@ def wait_until_described(address: tuple[str, int], nodes: int, timeout_s: float 
     :raises TimeoutError: still fewer (or more) nodes after ``timeout_s``; the message
         gives the last count.
     """
-    import time
-
     from marmctl.client import MarmClient
 
     end = time.monotonic() + timeout_s
