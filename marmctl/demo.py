@@ -35,10 +35,15 @@ from rich.rule import Rule
 from marmctl.errors import MarmError
 from marmctl.sim_process import SimProcess, SimulatorError
 
-__all__ = ["DEMO_COMM_BREAK_MS", "ServerProcess", "demo_trajectory_config", "main"]
+__all__ = ["DEMO_COMM_BREAK_MS", "DEMO_PERIOD_S", "ServerProcess", "demo_trajectory_config",
+           "main"]
 
 #: The demo server's comm-break threshold (see the module docstring).
 DEMO_COMM_BREAK_MS = 50.0
+#: The demo's reference period: 3 ms, the middle of the server's 2.0-4.44 ms band. At the
+#: configs' 4 ms the rolling mean has 0.44 ms of room on its slow side, and one hiccup of
+#: a shared machine (~50 ms) pushed it out (a rate trip); here it has 1.44 ms.
+DEMO_PERIOD_S = 0.003
 _LISTENING = re.compile(r"listening on udp://([^:\s]+):(\d+)")
 
 
@@ -114,7 +119,8 @@ class ServerProcess:
 
 def demo_trajectory_config(homing_s: float = 3.0, trajectory_s: float = 2.5,
                            repeat: int = 1) -> object:
-    """``configs/trajectory.yaml`` shortened for the demo (a few seconds).
+    """``configs/trajectory.yaml`` shortened for the demo (a few seconds), at
+    :data:`DEMO_PERIOD_S`.
 
     :raises ConfigError: the configuration is invalid.
     """
@@ -122,7 +128,7 @@ def demo_trajectory_config(homing_s: float = 3.0, trajectory_s: float = 2.5,
 
     cfg = load_trajectory_config()
     return dataclasses.replace(cfg, homing_time_s=homing_s, trajectory_time_s=trajectory_s,
-                               repeat_trj=repeat)
+                               repeat_trj=repeat, period_ms=DEMO_PERIOD_S * 1e3)
 
 
 @contextlib.contextmanager
@@ -168,10 +174,11 @@ def main(argv: list[str] | None = None) -> int:
             assert server.address is not None
             err.print("[bold]3/4 the use cases, through the client API[/]")
             with MarmClient(*server.address, client_name="marmctl demo") as client:
-                connect_realtime(client, 0.004)
+                connect_realtime(client, DEMO_PERIOD_S)
                 err.print(Rule("GMV test procedure (figure 11)"))
                 with JobProgressDisplay(obj, "gmv") as display:
-                    gmv = run_gmv(client, GmvConfig(torque_duration_s=1.5, ramp_time_s=0.75),
+                    gmv = run_gmv(client, GmvConfig(torque_duration_s=1.5, ramp_time_s=0.75,
+                                                    period_s=DEMO_PERIOD_S),
                                   progress=display)
                 out.print(gmv.render())
                 err.print(Rule("trajectory generator (figure 10 config, shortened)"))

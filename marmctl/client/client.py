@@ -1247,19 +1247,26 @@ class MarmClient:
                 now = time.monotonic()
                 # one datagram per hold of the lock: a backlog of telemetry decoded in one
                 # go would keep feed_motors() and the commands waiting (a waiting thread
-                # gets the lock as soon as it is released)
+                # gets the lock as soon as it is released). Each datagram's outcome is
+                # completed in the same hold: a safety event moves the session to
+                # MOTORS_STOPPED, and feed_motors() must then find the stop to raise
+                # SafetyStop, not an illegal transition
                 for data in datagrams:
                     with self._lock:
-                        events.extend(self._session.receive(data, now))
+                        received = self._session.receive(data, now)
+                        self._complete(received)
+                    events.extend(received)
                 with self._lock:
                     now = time.monotonic()
+                    polled: list[Event] = []
                     for item in self._session.poll(now):
                         if isinstance(item, bytes):
                             self._send(item)  # a retransmission
                         else:
-                            events.append(item)
+                            polled.append(item)
                     self._keepalive(now)
-                    self._complete(events)
+                    self._complete(polled)
+                events.extend(polled)
                 self._dispatch(events, now)
         except BaseException as exc:  # a bug: fail every command rather than hang them
             self.loop_error = exc
