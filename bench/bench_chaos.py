@@ -43,7 +43,8 @@ from typing import Any
 
 import can
 
-from bench.bench_link import server_process
+from bench.bench_link import normal_scheduling, server_process
+from marmctl.master import try_realtime_scheduling
 
 ROOT = Path(__file__).resolve().parent.parent
 TRIALS = int(os.environ.get("MARM_BENCH_CHAOS_TRIALS", "3"))
@@ -92,8 +93,7 @@ class _Listener:
         self._thread.start()
 
     def _run(self) -> None:
-        with contextlib.suppress(AttributeError, OSError):
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
+        try_realtime_scheduling(20)
         ids = set(IDS)
         while not self._stop.is_set():
             msg = self.bus.recv(0.05)
@@ -166,19 +166,6 @@ def _proxy(upstream: tuple[str, int], profile: str, seed: int
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(5)
-
-
-def _realtime() -> bool:
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(30))
-    except (AttributeError, OSError):
-        return False
-    return True
-
-
-def _normal() -> None:
-    with contextlib.suppress(AttributeError, OSError):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def _ready(client: Any) -> dict[int, float]:
@@ -406,7 +393,7 @@ def run(results: dict[str, Any]) -> None:
 
     with SimProcess() as sim:
         listener = _Listener(can.Bus(**sim.bus_kwargs))
-        fifo = _realtime()  # the client threads inherit it
+        fifo = try_realtime_scheduling(30)  # the client threads inherit it
         switch = sys.getswitchinterval()
         sys.setswitchinterval(0.0005)
         try:
@@ -415,5 +402,5 @@ def run(results: dict[str, Any]) -> None:
         finally:
             sys.setswitchinterval(switch)
             if fifo:
-                _normal()
+                normal_scheduling()
             listener.close()

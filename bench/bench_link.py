@@ -50,6 +50,7 @@ import can
 import msgpack
 import numpy as np
 
+from marmctl.master import try_realtime_scheduling
 from marmctl.sim_process import SimProcess
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -87,15 +88,8 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _realtime(priority: int) -> bool:
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (AttributeError, OSError):
-        return False
-    return True
-
-
-def _normal() -> None:
+def normal_scheduling() -> None:
+    """The calling thread back to SCHED_OTHER (after ``try_realtime_scheduling``)."""
     with contextlib.suppress(AttributeError, OSError):
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
@@ -168,7 +162,7 @@ def _rtts_marmctl(address: tuple[str, int], count: int) -> list[float]:
 
 def _rtts_echo(count: int) -> list[float]:
     def fifo() -> None:  # as the server's receive thread: SCHED_FIFO 40 when permitted
-        _realtime(40)
+        try_realtime_scheduling(40)
 
     proc = subprocess.Popen([sys.executable, "-c", _ECHO], stdout=subprocess.PIPE, text=True,
                             preexec_fn=fifo)
@@ -194,14 +188,14 @@ def _rtts_echo(count: int) -> list[float]:
 
 
 def run_ping(results: dict[str, Any]) -> None:
-    fifo = _realtime(30)  # the client loop, the same for both measurements
+    fifo = try_realtime_scheduling(30)  # the client loop, the same for both measurements
     try:
         with server_process("--sim") as (_proc, address):
             ours = _rtts_marmctl(address, PINGS)
         bare = _rtts_echo(PINGS)
     finally:
         if fifo:
-            _normal()
+            normal_scheduling()
     figures = {
         "link.ping_p50_us": _pct(ours, 0.5) * 1e6,
         "link.ping_p99_us": _pct(ours, 0.99) * 1e6,
@@ -233,7 +227,7 @@ class _BrakeListener:
         self._thread.start()
 
     def _run(self) -> None:
-        _realtime(20)
+        try_realtime_scheduling(20)
         while not self._stop.is_set():
             msg = self.bus.recv(0.05)
             if msg is None:
@@ -301,7 +295,7 @@ def run_rig(results: dict[str, Any]) -> None:
     with SimProcess(ROOT / "configs" / "marm.yaml") as bench, server_process(
             "--bus", bench.bus_spec) as (proc, (host, port)):
         listener = _BrakeListener(bench.join(reconnect=False))
-        fifo = _realtime(30)  # the client threads inherit it
+        fifo = try_realtime_scheduling(30)  # the client threads inherit it
         try:
             # the same pings against a server whose emulator runs in another process
             rtts = _rtts_marmctl((host, port), PINGS)
@@ -481,7 +475,7 @@ def run_rig(results: dict[str, Any]) -> None:
             client.stop_client()
         finally:
             if fifo:
-                _normal()
+                normal_scheduling()
             listener.close()
 
 

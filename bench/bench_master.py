@@ -397,11 +397,18 @@ def responder_capacity(config: Any, interface: str, channel: str,
                 lambda r: run_ours(master, r, RATE_SECONDS, setup_sdo=False), LEAN_RATES)
     finally:
         bus.shutdown()
+    baseline, _ = baseline_max_rate(config, open_bus)
+    return ours, baseline
+
+
+def baseline_max_rate(config: Any, open_bus: Callable[[], can.BusABC]) -> tuple[float, float]:
+    """The baseline's maximum sustained rate (0 missed) and the one where its master
+    never skips a slot, on its own canopen Network over a fresh bus from ``open_bus``."""
     bus = open_bus()
     try:
         network = make_baseline_network(bus, config)
         try:
-            baseline, _, _ = max_rate(
+            rate, master_only, _ = max_rate(
                 lambda r: run_baseline(bus, config, r, RATE_SECONDS, network),
                 BASELINE_RATES)
         finally:
@@ -409,7 +416,7 @@ def responder_capacity(config: Any, interface: str, channel: str,
     finally:
         with contextlib.suppress(Exception):
             bus.shutdown()
-    return ours, baseline
+    return rate, master_only
 
 
 def responder_main() -> None:
@@ -563,18 +570,8 @@ def run(results: dict[str, Any]) -> None:
             bus.shutdown()
 
         print("   baseline (canopen PDO variable API), maximum sustained rate:", flush=True)
-        bus = bench.join(reconnect=False)
-        try:
-            network = make_baseline_network(bus, config)
-            try:
-                base_rate, base_master, _ = max_rate(
-                    lambda r: run_baseline(bus, config, r, RATE_SECONDS, network),
-                    BASELINE_RATES)
-            finally:
-                network.disconnect()
-        finally:
-            with contextlib.suppress(Exception):
-                bus.shutdown()
+        base_rate, base_master = baseline_max_rate(
+            config, lambda: bench.join(reconnect=False))
         results["baseline.max_rate_hz"] = base_rate
         results["baseline.max_rate_master_only_hz"] = base_master
         results["ours.vs_baseline"] = ours_rate / base_rate if base_rate else float("inf")

@@ -408,6 +408,25 @@ class Sniffer:
         self.bus.shutdown()
 
 
+def start_holding(d: Driver) -> dict[int, float]:
+    """Every drive started in position mode with :data:`POSITION_GAINS`, the brakes
+    released, the motor-status log cleared (a Driver keeps its first 2000 only): the
+    measured positions, where the references must start."""
+    d.call(m.StartMotors(tuple(m.MotorStart(i, ControlMode.POSITION, POSITION_GAINS)
+                               for i in IDS)))
+    d.call(m.ReleaseBrakes())
+    with d.cond:
+        d.got.motor.clear()
+    return d.positions()
+
+
+def ready_holding(d: Driver, period_s: float) -> dict[int, float]:
+    """Connect at ``period_s``, describe the slaves, then :func:`start_holding`."""
+    d.connect(period_s)
+    d.call(m.GetSlavesDescription())
+    return start_holding(d)
+
+
 class BenchProcess(SimProcess):
     """The realtime emulated bench in its own process (``python -m slave_emulators``) on a
     marmsim hub, started: the project's :class:`~marmctl.sim_process.SimProcess` with the

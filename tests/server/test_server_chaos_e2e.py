@@ -35,7 +35,9 @@ from serverkit import (
     POSITION_GAINS,
     Driver,
     ServerRig,
+    ready_holding,
     server_rig,
+    start_holding,
 )
 
 from marmctl.errors import SafetyStop
@@ -87,24 +89,10 @@ def through(rig: ServerRig, profile: str, seed: int = 1, **kwargs: Any
             d.close()
 
 
-def ready(d: Driver, period: float = PERIOD) -> dict[int, float]:
-    d.connect(period)
-    d.call(m.GetSlavesDescription())
-    return start(d)
-
-
-def start(d: Driver) -> dict[int, float]:
-    d.call(m.StartMotors(tuple(m.MotorStart(i, MODES[i], GAINS[i]) for i in IDS)))
-    d.call(m.ReleaseBrakes())
-    with d.cond:
-        d.got.motor.clear()  # (the Driver keeps its first 2000 only)
-    return d.positions()
-
-
 def restart(d: Driver) -> dict[int, float]:
     d.wait_for(lambda: d.session.state == ClientState.MOTORS_STOPPED, 3.0,
                "the client in MOTORS_STOPPED")
-    return start(d)
+    return start_holding(d)
 
 
 def swing(q0: dict[int, float], on_tick: Callable[[float], None] | None = None) -> Any:
@@ -128,7 +116,7 @@ def test_500_hz_through_5_percent_loss_and_1_ms_jitter_without_a_trip(
     with through(rig, "lossy5", seed=5, **LOSSY_CLIENT) as (proxy, d), \
             contextlib.ExitStack() as cleanup:
         cleanup.callback(setattr, rec, "pdos", True)
-        q0 = ready(d)
+        q0 = ready_holding(d, PERIOD)
         for attempt in range(LOSSY_ATTEMPTS):
             d.got.safety.clear()
             before = d.call(m.GetServerStatus()).data
@@ -180,7 +168,7 @@ def test_a_50_ms_outage_mid_trajectory_engages_the_brakes_in_time(rig: ServerRig
     rec = rig.recorder
     early: list[Any] = []
     with through(rig, "clean", **LOSSY_CLIENT) as (proxy, d):
-        q0 = ready(d)
+        q0 = ready_holding(d, PERIOD)
         for attempt in range(ATTEMPTS):
             d.got.safety.clear()
             cut: list[tuple[float, float]] = []

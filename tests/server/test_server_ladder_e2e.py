@@ -33,7 +33,9 @@ from serverkit import (
     POSITION_GAINS,
     Driver,
     ServerRig,
+    ready_holding,
     server_rig,
+    start_holding,
 )
 
 from marmctl.protocol import messages as m
@@ -77,20 +79,6 @@ def driver(rig: ServerRig) -> Iterator[Driver]:
         d.close()
 
 
-def start(d: Driver) -> dict[int, float]:
-    d.call(m.StartMotors(tuple(m.MotorStart(i, MODES[i], GAINS[i]) for i in IDS)))
-    d.call(m.ReleaseBrakes())
-    with d.cond:
-        d.got.motor.clear()  # (the Driver keeps its first 2000 only)
-    return d.positions()
-
-
-def ready(d: Driver) -> dict[int, float]:
-    d.connect(PERIOD)
-    d.call(m.GetSlavesDescription())
-    return start(d)
-
-
 def swing(q0: dict[int, float]) -> Any:
     """The moving joints swing (1 Hz sine, 0.2 rad), the others hold."""
     def target(t: float) -> dict[int, float]:
@@ -118,7 +106,7 @@ def send_gap(times: list[float]) -> float:
 def restart_after_stop(d: Driver) -> dict[int, float]:
     d.wait_for(lambda: d.session.state == ClientState.MOTORS_STOPPED, 2.0,
                "the client in MOTORS_STOPPED")
-    return start(d)
+    return start_holding(d)
 
 
 def test_ladder_stages_on_the_bus(rig: ServerRig, driver: Driver) -> None:
@@ -128,7 +116,7 @@ def test_ladder_stages_on_the_bus(rig: ServerRig, driver: Driver) -> None:
     d = driver
     rec = rig.recorder
     rec.clear()
-    q0 = ready(d)
+    q0 = ready_holding(d, PERIOD)
     for attempt in range(ATTEMPTS):
         d.got.safety.clear()
         times = d.stream(PERIOD, 1.0, swing(q0), MODES, GAINS)  # stop at full speed
@@ -206,7 +194,7 @@ def test_a_gap_within_the_hold_is_absorbed(rig: ServerRig, driver: Driver) -> No
     d = driver
     rec = rig.recorder
     rec.clear()
-    q0 = ready(d)
+    q0 = ready_holding(d, PERIOD)
     before = d.call(m.GetServerStatus()).data.comm_gaps_absorbed
     for attempt in range(ATTEMPTS):
         d.got.safety.clear()
@@ -249,7 +237,7 @@ def test_after_a_trip_motion_resumes_only_from_the_measured_position(
     reference far from it is refused with the distance in the reason and counted; one
     from the measured position is applied."""
     d = driver
-    q0 = ready(d)
+    q0 = ready_holding(d, PERIOD)
     last = d.stream(PERIOD, 0.6, swing(q0), MODES, GAINS)[-1]
     d.wait_safety(SafetyCause.COMM_BREAK, timeout_s=2.0)
     d.wait_for(lambda: d.session.state == ClientState.MOTORS_STOPPED, 2.0,
