@@ -11,8 +11,9 @@
 
 The demo server uses a comm-break threshold of 50 ms instead of 10 ms: the demo runs
 three Python processes with realtime loops on whatever machine it is given, often a
-busy laptop or CI runner; a scheduling hiccup there must not end the demo. Everything
-else is the default.
+busy laptop or CI runner; a scheduling hiccup there must not end the demo. A longer
+hold-up still stops the robot, as it must; the demo then says so and runs that use case
+again (up to 3 times). Everything else is the default.
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 from rich.console import Console
 from rich.rule import Rule
@@ -163,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     from marmctl.cli.context import CliContext
     from marmctl.cli.run import JobProgressDisplay
     from marmctl.client import MarmClient
+    from marmctl.testing import scheduling_stall
 
     err = Console(stderr=True)
     out = Console()
@@ -173,19 +176,34 @@ def main(argv: list[str] | None = None) -> int:
         with _stack(err) as (_, server):
             assert server.address is not None
             err.print("[bold]3/4 the use cases, through the client API[/]")
-            with MarmClient(*server.address, client_name="marmctl demo") as client:
-                connect_realtime(client, DEMO_PERIOD_S)
-                err.print(Rule("GMV test procedure (figure 11)"))
-                with JobProgressDisplay(obj, "gmv") as display:
-                    gmv = run_gmv(client, GmvConfig(torque_duration_s=1.5, ramp_time_s=0.75,
-                                                    period_s=DEMO_PERIOD_S),
-                                  progress=display)
-                out.print(gmv.render())
-                err.print(Rule("trajectory generator (figure 10 config, shortened)"))
-                cfg = demo_trajectory_config()
-                with JobProgressDisplay(obj, "trajectory") as display:
-                    traj = run_trajectory(client, cfg, progress=display)  # type: ignore[arg-type]
-                out.print(traj.render())
+            address = server.address
+
+            def job(name: str, run: Callable[[MarmClient, Any], Any]) -> Any:
+                """One use case on a connection of its own, again (up to 3 times) while
+                this machine held the demo up long enough for the server to stop it."""
+                for attempt in (1, 2, 3):
+                    with MarmClient(*address, client_name="marmctl demo") as client:
+                        connect_realtime(client, DEMO_PERIOD_S)
+                        with JobProgressDisplay(obj, name) as display:
+                            report = run(client, display)
+                    why = None if report.ok else scheduling_stall(
+                        report, 0.9 * DEMO_COMM_BREAK_MS / 1e3)
+                    if why is None or attempt == 3:
+                        return report
+                    err.print(f"[yellow]this machine held the demo up ({why}); the server "
+                              f"stopped the robot, as it must; the {name} once more[/]")
+                raise AssertionError("unreachable")
+
+            err.print(Rule("GMV test procedure (figure 11)"))
+            gmv_cfg = GmvConfig(torque_duration_s=1.5, ramp_time_s=0.75,
+                                period_s=DEMO_PERIOD_S)
+            gmv = job("gmv", lambda c, d: run_gmv(c, gmv_cfg, progress=d))
+            out.print(gmv.render())
+            err.print(Rule("trajectory generator (figure 10 config, shortened)"))
+            cfg = demo_trajectory_config()
+            traj = job("trajectory", lambda c, d: run_trajectory(
+                c, cfg, progress=d))  # type: ignore[arg-type]
+            out.print(traj.render())
             ok = gmv.ok and traj.ok
     except KeyboardInterrupt:
         err.print("[yellow]demo interrupted; everything it started is stopped[/]")

@@ -51,3 +51,42 @@ def test_demo_runs_reports_and_leaves_no_process_behind() -> None:
     assert proc.returncode == 0, out[-3000:] + err[-3000:]
     assert "procedure gmv" in out and "trajectory: tracking error per joint" in out
     assert out.count("PASSED") >= 2
+
+
+def test_a_stall_of_the_machine_stops_the_robot_and_the_demo_runs_that_job_again() -> None:
+    """The demo held up (SIGSTOP) for longer than its comm-break threshold in the middle
+    of the trajectory: the server stops the robot, the demo says why and runs the
+    trajectory once more, and passes."""
+    import signal
+    import threading
+
+    proc = subprocess.Popen([sys.executable, "-m", "marmctl.demo"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, env={**os.environ, "NO_COLOR": "1"})
+    assert proc.stderr is not None and proc.stdout is not None
+    err: list[str] = []
+    out: list[str] = []
+    reader = threading.Thread(target=lambda: out.append(proc.stdout.read()), daemon=True)
+    reader.start()
+    try:
+        stalled = False
+        for line in proc.stderr:
+            err.append(line)
+            if not stalled and "trajectory: homing" in line:
+                time.sleep(0.5)  # well inside the stream
+                proc.send_signal(signal.SIGSTOP)
+                time.sleep(0.3)  # the demo's threshold is 50 ms
+                proc.send_signal(signal.SIGCONT)
+                stalled = True
+        proc.wait(120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+            proc.wait()
+    reader.join(5)
+    text = "".join(err)
+    assert stalled, text
+    assert "safety event COMM_BREAK" in text, text
+    assert "the server stopped the robot, as it must; the trajectory once more" in text, text
+    assert proc.returncode == 0, text[-3000:]
+    assert session_processes(proc.pid) == []
