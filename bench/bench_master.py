@@ -11,8 +11,9 @@ Realtime, with the emulated bench in its own process
   missed cycles (skipped slots + cycles with a TPDO missing), master CPU % of one core
   (the whole master process, ``time.process_time``; and the loop thread alone,
   ``time.thread_time``), SYNC period jitter p50/p99/max;
-* the maximum sustained rate (0 missed cycles for ``MARM_BENCH_RATE_SECONDS`` s) of our
-  path and of the naive baseline: the same load through canopen's PDO variable API
+* the maximum sustained rate (at most 1 % of the cycles of a ``MARM_BENCH_RATE_SECONDS``
+  s run missed: the path keeps up; and, next to it, with 0 missed) of our path and of
+  the naive baseline: the same load through canopen's PDO variable API
   (``node.tpdo[1][name].raw`` for every mapped variable, ``node.rpdo[1][name].raw = v``
   and ``transmit()``), on its own canopen Network with canopen's Notifier.
 
@@ -199,41 +200,59 @@ def bench_response(master: Any, seconds: float) -> dict[str, float]:
             "cycles": float(len(response)), "incomplete": float(cyclic.stats.incomplete_cycles)}
 
 
-def max_rate(run: Callable[[float], dict[str, Any]], rates: tuple[int, ...],
-             attempts: int = 3) -> tuple[float, float, list[dict[str, Any]]]:
-    """Search the maximum sustained rate over ``rates`` (ascending).
+#: a run sustains its rate when at most this share of its cycles is missed: the VM's own
+#: stalls (10 ms now and then, whatever runs) cost every path the same share at a given
+#: rate, while a path that cannot keep up misses a share that grows with the rate
+SUSTAINED_MISSED_SHARE = 0.01
 
-    :return: (strict, master): the highest rate with 0 missed cycles (no skipped slot and
-        every TPDO in before its deadline) in one of ``attempts`` trials (the machines are
-        shared and noisy); and the highest rate at which the master itself never skipped
-        a slot (whatever the nodes' latency). The search stops at the first rate failing
-        both.
+
+@dataclasses.dataclass
+class RateSearch:
+    """The outcome of :func:`max_rate` (rates in Hz; 0.0: not even the first rate)."""
+
+    #: the highest rate every run up to which sustained (<= 1 % of its cycles missed) in
+    #: one of the attempts: the path keeps up
+    sustained: float
+    #: the same with 0 missed cycles: on a shared VM, as much the time between two of its
+    #: stalls as the path's own capacity
+    strict: float
+    #: the highest rate at which the master itself never skipped a slot
+    master_only: float
+    trials: list[dict[str, Any]]
+
+
+def max_rate(run: Callable[[float], dict[str, Any]], rates: tuple[int, ...],
+             attempts: int = 3) -> RateSearch:
+    """Search the maximum sustained rate over ``rates`` (ascending), trying each rate up
+    to ``attempts`` times (the machines are shared and noisy). The search stops at the
+    first rate no run sustained and the master skipped slots at.
     """
-    strict = master_only = 0.0
-    strict_chain = master_chain = True
+    found = {"sustained": 0.0, "strict": 0.0, "master_only": 0.0}
+    chain = dict.fromkeys(found, True)
     trials: list[dict[str, Any]] = []
     for rate in rates:
-        ok_strict = ok_master = False
+        ok = dict.fromkeys(found, False)
         for _attempt in range(attempts):
             figures = run(rate)
             trials.append(figures)
-            print(f"     {rate:5d} Hz: {figures['missed_cycles']} missed of "
-                  f"{figures['cycles']} cycles ({figures.get('skipped_slots', 0)} slots "
-                  f"skipped), CPU {figures['cpu_pct']:.0f}%", flush=True)
-            ok_master = ok_master or (figures.get("skipped_slots", 0) == 0
-                                      and figures["cycles"] > 0)
-            if figures["missed_cycles"] == 0 and figures["cycles"] > 0:
-                ok_strict = True
+            cycles, missed = figures["cycles"], figures["missed_cycles"]
+            share = missed / cycles if cycles else 1.0
+            print(f"     {rate:5d} Hz: {missed} missed of {cycles} cycles ({share:.2%}; "
+                  f"{figures.get('skipped_slots', 0)} slots skipped), CPU "
+                  f"{figures['cpu_pct']:.0f}%", flush=True)
+            if cycles > 0:
+                ok["sustained"] = ok["sustained"] or share <= SUSTAINED_MISSED_SHARE
+                ok["strict"] = ok["strict"] or missed == 0
+                ok["master_only"] = ok["master_only"] or figures.get("skipped_slots", 0) == 0
+            if ok["strict"]:
                 break
-        strict_chain = strict_chain and ok_strict
-        master_chain = master_chain and ok_master
-        if strict_chain:
-            strict = float(rate)
-        if master_chain:
-            master_only = float(rate)
-        if not strict_chain and not master_chain:
+        for key in found:
+            chain[key] = chain[key] and ok[key]
+            if chain[key]:
+                found[key] = float(rate)
+        if not chain["sustained"] and not chain["master_only"]:
             break
-    return strict, master_only, trials
+    return RateSearch(found["sustained"], found["strict"], found["master_only"], trials)
 
 
 # --- the naive baseline: canopen's PDO variable API ---------------------------------
@@ -383,9 +402,9 @@ def inprocess_responder(config: Any) -> Any:
 
 
 def responder_capacity(config: Any, interface: str, channel: str,
-                       open_bus: Callable[[], can.BusABC]) -> tuple[float, float]:
-    """The maximum sustained rates (0 missed) of our path and of the baseline against a
-    lean responder on ``interface``/``channel`` (each on a fresh bus from ``open_bus``)."""
+                       open_bus: Callable[[], can.BusABC]) -> tuple[RateSearch, RateSearch]:
+    """The maximum-rate searches of our path and of the baseline against a lean
+    responder on ``interface``/``channel`` (each on a fresh bus from ``open_bus``)."""
     from marmctl.master import Master
 
     responder_config = dataclasses.replace(
@@ -393,22 +412,21 @@ def responder_capacity(config: Any, interface: str, channel: str,
     bus = open_bus()
     try:
         with Master(responder_config, bus) as master:
-            ours, _, _ = max_rate(
+            ours = max_rate(
                 lambda r: run_ours(master, r, RATE_SECONDS, setup_sdo=False), LEAN_RATES)
     finally:
         bus.shutdown()
-    baseline, _ = baseline_max_rate(config, open_bus)
-    return ours, baseline
+    return ours, baseline_max_rate(config, open_bus)
 
 
-def baseline_max_rate(config: Any, open_bus: Callable[[], can.BusABC]) -> tuple[float, float]:
-    """The baseline's maximum sustained rate (0 missed) and the one where its master
-    never skips a slot, on its own canopen Network over a fresh bus from ``open_bus``."""
+def baseline_max_rate(config: Any, open_bus: Callable[[], can.BusABC]) -> RateSearch:
+    """The baseline's maximum-rate search on its own canopen Network over a fresh bus
+    from ``open_bus``."""
     bus = open_bus()
     try:
         network = make_baseline_network(bus, config)
         try:
-            rate, master_only, _ = max_rate(
+            return max_rate(
                 lambda r: run_baseline(bus, config, r, RATE_SECONDS, network),
                 BASELINE_RATES)
         finally:
@@ -416,7 +434,27 @@ def baseline_max_rate(config: Any, open_bus: Callable[[], can.BusABC]) -> tuple[
     finally:
         with contextlib.suppress(Exception):
             bus.shutdown()
-    return rate, master_only
+
+
+def record_comparison(results: dict[str, Any], suffix: str, what: str, ours: RateSearch,
+                      baseline: RateSearch) -> None:
+    """``ours.max_rate{suffix}_hz``, ``baseline.max_rate{suffix}_hz`` (sustained),
+    their ``_strict`` (0 missed) and ``_master_only`` variants, ``ours.vs_baseline{suffix}``
+    (sustained) and ``ours.vs_baseline{suffix}_strict``; one line printed."""
+    for name, search in (("ours", ours), ("baseline", baseline)):
+        results[f"{name}.max_rate{suffix}_hz"] = search.sustained
+        results[f"{name}.max_rate{suffix}_strict_hz"] = search.strict
+        results[f"{name}.max_rate{suffix}_master_only_hz"] = search.master_only
+    for key, a, b in (("", ours.sustained, baseline.sustained),
+                      ("_strict", ours.strict, baseline.strict)):
+        results[f"ours.vs_baseline{suffix}{key}"] = a / b if b else float("inf")
+    print(f"   {what}, max sustained rate (<= {SUSTAINED_MISSED_SHARE:.0%} of cycles "
+          f"missed): ours {ours.sustained:.0f} Hz, baseline {baseline.sustained:.0f} Hz "
+          f"({results[f'ours.vs_baseline{suffix}']:.1f}×); with 0 missed: ours "
+          f"{ours.strict:.0f} Hz, baseline {baseline.strict:.0f} Hz "
+          f"({results[f'ours.vs_baseline{suffix}_strict']:.1f}×); master never skipping a "
+          f"slot: ours {ours.master_only:.0f} Hz, baseline {baseline.master_only:.0f} Hz",
+          flush=True)
 
 
 def responder_main() -> None:
@@ -561,35 +599,21 @@ def run(results: dict[str, Any]) -> None:
                       f"deadline; {resp['incomplete']:.0f} incomplete cycles", flush=True)
 
                 print("   ours, maximum sustained rate:", flush=True)
-                ours_rate, ours_master, _ = max_rate(
-                    lambda r: run_ours(master, r, RATE_SECONDS), OUR_RATES)
-                results["ours.max_rate_hz"] = ours_rate
-                results["ours.max_rate_master_only_hz"] = ours_master
+                ours = max_rate(lambda r: run_ours(master, r, RATE_SECONDS), OUR_RATES)
                 master.setup_cyclic(period_s=PERIOD_S)  # leave the nodes at 0x1006 = 2 ms
         finally:
             bus.shutdown()
 
         print("   baseline (canopen PDO variable API), maximum sustained rate:", flush=True)
-        base_rate, base_master = baseline_max_rate(
-            config, lambda: bench.join(reconnect=False))
-        results["baseline.max_rate_hz"] = base_rate
-        results["baseline.max_rate_master_only_hz"] = base_master
-        results["ours.vs_baseline"] = ours_rate / base_rate if base_rate else float("inf")
-        print(f"   max sustained rate (0 missed): ours {ours_rate:.0f} Hz, baseline "
-              f"{base_rate:.0f} Hz ({results['ours.vs_baseline']:.1f}×); master never "
-              f"skipping a slot: ours {ours_master:.0f} Hz, baseline {base_master:.0f} Hz",
-              flush=True)
+        baseline = baseline_max_rate(config, lambda: bench.join(reconnect=False))
+        record_comparison(results, "", "emulated MARM", ours, baseline)
 
     print("   the same two searches against a lean responder (23 canned TPDOs per SYNC, "
           "in its own process): the masters' own capacity", flush=True)
     with SimProcess(CONFIG, module="bench.bench_master", extra_args=["--responder"]) as lean:
         lean_ours, lean_base = responder_capacity(
             config, "marmsim", lean.channel, lambda: lean.join(reconnect=False))
-    results["ours.max_rate_lean_hz"] = lean_ours
-    results["baseline.max_rate_lean_hz"] = lean_base
-    results["ours.vs_baseline_lean"] = lean_ours / lean_base if lean_base else float("inf")
-    print(f"   lean responder, max sustained rate (0 missed): ours {lean_ours:.0f} Hz, "
-          f"baseline {lean_base:.0f} Hz ({results['ours.vs_baseline_lean']:.1f}×)", flush=True)
+    record_comparison(results, "_lean", "lean responder", lean_ours, lean_base)
 
     print("   and against the lean responder in this process (marmlocal, answering in the "
           "sender's thread: no transport latency)", flush=True)
@@ -597,13 +621,8 @@ def run(results: dict[str, Any]) -> None:
         local_ours, local_base = responder_capacity(
             config, "marmlocal", channel,
             lambda: can.Bus(interface="marmlocal", channel=channel, fd=True))
-    results["ours.max_rate_inprocess_hz"] = local_ours
-    results["baseline.max_rate_inprocess_hz"] = local_base
-    results["ours.vs_baseline_inprocess"] = (local_ours / local_base if local_base
-                                             else float("inf"))
-    print(f"   in-process lean responder, max sustained rate (0 missed): ours "
-          f"{local_ours:.0f} Hz, baseline {local_base:.0f} Hz "
-          f"({results['ours.vs_baseline_inprocess']:.1f}×)", flush=True)
+    record_comparison(results, "_inprocess", "in-process lean responder", local_ours,
+                      local_base)
 
     # lockstep in this process: back to normal scheduling (the in-process bench's threads
     # would inherit FIFO, which only adds scheduling overhead to a run-as-fast-as-possible)
