@@ -2,9 +2,10 @@
 
 The realtime emulator runs in its own process (:class:`marmctl.sim_process.SimProcess`),
 ``marmctl server --bus marmsim:...`` in another, the chaos proxy in a third (so that
-none of them shares the GIL with the client here); a listener on the marmsim bus
-timestamps the drives' RPDOs and TPDOs (the sender's ``time.time()``, the clock the
-client's send times are on).
+none of them shares the GIL with the client here); a
+:class:`marmctl.testing.bus_recorder.BusRecorder` on the marmsim bus timestamps the
+drives' RPDOs and TPDOs (the sender's ``time.time()``, the clock the client's send times
+are on).
 
 * **ladder** — a server with the comm-break ladder (hold ``HOLD`` periods, controlled stop
   ``STOP_MS``) at 500 Hz; the client streams a motion with MarmClient and stops. On the
@@ -31,12 +32,9 @@ import contextlib
 import itertools
 import os
 import statistics
-import struct
 import subprocess
 import sys
-import threading
 import time
-from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -44,9 +42,13 @@ from typing import Any
 import can
 
 from bench.bench_link import normal_scheduling, server_process
+from marmctl.config import load_robot_config
 from marmctl.master import try_realtime_scheduling
+from marmctl.protocol.messages import BrakeStatus
+from marmctl.testing.bus_recorder import BusRecorder, RpdoFrame, TpdoFrame
 
 ROOT = Path(__file__).resolve().parent.parent
+CONFIG_PATH = ROOT / "configs" / "marm.yaml"
 TRIALS = int(os.environ.get("MARM_BENCH_CHAOS_TRIALS", "3"))
 SECONDS = float(os.environ.get("MARM_BENCH_CHAOS_SECONDS", "10"))
 COMMANDS = int(os.environ.get("MARM_BENCH_CHAOS_COMMANDS", "30"))
@@ -56,7 +58,16 @@ PERIOD_S = 0.002
 THRESHOLD_S = 0.010
 HOLD = 5
 STOP_MS = 60.0
-_RPDO = struct.Struct("<HBBff")  # controlword, mode, brake command, pos ref, vel ref
+_BRAKE_ENGAGE = 2  # 0x2006 brake_command
+
+
+def _brake_engage_idle(f: RpdoFrame) -> bool:
+    """The recovery's RPDO: brake engage, control mode IDLE."""
+    return f.brake == _BRAKE_ENGAGE and f.control_mode == 0
+
+
+def _brake_engaged(f: TpdoFrame) -> bool:
+    return f.brake_status == BrakeStatus.ENGAGED
 
 _PROXY = """
 import json, os, sys
@@ -76,65 +87,6 @@ for line in sys.stdin:
         break
 proxy.stop()
 """
-
-
-class _Listener:
-    """Drive RPDOs (brake, mode, velocity reference) and TPDOs (brake status), SDO
-    requests; ``pdos`` False keeps only the SDO requests (a lighter load)."""
-
-    def __init__(self, bus: can.BusABC) -> None:
-        self.bus = bus
-        self.pdos = True
-        self.rpdo: deque[tuple[float, int, int, int, float]] = deque(maxlen=400_000)
-        self.tpdo: deque[tuple[float, int, int]] = deque(maxlen=400_000)
-        self.sdo: deque[tuple[float, int, int, int]] = deque(maxlen=20_000)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        try_realtime_scheduling(20)
-        ids = set(IDS)
-        while not self._stop.is_set():
-            msg = self.bus.recv(0.05)
-            if msg is None:
-                continue
-            cob = msg.arbitration_id
-            node = cob & 0x7F
-            base = cob - node
-            data = msg.data
-            if base == 0x600 and len(data) >= 8 and data[0] >> 5 == 1:
-                self.sdo.append((msg.timestamp, node, data[1] | data[2] << 8, data[3]))
-            elif not self.pdos or node not in ids:
-                continue
-            elif base == 0x200 and len(data) >= _RPDO.size:
-                _cw, mode, brake, _pos, vel = _RPDO.unpack_from(data)
-                self.rpdo.append((msg.timestamp, node, mode, brake, vel))
-            elif base == 0x180 and len(data) >= 39:
-                self.tpdo.append((msg.timestamp, node, data[38]))
-
-    def first_all(self, frames: Any, match: Any, after: float,
-                  nodes: tuple[int, ...] = IDS) -> float | None:
-        seen: dict[int, float] = {}
-        for f in list(frames):
-            if f[0] > after and f[1] in nodes and f[1] not in seen and match(f):
-                seen[f[1]] = f[0]
-        return max(seen.values()) if len(seen) == len(nodes) else None
-
-    def wait_all(self, frames: Any, match: Any, after: float, timeout_s: float = 2.0,
-                 nodes: tuple[int, ...] = IDS) -> float | None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            t = self.first_all(frames, match, after, nodes)
-            if t is not None:
-                return t
-            time.sleep(0.02)
-        return None
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(1.0)
-        self.bus.shutdown()
 
 
 @contextlib.contextmanager
@@ -218,7 +170,7 @@ def _pct(values: list[float]) -> str:
     return f"{min(values):.1f}..{max(values):.1f} ms (median {statistics.median(values):.1f})"
 
 
-def run_ladder(sim: Any, listener: _Listener, results: dict[str, Any]) -> None:
+def run_ladder(sim: Any, recorder: BusRecorder, results: dict[str, Any]) -> None:
     from marmctl.client import MarmClient
     from marmctl.protocol.messages import MessageType, SafetyCause
 
@@ -235,11 +187,11 @@ def run_ladder(sim: Any, listener: _Listener, results: dict[str, Any]) -> None:
             q0 = _ready(client)
             sent = _stream(client, q0, 1.0)
             last = sent[-1]
-            t_stop = listener.wait_all(listener.rpdo, lambda f: f[4] != 0.0, last,
+            t_stop = recorder.poll_all("rpdo", lambda f: f.velocity_ref != 0.0, last, 2.0,
                                        nodes=MOVING)
-            t_cmd = listener.wait_all(listener.rpdo, lambda f: f[3] == 2 and f[2] == 0, last)
-            t_eng = listener.wait_all(listener.tpdo, lambda f: f[2] == 2,
-                                      t_cmd if t_cmd is not None else last)
+            t_cmd = recorder.poll_all("rpdo", _brake_engage_idle, last, 2.0)
+            t_eng = recorder.poll_all("tpdo", _brake_engaged,
+                                      t_cmd if t_cmd is not None else last, 2.0)
             _wait_stopped(client)
             breaks = [e for e in events if e.cause == SafetyCause.COMM_BREAK]
             gaps = [b - a for a, b in itertools.pairwise(sent)]
@@ -272,7 +224,7 @@ def run_ladder(sim: Any, listener: _Listener, results: dict[str, Any]) -> None:
               f"{_pct(engaged)} (40 ms engage time included)")
 
 
-def run_loss(sim: Any, listener: _Listener, results: dict[str, Any]) -> None:
+def run_loss(sim: Any, recorder: BusRecorder, results: dict[str, Any]) -> None:
     from marmctl.client import MarmClient
     from marmctl.errors import MarmError
     from marmctl.protocol.messages import MessageType, RefFlag, SafetyAction, SdoAssignment
@@ -288,10 +240,9 @@ def run_loss(sim: Any, listener: _Listener, results: dict[str, Any]) -> None:
                 q0 = _ready(client)
                 sent = _stream(client, q0, 0.5)
                 last = sent[-1]
-                t_cmd = listener.wait_all(listener.rpdo, lambda f: f[3] == 2 and f[2] == 0,
-                                          last)
-                t_eng = listener.wait_all(listener.tpdo, lambda f: f[2] == 2,
-                                          t_cmd if t_cmd is not None else last)
+                t_cmd = recorder.poll_all("rpdo", _brake_engage_idle, last, 2.0)
+                t_eng = recorder.poll_all("tpdo", _brake_engaged,
+                                          t_cmd if t_cmd is not None else last, 2.0)
                 _wait_stopped(client)
                 gaps = [b - a for a, b in itertools.pairwise(sent)]
                 if t_cmd is None or t_eng is None or \
@@ -311,7 +262,7 @@ def run_loss(sim: Any, listener: _Listener, results: dict[str, Any]) -> None:
                   f"reference: brake command {_pct(cmd_ms)} (target <= "
                   f"{(3 * PERIOD_S + THRESHOLD_S) * 1e3:.0f} ms), brakes engaged "
                   f"{_pct(eng_ms)}")
-        listener.pdos = False  # from here on the SDO requests only
+        recorder.pdos = False  # from here on the SDO requests only
         # --- 5 % loss + 1 ms jitter at 500 Hz
         with _proxy(server, "lossy5", 5) as (address, counters), \
                 MarmClient(*address, period_s=PERIOD_S, client_name="bench-chaos",
@@ -371,8 +322,8 @@ def run_loss(sim: Any, listener: _Listener, results: dict[str, Any]) -> None:
                     failed += 1
             t1 = time.time()
             time.sleep(0.2)
-            seen = [f for f in list(listener.sdo)
-                    if t0 < f[0] < t1 + 0.2 and f[1] == 11 and f[2] == 0x2030 and f[3] == 4]
+            seen = [r for r in recorder.sdo if t0 < r.t < t1 + 0.2 and r.node == 11
+                    and r.object_index == 0x2030 and r.subindex == 4 and r.ccs >> 5 == 1]
         retries = sum(a - 1 for a in attempts)
         results.update({
             "chaos.loss20_commands": COMMANDS, "chaos.loss20_failed": failed,
@@ -392,15 +343,15 @@ def run(results: dict[str, Any]) -> None:
     from marmctl.sim_process import SimProcess
 
     with SimProcess() as sim:
-        listener = _Listener(can.Bus(**sim.bus_kwargs))
+        recorder = BusRecorder(can.Bus(**sim.bus_kwargs), load_robot_config(CONFIG_PATH))
         fifo = try_realtime_scheduling(30)  # the client threads inherit it
         switch = sys.getswitchinterval()
         sys.setswitchinterval(0.0005)
         try:
-            run_ladder(sim, listener, results)
-            run_loss(sim, listener, results)
+            run_ladder(sim, recorder, results)
+            run_loss(sim, recorder, results)
         finally:
             sys.setswitchinterval(switch)
             if fifo:
                 normal_scheduling()
-            listener.close()
+            recorder.close()

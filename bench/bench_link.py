@@ -8,11 +8,12 @@
 * **ping, emulator elsewhere**: the same pings against the server of the rig below (the
   emulator in its own process), to separate the server from the embedded emulator.
 * **comm-break reaction**: the realtime emulator in its own process
-  (``python -m slave_emulators``), ``marmctl server --bus marmsim:...`` in another, a CAN
-  listener here on the same marmsim bus and a MarmClient. The client streams references
-  at 250 Hz and stops; the figure is the time from its last reference to the RPDO that
-  carries ``brake_command`` = engage for every drive, as seen on the bus (and, next to it,
-  to the TPDO where every drive's brake status reads ENGAGED). ``MARM_BENCH_LINK_TRIALS``
+  (``python -m slave_emulators``), ``marmctl server --bus marmsim:...`` in another, a
+  :class:`~marmctl.testing.bus_recorder.BusRecorder` here on the same marmsim bus and a
+  MarmClient. The client streams references at 250 Hz and stops; the figure is the time
+  from its last reference to the RPDO that carries ``brake_command`` = engage for every
+  drive, as seen on the bus (and, next to it, to the TPDO where every drive's brake
+  status reads ENGAGED). ``MARM_BENCH_LINK_TRIALS``
   trials (default 5); the key is the worst.
 * **500 Hz end-to-end loop** on the same rig for ``MARM_BENCH_LINK_SECONDS`` (default 30)
   s: a MarmClient feeds the 18 motors at 500 Hz and receives all four telemetry streams;
@@ -46,14 +47,19 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import can
 import msgpack
 import numpy as np
 
+from marmctl.config import load_robot_config
 from marmctl.master import try_realtime_scheduling
+from marmctl.protocol.messages import BrakeStatus
 from marmctl.sim_process import SimProcess
+from marmctl.testing.bus_recorder import BusRecorder
 
 ROOT = Path(__file__).resolve().parent.parent
+CONFIG_PATH = ROOT / "configs" / "marm.yaml"
+#: 0x2006 brake_command: engage
+BRAKE_ENGAGE = 2
 SECONDS = float(os.environ.get("MARM_BENCH_LINK_SECONDS", "30"))
 PINGS = int(os.environ.get("MARM_BENCH_PINGS", "3000"))
 TRIALS = int(os.environ.get("MARM_BENCH_LINK_TRIALS", "5"))
@@ -216,46 +222,6 @@ def run_ping(results: dict[str, Any]) -> None:
 # --- the marmsim rig -------------------------------------------------------------------
 
 
-class _BrakeListener:
-    """Drive RPDO brake commands and TPDO brake statuses on the bus, with timestamps."""
-
-    def __init__(self, bus: can.BusABC) -> None:
-        self.bus = bus
-        self.frames: list[tuple[float, int, int]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        try_realtime_scheduling(20)
-        while not self._stop.is_set():
-            msg = self.bus.recv(0.05)
-            if msg is None:
-                continue
-            cob = msg.arbitration_id
-            node = cob & 0x7F
-            if node not in IDS:
-                continue
-            if cob - node == 0x200 and len(msg.data) >= 4:
-                self.frames.append((msg.timestamp, 0x200 + node, msg.data[3]))
-            elif cob - node == 0x180 and len(msg.data) >= 39:
-                self.frames.append((msg.timestamp, 0x180 + node, msg.data[38]))
-
-    def first_all(self, base: int, value: int, after: float) -> float | None:
-        """When every drive had first shown ``value`` (RPDO: base 0x200, TPDO 0x180)."""
-        seen: dict[int, float] = {}
-        for ts, cob, v in list(self.frames):
-            node = cob - base
-            if node in IDS and node not in seen and ts > after and v == value:
-                seen[node] = ts
-        return max(seen.values()) if len(seen) == len(IDS) else None
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(1.0)
-        self.bus.shutdown()
-
-
 def _feed(client: Any, period_s: float, seconds: float, q0: dict[int, float],
           restart: Any = None) -> float:
     """MULTI_REF at ``period_s`` for ``seconds`` (MarmClient's Rate); the last send time.
@@ -292,9 +258,9 @@ def run_rig(results: dict[str, Any]) -> None:
     from marmctl.protocol.messages import ControlMode, MessageType, RefFlag
     from marmctl.protocol.states import ClientState
 
-    with SimProcess(ROOT / "configs" / "marm.yaml") as bench, server_process(
+    with SimProcess(CONFIG_PATH) as bench, server_process(
             "--bus", bench.bus_spec) as (proc, (host, port)):
-        listener = _BrakeListener(bench.join(reconnect=False))
+        recorder = BusRecorder(bench.join(reconnect=False), load_robot_config(CONFIG_PATH))
         fifo = try_realtime_scheduling(30)  # the client threads inherit it
         try:
             # the same pings against a server whose emulator runs in another process
@@ -328,12 +294,9 @@ def run_rig(results: dict[str, Any]) -> None:
                     print(f"   comm break trial disturbed: {exc}")
                     time.sleep(0.2)
                     continue
-                deadline = time.monotonic() + 2.0
-                t_cmd = t_eng = None
-                while time.monotonic() < deadline and (t_cmd is None or t_eng is None):
-                    time.sleep(0.02)
-                    t_cmd = listener.first_all(0x200, 2, last)
-                    t_eng = listener.first_all(0x180, 2, last)
+                t_cmd = recorder.poll_all("rpdo", lambda f: f.brake == BRAKE_ENGAGE, last, 2.0)
+                t_eng = recorder.poll_all("tpdo", lambda f: f.brake_status == BrakeStatus.ENGAGED,
+                                          last, 2.0)
                 if t_cmd is None or t_eng is None or not safety:
                     print(f"   comm break trial: no reaction seen (events {safety})")
                     continue
@@ -476,7 +439,7 @@ def run_rig(results: dict[str, Any]) -> None:
         finally:
             if fifo:
                 normal_scheduling()
-            listener.close()
+            recorder.close()
 
 
 def run(results: dict[str, Any]) -> None:

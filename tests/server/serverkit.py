@@ -8,13 +8,10 @@ reply, status, telemetry message and safety event is kept with its arrival time.
 
 from __future__ import annotations
 
-import collections
 import contextlib
-import itertools
 import math
 import os
 import socket
-import struct
 import subprocess
 import sys
 import threading
@@ -22,11 +19,12 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import can
 import numpy as np
 
+from marmctl.config import load_robot_config
 from marmctl.errors import CommandError, IllegalTransition
 from marmctl.master.cyclic import try_realtime_scheduling
 from marmctl.protocol import messages as m
@@ -41,6 +39,7 @@ from marmctl.protocol.session import (
     TelemetryReceived,
 )
 from marmctl.sim_process import SimProcess
+from marmctl.testing.bus_recorder import BusRecorder
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG_PATH = ROOT / "configs" / "marm.yaml"
@@ -504,165 +503,6 @@ def is_error(exc: BaseException, status: m.Status) -> bool:
 
 # --- a bus recorder and a rig with server options (the comm-break ladder, faults) ---------
 
-_RPDO = struct.Struct("<HBBfff")  # controlword, control_mode, brake_command, pos, vel, torque
-_TPDO_LINK = struct.Struct("<fff")  # link position, motor position, link velocity
-_SDO_CMD = struct.Struct("<BHB")  # command specifier, index, sub
-
-
-class RpdoFrame(NamedTuple):
-    t: float
-    node: int
-    controlword: int
-    control_mode: int
-    brake: int
-    position_ref: float
-    velocity_ref: float
-
-
-class TpdoFrame(NamedTuple):
-    t: float
-    node: int
-    statusword: int
-    link_position: float
-    link_velocity: float
-    brake_status: int
-
-
-class BusRecorder:
-    """Records, with the bus timestamps (the sender's ``time.time()``), every drive RPDO
-    (controlword, mode, brake command, position and velocity references), every drive
-    TPDO (statusword, link position and velocity, brake status), every SYNC and every SDO
-    request (command specifier, index, sub) sent to a node.
-
-    Frames are kept as plain tuples in bounded deques (the last ~50 s at 500 Hz): tuples
-    of numbers leave the garbage collector's tracking, so hundreds of thousands of them
-    do not make its full collections stall this process (and the test client in it).
-    :attr:`rpdo` and :attr:`tpdo` give them as named tuples.
-    """
-
-    def __init__(self, bus: can.BusABC, sync_cob_id: int = 0x80,
-                 keep: int = 500_000) -> None:
-        self.bus = bus
-        self.sync_cob_id = sync_cob_id
-        self._rpdo: collections.deque[tuple[Any, ...]] = collections.deque(maxlen=keep)
-        self._tpdo: collections.deque[tuple[Any, ...]] = collections.deque(maxlen=keep)
-        self.syncs: collections.deque[float] = collections.deque(maxlen=keep // 10)
-        #: (t, node, ccs, index, sub, data bytes 4..7 as uint32) of every SDO request
-        self.sdo: collections.deque[tuple[float, int, int, int, int, int]] = \
-            collections.deque(maxlen=keep // 10)
-        #: record the drives' PDOs (False: only SYNC and SDO, a lighter load on this
-        #: process while a test streams at 500 Hz and needs no PDO timings)
-        self.pdos = True
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        try_realtime_scheduling(20)  # below the test client (see Sniffer)
-        ids = set(IDS)
-        rpdo, tpdo = self._rpdo.append, self._tpdo.append
-        unpack_r, unpack_sdo = _RPDO.unpack_from, _SDO_CMD.unpack_from
-        unpack_t = _TPDO_LINK.unpack_from
-        while not self._stop.is_set():
-            msg = self.bus.recv(0.05)
-            if msg is None:
-                continue
-            cob = msg.arbitration_id
-            if cob == self.sync_cob_id:
-                self.syncs.append(msg.timestamp)
-                continue
-            node = cob & 0x7F
-            base = cob - node
-            data = msg.data
-            if base != 0x600 and not self.pdos:
-                continue
-            if base == 0x600 and len(data) >= 8:
-                self.sdo.append((msg.timestamp, node, *unpack_sdo(data),
-                                 int.from_bytes(data[4:8], "little")))
-            elif node not in ids:
-                continue
-            elif base == 0x200 and len(data) >= _RPDO.size:
-                cw, mode, brake, pos, vel, _tor = unpack_r(data)
-                rpdo((msg.timestamp, node, cw, mode, brake, pos, vel))
-            elif base == 0x180 and len(data) >= 39:
-                link, _motor, vel = unpack_t(data, 4)
-                tpdo((msg.timestamp, node, data[0] | data[1] << 8, link, vel, data[38]))
-
-    @property
-    def rpdo(self) -> list[RpdoFrame]:
-        """Every RPDO recorded, oldest first."""
-        return [RpdoFrame(*f) for f in list(self._rpdo)]
-
-    @property
-    def tpdo(self) -> list[TpdoFrame]:
-        """Every TPDO recorded, oldest first."""
-        return [TpdoFrame(*f) for f in list(self._tpdo)]
-
-    def rpdo_after(self, t: float) -> list[RpdoFrame]:
-        """The RPDOs recorded after ``t``."""
-        return [RpdoFrame(*f) for f in list(self._rpdo) if f[0] > t]
-
-    def tpdo_after(self, t: float) -> list[TpdoFrame]:
-        """The TPDOs recorded after ``t``."""
-        return [TpdoFrame(*f) for f in list(self._tpdo) if f[0] > t]
-
-    def wait_all(self, kind: str, predicate: Callable[[Any], bool], after: float,
-                 timeout_s: float, nodes: Sequence[int] = IDS) -> float:
-        """Poll until every node had a ``kind`` ("rpdo"/"tpdo") frame matching
-        ``predicate`` after ``after``; that time.
-
-        :raises AssertionError: not within ``timeout_s``.
-        """
-        deadline = time.monotonic() + timeout_s
-        while True:
-            frames = self.rpdo_after(after) if kind == "rpdo" else self.tpdo_after(after)
-            t = self.first_all(frames, predicate, after, nodes)
-            if t is not None:
-                return t
-            if time.monotonic() > deadline:
-                raise AssertionError(f"no {kind} matching on every node {list(nodes)} "
-                                     f"within {timeout_s} s")
-            time.sleep(0.02)
-
-    def clear(self) -> None:
-        self._rpdo.clear()
-        self._tpdo.clear()
-        self.syncs.clear()
-        self.sdo.clear()
-
-    def rpdos(self, node: int, after: float, before: float = math.inf) -> list[RpdoFrame]:
-        return [RpdoFrame(*f) for f in list(self._rpdo)
-                if f[1] == node and after < f[0] < before]
-
-    def first_all(self, frames: Sequence[RpdoFrame | TpdoFrame],
-                  predicate: Callable[[Any], bool], after: float,
-                  nodes: Sequence[int] = IDS) -> float | None:
-        """When every node in ``nodes`` first had a frame matching ``predicate`` after
-        ``after`` (the latest of those first times; None: not all of them)."""
-        times: dict[int, float] = {}
-        for f in frames:
-            if f.node in nodes and f.node not in times and f.t > after and predicate(f):
-                times[f.node] = f.t
-        return max(times.values()) if len(times) == len(nodes) else None
-
-    def max_sync_gap(self, after: float, before: float) -> float:
-        """The longest interval between SYNCs in (after, before): a stalled master."""
-        ts = [t for t in list(self.syncs) if after <= t <= before]
-        return max((b - a for a, b in itertools.pairwise(ts)), default=math.inf)
-
-    def sdo_downloads(self, node: int, index: int, sub: int, after: float = 0.0
-                      ) -> list[int]:
-        """The values (uint32 of the expedited payload) of every initiate-download
-        request (``ccs`` 1) for one object seen on the bus, in order."""
-        return [v for t, n, ccs, i, s, v in list(self.sdo)
-                if n == node and i == index and s == sub and ccs >> 5 == 1 and t > after]
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(1.0)
-        self.bus.shutdown()
-
-
 class ServerRig:
     """The realtime emulator in its own process, ``marmctl -v server --bus marmsim:...
     ARGS`` in another, and a :class:`BusRecorder` here on the same bus."""
@@ -676,7 +516,7 @@ class ServerRig:
         except BaseException:
             self.bench.close()
             raise
-        self.recorder = BusRecorder(self.bench.join())
+        self.recorder = BusRecorder(self.bench.join(), load_robot_config(CONFIG_PATH))
 
     def log_tail(self, n: int = 40) -> str:
         return "\n".join(self.proc.lines[-n:])
