@@ -203,7 +203,8 @@ def test_a_gap_within_the_hold_is_absorbed(rig: ServerRig, driver: Driver) -> No
         split = len(times)
         time.sleep(PERIOD + THRESHOLD + PERIOD)  # with the next period: a ~22 ms silence
         times += d.stream(PERIOD, 0.3, swing(q0), MODES, GAINS, last=True)
-        gap = times[split] - times[split - 1]
+        # no reference after the silence: a stall tripped the server and it refused them
+        gap = times[split] - times[split - 1] if len(times) > split else math.inf
         others = max(send_gap(times[:split]), send_gap(times[split:]))
         clean = PERIOD + THRESHOLD < gap < PERIOD + THRESHOLD + HOLD * PERIOD - PERIOD \
             and others < STALL_S and rec.max_sync_gap(t0, times[-1]) < STALL_S
