@@ -532,8 +532,23 @@ class ClientSession:
             events: list[Event] = [SafetyEventReceived(body, msg.seq, msg.timestamp_s)]
             if body.cause == SafetyCause.CONTROL_TAKEN_OVER and self.role == Role.CONTROLLER:
                 events.extend(self._control_lost(body))
+            elif body.action == SafetyAction.RECOVERY and self.role == Role.CONTROLLER:
+                self._on_recovery(body, msg.seq, events)
             return events
         return [TelemetryReceived(body, msg.seq, msg.timestamp_s)]
+
+    def _on_recovery(self, event: SafetyEvent, seq: int, events: list[Event]) -> None:
+        """The server stopped the motors and names its state after the stop: follow it
+        now rather than at the next status, so that the application can start the motors
+        again at once. Like a status, only when it is newer than the state shown."""
+        if self._state not in (ClientState.MOTORS_STARTED, ClientState.MOTORS_CONTROLLED):
+            return
+        if self._state_seq is not None and not seq_after(seq, self._state_seq):
+            return  # reordered: a newer status already told the state
+        if client_state_for(event.state) == self._state:
+            return
+        self._state_seq = seq
+        self._change(sync_event_for(event.state), events)
 
     def _control_lost(self, notice: SafetyEvent) -> list[Event]:
         """Another client took control: fail what is pending, end the session."""

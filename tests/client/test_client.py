@@ -852,7 +852,8 @@ def test_safety_stop_makes_feed_motors_raise_until_restarted(server: UdpServer,
         client.feed_motors({16: 0.0})
     assert err.value.cause == m.SafetyCause.COMM_BREAK
     assert "14 ms" in err.value.reason
-    wait_until(lambda: client.state == ClientState.MOTORS_STOPPED)  # the status syncs
+    # the RECOVERY event names the server's state: no status needed to start again
+    assert client.state == ClientState.MOTORS_STOPPED
     client.start_motors({16: ControlMode.POSITION})
     client.feed_motors({16: 0.0})
     assert client.state == ClientState.MOTORS_CONTROLLED

@@ -851,6 +851,63 @@ def test_safety_stop_reaches_the_client_through_the_status() -> None:
     assert changes[-1].new == ClientState.MOTORS_STOPPED
 
 
+def _recovery_datagram(h: Harness) -> bytes:
+    """The server's safety stop and its RECOVERY event, as the datagram the client gets
+    (statuses off: nothing else tells the client)."""
+    h.status_on = False
+    h._from_server(h.server.fire(ServerEvent.SAFETY_STOP, h.now, "comm break"))
+    ev = m.SafetyEvent(m.SafetyCause.COMM_BREAK, m.SafetyAction.RECOVERY, h.server.state, 0,
+                       0, "no reference for 14 ms", {})
+    (datagram,) = h.server.stream(ev, h.now)
+    return datagram.data
+
+
+def test_a_recovery_event_stops_the_client_at_once_so_it_can_start_again() -> None:
+    h = Harness()
+    h.to_controlled()
+    data = _recovery_datagram(h)
+    events = h.client.receive(data, h.now + 0.001)
+    assert h.client.state == ClientState.MOTORS_STOPPED  # no status needed
+    assert [e.new for e in events if isinstance(e, StateChanged)] == [
+        ClientState.MOTORS_STOPPED]
+    res = h.command(start_all())  # allowed right away, and the server agrees
+    assert isinstance(res, ReplyReceived) and res.reply.status == Status.OK
+    assert h.client.state == h.server.state == ServerState.MOTORS_STARTED
+
+
+def test_a_reordered_recovery_event_does_not_stop_a_restarted_client() -> None:
+    h = Harness()
+    h.to_controlled()
+    data = _recovery_datagram(h)
+    h.status_on = True
+    h.run(0.25)  # a status tells the stop first
+    assert h.client.state == ClientState.MOTORS_STOPPED
+    h.ok(start_all())
+    h.run(0.25)
+    assert h.client.state == ClientState.MOTORS_STARTED
+    h.client.receive(data, h.now)  # the event, late: older than what the client acted on
+    assert h.client.state == ClientState.MOTORS_STARTED
+
+
+def test_a_recovery_event_does_not_move_an_observer() -> None:
+    h = Harness()
+    h.to_controlled()
+    watcher, observer = ClientSession(), ("127.0.0.1", 40009)
+    sent = watcher.request(m.Connect(0.004, "watcher", role=m.Role.OBSERVER), h.now)
+    for out in h.server.receive(sent.data, observer, h.now):
+        if isinstance(out, Datagram):
+            watcher.receive(out.data, h.now)
+    assert watcher.state == ClientState.CONNECTED
+    h.status_on = False
+    h._from_server(h.server.fire(ServerEvent.SAFETY_STOP, h.now, "comm break"))
+    ev = m.SafetyEvent(m.SafetyCause.COMM_BREAK, m.SafetyAction.RECOVERY, h.server.state, 0,
+                       0, "no reference for 14 ms", {})
+    for out in h.server.stream(ev, h.now):
+        if out.peer == observer:
+            watcher.receive(out.data, h.now)
+    assert watcher.state == ClientState.CONNECTED
+
+
 def test_a_stale_status_does_not_move_the_client_back() -> None:
     h = Harness()
     h.ok(h.client_connect())

@@ -40,7 +40,7 @@ from serverkit import (
 )
 
 from marmctl.config import RobotConfig, load_robot_config
-from marmctl.errors import CommandRejected, SdoAbortError
+from marmctl.errors import CommandRejected, SafetyStop, SdoAbortError
 from marmctl.protocol import messages as m
 from marmctl.protocol.messages import BrakeStatus, ControlMode, RefFlag, SafetyCause, Status
 from marmctl.protocol.states import ClientState, ServerState
@@ -157,16 +157,39 @@ def test_figure6_sequence_with_the_robot_in_one_process() -> None:
         # the ACK came once the brake status confirmed: the drives say so right now
         assert on_all(client, "brake_status") == dict.fromkeys(IDS, int(BrakeStatus.RELEASED))
 
-        q0 = {int(r["motor_id"]): float(r["link_position_rad"])
-              for r in client.motor_status().records}
         delta = {11: 0.3, 31: -0.25}
-        target = min_jerk(q0, delta, 1.0)
-        rate = Rate(client.period_s)
-        t0 = time.monotonic()
-        while (t := time.monotonic() - t0) < 1.4:
-            client.feed_motors(target(t))
-            rate.sleep()
-        client.feed_motors(target(1.4), RefFlag.LAST_REF)
+
+        def move() -> dict[int, float] | None:
+            """The move from where the joints are; None when a stall of this process
+            (a gap between our own references beyond the comm-break allowance) made the
+            server stop the robot, as it must."""
+            q0 = {int(r["motor_id"]): float(r["link_position_rad"])
+                  for r in client.motor_status().records}
+            target = min_jerk(q0, delta, 1.0)
+            rate = Rate(client.period_s)
+            sent = [t0 := time.monotonic()]
+            try:
+                while (t := time.monotonic() - t0) < 1.4:
+                    client.feed_motors(target(t))
+                    sent.append(time.monotonic())
+                    rate.sleep()
+                client.feed_motors(target(1.4), RefFlag.LAST_REF)
+            except SafetyStop:
+                gap = max(b - a for a, b in itertools.pairwise([*sent, time.monotonic()]))
+                if gap <= PERIOD + 0.9 * THRESHOLD:
+                    raise  # our stream was in time: the server had no reason to stop
+                return None
+            return q0
+
+        for _attempt in range(3):
+            moved = move()
+            if moved is not None:
+                break
+            safety.clear()  # the stall's COMM_BREAK: start again, as an operator would
+            client.start_motors({i: (MODES[i], GAINS[i]) for i in IDS})
+            client.release_brakes()
+        assert moved is not None, "this process stalled on every attempt"
+        q0 = moved
         wait_until(lambda: client.server_status().state == ServerState.MOTORS_STARTED, 1.0,
                    "MOTORS_STARTED after LAST_REF")
         q = on_all(client, "measurements.link_position_rad", (11, 31, 21))
