@@ -195,9 +195,10 @@ def test_a_gap_within_the_hold_is_absorbed(rig: ServerRig, driver: Driver) -> No
     rec = rig.recorder
     rec.clear()
     q0 = ready_holding(d, PERIOD)
-    before = d.call(m.GetServerStatus()).data.comm_gaps_absorbed
     for attempt in range(ATTEMPTS):
         d.got.safety.clear()
+        # per attempt: a disturbed one may have had its gap absorbed, or tripped
+        before = d.call(m.GetServerStatus()).data
         t0 = time.time()
         times = d.stream(PERIOD, 0.3, swing(q0), MODES, GAINS)
         split = len(times)
@@ -219,9 +220,9 @@ def test_a_gap_within_the_hold_is_absorbed(rig: ServerRig, driver: Driver) -> No
     assert [e for _, e in d.got.safety] == [], rig.log_tail()
     d.wait_for(lambda: d.last_status().state == ServerState.MOTORS_STARTED, 1.0,
                "MOTORS_STARTED after LAST_REF")
-    status = status_until(d, lambda st: st.comm_gaps_absorbed > before)
-    assert status.comm_gaps_absorbed == before + 1
-    assert status.comm_breaks == d.got.statuses[0][1].comm_breaks
+    status = status_until(d, lambda st: st.comm_gaps_absorbed > before.comm_gaps_absorbed)
+    assert status.comm_gaps_absorbed == before.comm_gaps_absorbed + 1
+    assert status.comm_breaks == before.comm_breaks
     # the drives saw references only: no ramp, no brake command
     rpdo = rec.rpdo_after(t0)
     assert rec.first_all(rpdo, lambda f: f.velocity_ref != 0.0, t0, (MOVING[0],)) is None
