@@ -183,7 +183,8 @@ class StreamStats:
     :ivar rolling_min_hz: the lowest rolling-mean reference rate over the stream (mean
         over ``rolling_window`` consecutive intervals, like the server's check; the
         whole stream if shorter).
-    :ivar max_gap_s: the longest time between two references.
+    :ivar max_gap_s: the longest time between two references (the last one may be a try
+        the client refused after a safety stop: a hold-up that made the server stop).
     :ivar late: ticks that found their deadline passed (the loop then caught up).
     :ivar overruns: ticks skipped because the loop was too far behind.
     :ivar realtime: SCHED_FIFO was obtained for the streaming thread.
@@ -255,6 +256,7 @@ class ReferenceStream:
         self.min_interval_s = min(self.period_s, max(CATCH_UP_MIN_INTERVAL_S,
                                                      CATCH_UP_MIN_FRACTION * self.period_s))
         self._sent: list[float] = []
+        self._refused: list[float] = []  #: tries the client refused (SafetyStop)
         self._t0 = clock()
         self._tick = 0
         self._last_send = -math.inf
@@ -299,7 +301,13 @@ class ReferenceStream:
         :raises IllegalTransition: references are not allowed in the client state.
         :raises MessageError: bad records.
         """
-        self.client.feed_motors(refs, flag)
+        try:
+            self.client.feed_motors(refs, flag)
+        except SafetyStop:
+            # the time of this try ends the last interval of the figures: a hold-up of
+            # this process right after the last reference sent is then seen as one
+            self._refused.append(self._clock())
+            raise
         now = self._clock()
         self._sent.append(now)
         self._last_send = now
@@ -335,10 +343,11 @@ class ReferenceStream:
 
     # -- figures
     def stats(self) -> StreamStats:
-        """The figures of the stream so far."""
-        sent = np.asarray(self._sent, dtype=float)
-        n = len(sent)
-        if n < 2:
+        """The figures of the stream so far (the intervals end with the last try, sent
+        or refused after a safety stop)."""
+        sent = np.sort(np.asarray(self._sent + self._refused, dtype=float))
+        n = len(self._sent)
+        if len(sent) < 2:
             return StreamStats(self.period_s, n, 0.0, 0.0, self.window, 0.0, 0.0, 0.0,
                                self.late, self.overruns, self._fifo)
         intervals = np.diff(sent)

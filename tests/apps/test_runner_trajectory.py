@@ -20,6 +20,7 @@ in-band stream fails the test.
 from __future__ import annotations
 
 import dataclasses
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -37,8 +38,15 @@ from marmctl.apps.runner import (
     run_trajectory,
     snapshot,
 )
-from marmctl.protocol.messages import AuxOp, BrakeStatus, Cia402State, ControlMode
-from marmctl.testing import retry_on_stall
+from marmctl.errors import SafetyStop
+from marmctl.protocol.messages import (
+    AuxOp,
+    BrakeStatus,
+    Cia402State,
+    ControlMode,
+    SafetyCause,
+)
+from marmctl.testing import retry_on_stall, scheduling_stall
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -157,6 +165,40 @@ def test_stream_keeps_absolute_deadlines_and_catches_up_gradually() -> None:
         fake.now += 0.5
         stream.wait()
     assert stream.overruns >= 100
+
+
+class _StoppingClient(_FakeClient):
+    """Refuses every reference after ``stop_after`` (the server stopped the robot)."""
+
+    def __init__(self, stop_after: int) -> None:
+        super().__init__()
+        self.stop_after = stop_after
+
+    def feed_motors(self, refs: Any, flag: Any) -> None:
+        if self.sent >= self.stop_after:
+            raise SafetyStop("communication break", SafetyCause.COMM_BREAK)
+        super().feed_motors(refs, flag)
+
+
+def test_a_hold_up_that_made_the_server_stop_shows_in_the_figures() -> None:
+    """The process is held up 50 ms right after a reference; the server stops the robot
+    meanwhile and the next try is refused: the gap up to that try is the stream's."""
+    client = _StoppingClient(stop_after=50)
+    fake = _FakeTime()
+    stream = ReferenceStream(client, realtime=False, clock=fake.clock,  # type: ignore[arg-type]
+                             sleep=fake.sleep)
+    with stream, pytest.raises(SafetyStop):
+        for k in range(100):
+            stream.send(np.zeros(0))
+            if k == 49:
+                fake.now += 0.050
+            stream.wait()
+    stats = stream.stats()
+    assert stats.sent == 50
+    assert stats.max_gap_s == pytest.approx(0.050, abs=1e-9)
+    report = SimpleNamespace(ok=False, stream=stats)
+    assert scheduling_stall(report) == "the test process was held up 50 ms between two " \
+        "references"
 
 
 def test_at_2_ms_the_stream_never_bursts() -> None:

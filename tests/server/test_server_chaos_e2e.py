@@ -294,6 +294,9 @@ def _fault_run(rig: ServerRig, inject: str, restore: str, cause: SafetyCause,
                         client.feed_motors(target(t))
                     except SafetyStop as exc:  # the client is told
                         stopped = exc
+                        # (the time of this try too: a stall right after the last
+                        # reference sent shows as the gap up to it)
+                        sent.append(time.time())
                         break
                     sent.append(time.time())
                     rate.sleep()
