@@ -265,6 +265,8 @@ class ReferenceStreamer:
                 self.sent += 1
                 rate.sleep()
         except MarmError as exc:
+            # a hold-up right after the last reference, that made the server stop
+            self.max_gap_s = max(self.max_gap_s, time.monotonic() - last)
             self.error = exc
             if self.on_error is not None:
                 self.on_error(exc)
