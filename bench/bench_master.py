@@ -18,7 +18,11 @@ Realtime, with the emulated bench in its own process
   and ``transmit()``), on its own canopen Network with canopen's Notifier.
 
 * a diagnostic 10 s run that reads the bench's own send timestamps of its TPDOs, so that
-  TPDOs late because of the bench are told from TPDOs late because of the master;
+  TPDOs late because of the bench are told from TPDOs late because of the master, and
+  splits its missed cycles: in a stall of the machine itself
+  (:class:`bench.bench_machine.StallWatch`, a canary per CPU above all our threads), else
+  the master's (slots skipped) or the nodes' (TPDOs late) (``diagnostic.missed_*``,
+  ``machine.stalls``, ``machine.stall_max_ms``);
 * the two maximum-rate searches again against a *lean responder* (``--responder``: a hub
   plus one participant answering each SYNC with 23 canned TPDOs), i.e. the capacity of
   each master path when the nodes are not the bottleneck.
@@ -52,6 +56,7 @@ from typing import Any
 import can
 
 from bench import write_results
+from bench.bench_machine import StallWatch, attribute_misses
 from marmctl.sim_process import SimProcess
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -157,6 +162,7 @@ def run_ours(master: Any, rate_hz: float, seconds: float, warmup_s: float = 0.5,
             "cycle_time_p50_us": cycle_us["p50"],
             "cycle_time_p99_us": cycle_us["p99"],
             "sched_fifo": stats.sched_fifo,
+            "missed_at": list(stats.missed_at),
         }
     finally:
         cyclic.stop()
@@ -164,11 +170,15 @@ def run_ours(master: Any, rate_hz: float, seconds: float, warmup_s: float = 0.5,
 
 
 def bench_response(master: Any, seconds: float) -> dict[str, float]:
-    """Diagnostic run at 500 Hz: when did the nodes send their TPDOs after our SYNC?
+    """Diagnostic run at 500 Hz: when did the nodes send their TPDOs after our SYNC, and
+    which missed cycles fell in a stall of the machine?
 
     Frame timestamps on the marmsim bus are the sender's ``time.time()`` (same machine),
     so the slaves' response time is measured on their side of the link: it tells late
-    TPDOs caused by the slaves from late TPDOs caused by the master.
+    TPDOs caused by the slaves from late TPDOs caused by the master. The canaries of the
+    :class:`~bench.bench_machine.StallWatch` wake a thousand times a second above every
+    thread of ours, so they run here and not in the headline run, whose jitter they
+    would raise.
     """
     cyclic = master.setup_cyclic(period_s=PERIOD_S, prime_outputs=False)
     last_cob = cyclic.tpdo_codecs[cyclic.node_ids[-1]].cob_id
@@ -180,12 +190,14 @@ def bench_response(master: Any, seconds: float) -> dict[str, float]:
 
     offset = time.time() - time.perf_counter()
     master.network.add_tap(tap)
-    cyclic.start()
-    try:
-        time.sleep(seconds)
-    finally:
-        cyclic.stop()
-        master.network.remove_tap(tap)
+    with StallWatch() as watch:
+        cyclic.start()
+        try:
+            time.sleep(seconds)
+        finally:
+            cyclic.stop()
+            master.network.remove_tap(tap)
+    split = attribute_misses(watch, cyclic.stats.missed_at, PERIOD_S)
     syncs = sorted(t + offset for t in cyclic.stats.sync_times)
     # pair each TPDO with the latest SYNC sent before it
     response = []
@@ -197,7 +209,13 @@ def bench_response(master: Any, seconds: float) -> dict[str, float]:
     deadline_us = cyclic.tpdo_deadline * PERIOD_S * 1e6
     return {"p50_us": pct["p50"], "p99_us": pct["p99"], "max_us": pct["max"],
             "late": float(sum(1 for r in response if r > deadline_us)),
-            "cycles": float(len(response)), "incomplete": float(cyclic.stats.incomplete_cycles)}
+            "cycles": float(len(response)), "incomplete": float(cyclic.stats.incomplete_cycles),
+            "missed_cycles": float(cyclic.stats.missed_cycles + cyclic.stats.incomplete_cycles),
+            "missed_in_machine_stalls": float(split["machine"]),
+            "missed_master_late": float(split["master"]),
+            "missed_nodes_late": float(split["nodes"]),
+            "machine_stalls": float(len(watch.stalls)),
+            "machine_stall_max_ms": watch.longest_ms()}
 
 
 #: a run sustains its rate when at most this share of its cycles is missed: the VM's own
@@ -597,6 +615,18 @@ def run(results: dict[str, Any]) -> None:
                       f"{resp['max_us']:.0f} µs after our SYNC (its own timestamps); "
                       f"{resp['late']:.0f} of {resp['cycles']:.0f} sent after the TPDO "
                       f"deadline; {resp['incomplete']:.0f} incomplete cycles", flush=True)
+                for key in ("missed_cycles", "missed_in_machine_stalls", "missed_master_late",
+                            "missed_nodes_late"):
+                    results[f"diagnostic.{key}"] = resp[key]
+                results["machine.stalls"] = resp["machine_stalls"]
+                results["machine.stall_max_ms"] = resp["machine_stall_max_ms"]
+                print(f"   and of its {resp['missed_cycles']:.0f} missed cycles, "
+                      f"{resp['missed_in_machine_stalls']:.0f} fell in a stall of the machine "
+                      f"(a canary per CPU at SCHED_FIFO 60 woke > 0.5 ms late "
+                      f"{resp['machine_stalls']:.0f} times, the longest "
+                      f"{resp['machine_stall_max_ms']:.1f} ms); outside them, the master "
+                      f"skipped {resp['missed_master_late']:.0f} slots and the nodes' TPDOs "
+                      f"were late in {resp['missed_nodes_late']:.0f} cycles", flush=True)
 
                 print("   ours, maximum sustained rate:", flush=True)
                 ours = max_rate(lambda r: run_ours(master, r, RATE_SECONDS), OUR_RATES)

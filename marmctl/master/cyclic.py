@@ -46,9 +46,10 @@ import os
 import struct
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 
@@ -242,6 +243,15 @@ class OutputImage:
 CycleHook = Callable[[ProcessImage, OutputImage], None]
 
 
+class MissedCycles(NamedTuple):
+    """Cycles missed at one moment."""
+
+    t: float  #: ``time.perf_counter()``: the SYNC of an incomplete cycle, or when the
+    #: realtime loop noticed that it had to skip slots
+    slots: int  #: 1 for an incomplete cycle, else the slots skipped
+    skipped: bool  #: the master was late (slots skipped), not a node (TPDO missing)
+
+
 @dataclass
 class CycleStats:
     """Counters of the cyclic exchange (read while it runs; updated by its thread)."""
@@ -267,6 +277,9 @@ class CycleStats:
     sync_times: array.array = field(default_factory=lambda: array.array("d"))
     #: cycle duration SYNC -> RPDOs sent (s) of the last cycles (ring buffer)
     cycle_times: array.array = field(default_factory=lambda: array.array("d"))
+    #: when cycles were missed (the last 4096), for telling the master's misses from the
+    #: machine's and the nodes'
+    missed_at: deque[MissedCycles] = field(default_factory=lambda: deque(maxlen=4096))
 
 
 class CyclicExchange:
@@ -474,6 +487,7 @@ class CyclicExchange:
             missing = tuple(n for n, g in zip(self._node_ids, got, strict=True) if not g)
             stats.incomplete_cycles += 1
             stats.missing_tpdos += len(missing)
+            stats.missed_at.append(MissedCycles(t_sync, 1, False))
         new_values = list(values)
         unpack = self._unpack
         for slot, ok in enumerate(got):
@@ -633,6 +647,7 @@ class CyclicExchange:
                 if late > period:
                     skipped = int(late // period)
                     stats.missed_cycles += skipped
+                    stats.missed_at.append(MissedCycles(time.perf_counter(), skipped, True))
                     deadline += skipped * period
                 stats.thread_cpu_s = time.thread_time() - cpu0
                 stats.wall_s = monotonic() - wall0

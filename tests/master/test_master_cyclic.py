@@ -119,6 +119,7 @@ def test_missing_tpdo_is_counted(rig: Rig) -> None:
     image = cyclic.step(timeout_s=0.05)
     assert image.missing == (41,)
     assert cyclic.stats.missing_tpdos == 1 and cyclic.stats.incomplete_cycles == 1
+    assert list(cyclic.stats.missed_at) == [(image.sync_time, 1, False)]  # for diagnosis
     assert image.get(41, "power.battery_voltage_V") == pytest.approx(48.0, abs=1.0)  # kept
 
 
@@ -164,6 +165,34 @@ def test_realtime_loop_on_virtual_bus(rig: Rig) -> None:
     assert cyclic.stats.cycles >= 60
     jitter = cyclic.sync_jitter_us()
     assert jitter["n"] > 50
+
+
+def test_skipped_slots_are_recorded_with_when(rig: Rig) -> None:
+    """A hook that holds the loop up for 5 periods once: the slots it cost are counted
+    and recorded with the time the loop noticed (what bench_master attributes)."""
+    master = rig.master
+    cyclic = master.setup_cyclic(period_s=0.004)
+    master.start_operational()
+    held: list[float] = []
+
+    def hold_once(image, outputs) -> None:
+        if image.cycle == 20 and not held:
+            held.append(time.perf_counter())
+            time.sleep(0.020)
+
+    cyclic.add_hook(hold_once)
+    cyclic.start()
+    try:
+        deadline = time.monotonic() + 10.0
+        while cyclic.stats.cycles < 40 and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        cyclic.stop()
+    events = [m for m in cyclic.stats.missed_at if m.skipped and m.t >= held[0]]
+    assert events, list(cyclic.stats.missed_at)
+    t, slots, _ = events[0]
+    assert 0.020 <= t - held[0] < 1.0 and slots >= 3  # 20 ms at 4 ms: 4 slots or so
+    assert cyclic.stats.missed_cycles >= slots
 
 
 def test_tpdos_queued_in_time_count_even_when_the_master_looks_late(config) -> None:
