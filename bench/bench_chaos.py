@@ -45,6 +45,7 @@ from bench.bench_link import normal_scheduling, server_process
 from marmctl.config import load_robot_config
 from marmctl.master import try_realtime_scheduling
 from marmctl.protocol.messages import BrakeStatus
+from marmctl.server.robot import BRAKE_ENGAGE
 from marmctl.testing.bus_recorder import BusRecorder, RpdoFrame, TpdoFrame
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -58,12 +59,11 @@ PERIOD_S = 0.002
 THRESHOLD_S = 0.010
 HOLD = 5
 STOP_MS = 60.0
-_BRAKE_ENGAGE = 2  # 0x2006 brake_command
 
 
 def _brake_engage_idle(f: RpdoFrame) -> bool:
     """The recovery's RPDO: brake engage, control mode IDLE."""
-    return f.brake == _BRAKE_ENGAGE and f.control_mode == 0
+    return f.brake == BRAKE_ENGAGE and f.control_mode == 0
 
 
 def _brake_engaged(f: TpdoFrame) -> bool:
@@ -320,10 +320,8 @@ def run_loss(sim: Any, recorder: BusRecorder, results: dict[str, Any]) -> None:
                     client.sdo_write_many([SdoAssignment(11, "user_data.int32_value", v)])
                 except Exception:  # a command that failed after every attempt
                     failed += 1
-            t1 = time.time()
-            time.sleep(0.2)
-            seen = [r for r in recorder.sdo if t0 < r.t < t1 + 0.2 and r.node == 11
-                    and r.object_index == 0x2030 and r.subindex == 4 and r.ccs >> 5 == 1]
+            time.sleep(0.2)  # the last download reaches the recorder
+            seen = recorder.sdo_downloads(11, 0x2030, 4, after=t0)
         retries = sum(a - 1 for a in attempts)
         results.update({
             "chaos.loss20_commands": COMMANDS, "chaos.loss20_failed": failed,

@@ -53,13 +53,12 @@ import numpy as np
 from marmctl.config import load_robot_config
 from marmctl.master import try_realtime_scheduling
 from marmctl.protocol.messages import BrakeStatus
+from marmctl.server.robot import BRAKE_ENGAGE
 from marmctl.sim_process import SimProcess
 from marmctl.testing.bus_recorder import BusRecorder
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG_PATH = ROOT / "configs" / "marm.yaml"
-#: 0x2006 brake_command: engage
-BRAKE_ENGAGE = 2
 SECONDS = float(os.environ.get("MARM_BENCH_LINK_SECONDS", "30"))
 PINGS = int(os.environ.get("MARM_BENCH_PINGS", "3000"))
 TRIALS = int(os.environ.get("MARM_BENCH_LINK_TRIALS", "5"))

@@ -162,7 +162,6 @@ def run_ours(master: Any, rate_hz: float, seconds: float, warmup_s: float = 0.5,
             "cycle_time_p50_us": cycle_us["p50"],
             "cycle_time_p99_us": cycle_us["p99"],
             "sched_fifo": stats.sched_fifo,
-            "missed_at": list(stats.missed_at),
         }
     finally:
         cyclic.stop()
@@ -207,15 +206,19 @@ def bench_response(master: Any, seconds: float) -> dict[str, float]:
             response.append((stamp - syncs[i]) * 1e6)
     pct = _percentiles(response)
     deadline_us = cyclic.tpdo_deadline * PERIOD_S * 1e6
-    return {"p50_us": pct["p50"], "p99_us": pct["p99"], "max_us": pct["max"],
-            "late": float(sum(1 for r in response if r > deadline_us)),
-            "cycles": float(len(response)), "incomplete": float(cyclic.stats.incomplete_cycles),
-            "missed_cycles": float(cyclic.stats.missed_cycles + cyclic.stats.incomplete_cycles),
-            "missed_in_machine_stalls": float(split["machine"]),
-            "missed_master_late": float(split["master"]),
-            "missed_nodes_late": float(split["nodes"]),
-            "machine_stalls": float(len(watch.stalls)),
-            "machine_stall_max_ms": watch.longest_ms()}
+    stats = cyclic.stats
+    return {"bench.tpdo_response_p50_us": pct["p50"], "bench.tpdo_response_p99_us": pct["p99"],
+            "bench.tpdo_response_max_us": pct["max"],
+            "bench.tpdo_sent_after_deadline": float(sum(1 for r in response
+                                                        if r > deadline_us)),
+            "bench.tpdo_cycles": float(len(response)),
+            "diagnostic.incomplete_cycles": float(stats.incomplete_cycles),
+            "diagnostic.missed_cycles": float(stats.missed_cycles + stats.incomplete_cycles),
+            "diagnostic.missed_in_machine_stalls": float(split["machine"]),
+            "diagnostic.missed_master_late": float(split["master"]),
+            "diagnostic.missed_nodes_late": float(split["nodes"]),
+            "machine.stalls": float(len(watch.stalls)),
+            "machine.stall_max_ms": watch.longest_ms()}
 
 
 #: a run sustains its rate when at most this share of its cycles is missed: the VM's own
@@ -236,7 +239,6 @@ class RateSearch:
     strict: float
     #: the highest rate at which the master itself never skipped a slot
     master_only: float
-    trials: list[dict[str, Any]]
 
 
 def max_rate(run: Callable[[float], dict[str, Any]], rates: tuple[int, ...],
@@ -247,12 +249,10 @@ def max_rate(run: Callable[[float], dict[str, Any]], rates: tuple[int, ...],
     """
     found = {"sustained": 0.0, "strict": 0.0, "master_only": 0.0}
     chain = dict.fromkeys(found, True)
-    trials: list[dict[str, Any]] = []
     for rate in rates:
         ok = dict.fromkeys(found, False)
         for _attempt in range(attempts):
             figures = run(rate)
-            trials.append(figures)
             cycles, missed = figures["cycles"], figures["missed_cycles"]
             share = missed / cycles if cycles else 1.0
             print(f"     {rate:5d} Hz: {missed} missed of {cycles} cycles ({share:.2%}; "
@@ -270,7 +270,7 @@ def max_rate(run: Callable[[float], dict[str, Any]], rates: tuple[int, ...],
                 found[key] = float(rate)
         if not chain["sustained"] and not chain["master_only"]:
             break
-    return RateSearch(found["sustained"], found["strict"], found["master_only"], trials)
+    return RateSearch(found["sustained"], found["strict"], found["master_only"])
 
 
 # --- the naive baseline: canopen's PDO variable API ---------------------------------
@@ -606,27 +606,23 @@ def run(results: dict[str, Any]) -> None:
                       f"cycle p99 {figures['cycle_time_p99_us']:.0f} µs", flush=True)
 
                 resp = bench_response(master, 10.0)
-                results["bench.tpdo_response_p50_us"] = resp["p50_us"]
-                results["bench.tpdo_response_p99_us"] = resp["p99_us"]
-                results["bench.tpdo_response_max_us"] = resp["max_us"]
-                results["bench.tpdo_sent_after_deadline"] = resp["late"]
+                results.update(resp)
                 print(f"   diagnostic, 10 s at 500 Hz: the bench sends its last TPDO "
-                      f"p50 {resp['p50_us']:.0f} µs, p99 {resp['p99_us']:.0f} µs, max "
-                      f"{resp['max_us']:.0f} µs after our SYNC (its own timestamps); "
-                      f"{resp['late']:.0f} of {resp['cycles']:.0f} sent after the TPDO "
-                      f"deadline; {resp['incomplete']:.0f} incomplete cycles", flush=True)
-                for key in ("missed_cycles", "missed_in_machine_stalls", "missed_master_late",
-                            "missed_nodes_late"):
-                    results[f"diagnostic.{key}"] = resp[key]
-                results["machine.stalls"] = resp["machine_stalls"]
-                results["machine.stall_max_ms"] = resp["machine_stall_max_ms"]
-                print(f"   and of its {resp['missed_cycles']:.0f} missed cycles, "
-                      f"{resp['missed_in_machine_stalls']:.0f} fell in a stall of the machine "
-                      f"(a canary per CPU at SCHED_FIFO 60 woke > 0.5 ms late "
-                      f"{resp['machine_stalls']:.0f} times, the longest "
-                      f"{resp['machine_stall_max_ms']:.1f} ms); outside them, the master "
-                      f"skipped {resp['missed_master_late']:.0f} slots and the nodes' TPDOs "
-                      f"were late in {resp['missed_nodes_late']:.0f} cycles", flush=True)
+                      f"p50 {resp['bench.tpdo_response_p50_us']:.0f} µs, p99 "
+                      f"{resp['bench.tpdo_response_p99_us']:.0f} µs, max "
+                      f"{resp['bench.tpdo_response_max_us']:.0f} µs after our SYNC (its own "
+                      f"timestamps); {resp['bench.tpdo_sent_after_deadline']:.0f} of "
+                      f"{resp['bench.tpdo_cycles']:.0f} sent after the TPDO deadline; "
+                      f"{resp['diagnostic.incomplete_cycles']:.0f} incomplete cycles",
+                      flush=True)
+                print(f"   and of its {resp['diagnostic.missed_cycles']:.0f} missed cycles, "
+                      f"{resp['diagnostic.missed_in_machine_stalls']:.0f} fell in a stall of "
+                      f"the machine (a canary per CPU at SCHED_FIFO 60 woke > 0.5 ms late "
+                      f"{resp['machine.stalls']:.0f} times, the longest "
+                      f"{resp['machine.stall_max_ms']:.1f} ms); outside them, the master "
+                      f"skipped {resp['diagnostic.missed_master_late']:.0f} slots and the "
+                      f"nodes' TPDOs were late in {resp['diagnostic.missed_nodes_late']:.0f} "
+                      "cycles", flush=True)
 
                 print("   ours, maximum sustained rate:", flush=True)
                 ours = max_rate(lambda r: run_ours(master, r, RATE_SECONDS), OUR_RATES)

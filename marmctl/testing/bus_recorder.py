@@ -93,7 +93,7 @@ def _decoder(codec: PdoCodec, objects: Sequence[str]) -> _Decoder:
     return _Decoder(codec.unpack, codec.size, positions)
 
 
-def drive_pdo_decoders(config: RobotConfig, nodes: Iterable[int]
+def _drive_pdo_decoders(config: RobotConfig, nodes: Iterable[int]
                        ) -> tuple[dict[int, _Decoder], dict[int, _Decoder]]:
     """COB-ID -> decoder of the RPDO and of the TPDO of each drive in ``nodes``, from the
     EDS default mappings of ``config``.
@@ -138,7 +138,7 @@ class BusRecorder:
         self.bus = bus
         self.nodes: tuple[int, ...] = tuple(config.drive_ids if nodes is None else nodes)
         self.sync_cob_id = config.bus.sync_cob_id
-        self._rpdo_decoders, self._tpdo_decoders = drive_pdo_decoders(config, self.nodes)
+        self._rpdo_decoders, self._tpdo_decoders = _drive_pdo_decoders(config, self.nodes)
         self._rpdo: collections.deque[tuple[Any, ...]] = collections.deque(maxlen=keep)
         self._tpdo: collections.deque[tuple[Any, ...]] = collections.deque(maxlen=keep)
         #: bus times of every SYNC
