@@ -135,11 +135,11 @@ class UdpServer:
         self._thread.start()
 
     def _out(self, items: list[Any]) -> None:
+        # the events first: a client that has its answer may look at them right away
+        self.events.extend(it for it in items if not isinstance(it, Datagram))
         for it in items:
             if isinstance(it, Datagram):
                 self.sock.sendto(it.data, it.peer)  # type: ignore[call-overload]
-            else:
-                self.events.append(it)
 
     def _loop(self) -> None:
         next_status = time.monotonic()
