@@ -392,7 +392,7 @@ def _examples() -> list[tuple[str, str, bytes]]:
     take = other.takeover(0.002, 30.0)
     server2 = s.ServerSession(_ExampleHandler(), server_version="example 1.0",
                               session_ids=iter((0x1A2B3C4D, 0x5E6F7081)).__next__)
-    (ack1,) = [d for d in server2.receive(connect.data, peer, 600.0)
+    (_ack1,) = [d for d in server2.receive(connect.data, peer, 600.0)
                if isinstance(d, s.Datagram)]
     out = server2.receive(take.data, other_peer, 600.5)
     notice = next(d for d in out if isinstance(d, s.Datagram) and d.peer == peer)

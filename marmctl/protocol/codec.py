@@ -230,6 +230,10 @@ def _spec_of(hint: Any) -> m.Spec | type:
     raise TypeError(f"no wire spec for {hint!r}")  # a programming error in messages.py
 
 
+def _field_names(cls: type) -> list[str]:
+    return [f_.name for f_ in fields(cls)]
+
+
 class _Compiler:
     """Builds (decoder, encoder) pairs from the specs; encoder ``None`` = identity.
 
@@ -239,6 +243,25 @@ class _Compiler:
 
     def __init__(self) -> None:
         self._structs: dict[type, tuple[Decoder, Encoder]] = {}
+
+    def depth(self, spec: m.Spec | type) -> int:
+        """How deep containers nest in a valid value of ``spec`` (a map or array = 1,
+        a scalar or a bin = 0): the decoder never descends further than this."""
+        if isinstance(spec, type):
+            if issubclass(spec, (IntEnum, IntFlag)):
+                return 0
+            hints = get_type_hints(spec, include_extras=True)
+            inner = [self.depth(_spec_of(hints[name])) for name in _field_names(spec)]
+            return 1 + max(inner, default=0)
+        if isinstance(spec, m.SeqS):
+            return 1 + self.depth(spec.item)
+        if isinstance(spec, m.OptS):
+            return self.depth(spec.item)
+        if isinstance(spec, m.FloatMapS):
+            return 1
+        if isinstance(spec, m.ReplyDataS):
+            return max(self.depth(t) for t in REPLY_DATA.values() if t is not None)
+        return 0
 
     def compile(self, spec: m.Spec | type) -> tuple[Decoder, Encoder | None]:
         if isinstance(spec, type):
@@ -444,6 +467,10 @@ class _Compiler:
         names = frozenset(f_.name for f_ in fields(cls))
         n_names = len(names)
         reply_data = self._reply_data if special else None
+        # every field is decoded (the key set is exact): fill the instance directly; a
+        # frozen dataclass's __init__ would set each one through object.__setattr__, at
+        # twice the cost of the whole decode of a small body
+        new = object.__new__
 
         def dec_struct(v: Any) -> Any:
             if type(v) is not dict:
@@ -469,7 +496,9 @@ class _Compiler:
                 except _Bad as e:
                     e.path.insert(0, special)
                     raise
-            return cls(**kw)
+            obj: Any = new(cls)
+            obj.__dict__.update(kw)
+            return obj
 
         encs = [(name, enc) for name, _, enc in plan]
 
@@ -508,6 +537,8 @@ _CODECS: Mapping[type, tuple[Decoder, Encoder]] = {
 _DECODERS: Mapping[int, tuple[MessageType, Decoder]] = {
     int(t): (t, _CODECS[cls][0]) for t, cls in BODY_TYPES.items()
 }
+#: how deep a valid body of each type nests (the body's map = 1)
+_BODY_DEPTH: Mapping[MessageType, int] = {t: _COMPILER.depth(cls) for t, cls in BODY_TYPES.items()}
 
 
 _CONTAINERS = (tuple, list, dict)
@@ -549,6 +580,11 @@ class Codec:
         self.stats = stats if stats is not None else DecodeStats()
         self._packer = msgpack.Packer(use_bin_type=True)
         lim = self.limits
+        # A body the schema accepts nests no deeper than its type's schema, so the depth
+        # walk is needed first only where the limit is below that; elsewhere it runs
+        # only for a body the schema refused, to name TOO_DEEP as the cause.
+        self._walk_first = frozenset(t for t, d in _BODY_DEPTH.items()
+                                     if d > lim.max_depth - 1)
         self._unpack_kw = dict(
             use_list=False, raw=False, strict_map_key=True,
             max_str_len=lim.max_str_len, max_bin_len=lim.max_bin_len,
@@ -697,16 +733,22 @@ class Codec:
             raise RemoteProtocolError(RejectCategory.BAD_ENVELOPE,
                                       f"body must be a map, got {_tname(body)}", seq=seq,
                                       msg_type=msg_type, session_id=sid)
-        if _too_deep(body, lim.max_depth - 1):
-            raise RemoteProtocolError(RejectCategory.TOO_DEEP,
-                                      f"nesting deeper than {lim.max_depth}", seq=seq,
-                                      msg_type=msg_type, session_id=sid)
+        walk_first = msg_type in self._walk_first
+        if walk_first and _too_deep(body, lim.max_depth - 1):
+            raise self._too_deep_error(seq, msg_type, sid)
         try:
             value = decoder(body)
         except _Bad as e:
+            if not walk_first and _too_deep(body, lim.max_depth - 1):
+                raise self._too_deep_error(seq, msg_type, sid) from None
             raise RemoteProtocolError(e.category, f"{msg_type.name} {_where(e)}", seq=seq,
                                       msg_type=msg_type, session_id=sid) from None
         return Message(msg_type, seq, ts, sid, value, tag)
+
+    def _too_deep_error(self, seq: int, msg_type: MessageType, sid: int) -> RemoteProtocolError:
+        return RemoteProtocolError(RejectCategory.TOO_DEEP,
+                                   f"nesting deeper than {self.limits.max_depth}", seq=seq,
+                                   msg_type=msg_type, session_id=sid)
 
     def _authentic(self, data: bytes, obj: tuple[Any, ...]) -> bool:
         """The datagram has a 7-element envelope whose tag verifies (no replay check)."""

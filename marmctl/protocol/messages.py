@@ -146,15 +146,18 @@ class MessageType(IntEnum):
     POWER_STATUS = 0x84
     SAFETY_EVENT = 0x85
 
+    # compared as the int it is: ``self.value`` goes through the enum's descriptor, at
+    # several times the cost, on every datagram
+
     @property
     def is_request(self) -> bool:
         """A client -> server message."""
-        return self.value < 0x40
+        return self < 0x40
 
     @property
     def is_stream(self) -> bool:
         """A server -> client message that is not a reply."""
-        return self.value >= 0x80
+        return self >= 0x80
 
 
 class Status(IntEnum):

@@ -62,7 +62,7 @@ from __future__ import annotations
 import math
 import secrets
 from collections import OrderedDict
-from collections.abc import Callable, Hashable
+from collections.abc import Callable, Hashable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol
 
@@ -151,6 +151,13 @@ __all__ = [
 
 Peer = Hashable
 _MAX_SEQ = 0xFFFF_FFFF
+
+
+#: the state-machine event of each request (an enum call per datagram costs ~1 us)
+_SERVER_EVENT: Mapping[MessageType, ServerEvent] = {
+    t: ServerEvent(t.value) for t in MessageType if t.is_request}
+_CLIENT_EVENT: Mapping[MessageType, ClientEvent] = {
+    t: ClientEvent(t.value) for t in MessageType if t.is_request}
 
 
 def seq_after(a: int, b: int | None) -> bool:
@@ -458,7 +465,7 @@ class ClientSession:
         cmd = body.MSG_TYPE
         if cmd == MessageType.SET_MOTOR_REFS or not cmd.is_request:
             raise MessageError(f"{cmd.name} is not an acknowledged request")
-        self._check_allowed(ClientEvent(cmd.value))
+        self._check_allowed(_CLIENT_EVENT[cmd])
         if timeout_s is None:
             timeout_s = self.reply_timeout_s
             if isinstance(body, StartMotors):
@@ -588,7 +595,7 @@ class ClientSession:
             events.append(CommandFailed(p.seq, p.cmd, _error_for(p, reply), reply))
             return events
         events.append(ReplyReceived(p.seq, p.cmd, reply, now - p.last_sent, p.attempts))
-        event = ClientEvent(p.cmd.value)
+        event = _CLIENT_EVENT[p.cmd]
         # not in the table: a status already synchronised the client past this command
         if (self._state, event) in CLIENT_TABLE and self._change(event, events):
             self._last_change_seq, self._last_change_at = p.seq, now
@@ -918,7 +925,10 @@ class ServerSession:
                      allowed: tuple[ServerState, ...] = ()) -> bytes:
         reply = Reply(seq, cmd, status, reason[:512], self._state, allowed, data)
         try:
-            return self._encode(reply, sid, now, validate=True)
+            # the schema check is for what a handler returned; the rest of a reply, and
+            # the PING answer (this session's own clock), are correct by construction
+            return self._encode(reply, sid, now,
+                                validate=data is not None and type(data) is not PingReply)
         except MessageError as exc:  # the handler returned data that does not fit
             reply = Reply(seq, cmd, Status.INTERNAL, f"bad reply data: {exc}"[:512],
                           self._state)
@@ -1058,7 +1068,7 @@ class ServerSession:
                 "controlling session")
         elif ctl.connected:
             state = self._state
-            allowed = allowed_states(SERVER_TABLE, ServerEvent(cmd.value))
+            allowed = allowed_states(SERVER_TABLE, _SERVER_EVENT[cmd])
             where = ", ".join(st.name for st in allowed)
             status, reason = Status.WRONG_STATE, (
                 f"{cmd.name} is not allowed in state {state.name} (allowed in: {where}): "
@@ -1096,7 +1106,7 @@ class ServerSession:
                                     f"an observer may not send {cmd.name} (only PING, "
                                     "GET_SERVER_STATUS, DISCONNECT, TAKEOVER)",
                                     obs.session_id, now)]
-        entry = _Entry(seq, cmd, ServerEvent(cmd.value), body, digest)
+        entry = _Entry(seq, cmd, _SERVER_EVENT[cmd], body, digest)
         self._cache(obs, entry)
         if cmd == MessageType.PING:
             data: Any = PingReply(now)
@@ -1250,7 +1260,7 @@ class ServerSession:
                   now: float) -> list[Datagram | Event]:
         if not ps.rx_seq or seq_after(seq, ps.rx_seq):
             ps.rx_seq = seq
-        event = ServerEvent(cmd.value)
+        event = _SERVER_EVENT[cmd]
         entry = _Entry(seq, cmd, event, body, digest)
         self._cache(ps, entry)
         state = self._state

@@ -450,3 +450,31 @@ def test_limits_are_configurable() -> None:
     with pytest.raises(RemoteProtocolError) as info:
         codec.decode(enc(m.Connect(0.004, "a long client name")))
     assert info.value.category == RejectCategory.TOO_LARGE
+
+
+def _nesting(v: Any) -> int:
+    if isinstance(v, dict):
+        return 1 + max((_nesting(x) for x in v.values()), default=0)
+    if isinstance(v, (list, tuple)):
+        return 1 + max((_nesting(x) for x in v), default=0)
+    return 0
+
+
+@pytest.mark.parametrize("body", SAMPLES, ids=lambda b: type(b).__name__)
+def test_a_valid_body_nests_no_deeper_than_its_schema(body: Any) -> None:
+    # the decoder walks the depth of a body only after the schema refused it, which is
+    # exact only while no valid body nests deeper than its type's schema depth
+    from marmctl.protocol.codec import _BODY_DEPTH
+
+    wire = msgpack.unpackb(enc(body), use_list=False)[5]
+    assert 1 <= _nesting(wire) <= _BODY_DEPTH[body.MSG_TYPE]
+
+
+def test_a_depth_limit_below_the_schema_is_still_enforced() -> None:
+    # START_MOTORS: body -> motors -> motor -> gains (4 levels, the envelope is a 5th)
+    data = enc(next(b for b in SAMPLES if isinstance(b, m.StartMotors)))
+    assert Codec(limits=Limits(max_depth=5)).decode(data).msg_type == MessageType.START_MOTORS
+    with pytest.raises(RemoteProtocolError) as info:
+        Codec(limits=Limits(max_depth=4)).decode(data)
+    assert info.value.category == RejectCategory.TOO_DEEP
+    assert info.value.msg_type == MessageType.START_MOTORS and info.value.seq == 5
