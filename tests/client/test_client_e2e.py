@@ -31,8 +31,10 @@ from marmctl import (
     RefFlag,
     ServerState,
 )
+from marmctl.chaos.proxy import ChaosProxy
 from marmctl.config import load_robot_config
-from marmctl.protocol.messages import Cia402State, DeviceClass
+from marmctl.errors import MarmError
+from marmctl.protocol.messages import Cia402State, DeviceClass, SafetyCause
 from marmctl.protocol.session import StateChanged
 
 pytestmark = pytest.mark.timeout(30)
@@ -190,6 +192,36 @@ def test_keepalive_keeps_the_session_while_the_application_pauses(server: Any) -
         assert server.safety_events[safety_before:] == []
         assert client.rtt_s is not None
         client.stop_motors()
+
+
+@pytest.mark.parametrize("keepalive_s", [0.25, None], ids=["keep-alive", "silent"])
+def test_a_lost_start_ack_costs_the_motors_only_without_keep_alive(
+        server: Any, keepalive_s: float | None) -> None:
+    # The START_MOTORS ACK is lost on the way back; the client retries after its
+    # per-attempt wait (3 s + 1 s for the motor), past the server's 1 s client-silence
+    # limit. Its keep-alive PINGs (sent while it waits) keep the motors and the session;
+    # without them the server stops the motors and drops the silent controller.
+    safety_before = len(server.safety_events)
+    with ChaosProxy(server.address) as proxy, MarmClient(
+            *proxy.address, timeout_s=TIMEOUT_S, keepalive_s=keepalive_s) as client:
+        client.connect()
+        client.retrieve_slave_info()
+        proxy.outage(0.5, "down")  # the ACK of a one-motor start comes well within it
+        t0 = time.monotonic()
+        try:
+            client.start_motors({JOINT: ControlMode.POSITION})
+        except MarmError:  # silent: the ACK may come from the closed session's cache
+            assert keepalive_s is None
+        assert time.monotonic() - t0 > TIMEOUT_S  # it was answered by the retry
+        events = server.safety_events[safety_before:]
+        if keepalive_s is not None:
+            assert events == [] and client.state == ClientState.MOTORS_STARTED
+            assert server.session.state == ServerState.MOTORS_STARTED
+            client.stop_motors()
+        else:
+            assert [e.cause for e in events] == [SafetyCause.COMM_BREAK], events
+            assert "client silent" in events[0].detail
+            assert server.session.controller is None
 
 
 def test_the_example_program_runs(server: Any) -> None:

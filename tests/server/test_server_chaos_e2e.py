@@ -58,9 +58,13 @@ ATTEMPTS = 5
 #: 2 s without a stall of this machine is far likelier than one of 3 s
 LOSSY_SECONDS = 2.0
 LOSSY_ATTEMPTS = 8
-#: the test client on a lossy link: retries well within the server's 1 s client-silence
-#: limit (the Driver sends no keep-alive), status may be lost for a while
+#: the test client on a lossy link: every retry well within the server's 1 s
+#: client-silence limit (the Driver sends no keep-alive), START_MOTORS's too (by default
+#: it waits 1 s more per 10 motors: a lost START ACK was then retried after 2.25 s, when
+#: the server had already stopped the motors of a client silent for 1 s), status may be
+#: lost for a while
 LOSSY_CLIENT: dict[str, Any] = {"reply_timeout_s": 0.25, "attempts": 10,
+                                "start_timeout_per_10_motors_s": 0.1,
                                 "not_alive_after_s": 3.0}
 
 
