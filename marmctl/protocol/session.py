@@ -596,8 +596,11 @@ class ClientSession:
             return events
         events.append(ReplyReceived(p.seq, p.cmd, reply, now - p.last_sent, p.attempts))
         event = _CLIENT_EVENT[p.cmd]
-        # not in the table: a status already synchronised the client past this command
-        if (self._state, event) in CLIENT_TABLE and self._change(event, events):
+        # not in the table: a status already synchronised the client past this command;
+        # older than the state shown (a retry answered from the reply cache after a status
+        # or a safety event told a later state): the state of its time is history
+        newer = is_connect or self._state_seq is None or seq_after(reply_seq, self._state_seq)
+        if newer and (self._state, event) in CLIENT_TABLE and self._change(event, events):
             self._last_change_seq, self._last_change_at = p.seq, now
             self._state_seq = reply_seq
         if is_connect:

@@ -889,6 +889,36 @@ def test_a_reordered_recovery_event_does_not_stop_a_restarted_client() -> None:
     assert h.client.state == ClientState.MOTORS_STARTED
 
 
+def test_a_reply_older_than_the_state_shown_does_not_move_the_client_back() -> None:
+    # The START ACK is lost; the server's status shows the motors started, then a safety
+    # stop stops them; the client's retry is answered from the reply cache with the ACK
+    # of that time: the command completes, the client stays stopped.
+    h = Harness()
+    h.ok(h.client_connect())
+    h.ok(m.GetSlavesDescription())
+    held: list[bytes] = []
+
+    def hold_start_ack(data: bytes) -> bool:
+        body = Codec().decode(data).body
+        if isinstance(body, m.Reply) and body.cmd == MessageType.START_MOTORS:
+            held.append(data)
+            return True
+        return False
+
+    h.link.block_to_client = hold_start_ack
+    sent = h.client.request(start_all(), h.now)
+    h.link.send(sent.data, h.now, to_server=True)
+    h.run(0.25)
+    assert held and h.server.state == ServerState.MOTORS_STARTED
+    assert h.client.state == ClientState.MOTORS_STARTED  # told by the status
+    h.client.receive(_recovery_datagram(h), h.now)
+    assert h.client.state == ClientState.MOTORS_STOPPED
+    events = h.client.receive(held[0], h.now)
+    assert [e.seq for e in events if isinstance(e, ReplyReceived)] == [sent.seq]
+    assert h.client.state == ClientState.MOTORS_STOPPED
+    assert not any(isinstance(e, StateChanged) for e in events)
+
+
 def test_a_recovery_event_does_not_move_an_observer() -> None:
     h = Harness()
     h.to_controlled()
