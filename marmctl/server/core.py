@@ -587,6 +587,13 @@ class MarmServer:
             except MarmError as exc:
                 LOG.warning("node %d: cannot write the cycle period 0x1006: %s", n, exc)
 
+    def _idle_period_if_free(self) -> CommandResult:
+        """After the controller left: the idle period, unless a new controller came
+        meanwhile (a TAKEOVER queues its own period before the old session's end does)."""
+        if self.session.controller is not None:
+            return CommandResult.ok()
+        return self._set_period(self.idle_period_s)
+
     def _set_period(self, period_s: float) -> CommandResult:
         """Run the cyclic exchange at ``period_s`` (worker thread)."""
         cyclic = self.cyclic
@@ -633,8 +640,7 @@ class MarmServer:
             self._disarm()
             self.rate.reset()
             LOG.info("client %s disconnected: %s", _peer(event.peer), event.reason)
-            idle = self.idle_period_s
-            self._queue(0, MessageType.DISCONNECT, lambda: self._set_period(idle))
+            self._queue(0, MessageType.DISCONNECT, self._idle_period_if_free)
         elif isinstance(event, (ObserverConnected, ObserverDisconnected)):
             # observers never drive the robot: no watchdog, period or safe-stop logic
             LOG.info("observer %s %s", _peer(event.peer),

@@ -81,6 +81,12 @@ def test_takeover_on_the_real_server(server: MarmServer,
         while server.cyclic is not None and abs(server.cyclic.period_s - 0.003) > 1e-9:
             assert time.monotonic() < deadline, server.cyclic.period_s
             time.sleep(0.02)
+        # and stays there once the worker is done (the old session's end queued the idle
+        # period after the TAKEOVER's own, which set the cyclic loop to 100 Hz)
+        while server._jobs_running:
+            assert time.monotonic() < deadline, "the worker is still busy"
+            time.sleep(0.01)
+        assert server.cyclic is not None and server.cyclic.period_s == 0.003
         # the new controller follows the state and commands the robot
         beta.wait_for(lambda: beta.session.state == ClientState.MOTORS_STOPPED, 2.0,
                       "beta in MOTORS_STOPPED")
