@@ -146,12 +146,11 @@ class MessageType(IntEnum):
     POWER_STATUS = 0x84
     SAFETY_EVENT = 0x85
 
-    # compared as the int it is: ``self.value`` goes through the enum's descriptor, at
-    # several times the cost, on every datagram
-
     @property
     def is_request(self) -> bool:
         """A client -> server message."""
+        # as the int it is: self.value goes through the enum's descriptor, several times
+        # the cost, on every datagram
         return self < 0x40
 
     @property
