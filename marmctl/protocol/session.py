@@ -550,7 +550,7 @@ class ClientSession:
         again at once. Like a status, only when it is newer than the state shown."""
         if self._state not in (ClientState.MOTORS_STARTED, ClientState.MOTORS_CONTROLLED):
             return
-        if self._state_seq is not None and not seq_after(seq, self._state_seq):
+        if not seq_after(seq, self._state_seq):
             return  # reordered: a newer status already told the state
         if client_state_for(event.state) == self._state:
             return
@@ -599,7 +599,7 @@ class ClientSession:
         # not in the table: a status already synchronised the client past this command;
         # older than the state shown (a retry answered from the reply cache after a status
         # or a safety event told a later state): the state of its time is history
-        newer = is_connect or self._state_seq is None or seq_after(reply_seq, self._state_seq)
+        newer = is_connect or seq_after(reply_seq, self._state_seq)
         if newer and (self._state, event) in CLIENT_TABLE and self._change(event, events):
             self._last_change_seq, self._last_change_at = p.seq, now
             self._state_seq = reply_seq

@@ -94,7 +94,7 @@ def _decoder(codec: PdoCodec, objects: Sequence[str]) -> _Decoder:
 
 
 def _drive_pdo_decoders(config: RobotConfig, nodes: Iterable[int]
-                       ) -> tuple[dict[int, _Decoder], dict[int, _Decoder]]:
+                        ) -> tuple[dict[int, _Decoder], dict[int, _Decoder]]:
     """COB-ID -> decoder of the RPDO and of the TPDO of each drive in ``nodes``, from the
     EDS default mappings of ``config``.
 
