@@ -48,12 +48,12 @@ nodes:
 # armature_kgm2: rotor inertia reflected through the gearbox (needed for a stable
 # simulation, see ARCHITECTURE.md); friction: viscous + Coulomb at the link.
 actuators:
-  1: {armature_kgm2: 0.30, viscous_Nms_per_rad: 2.0, coulomb_Nm: 1.5, brake_holding_Nm: 150.0, torque_constant_Nm_per_A: 8.0, gear_ratio: 100}
-  2: {armature_kgm2: 0.30, viscous_Nms_per_rad: 2.0, coulomb_Nm: 1.5, brake_holding_Nm: 150.0, torque_constant_Nm_per_A: 8.0, gear_ratio: 100}
-  3: {armature_kgm2: 0.15, viscous_Nms_per_rad: 1.0, coulomb_Nm: 0.8, brake_holding_Nm: 80.0, torque_constant_Nm_per_A: 5.0, gear_ratio: 100}
-  4: {armature_kgm2: 0.08, viscous_Nms_per_rad: 0.5, coulomb_Nm: 0.4, brake_holding_Nm: 40.0, torque_constant_Nm_per_A: 3.0, gear_ratio: 100}
-  5: {armature_kgm2: 0.05, viscous_Nms_per_rad: 0.3, coulomb_Nm: 0.3, brake_holding_Nm: 25.0, torque_constant_Nm_per_A: 2.0, gear_ratio: 100}
-  6: {armature_kgm2: 0.05, viscous_Nms_per_rad: 0.3, coulomb_Nm: 0.3, brake_holding_Nm: 25.0, torque_constant_Nm_per_A: 2.0, gear_ratio: 100}
+  1: {armature_kgm2: 0.30, viscous_Nms_per_rad: 2.0, coulomb_Nm: 1.5, brake_holding_Nm: 150.0, torque_constant_Nm_per_A: 8.0, gear_ratio_motor_rad_per_link_rad: 100}
+  2: {armature_kgm2: 0.30, viscous_Nms_per_rad: 2.0, coulomb_Nm: 1.5, brake_holding_Nm: 150.0, torque_constant_Nm_per_A: 8.0, gear_ratio_motor_rad_per_link_rad: 100}
+  3: {armature_kgm2: 0.15, viscous_Nms_per_rad: 1.0, coulomb_Nm: 0.8, brake_holding_Nm: 80.0, torque_constant_Nm_per_A: 5.0, gear_ratio_motor_rad_per_link_rad: 100}
+  4: {armature_kgm2: 0.08, viscous_Nms_per_rad: 0.5, coulomb_Nm: 0.4, brake_holding_Nm: 40.0, torque_constant_Nm_per_A: 3.0, gear_ratio_motor_rad_per_link_rad: 100}
+  5: {armature_kgm2: 0.05, viscous_Nms_per_rad: 0.3, coulomb_Nm: 0.3, brake_holding_Nm: 25.0, torque_constant_Nm_per_A: 2.0, gear_ratio_motor_rad_per_link_rad: 100}
+  6: {armature_kgm2: 0.05, viscous_Nms_per_rad: 0.3, coulomb_Nm: 0.3, brake_holding_Nm: 25.0, torque_constant_Nm_per_A: 2.0, gear_ratio_motor_rad_per_link_rad: 100}
 
 simulation:
   substeps_per_cycle: 4        # internal control/physics rate = SYNC rate × substeps

@@ -14,7 +14,8 @@ network:
 
 #####position#####
 control_mode: position
-# position gains: Kp, Ki, Kd, 0, 0
+# position gains: Kp, Ki, Kd, 0, 0 -- of the drive's motor-side loop: the link sees
+# N x them (20 000 Nm/rad, 1 000 Nm s/rad at N = 100; docs/object-dictionary.md, "Gains")
 gains: [200.0, 0.0, 10.0, 0.0, 0.0]
 #####position#####
 
@@ -34,9 +35,7 @@ homing_position: {11: -0.75, 12: -1.0, 13: -1.0, 14: -0.75, 15: 1.0, 16: -0.75,
 homing_time_sec: 3
 
 # Adapted from the paper (12: -1.9, 13: -2.3): those are inside our limits, but only
-# 0.1 rad from the shoulder's -2.0 stop, and without a gravity feed-forward the default
-# gains let the shoulder droop ~0.2 rad there (gravity pulls it towards the stop): in
-# the simulator it reached the stop. -1.6 / -2.0 keep >= 0.4 rad of margin.
+# 0.1 rad from the shoulder's -2.0 stop; -1.6 / -2.0 keep >= 0.4 rad of margin.
 trajectory: {11: 0.0, 12: -1.6, 13: -2.0, 14: 0.0, 15: -0.4, 16: 0.0,
              21: 0.0, 22: -1.6, 23: -2.0, 24: 0.0, 25: -0.4, 26: 0.0,
              31: 0.0, 32: -1.6, 33: -2.0, 34: 0.0, 35: -0.4, 36: 0.0}
@@ -50,5 +49,6 @@ slave_id_led: [16, 26, 35]
 model:
   urdf_path: ${PWD}/urdf/marm.urdf
   # optional: send the gravity torque of the reference pose as torque feed-forward
-  # (computed from the URDF); Kp 200 alone lets the extended shoulder droop ~0.4 rad.
+  # (computed from the URDF); without it the default gains let the extended shoulder
+  # sag ~5 mrad (92 Nm / 20 000 Nm/rad).
   gravity_feedforward: true

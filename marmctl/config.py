@@ -97,7 +97,7 @@ class ActuatorConfig:
     coulomb_Nm: float
     brake_holding_Nm: float
     torque_constant_Nm_per_A: float
-    gear_ratio: float
+    gear_ratio_motor_rad_per_link_rad: float
 
 
 @dataclass(frozen=True)
@@ -419,13 +419,14 @@ class _Reader:
 
     def actuators(self, node: _Node) -> dict[int, ActuatorConfig]:
         names = ("armature_kgm2", "viscous_Nms_per_rad", "coulomb_Nm", "brake_holding_Nm",
-                 "torque_constant_Nm_per_A", "gear_ratio")
+                 "torque_constant_Nm_per_A", "gear_ratio_motor_rad_per_link_rad")
         result: dict[int, ActuatorConfig] = {}
         for key, key_node, value_node in self.mapping(node, "actuators"):
             index = self.integer(key_node, f"actuators[{key!r}]", 1, JOINTS_PER_ARM)
             where = f"actuators[{index}]"
             f = self.fields(value_node, where, names)
-            strictly_positive = {"torque_constant_Nm_per_A", "gear_ratio"}
+            strictly_positive = {"torque_constant_Nm_per_A",
+                                 "gear_ratio_motor_rad_per_link_rad"}
             values = {n: self.number(f[n], f"{where}.{n}", 0.0) for n in names}
             for n in strictly_positive:
                 if values[n] <= 0:

@@ -199,7 +199,7 @@ class DriveSlave(Slave):
         }
         if actuator is not None:
             factory[LIMITS[4]] = torque_max / actuator.torque_constant_Nm_per_A
-            factory[(0x2012, 1)] = actuator.gear_ratio
+            factory[(0x2012, 1)] = actuator.gear_ratio_motor_rad_per_link_rad
             factory[(0x2012, 2)] = actuator.torque_constant_Nm_per_A
             factory[(0x2012, 3)] = actuator.brake_holding_Nm
         for key, value in factory.items():

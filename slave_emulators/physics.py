@@ -30,28 +30,44 @@ for all joints at once, with every per-joint law evaluated as a numpy vector:
   an explicit, clamped torque.
 * **Brakes.** An engaged, sticking brake locks its joint with a huge armature (1e6) and
   a zeroed velocity; the holding torque falls out as ``-1e6 * a``. If that exceeds the
-  holding torque the joint is re-solved slipping against kinetic friction
-  (``brake_kinetic_ratio * holding``) and sticks again when its velocity reverses. A
-  brake that engages on a moving joint starts out slipping, so it brakes the joint to
-  rest instead of stopping it in one substep. Release and engage take their configured
-  times, during which the status keeps reporting the previous state.
+  holding torque -- judged on the solve with the motor torques actually applied, after
+  saturation, not on a trial solve of an unsaturated stiff law -- the joint is re-solved
+  slipping against kinetic friction (``brake_kinetic_ratio * holding``) and sticks again
+  when its velocity reverses. A brake that engages on a moving joint starts out
+  slipping, so it brakes the joint to rest instead of stopping it in one substep.
+  Release and engage take their configured times, during which the status keeps
+  reporting the previous state.
 * **Sensors.** The joint torque sensor sits between gearbox and link: it reads the
   motor torque plus friction and brake torque minus the rotor's inertial torque
   (``armature * a``), i.e. the torque transmitted to the link. The motor position is the
   link position plus the deflection of a harmonic-drive compliance (``torque /
   stiffness``), both link side. The current is ``motor torque / kt`` (kt link side).
   Motor temperature is a first-order thermal model driven by the I^2*R copper loss.
-* **Drive laws** (gains are the 5 floats of object 0x2002):
-  POSITION ``Kp*(q_ref-q) + Ki*int(q_ref-q) + Kd*(v_ref-v) + tau_ref``;
-  VELOCITY ``Kv*(v_ref-v) + Ki*int(v_ref-v) + tau_ref``;
-  IMPEDANCE ``K*(q_ref-q) + D*(v_ref-v) + tau_ref`` (gains 3..5, the inner torque-loop
-  gains tau_p/tau_f/tau_d, are ignored: the power stage is an ideal torque source);
-  TORQUE ``tau_ref``; CURRENT ``kt * i_ref`` (``torque_ref_Nm`` carries the current in A);
-  IDLE or not enabled: no motor torque. The integrator is cleared whenever the mode
-  changes or the power stage is off, and holds while the output saturates.
+* **Drive laws** (gains are the 5 floats of object 0x2002; N = the gear ratio of the
+  robot config, ``gear_ratio_motor_rad_per_link_rad``; docs/object-dictionary.md,
+  "Gains", says what this was matched against):
+  POSITION (0x3B, the reference's "motor position control"; also CiA CSP) is a loop on
+  the *motor* encoder (read, as the drive reports it, in link-side radians) whose output
+  is a *motor* torque, so the link receives N times it:
+  ``N*(Kp*(q_ref-q) + Ki*int(q_ref-q) + Kd*(v_ref-v)) + tau_ref``: the paper's defaults
+  200 / 0 / 10 hold a link with 20 000 Nm/rad and 1 000 Nm s/rad at N = 100;
+  VELOCITY (0x71, "motor speed control"; also CiA CSV), the same on the motor speed:
+  ``N*(Kv*(v_ref-v) + Ki*int(v_ref-v)) + tau_ref``;
+  IMPEDANCE (0xD4) is link side on the link encoder:
+  ``K*(q_ref-q) + D*(v_ref-v) + tau_ref`` in Nm/rad and Nm s/rad (gains 3..5, the inner
+  torque-loop gains tau_p/tau_f/tau_d, are ignored: the power stage is an ideal torque
+  source); TORQUE ``tau_ref``; CURRENT ``kt * i_ref`` (``torque_ref_Nm`` carries the
+  current in A); IDLE or not enabled: no motor torque. ``tau_ref`` is always a link
+  torque (Nm). The transmission is rigid in the dynamics: the loops see ``q``, ``v``
+  (the harmonic drive's deflection shows in the reported motor position only), and the
+  rotor inertia is the armature (already reflected, ``J_rotor * N**2``). Every law goes
+  through the linearly-implicit step above, so even the stiff motor-side loops are
+  stable at the 0.5 ms substeps. The integrator is cleared whenever the mode changes or
+  the power stage is off, and holds while the output saturates.
 * **Faults.** A brake that fails to release stays ENGAGED and never reports RELEASED
-  (optionally ERROR after the release time); an encoder fault freezes the link reading
-  (the drive's controller then works blind); a temperature offset adds to the reading.
+  (optionally ERROR after the release time); a link-encoder fault freezes the link
+  reading (an impedance law then works blind; the motor-side loops read the motor
+  encoder and keep working); a temperature offset adds to the reading.
 * **Power board.** The drives draw their mechanical power plus copper/board losses from
   the DC bus (regeneration is burnt in braking resistors); a 48 V battery with internal
   and harness resistance sags under that constant-power load; pcb, heatsink and
@@ -109,7 +125,7 @@ LIMIT_STOP_DAMPING_NMS_PER_RAD = 500.0
 BRAKE_STICK_SPEED_RAD_S = 1e-9
 #: At most this many dynamics solves per substep (first solve + re-solves for
 #: saturation and brake slip).
-_MAX_SOLVES = 3
+_MAX_SOLVES = 4
 
 _JOINT_NAME = re.compile(r"^arm(\d+)_joint(\d+)$")
 
@@ -140,7 +156,8 @@ class JointCommand:
 
     :ivar enabled: CiA 402 "operation enabled": power stage on; ``False`` = no torque.
     :ivar mode: control mode; IDLE gives no torque even when enabled.
-    :ivar gains: the 5 gains of object 0x2002 (meaning per mode, see the module doc).
+    :ivar gains: the 5 gains of object 0x2002 (meaning per mode, see the module doc;
+        POSITION and VELOCITY gains are motor side, scaled by the gear ratio).
     :ivar position_ref_rad: position reference (POSITION, IMPEDANCE).
     :ivar velocity_ref_rad_s: velocity reference (VELOCITY) / damping target (POSITION,
         IMPEDANCE).
@@ -190,7 +207,10 @@ class ActuatorParams:
     :ivar coulomb_Nm: Coulomb friction (smoothed with tanh near zero velocity).
     :ivar brake_holding_Nm: static holding torque of the brake.
     :ivar torque_constant_Nm_per_A: link-side torque constant.
-    :ivar gear_ratio: gear ratio (informational; all quantities here are link side).
+    :ivar gear_ratio_motor_rad_per_link_rad: the gearbox ratio N (motor turns per link
+        turn). The drive's motor-side loops (POSITION, VELOCITY) output a motor torque
+        that the gearbox multiplies by N (see the module doc); the armature is already
+        the rotor inertia times N**2.
     :ivar winding_resistance_ohm: phase resistance for the I^2*R copper loss.
     :ivar thermal_resistance_K_per_W: winding-to-ambient thermal resistance.
     :ivar thermal_time_constant_s: winding thermal time constant.
@@ -206,7 +226,7 @@ class ActuatorParams:
     coulomb_Nm: float
     brake_holding_Nm: float
     torque_constant_Nm_per_A: float
-    gear_ratio: float
+    gear_ratio_motor_rad_per_link_rad: float
     winding_resistance_ohm: float = 0.3
     thermal_resistance_K_per_W: float = 0.8
     thermal_time_constant_s: float = 120.0
@@ -399,7 +419,7 @@ class RobotPhysics:
         self._holding = per_joint("brake_holding_Nm")
         self._kinetic = self._holding * per_joint("brake_kinetic_ratio")
         self._kt = per_joint("torque_constant_Nm_per_A")
-        self._gear = per_joint("gear_ratio")
+        self._gear = per_joint("gear_ratio_motor_rad_per_link_rad")
         self._r_winding = per_joint("winding_resistance_ohm")
         self._r_th = per_joint("thermal_resistance_K_per_W")
         self._tau_th = per_joint("thermal_time_constant_s")
@@ -477,6 +497,9 @@ class RobotPhysics:
         self._temp_offset = np.zeros(n)
         self._encoder_fault = np.zeros(n, dtype=bool)
         self._any_encoder_fault = False
+        self._link_feedback = np.zeros(n, dtype=bool)  # the law reads the link encoder
+        self._blind = np.zeros(n, dtype=bool)  # ... and that encoder is faulty
+        self._any_blind = False
         self._q_stuck = np.zeros(n)
         self._tau_motor = np.zeros(n)  # applied motor torque, last substep
         self._tau_sensor = np.zeros(n)  # joint torque sensor, last substep
@@ -593,22 +616,28 @@ class RobotPhysics:
         self._enabled[i] = bool(cmd.enabled)
         kp = kd = ki = ff = 0.0
         sel_pos = sel_vel = 0.0
+        link_feedback = False
         if active:
+            # The motor-side loops (0x3B, 0x71) output a motor torque: the gearbox hands
+            # N times it to the link (module doc, "Drive laws").
+            n = float(self._gear[i])
             if mode == ControlMode.POSITION:
-                kp, ki, kd = float(gains[0]), float(gains[1]), float(gains[2])
+                kp, ki, kd = n * float(gains[0]), n * float(gains[1]), n * float(gains[2])
                 ff, sel_pos = float(cmd.torque_ref_Nm), 1.0
             elif mode == ControlMode.VELOCITY:
-                kd, ki = float(gains[0]), float(gains[1])
+                kd, ki = n * float(gains[0]), n * float(gains[1])
                 ff, sel_vel = float(cmd.torque_ref_Nm), 1.0
             elif mode == ControlMode.IMPEDANCE:
                 kp, kd = float(gains[0]), float(gains[1])
-                ff = float(cmd.torque_ref_Nm)
+                ff, link_feedback = float(cmd.torque_ref_Nm), True
             elif mode == ControlMode.TORQUE:
                 ff = float(cmd.torque_ref_Nm)
             elif mode == ControlMode.CURRENT:
                 ff = float(self._kt[i]) * float(cmd.torque_ref_Nm)
         self._kp[i], self._kd[i], self._ki[i], self._ff[i] = kp, kd, ki, ff
         self._sel_pos[i], self._sel_vel[i] = sel_pos, sel_vel
+        self._link_feedback[i] = link_feedback
+        self._update_blind()
         self._qr[i] = float(cmd.position_ref_rad)
         self._vr[i] = float(cmd.velocity_ref_rad_s)
         self._h = -1.0  # the vectorised law's coefficients must be rebuilt
@@ -662,8 +691,17 @@ class RobotPhysics:
             self._q_stuck[i] = self._q[i]
         self._encoder_fault[i] = bool(active)
         self._any_encoder_fault = bool(self._encoder_fault.any())
-        self._h = -1.0
+        self._update_blind()
         self._state_cache = None
+
+    def _update_blind(self) -> None:
+        """Which laws lost their feedback: those on the link encoder while it is faulty
+        (impedance); the motor-side loops read the motor encoder and keep working."""
+        blind = self._encoder_fault & self._link_feedback
+        if not np.array_equal(blind, self._blind):
+            self._blind = blind
+            self._any_blind = bool(blind.any())
+            self._h = -1.0
 
     def encoder_fault(self, joint_id: int) -> bool:
         """Whether a link-encoder fault is injected (the drive raises fault bit 8).
@@ -731,7 +769,7 @@ class RobotPhysics:
         ``bias = kp*q_ref + kd*v_ref + ff`` and ``kdh = kp*h + kd`` (the stiffness is
         evaluated at ``q + h*v``); its implicit coefficient is ``c = h*kd + h**2*kp``.
         """
-        measured = ~self._encoder_fault  # a frozen encoder reading gives no feedback
+        measured = ~self._blind  # a frozen encoder reading gives no feedback
         self._c_motor = np.where(measured, h * self._kd + h * h * self._kp, 0.0)
         self._bias = self._kp * self._qr + self._kd * self._vr + self._ff
         self._kdh = self._kp * h + self._kd
@@ -770,9 +808,9 @@ class RobotPhysics:
             if t_sub >= self._next_deadline - 1e-12:
                 self._brake_transitions(t_sub)
             stuck, slipping = self._stuck, self._slipping
-            if self._any_encoder_fault:
-                qm = np.where(self._encoder_fault, self._q_stuck, q)
-                vm = np.where(self._encoder_fault, 0.0, v)
+            if self._any_blind:
+                qm = np.where(self._blind, self._q_stuck, q)
+                vm = np.where(self._blind, 0.0, v)
             else:
                 qm, vm = q, v
             # Joint controllers (explicit part at the predicted state q + h*v).
@@ -821,7 +859,10 @@ class RobotPhysics:
                     tm = np.where(sat, np.copysign(effort, applied), tm)
                     cm = np.where(sat, 0.0, cm)
                     redo = True
-                if any_stuck:
+                elif any_stuck:
+                    # Breakaway is decided on the accelerations of the motor torques
+                    # actually applied: a trial solve with an unsaturated stiff law
+                    # loads the brakes of its neighbours with torques that never act.
                     slip = np.abs(c_lock * a) > holding
                     if np.count_nonzero(slip):
                         # Breakaway: slip towards where the locked joint was pushed.

@@ -83,7 +83,7 @@ def test_default_bus_actuators_simulation() -> None:
     assert sorted(cfg.actuators) == [1, 2, 3, 4, 5, 6]
     assert cfg.actuators[1].armature_kgm2 == 0.30
     assert cfg.actuators[6].torque_constant_Nm_per_A == 2.0
-    assert isinstance(cfg.actuators[1].gear_ratio, float)
+    assert isinstance(cfg.actuators[1].gear_ratio_motor_rad_per_link_rad, float)
     assert cfg.actuator_of(34) is cfg.actuators[4]
     assert cfg.simulation.substeps_per_cycle == 4
     assert cfg.simulation.brake_release_time_ms == 60.0
@@ -217,8 +217,8 @@ def test_missing_section(tmp_path: Path) -> None:
          "simulation.brake_engage_time_ms", "expected a number"),
         ("  3: {armature_kgm2: 0.15,", "  3: {armature_kgm2: -0.15,",
          "actuators[3].armature_kgm2", "outside 0.0..inf"),
-        ("gear_ratio: 100}\n  6:", "gear_ratio: 0}\n  6:", "actuators[5].gear_ratio",
-         "must be > 0"),
+        ("link_rad: 100}\n  6:", "link_rad: 0}\n  6:",
+         "actuators[5].gear_ratio_motor_rad_per_link_rad", "must be > 0"),
         ("  6: {armature_kgm2", "  7: {armature_kgm2", "actuators[7]", "outside 1..6"),
     ],
 )

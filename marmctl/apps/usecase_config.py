@@ -112,7 +112,8 @@ class ModelConfig:
     :ivar urdf_path: the URDF, variables expanded, absolute.
     :ivar gravity_feedforward: (trajectory only, optional, default ``false``) send the
         gravity torque of the reference pose as the torque feed-forward of every
-        reference; the default position gains alone let the shoulder droop ~0.4 rad.
+        reference; without it the default position gains let the extended shoulder sag
+        ~5 mrad (92 Nm against the drive's 20 000 Nm/rad).
     """
 
     urdf_path: Path

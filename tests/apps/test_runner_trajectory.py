@@ -3,12 +3,13 @@ its server on a free port, in a process of its own).
 
 Stated bound (position mode, the default gains Kp 200 / Ki 0 / Kd 10, the shipped
 configs/trajectory.yaml: 3 s quintic moves, 4 ms, gravity feed-forward): the drive's
-tracking error (reference applied minus measured position) stays below 0.15 rad max and
-0.06 rad RMS on the shoulder and elbow joints (j1..j3) and below 0.04 rad max and
-0.01 rad RMS on the wrists (j4..j6). Measured on the emulator: max 0.096 rad (arm
-shoulders j2), 0.05-0.07 rad (j1, j3), 0.007-0.026 rad (wrists); RMS 0.045 / 0.022 /
-0.003 rad. Kp 200 on a 3 kg.m^2 shoulder is soft: the bound is the gains' honest figure,
-not the streaming's. The reference stream stays between 225 and 500 Hz (rolling mean over
+tracking error (reference applied minus measured position) stays below 0.01 rad max and
+0.003 rad RMS on every joint, and below 0.001 rad after the settle. Measured on the
+emulator: max 0.8-0.9 mrad (shoulders, elbows), 0.7-1.3 mrad (wrists), RMS <= 0.74 mrad,
+final < 1e-5 rad: the drive's motor-side position loop holds the link with N * Kp =
+20 000 Nm/rad (docs/object-dictionary.md, "Gains"), as the real MIRROR arm tracks its
+trajectories with these gains.
+The reference stream stays between 225 and 500 Hz (rolling mean over
 the server's window of 100) and the server never trips.
 
 Robot jobs run through :func:`marmctl.testing.retry_on_stall`: a run is repeated (with a
@@ -51,8 +52,7 @@ from marmctl.testing import retry_on_stall, scheduling_stall
 pytestmark = pytest.mark.timeout(60)
 
 #: (max, RMS) bound of the drive's tracking error, by joint index within the arm
-BOUND_RAD = {1: (0.15, 0.06), 2: (0.15, 0.06), 3: (0.15, 0.06),
-             4: (0.04, 0.01), 5: (0.04, 0.01), 6: (0.04, 0.01)}
+BOUND_RAD = dict.fromkeys(range(1, 7), (0.01, 0.003))
 
 
 def test_trajectory_tracks_within_the_bound_and_the_rate_stays_in_band(
@@ -76,7 +76,7 @@ def test_trajectory_tracks_within_the_bound_and_the_rate_stays_in_band(
         max_bound, rms_bound = BOUND_RAD[jid % 10]
         assert report.max_error_rad[jid] < max_bound, (jid, report.max_error_rad[jid])
         assert report.rms_error_rad[jid] < rms_bound, (jid, report.rms_error_rad[jid])
-        assert abs(report.final_error_rad[jid]) < 0.02, (jid, report.final_error_rad[jid])
+        assert abs(report.final_error_rad[jid]) < 0.001, (jid, report.final_error_rad[jid])
     # the whole plan was streamed, at 225-500 Hz throughout, and the server never tripped
     assert report.samples_sent == report.samples_planned == 2250
     stream = report.stream

@@ -222,7 +222,8 @@ def test_tracking_stats() -> None:
 
 def test_plan_tracks_on_the_simulated_robot() -> None:
     """Stream the shipped plan (one round trip) in position mode with gravity
-    feed-forward from the controller's own model; the arm stays inside its limits."""
+    feed-forward from the controller's own model; the arm stays inside its limits and
+    tracks within 0.01 rad (measured max ~1 mrad: the drive's motor-side loop)."""
     cfg = _config(repeat_trj=1)
     physics = physics_from_config(ROOT / "configs" / "marm.yaml")
     model = RobotModel.from_urdf(cfg.model.urdf_path, IDS)
@@ -244,5 +245,5 @@ def test_plan_tracks_on_the_simulated_robot() -> None:
         assert np.all(q > lower) and np.all(q < upper), t
     summary = stats.summary()
     assert summary["samples"] == plan.n_samples
-    assert summary["max_abs_error_rad"] < 0.15, summary
-    assert summary["rms_error_rad"] < 0.05, summary
+    assert summary["max_abs_error_rad"] < 0.01, summary
+    assert summary["rms_error_rad"] < 0.003, summary

@@ -5,12 +5,17 @@ horizontally):
 
 * Gravity loads at the zero pose: joint 2 (shoulder pitch) -91.9 Nm, joint 3 (elbow)
   -33.6 Nm, joint 5 (wrist pitch) -2.1 Nm; joints 1, 4, 6 carry none.
-* The default position gains (Kp 200, Ki 0, Kd 10) cannot hold the shoulder against
-  gravity on their own (the shoulder droops ~0.40 rad, the elbow ~0.14 rad, the wrist
-  pitch ~0.01 rad); with a gravity feed-forward from a separate pinocchio model they
-  track. The extended arm's shoulder is underdamped with Kd 10
-  (inertia ~10 kg m^2, damping ratio ~0.13): a 0.2 rad step rings and is within
-  0.02 rad after ~2.5 s; the wrist joints settle within 0.02 rad in ~0.12 s.
+* Drive laws as the real drive applies them (module doc of ``physics``): POSITION
+  (0x3B) and VELOCITY (0x71) are motor-side loops whose output torque the gearbox
+  multiplies by N = 100, so the default position gains 200 / 0 / 10 hold the link with
+  20 000 Nm/rad and 1 000 Nm s/rad; IMPEDANCE (0xD4) is link side (1000 Nm/rad is a
+  1000 Nm/rad spring at the link).
+* With the default gains and no feed-forward, every loaded joint sags by gravity / 20 000
+  when its brake opens: measured 4.6 mrad at the shoulder pitch (91.9 Nm), 1.7 mrad at
+  the elbow, 0.1 mrad at the wrist pitch, without overshoot (damping ratio ~1.1 on the
+  extended arm, inertia ~10 kg m^2). A wrist roll settles a 0.2 rad step within
+  0.01 rad in ~0.16 s; a 0.2 rad step of the loaded shoulder saturates the 120 Nm
+  effort limit (4000 Nm demanded) and overshoots: steps are not what the drive is for.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
+import yaml
 
 from slave_emulators.physics import (
     ActuatorParams,
@@ -44,8 +50,6 @@ G = 9.81
 def make(initial: dict[int, float] | None = None, **kwargs: object) -> RobotPhysics:
     if not kwargs:
         return physics_from_config(CONFIG, initial_positions=initial)
-    import yaml
-
     config = yaml.safe_load(CONFIG.read_text())
     return RobotPhysics(
         URDF, JOINTS, actuator_params_from_config(config, JOINTS),
@@ -224,7 +228,7 @@ def test_brake_fault_never_releases() -> None:
 @pytest.mark.parametrize("jid", [14, 16, 34])
 def test_position_step_default_gains_wrist(jid: int) -> None:
     """Wrist roll joints (no gravity load), default gains 200/0/10: a 0.2 rad step is
-    within 0.01 rad after 0.5 s (measured: within 0.02 rad after ~0.12 s)."""
+    within 0.001 rad after 0.3 s (measured: within 0.01 rad after ~0.16 s)."""
     phys = make()
     ff = GravityFeedForward()(phys)
     command_all(phys, lambda j: JointCommand(enabled=True, mode=ControlMode.POSITION,
@@ -232,43 +236,97 @@ def test_position_step_default_gains_wrist(jid: int) -> None:
     run(phys, 0.1)
     phys.set_command(jid, JointCommand(enabled=True, mode=ControlMode.POSITION,
                                        position_ref_rad=0.2, brake_release=True))
-    run(phys, 0.5)
-    assert phys.joint_state(jid).link_position_rad == pytest.approx(0.2, abs=0.01)
+    run(phys, 0.3)
+    assert phys.joint_state(jid).link_position_rad == pytest.approx(0.2, abs=0.001)
 
 
 @pytest.mark.parametrize("jid", [11, 12])
-def test_position_step_default_gains_shoulder(jid: int) -> None:
+def test_position_move_default_gains_shoulder(jid: int) -> None:
     """Shoulder yaw (11) and the gravity-loaded shoulder pitch (12) of the extended arm,
     default gains, gravity feed-forward from a separate pinocchio model evaluated at the
-    measured positions every cycle: a 0.2 rad step is within 0.02 rad after 3.5 s
-    (measured ~2.5 s; the extended shoulder is underdamped with Kd 10)."""
+    measured positions every cycle: a 0.2 rad minimum-jerk move in 1 s (position and
+    velocity references) tracks within 1 mrad all along and ends within 0.1 mrad."""
     phys = make()
     gff = GravityFeedForward()
 
-    def cycle(target: float) -> None:
+    def cycle(target: float, speed: float) -> None:
         ff = gff(phys)
         command_all(phys, lambda j: JointCommand(
             enabled=True, mode=ControlMode.POSITION, brake_release=True, torque_ref_Nm=ff[j],
-            position_ref_rad=target if j == jid else 0.0))
+            position_ref_rad=target if j == jid else 0.0,
+            velocity_ref_rad_s=speed if j == jid else 0.0))
         phys.step(DT)
 
     for _ in range(50):
-        cycle(0.0)
+        cycle(0.0, 0.0)
     errors = []
-    for _ in range(round(3.5 / DT)):
-        cycle(0.2)
-        errors.append(abs(phys.joint_state(jid).link_position_rad - 0.2))
-    assert errors[-1] < 0.02
-    assert max(errors[-100:]) < 0.02
+    for k in range(round(1.5 / DT)):
+        u = min(k * DT / 1.0, 1.0)
+        target = 0.2 * u**3 * (10 - 15 * u + 6 * u**2)
+        speed = 0.2 * 30 * u**2 * (1 - u) ** 2 / 1.0
+        cycle(target, speed)
+        errors.append(abs(phys.joint_state(jid).link_position_rad - target))
+    assert max(errors) < 1e-3
+    assert errors[-1] < 1e-4
 
 
-def test_default_gains_alone_droop_under_gravity() -> None:
+def test_gains_are_scaled_by_the_gear_ratio() -> None:
+    """A 10 Nm feed-forward on an unloaded wrist roll in POSITION mode deflects it by
+    10 / (N * Kp): the motor-side loop's torque reaches the link multiplied by N (100 in
+    the config; 160 here, as on the reference's CE0101/2 boards). IMPEDANCE is link side:
+    the same torque deflects a 1000 Nm/rad stiffness by 10 mrad whatever N is."""
+    config = yaml.safe_load(CONFIG.read_text())
+    config["actuators"][4]["gear_ratio_motor_rad_per_link_rad"] = 160
+    for ratio, phys in ((100.0, make()), (160.0, RobotPhysics(
+            URDF, JOINTS, actuator_params_from_config(config, JOINTS)))):
+        for mode, gains, stiffness in (
+                (ControlMode.POSITION, (200.0, 0.0, 10.0, 0.0, 0.0), ratio * 200.0),
+                (ControlMode.IMPEDANCE, (1000.0, 10.0, 1.0, 0.7, 0.007), 1000.0)):
+            command_all(phys, lambda j, m=mode, g=gains: JointCommand(
+                enabled=True, mode=m, gains=g, torque_ref_Nm=10.0 if j == 14 else 0.0,
+                brake_release=(j == 14)))
+            run(phys, 1.5)
+            assert phys.joint_state(14).link_position_rad == pytest.approx(
+                10.0 / stiffness, rel=1e-3), (ratio, mode)
+
+
+def test_default_gains_hold_every_loaded_joint_when_the_brakes_open() -> None:
+    """POSITION mode, the paper's defaults, no feed-forward, references at the braked
+    pose: for 2 s after the brakes open no joint leaves it by more than gravity / (N Kp)
+    (4.6 mrad at the loaded shoulder pitch), the 0.01 rad of the issue with margin."""
     phys = make()
+    start = {j: phys.joint_state(j).link_position_rad for j in JOINTS}
+    gravity = phys.gravity_torques()
     command_all(phys, lambda j: JointCommand(enabled=True, mode=ControlMode.POSITION,
-                                             brake_release=True))
-    run(phys, 4.0)
-    # Kp 200 against ~90 Nm: a droop of several tenths of a radian (not a tracking test)
-    assert phys.joint_state(12).link_position_rad > 0.25
+                                             position_ref_rad=start[j], brake_release=True))
+    worst = dict.fromkeys(JOINTS, 0.0)
+    for _ in range(round(2.0 / DT)):
+        phys.step(DT)
+        for j in JOINTS:
+            worst[j] = max(worst[j], abs(phys.joint_state(j).link_position_rad - start[j]))
+    for j in JOINTS:
+        assert phys.joint_state(j).brake_status is BrakeStatus.RELEASED
+        assert worst[j] <= abs(gravity[j]) / 20000.0 * 1.02 + 1e-6, (j, worst[j])
+    assert max(worst[j] for j in JOINTS if j % 10 in (2, 3)) < 0.005
+
+
+def test_impedance_is_a_link_side_spring_under_gravity() -> None:
+    """IMPEDANCE with the paper's gains (1000, 10, ...) on the loaded shoulder pitch,
+    reference 0, no feed-forward: it gives way to gravity as a 1000 Nm/rad spring would
+    (~0.09 rad: K * (q_ref - q) balances the gravity torque at the pose reached), and
+    with the gravity torque as feed-forward it holds the pose (compliant, not stiff)."""
+    phys = make()
+    command_all(phys, lambda j: JointCommand(enabled=True, mode=ControlMode.IMPEDANCE,
+                                             gains=(1000.0, 10.0, 1.0, 0.7, 0.007),
+                                             brake_release=(j == 12)))
+    run(phys, 12.0)  # damping ratio ~0.05 on the extended arm: let the ringing decay
+    q = phys.joint_state(12).link_position_rad
+    g = phys.gravity_torques()[12]
+    assert 0.08 < q < 0.1
+    assert 1000.0 * (0.0 - q) == pytest.approx(g, abs=0.5)
+    assert abs(phys.joint_state(12).link_velocity_rad_s) < 1e-3
+    # the brakes of the neighbours held through the swing: only joint 12 moved
+    assert all(phys.joint_state(j).link_position_rad == 0.0 for j in JOINTS if j != 12)
 
 
 @pytest.mark.parametrize("substeps", [4, 1])
@@ -303,10 +361,11 @@ def test_velocity_mode_tracks() -> None:
     phys = make()
     command_all(phys, lambda j: torque_cmd(0.0, release=False))
     phys.set_command(11, JointCommand(enabled=True, mode=ControlMode.VELOCITY,
-                                      gains=(50.0, 0.0, 0.0, 0.0, 0.0),
+                                      gains=(0.5, 0.0, 0.0, 0.0, 0.0),
                                       velocity_ref_rad_s=0.3, brake_release=True))
     run(phys, 2.5)
-    # P-only velocity loop against friction: 50 (0.3 - v) = 2 v + 1.5
+    # P-only motor speed loop (0.5 Nm s/rad of motor torque, N = 100: 50 Nm s/rad at the
+    # link) against friction: 50 (0.3 - v) = 2 v + 1.5
     assert phys.joint_state(11).link_velocity_rad_s == pytest.approx(13.5 / 52.0, abs=1e-3)
 
 
