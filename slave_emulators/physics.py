@@ -636,8 +636,10 @@ class RobotPhysics:
                 ff = float(self._kt[i]) * float(cmd.torque_ref_Nm)
         self._kp[i], self._kd[i], self._ki[i], self._ff[i] = kp, kd, ki, ff
         self._sel_pos[i], self._sel_vel[i] = sel_pos, sel_vel
-        self._link_feedback[i] = link_feedback
-        self._update_blind()
+        if link_feedback != self._link_feedback[i]:
+            self._link_feedback[i] = link_feedback
+            if self._any_encoder_fault:
+                self._update_blind()
         self._qr[i] = float(cmd.position_ref_rad)
         self._vr[i] = float(cmd.velocity_ref_rad_s)
         self._h = -1.0  # the vectorised law's coefficients must be rebuilt

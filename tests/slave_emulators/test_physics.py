@@ -449,6 +449,31 @@ def test_encoder_fault_freezes_the_link_reading() -> None:
     assert phys.joint_state(12).link_position_rad == pytest.approx(phys.true_position(12))
 
 
+def test_link_encoder_fault_blinds_only_the_law_that_reads_it() -> None:
+    """POSITION is a motor-side loop (motor encoder): with the link reading frozen it
+    still follows a new reference. IMPEDANCE reads the link encoder: blind, its spring
+    pushes a constant K * 0.02 Nm and nothing stops the joint."""
+    phys = make()
+    gravity = phys.gravity_torques()
+    impedance = (1000.0, 10.0, 1.0, 0.7, 0.007)
+
+    def command(target: float) -> None:
+        command_all(phys, lambda j: JointCommand(
+            enabled=True, mode=ControlMode.IMPEDANCE if j == 22 else ControlMode.POSITION,
+            gains=impedance if j == 22 else (200.0, 0.0, 10.0, 0.0, 0.0),
+            position_ref_rad=target if j in (12, 22) else 0.0, torque_ref_Nm=gravity[j],
+            brake_release=(j in (12, 22))))
+
+    command(0.0)
+    run(phys, 0.5)
+    phys.set_encoder_fault(12, True)
+    phys.set_encoder_fault(22, True)
+    command(0.02)
+    run(phys, 0.5)
+    assert phys.true_position(12) == pytest.approx(0.02, abs=1e-3)
+    assert phys.true_position(22) > 0.1
+
+
 def test_motor_position_shows_the_gearbox_deflection() -> None:
     phys = make()
     state = phys.joint_state(12)  # braked, holding -91.9 Nm through a 20 000 Nm/rad drive
