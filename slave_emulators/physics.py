@@ -419,7 +419,8 @@ class RobotPhysics:
         self._holding = per_joint("brake_holding_Nm")
         self._kinetic = self._holding * per_joint("brake_kinetic_ratio")
         self._kt = per_joint("torque_constant_Nm_per_A")
-        self._gear = per_joint("gear_ratio_motor_rad_per_link_rad")
+        # a list: read once per command change, cheaper than numpy scalar indexing
+        self._gear_ratios: list[float] = per_joint("gear_ratio_motor_rad_per_link_rad").tolist()
         self._r_winding = per_joint("winding_resistance_ohm")
         self._r_th = per_joint("thermal_resistance_K_per_W")
         self._tau_th = per_joint("thermal_time_constant_s")
@@ -498,6 +499,7 @@ class RobotPhysics:
         self._encoder_fault = np.zeros(n, dtype=bool)
         self._any_encoder_fault = False
         self._link_feedback = np.zeros(n, dtype=bool)  # the law reads the link encoder
+        self._reads_link = [False] * n  # the same as a list (cheap per-command reads)
         self._blind = np.zeros(n, dtype=bool)  # ... and that encoder is faulty
         self._any_blind = False
         self._q_stuck = np.zeros(n)
@@ -620,7 +622,7 @@ class RobotPhysics:
         if active:
             # The motor-side loops (0x3B, 0x71) output a motor torque: the gearbox hands
             # N times it to the link (module doc, "Drive laws").
-            n = float(self._gear[i])
+            n = self._gear_ratios[i]
             if mode == ControlMode.POSITION:
                 kp, ki, kd = n * float(gains[0]), n * float(gains[1]), n * float(gains[2])
                 ff, sel_pos = float(cmd.torque_ref_Nm), 1.0
@@ -636,7 +638,8 @@ class RobotPhysics:
                 ff = float(self._kt[i]) * float(cmd.torque_ref_Nm)
         self._kp[i], self._kd[i], self._ki[i], self._ff[i] = kp, kd, ki, ff
         self._sel_pos[i], self._sel_vel[i] = sel_pos, sel_vel
-        if link_feedback != self._link_feedback[i]:
+        if link_feedback is not self._reads_link[i]:
+            self._reads_link[i] = link_feedback
             self._link_feedback[i] = link_feedback
             if self._any_encoder_fault:
                 self._update_blind()
