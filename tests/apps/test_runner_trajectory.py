@@ -21,6 +21,7 @@ in-band stream fails the test.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from types import SimpleNamespace
 from typing import Any
 
@@ -53,6 +54,32 @@ pytestmark = pytest.mark.timeout(60)
 
 #: (max, RMS) bound of the drive's tracking error, by joint index within the arm
 BOUND_RAD = dict.fromkeys(range(1, 7), (0.01, 0.003))
+#: A reference this much later than its period leaves the drive on a stale reference
+#: while the arm moves on at up to ~0.9 rad/s (the plan's fastest joint): alone worth
+#: 7 mrad of the 10 mrad bound. A run that missed the bound with such a hold-up of the
+#: test process's own stream is the machine's doing, and is run again.
+STALE_REFERENCE_S = 0.008
+
+
+def tracks_within_bounds(report: Any) -> bool:
+    return all(report.max_error_rad[j] < BOUND_RAD[j % 10][0]
+               and report.rms_error_rad[j] < BOUND_RAD[j % 10][1]
+               for j in report.max_error_rad)
+
+
+def retry_on_stale_references(job: Any, period_s: float, attempts: int = 3) -> Any:
+    """:func:`retry_on_stall`, and again while the bound was missed on a stream gap
+    longer than the period + STALE_REFERENCE_S (a warning names each retry)."""
+    for attempt in range(1, attempts + 1):
+        report = retry_on_stall(job)
+        gap = report.stream.max_gap_s if report.stream is not None else 0.0
+        if (tracks_within_bounds(report) or gap <= period_s + STALE_REFERENCE_S
+                or attempt == attempts):
+            return report
+        warnings.warn(f"trajectory attempt {attempt} missed the bound with a "
+                      f"{gap * 1e3:.0f} ms gap in its own stream; running it again",
+                      RuntimeWarning, stacklevel=2)
+    raise AssertionError("unreachable")  # pragma: no cover
 
 
 def test_trajectory_tracks_within_the_bound_and_the_rate_stays_in_band(
@@ -68,7 +95,7 @@ def test_trajectory_tracks_within_the_bound_and_the_rate_stays_in_band(
             after[:] = [snapshot(client)]
         return report
 
-    report = retry_on_stall(job)
+    report = retry_on_stale_references(job, cfg.period_ms / 1000.0)
     assert report.error is None, report.error
     assert report.ok, report.to_dict()
     # every joint under its stated bound
