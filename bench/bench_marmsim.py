@@ -1,24 +1,41 @@
-"""marmsim under the MARM load, across three processes.
+"""marmsim under the MARM load, as the HIL set-up runs it (``marmctl sim`` + a server).
 
-Processes: the hub (``python -m slave_emulators.marmsim``), a slave-side emulator (this
-module with ``--role slave``) and the master side (this process). Every 2 ms the master
-sends 1 SYNC + 23 CAN FD 64-byte frames (RPDOs); on each SYNC the slave answers with
-18 CAN FD 48-byte frames (TPDOs), as CANopen slaves do. Each data frame carries a
-sequence number and ``time.monotonic_ns()`` at send (CLOCK_MONOTONIC is system-wide on
-Linux, so the receiving process can compute the one-way latency). Latency is measured
-where the application gets the frame back from ``bus.recv``.
+Processes: a slave-side emulator (this module with ``--role slave``) hosting the hub and
+using its in-process bus, as ``python -m slave_emulators`` does, and the master side (this
+process) joined over TCP as ``marmctl server --bus marmsim:HOST:PORT`` is. Every 2 ms the
+master sends 1 SYNC + 23 CAN FD 64-byte frames (RPDOs) in one ``send_batch``; on each
+SYNC the slave answers with 18 CAN FD 48-byte frames (TPDOs) in one ``send_batch``, as
+the server's master and the emulator do. Each data frame carries a sequence number and
+``time.monotonic_ns()`` at send (CLOCK_MONOTONIC is system-wide on Linux, so the
+receiving process can compute the one-way latency). Latency is measured where the
+application gets the frame back from ``bus.recv``.
+
+Scheduling as in the real programs: the slave process shortens the GIL switch interval
+and tries SCHED_FIFO before it starts the hub (``slave_emulators.__main__``), the master
+tries SCHED_FIFO before it opens its bus (the server's cyclic and receive threads). A
+canary process measures meanwhile how late a 1 ms sleep wakes at normal priority: a high
+canary figure says the machine was busy, not the bus. The first ``WARMUP_S`` of the run
+are not counted (connections, first allocations).
+
+A second, shorter run is a plain python-can program's view (``marmsim.generic_*``): one
+``send`` per frame, the hub in a process of its own, normal priority.
 
 Figures (keys in ``results``): ``marmsim.frames_per_s`` (frames delivered per second,
 both directions), ``marmsim.lost``, ``marmsim.latency_p50_us``, ``marmsim.latency_p99_us``
 (both directions pooled), plus per-direction percentiles, late cycles, out-of-order and
-hub drop counts.
+hub drop counts, ``marmsim.fifo`` (1 if both sides got SCHED_FIFO) and
+``marmsim.canary_late_p99_us``.
 
-    python -m bench.bench_marmsim [--duration 10] [--batched] [--listeners N]
+    python -m bench.bench_marmsim [--duration 10] [--per-frame] [--own-hub] [--normal]
+        [--listeners N] [--emulator-load-us US]
+
+The candidates for the transport itself are compared by ``python -m bench.bus_transports``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import select
@@ -34,6 +51,8 @@ from typing import IO, Any
 
 import can
 
+from slave_emulators.__main__ import SWITCH_INTERVAL_S
+from slave_emulators.bench import RECEIVE_PRIORITY, try_realtime_priority
 from slave_emulators.marmsim import Hub
 
 REPO = Path(__file__).resolve().parents[1]
@@ -47,6 +66,10 @@ N_TPDO = 18
 RPDO_LEN = 64
 TPDO_LEN = 48
 STAMP = struct.Struct("<IQ")  # sequence number, monotonic_ns at send
+#: Seconds at the start of a run whose frames are not counted in the latency figures.
+WARMUP_S = 0.5
+#: SCHED_FIFO priority of the master side (the server's receive thread runs at 40).
+MASTER_PRIORITY = 40
 
 
 def _percentile(sorted_values: list[float], q: float) -> float:
@@ -86,12 +109,15 @@ class _Rx:
         self.frames = 0
         self.out_of_order = 0
         self._next_seq = 0
+        #: frames stamped before this monotonic_ns are counted but not timed (warm-up)
+        self.timed_from_ns = time.monotonic_ns() + int(WARMUP_S * 1e9)
 
     def data_frame(self, msg: can.Message) -> None:
         now = time.monotonic_ns()
         seq, sent_ns = STAMP.unpack_from(msg.data)
         self.frames += 1
-        self.latencies_us.append((now - sent_ns) / 1000.0)
+        if sent_ns >= self.timed_from_ns:
+            self.latencies_us.append((now - sent_ns) / 1000.0)
         if seq != self._next_seq:
             self.out_of_order += 1
         self._next_seq = seq + 1
@@ -100,12 +126,26 @@ class _Rx:
 # --------------------------------------------------------------------------- slave side
 
 
-def _slave(channel: str, batched: bool, host_hub: bool) -> int:
+def _burn_cpu(seconds: float) -> None:
+    """Hold the CPU (and the GIL) this long, as the emulator's work after a SYNC does."""
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
+
+
+def _slave(channel: str, batched: bool, host_hub: bool, realtime: bool,
+           load_s: float) -> int:
     """Answer every SYNC with 18 TPDOs; report what arrived as one JSON line.
 
     With ``host_hub`` the hub runs in this process and the slave uses its local bus, as
-    the emulator does in the real set-up (one hop less).
+    the emulator does in the real set-up (one hop less). ``realtime``: the emulator
+    process's scheduling (switch interval, SCHED_FIFO tried before any thread starts).
+    ``load_s``: CPU burnt after each SYNC's answer, standing in for the emulator's own.
     """
+    fifo = False
+    if realtime:
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        fifo = try_realtime_priority(RECEIVE_PRIORITY)
     hub: Hub | None = None
     bus: can.BusABC
     if host_hub:
@@ -131,6 +171,8 @@ def _slave(channel: str, batched: bool, host_hub: bool) -> int:
                 _send_burst(bus, tpdos, seq, batched)
                 seq += N_TPDO
                 sent += N_TPDO
+                if load_s:
+                    _burn_cpu(load_s)
             elif RPDO_BASE <= can_id < RPDO_BASE + N_RPDO:
                 rx.data_frame(msg)
             elif can_id == STOP_ID:
@@ -143,7 +185,7 @@ def _slave(channel: str, batched: bool, host_hub: bool) -> int:
             hub.stop()
     print(json.dumps({"syncs": syncs, "rpdo_frames": rx.frames, "sent": sent,
                       "out_of_order": rx.out_of_order, "latencies_us": rx.latencies_us,
-                      "hub_dropped": hub_dropped}),
+                      "hub_dropped": hub_dropped, "fifo": fifo}),
           flush=True)
     return 0
 
@@ -165,6 +207,20 @@ def _listener(channel: str) -> int:
     return 0
 
 
+def _canary() -> int:
+    """Sleep 1 ms at a time at normal priority until stdin closes; report the lateness."""
+    late_us: list[float] = []
+    print("ready", flush=True)
+    while not select.select([sys.stdin], [], [], 0)[0]:
+        t0 = time.monotonic()
+        time.sleep(0.001)
+        late_us.append((time.monotonic() - t0 - 0.001) * 1e6)
+    late_us.sort()
+    print(json.dumps({"late_p99_us": _percentile(late_us, 99),
+                      "late_max_us": late_us[-1] if late_us else float("nan")}), flush=True)
+    return 0
+
+
 # --------------------------------------------------------------------------- master side
 
 
@@ -178,9 +234,17 @@ def _readline(stream: IO[str], timeout: float, what: str) -> str:
     return line
 
 
-def _spawn(args: list[str]) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+def _normal_priority() -> None:
+    """preexec_fn: a child at SCHED_OTHER whatever its parent runs at."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def _spawn(args: list[str], stdin: int | None = None) -> subprocess.Popen[str]:
+    # Every participant starts at normal priority; the slave raises its own.
+    return subprocess.Popen([sys.executable, *args], cwd=REPO, stdin=stdin,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_normal_priority)
 
 
 def _cpu_s(pid: int) -> float:
@@ -203,13 +267,26 @@ def _reap(proc: subprocess.Popen[str], interrupt: bool) -> tuple[str, str]:
     return out, err
 
 
-def measure(duration_s: float = 10.0, period_s: float = 0.002, batched: bool = False,
-            listeners: int = 0, hub_in_slave: bool = False) -> dict[str, Any]:
+def measure(duration_s: float = 10.0, period_s: float = 0.002, batched: bool = True,
+            listeners: int = 0, hub_in_slave: bool = True, realtime: bool = True,
+            emulator_load_s: float = 0.0) -> dict[str, Any]:
     """Run the load once and return the figures (keys without the ``marmsim.`` prefix).
 
+    The defaults are the HIL set-up (see the module docstring).
+
+    :param batched: one ``send_batch`` per burst (the server and the emulator) instead of
+        one ``send`` per frame (a plain python-can program).
     :param hub_in_slave: host the hub in the slave process (its local bus) instead of a
         process of its own.
+    :param realtime: both sides schedule as the real programs do (SCHED_FIFO if
+        permitted, short GIL switch interval); else normal priority, Python defaults.
+    :param emulator_load_s: CPU the slave burns after answering each SYNC.
+    :raises RuntimeError: a participant did not start or did not report (its stderr
+        is in the message).
     """
+    policy = os.sched_getscheduler(0)
+    param = os.sched_getparam(0)
+    switch_interval = sys.getswitchinterval()
     with ExitStack() as stack:
         outputs: dict[int, tuple[str, str]] = {}
         children: list[subprocess.Popen[str]] = []
@@ -219,12 +296,25 @@ def measure(duration_s: float = 10.0, period_s: float = 0.002, batched: bool = F
                 if child.pid not in outputs:
                     outputs[child.pid] = _reap(child, interrupt=True)
 
+        def restore_scheduling() -> None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, policy, param)
+            sys.setswitchinterval(switch_interval)
+
+        stack.callback(restore_scheduling)
         stack.callback(reap_children)
         flags = ["--batched"] if batched else []
+        flags += ["--realtime"] if realtime else []
+        flags += ["--emulator-load-us", str(emulator_load_s * 1e6)]
+        canary = _spawn(["-m", "bench.bench_marmsim", "--role", "canary"],
+                        stdin=subprocess.PIPE)
+        children.append(canary)
+        assert canary.stdout is not None
+        _readline(canary.stdout, 15, "canary")
         if hub_in_slave:
             hub = slave = _spawn(["-m", "bench.bench_marmsim", "--role", "slave",
                                   "--host-hub", *flags])
-            children.append(slave)
+            children.insert(0, slave)
             assert slave.stdout is not None
             channel = _readline(slave.stdout, 15, "slave").split()[1]
         else:
@@ -244,27 +334,35 @@ def measure(duration_s: float = 10.0, period_s: float = 0.002, batched: bool = F
             assert child.stdout is not None
             _readline(child.stdout, 15, "listener")
 
+        master_fifo = False
+        if realtime:
+            # As the server: FIFO before the bus opens, so its reader thread inherits it.
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
+            master_fifo = try_realtime_priority(MASTER_PRIORITY)
         bus = can.Bus(interface="marmsim", channel=channel, fd=True)
         stack.callback(bus.shutdown)
         rx = _Rx()
         stop_rx = threading.Event()
+        rx_error: list[BaseException] = []
 
         def receive() -> None:
-            while True:
-                msg = bus.recv(0.2)
-                if msg is None:
-                    if stop_rx.is_set():
-                        return
-                    continue
-                if TPDO_BASE <= msg.arbitration_id < TPDO_BASE + N_TPDO:
-                    rx.data_frame(msg)
+            try:
+                while True:
+                    msg = bus.recv(0.2)
+                    if msg is None:
+                        if stop_rx.is_set():
+                            return
+                        continue
+                    if TPDO_BASE <= msg.arbitration_id < TPDO_BASE + N_TPDO:
+                        rx.data_frame(msg)
+            except can.CanError as exc:  # the hub went away: reported below
+                rx_error.append(exc)
 
         receiver = threading.Thread(target=receive, name="bench-rx", daemon=True)
         receiver.start()
 
         sync = can.Message(arbitration_id=SYNC_ID, is_extended_id=False)
         frames = [sync, *_templates(RPDO_BASE, N_RPDO, RPDO_LEN)]
-        cpu0 = {"hub": _cpu_s(hub.pid), "slave": _cpu_s(slave.pid), "master": _cpu_s(os.getpid())}
         cycles = round(duration_s / period_s)
         late = 0
         worst_late_s = 0.0
@@ -272,41 +370,57 @@ def measure(duration_s: float = 10.0, period_s: float = 0.002, batched: bool = F
         seq = 0
         sent = 0
         start = time.monotonic() + 0.05
+        warmup_cycles = round(WARMUP_S / period_s)
+        cpu0: dict[str, float] = {}
+        timed_start = start
         for cycle in range(cycles):
             deadline = start + cycle * period_s
             now = time.monotonic()
             if deadline > now:
                 time.sleep(deadline - now)
             woke = time.monotonic()
+            if cycle == warmup_cycles:
+                cpu0 = {"hub": _cpu_s(hub.pid), "slave": _cpu_s(slave.pid),
+                        "master": _cpu_s(os.getpid())}
+                timed_start = woke
             lateness = woke - deadline
-            worst_late_s = max(worst_late_s, lateness)
-            if lateness > period_s / 2:
-                late += 1
+            if cycle >= warmup_cycles:
+                worst_late_s = max(worst_late_s, lateness)
+                if lateness > period_s / 2:
+                    late += 1
             # The SYNC carries no stamp: the sequence numbers count data frames only.
             _send_burst(bus, frames, seq - 1, batched)
             seq += N_RPDO
             sent += len(frames)
-            send_times_us.append((time.monotonic() - woke) * 1e6)
-        elapsed = time.monotonic() - start
+            if cycle >= warmup_cycles:
+                send_times_us.append((time.monotonic() - woke) * 1e6)
+        loop_end = time.monotonic()
+        elapsed = loop_end - timed_start
         cpu1 = {"hub": _cpu_s(hub.pid), "slave": _cpu_s(slave.pid), "master": _cpu_s(os.getpid())}
-        cpu_pct = {k: 100.0 * (cpu1[k] - cpu0[k]) / elapsed for k in cpu0}
+        cpu_pct = {k: 100.0 * (cpu1[k] - cpu0.get(k, cpu1[k])) / elapsed for k in cpu1}
 
         time.sleep(0.5)  # let the last answers arrive
-        bus.send(can.Message(arbitration_id=STOP_ID, is_extended_id=False))
-        for child in [slave, *others]:
-            outputs[child.pid] = _reap(child, interrupt=False)
         stop_rx.set()
         receiver.join(5)
+        bus.send(can.Message(arbitration_id=STOP_ID, is_extended_id=False))
+        bus.shutdown()  # before the slave's hub closes: no "lost hub" warning
+        for child in [slave, *others]:
+            outputs[child.pid] = _reap(child, interrupt=False)
+        outputs[canary.pid] = canary.communicate(input="stop\n", timeout=20)
+    if rx_error:
+        raise RuntimeError(f"the master's bus failed during the run: {rx_error[0]}")
 
-    slave_out, slave_err = outputs[slave.pid]
-    try:
-        s = json.loads(slave_out.strip().splitlines()[-1])
-    except (IndexError, ValueError):
-        raise RuntimeError(f"slave produced no report; stderr:\n{slave_err}") from None
-    listener_frames = []
-    for child in others:
-        out, _err = outputs[child.pid]
-        listener_frames.append(json.loads(out.strip().splitlines()[-1])["frames"])
+    def report(child: subprocess.Popen[str], what: str) -> dict[str, Any]:
+        out, err = outputs[child.pid]
+        try:
+            parsed: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
+        except (IndexError, ValueError):
+            raise RuntimeError(f"{what} produced no report; its stderr:\n{err}") from None
+        return parsed
+
+    s = report(slave, "the slave")
+    listener_frames = [report(child, "a listener")["frames"] for child in others]
+    canary_report = report(canary, "the canary")
 
     hub_dropped = s["hub_dropped"]
     if not hub_in_slave:
@@ -322,7 +436,7 @@ def measure(duration_s: float = 10.0, period_s: float = 0.002, batched: bool = F
     delivered = slave_received + rx.frames
     send_times_us.sort()
     return {
-        "frames_per_s": delivered / elapsed,
+        "frames_per_s": delivered / (loop_end - start),
         "lost": lost,
         "latency_p50_us": _percentile(both, 50),
         "latency_p99_us": _percentile(both, 99),
@@ -331,7 +445,8 @@ def measure(duration_s: float = 10.0, period_s: float = 0.002, batched: bool = F
         "m2s_latency_p99_us": _percentile(m2s, 99),
         "s2m_latency_p50_us": _percentile(s2m, 50),
         "s2m_latency_p99_us": _percentile(s2m, 99),
-        "cycles": cycles,
+        "over_2ms": sum(1 for v in both if v > 2000.0),
+        "cycles": cycles - warmup_cycles,
         "late_cycles": late,
         "worst_lateness_ms": worst_late_s * 1e3,
         "cycle_send_p99_us": _percentile(send_times_us, 99),
@@ -342,6 +457,10 @@ def measure(duration_s: float = 10.0, period_s: float = 0.002, batched: bool = F
         "frames_sent": sent + s["sent"],
         "elapsed_s": elapsed,
         "cpu_percent": cpu_pct,
+        "fifo": int(bool(s["fifo"]) and master_fifo),
+        "hub_in_slave": hub_in_slave,
+        "canary_late_p99_us": canary_report["late_p99_us"],
+        "canary_late_max_us": canary_report["late_max_us"],
     }
 
 
@@ -349,50 +468,92 @@ def _print(title: str, r: dict[str, Any]) -> None:
     print(f"{title}: {r['frames_per_s']:.0f} frames/s delivered, lost {r['lost']}, "
           f"out of order {r['out_of_order']}, hub drops {r['hub_dropped']}")
     print(f"  one-way latency p50 {r['latency_p50_us']:.0f} us, p99 {r['latency_p99_us']:.0f} us,"
-          f" max {r['latency_max_us']:.0f} us "
+          f" max {r['latency_max_us']:.0f} us, {r['over_2ms']} frames over 2 ms "
           f"(master->slave p50/p99 {r['m2s_latency_p50_us']:.0f}/{r['m2s_latency_p99_us']:.0f},"
           f" slave->master {r['s2m_latency_p50_us']:.0f}/{r['s2m_latency_p99_us']:.0f})")
     print(f"  {r['cycles']} cycles, {r['late_cycles']} late (> half a period), worst "
           f"{r['worst_lateness_ms']:.2f} ms; sending one cycle p99 {r['cycle_send_p99_us']:.0f} us")
-    cpu = ", ".join(f"{k} {v:.0f}%" for k, v in r["cpu_percent"].items())
-    print(f"  CPU (of one core): {cpu}")
+    cpu = ", ".join(f"{k} {v:.0f}%" for k, v in r["cpu_percent"].items()
+                    if not (k == "hub" and r["hub_in_slave"]))
+    print(f"  CPU (of one core): {cpu}; SCHED_FIFO on both sides: {'yes' if r['fifo'] else 'no'}")
+    print(f"  the machine meanwhile: a 1 ms sleep at normal priority woke p99 "
+          f"{r['canary_late_p99_us']:.0f} us, max {r['canary_late_max_us']:.0f} us late")
     if r["listener_frames"]:
         print(f"  passive listeners got {r['listener_frames']} of "
               f"{r['expected_per_listener']} frames each")
 
 
-def run(results: dict[str, Any], duration_s: float = 10.0, batched: bool = False,
+#: Keys written for the HIL set-up's run (``marmsim.KEY``).
+_KEYS = ("frames_per_s", "lost", "latency_p50_us", "latency_p99_us", "m2s_latency_p99_us",
+         "s2m_latency_p99_us", "late_cycles", "out_of_order", "hub_dropped", "fifo",
+         "canary_late_p99_us")
+#: Keys written for the plain python-can program's run (``marmsim.generic_KEY``).
+_GENERIC_KEYS = ("lost", "latency_p50_us", "latency_p99_us")
+
+
+def run(results: dict[str, Any], duration_s: float = 10.0, generic_duration_s: float = 5.0,
         listeners: int = 0) -> None:
-    """Measure the MARM load and store ``marmsim.*`` figures in ``results``."""
-    r = measure(duration_s=duration_s, batched=batched, listeners=listeners)
-    title = "marmsim (1 frame per send)" if not batched else "marmsim (send_batch)"
-    _print(title, r)
-    for key in ("frames_per_s", "lost", "latency_p50_us", "latency_p99_us",
-                "m2s_latency_p99_us", "s2m_latency_p99_us", "late_cycles",
-                "out_of_order", "hub_dropped"):
+    """Measure the MARM load and store ``marmsim.*`` figures in ``results``.
+
+    First the HIL set-up (``marmsim.*``), then a plain python-can program's view
+    (``marmsim.generic_*``: one send per frame, a hub process of its own, normal
+    priority), unless ``generic_duration_s`` is 0.
+    """
+    r = measure(duration_s=duration_s, listeners=listeners)
+    _print("marmsim, the HIL set-up (hub in the emulator process, send_batch, "
+           "the programs' scheduling)", r)
+    for key in _KEYS:
         results[f"marmsim.{key}"] = r[key]
+    if generic_duration_s > 0:
+        g = measure(duration_s=generic_duration_s, batched=False, hub_in_slave=False,
+                    realtime=False)
+        _print("marmsim, a plain python-can program (1 frame per send, hub process, "
+               "normal priority)", g)
+        for key in _GENERIC_KEYS:
+            results[f"marmsim.generic_{key}"] = g[key]
 
 
 def main(argv: list[str] | None = None) -> int:
     """Command line: run the benchmark, or one of its participant roles."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
-    parser.add_argument("--role", choices=("master", "slave", "listener"), default="master")
+    parser.add_argument("--role", choices=("master", "slave", "listener", "canary"),
+                        default="master")
     parser.add_argument("--channel", default="")
     parser.add_argument("--duration", type=float, default=10.0)
-    parser.add_argument("--batched", action="store_true",
-                        help="one send_batch per burst instead of one send per frame")
+    parser.add_argument("--per-frame", action="store_true",
+                        help="one send per frame (a plain python-can program) instead of "
+                        "one send_batch per burst")
+    parser.add_argument("--own-hub", action="store_true",
+                        help="the hub in a process of its own instead of the slave's")
+    parser.add_argument("--normal", action="store_true",
+                        help="normal priority and Python's switch interval on both sides")
+    parser.add_argument("--emulator-load-us", type=float, default=0.0,
+                        help="CPU the slave burns after answering each SYNC (the "
+                        "emulator's own work; ~1200 us before the vectorised drives)")
     parser.add_argument("--listeners", type=int, default=0,
                         help="extra passive participants (like a can.logger)")
-    parser.add_argument("--hub-in-slave", action="store_true",
-                        help="host the hub in the slave process (the emulator set-up)")
+    parser.add_argument("--both", action="store_true",
+                        help="as make bench: the HIL set-up, then a plain program's run")
+    parser.add_argument("--batched", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--realtime", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--host-hub", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.role == "slave":
-        return _slave(args.channel, args.batched, args.host_hub)
+        return _slave(args.channel, args.batched, args.host_hub, args.realtime,
+                      args.emulator_load_us / 1e6)
     if args.role == "listener":
         return _listener(args.channel)
+    if args.role == "canary":
+        return _canary()
     results: dict[str, Any] = {}
-    run(results, duration_s=args.duration, batched=args.batched, listeners=args.listeners)
+    if args.both:
+        run(results, duration_s=args.duration, listeners=args.listeners)
+    else:
+        r = measure(duration_s=args.duration, batched=not args.per_frame,
+                    listeners=args.listeners, hub_in_slave=not args.own_hub,
+                    realtime=not args.normal, emulator_load_s=args.emulator_load_us / 1e6)
+        _print("marmsim", r)
+        results = {f"marmsim.{key}": r[key] for key in _KEYS}
     print(json.dumps(results, indent=2, sort_keys=True))
     return 0
 

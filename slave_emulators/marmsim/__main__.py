@@ -3,18 +3,36 @@
 Prints ``marmsim hub listening on HOST:PORT`` on stdout once ready (``--port 0`` picks a
 free port, the line tells which), runs until Ctrl-C or SIGTERM, then prints the per-peer
 counters and the lifetime totals on stderr.
+
+The relay thread runs under SCHED_FIFO when the OS permits it (else at normal priority):
+measured on a loaded 2-core machine, a relay at normal priority waits behind other
+processes for milliseconds per wake-up (docs/marmsim.md).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import os
 import signal
 import sys
 import threading
 from types import FrameType
 
 from .hub import DEFAULT_PORT, Hub
+
+#: SCHED_FIFO priority of the relay thread (the emulator's hub relays at the same).
+RELAY_PRIORITY = 30
+
+
+def _try_fifo(priority: int) -> bool:
+    """SCHED_FIFO for this thread and the ones it starts, if permitted."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError):
+        return False
+    return True
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,6 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s",
                         stream=sys.stderr)
+    sys.setswitchinterval(0.0002)  # the main thread must not hold the relay back
+    fifo = _try_fifo(RELAY_PRIORITY)  # inherited by the relay thread started below
     try:
         hub = Hub(args.host, args.port, allow_remote=args.allow_remote,
                   max_queue_frames=args.max_queue_frames)
@@ -50,6 +70,10 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
+    if fifo:
+        # The main thread only waits for a signal; it gives FIFO back.
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     print(f"marmsim hub listening on {hub.address}", flush=True)
     try:
         # A timed wait keeps the main thread responsive to signals on every platform.
