@@ -1,9 +1,10 @@
 """The realtime simulator in its own process, as a context manager.
 
 ``SimProcess`` runs ``python -m slave_emulators`` (the emulated MARM on a marmsim bus
-hub) as a child process, waits for its ready line and stops it on exit, leaving no
-process behind. It talks to the emulator only through the process boundary — the bus
-and the fault-injection lines on stdin — so marmctl never imports the emulator here.
+hub, or some of its nodes on a bus given with ``bus``) as a child process, waits for its
+ready line and stops it on exit, leaving no process behind. It talks to the emulator only
+through the process boundary — the bus and the fault-injection lines on stdin — so
+marmctl never imports the emulator here.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import can
 
 from marmctl.errors import MarmError
 
-_READY = re.compile(r"marmsim ready: interface=marmsim channel=(\S+) fd=(\w+)")
+_READY = re.compile(r"(?:marmsim|sim) ready: interface=(\S+) channel=(\S+) fd=(\w+)")
 
 
 class SimulatorError(MarmError):
@@ -46,6 +47,9 @@ class SimProcess:
     :param extra_args: more arguments for it.
     :param fifo_priority: start the child under SCHED_FIFO at this priority when the OS
         allows it (its threads inherit it), silently as is otherwise.
+    :param bus: ``IFACE:CHANNEL`` of a python-can bus to join instead of hosting a hub
+        (``marmsim:127.0.0.1:29536``: another simulator's hub); ``port`` is then unused.
+    :param nodes: emulate only these node ids (partial hardware in the loop).
     """
 
     def __init__(
@@ -57,6 +61,8 @@ class SimProcess:
         module: str = "slave_emulators",
         extra_args: Sequence[str] = (),
         fifo_priority: int | None = None,
+        bus: str | None = None,
+        nodes: Sequence[int] | None = None,
     ) -> None:
         self.config_path = config_path
         self.port = port
@@ -65,7 +71,10 @@ class SimProcess:
         self.module = module
         self.extra_args = tuple(extra_args)
         self.fifo_priority = fifo_priority
+        self.bus = bus
+        self.nodes = None if nodes is None else tuple(nodes)
         self.channel = ""
+        self.interface = "marmsim"
         self._proc: subprocess.Popen[str] | None = None
         self._lines: queue.Queue[str] = queue.Queue()
         self._reader: threading.Thread | None = None
@@ -79,7 +88,10 @@ class SimProcess:
 
         :raises SimulatorError: the process exited or stayed silent.
         """
-        cmd = [sys.executable, "-m", self.module, "--port", str(self.port)]
+        cmd = [sys.executable, "-m", self.module]
+        cmd += ["--port", str(self.port)] if self.bus is None else ["--bus", self.bus]
+        if self.nodes is not None:
+            cmd += ["--nodes", ",".join(str(i) for i in self.nodes)]
         if self.config_path is not None:
             cmd += ["--config", str(self.config_path)]
         if self.state_dir is not None:
@@ -119,7 +131,7 @@ class SimProcess:
                 raise SimulatorError(f"the simulator exited during start-up: {err}")
             match = _READY.search(line)
             if match:
-                self.channel = match.group(1)
+                self.interface, self.channel = match.group(1), match.group(2)
                 return self
 
     def _read_stdout(self) -> None:
@@ -166,12 +178,12 @@ class SimProcess:
     @property
     def bus_kwargs(self) -> dict[str, object]:
         """python-can parameters to join the simulated bus."""
-        return {"interface": "marmsim", "channel": self.channel, "fd": True}
+        return {"interface": self.interface, "channel": self.channel, "fd": True}
 
     @property
     def bus_spec(self) -> str:
         """The ``--bus`` argument of ``marmctl server`` for this simulator."""
-        return f"marmsim:{self.channel}"
+        return f"{self.interface}:{self.channel}"
 
     def inject(self, command: str, timeout_s: float = 5.0) -> str:
         """Send one fault-injection line (``drop_node 12``) and return the reply line.

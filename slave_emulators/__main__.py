@@ -10,6 +10,14 @@ prints ONE line on stdout, once every node has booted::
 Other processes join with ``can.Bus(interface="marmsim", channel="127.0.0.1:N", fd=True)``.
 Ctrl-C or SIGTERM stops the bench and the hub cleanly (exit status 0).
 
+Partial hardware in the loop: ``--nodes 21-27,31-37,40,41`` emulates only those nodes of
+the topology (the others are real drives, or another emulator process's), and
+``--bus IFACE:CHANNEL`` puts them on any python-can bus instead of a hub of their own
+(``marmsim:127.0.0.1:29536`` another emulator's hub, ``socketcan:can0`` beside real
+drives). Then the ready line names that bus::
+
+    sim ready: interface=IFACE channel=CHANNEL fd=True
+
 Faults can be injected from stdin, one command per line (numbers in any Python base);
 each is answered on stdout by ``ok <command>`` or ``error: <why>``::
 
@@ -41,8 +49,11 @@ import threading
 from pathlib import Path
 from types import FrameType
 
+import can
+
 from .bench import RECEIVE_PRIORITY, Bench, try_realtime_priority
 from .marmsim import Hub
+from .topology import parse_node_ids
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "marm.yaml"
 #: GIL switch interval of the bench process (Python's default is 5 ms).
@@ -63,6 +74,15 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--host", default="127.0.0.1", help="hub address (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=0, help="hub TCP port (0: pick one)")
     parser.add_argument("--state-dir", type=Path, default=None, help="stored parameters")
+    parser.add_argument(
+        "--bus", default=None, metavar="IFACE:CHANNEL",
+        help="join this python-can bus instead of hosting a marmsim hub "
+        "(marmsim:127.0.0.1:29536, socketcan:can0, ...)",
+    )
+    parser.add_argument(
+        "--nodes", default=None, metavar="IDS",
+        help="emulate only these node ids, e.g. 11-17 or 21-27,31-37,40,41 (default: all)",
+    )
     parser.add_argument(
         "--period-ms", type=float, default=2.0, help="physics period in ms (default 2)"
     )
@@ -127,18 +147,33 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
-    fifo = try_realtime_priority(RECEIVE_PRIORITY)  # inherited by the hub's thread
     try:
-        hub = Hub(host=args.host, port=args.port)
-        hub.start()
-    except OSError as exc:
-        print(
-            f"error: cannot start the marmsim hub on {args.host}:{args.port}: {exc}",
-            file=sys.stderr,
-        )
+        nodes = None if args.nodes is None else parse_node_ids(args.nodes)
+        interface, channel = _split_bus(args.bus) if args.bus is not None else ("", "")
+        if args.bus is not None and (args.port or args.host != "127.0.0.1"):
+            raise ValueError("--host/--port set up a hub of its own; with --bus there is "
+                             "none (give one or the other)")
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    # Inherited by the hub's relay thread, or by the joined bus's own threads.
+    fifo = try_realtime_priority(RECEIVE_PRIORITY)
+    hub: Hub | None = None
+    bus: can.BusABC
+    try:
+        if args.bus is None:
+            hub = Hub(host=args.host, port=args.port)
+            hub.start()
+            bus = hub.local_bus()
+            interface, channel = "marmsim", hub.address
+        else:
+            bus = can.Bus(interface=interface, channel=channel, fd=True)
+    except (OSError, ValueError, can.CanError) as exc:
+        where = f"the marmsim hub on {args.host}:{args.port}" if args.bus is None \
+            else f"the bus {args.bus}"
+        print(f"error: cannot start {where}: {exc}", file=sys.stderr)
         return 1
-    bus = hub.local_bus()
     try:
         bench = Bench(
             args.config,
@@ -147,26 +182,42 @@ def main(argv: list[str] | None = None) -> int:
             state_dir=args.state_dir,
             period_s=args.period_ms / 1000.0,
             realtime_priority=True,
+            nodes=nodes,
         )
     except (OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         bus.shutdown()
-        hub.stop()
+        if hub is not None:
+            hub.stop()
         return 1
     try:
         bench.start()
         if fifo:
             try_realtime_priority(MAIN_PRIORITY)  # and the stdin thread started below
         gc.freeze()  # the long-lived heap (model, dictionaries) leaves the GC's scans
-        print(f"marmsim ready: interface=marmsim channel={hub.address} fd=True", flush=True)
+        prefix = "marmsim" if hub is not None else "sim"
+        print(f"{prefix} ready: interface={interface} channel={channel} fd=True", flush=True)
         threading.Thread(target=_read_commands, args=(bench, stop), daemon=True).start()
         while not stop.wait(0.5):
             pass
     finally:
         bench.stop()
         bus.shutdown()
-        hub.stop()
+        if hub is not None:
+            hub.stop()
     return 0
+
+
+def _split_bus(spec: str) -> tuple[str, str]:
+    """``IFACE:CHANNEL`` -> (interface, channel); the channel may hold more colons.
+
+    :raises ValueError: no interface or no channel.
+    """
+    interface, sep, channel = spec.partition(":")
+    if not interface or not sep or not channel:
+        raise ValueError(f"--bus {spec!r}: write IFACE:CHANNEL, e.g. "
+                         "marmsim:127.0.0.1:29536 or socketcan:can0")
+    return interface, channel
 
 
 if __name__ == "__main__":

@@ -52,7 +52,7 @@ import os
 import statistics
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -175,6 +175,10 @@ class Bench:
         :data:`TIMER_PRIORITY`). Only for a process of its own (``python -m
         slave_emulators``), whose other threads should be FIFO too (a thread the OS
         preempts while it holds the GIL or ``bench.lock`` stalls the SYNC path).
+    :param nodes: emulate only these node ids (partial hardware in the loop: the others
+        are real, or another bench's). The physics still simulates the whole robot; the
+        joints of the drives not emulated here stay where their engaged brakes hold them.
+    :raises TopologyError: a bad topology, or ``nodes`` names a node it does not have.
     """
 
     def __init__(
@@ -188,17 +192,21 @@ class Bench:
         period_s: float = DEFAULT_PERIOD_S,
         sdo_timeout_s: float = 1.0,
         realtime_priority: bool = False,
+        nodes: Collection[int] | None = None,
     ) -> None:
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', not {mode!r}")
-        self.topology = load_topology(Path(config_path))
+        #: The whole robot (the physics is built from it, every joint simulated).
+        self.robot = load_topology(Path(config_path))
+        #: The nodes this bench emulates: all, or the ``nodes`` selection.
+        self.topology = self.robot if nodes is None else self.robot.subset(nodes)
         self.bus = bus
         self.mode: Mode = mode
         self.period_s = period_s
         self._fifo = realtime_priority and mode == "realtime"
         self.lock = threading.RLock()
         self.physics_lock = threading.RLock()
-        self.physics = physics if physics is not None else build_physics(self.topology)
+        self.physics = physics if physics is not None else build_physics(self.robot)
         self.storage = ParameterStorage(state_dir)
         self.counters = BenchCounters()
         self._send_lock = threading.Lock()

@@ -7,8 +7,8 @@ The marmctl side has its own, fuller loader; the two only share the file.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from collections.abc import Collection, Iterable, Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +61,67 @@ class Topology:
     def joint_ids(self) -> list[int]:
         """Node ids of the drives (= joint ids)."""
         return [n.node_id for n in self.nodes_of("drive")]
+
+    def subset(self, node_ids: Collection[int]) -> Topology:
+        """The same robot with only ``node_ids`` on the bus (partial hardware in the loop:
+        the other nodes are real, or emulated by another process).
+
+        The URDF, the actuator table and the simulation settings stay whole: the physics
+        keeps every joint of the robot, and the joints of the absent drives stay where
+        their engaged brakes hold them.
+
+        :raises TopologyError: ``node_ids`` is empty or names a node the file does not
+            have (the message lists the ones it has).
+        """
+        wanted = {int(i) for i in node_ids}
+        if not wanted:
+            raise TopologyError(f"{self.path}: no nodes selected; the file has "
+                                f"{_format_ids(n.node_id for n in self.nodes)}")
+        known = {n.node_id for n in self.nodes}
+        unknown = wanted - known
+        if unknown:
+            raise TopologyError(
+                f"{self.path}: no node(s) {_format_ids(unknown)} in the topology; it has "
+                f"{_format_ids(known)}")
+        return replace(self, nodes=tuple(n for n in self.nodes if n.node_id in wanted))
+
+
+def _format_ids(ids: Iterable[int]) -> str:
+    """``11-16, 21`` (runs of three or more as ranges)."""
+    values = sorted(set(ids))
+    parts: list[str] = []
+    i = 0
+    while i < len(values):
+        j = i
+        while j + 1 < len(values) and values[j + 1] == values[j] + 1:
+            j += 1
+        parts.append(f"{values[i]}-{values[j]}" if j - i >= 2
+                     else ", ".join(str(v) for v in values[i:j + 1]))
+        i = j + 1
+    return ", ".join(parts) or "none"
+
+
+def parse_node_ids(text: str) -> tuple[int, ...]:
+    """Parse ``11-16,21,40`` (ids and inclusive ranges, comma-separated) into sorted ids.
+
+    :raises ValueError: an item is not an id or a range (the message names it).
+    """
+    out: set[int] = set()
+    for item in (part.strip() for part in text.split(",")):
+        if not item:
+            continue
+        first, sep, last = item.partition("-")
+        try:
+            low = int(first, 0)
+            high = int(last, 0) if sep else low
+        except ValueError:
+            raise ValueError(f"{item!r} is not a node id or a range like 11-16") from None
+        if high < low:
+            raise ValueError(f"range {item!r} runs backwards (write {high}-{low})")
+        out.update(range(low, high + 1))
+    if not out:
+        raise ValueError(f"no node ids in {text!r} (write e.g. 11-16,17)")
+    return tuple(sorted(out))
 
 
 def load_topology(path: Path) -> Topology:
