@@ -47,7 +47,7 @@ import threading
 import time
 from contextlib import ExitStack
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import can
 
@@ -224,14 +224,20 @@ def _canary() -> int:
 # --------------------------------------------------------------------------- master side
 
 
-def _readline(stream: IO[str], timeout: float, what: str) -> str:
-    ready, _, _ = select.select([stream], [], [], timeout)
-    if not ready:
-        raise RuntimeError(f"{what} did not answer within {timeout} s")
-    line = stream.readline()
-    if not line:
-        raise RuntimeError(f"{what} exited early")
-    return line
+def _ready(child: subprocess.Popen[str], what: str, timeout: float = 30.0) -> str:
+    """The child's ready line; a child that dies or stays silent is killed and reported
+    with the end of its stderr."""
+    assert child.stdout is not None
+    ready, _, _ = select.select([child.stdout], [], [], timeout)
+    line = child.stdout.readline() if ready else ""
+    if line:
+        return line
+    if child.poll() is None:
+        child.kill()
+    child.wait(10)
+    err = child.stderr.read() if child.stderr is not None else ""
+    state = "exited early" if ready else f"did not answer within {timeout:.0f} s"
+    raise RuntimeError(f"{what} {state}; its stderr:\n{err.strip()[-2000:] or '(empty)'}")
 
 
 def _normal_priority() -> None:
@@ -309,30 +315,25 @@ def measure(duration_s: float = 10.0, period_s: float = 0.002, batched: bool = T
         canary = _spawn(["-m", "bench.bench_marmsim", "--role", "canary"],
                         stdin=subprocess.PIPE)
         children.append(canary)
-        assert canary.stdout is not None
-        _readline(canary.stdout, 15, "canary")
+        _ready(canary, "the canary")
         if hub_in_slave:
             hub = slave = _spawn(["-m", "bench.bench_marmsim", "--role", "slave",
                                   "--host-hub", *flags])
             children.insert(0, slave)
-            assert slave.stdout is not None
-            channel = _readline(slave.stdout, 15, "slave").split()[1]
+            channel = _ready(slave, "the slave").split()[1]
         else:
             hub = _spawn(["-m", "slave_emulators.marmsim", "--port", "0"])
             children.append(hub)
-            assert hub.stdout is not None
-            channel = _readline(hub.stdout, 15, "hub").rsplit(" ", 1)[1].strip()
+            channel = _ready(hub, "the hub").rsplit(" ", 1)[1].strip()
             slave = _spawn(["-m", "bench.bench_marmsim", "--channel", channel,
                             "--role", "slave", *flags])
             children.insert(0, slave)  # reaped before the hub
-            assert slave.stdout is not None
-            _readline(slave.stdout, 15, "slave")
+            _ready(slave, "the slave")
         others = [_spawn(["-m", "bench.bench_marmsim", "--channel", channel,
                           "--role", "listener"]) for _ in range(listeners)]
         children[1:1] = others
         for child in others:
-            assert child.stdout is not None
-            _readline(child.stdout, 15, "listener")
+            _ready(child, "a listener")
 
         master_fifo = False
         if realtime:
