@@ -134,8 +134,12 @@ def test_one_server_drives_the_robot_of_two_processes(
             assert event.figures["motors_stopped"] == len(IDS)
             wait_until(lambda: client.server_status().state == ServerState.MOTORS_STOPPED,
                        2.0, "MOTORS_STOPPED")
-            assert on_all("brake_status") == dict.fromkeys(IDS, int(BrakeStatus.ENGAGED))
-            assert all(w & 0x6F != 0x27 for w in on_all("Statusword").values())
+            # the recovery: brakes engaged (40 ms simulated, then confirmed), not enabled
+            wait_until(lambda: on_all("brake_status")
+                       == dict.fromkeys(IDS, int(BrakeStatus.ENGAGED)), 2.0,
+                       "every brake engaged")
+            wait_until(lambda: all(w & 0x6F != 0x27 for w in on_all("Statusword").values()),
+                       2.0, "no drive enabled")
             sim.inject("clear_all")
             if node == 12:
                 start()  # the robot again, for the other process's fault
