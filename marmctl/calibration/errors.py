@@ -1,4 +1,5 @@
-"""Errors of the calibration sessions (all :class:`~marmctl.errors.MarmError`: exit code 1).
+"""Errors of the calibration sessions (all :class:`~marmctl.errors.MarmError`: exit code 1,
+but 2 for values refused before anything was written, as every refused value).
 
 ::
 
@@ -6,14 +7,16 @@
     └── CalibrationError        a calibration session cannot go on (bad input, state)
         ├── DcfError            a DCF cannot be read, or does not fit the node
         ├── JournalError        a journal cannot be written, or is not a journal
+        ├── ValuesRefused       DCF values a load refuses (type, EDS limits, NaN): nothing
+        │                       was written (also an SdoValidationError)
         └── VerifyError         a value read back after a write is not the value written
 """
 
 from __future__ import annotations
 
-from marmctl.errors import MarmError
+from marmctl.errors import MarmError, SdoValidationError
 
-__all__ = ["CalibrationError", "DcfError", "JournalError", "VerifyError"]
+__all__ = ["CalibrationError", "DcfError", "JournalError", "ValuesRefused", "VerifyError"]
 
 
 class CalibrationError(MarmError):
@@ -28,6 +31,11 @@ class DcfError(CalibrationError):
 class JournalError(CalibrationError):
     """A calibration journal cannot be created or appended to, or a file is not a
     journal (or is damaged somewhere other than its last line)."""
+
+
+class ValuesRefused(CalibrationError, SdoValidationError):
+    """Values of a DCF that a load refuses before writing anything (data type, EDS
+    limits, NaN/inf); the message lists each with its section."""
 
 
 class VerifyError(CalibrationError):

@@ -45,6 +45,7 @@ import getpass
 import json
 import math
 import os
+import re
 import socket
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -186,15 +187,33 @@ def _record_error(path: Path, line_no: int, text: str) -> JournalError:
     return JournalError(f"{path}: line {line_no}: {text}")
 
 
+_INI_SECTION = re.compile(rb"\[[A-Za-z0-9][A-Za-z0-9_ ]*\]")
+
+
+def _looks_like_dcf(data: bytes) -> bool:
+    """The file opens as an INI file (a DCF or EDS: ``[FileInfo]``, ``; comment``)."""
+    for line in data.lstrip(b"\xef\xbb\xbf").splitlines()[:50]:
+        text = line.strip()
+        if not text:
+            continue
+        return text.startswith(b";") or _INI_SECTION.fullmatch(text) is not None
+    return False
+
+
 def read_journal(path: str | Path) -> Journal:
     """Read a journal; a torn last line (crash during its write) is ignored.
 
-    :raises JournalError: not a calibration journal (wrong format or version), or a
-        line other than the last is not a valid record.
+    :raises JournalError: not a calibration journal (a DCF or EDS given instead, wrong
+        format or version), or a line other than the last is not a valid record.
     :raises OSError: the file cannot be read.
     """
     source = Path(path)
     data = source.read_bytes()
+    if _looks_like_dcf(data):
+        raise JournalError(f"{source}: this is a DCF, not a journal (a journal is the "
+                           "*.jsonl file that `marmctl sdo load` names as it starts: "
+                           "'journal: ...'); to write this file's values use "
+                           f"`marmctl sdo load {source}`")
     journal = Journal(source)
     lines = data.split(b"\n")
     complete = lines[:-1]

@@ -10,7 +10,8 @@ Everything goes through the server's SDO commands (several objects per request):
   costs only itself) and returns the values; :func:`marmctl.calibration.dcf.write_dcf`
   turns them into DCF files.
 * :func:`diff` reads the live value of every entry a DCF has a ``ParameterValue`` for and
-  returns the :class:`Difference` list, each with the action a load would take.
+  returns the :class:`Difference` list, each with the action a load would take (a value
+  the load would refuse says ``refused: why``, :func:`loadable_value`).
 * :func:`load` is two-phase. **Plan** (nothing written): read each DCF with the node's
   EDS types, refuse a file for another device class, check every value against the EDS
   (type, limits, finite), read the live values, keep the writable entries that differ.
@@ -57,7 +58,7 @@ from marmctl.calibration.dcf import (
     read_dcf,
     values_equal,
 )
-from marmctl.calibration.errors import CalibrationError, JournalError, VerifyError
+from marmctl.calibration.errors import CalibrationError, JournalError, ValuesRefused, VerifyError
 from marmctl.calibration.journal import JournalWriter, journal_name, read_journal, utc_now
 from marmctl.client import MarmClient
 from marmctl.config import RobotConfig, load_robot_config
@@ -86,6 +87,7 @@ __all__ = [
     "dump",
     "load",
     "load_action",
+    "loadable_value",
     "rollback",
 ]
 
@@ -291,6 +293,19 @@ def load_action(entry: ObjectEntry, include_volatile: bool = False) -> str | Non
     return None
 
 
+def loadable_value(entry: ObjectEntry, value: Any) -> tuple[Any, str | None]:
+    """A DCF value as :func:`load` would write it: ``(converted, None)``, or
+    ``(None, why)`` when the load would refuse it (data type, EDS limits, NaN/inf)."""
+    try:
+        converted = to_python(entry, value)
+    except SdoValidationError as exc:
+        return None, str(exc)
+    if isinstance(converted, float) and not math.isfinite(converted):
+        return None, (f"{entry.describe()}: {converted!r} cannot be written (the protocol "
+                      "carries no NaN/inf)")
+    return converted, None
+
+
 @dataclass(frozen=True)
 class Difference:
     """One entry whose DCF value differs from the node's live value."""
@@ -303,7 +318,7 @@ class Difference:
     access: str
     file_value: Any
     live_value: Any  #: None when it could not be read (``error``) or is not in the EDS
-    action: str  #: ``load``, or ``skip: why``
+    action: str  #: ``load``, ``skip: why``, or ``refused: why`` (load would refuse the file)
     error: str = ""
 
     @property
@@ -367,6 +382,10 @@ def diff(
         key = (entry.index, entry.sub)
         reason = load_action(entry, include_volatile)
         action = "load" if reason is None else f"skip: {reason}"
+        if reason is None:
+            refusal = loadable_value(entry, parsed.values[key])[1]
+            if refusal is not None:  # load refuses the whole file for it
+                action = f"refused: {refusal}"
         if key in errors:
             out.append(Difference(node, entry.index, entry.sub, entry.name,
                                   entry.data_type.name, entry.access, parsed.values[key],
@@ -476,20 +495,14 @@ def _plan_file(sdo: _Sdo, path: Path, node: int | None,
         if reason is not None:
             skipped[reason] = skipped.get(reason, 0) + 1
             continue
-        value = dcf.values[key]
-        try:
-            converted = to_python(entry, value)
-        except SdoValidationError as exc:
-            problems.append(f"[{dcf.sections[key]}] {exc}")
-            continue
-        if isinstance(converted, float) and not math.isfinite(converted):
-            problems.append(f"[{dcf.sections[key]}] {entry.describe()}: {converted!r} "
-                            "cannot be written (the protocol carries no NaN/inf)")
+        converted, refusal = loadable_value(entry, dcf.values[key])
+        if refusal is not None:
+            problems.append(f"[{dcf.sections[key]}] {refusal}")
             continue
         wanted.append((entry, converted))
     if problems:
-        raise CalibrationError(f"{path.name}: {len(problems)} value(s) refused, nothing "
-                               "was written:\n  " + "\n  ".join(problems))
+        raise ValuesRefused(f"{path.name}: {len(problems)} value(s) refused, nothing "
+                            "was written:\n  " + "\n  ".join(problems))
     report.files.append(LoadedFile(path, dcf.sha256, target, len(dcf.values), skipped))
     live, errors = _read_entries(sdo, target, [e for e, _ in wanted])
     if errors:

@@ -15,6 +15,7 @@ from marmctl.cli.gui import gui
 from marmctl.cli.link import ping, status
 from marmctl.cli.monitor import monitor
 from marmctl.cli.motion import brakes, leds, motors, move
+from marmctl.cli.output_flags import OutputFlagsGroup
 from marmctl.cli.plot import plot
 from marmctl.cli.procedure import procedure
 from marmctl.cli.record import record
@@ -27,6 +28,7 @@ from marmctl.cli.slaves import slaves
 
 
 @click.group(
+    cls=OutputFlagsGroup,
     context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100},
 )
 @click.option("--host", envvar="MARM_HOST", default="127.0.0.1", show_default=True,
@@ -69,9 +71,26 @@ def cli(
 ) -> None:
     """marmctl — drive, test and calibrate the MARM robot (or its simulator).
 
-    Data goes to stdout, progress and errors to stderr. Exit codes: 0 ok, 1 error,
-    2 usage, 3 timeout, 4 NACK (command refused), 5 SDO abort, 6 safety stop,
-    130 interrupted.
+    Data goes to stdout, progress and errors to stderr. The output flags --json, -q,
+    -v and --debug may also follow the subcommand (marmctl status --json).
+
+    \b
+    IDS: ids (11,12), ranges (11-16), arms (arm1..arm3: an arm's nodes),
+         'base' (the nodes outside the arms: IMU, power board), 'all', node
+         names (arm1_joint6), mixed (arm1,21-23); each command keeps the nodes
+         of its class (motor commands: drives). NODE: one id or name.
+
+    \b
+    Exit codes (every command):
+      0    ok
+      1    error (configuration, I/O, internal); sdo diff: the files differ
+      2    usage: a bad command line, or a bad value refused before anything
+           was sent (ids, EDS names and limits, joint limits, NaN)
+      3    timeout: no reply (server absent, node silent, brake not confirmed)
+      4    NACK: the server refused the command (state, control, its checks)
+      5    SDO abort from a device
+      6    safety stop
+      130  interrupted (after the safe stop)
     """
     ctx.obj = CliContext(
         host=host,

@@ -1,11 +1,17 @@
 """Exceptions become exit codes here, and only here (house rule 3).
 
 An expected failure prints one line on stderr — what failed, why, what to do — and no
-traceback unless ``--debug`` was given.
+traceback unless ``--debug`` (or ``MARM_DEBUG=1``) was given.
+
+One table for every command (README "Exit codes", the root ``--help``): a bad value
+refused *before anything was sent* — a bad id, an unknown EDS name, a value outside the
+EDS limits or the joint limits, a NaN — is usage (2), whichever check found it; a value
+the server refuses is that NACK (4).
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import traceback
 
@@ -21,8 +27,19 @@ _EXIT_CODES: tuple[tuple[type[BaseException], ExitCode], ...] = (
     (errors.CommandTimeout, ExitCode.TIMEOUT),
     (errors.NotAliveError, ExitCode.TIMEOUT),
     (errors.CommandRejected, ExitCode.NACK),
+    (errors.SdoValidationError, ExitCode.USAGE),  # refused before sending
+    (errors.MessageError, ExitCode.USAGE),  # a value the wire cannot carry, not sent
     (errors.MarmError, ExitCode.ERROR),
 )
+
+#: What click reads as true in a flag's environment variable (``MARM_DEBUG=1``).
+_TRUE_WORDS = frozenset({"1", "true", "t", "yes", "y", "on"})
+
+
+def debug_requested(argv: list[str], environ: dict[str, str] | None = None) -> bool:
+    """``--debug`` anywhere on the command line, or ``MARM_DEBUG`` set true."""
+    env = os.environ if environ is None else environ
+    return "--debug" in argv or env.get("MARM_DEBUG", "").strip().lower() in _TRUE_WORDS
 
 
 def exit_code_for(exc: BaseException) -> ExitCode:
@@ -35,7 +52,7 @@ def exit_code_for(exc: BaseException) -> ExitCode:
 
 def run_with_exit_codes(group: click.Group, argv: list[str]) -> int:
     """Run the click group; map expected failures to one stderr line and an exit code."""
-    debug = "--debug" in argv
+    debug = debug_requested(argv)
     try:
         # Without standalone mode click returns the code of ctx.exit(n) instead of
         # raising it.

@@ -1,11 +1,20 @@
 """Node-id arguments of the marmctl commands: parsing, validation and shell completion.
 
-``IDS`` names a set of nodes: comma-separated items, each a node id (``11``), an inclusive
-range (``11-16``), an arm (``arm1``: its nodes of the wanted class), ``all`` (every node
-of the wanted class) or a node name from the configuration (``arm1_joint6``); items mix
-freely (``arm1,21-23,36``). ``NODE`` is one node (an id or a name). Both are checked
-against the robot configuration (``--config``): an id that does not exist, or is not of
-the class the command needs (a motor command wants drives), is a
+The one id grammar of every command (documented once for users: the root ``--help`` and
+README.md). ``IDS`` names a set of nodes:
+comma-separated items, each
+
+* a node id (``11``, ``0x10``) or an inclusive range (``11-16``);
+* an arm, ``arm1`` .. ``armN``: the topology's arms are the tens-digit groups of node ids
+  that hold joint drives (``arm1`` = nodes 11-17: six drives and the wrist FT6);
+* ``base``: every node outside the arms (the IMU and the power board, 40 and 41);
+* ``all``: every node;
+* a node name from the configuration (``arm1_joint6``, ``power_board``);
+
+each reduced to the nodes of the class the command needs (a motor command wants drives);
+items mix freely (``arm1,21-23,36``). ``NODE`` is one node (an id or a name). Both are
+checked against the robot configuration (``--config``): an id that does not exist, a
+group without a node of the wanted class, or a node of another class is a
 :class:`click.BadParameter` naming the ids and what exists.
 
 Completion callbacks (click's ``shell_complete``) offer node ids, arms and ``all`` for
@@ -26,16 +35,23 @@ if TYPE_CHECKING:
     from marmctl.config import RobotConfig
 
 __all__ = [
+    "BASE",
     "DRIVE_IDS",
     "IDS",
     "NODE",
     "IdsParamType",
     "NodeParamType",
+    "arms_of",
+    "base_of",
     "complete_object_names",
     "complete_sdo_pairs",
     "format_ids",
     "parse_ids",
 ]
+
+#: The name of the nodes outside the arms (IMU, power board).
+BASE = "base"
+
 
 Kind = Literal["drive", "node"]
 _RANGE_RE = re.compile(r"^(\d+)\s*-\s*(\d+)$")
@@ -69,6 +85,71 @@ def _what(kind: Kind) -> str:
     return "drives" if kind == "drive" else "nodes"
 
 
+def arms_of(config: RobotConfig) -> dict[int, list[int]]:
+    """The topology's arms: ``{arm number: its node ids}`` for every tens-digit group of
+    node ids that holds a joint drive (``{1: (11, .., 17), 2: .., 3: ..}``)."""
+    with_drives = {config.arm_of(i) for i in config.drive_ids}
+    arms: dict[int, list[int]] = {}
+    for n in config.nodes:
+        arm = config.arm_of(n.node_id)
+        if arm in with_drives:
+            arms.setdefault(arm, []).append(n.node_id)
+    return {a: sorted(ids) for a, ids in sorted(arms.items())}
+
+
+def base_of(config: RobotConfig) -> list[int]:
+    """The ``base`` nodes: every node that is in no arm (IMU, power board)."""
+    in_arms = {i for ids in arms_of(config).values() for i in ids}
+    return sorted(n.node_id for n in config.nodes if n.node_id not in in_arms)
+
+
+def _groups(config: RobotConfig, kind: Kind) -> list[tuple[str, list[int]]]:
+    """The group words (``arm1`` .. ``base``) that hold nodes of the wanted class, with
+    those nodes."""
+    wanted = set(_candidates(config, kind))
+    groups = [(f"arm{a}", members) for a, members in arms_of(config).items()]
+    groups.append((BASE, base_of(config)))
+    out = [(word, [i for i in members if i in wanted]) for word, members in groups]
+    return [(word, members) for word, members in out if members]
+
+
+def _groups_hint(config: RobotConfig, kind: Kind) -> str:
+    """``arm1, arm2, arm3, base, all``: the group words that hold nodes of the class."""
+    return ", ".join([*(word for word, _ in _groups(config, kind)), "all"])
+
+
+def _group_members(config: RobotConfig, item: str, kind: Kind) -> list[int] | None:
+    """The nodes of the wanted class in the group ``item`` (``armN``/``base``), ``None``
+    when ``item`` is no group word.
+
+    :raises ValueError: no such arm, or the group has no node of the wanted class.
+    """
+    wanted = set(_candidates(config, kind))
+    arms = arms_of(config)
+    low = item.lower()
+    arm = _ARM_RE.match(item)
+    if arm:
+        number = int(arm.group(1))
+        if number not in arms:
+            base = base_of(config)
+            hint = (f"; the nodes outside the arms ({format_ids(base)}) are "
+                    f"'{BASE}'" if base else "")
+            raise ValueError(f"{item!r} is not an arm; arms are "
+                             + ", ".join(f"arm{a}" for a in arms) + hint)
+        members = arms[number]
+    elif low == BASE:
+        members = base_of(config)
+    else:
+        return None
+    chosen = [i for i in members if i in wanted]
+    if not chosen:
+        classes = sorted({config.node(i).device_class.value for i in members})
+        raise ValueError(f"{item!r} ({format_ids(members)}: {'/'.join(classes) or 'none'})"
+                         f" has no {_what(kind)}; {_what(kind)} are "
+                         f"{format_ids(wanted)} (also {_groups_hint(config, kind)})")
+    return chosen
+
+
 def parse_ids(text: str, config: RobotConfig, kind: Kind = "drive") -> tuple[int, ...]:
     """Parse an ``IDS`` string (see the module docstring) into sorted, unique node ids.
 
@@ -87,7 +168,7 @@ def parse_ids(text: str, config: RobotConfig, kind: Kind = "drive") -> tuple[int
     items = [item.strip() for item in text.split(",")]
     if not any(items):
         raise ValueError(f"no ids given; {_what(kind)} are {format_ids(wanted)} "
-                         "(also armN, all)")
+                         f"(also {_groups_hint(config, kind)})")
     for item in items:
         if not item:
             continue
@@ -95,14 +176,8 @@ def parse_ids(text: str, config: RobotConfig, kind: Kind = "drive") -> tuple[int
         if low == "all":
             out.update(wanted)
             continue
-        arm = _ARM_RE.match(item)
-        if arm:
-            number = int(arm.group(1))
-            members = [i for i in wanted if config.arm_of(i) == number]
-            if not members:
-                arms = sorted({config.arm_of(i) for i in wanted})
-                raise ValueError(f"{item!r} has no {_what(kind)}; arms are "
-                                 + ", ".join(f"arm{a}" for a in arms))
+        members = _group_members(config, item, kind)
+        if members is not None:
             out.update(members)
             continue
         if low in by_name:
@@ -122,7 +197,7 @@ def parse_ids(text: str, config: RobotConfig, kind: Kind = "drive") -> tuple[int
                 if "backwards" in str(exc):
                     raise
                 raise ValueError(f"{item!r} is not a node id, a range (11-16), an arm "
-                                 "(arm1), 'all' or a node name") from None
+                                 f"(arm1), '{BASE}', 'all' or a node name") from None
         for i in ids:
             if i in wanted_set:
                 out.add(i)
@@ -140,7 +215,7 @@ def parse_ids(text: str, config: RobotConfig, kind: Kind = "drive") -> tuple[int
                         f"{'/'.join(classes)}, not a drive")
     if problems:
         raise ValueError("; ".join(problems) + f"; {_what(kind)} are {format_ids(wanted)} "
-                         "(also armN, all)")
+                         f"(also {_groups_hint(config, kind)})")
     return tuple(sorted(out))
 
 
@@ -194,7 +269,7 @@ class IdsParamType(click.ParamType):
 
     def shell_complete(self, ctx: click.Context, param: click.Parameter,
                        incomplete: str) -> list[CompletionItem]:
-        """Complete the last comma-separated item: ids, ``armN``, ``all``."""
+        """Complete the last comma-separated item: ids, ``armN``, ``base``, ``all``."""
         config = _safe_config(ctx)
         if config is None:
             return []
@@ -205,9 +280,8 @@ class IdsParamType(click.ParamType):
         words: list[tuple[str, str]] = []
         if not sep:
             words.append(("all", f"every {self.kind}"))
-        for arm in sorted({config.arm_of(i) for i in ids}):
-            members = [i for i in ids if config.arm_of(i) == arm]
-            words.append((f"arm{arm}", format_ids(members)))
+        words.extend((word, format_ids(members)) for word, members in _groups(config,
+                                                                               self.kind))
         words.extend((str(i), names.get(i, "")) for i in ids)
         low = last.lower()
         return [CompletionItem(prefix + w, help=h) for w, h in words if w.startswith(low)]

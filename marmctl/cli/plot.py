@@ -7,27 +7,15 @@ from pathlib import Path
 import click
 
 from marmctl.cli.context import CliContext
+from marmctl.cli.ids import DRIVE_IDS
 from marmctl.cli.output import dump_json
-
-
-def _joint_list(ctx: click.Context, param: click.Parameter, value: str | None
-                ) -> list[int] | None:
-    if value is None:
-        return None
-    try:
-        ids = [int(v) for v in value.replace(" ", "").split(",") if v]
-    except ValueError:
-        raise click.BadParameter(f"a comma-separated list of joint ids, got {value!r}") \
-            from None
-    if not ids or any(not 1 <= i <= 127 for i in ids):
-        raise click.BadParameter(f"joint ids are 1..127, got {value!r}")
-    return ids
 
 
 @click.command()
 @click.argument("path", type=click.Path(exists=True, dir_okay=False, path_type=Path))
-@click.option("--joints", callback=_joint_list, metavar="ID,ID,...",
-              help="The joints to draw, e.g. 11,12 (default: the first 6 recorded).")
+@click.option("--joints", type=DRIVE_IDS, metavar="IDS",
+              help="The joints to draw, e.g. 11,12 or arm2 (default: the first 6 "
+                   "recorded).")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
               help="The PNG to write (default: PATH with .png).")
 @click.option("--show", is_flag=True,
@@ -36,7 +24,7 @@ def _joint_list(ctx: click.Context, param: click.Parameter, value: str | None
 @click.option("--window", type=click.IntRange(1), default=100, show_default=True,
               help="Rolling-mean window of the period panel.")
 @click.pass_obj
-def plot(obj: CliContext, path: Path, joints: list[int] | None, output: Path | None,
+def plot(obj: CliContext, path: Path, joints: tuple[int, ...] | None, output: Path | None,
          show: bool, window: int) -> None:
     """Plot a recording (.mcap or .csv): position vs reference, torque, temperatures and
     the reference period with its rolling mean and the 2.0-4.44 ms band (the paper's
@@ -52,7 +40,8 @@ def plot(obj: CliContext, path: Path, joints: list[int] | None, output: Path | N
     if show and not interactive_available():
         obj.progress("no display available: writing a PNG instead of opening a window")
         show = False
-    written = plot_recording(recording, joints, output, show=show, window=window)
+    written = plot_recording(recording, list(joints) if joints else None, output,
+                             show=show, window=window)
     if obj.json:
         click.echo(dump_json({"output": None if written is None else str(written),
                               "shown": show, **recording.describe()}))

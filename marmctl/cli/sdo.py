@@ -13,6 +13,7 @@ marm_drive.eds; got '3'``). A device's abort prints its code and CiA text (exit 
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, Any
 
 import click
@@ -155,6 +156,10 @@ def write(obj: CliContext, node: int, pairs: tuple[str, ...]) -> None:
             value, _ = eds.check_write(entry, text)
         except SdoValidationError as exc:
             raise SdoValidationError(f"node {node}: {exc}; nothing was written") from None
+        if isinstance(value, float) and not math.isfinite(value):
+            raise SdoValidationError(f"node {node}: {entry.describe()}: {text!r} is not a "
+                                     "finite number, and the protocol carries no NaN or "
+                                     "infinity; give a number; nothing was written")
         staged.append((entry, value))
     with open_client(obj, describe=False) as client:
         try:

@@ -3,7 +3,8 @@
 The commands are collected in :data:`CALIBRATION_COMMANDS`; the ``sdo`` group adds them.
 Data (DCF text, tables, ``--json``) goes to stdout; progress bars and hints to stderr.
 Expected failures are marmctl errors, mapped to exit codes by :mod:`marmctl.cli.errors`
-(a calibration error is 1, an SDO abort 5, a timeout 3, Ctrl-C 130).
+(a calibration error is 1, values refused before writing 2, an SDO abort 5, a timeout 3,
+Ctrl-C 130; ``diff`` exits 1 when something differs).
 """
 
 from __future__ import annotations
@@ -45,6 +46,9 @@ from marmctl.cli.session import (
 from marmctl.master.od import EdsDictionary
 
 __all__ = ["CALIBRATION_COMMANDS"]
+
+#: The exit status of ``sdo diff`` when something differs (as diff(1)); 0 when nothing.
+_DIFFERS = 1
 
 
 # --- helpers ----------------------------------------------------------------------------
@@ -108,7 +112,8 @@ def dump_command(obj: CliContext, nodes: tuple[int, ...], output: Path | None,
                  force: bool) -> None:
     """Dump nodes into CiA 306 DCF files (the live values).
 
-    NODE is ids, names, ranges, armN or 'all'. Every readable object is read;
+    NODE is ids, names, ranges, arm1..arm3, 'base' (the IMU and power board) or 'all'.
+    Every readable object is read;
     ParameterValue holds the live value of each entry, [DeviceComissioning] the node id,
     name and bit rate. canopen (import_od) and other CANopen tools read the file.
     Files are written atomically (a crash leaves the old file or the new one).
@@ -193,15 +198,18 @@ def _difference_json(d: Difference) -> dict[str, Any]:
               help="Also compare read-only entries (measurements differ all the time).")
 @click.option("--include-volatile", is_flag=True,
               help="Show the actions of a load with --include-volatile.")
-@click.pass_obj
-def diff_command(obj: CliContext, node: int, dcf_file: Path, include_readonly: bool,
+@click.pass_context
+def diff_command(ctx: click.Context, node: int, dcf_file: Path, include_readonly: bool,
                  include_volatile: bool) -> None:
-    """Show what differs between FILE.dcf and NODE.
+    """Show what differs between FILE.dcf and NODE; exit 0 when nothing differs, 1 when
+    something does (as diff(1)).
 
     The live values are read and compared with the file's ParameterValue entries
     (writable ones; --all adds the read-only ones). The action column says what
-    `marmctl sdo load` would do with each entry.
+    `marmctl sdo load` would do with each entry: load, skip (why), or refused (why: a
+    value load would refuse, and with it the whole file).
     """
+    obj: CliContext = ctx.obj
     target = node
     dicts = load_dictionaries(obj)
     parsed = dcf_module.read_dcf(dcf_file, dicts[target], node_id=target)
@@ -214,17 +222,19 @@ def diff_command(obj: CliContext, node: int, dcf_file: Path, include_readonly: b
         click.echo(dump_json({"node": target, "file": str(dcf_file),
                               "sha256": parsed.sha256,
                               "differences": [_difference_json(d) for d in differences]}))
-        return
-    if not differences:
+    elif not differences:
         obj.out.print(f"node {target} matches {dcf_file} ({len(parsed.values)} values)",
                       highlight=False)
-        return
-    table = Table("object", "name", "file", "live", "action",
-                  title=f"node {target} vs {dcf_file}")
-    for d in differences:
-        live = _show(d.live_value, d.data_type) if not d.error else f"error: {d.error}"
-        table.add_row(d.address, d.name, _show(d.file_value, d.data_type), live, d.action)
-    print_table(obj, table)
+    else:
+        table = Table("object", "name", "file", "live", "action",
+                      title=f"node {target} vs {dcf_file}")
+        for d in differences:
+            live = _show(d.live_value, d.data_type) if not d.error else f"error: {d.error}"
+            table.add_row(d.address, d.name, _show(d.file_value, d.data_type), live,
+                          d.action)
+        print_table(obj, table)
+    if differences:
+        ctx.exit(_DIFFERS)
 
 
 # --- load -------------------------------------------------------------------------------
@@ -380,12 +390,21 @@ def rollback_command(obj: CliContext, journal_file: Path, dry_run: bool,
                 table.add_row(str(r.node), r.address, r.name, _show(r.target, r.data_type),
                               _show(r.before, r.data_type), status)
             print_table(obj, table)
-        restored = sum(1 for r in report.restores if r.status == "restored")
         already = sum(1 for r in report.restores if r.status == "already")
-        obj.out.print(f"restored {restored}, already back {already}, failed "
-                      f"{len(report.failed)}"
-                      + (f"; stored node(s) {', '.join(map(str, report.stored))}"
-                         if report.stored else ""), highlight=False)
+        if dry_run:
+            planned = [r for r in report.restores if r.status == "planned"]
+            nodes = sorted({r.node for r in planned})
+            obj.out.print(f"dry run, nothing written: would restore {len(planned)} "
+                          f"value(s)" + (f" on node(s) {', '.join(map(str, nodes))}"
+                                         if nodes else "")
+                          + f", already back {already}, cannot restore "
+                          f"{len(report.failed)}", highlight=False)
+        else:
+            restored = sum(1 for r in report.restores if r.status == "restored")
+            obj.out.print(f"restored {restored}, already back {already}, failed "
+                          f"{len(report.failed)}"
+                          + (f"; stored node(s) {', '.join(map(str, report.stored))}"
+                             if report.stored else ""), highlight=False)
     if not report.ok:
         problems = [f"node {r.node} {r.address}: {r.status} {r.error}".strip()
                     for r in report.failed]

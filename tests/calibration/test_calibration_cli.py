@@ -53,7 +53,7 @@ def test_cli_round_trip(robot: Any, tmp_path: Path, capsys: pytest.CaptureFixtur
 
     set_parameter_value(dcf, "2011sub2", "1.5")
     code, out, err = run(port, capsys, "--json", "sdo", "diff", "11", str(dcf))
-    assert code == ExitCode.OK, err
+    assert code == 1, err  # differs, as diff(1)
     rows = json.loads(out)["differences"]
     # an object a loaded test machine made time out is a row with "error", not a value
     assert all("0x05040000" in d["error"] for d in rows if d["error"]), out
@@ -75,8 +75,9 @@ def test_cli_round_trip(robot: Any, tmp_path: Path, capsys: pytest.CaptureFixtur
     assert journal.parent == journals and "journal:" in err
 
     code, out, err = run(port, capsys, "--json", "sdo", "diff", "11", str(dcf))
-    assert code == ExitCode.OK, err
-    assert [d for d in json.loads(out)["differences"] if not d["error"]] == [], out
+    rows = json.loads(out)["differences"]
+    assert code == (1 if rows else ExitCode.OK), err  # only rows a timeout left unread
+    assert [d for d in rows if not d["error"]] == [], out
 
     code, out, err = run(port, capsys, "--json", "sdo", "rollback", str(journal))
     assert code == ExitCode.OK, err
@@ -124,7 +125,7 @@ def test_cli_errors_have_exit_codes_and_no_traceback(robot: Any, tmp_path: Path,
 
     set_parameter_value(dcf, "2011sub2", "3.0")  # above the EDS HighLimit 2.0
     code, _, err = run(port, capsys, "sdo", "load", str(dcf))
-    assert code == ExitCode.ERROR and "nothing was written" in err
+    assert code == ExitCode.USAGE and "nothing was written" in err  # refused before sending
 
     set_parameter_value(dcf, "2011sub2", "1.0")
     bench.faults.sdo_timeout(11, 0x2011, 3)  # the current value cannot be read

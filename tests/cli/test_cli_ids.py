@@ -51,13 +51,16 @@ def test_parse_node_ids_include_sensors(config: RobotConfig) -> None:
 
 
 @pytest.mark.parametrize(("text", "message"), [
-    ("99", "unknown node id(s) 99; drives are 11-16, 21-26, 31-36 (also armN, all)"),
+    ("99", "unknown node id(s) 99; drives are 11-16, 21-26, 31-36 (also arm1, arm2, arm3, "
+            "all)"),
     ("11,19,98", "unknown node id(s) 19, 98"),
     ("17", "node(s) 17 is ft6, not a drive"),
     ("11-17", "node(s) 17 is ft6, not a drive"),
     ("16-11", "runs backwards (write 11-16)"),
-    ("arm7", "'arm7' has no drives; arms are arm1, arm2, arm3"),
-    ("elbow", "'elbow' is not a node id, a range (11-16), an arm (arm1), 'all' or a node name"),
+    ("arm7", "'arm7' is not an arm; arms are arm1, arm2, arm3; the nodes outside the "
+             "arms (40, 41) are 'base'"),
+    ("elbow", "'elbow' is not a node id, a range (11-16), an arm (arm1), 'base', 'all' "
+              "or a node name"),
     (" , ", "no ids given"),
 ])
 def test_parse_ids_errors_name_the_ids_and_what_exists(config: RobotConfig, text: str,
