@@ -170,3 +170,44 @@ def test_cli_dump_to_stdout_with_click_runner(robot: Any, tmp_path: Path) -> Non
 
     result = runner.invoke(cli, marmctl(port, "sdo", "dump", "all"))
     assert result.exit_code == 2 and "several nodes need -o" in result.output
+
+
+def test_cli_diff_exit_code_refused_action_and_rollback_messages(
+        robot: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """diff: 0 same / 1 differs, `refused` where load would refuse; rollback --dry-run
+    says what it would restore and writes nothing; a DCF given as a journal is named."""
+    server, _ = robot
+    port = server.address[1]
+    dcf = tmp_path / "node_11.dcf"
+    assert run(port, capsys, "sdo", "dump", "11", "-o", str(dcf))[0] == ExitCode.OK
+    code, out, err = run(port, capsys, "--json", "sdo", "diff", "11", str(dcf))
+    rows = json.loads(out)["differences"]
+    # a value a loaded machine made time out is a row with "error" (and exit 1)
+    assert all(d["error"] for d in rows), out
+    assert code == (1 if rows else ExitCode.OK), err
+
+    set_parameter_value(dcf, "2011sub2", "3.0")  # above the EDS HighLimit 2.0
+    code, out, err = run(port, capsys, "--json", "sdo", "diff", "11", str(dcf))
+    assert code == 1, err
+    (row,) = [d for d in json.loads(out)["differences"] if not d["error"]]
+    assert row["object"] == "0x2011:2" and row["action"].startswith("refused: ")
+    assert "0.5..2.0" in row["action"], row
+    code, _, err = run(port, capsys, "sdo", "load", str(dcf))  # as the column said
+    assert code == ExitCode.USAGE and "nothing was written" in err
+
+    code, _, err = run(port, capsys, "sdo", "rollback", str(dcf))
+    assert code == ExitCode.ERROR and "this is a DCF, not a journal" in err, err
+    assert "line 1" not in err
+
+    set_parameter_value(dcf, "2011sub2", "1.25")
+    journals = tmp_path / "journals"
+    code, out, err = run(port, capsys, "--json", "sdo", "load", str(dcf), "--journal-dir",
+                         str(journals))
+    assert code == ExitCode.OK, err
+    journal = json.loads(out)["journal"]
+    code, out, err = run(port, capsys, "sdo", "rollback", journal, "--dry-run")
+    assert code == ExitCode.OK, err
+    assert "would restore 1 value(s) on node(s) 11" in out and "nothing written" in out
+    assert "restored 0" not in out
+    with connected(server) as client:
+        assert read(client, 11, "0x2011:2") == 1.25  # the dry run wrote nothing

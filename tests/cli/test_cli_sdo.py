@@ -110,18 +110,18 @@ def test_unknown_node_is_a_usage_error(port: int) -> None:
 
 def test_unknown_object_names_close_matches(port: int) -> None:
     r = run_cli(port, "sdo", "read", "11", "Statusward")
-    assert r.code == 1
+    assert r.code == 2  # refused before sending: usage
     assert r.err.strip() == ("marmctl: node 11: no object 'Statusward' in marm_drive.eds; "
                              "did you mean 'Statusword'? (list them: marmctl sdo info 11)")
     r = run_cli(port, "sdo", "read", "40", "0x2011:2")
-    assert r.code == 1 and "no object 0x2011:2 in marm_imu.eds" in r.err
+    assert r.code == 2 and "no object 0x2011:2 in marm_imu.eds" in r.err
     r = run_cli(port, "sdo", "read", "11", "calibration")
-    assert r.code == 1 and "is the ARRAY/RECORD 0x2011" in r.err
+    assert r.code == 2 and "is the ARRAY/RECORD 0x2011" in r.err
 
 
 def test_read_only_write_is_refused_before_sending(port: int) -> None:
     r = run_cli(port, "sdo", "write", "11", "Statusword", "0x27")
-    assert r.code == 1
+    assert r.code == 2  # refused before sending: usage
     assert r.err.strip() == ("marmctl: node 11: Statusword (0x6041, UNSIGNED16, ro) is "
                              "read-only per marm_drive.eds; write refused; nothing was "
                              "written")
@@ -129,22 +129,22 @@ def test_read_only_write_is_refused_before_sending(port: int) -> None:
 
 def test_out_of_range_value_quotes_the_eds_range(port: int) -> None:
     r = run_cli(port, "sdo", "write", "11", "calibration.torque_sensor_gain", "3.0")
-    assert r.code == 1
+    assert r.code == 2  # refused before sending: usage
     assert r.err.strip() == ("marmctl: node 11: calibration.torque_sensor_gain (0x2011:2, "
                              "REAL32, rw) must be within 0.5..2.0 per marm_drive.eds; got "
                              "'3.0'; nothing was written")
     r = run_cli(port, "sdo", "write", "11", "user_data.uint8_value", "256")
-    assert r.code == 1 and "must fit UNSIGNED8 (0..255)" in r.err
+    assert r.code == 2 and "must fit UNSIGNED8 (0..255)" in r.err
     r = run_cli(port, "sdo", "write", "11", "user_data.int16_value", "1.5")
-    assert r.code == 1 and "expects an integer" in r.err
+    assert r.code == 2 and "expects an integer" in r.err
     r = run_cli(port, "sdo", "write", "11", "user_data.bool_value", "maybe")
-    assert r.code == 1 and "expects a boolean" in r.err
+    assert r.code == 2 and "expects a boolean" in r.err
 
 
 def test_a_refusal_writes_nothing(port: int) -> None:
     r = run_cli(port, "sdo", "write", "13", "user_data.int32_value", "7",
                 "calibration.torque_sensor_gain", "9")
-    assert r.code == 1
+    assert r.code == 2  # refused before sending: usage
     r = run_cli(port, "--json", "sdo", "read", "13", "user_data.int32_value")
     assert r.json()[0]["value"] == 0
 

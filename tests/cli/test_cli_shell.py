@@ -93,7 +93,7 @@ def test_scripted_shell_keeps_one_session(sim_server: Any, port: int) -> None:
 def test_shell_exit_status_is_the_last_command(port: int) -> None:
     r = run_cli(port, "shell", "--history-file", os.devnull,
                 input="ping -n 1\nsdo write 11 calibration.torque_sensor_gain 7\n")
-    assert r.code == 1
+    assert r.code == 2  # a value refused before sending: usage
     assert "must be within 0.5..2.0 per marm_drive.eds" in r.err
     r = run_cli(port, "shell", "--history-file", os.devnull,
                 input="brakes release 11\n")
