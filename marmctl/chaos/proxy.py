@@ -61,7 +61,8 @@ class ChaosProxy:
     :param seed: seeds both directions (``2 * seed`` up, ``2 * seed + 1`` down).
     :param max_clients: client addresses remembered (least recently active forgotten).
     :raises KeyError: an unknown profile name.
-    :raises OSError: the listen address cannot be bound.
+    :raises OSError: the upstream host cannot be resolved, or the listen address cannot
+        be bound (the message names the address).
     """
 
     def __init__(self, upstream: Address, profile: ChaosProfile | str = "clean", *,
@@ -71,7 +72,12 @@ class ChaosProxy:
         up = profile_named(profile) if isinstance(profile, str) else profile
         down = up if profile_down is None else (
             profile_named(profile_down) if isinstance(profile_down, str) else profile_down)
-        self.upstream = (socket.gethostbyname(upstream[0]), int(upstream[1]))
+        try:
+            self.upstream = (socket.gethostbyname(upstream[0]), int(upstream[1]))
+        except OSError as exc:
+            raise OSError(exc.errno, f"cannot resolve the upstream host {upstream[0]!r} "
+                                     f"(of {upstream[0]}:{upstream[1]}): "
+                                     f"{exc.strerror or exc}") from exc
         self.seed = seed
         self.max_clients = max(1, max_clients)
         self._links: dict[str, ChaosLink[_Out]] = {
@@ -80,7 +86,12 @@ class ChaosProxy:
         self._lock = threading.Lock()
         self._wake_cv = threading.Condition(self._lock)
         self._listen = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._listen.bind(listen)
+        try:
+            self._listen.bind(listen)
+        except OSError as exc:
+            self._listen.close()
+            raise OSError(exc.errno, f"cannot listen on {listen[0]}:{listen[1]}: "
+                                     f"{exc.strerror or exc}") from exc
         self._listen.setblocking(False)
         self._clients: OrderedDict[Address, socket.socket] = OrderedDict()
         self._by_sock: dict[socket.socket, Address] = {}

@@ -166,20 +166,23 @@ def list_cmd(obj: CliContext) -> None:
     from marmctl.procedures.schema import load_procedure
 
     rows: list[dict[str, Any]] = [
-        {"name": n, "source": "built-in", "steps": None, "description": d, "valid": True}
+        {"name": n, "source": "built-in", "steps": None, "description": d, "valid": True,
+         "shadowed_by": None}
         for n, d in BUILTIN.items()]
     robot = robot_config(obj)
     for path in sorted(PROCEDURES_DIR.glob("*.yaml")):
-        # how to run it: the name, unless a built-in has that name (then the path)
-        run_as = path.stem if path.stem not in BUILTIN else _display_path(path)
+        # how to run it: the name, unless a built-in has that name (then the path:
+        # `procedure run NAME` resolves the built-in first)
+        shadowed = path.stem in BUILTIN
+        run_as = _display_path(path) if shadowed else path.stem
+        row: dict[str, Any] = {"name": run_as, "source": _display_path(path),
+                               "shadowed_by": f"built-in {path.stem}" if shadowed else None}
         try:
             proc = load_procedure(path, robot)
-            rows.append({"name": run_as, "source": _display_path(path),
-                         "steps": len(proc.steps), "description": proc.description,
-                         "valid": True})
+            row.update(steps=len(proc.steps), description=proc.description, valid=True)
         except ConfigError as exc:
-            rows.append({"name": run_as, "source": _display_path(path), "steps": None,
-                         "description": f"INVALID: {exc}", "valid": False})
+            row.update(steps=None, description=f"INVALID: {exc}", valid=False)
+        rows.append(row)
 
     def render() -> None:
         table = Table(title="procedures (marmctl procedure run NAME)", title_justify="left")
@@ -189,6 +192,11 @@ def list_cmd(obj: CliContext) -> None:
             table.add_row(r["name"], "-" if r["steps"] is None else str(r["steps"]),
                           r["description"], r["source"])
         print_table(obj, table)
+        for r in rows:
+            if r["shadowed_by"]:
+                stem = Path(r["source"]).stem
+                obj.out.print(f"`procedure run {stem}` runs the {r['shadowed_by']}; "
+                              f"{r['source']} runs by its path", highlight=False)
 
     emit(obj, rows, render)
 

@@ -12,7 +12,9 @@ of the recording):
    status messages as the recorder received them (thin), its rolling mean over
    ``window`` samples (thick, red), the server's own rolling mean of the reference
    inter-arrival time from SERVER_STATUS (``ref_period_mean_s``, black steps) and the
-   allowed band 2.0–4.44 ms (shaded).
+   allowed band 2.0–4.44 ms (shaded). When the server's status says that no reference
+   arrived during the recording (an observer's recording of an idle robot), the panel
+   says "no references" instead of plotting the telemetry's own intervals.
 
 Safety events are vertical lines on every panel. Without ``show`` the figure is drawn with
 matplotlib's Agg canvas (no display, no pyplot state) and written as PNG.
@@ -33,11 +35,15 @@ from marmctl.protocol.messages import PERIOD_MAX_S, PERIOD_MIN_S
 from marmctl.recording import RecordingError
 from marmctl.recording.reader import Recording
 
-__all__ = ["DEFAULT_MAX_JOINTS", "interactive_available", "plot_recording", "rolling_mean"]
+__all__ = ["DEFAULT_MAX_JOINTS", "NO_REFERENCES", "interactive_available", "plot_recording",
+           "references_sent", "rolling_mean"]
 
 #: Without ``joints``, at most this many joints are drawn (the lowest ids).
 DEFAULT_MAX_JOINTS = 6
 _NON_INTERACTIVE = {"agg", "cairo", "pdf", "pgf", "ps", "svg", "template"}
+#: What the reference-period panel says when the server received no reference.
+NO_REFERENCES = ("no references: none were sent during this recording\n(the server's "
+                 "reference count did not change)")
 
 
 def rolling_mean(values: npt.NDArray[np.float64], window: int) -> npt.NDArray[np.float64]:
@@ -123,6 +129,57 @@ def plot_recording(recording: Recording, joints: Sequence[int] | None = None,
     return path
 
 
+def references_sent(recording: Recording) -> bool | None:
+    """Whether the server received references during the recording: from its
+    SERVER_STATUS (``refs_received`` grew, or a reference-period mean was reported);
+    ``None`` when the recording holds no server status to tell."""
+    ss = recording.server_status
+    if len(ss) == 0:
+        return None
+    received = ss.column("refs_received").astype(np.float64)
+    mean_s = ss.column("ref_period_mean_s").astype(np.float64)
+    return bool(received.max() > received.min() or (mean_s > 0).any())
+
+
+def _draw_period(ax: Any, rec: Recording, seconds: Any, window: int) -> None:
+    """The reference-period panel; "no references" when none were sent (the intervals
+    of the telemetry would be the server's status period, not a reference period)."""
+    ms = rec.motor_status
+    lo_ms, hi_ms = PERIOD_MIN_S * 1e3, PERIOD_MAX_S * 1e3
+    ax.axhspan(lo_ms, hi_ms, color="tab:green", alpha=0.12,
+               label=f"allowed {lo_ms:.1f}–{hi_ms:.2f} ms")
+    ax.axhline(lo_ms, color="tab:green", lw=0.6)
+    ax.axhline(hi_ms, color="tab:green", lw=0.6)
+    ax.set_ylabel("period [ms]")
+    ax.set_xlabel("time [s]")
+    ax.set_title("reference period, its rolling mean and the allowed band (paper fig. 7)",
+                 fontsize=9, loc="left")
+    peaks = [hi_ms * 1.3]
+    if references_sent(rec) is False:
+        ax.text(0.5, 0.5, NO_REFERENCES, transform=ax.transAxes, ha="center",
+                va="center", fontsize=10, color="dimgray")
+        ax.set_ylim(0, max(peaks))
+        ax.legend(fontsize=8, loc="upper left")
+        return
+    if len(ms) > 1:
+        x = seconds(ms.log_time_ns[1:])
+        d_ms = np.diff(ms.log_time_ns).astype(np.float64) * 1e-6
+        ax.plot(x, d_ms, color="tab:blue", lw=0.5, alpha=0.7,
+                label="period between motor status messages")
+        ax.plot(x, rolling_mean(d_ms, window), color="tab:red", lw=1.6,
+                label=f"rolling mean ({window})")
+        peaks.append(float(np.percentile(d_ms, 99.5)) * 1.15)
+    ss = rec.server_status
+    if len(ss):
+        mean_s = ss.column("ref_period_mean_s").astype(np.float64)
+        has = mean_s > 0
+        if has.any():
+            ax.step(seconds(ss.log_time_ns[has]), mean_s[has] * 1e3, where="post",
+                    color="black", lw=1.0, label="server: rolling mean of the reference period")
+    ax.set_ylim(0, max(peaks))
+    ax.legend(fontsize=8, loc="upper left")
+
+
 def _draw(fig: Any, rec: Recording, joints: list[int], window: int,
           title: str | None) -> None:
     ms = rec.motor_status
@@ -160,34 +217,7 @@ def _draw(fig: Any, rec: Recording, joints: list[int], window: int,
     ax_temp.set_title("motor (solid) and board (dashed) temperature", fontsize=9, loc="left")
 
     # -- the reference period (figure 7) --
-    lo_ms, hi_ms = PERIOD_MIN_S * 1e3, PERIOD_MAX_S * 1e3
-    ax_per.axhspan(lo_ms, hi_ms, color="tab:green", alpha=0.12,
-                   label=f"allowed {lo_ms:.1f}–{hi_ms:.2f} ms")
-    ax_per.axhline(lo_ms, color="tab:green", lw=0.6)
-    ax_per.axhline(hi_ms, color="tab:green", lw=0.6)
-    peaks = [hi_ms * 1.3]
-    if len(ms) > 1:
-        x = seconds(ms.log_time_ns[1:])
-        d_ms = np.diff(ms.log_time_ns).astype(np.float64) * 1e-6
-        ax_per.plot(x, d_ms, color="tab:blue", lw=0.5, alpha=0.7,
-                    label="period between motor status messages")
-        ax_per.plot(x, rolling_mean(d_ms, window), color="tab:red", lw=1.6,
-                    label=f"rolling mean ({window})")
-        peaks.append(float(np.percentile(d_ms, 99.5)) * 1.15)
-    ss = rec.server_status
-    if len(ss):
-        mean_s = ss.column("ref_period_mean_s").astype(np.float64)
-        has = mean_s > 0
-        if has.any():
-            ax_per.step(seconds(ss.log_time_ns[has]), mean_s[has] * 1e3, where="post",
-                        color="black", lw=1.0,
-                        label="server: rolling mean of the reference period")
-    ax_per.set_ylim(0, max(peaks))
-    ax_per.set_ylabel("period [ms]")
-    ax_per.set_xlabel("time [s]")
-    ax_per.set_title("reference period, its rolling mean and the allowed band (paper fig. 7)",
-                     fontsize=9, loc="left")
-    ax_per.legend(fontsize=8, loc="upper left")
+    _draw_period(ax_per, rec, seconds, window)
 
     ev = rec.safety_events
     for i, body in enumerate(ev.bodies):

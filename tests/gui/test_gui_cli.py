@@ -47,10 +47,15 @@ def test_help_describes_the_pages() -> None:
 
 
 def test_no_server_is_one_clear_line() -> None:
-    code, out, err = run_cli("--port", str(free_udp_port()), "--timeout", "0.05", "gui")
-    assert out == ""
-    assert code == 3, err
-    assert "no reply from the server" in err and "Traceback" not in err
+    """The CLI's one line: the address and the hint (as `ping` says it), both roles."""
+    port = str(free_udp_port())
+    _, _, cli_line = run_cli("--port", port, "--timeout", "0.05", "ping")
+    assert f"127.0.0.1:{port}" in cli_line and "is 'marmctl server' running?" in cli_line
+    for role in ([], ["--observer"]):
+        code, out, err = run_cli("--port", port, "--timeout", "0.05", "gui", *role)
+        assert out == ""
+        assert code == 3, err
+        assert err == cli_line and "Traceback" not in err
 
 
 def test_a_session_from_the_command_line_ends_safely(sim: Any,

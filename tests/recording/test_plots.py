@@ -87,3 +87,47 @@ def test_rolling_mean_is_trailing_and_averages_what_there_is_at_the_start() -> N
         assert r[k] == pytest.approx(v[k - 99:k + 1].mean())
     with pytest.raises(ValueError):
         rolling_mean(v, 0)
+
+
+def _idle_recording(path: Path, duration_s: float = 1.0) -> None:
+    """An observer's recording of an idle robot: telemetry and server status, whose
+    reference count never changes and which reports no reference period."""
+    from marmctl.protocol.messages import ServerStatus, StatusFigures
+    from marmctl.protocol.states import ServerState
+
+    t0_ns = 1_700_000_000_000_000_000
+    with TelemetryRecorder(path, queue_size=100_000) as rec:
+        seq = 1
+        for cycle in range(round(duration_s / synth.PERIOD_S)):
+            t = cycle * synth.PERIOD_S
+            rec.record(None, synth.motor_status(cycle, t), t0_ns + int(t * 1e9), seq=seq)
+            seq += 1
+            if cycle % synth.STATUS_EVERY == 0:
+                figures = StatusFigures(cycle=cycle, uptime_s=t, ref_period_mean_s=0.0,
+                                        ref_window=100, refs_received=7)
+                rec.record(None, ServerStatus.make(ServerState.SLAVES_DESCRIBED, 0,
+                                                   synth.PERIOD_S, 0, figures),
+                           t0_ns + int(t * 1e9), seq=seq)
+                seq += 1
+
+
+def _red_in_period_panel(png: Path) -> int:
+    bottom = pixels(png)[900:, :, :]
+    return int(((bottom[:, :, 0] > 0.7) & (bottom[:, :, 1] < 0.3)
+                & (bottom[:, :, 2] < 0.3)).sum())
+
+
+def test_the_period_panel_says_no_references_when_none_were_sent(example: Path,
+                                                                 tmp_path: Path) -> None:
+    from marmctl.recording.plots import references_sent
+
+    idle = tmp_path / "idle.mcap"
+    _idle_recording(idle)
+    recording = load_recording(idle)
+    assert references_sent(recording) is False
+    assert references_sent(load_recording(example)) is True
+    out = plot_recording(recording, [11], tmp_path / "idle.png")
+    assert out is not None
+    assert _red_in_period_panel(out) == 0  # no rolling mean of telemetry intervals
+    with_refs = plot_recording(load_recording(example), [11], tmp_path / "refs.png")
+    assert with_refs is not None and _red_in_period_panel(with_refs) > 200
