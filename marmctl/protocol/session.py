@@ -1352,8 +1352,11 @@ class ServerSession:
                 self._move(event, out)
         elif status == Status.SAFETY_STOP and data is not None:
             data = None
-        entry.reply = self._reply_bytes(entry.seq, cmd, status, reason, ps.session_id, now,
-                                        data, allowed)
+        # a refused CONNECT/TAKEOVER opened no session: its NACK carries session id 0
+        # (docs/protocol.md section 3), never the id the session would have had
+        opened = status == Status.OK or cmd not in _SESSION_OPENERS
+        entry.reply = self._reply_bytes(entry.seq, cmd, status, reason,
+                                        ps.session_id if opened else 0, now, data, allowed)
         out.insert(0, Datagram(ps.peer, entry.reply))
         if ps is self._ctl and (
                 (self._state == ServerState.IDLE

@@ -627,6 +627,25 @@ def test_period_outside_225_500_hz_is_out_of_range() -> None:
     assert h.handler.count(MessageType.SET_PERIOD) == 1
 
 
+def test_a_refused_connect_carries_session_id_0() -> None:
+    """Section 3: a NACK to a CONNECT (or TAKEOVER) carries session id 0 in its envelope,
+    also when the handler refuses it (the period), so a strict client accepts it."""
+    codec = Codec()
+    for body in (m.Connect(0.001, "fast"), m.Takeover(0.001, "fast")):
+        server = ServerSession(FakeHandler(), session_ids=lambda: 0x1A2B3C4D)
+        out = server.receive(raw_request(codec, body, 7, 0), CLIENT, 1.0)
+        (datagram,) = [d for d in out if isinstance(d, Datagram)]
+        msg = codec.decode(datagram.data)
+        assert isinstance(msg.body, m.Reply) and msg.body.status == Status.OUT_OF_RANGE
+        assert msg.session_id == 0
+        # its retransmission is answered with the same bytes
+        again = server.receive(raw_request(codec, body, 7, 0), CLIENT, 1.1)
+        assert [d.data for d in again if isinstance(d, Datagram)] == [datagram.data]
+    h = Harness()
+    h.ok(h.client_connect())  # an ACK carries the new session's id
+    assert h.client.session_id == h.server.session_id != 0
+
+
 def test_quit_refused_without_the_flag() -> None:
     h = Harness()
     h.ok(h.client_connect())
