@@ -8,7 +8,8 @@ Between ``<!-- BEGIN GENERATED: name -->`` and ``<!-- END GENERATED: name -->`` 
   of ``messages.py`` (the notes are the ``#:`` comments next to the fields);
 * ``enums``    — every enum with its values;
 * ``records``  — the packed record layouts of the cyclic messages;
-* ``examples`` — annotated hex dumps of real datagrams produced by the sessions.
+* ``examples`` — annotated hex dumps of real datagrams produced by the sessions;
+* ``categories`` — the rejection categories (``RejectCategory``) with their causes.
 
 Usage: ``python docs/gen_state_diagrams.py`` rewrites the file; ``--check`` exits 1 when
 it is stale (``tests/protocol/test_states.py`` runs the check).
@@ -30,6 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
+from marmctl.protocol import auth  # noqa: E402
 from marmctl.protocol import codec as c  # noqa: E402
 from marmctl.protocol import messages as m  # noqa: E402
 from marmctl.protocol import session as s  # noqa: E402
@@ -221,6 +223,15 @@ def render_enums() -> str:
     return "\n".join(out).rstrip() + "\n"
 
 
+def render_categories() -> str:
+    notes = _comments(c.RejectCategory)
+    out = ["| category | counted by | cause |", "|---|---|---|"]
+    for member in c.RejectCategory:
+        by = "decoder" if member in c.DECODE_CATEGORIES else "session"
+        out.append(f"| `{member.value}` | {by} | {notes.get(member.name, '')} |")
+    return "\n".join(out) + "\n"
+
+
 def render_records() -> str:
     notes = _dtype_comments()
     out = []
@@ -250,7 +261,10 @@ class _Dump:
     def __init__(self, data: bytes) -> None:
         self.data = data
         self.lines: list[str] = []
-        self.msg_type = c.Codec().decode(data).msg_type
+        signed = data[-18:-16] == b"\xc4\x10"  # the signed example's 16-byte tag
+        reader = c.Codec(auth.HmacAuthenticator(EXAMPLE_KEY, replay_protection=False)
+                         if signed else None)
+        self.msg_type = reader.decode(data).msg_type
 
     def line(self, start: int, end: int, text: str) -> None:
         raw = self.data[start:end]
@@ -295,6 +309,9 @@ class _Dump:
             self.line(pos, pos + 2, f"{path}: bin 8 of {n} bytes")
             if n and path.endswith("records"):
                 self.records(pos + 2, n, path)
+            if n and path.endswith("auth_tag"):
+                self.line(pos + 2, pos + 2 + n, f"    the tag: HMAC-SHA256(key, bytes "
+                                                f"0000..{pos - 1:04x})[:{n}]")
             return pos + 2 + n
         if b in (0xCA, 0xCB):
             size, fmt = (4, ">f") if b == 0xCA else (8, ">d")
@@ -364,7 +381,44 @@ class _ExampleHandler:
         return None
 
 
-def _examples() -> list[tuple[str, str, bytes]]:
+#: The key of the signed example: 32 bytes 00 01 .. 1f (a key file would hold its hex).
+EXAMPLE_KEY = bytes(range(32))
+
+
+def _signed_example() -> tuple[bytes, str]:
+    """A PING signed with :data:`EXAMPLE_KEY` by the project's codec, and the text that
+    says which bytes the tag covers and how it is computed."""
+    import hashlib
+    import hmac
+
+    signer = c.Codec(authenticator=auth.HmacAuthenticator(EXAMPLE_KEY))
+    data = signer.encode(m.Ping(), seq=4, session_id=0x1A2B3C4D, timestamp_s=13.0)
+    covered = data[:-18]  # everything before the tag's `c4 10` header
+    digest = hmac.new(EXAMPLE_KEY, covered, hashlib.sha256).digest()
+    assert data[-18:-16] == b"\xc4\x10" and data[-16:] == digest[:16]
+
+    def hexed(raw: bytes) -> str:
+        return " ".join(f"{b:02x}" for b in raw)
+
+    text = "\n".join([
+        f"The tag covers bytes 0x0000-0x{len(covered) - 1:04x}, the {len(covered)} bytes "
+        "before the tag's own header `c4 10`: the array header and elements 0-5 exactly as "
+        "sent. Key (a key file holding it would contain its 64 hex digits):",
+        "",
+        "```", hexed(EXAMPLE_KEY), "```", "",
+        "HMAC-SHA256(key, those bytes), all 32 bytes; the tag is the first 16:",
+        "",
+        "```", hexed(digest), "```", "",
+        "In Python, without this project: `hmac.new(key, datagram[:-18], "
+        "hashlib.sha256).digest()[:16] == datagram[-16:]` (the tag is always the last 18 "
+        "bytes of a signed datagram: `c4 10` and 16 tag bytes). A receiver checks the tag "
+        "before it looks at anything else; the reply is signed the same way with the same "
+        "key.",
+    ])
+    return data, text
+
+
+def _examples() -> list[tuple[str, str, bytes, str]]:
     client = s.ClientSession(client_name="demo", client_version="1.0")
     server = s.ServerSession(_ExampleHandler(), server_version="example 1.0",
                              session_ids=lambda: 0x1A2B3C4D)
@@ -407,36 +461,50 @@ def _examples() -> list[tuple[str, str, bytes]]:
     late_take = late.takeover(0.004, 40.0)
     (refusal,) = [d for d in server2.receive(late_take.data, ("192.168.1.30", 50002), 601.0)
                   if isinstance(d, s.Datagram)]
+    # a CONNECT refused for its period: no session was opened, the NACK carries id 0
+    fast = s.ClientSession(client_name="fast").connect(0.001, 50.0)
+    server3 = s.ServerSession(_ExampleHandler(), server_version="example 1.0",
+                              session_ids=lambda: 0x1A2B3C4D)
+    (connect_nack,) = [d for d in server3.receive(fast.data, ("192.168.1.40", 50003), 700.0)
+                       if isinstance(d, s.Datagram)]
+    signed, signed_text = _signed_example()
     return [
         ("CONNECT request (client → server)",
          "`ClientSession.connect(0.004, now=12.5)`: period 4 ms, session id 0 (none yet).",
-         connect.data),
+         connect.data, ""),
         ("ACK of the CONNECT (server → client)",
-         "`ServerSession.receive(...)` with a fixed session id 0x1A2B3C4D.", ack.data),
+         "`ServerSession.receive(...)` with a fixed session id 0x1A2B3C4D.", ack.data, ""),
         ("NACK: START_MOTORS in CONNECTED (server → client)",
          "`WRONG_STATE`, naming the current state and where the command is allowed.",
-         nack.data),
+         nack.data, ""),
         ("SET_MOTOR_REFS with two motors (client → server)",
-         "Streamed, not acknowledged; `records` is 2 × 44 bytes.", refs_bytes),
+         "Streamed, not acknowledged; `records` is 2 × 44 bytes.", refs_bytes, ""),
         ("MOTOR_STATUS with one motor (server → client)", "`records` is 1 × 56 bytes.",
-         status_bytes),
+         status_bytes, ""),
         ("TAKEOVER request (client → server)",
          "`ClientSession.takeover(0.002, now=30.0)` from a second client, \"gui\", while "
-         "\"demo\" controls the robot with its motors off; session id 0.", take.data),
+         "\"demo\" controls the robot with its motors off; session id 0.", take.data, ""),
         ("SAFETY_EVENT CONTROL_TAKEN_OVER to the previous controller (server → client)",
-         "Sent in the previous controller's session just before it ends.", notice.data),
+         "Sent in the previous controller's session just before it ends.", notice.data, ""),
         ("ACK of the TAKEOVER (server → client)",
          "The new session id 0x5E6F7081; the server state is kept (CONNECTED here).",
-         take_ack.data),
+         take_ack.data, ""),
         ("NACK: TAKEOVER while the motors are started (server → client)",
          "`WRONG_STATE` with the states where a TAKEOVER is granted; nothing changes.",
-         refusal.data),
+         refusal.data, ""),
+        ("NACK: CONNECT with a period out of range (server → client)",
+         "`OUT_OF_RANGE` for a 1 ms period; no session was opened, so the envelope's "
+         "session id is 0 (as every NACK to a CONNECT or TAKEOVER).", connect_nack.data, ""),
+        ("A signed PING (client → server)",
+         "`Codec(authenticator=HmacAuthenticator(key)).encode(Ping(), seq=4, "
+         "session_id=0x1A2B3C4D, timestamp_s=13.0)` with the example key below; the tag "
+         "is `bin 8` of 16 bytes.", signed, signed_text),
     ]
 
 
 def render_examples() -> str:
     out = []
-    for title, note, data in _examples():
+    for title, note, data, after in _examples():
         dump = _Dump(data)
         end = dump.value(0, "")
         assert end == len(data)
@@ -445,6 +513,8 @@ def render_examples() -> str:
         out += [f"#### {title}", "", f"{note} {len(data)} bytes:", "", "```", *hexlines,
                 "```", "", "```",
                 "off   bytes                            meaning", *dump.lines, "```", ""]
+        if after:
+            out += [after, ""]
     return "\n".join(out).rstrip() + "\n"
 
 
@@ -452,7 +522,7 @@ def render(text: str) -> str:
     """``text`` with every generated section brought up to date."""
     renderers = {"states": states.render_markdown, "bodies": render_bodies,
                  "enums": render_enums, "records": render_records,
-                 "examples": render_examples}
+                 "examples": render_examples, "categories": render_categories}
     seen = set()
 
     def sub(mm: re.Match[str]) -> str:

@@ -65,13 +65,16 @@ class RejectCategory(StrEnum):
     BAD_ENVELOPE = "bad_envelope"  #: not the 7-element envelope, bad seq/sid/tag
     BAD_VERSION = "bad_version"  #: another protocol version
     UNKNOWN_TYPE = "unknown_type"  #: no such message type
-    BAD_AUTH = "bad_auth"  #: the authentication tag does not verify (wrongly signed)
+    #: the authentication tag does not verify (wrongly signed); dropped, never answered
+    BAD_AUTH = "bad_auth"
     BAD_TAG = "bad_auth"  #: alias of BAD_AUTH
-    UNSIGNED = "unsigned"  #: no tag where a key is required
-    REPLAYED = "replayed"  #: correctly signed, but seen before or too old (replay window)
-    MISSING_FIELD = "missing_field"
-    EXTRA_FIELD = "extra_field"
-    WRONG_TYPE = "wrong_type"
+    UNSIGNED = "unsigned"  #: no tag where a key is required; dropped, never answered
+    #: correctly signed, but seen before or too old (the replay window of docs/security.md);
+    #: dropped, never answered
+    REPLAYED = "replayed"
+    MISSING_FIELD = "missing_field"  #: a body key the message must have is missing
+    EXTRA_FIELD = "extra_field"  #: a body key the message does not have
+    WRONG_TYPE = "wrong_type"  #: a value of the wrong msgpack type
     BAD_VALUE = "bad_value"  #: out of range, NaN/inf, unknown enum value, bad records
     MALFORMED = "malformed"  #: anything else the decoder could not digest
     # counted by the sessions (the bytes decoded, the message does not fit):

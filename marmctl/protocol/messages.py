@@ -435,10 +435,10 @@ MOTOR_REF_DTYPE: np.dtype[np.void] = np.dtype([
     ("motor_id", "<u2"),  # joint id = node id, 1..127, once per message
     ("control_mode", "u1"),  # ControlMode
     ("aux_op", "u1"),  # AuxOp, executed once per message that carries it
-    ("position_ref_rad", "<f4"),  # link side; finite
-    ("velocity_ref_rad_s", "<f4"),  # finite
-    ("torque_ref_Nm", "<f4"),  # feed-forward (impedance) or demand (torque); A in CURRENT
-    ("gains", "<f4", (5,)),  # as in MotorStart; finite
+    ("position_ref_rad", "<f4"),  # link side, the frame of MOTOR_STATUS positions; finite
+    ("velocity_ref_rad_s", "<f4"),  # demand (VELOCITY), else the damping target; finite
+    ("torque_ref_Nm", "<f4"),  # added feed-forward, or demand (TORQUE); A in CURRENT
+    ("gains", "<f4", (5,)),  # as in MotorStart, applied with every reference; finite
     ("aux_value", "<f4"),  # operand of aux_op (unused by ops 1-4: 0); finite
     ("aux_index", "<u2"),  # operand of aux_op (unused by ops 1-4: 0)
     ("reserved", "<u2"),  # senders write 0, receivers ignore it
@@ -738,7 +738,7 @@ class Connect:
     """
 
     MSG_TYPE: ClassVar[MessageType] = MessageType.CONNECT
-    period_s: Annotated[float, FloatS(lo=0.0, hi=1.0)]  #: s; must be 0.002..0.00444
+    period_s: Annotated[float, FloatS(lo=0.0, hi=1.0)]  #: s; must be 1/500..1/225
     client_name: Name = "marmctl"  #: for logs and the BUSY reason others get
     client_version: Name = ""  #: free text
     role: Role = Role.CONTROLLER  #: CONTROLLER, or OBSERVER (streams only)
@@ -794,7 +794,7 @@ class SetPeriod:
     """Change the client period (2.0-4.44 ms; otherwise NACK OUT_OF_RANGE)."""
 
     MSG_TYPE: ClassVar[MessageType] = MessageType.SET_PERIOD
-    period_s: Annotated[float, FloatS(lo=0.0, hi=1.0)]  #: s; must be 0.002..0.00444
+    period_s: Annotated[float, FloatS(lo=0.0, hi=1.0)]  #: s; must be 1/500..1/225
 
 
 @dataclass(frozen=True)
@@ -952,7 +952,7 @@ class ConnectReply:
     role: Role  #: the role granted
     period_s: Seconds  #: the period now in force
     period_min_s: Seconds  #: the allowed range (0.002)
-    period_max_s: Seconds  #: ... (0.00444)
+    period_max_s: Seconds  #: ... (1/225 = 0.0044444...)
     status_period_s: Seconds  #: how often SERVER_STATUS is sent
 
 
@@ -1005,7 +1005,8 @@ class SlavesDescription:
     """Data of the ACK of GET_SLAVES_DESCRIPTION."""
 
     slaves: Annotated[tuple[SlaveInfo, ...], SeqS(SlaveInfo, 128)]  #: in bus order
-    #: the record layouts (as documented)
+    #: the record layouts of section 10: MOTOR_REF (msg_type SET_MOTOR_REFS) and the
+    #: four telemetry records
     streams: Annotated[tuple[StreamLayout, ...], SeqS(StreamLayout, 16)]
 
 
@@ -1096,7 +1097,7 @@ class ServerStatus:
     uptime_s: Seconds  #: since the server started
     ref_period_mean_s: Seconds  #: rolling mean of the reference inter-arrival time; 0 = no data
     ref_window: U32  #: rolling-mean window (samples)
-    refs_received: U64  #: reference messages applied
+    refs_received: U64  #: reference messages received: applied plus refs_rejected
     refs_rejected: U64  #: reference messages dropped (state, schema, limits)
     rate_violations: U64  #: rolling mean left 2.0-4.44 ms
     comm_breaks: U64  #: comm-break recoveries
