@@ -6,7 +6,8 @@ traceback unless ``--debug`` (or ``MARM_DEBUG=1``) was given.
 One table for every command (README "Exit codes", the root ``--help``): a bad value
 refused *before anything was sent* — a bad id, an unknown EDS name, a value outside the
 EDS limits or the joint limits, a NaN — is usage (2), whichever check found it; a value
-the server refuses is that NACK (4).
+the server refuses is that NACK (4), and so is a command the session's state does not
+allow (refused before sending as the server would: ``WrongState``).
 """
 
 from __future__ import annotations
