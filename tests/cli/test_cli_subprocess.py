@@ -100,7 +100,7 @@ def test_motor_commands_and_move(port: int) -> None:
     (["sdo", "read", "99", "Statusword"], 2,
      "Error: Invalid value for 'NODE': unknown node 99; nodes are 11-17, 21-27, 31-37, "
      "40, 41"),
-    (["sdo", "write", "11", "calibration.torque_sensor_gain", "0.1"], 1,
+    (["sdo", "write", "11", "calibration.torque_sensor_gain", "0.1"], 2,  # refused first
      "marmctl: node 11: calibration.torque_sensor_gain (0x2011:2, REAL32, rw) must be "
      "within 0.5..2.0 per marm_drive.eds; got '0.1'; nothing was written"),
     (["sdo", "write", "11", "Modes of operation", "6"], 5,
