@@ -219,6 +219,16 @@ def parse_ids(text: str, config: RobotConfig, kind: Kind = "drive") -> tuple[int
     return tuple(sorted(out))
 
 
+def _several(config: RobotConfig, text: str) -> list[int] | None:
+    """The nodes of a group word (``armN``, ``base``, ``all``, a list or a range) given
+    where one node is wanted; ``None`` when ``text`` is not one."""
+    try:
+        ids = parse_ids(text, config, "node")
+    except ValueError:
+        return None
+    return list(ids) if len(ids) > 1 else None
+
+
 def _config_for(ctx: click.Context | None) -> RobotConfig:
     """The robot configuration of a command's context (``--config`` of the root)."""
     from marmctl.cli.context import CliContext
@@ -308,6 +318,10 @@ class NodeParamType(click.ParamType):
         by_name = {n.name.lower(): n.node_id for n in config.nodes}
         if text.lower() in by_name:
             return by_name[text.lower()]
+        group = _several(config, text)
+        if group is not None:
+            self.fail(f"{text!r} names several nodes ({format_ids(group)}); give one NODE: "
+                      "an id or a name", param, ctx)
         try:
             node = int(text, 0)
         except ValueError:

@@ -73,6 +73,18 @@ def test_one_message_for_a_group_that_does_not_fit(text: str, kind: str,
     assert message in str(info.value)
 
 
+@pytest.mark.parametrize(("text", "nodes"), [("base", "40, 41"), ("arm1", "11-17"),
+                                           ("11-12", "11, 12")])
+def test_a_group_where_one_node_is_wanted_says_so(text: str, nodes: str) -> None:
+    from marmctl.cli.ids import NODE
+
+    ctx = click.Context(cli, obj=CliContext(config_path=CONFIG))
+    with pytest.raises(click.BadParameter) as info:
+        NODE.convert(text, None, ctx)
+    assert f"{text!r} names several nodes ({nodes}); give one NODE" in str(info.value)
+    assert NODE.convert("power_board", None, ctx) == 41
+
+
 def _complete(args: list[str], incomplete: str) -> list[str]:
     comp = ShellComplete(cli, {"obj": CliContext(config_path=CONFIG)}, "marmctl",
                          "_MARMCTL_COMPLETE")
