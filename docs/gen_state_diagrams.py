@@ -31,11 +31,11 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from marmctl.protocol import auth  # noqa: E402
 from marmctl.protocol import codec as c  # noqa: E402
 from marmctl.protocol import messages as m  # noqa: E402
 from marmctl.protocol import session as s  # noqa: E402
 from marmctl.protocol import states  # noqa: E402
+from marmctl.protocol.auth import HmacAuthenticator  # noqa: E402
 
 DOC = ROOT / "docs" / "protocol.md"
 _MARK = re.compile(r"(<!-- BEGIN GENERATED: (\w+) -->\n)(.*?)(<!-- END GENERATED: \2 -->)",
@@ -262,7 +262,7 @@ class _Dump:
         self.data = data
         self.lines: list[str] = []
         signed = data[-18:-16] == b"\xc4\x10"  # the signed example's 16-byte tag
-        reader = c.Codec(auth.HmacAuthenticator(EXAMPLE_KEY, replay_protection=False)
+        reader = c.Codec(HmacAuthenticator(EXAMPLE_KEY, replay_protection=False)
                          if signed else None)
         self.msg_type = reader.decode(data).msg_type
 
@@ -391,7 +391,7 @@ def _signed_example() -> tuple[bytes, str]:
     import hashlib
     import hmac
 
-    signer = c.Codec(authenticator=auth.HmacAuthenticator(EXAMPLE_KEY))
+    signer = c.Codec(authenticator=HmacAuthenticator(EXAMPLE_KEY))
     data = signer.encode(m.Ping(), seq=4, session_id=0x1A2B3C4D, timestamp_s=13.0)
     covered = data[:-18]  # everything before the tag's `c4 10` header
     digest = hmac.new(EXAMPLE_KEY, covered, hashlib.sha256).digest()
