@@ -6,6 +6,8 @@ exit codes in one place::
 
     MarmError                  base of everything marmctl raises on purpose
     ├── ConfigError            a configuration file is missing, malformed or inconsistent
+    ├── MotionRefused          a target, velocity profile or gains past a limit (URDF,
+    │                          EDS 0x2002), refused before anything was sent (.problems)
     ├── MasterError            the CANopen master (marmctl.master)
     │   ├── SdoError           an SDO transfer failed
     │   │   ├── SdoValidationError   refused before sending (EDS access, type, limits, name)
@@ -46,6 +48,7 @@ __all__ = [
     "MarmError",
     "MasterError",
     "MessageError",
+    "MotionRefused",
     "NodeLostError",
     "NotAliveError",
     "PdoError",
@@ -70,6 +73,21 @@ class ConfigError(MarmError):
 
     The message names the file, the key and the line (``marm.yaml:12: nodes[3].id: ...``).
     """
+
+
+class MotionRefused(MarmError):
+    """A motion command past a limit, refused before anything was sent
+    (:mod:`marmctl.motion_limits`): every problem is listed.
+
+    :ivar what: the command or step (``move``, ``start_motors``, ``move_to``).
+    :ivar problems: one text per problem (joint, value, limit and where it comes from).
+    """
+
+    def __init__(self, what: str, problems: Sequence[str],
+                 consequence: str = "nothing was sent") -> None:
+        self.what = what
+        self.problems = tuple(problems)
+        super().__init__(f"{what}: " + "; ".join(self.problems) + f"; {consequence}")
 
 
 def _name(value: object) -> str:

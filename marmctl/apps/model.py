@@ -5,8 +5,8 @@ armature (it feeds ``rnea`` too). A controller must not share it: this module bu
 separate pinocchio model from the URDF only -- no armature, no friction -- and orders
 its joints by drive id: URDF joint ``arm{a}_joint{j}`` is the drive with id ``10*a + j``.
 
-:func:`read_joint_limits` reads the position/velocity/effort limits straight from the
-URDF's XML (no pinocchio), for validating configuration files before anything moves;
+:func:`read_joint_limits` (from :mod:`marmctl.motion_limits`, re-exported) reads the
+position/velocity/effort limits straight from the URDF's XML (no pinocchio);
 :class:`RobotModel` gives the gravity torques at measured joint positions
 (``computeGeneralizedGravity``) and the same limits as pinocchio parsed them.
 ``mass_scale`` scales every link's mass and inertia, to test a controller against a
@@ -16,10 +16,7 @@ wrong model (5 % too light makes the arm fall under gravity compensation).
 from __future__ import annotations
 
 import math
-import re
-import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +25,7 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from marmctl.errors import ConfigError
+from marmctl.motion_limits import JointLimits, joint_id_of, read_joint_limits
 
 __all__ = [
     "JointLimits",
@@ -37,86 +35,6 @@ __all__ = [
 ]
 
 FloatArray = npt.NDArray[np.float64]
-
-_JOINT_NAME = re.compile(r"^arm(\d+)_joint(\d)$")
-
-
-def joint_id_of(name: str) -> int | None:
-    """The drive id of a URDF joint name: ``arm{a}_joint{j}`` -> ``10*a + j``.
-
-    :returns: ``None`` for a name that does not follow the pattern (fixed joints such
-        as ``arm1_ft_joint`` or ``imu_joint``) or has joint index 0.
-    """
-    match = _JOINT_NAME.match(name)
-    if match is None or match.group(2) == "0":
-        return None
-    return 10 * int(match.group(1)) + int(match.group(2))
-
-
-@dataclass(frozen=True)
-class JointLimits:
-    """The limits of one joint as the URDF states them."""
-
-    joint_id: int
-    name: str
-    lower_rad: float
-    upper_rad: float
-    velocity_rad_s: float
-    effort_Nm: float
-
-    def contains(self, position_rad: float) -> bool:
-        """Whether a position lies within ``[lower_rad, upper_rad]`` (bounds included)."""
-        return self.lower_rad <= position_rad <= self.upper_rad
-
-
-def read_joint_limits(urdf_path: Path | str) -> dict[int, JointLimits]:
-    """The limits of every ``arm{a}_joint{j}`` joint of a URDF, by drive id.
-
-    Only ``revolute`` and ``prismatic`` joints with a ``<limit>`` count; other joints
-    (fixed, or not named ``arm{a}_joint{j}``) are skipped.
-
-    :raises ConfigError: the file cannot be read or parsed, a named joint is
-        ``continuous`` or lacks a complete ``<limit>``, two joints map to one id, or a
-        lower limit exceeds its upper limit.
-    """
-    path = Path(urdf_path)
-    try:
-        root = ET.parse(path).getroot()
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from exc
-    except ET.ParseError as exc:
-        raise ConfigError(f"{path}: invalid URDF XML: {exc}") from exc
-    limits: dict[int, JointLimits] = {}
-    for joint in root.iter("joint"):
-        name = joint.get("name", "")
-        joint_id = joint_id_of(name)
-        kind = joint.get("type", "")
-        if joint_id is None or kind == "fixed":
-            continue
-        if kind not in ("revolute", "prismatic"):
-            raise ConfigError(f"{path}: joint {name!r}: type {kind!r} has no position "
-                              "limits (use 'revolute')")
-        limit = joint.find("limit")
-        if limit is None:
-            raise ConfigError(f"{path}: joint {name!r} has no <limit>")
-        try:
-            values = {k: float(limit.get(k, "nan"))
-                      for k in ("lower", "upper", "velocity", "effort")}
-        except ValueError as exc:
-            raise ConfigError(f"{path}: joint {name!r}: bad <limit>: {exc}") from None
-        if not all(math.isfinite(v) for v in values.values()):
-            raise ConfigError(f"{path}: joint {name!r}: <limit> needs finite lower, upper, "
-                              "velocity and effort")
-        if values["lower"] > values["upper"]:
-            raise ConfigError(f"{path}: joint {name!r}: lower limit {values['lower']} > "
-                              f"upper limit {values['upper']}")
-        if joint_id in limits:
-            raise ConfigError(f"{path}: joints {limits[joint_id].name!r} and {name!r} "
-                              f"both map to id {joint_id}")
-        limits[joint_id] = JointLimits(joint_id, name, values["lower"], values["upper"],
-                                       values["velocity"], values["effort"])
-    return limits
-
 
 class RobotModel:
     """A pinocchio model of the robot for a controller, joints ordered by drive id.

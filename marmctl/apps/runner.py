@@ -69,7 +69,7 @@ from marmctl.apps.gravity import GravityCompensation, Phase
 from marmctl.apps.model import JointLimits, RobotModel
 from marmctl.apps.trajectory import TrackingStats, TrajectoryPlan
 from marmctl.client import MarmClient
-from marmctl.errors import CommandRejected, MarmError, SafetyStop
+from marmctl.errors import CommandRejected, MarmError, MotionRefused, SafetyStop
 from marmctl.procedures.report import StepFailed, StepLog, StepResult, StepStatus, render_steps
 from marmctl.protocol.messages import (
     MOTOR_REF_DTYPE,
@@ -105,6 +105,7 @@ __all__ = [
     "StreamStats",
     "TorqueOutcome",
     "TrajectoryReport",
+    "check_plan",
     "interrupt_event",
     "prepare_client",
     "realtime_scope",
@@ -908,6 +909,23 @@ def _str_keys(summary: Mapping[str, Any]) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------- trajectory
+def check_plan(client: MarmClient, plan: TrajectoryPlan) -> None:
+    """The shared check (:attr:`MarmClient.motion_limits`) of every segment of a plan:
+    its end inside the joint limits, its peak speed under the velocity limits.
+
+    :raises MotionRefused: every problem, segment by segment, before anything moves.
+    """
+    limits = client.motion_limits
+    problems: list[str] = []
+    for k, seg in enumerate(plan.segments):
+        q0 = dict(zip(plan.joint_ids, seg.q0.tolist(), strict=True))
+        q1 = dict(zip(plan.joint_ids, seg.q1.tolist(), strict=True))
+        found = limits.target_problems(q1) + limits.profile_problems(q0, q1, seg.duration_s)
+        problems += [f"{seg.kind} segment {k}: {p}" for p in found]
+    if problems:
+        raise MotionRefused("trajectory plan", problems, "nothing was moved")
+
+
 def run_trajectory(client: MarmClient, cfg: TrajectoryConfig,
                    progress: ProgressCallback | None = None, *,
                    stop_event: threading.Event | None = None,
@@ -956,13 +974,9 @@ def run_trajectory(client: MarmClient, cfg: TrajectoryConfig,
             plan = TrajectoryPlan.from_config(cfg, snap.positions)
             report.plan_duration_s = plan.duration_s
             report.samples_planned = plan.n_samples
-            with log.step("check the plan against the URDF velocity limits", "plan") as st:
-                bad = plan.velocity_limit_violations(cfg.joint_limits)
-                if bad:
-                    v = bad[0]
-                    raise StepFailed(f"{len(bad)} segment(s) too fast, e.g. joint "
-                                     f"{v.joint_id} in {v.kind} {v.segment}: peak "
-                                     f"{v.peak_rad_s:.2f} rad/s > {v.limit_rad_s:.2f} rad/s")
+            with log.step("check the plan against the URDF joint and velocity limits",
+                          "plan") as st:
+                check_plan(client, plan)
                 st.message = (f"{len(plan.segments)} segments, {plan.duration_s:.2f} s, "
                               f"{plan.n_samples} references")
             if not log.ok:

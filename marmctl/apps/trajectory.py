@@ -28,9 +28,11 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 import numpy.typing as npt
 
+from marmctl.motion_limits import QUINTIC_PEAK_VELOCITY_FACTOR
+
 if TYPE_CHECKING:
-    from marmctl.apps.model import JointLimits
     from marmctl.apps.usecase_config import TrajectoryConfig
+    from marmctl.motion_limits import JointLimits
 
 __all__ = [
     "QUINTIC_PEAK_VELOCITY_FACTOR",
@@ -43,9 +45,6 @@ __all__ = [
 ]
 
 FloatArray = npt.NDArray[np.float64]
-
-#: The quintic's peak velocity is this factor times ``|q1 - q0| / duration`` (at u = 1/2).
-QUINTIC_PEAK_VELOCITY_FACTOR = 1.875
 
 
 def quintic(q0: npt.ArrayLike, q1: npt.ArrayLike, duration_s: float,

@@ -21,6 +21,8 @@ _EXIT_CODES: tuple[tuple[type[BaseException], ExitCode], ...] = (
     (errors.CommandTimeout, ExitCode.TIMEOUT),
     (errors.NotAliveError, ExitCode.TIMEOUT),
     (errors.CommandRejected, ExitCode.NACK),
+    # a value past a limit, refused before anything was sent: like `move --to 50`
+    (errors.MotionRefused, ExitCode.USAGE),
     (errors.MarmError, ExitCode.ERROR),
 )
 

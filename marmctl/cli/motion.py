@@ -33,7 +33,6 @@ from marmctl.cli.session import (
     print_table,
     robot_config,
     safe_stop,
-    sdo_read,
     wait_for_motors,
 )
 from marmctl.errors import MarmError
@@ -335,6 +334,25 @@ def max_lag_periods_for(period_s: float, window: int) -> float:
     return float(max(1, min(math.floor(budget), math.floor(_MAX_CATCH_UP_S / period_s))))
 
 
+def _check_move(client: MarmClient, ids: Sequence[int], start: Sequence[float],
+                target: Sequence[float], duration_s: float, hint: str) -> None:
+    """The shared check of a move (:mod:`marmctl.motion_limits`) as a usage error."""
+    from marmctl.errors import MotionRefused
+
+    try:
+        client.motion_limits.check_move(dict(zip(ids, start, strict=True)),
+                                        dict(zip(ids, target, strict=True)), duration_s)
+    except MotionRefused as exc:
+        speed = any("would peak at" in p for p in exc.problems)
+        raise click.BadParameter(
+            "; ".join(p.replace("the move needs", "use --time").replace(" s or more",
+                                                                        " or more")
+                      for p in exc.problems)
+            + "; nothing was moved",
+            param_hint="--time" if speed and not any("outside" in p for p in exc.problems)
+            else hint) from None
+
+
 class _Positions:
     """The measured link positions of some motors from the latest MOTOR_STATUS, cheaply
     (one index per telemetry message, no per-motor record objects)."""
@@ -363,41 +381,6 @@ class _Positions:
         pos = rec["link_position_rad"]
         return np.array([float(pos[k]) if k >= 0 else math.nan for k in self._rows])
 
-
-
-def _joint_limits(client: MarmClient, ids: Sequence[int]) -> dict[int, tuple[float, ...]]:
-    """{id: (position_min, position_max, velocity_max)} read by SDO (0x2010:1..3)."""
-    from marmctl.protocol.messages import SdoKey
-
-    subs = ("0x2010:1", "0x2010:2", "0x2010:3")
-    results = sdo_read(client, [SdoKey(i, s) for i in ids for s in subs])
-    out: dict[int, tuple[float, ...]] = {}
-    for k, i in enumerate(ids):
-        vals = results[3 * k:3 * k + 3]
-        out[i] = tuple(float(r.value) if isinstance(r.value, (int, float)) else math.nan
-                       for r in vals)
-    return out
-
-
-def _check_targets(ids: Sequence[int], q0: Sequence[float], q1: Sequence[float],
-                   duration_s: float, limits: dict[int, tuple[float, ...]],
-                   hint: str) -> None:
-    from marmctl.apps.trajectory import QUINTIC_PEAK_VELOCITY_FACTOR
-
-    for i, a, b in zip(ids, q0, q1, strict=True):
-        lo, hi, vmax = limits[i]
-        if math.isfinite(lo) and math.isfinite(hi) and not lo <= b <= hi:
-            raise click.BadParameter(
-                f"target {b:+.4f} rad of joint {i} is outside its limits {lo:+.4f}.."
-                f"{hi:+.4f} rad (joint_limits 0x2010:1..2); nothing was moved",
-                param_hint=hint)
-        peak = QUINTIC_PEAK_VELOCITY_FACTOR * abs(b - a) / duration_s
-        if math.isfinite(vmax) and vmax > 0 and peak > vmax:
-            need = QUINTIC_PEAK_VELOCITY_FACTOR * abs(b - a) / vmax
-            raise click.BadParameter(
-                f"joint {i} would peak at {peak:.3f} rad/s, above its velocity_max_rad_s "
-                f"{vmax:.3f} (0x2010:3); use --time {math.ceil(need * 100) / 100:g} or more",
-                param_hint="--time")
 
 
 @click.command()
@@ -433,8 +416,10 @@ def move(obj: CliContext, ids: tuple[int, ...], to: str | None, by: str | None,
     one-shot command cannot leave them running): start the motors if they are not
     (position mode, default gains), release the brakes, stream the references every
     --period-ms, hold the target until the joints settle (--tolerance), LAST_REF,
-    engage the brakes, and stop the motors it started. Targets are checked against the
-    joint limits (0x2010) first. Ctrl-C stops the references and engages the brakes.
+    engage the brakes, and stop the motors it started. The targets and the peak speed
+    of the move are checked against the URDF joint and velocity limits first, and
+    --gains against the EDS limits of 0x2002: nothing moves when one is past its limit.
+    Ctrl-C stops the references and engages the brakes.
     """
     import numpy as np
 
@@ -454,7 +439,7 @@ def move(obj: CliContext, ids: tuple[int, ...], to: str | None, by: str | None,
         start = [float(status[i].link_position_rad) for i in ids]
         target = values if to is not None else [a + d for a, d in zip(start, values,
                                                                       strict=True)]
-        _check_targets(ids, start, target, duration_s, _joint_limits(client, ids), hint)
+        _check_move(client, ids, start, target, duration_s, hint)
         started = client.started_motors
         wrong = [i for i in ids if i in started and started[i].control_mode
                  not in (ControlMode.POSITION, ControlMode.IMPEDANCE)]

@@ -90,8 +90,11 @@ def _client(obj: CliContext) -> Any:
         authenticator = HmacAuthenticator(key) if key is not None else None
     except ImportError:  # pragma: no cover - no authentication in this build
         pass
+    from marmctl.motion_limits import MotionLimits
+
     return MarmClient(obj.host, obj.port, timeout_s=obj.timeout_s,
-                      authenticator=authenticator, client_name="marmctl procedure")
+                      authenticator=authenticator, client_name="marmctl procedure",
+                      motion_limits=lambda: MotionLimits.default(obj.config_path))
 
 
 @click.group("procedure")

@@ -313,11 +313,13 @@ def _client_name() -> str:
 
 def _connect(obj: CliContext, role: str, name: str) -> MarmClient:
     from marmctl.client import MarmClient
+    from marmctl.motion_limits import MotionLimits
     from marmctl.protocol.messages import Status
 
     authenticator = _authenticator(obj)
     client = MarmClient(obj.host, obj.port, timeout_s=obj.timeout_s,
-                        authenticator=authenticator, role=role, client_name=name)
+                        authenticator=authenticator, role=role, client_name=name,
+                        motion_limits=lambda: MotionLimits.default(obj.config_path))
     try:
         info = client.connect(takeover=obj.takeover and role == "controller")
     except CommandTimeout as exc:

@@ -52,6 +52,7 @@ from marmctl.errors import (
     ProtocolError,
     SafetyStop,
 )
+from marmctl.motion_limits import MotionLimits
 from marmctl.protocol.codec import Authenticator, DecodeStats, Limits
 from marmctl.protocol.messages import (
     DEFAULT_PORT,
@@ -304,6 +305,11 @@ class MarmClient:
         duplicates). A lost LAST_REF would leave the server expecting references, and
         its comm-break watchdog would stop the robot; 3 copies make that unlikely on a
         lossy link (5 % loss: 1 in 8000).
+    :param motion_limits: the joint (URDF) and gain (EDS 0x2002) limits every
+        START_MOTORS, SET_GAINS and reference is checked against before it is sent
+        (:mod:`marmctl.motion_limits`), or a function that makes them when first needed;
+        default: those of the default robot configuration (``$MARM_CONFIG`` or
+        ``configs/marm.yaml``), read when first needed.
     :raises ValueError: a parameter out of range (attempts < 1, timeouts <= 0, a role
         that does not exist, last_ref_copies < 1).
     """
@@ -314,7 +320,9 @@ class MarmClient:
                  role: Role | str = Role.CONTROLLER, not_alive_after_s: float = 1.5,
                  start_timeout_per_10_motors_s: float = 1.0,
                  keepalive_s: float | None = 0.25,
-                 limits: Limits | None = None, last_ref_copies: int = 3) -> None:
+                 limits: Limits | None = None, last_ref_copies: int = 3,
+                 motion_limits: MotionLimits | Callable[[], MotionLimits] | None = None
+                 ) -> None:
         if isinstance(role, str):
             try:
                 role = Role[role.upper()]
@@ -329,6 +337,7 @@ class MarmClient:
             raise ValueError(f"last_ref_copies must be an integer >= 1, got "
                              f"{last_ref_copies!r}")
         self.last_ref_copies = last_ref_copies
+        self._motion_limits = motion_limits
         self.host = host
         self.port = port
         self.role = Role(role)
@@ -379,6 +388,19 @@ class MarmClient:
         """The client state (figure 5)."""
         with self._lock:
             return self._session.state
+
+    @property
+    def motion_limits(self) -> MotionLimits:
+        """The limits every motion command is checked against before it is sent (see
+        the constructor); plan a move with :meth:`MotionLimits.check_move` on it.
+
+        :raises ConfigError: the default robot configuration cannot be read.
+        """
+        limits = self._motion_limits
+        if not isinstance(limits, MotionLimits):
+            limits = self._motion_limits = (MotionLimits.default() if limits is None
+                                            else limits())
+        return limits
 
     @property
     def alive(self) -> bool:
@@ -728,6 +750,8 @@ class MarmClient:
         and gains are remembered for the :meth:`feed_motors` mapping shorthand.
 
         :raises MessageError: a bad mode, gains or id (nothing is sent).
+        :raises MotionRefused: gains outside the EDS limits of 0x2002 or the mode's
+            meaning (:attr:`motion_limits`; nothing is sent).
         :raises CommandRejected: UNKNOWN_MOTOR, OUT_OF_RANGE (gains), WRONG_STATE, ...
         :raises CommandTimeout: no reply after every attempt.
         :raises NotAliveError: the server is not alive.
@@ -735,6 +759,8 @@ class MarmClient:
             Motors Stopped only).
         """
         starts = self._motor_starts(motors)
+        self.motion_limits.check_gains(((m.motor_id, m.control_mode, m.gains)
+                                        for m in starts), "start_motors")
         self._command(StartMotors(starts), timeout_s)
 
     def stop_motors(self, ids: Iterable[int] | None = None, *,
@@ -780,6 +806,8 @@ class MarmClient:
         """SET_GAINS: new controller gains (5 per motor) for started motors.
 
         :raises MessageError: not 5 finite gains, bad ids.
+        :raises MotionRefused: gains outside the EDS limits of 0x2002 or the meaning of
+            the motor's mode (nothing is sent).
         :raises CommandRejected: OUT_OF_RANGE, UNKNOWN_MOTOR, WRONG_STATE, ...
         :raises CommandTimeout: no reply after every attempt.
         :raises NotAliveError: the server is not alive.
@@ -795,6 +823,10 @@ class MarmClient:
         if not items:
             raise MessageError("set_gains: no motors given")
         _ids([g.motor_id for g in items], "set_gains")
+        started = self._started
+        self.motion_limits.check_gains(
+            ((g.motor_id, started[g.motor_id].control_mode if g.motor_id in started
+              else ControlMode.IDLE, g.gains) for g in items), "set_gains")
         self._command(SetGains(items), timeout_s)
 
     @overload
@@ -960,6 +992,8 @@ class MarmClient:
             (allowed in Motors Started and Motors Controlled).
         :raises MessageError: a bad flag, a motor that was not started (shorthand),
             repeated ids, NaN/inf, a wrong record layout (nothing is sent).
+        :raises MotionRefused: a position past a joint limit, a velocity above its limit
+            or gains outside their limits (:attr:`motion_limits`; nothing is sent).
         :raises CommandRejected: the client is an observer (NOT_ALLOWED).
         """
         cmd = MessageType.SET_MOTOR_REFS
@@ -983,6 +1017,7 @@ class MarmClient:
                                         command=cmd)
                 transition(CLIENT_TABLE, old, event)  # raises IllegalTransition
             message = self._refs_message(refs, flag)
+            self.motion_limits.check_records(message.records)
             data = self._session.send_references(message, time.monotonic())
             new = self._session.state
             for _ in range(self.last_ref_copies if flag == RefFlag.LAST_REF else 1):

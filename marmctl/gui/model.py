@@ -78,7 +78,7 @@ class Notice:
 
 @dataclass(frozen=True)
 class JointLimits:
-    """A joint's limits as its drive reports them (0x2010:1..3); NaN: unknown."""
+    """A joint's limits (the URDF's, :attr:`MarmClient.motion_limits`); NaN: unknown."""
 
     low_rad: float = -math.inf
     high_rad: float = math.inf
@@ -262,16 +262,14 @@ class GuiModel:
         return msg
 
     def _read_limits(self, ids: Sequence[int]) -> None:
-        from marmctl.cli.session import sdo_read
-
-        subs = ("0x2010:1", "0x2010:2", "0x2010:3")
-        results = sdo_read(self.client, [SdoKey(i, s) for i in ids for s in subs])
-        for k, i in enumerate(ids):
-            vals = [float(r.value) if isinstance(r.value, (int, float)) else math.nan
-                    for r in results[3 * k:3 * k + 3]]
-            lo, hi, vmax = vals
-            self.limits[i] = JointLimits(lo if math.isfinite(lo) else -math.inf,
-                                         hi if math.isfinite(hi) else math.inf, vmax)
+        """The joints' limits for the sliders: the client's URDF limits, the ones every
+        target is checked against (:attr:`MarmClient.motion_limits`)."""
+        joints = self.client.motion_limits.joints
+        for i in ids:
+            lim = joints.get(i)
+            if lim is not None:
+                self.limits[i] = JointLimits(lim.lower_rad, lim.upper_rad,
+                                             lim.velocity_rad_s)
 
     def set_gains(self, ids: Sequence[int], gains: Sequence[float]) -> str:
         """SET_GAINS of started joints (``ids`` empty: every started joint).
@@ -334,11 +332,10 @@ class GuiModel:
         if status is None or status.brake_status != BrakeStatus.RELEASED:
             brake = "unknown" if status is None else status.brake_status.name
             raise MarmError(f"joint {joint}: brake {brake}; release it first")
+        # the shared check: the target against the URDF limits, and the follower's
+        # speed kept under the velocity limit (it never exceeds its v_max)
+        c.motion_limits.check_targets({joint: target_rad}, f"joint {joint}")
         lim = self.limits.get(joint, JointLimits())
-        if not lim.low_rad <= target_rad <= lim.high_rad:
-            raise MarmError(f"joint {joint}: target {target_rad:+.4f} rad is outside its "
-                            f"limits {lim.low_rad:+.4f}..{lim.high_rad:+.4f} rad "
-                            "(0x2010:1..2); not sent")
         speed = self.speed_rad_s
         if math.isfinite(lim.velocity_max_rad_s) and lim.velocity_max_rad_s > 0:
             speed = min(speed, lim.velocity_max_rad_s)

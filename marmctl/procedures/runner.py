@@ -389,6 +389,11 @@ class _Runner:
         target = np.array([step.positions[j] for j in joints])
         if step.relative:
             target = q0 + target
+        # the shared check of the whole move before its first reference: a target past
+        # a limit would otherwise be clamped at the limit after the joint got there
+        self.client.motion_limits.check_move(dict(zip(joints, q0.tolist(), strict=True)),
+                                             dict(zip(joints, target.tolist(), strict=True)),
+                                             step.duration_s, "move_to")
         groups, _ = self.builders(joints)
         duration = step.duration_s
         stream = ReferenceStream(self.client)

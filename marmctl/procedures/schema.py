@@ -19,19 +19,23 @@ examples)::
 
 Every step is a one-key mapping ``{kind: parameters}`` (plus an optional ``name``), or
 just ``kind`` when it takes no parameter. :func:`load_procedure` checks everything
-before anything moves and raises :class:`~marmctl.errors.ConfigError` naming the file,
-the line and the key (``smoke.yaml:12: steps[4].move_to.positions[17]: node 17 is a
-ft6, not a drive``): unknown / missing / duplicate keys, types, units and ranges, ids
-against the robot topology, and the *sequence* against the client's state machine
-(figure 5): ``discover`` before ``start_motors``, motion only on started joints in a
-mode that fits (``move_to``: position or impedance; ``torque_trajectory`` and
-``gravity_comp``: impedance), ``sdo_write`` only while the motors are not started.
+before anything moves and raises :class:`~marmctl.errors.ConfigError` with every error
+found, one per line, each naming the file, the line and the key (``smoke.yaml:12:
+steps[4].move_to.positions[17]: node 17 is a ft6, not a drive``): unknown / missing /
+duplicate keys, types, units and ranges, ids against the robot topology, literal
+targets against the URDF joint limits and literal moves' peak speed against the
+velocity limits, gains against the EDS limits of 0x2002 and the mode's meaning (the
+shared check of :mod:`marmctl.motion_limits`), and the *sequence* against the client's
+state machine (figure 5): ``discover`` before ``start_motors``, motion only on started
+joints in a mode that fits (``move_to``: position or impedance; ``torque_trajectory``
+and ``gravity_comp``: impedance), ``sdo_write`` and ``reset_faults`` only while the
+motors are not started.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -41,6 +45,7 @@ import yaml
 
 from marmctl.config import RobotConfig, YamlReader, load_robot_config
 from marmctl.errors import ConfigError
+from marmctl.motion_limits import QUINTIC_PEAK_VELOCITY_FACTOR, MotionLimits
 from marmctl.protocol.messages import PERIOD_MAX_S, PERIOD_MIN_S, BrakeStatus, ControlMode
 
 __all__ = [
@@ -61,6 +66,7 @@ __all__ = [
     "Procedure",
     "RecordStep",
     "ReleaseBrakesStep",
+    "ResetFaultsStep",
     "SdoExpectation",
     "SdoReadStep",
     "SdoWriteStep",
@@ -148,6 +154,16 @@ class StopMotorsStep(Step):
     """``stop_motors``: LAST_REF if needed, then STOP_MOTORS of every started motor."""
 
     kind: ClassVar[str] = "stop_motors"
+
+
+@dataclass(frozen=True)
+class ResetFaultsStep(Step):
+    """``reset_faults``: a CiA 402 fault reset of ``joints`` (default every drive),
+    acknowledged once their fault bits and the FAULT state are gone; refused while
+    motors run."""
+
+    kind: ClassVar[str] = "reset_faults"
+    joints: tuple[int, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -399,6 +415,7 @@ STEP_KINDS: Mapping[str, tuple[tuple[str, ...], tuple[str, ...]]] = MappingProxy
     "discover": ((), ("expect", "exact")),
     "start_motors": (("joints",), ("mode", "gains")),
     "stop_motors": ((), ()),
+    "reset_faults": ((), ("joints",)),
     "release_brakes": ((), ("joints", "confirm", "gravity_torque", "timeout_s")),
     "engage_brakes": ((), ("joints",)),
     "move_to": (("positions",), ("duration_s", "relative", "tolerance_rad", "settle_s",
@@ -421,8 +438,9 @@ def load_procedure(path: Path | str, robot: RobotConfig | None = None) -> Proced
 
     :param robot: the topology ids are checked against (default
         :func:`~marmctl.config.load_robot_config`).
-    :raises ConfigError: the file cannot be read, is not valid YAML or fails a check;
-        the message names the file, the line and the key.
+    :raises ConfigError: the file cannot be read, is not valid YAML or fails checks;
+        the message has one line per error (the whole file is checked), each naming
+        the file, the line and the key.
     """
     return _ProcedureReader(Path(path), robot).procedure()
 
@@ -431,6 +449,22 @@ class _ProcedureReader(YamlReader):
     def __init__(self, path: Path, robot: RobotConfig | None) -> None:
         super().__init__(path)
         self._robot = robot
+        self._limits: MotionLimits | None = None
+        #: every error found, by line (the file is checked to the end)
+        self.problems: list[tuple[int, ConfigError]] = []
+        #: the YAML node of each literal move_to target, by (step line, joint)
+        self.target_nodes: dict[tuple[int, int], _Node] = {}
+
+    @property
+    def limits(self) -> MotionLimits:
+        """The robot's joint and gain limits (the client's own check, offline)."""
+        if self._limits is None:
+            self._limits = MotionLimits.default(self.robot.source_path)
+        return self._limits
+
+    def problem(self, node: _Node, where: str, text: str) -> None:
+        """Record an error and go on checking."""
+        self.problems.append((self.line(node), self.error(node, where, text)))
 
     @property
     def robot(self) -> RobotConfig:
@@ -511,7 +545,8 @@ class _ProcedureReader(YamlReader):
             seen[jid] = i
         return tuple(seen)
 
-    def positions(self, node: _Node, where: str) -> dict[int, float]:
+    def positions(self, node: _Node, where: str,
+                  nodes: dict[int, _Node] | None = None) -> dict[int, float]:
         out: dict[int, float] = {}
         items = self.mapping(node, where)
         if not items:
@@ -523,6 +558,8 @@ class _ProcedureReader(YamlReader):
             if not math.isfinite(value):
                 raise self.error(value_node, at, f"{value!r} is not finite")
             out[jid] = value
+            if nodes is not None:
+                nodes[jid] = value_node
         return out
 
     def gains(self, node: _Node, where: str) -> Gains:
@@ -531,9 +568,35 @@ class _ProcedureReader(YamlReader):
             raise self.error(node, where, f"expected 5 gains, got {len(items)}")
         values = [self.number(item, f"{where}[{i}]") for i, item in enumerate(items)]
         for i, (v, item) in enumerate(zip(values, items, strict=True)):
-            if not math.isfinite(v) or v < 0:
-                raise self.error(item, f"{where}[{i}]", f"{v!r} must be finite and >= 0")
+            if not math.isfinite(v):
+                raise self.error(item, f"{where}[{i}]", f"{v!r} must be finite")
         return (values[0], values[1], values[2], values[3], values[4])
+
+    def check_gains(self, node: _Node, where: str, joints: tuple[int, ...],
+                    mode: ControlMode, gains: Gains) -> None:
+        """The shared gain check (EDS 0x2002 limits, the mode's meaning), once per
+        problem for all the joints it concerns."""
+        found: dict[str, list[int]] = {}
+        for j in joints:
+            for text in self.limits.gain_problems(j, mode, gains):
+                found.setdefault(text.removeprefix(f"joint {j}: "), []).append(j)
+        for text, ids in found.items():
+            who = f"joint {ids[0]}" if len(ids) == 1 else f"joints {ids}"
+            self.problem(node, where, f"{who}: {text}")
+
+    def check_move(self, step: MoveToStep, where: str) -> None:
+        """The shared check of a literal move_to: targets against the URDF limits,
+        relative moves' peak speed against the velocity limits."""
+        for j, value in step.positions.items():
+            node = self.target_nodes[(step.line, j)]
+            at = f"{where}.positions[{j}]"
+            if step.relative:
+                text = self.limits.speed_problem(
+                    j, QUINTIC_PEAK_VELOCITY_FACTOR * value / step.duration_s, value)
+            else:
+                text = self.limits.target_problem(j, value)
+            if text is not None:
+                self.problem(node, at, text)
 
     def choice(self, node: _Node, where: str, options: tuple[str, ...]) -> str:
         value = self.scalar(node, where)
@@ -564,8 +627,18 @@ class _ProcedureReader(YamlReader):
         items = self.sequence(f["steps"], "steps")
         if not items:
             raise self.error(f["steps"], "steps", "no steps")
-        steps = tuple(self.step(item, f"steps[{i}]", i) for i, item in enumerate(items))
-        _SequenceCheck(self).run(steps, items)
+        parsed: list[Step | None] = []
+        for i, item in enumerate(items):
+            try:
+                parsed.append(self.step(item, f"steps[{i}]", i))
+            except ConfigError as exc:  # report it with the others, check on
+                self.problems.append((self.line(item), exc))
+                parsed.append(None)
+        _SequenceCheck(self).run(parsed, items)
+        if self.problems:
+            ordered = sorted(self.problems, key=lambda p: p[0])
+            raise ConfigError("\n".join(str(e) for _, e in ordered))
+        steps = tuple(s for s in parsed if s is not None)
         return Procedure(name, description, period_ms, steps, self.path)
 
     def period(self, node: _Node, where: str) -> float:
@@ -637,11 +710,14 @@ class _ProcedureReader(YamlReader):
                 mode = CONTROL_MODES[self.choice(f["mode"], w(where, "mode"),
                                                  tuple(CONTROL_MODES))]
             gains = self.gains(f["gains"], w(where, "gains")) if "gains" in f else None
-            return StartMotorsStep(name, line, self.joint_list(f["joints"],
-                                                                w(where, "joints")),
-                                   mode, gains)
+            joints = self.joint_list(f["joints"], w(where, "joints"))
+            if gains is not None:
+                self.check_gains(f["gains"], w(where, "gains"), joints, mode, gains)
+            return StartMotorsStep(name, line, joints, mode, gains)
         if kind == "stop_motors":
             return StopMotorsStep(name, line)
+        if kind == "reset_faults":
+            return ResetFaultsStep(name, line, opt_joints("joints"))
         if kind == "release_brakes":
             return ReleaseBrakesStep(
                 name, line, opt_joints("joints"),
@@ -654,9 +730,10 @@ class _ProcedureReader(YamlReader):
         if kind == "engage_brakes":
             return EngageBrakesStep(name, line, opt_joints("joints"))
         if kind == "move_to":
-            return MoveToStep(
+            nodes: dict[int, _Node] = {}
+            move = MoveToStep(
                 name, line, MappingProxyType(self.positions(f["positions"],
-                                                            w(where, "positions"))),
+                                                            w(where, "positions"), nodes)),
                 self.positive(f["duration_s"], w(where, "duration_s"))
                 if "duration_s" in f else 1.0,
                 self.boolean(f["relative"], w(where, "relative")) if "relative" in f
@@ -667,6 +744,10 @@ class _ProcedureReader(YamlReader):
                 if "settle_s" in f else 1.0,
                 self.boolean(f["gravity_feedforward"], w(where, "gravity_feedforward"))
                 if "gravity_feedforward" in f else True)
+            for j, value_node in nodes.items():
+                self.target_nodes[(line, j)] = value_node
+            self.check_move(move, where)
+            return move
         if kind == "hold":
             return HoldStep(name, line, self.positive(f["duration_s"],
                                                       w(where, "duration_s")),
@@ -853,47 +934,70 @@ class _ProcedureReader(YamlReader):
 
 
 class _SequenceCheck:
-    """Walks the steps through the client's state machine (figure 5) without a robot."""
+    """Walks the steps through the client's state machine (figure 5) without a robot,
+    reporting every error (the state goes on as if the step had been right). A step
+    that could not be read ends the walk when it would change the state (what follows
+    it cannot be judged)."""
+
+    _STATEFUL = frozenset({"connect", "disconnect", "discover", "start_motors",
+                           "stop_motors"})
 
     def __init__(self, reader: _ProcedureReader) -> None:
         self.reader = reader
 
-    def run(self, steps: tuple[Step, ...], nodes: list[_Node]) -> None:
+    def run(self, steps: Sequence[Step | None], nodes: list[_Node]) -> None:
         connected = described = False
         started: dict[int, ControlMode] = {}
         stopped_once = False
+        #: where each joint is after the literal moves so far, and the line of that
+        #: move (for a move's peak speed)
+        known: dict[int, tuple[float, int]] = {}
 
-        def fail(i: int, text: str) -> ConfigError:
-            return self.reader.error(nodes[i], f"steps[{i}] {steps[i].kind}", text)
+        def fail(i: int, text: str) -> None:
+            step = steps[i]
+            assert step is not None
+            self.reader.problem(nodes[i], f"steps[{i}] {step.kind}", text)
 
         for i, step in enumerate(steps):
+            if step is None:
+                if _kind_of(nodes[i]) in self._STATEFUL | {None}:
+                    return
+                continue
             kind = step.kind
             if kind == "connect":
                 if connected:
-                    raise fail(i, "already connected (a second connect)")
+                    fail(i, "already connected (a second connect)")
                 connected = True
                 continue
             if kind in ("wait", "record"):
                 continue
             if not connected:
-                raise fail(i, "needs a connection: put a 'connect' step first")
+                fail(i, "needs a connection: put a 'connect' step first")
+                connected = True
             if kind == "disconnect":
                 connected = described = False
                 started = {}
+                known = {}
             elif kind == "discover":
                 described = True
+            elif kind == "reset_faults":
+                if not described:
+                    fail(i, "needs the slaves first: put a 'discover' step before")
+                if started:
+                    fail(i, "a fault reset is refused while motors run: stop_motors first")
             elif kind == "start_motors":
                 assert isinstance(step, StartMotorsStep)
                 if not described:
-                    raise fail(i, "needs the slaves first: put a 'discover' step before "
-                                  "(figure 5: Slaves Mapped)")
+                    fail(i, "needs the slaves first: put a 'discover' step before "
+                            "(figure 5: Slaves Mapped)")
                 if started:
-                    raise fail(i, "motors are already started: stop_motors first")
+                    fail(i, "motors are already started: stop_motors first")
                 started = dict.fromkeys(step.joints, step.mode)
             elif kind in ("stop_motors", "release_brakes", "move_to", "hold",
                           "torque_trajectory", "gravity_comp"):
                 if not started:
-                    raise fail(i, "no motor is started here (start_motors first)")
+                    fail(i, "no motor is started here (start_motors first)")
+                    continue
                 if kind == "stop_motors":
                     started = {}
                     stopped_once = True
@@ -901,33 +1005,72 @@ class _SequenceCheck:
                 joints = getattr(step, "joints", None)
                 if isinstance(step, MoveToStep):
                     joints = tuple(step.positions)
+                    self.move(i, step, known)
                 not_started = [j for j in (joints or ()) if j not in started]
                 if not_started:
-                    raise fail(i, f"joint(s) {not_started} are not started (started: "
-                                  f"{sorted(started)})")
+                    fail(i, f"joint(s) {not_started} are not started (started: "
+                            f"{sorted(started)})")
+                    continue
                 wanted = joints or tuple(started)
                 if kind == "move_to" or kind == "hold":
                     bad = [j for j in wanted if started[j] not in
                            (ControlMode.POSITION, ControlMode.IMPEDANCE)]
                     if bad:
-                        raise fail(i, f"joint(s) {bad} are not in position or impedance "
-                                      "mode")
+                        fail(i, f"joint(s) {bad} are not in position or impedance mode")
                 if kind in ("torque_trajectory", "gravity_comp"):
+                    for j in wanted:  # they drift: where they end is not known
+                        known.pop(j, None)
                     bad = [j for j in wanted if started[j] != ControlMode.IMPEDANCE]
                     if bad:
-                        raise fail(i, f"joint(s) {bad} are not in impedance mode (pure "
-                                      "torque = impedance with zero gains)")
+                        fail(i, f"joint(s) {bad} are not in impedance mode (pure "
+                                "torque = impedance with zero gains)")
                     if isinstance(step, TorqueTrajectoryStep):
                         extra = [j for j in step.offsets if j not in wanted]
                         if extra:
-                            raise fail(i, f"offsets for joint(s) {extra} that this step "
-                                          "does not drive")
+                            fail(i, f"offsets for joint(s) {extra} that this step "
+                                    "does not drive")
             elif kind == "engage_brakes":
                 if not started and not stopped_once:
-                    raise fail(i, "no motor was started (start_motors first)")
+                    fail(i, "no motor was started (start_motors first)")
             elif kind == "sdo_write":
                 if started:
-                    raise fail(i, "SDO writes are refused while motors are started "
-                                  "(figure 5): stop_motors first")
+                    fail(i, "SDO writes are refused while motors are started "
+                            "(figure 5): stop_motors first")
             elif kind in ("sdo_read", "expect"):
                 continue
+
+    def move(self, i: int, step: MoveToStep, known: dict[int, tuple[float, int]]) -> None:
+        """The peak speed of an absolute move from where an earlier literal move left
+        the joint (relative moves are checked when read); then where it ends."""
+        reader = self.reader
+        limits = reader.limits
+        for j, value in step.positions.items():
+            if step.relative:
+                end = known[j][0] + value if j in known else None
+            else:
+                end = value
+                if j in known:
+                    start, line = known[j]
+                    d = value - start
+                    text = limits.speed_problem(
+                        j, QUINTIC_PEAK_VELOCITY_FACTOR * d / step.duration_s, d)
+                    if text is not None:
+                        reader.problem(reader.target_nodes[(step.line, j)],
+                                       f"steps[{i}].move_to.positions[{j}]",
+                                       f"from {start:+.4f} rad (the move of line {line}): "
+                                       f"{text}")
+            if end is None or limits.target_problem(j, end) is not None:
+                known.pop(j, None)  # unknown, or refused: not where the joint will be
+            else:
+                known[j] = (end, step.line)
+
+
+def _kind_of(node: _Node) -> str | None:
+    """The step kind a node names, if it names one (for a step that could not be read)."""
+    if isinstance(node, yaml.ScalarNode) and node.value in STEP_KINDS:
+        return str(node.value)
+    if isinstance(node, yaml.MappingNode):
+        for key_node, _ in node.value:
+            if isinstance(key_node, yaml.ScalarNode) and key_node.value in STEP_KINDS:
+                return str(key_node.value)
+    return None

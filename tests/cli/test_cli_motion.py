@@ -152,9 +152,30 @@ def test_move_out_of_range_target_is_refused_before_moving(sim_server: Any,
     assert "nothing was moved" in r.err
     r = run_cli(port, "move", "16", "--by", "2.0", "--time", "0.05")
     assert r.code == 2
-    assert "above its velocity_max_rad_s" in r.err and "use --time" in r.err
+    assert "above its velocity limit 3.000 rad/s (arm1_joint6" in r.err
+    assert "use --time 1.25 or more" in r.err
     wait_idle(sim_server)
     assert sim_server.safety_events == []
+
+
+def test_negative_gains_are_refused_before_anything_is_sent(sim_server: Any,
+                                                             port: int) -> None:
+    """Issue 14.3: `move --gains -50,0,0,0,0` used to end rc 0 and leave drive 16 with
+    PARAMS_OUT_OF_RANGE latched; the shared check refuses it and nothing is sent."""
+    before = _motor_status(port, "16")[0]
+    r = run_cli(port, "move", "16", "--by", "0.1", "--time", "1", "--gains", "-50,0,0,0,0")
+    assert r.code == 2, r.err
+    assert "position gain Kp = -50 is below 0, the low limit of EDS 0x2002:1" in r.err
+    assert "nothing was sent" in r.err
+    r = run_cli(port, "motors", "start", "16", "--mode", "impedance", "--gains",
+                "1000,-10,1,0.7,-0.007")
+    assert r.code == 2, r.err
+    assert "impedance gain damping = -10" in r.err and "impedance gain tau_d = -0.007" \
+        in r.err  # every problem, not the first
+    wait_idle(sim_server)
+    after = _motor_status(port, "16")[0]
+    assert not after["started"] and after["faults"] == [] == before["faults"]
+    assert after["position_rad"] == pytest.approx(before["position_rad"], abs=1e-3)
 
 
 class _InterruptingRate(marmctl.client.Rate):

@@ -145,3 +145,55 @@ def test_cli_exit_code_and_junit_file(marm_server: Any, tmp_path: Path,
     bad.write_text("steps:\n  - connect\n  - move_to: {positions: {16: 0.1}}\n")
     assert main(["procedure", "check", str(bad)]) == 1
     assert f"{bad}:3: steps[1] move_to: no motor is started" in capsys.readouterr().err
+
+
+def _joint16(client: MarmClient) -> float:
+    snap = wait_for(client, lambda s: 16 in s.positions, 1.0)
+    assert snap is not None
+    return float(snap.positions[16])
+
+
+@pytest.mark.parametrize("move", [
+    # the issue's YAML, as a program would build it (load_procedure refuses it offline)
+    {"positions": {16: 9.0}, "duration_s": 1.0},
+    # a relative move slow enough offline, whose end is past +3.0 rad from where 16 is
+    {"positions": {16: 5.0}, "relative": True, "duration_s": 4.0},
+])
+def test_a_move_past_the_joint_limit_is_refused_before_the_joint_moves(
+        marm_server: Any, move: dict[str, Any]) -> None:
+    """Issue 14.1: `procedure run` drove 16 from -0.75 to +2.999 (the limit is 3.0) and
+    reported only "errors {16: -6.001} rad"; the shared check refuses the whole move
+    before its first reference."""
+    from marmctl.procedures.schema import (
+        ConnectStep,
+        DiscoverStep,
+        EngageBrakesStep,
+        MoveToStep,
+        Procedure,
+        ReleaseBrakesStep,
+        StartMotorsStep,
+        StopMotorsStep,
+    )
+    from marmctl.protocol.messages import ControlMode
+
+    steps = (ConnectStep("connect", 2), DiscoverStep("discover", 3),
+             StartMotorsStep("start", 4, (16,), ControlMode.POSITION),
+             ReleaseBrakesStep("release", 5, (16,)),
+             MoveToStep("past the limit", 6, **move),
+             EngageBrakesStep("engage", 7), StopMotorsStep("stop", 8))
+    proc = Procedure("past_the_limit", "", 4.0, steps)
+    with MarmClient(*marm_server.address) as client:
+        client.connect(0.004)
+        client.retrieve_slave_info()
+        before = _joint16(client)
+        report = run_procedure(client, proc)
+        after = _joint16(client)
+        ok, _ = stopped_safely(client)
+    failure = report.first_failure
+    assert failure is not None and failure.name == "past the limit"
+    assert failure.status is StepStatus.ERROR
+    assert "of joint 16 is outside its limits -3.0000..+3.0000 rad" in failure.message
+    assert "nothing was moved" in failure.message
+    assert "stream" not in failure.details  # not one reference of the move was sent
+    assert after == pytest.approx(before, abs=0.005)
+    assert ok

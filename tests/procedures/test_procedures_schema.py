@@ -161,3 +161,78 @@ def test_sdo_expectations() -> None:
     assert SdoExpectation(one_of=(1, 2)).check(3) == "3 not one of [1, 2]"
     assert SdoExpectation(min=0).check("text") is not None  # not a number
     assert SdoExpectation(equals=5, tolerance=0.5).describe() == "== 5 ± 0.5"
+
+
+#: issue 14.1: `procedure check` said OK and `procedure run` drove 16 into its end stop
+PAST_THE_LIMIT = """\
+steps:
+  - connect
+  - discover
+  - start_motors: {joints: [16], mode: position}
+  - release_brakes
+  - move_to: {positions: {16: 9.0}, duration_s: 1.0}
+  - engage_brakes
+  - stop_motors
+"""
+
+
+def test_a_literal_target_past_the_urdf_limit_is_reported_with_its_line(
+        tmp_path: Path) -> None:
+    path = write(tmp_path, PAST_THE_LIMIT)
+    with pytest.raises(ConfigError) as info:
+        load_procedure(path)
+    assert str(info.value) == (
+        f"{path}:6: steps[4].move_to.positions[16]: target +9.0000 rad of joint 16 is "
+        "outside its limits -3.0000..+3.0000 rad (arm1_joint6 in marm.urdf)")
+
+
+def test_check_reports_every_error_not_the_first(tmp_path: Path) -> None:
+    """Issue 14.11: one line per error, in file order, each with its line; the gains
+    (EDS 0x2002 low limit 0), a target, a relative move too fast, the peak speed of a
+    move from the previous literal target, a sequence error and a malformed step."""
+    path = write(tmp_path, HEAD + """\
+  - start_motors: {joints: [16, 26], mode: impedance, gains: [1000, -10, 1, 0.7, -1]}
+  - release_brakes
+  - move_to: {positions: {16: 9.0}, duration_s: 1.0}
+  - move_to: {positions: {26: 0.5, 16: 0.4}, relative: true, duration_s: 0.1}
+  - move_to: {positions: {16: 2.0}, duration_s: 1.0}
+  - move_to: {positions: {16: -2.0}, duration_s: 0.5}
+  - sdo_write: {node: 11, values: {user_data.uint8_value: 1}}
+  - hold: {duration_s: 1, speed: 2}
+  - engage_brakes
+  - stop_motors
+""")
+    with pytest.raises(ConfigError) as info:
+        load_procedure(path)
+    lines = str(info.value).splitlines()
+    assert [int(text.split(":")[1]) for text in lines] == [5, 5, 7, 8, 8, 10, 11, 12]
+    assert "joints [16, 26]: impedance gain damping = -10 is below 0" in lines[0]
+    assert "joints [16, 26]: impedance gain tau_d = -1 is below 0" in lines[1]
+    assert "target +9.0000 rad of joint 16 is outside" in lines[2]
+    assert "joint 26 would peak at 9.375 rad/s" in lines[3]
+    assert "joint 16 would peak at 7.500 rad/s" in lines[4]
+    assert "the move needs 0.25 s or more" in lines[4]
+    assert lines[5].endswith("from +2.0000 rad (the move of line 9): joint 16 would peak "
+                             "at 15.000 rad/s, above its velocity limit 3.000 rad/s "
+                             "(arm1_joint6 in marm.urdf); the move needs 2.5 s or more")
+    assert "SDO writes are refused while motors are started" in lines[6]
+    assert "steps[9].hold.speed: unknown key" in lines[7]
+
+
+def test_gains_are_checked_against_the_eds_and_the_mode(tmp_path: Path) -> None:
+    ok = HEAD + "  - start_motors: {joints: [11], mode: torque, gains: [0, 0, 0, 0, 0]}\n"
+    load_procedure(write(tmp_path, ok))
+    bad = HEAD + "  - start_motors: {joints: [11], mode: position, gains: [-1, 0, 10, 0, 0]}\n"
+    with pytest.raises(ConfigError, match=r":5: steps\[2\]\.start_motors\.gains: joint 11: "
+                                          r"position gain Kp = -1 is below 0, the low limit "
+                                          r"of EDS 0x2002:1 gains\.gain_1"):
+        load_procedure(write(tmp_path, bad))
+
+
+def test_reset_faults_step(tmp_path: Path) -> None:
+    proc = load_procedure(write(tmp_path, HEAD + "  - reset_faults: {joints: [16]}\n"
+                                "  - reset_faults\n"))
+    assert [s.kind for s in proc.steps][-2:] == ["reset_faults", "reset_faults"]
+    with pytest.raises(ConfigError, match=r":6: .*refused while motors run"):
+        load_procedure(write(tmp_path, HEAD + "  - start_motors: {joints: [16]}\n"
+                                       "  - reset_faults\n"))
