@@ -43,7 +43,7 @@ import numpy as np
 import numpy.typing as npt
 
 from marmctl.errors import ConfigError, MotionRefused
-from marmctl.protocol.messages import ControlMode
+from marmctl.protocol.messages import AuxOp, ControlMode
 
 if TYPE_CHECKING:
     from marmctl.config import RobotConfig
@@ -72,6 +72,8 @@ NON_NEGATIVE_GAINS: Mapping[ControlMode, tuple[int, ...]] = {
     ControlMode.POSITION: (0, 1, 2),
     ControlMode.IMPEDANCE: (0, 1, 2, 3, 4),
 }
+_BRAKE_RELEASE = int(AuxOp.BRAKE_RELEASE)
+_IDLE = int(ControlMode.IDLE)
 #: Positions of references may exceed a limit by this much (float32 on the wire).
 _WIRE_TOLERANCE = 1e-5
 
@@ -230,6 +232,7 @@ class MotionLimits:
                 self._vmax[j] = lim.velocity_rad_s
         self._glo = np.full((256, 5), -inf)
         self._ghi = np.full((256, 5), inf)
+        self._rows: dict[bytes, tuple[Any, ...]] = {}
         for j in range(256):
             table = self._gains.get(j, self._gains.get(None, ()))
             for k, g in enumerate(table[:5]):
@@ -354,6 +357,28 @@ class MotionLimits:
                 out.append(f"{what} is negative: it would make the controller unstable")
         return out
 
+    @staticmethod
+    def brake_release_problems(modes: Mapping[int, ControlMode | int],
+                               joints: Iterable[int]) -> list[str]:
+        """A brake released on a joint whose controller gives no torque (IDLE) lets it
+        fall: the problems of releasing ``joints`` started in ``modes``."""
+        idle = [int(j) for j in joints if modes.get(j) == ControlMode.IDLE]
+        if not idle:
+            return []
+        return [f"joint(s) {', '.join(map(str, idle))} run in idle mode (enabled, no "
+                "torque): a released brake would let them fall; start them in position "
+                "or impedance mode to release the brakes"]
+
+    def check_brake_release(self, modes: Mapping[int, ControlMode | int],
+                            joints: Iterable[int], what: str = "release_brakes") -> None:
+        """Refuse a brake release of joints that would fall (:meth:`brake_release_problems`).
+
+        :raises MotionRefused: before anything is sent.
+        """
+        problems = self.brake_release_problems(modes, joints)
+        if problems:
+            raise MotionRefused(what, problems, "nothing was sent")
+
     # -- checks (raise) ------------------------------------------------------------
     def check_move(self, start: Mapping[int, float], target: Mapping[int, float],
                    duration_s: float, what: str = "move",
@@ -394,26 +419,38 @@ class MotionLimits:
 
         :raises MotionRefused: every problem, before anything is sent.
         """
-        ids = np.asarray(records["motor_id"], dtype=np.intp) & 0xFF
-        pos = np.asarray(records["position_ref_rad"], dtype=float)
-        vel = np.asarray(records["velocity_ref_rad_s"], dtype=float)
-        gains = np.asarray(records["gains"], dtype=float)
-        bad_pos = ((pos < self._lo[ids] - _WIRE_TOLERANCE)
-                   | (pos > self._hi[ids] + _WIRE_TOLERANCE))
-        bad_vel = np.abs(vel) > self._vmax[ids] + _WIRE_TOLERANCE
-        bad_gain = ((gains < self._glo[ids]) | (gains > self._ghi[ids])).any(axis=1)
-        if not (bad_pos.any() or bad_vel.any() or bad_gain.any()):
+        ids = records["motor_id"]
+        key = ids.tobytes()
+        bounds = self._rows.get(key)
+        if bounds is None:  # the same motors message after message: index once
+            rows = np.asarray(ids, dtype=np.intp) & 0xFF
+            bounds = (rows, self._lo[rows] - _WIRE_TOLERANCE, self._hi[rows] + _WIRE_TOLERANCE,
+                      self._vmax[rows] + _WIRE_TOLERANCE, self._glo[rows], self._ghi[rows])
+            if len(self._rows) < 64:
+                self._rows[key] = bounds
+        rows, lo, hi, vmax, glo, ghi = bounds
+        pos = records["position_ref_rad"]
+        vel = records["velocity_ref_rad_s"]
+        gains = records["gains"]
+        bad_pos = (pos < lo) | (pos > hi)
+        bad_vel = np.abs(vel) > vmax
+        bad_gain = ((gains < glo) | (gains > ghi)).any(axis=1)
+        falls = (records["aux_op"] == _BRAKE_RELEASE) & (records["control_mode"] == _IDLE)
+        if not (bad_pos.any() or bad_vel.any() or bad_gain.any() or falls.any()):
             return
         problems: list[str] = []
         modes = np.asarray(records["control_mode"])
         for k in np.flatnonzero(bad_pos | bad_vel | bad_gain):
-            j = int(ids[k])
+            j = int(rows[k])
             if bad_pos[k]:
                 problems.append(self.target_problem(j, float(pos[k])) or "")
             if bad_vel[k]:
                 problems.append(self.speed_problem(j, float(vel[k])) or "")
             if bad_gain[k]:
                 problems += self.gain_problems(j, _mode_or_int(int(modes[k])), gains[k])
+        if falls.any():
+            problems += self.brake_release_problems(
+                {int(j): ControlMode.IDLE for j in rows[falls]}, rows[falls].tolist())
         raise MotionRefused(what, [p for p in problems if p], "nothing was sent")
 
     def _urdf(self, lim: JointLimits) -> str:

@@ -10,9 +10,11 @@ The drive maps its object dictionary onto one joint of :class:`RobotPhysics`:
   the position where it was entered and engages the brake; every other state has the
   power stage off and the brake engaged. Entering FAULT REACTION ACTIVE / FAULT or leaving
   OPERATION ENABLED drops the brake-release demand, so the master has to release again.
-  A fault reset (rising edge of controlword bit 7 in FAULT) clears the latched fault bits
-  and sends the "error reset" EMCY; a fault still present faults the drive again at the
-  next measurement.
+  A fault reset (rising edge of controlword bit 7) clears the latched fault bits and
+  sends the "error reset" EMCY -- in FAULT (transition 15) and also in any other state,
+  where it acknowledges an error latched without a fault reaction (a refused RPDO gain:
+  PARAMS_OUT_OF_RANGE); a fault still present faults the drive again at the next
+  measurement.
 * **Modes**: 0x6060 = -1 takes the MARM control mode of 0x2000 and the references of
   0x2003 (rad, rad/s, Nm); 8/9/10 (CSP/CSV/CST) take 0x607A (µrad), 0x60FF (µrad/s),
   0x6071 (‰ of 0x6076). 0x60B2 (‰) is a torque feed-forward in every mode. Gains are
@@ -277,9 +279,14 @@ class DriveSlave(Slave):
         if word != self.device.last_controlword:
             # the edge detection's memory changes: the same word again may act differently
             self.invalidate_rpdo_cache()
+        reset_edge = bool(word & 0x80 and not self.device.last_controlword & 0x80)
         transition = self.device.on_controlword(word)
         if transition is not None:
             self._after_transition(transition)
+        elif reset_edge:
+            # a fault reset outside FAULT (no transition) still acknowledges the errors
+            # the drive latched without faulting: a gain or reference it refused
+            self._acknowledge_faults()
         self._refresh_statusword()
 
     def _after_transition(self, transition: Transition) -> None:
@@ -291,14 +298,17 @@ class DriveSlave(Slave):
         if new is State402.QUICK_STOP_ACTIVE:
             self._hold_position = self._physical_position()
         if transition.command is Command.FAULT_RESET:
-            self._fault_bits &= ~(
-                FB_HARDWARE | FB_PARAMETER | FB_LINK_ENCODER | FB_TEMPERATURE_ERROR
-            )
-            self._rejected = [0, 0]
-            self._publish_fault_bits()
-            self.emcy.reset()
+            self._acknowledge_faults()
         if new is not State402.OPERATION_ENABLED:
             self._brake_release = False
+
+    def _acknowledge_faults(self) -> None:
+        """A fault reset: clear the latched fault bits (a cause still present sets its
+        bit again at the next measurement) and send the "error reset" EMCY."""
+        self._fault_bits &= ~(FB_HARDWARE | FB_PARAMETER | FB_LINK_ENCODER | FB_TEMPERATURE_ERROR)
+        self._rejected = [0, 0]
+        self._publish_fault_bits()
+        self.emcy.reset()
 
     def _reference_ok(self, kind: int, value: float) -> bool:
         if not math.isfinite(value):

@@ -200,6 +200,29 @@ def motors_stop(obj: CliContext, ids: tuple[int, ...] | None) -> None:
         f"motors stopped: {format_ids(wanted)} (brakes engaged)", highlight=False))
 
 
+@motors.command("reset")
+@click.argument("ids", type=DRIVE_IDS, required=False)
+@click.pass_obj
+def motors_reset(obj: CliContext, ids: tuple[int, ...] | None) -> None:
+    """CiA 402 fault reset of IDS (default: every drive): clears a latched drive fault
+    (LINK_ENCODER, PARAMS_OUT_OF_RANGE, ...) once its cause is gone.
+
+    Done once the fault bits and the FAULT state are gone; a fault whose cause is still
+    there is reported (exit 4). Refused while motors run: `motors stop` first.
+    """
+    from marmctl.protocol.messages import FaultBits
+
+    wanted = list(ids) if ids else list(robot_config(obj).drive_ids)
+    with open_client(obj, describe=True) as client:
+        client.reset_faults(ids or None)
+        found = wait_for_motors(client, wanted)
+    docs = [{"motor_id": i, "cia402_state": found[i].cia402_state.name,
+             "faults": [f.name for f in FaultBits if int(found[i].fault_bits) & int(f)]}
+            for i in wanted]
+    emit(obj, {"reset": wanted, "motors": docs}, lambda: obj.out.print(
+        f"fault reset: {format_ids(wanted)} (no fault left)", highlight=False))
+
+
 @motors.command("status")
 @click.argument("ids", type=DRIVE_IDS, required=False)
 @click.pass_obj

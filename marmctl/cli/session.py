@@ -139,6 +139,8 @@ _HINTS: dict[str, str] = {
     "SDO_WRITE": "SDO writes are allowed only while no motors run: stop them first "
                  "(`motors stop`)",
     "SET_PERIOD": "the period cannot change while references are streamed",
+    "RESET_FAULTS": "a fault reset is refused while motors run: stop them first "
+                    "(`motors stop`)",
 }
 
 

@@ -76,6 +76,7 @@ from marmctl.protocol.messages import (
     ReleaseBrakes,
     Reply,
     RequestBody,
+    ResetFaults,
     Role,
     SafetyAction,
     SafetyEvent,
@@ -782,12 +783,17 @@ class MarmClient:
         """RELEASE_BRAKES; the ACK comes once every brake status reads RELEASED.
 
         :raises MessageError: bad ids.
+        :raises MotionRefused: a motor started in IDLE mode (no torque: its joint would
+            fall; nothing is sent).
         :raises CommandRejected: TIMEOUT (a brake did not confirm), WRONG_STATE, ...
         :raises CommandTimeout: no reply after every attempt.
         :raises NotAliveError: the server is not alive.
         :raises IllegalTransition: motors not started.
         """
-        self._command(ReleaseBrakes(_ids(ids, "release_brakes")), timeout_s)
+        wanted = _ids(ids, "release_brakes")
+        modes = {i: m.control_mode for i, m in self._started.items()}
+        self.motion_limits.check_brake_release(modes, wanted or modes)
+        self._command(ReleaseBrakes(wanted), timeout_s)
 
     def engage_brakes(self, ids: Iterable[int] | None = None, *,
                       timeout_s: float | None = None) -> None:
@@ -800,6 +806,22 @@ class MarmClient:
         :raises IllegalTransition: not allowed in the client state.
         """
         self._command(EngageBrakes(_ids(ids, "engage_brakes")), timeout_s)
+
+    def reset_faults(self, ids: Iterable[int] | None = None, *,
+                     timeout_s: float | None = None) -> None:
+        """RESET_FAULTS: a CiA 402 fault reset (rising edge of controlword bit 7) of
+        drives (``None``: every drive); the ACK comes once their fault bits and the
+        FAULT state are gone. Refused while motors run (stop them first).
+
+        :raises MessageError: bad ids.
+        :raises CommandRejected: TIMEOUT (a fault is still there: its cause is present;
+            the reason names each drive and its fault bits), UNKNOWN_MOTOR, WRONG_STATE.
+        :raises CommandTimeout: no reply after every attempt.
+        :raises NotAliveError: the server is not alive.
+        :raises IllegalTransition: not allowed in the client state (Slaves Mapped and
+            Motors Stopped only).
+        """
+        self._command(ResetFaults(_ids(ids, "reset_faults")), timeout_s)
 
     def set_gains(self, gains: Mapping[int, Sequence[float]] | Sequence[MotorGains], *,
                   timeout_s: float | None = None) -> None:

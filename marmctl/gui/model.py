@@ -311,6 +311,23 @@ class GuiModel:
         self.client.engage_brakes(targets)
         return f"brakes engaged: {_ids_text(targets)}"
 
+    def reset_faults(self, ids: Sequence[int]) -> str:
+        """RESET_FAULTS: a CiA 402 fault reset of ``ids`` (empty: every drive), done once
+        their fault bits and the FAULT state are gone.
+
+        :raises MarmError: controllers are running (stop them first), or the server's
+            refusal (a fault whose cause is still there names the drive).
+        """
+        c = self.client
+        if c.state in _MOTORS_ON:
+            raise MarmError(f"reset faults: controllers of "
+                            f"{_ids_text(sorted(c.started_motors))} are running; stop them "
+                            "first (a fault reset never runs under a controller)")
+        targets = sorted(ids)
+        c.reset_faults(targets or None)
+        return f"fault reset: {_ids_text(targets) if targets else 'every drive'} " \
+               "(no fault left)"
+
     def set_target(self, joint: int, target_rad: float) -> str:
         """Move ``joint`` smoothly to ``target_rad`` (starting the reference stream of
         every started position/impedance joint at their measured positions if needed).

@@ -6,7 +6,10 @@ limit of a move and the action buttons. Right: one row per started joint with it
 measured position and brake, a slider and a typed target (Enter or ``send``). A slider
 or a target starts the reference stream (every started position/impedance joint, from
 its measured position, at the client's period); ``Stop refs`` ends it with LAST_REF.
-The buttons act on the picked joints, or on every started joint when none is picked.
+The buttons act on the picked joints, or on every started joint when none is picked
+(``Reset faults``: a CiA 402 fault reset of the picked drives, or of every drive, while
+no controller runs). Idle starts the controllers enabled with no torque (brakes stay
+engaged: an idle joint's brake is not released).
 """
 
 from __future__ import annotations
@@ -149,6 +152,7 @@ class ReferencePage(Widget):
             with Horizontal(classes="buttons"):
                 yield Button("Start", id="start", variant="success", compact=True)
                 yield Button("Set gains", id="set-gains", compact=True)
+                yield Button("Reset faults", id="reset-faults", compact=True)
             with Horizontal(classes="buttons"):
                 yield Button("Release brakes", id="release", variant="warning",
                              compact=True)
@@ -221,6 +225,8 @@ class ReferencePage(Widget):
             elif bid == "set-gains":
                 gains = self.gains()
                 gui.act("set gains", lambda: model.set_gains(picked, gains))
+            elif bid == "reset-faults":
+                gui.act("reset faults", lambda: model.reset_faults(picked))
             elif bid == "release":
                 gui.act("release brakes", lambda: model.release_brakes(picked))
             elif bid == "engage":

@@ -81,6 +81,7 @@ from marmctl.procedures.schema import (
     Procedure,
     RecordStep,
     ReleaseBrakesStep,
+    ResetFaultsStep,
     SdoReadStep,
     SdoWriteStep,
     StartMotorsStep,
@@ -336,6 +337,12 @@ class _Runner:
         gains = step.gains or self.client.started_motors[step.joints[0]].gains
         result.message = (f"{len(step.joints)} motor(s) in {step.mode.name.lower()}, "
                           f"gains {list(gains)}")
+
+    def do_reset_faults(self, step: ResetFaultsStep, result: StepResult) -> None:
+        self.client.reset_faults(step.joints)
+        which = "every drive" if step.joints is None else \
+            ", ".join(str(j) for j in step.joints)
+        result.message = f"fault reset of {which}: no fault left (acknowledged)"
 
     def do_stop_motors(self, step: Step, result: StepResult) -> None:
         if self.client.state == ClientState.MOTORS_CONTROLLED and self.hold is not None:

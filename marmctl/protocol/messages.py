@@ -70,6 +70,7 @@ __all__ = [
     "RefFlag",
     "ReleaseBrakes",
     "Reply",
+    "ResetFaults",
     "Role",
     "SafetyAction",
     "SafetyCause",
@@ -138,6 +139,7 @@ class MessageType(IntEnum):
     SDO_INFO = 0x10
     SET_LEDS = 0x11
     TAKEOVER = 0x12  #: become the controller in place of the current one
+    RESET_FAULTS = 0x13  #: CiA 402 fault reset of drives (motors not running)
     REPLY = 0x40  #: ACK (status 0) or NACK of one request
     SERVER_STATUS = 0x80  #: periodic; also the heartbeat
     MOTOR_STATUS = 0x81
@@ -849,6 +851,17 @@ class EngageBrakes:
 
 
 @dataclass(frozen=True)
+class ResetFaults:
+    """CiA 402 fault reset (a rising edge of controlword bit 7) of drives; ACK once
+    their fault bits and the FAULT state are gone, NACK TIMEOUT naming each drive that
+    still shows them (its cause is still there). Refused while motors run (empty
+    ``motor_ids``: every drive)."""
+
+    MSG_TYPE: ClassVar[MessageType] = MessageType.RESET_FAULTS
+    motor_ids: IdList = ()  #: empty: all
+
+
+@dataclass(frozen=True)
 class MotorGains:
     """New gains for one motor."""
 
@@ -1250,8 +1263,8 @@ BODY_TYPES: Mapping[MessageType, type] = {
     for cls in (
         Connect, Disconnect, QuitServer, Ping, GetServerStatus, SetPeriod,
         GetSlavesDescription, StartMotors, StopMotors, ReleaseBrakes, EngageBrakes,
-        SetGains, SetMotorRefs, SdoRead, SdoWrite, SdoInfo, SetLeds, Takeover, Reply,
-        ServerStatus,
+        SetGains, SetMotorRefs, SdoRead, SdoWrite, SdoInfo, SetLeds, Takeover,
+        ResetFaults, Reply, ServerStatus,
         MotorStatus, Ft6Status, ImuStatus, PowerStatus, SafetyEvent,
     )
 }
@@ -1259,7 +1272,7 @@ BODY_TYPES: Mapping[MessageType, type] = {
 RequestBody = (Connect | Disconnect | QuitServer | Ping | GetServerStatus | SetPeriod
                | GetSlavesDescription | StartMotors | StopMotors | ReleaseBrakes
                | EngageBrakes | SetGains | SetMotorRefs | SdoRead | SdoWrite | SdoInfo
-               | SetLeds | Takeover)
+               | SetLeds | Takeover | ResetFaults)
 StreamBody = ServerStatus | MotorStatus | Ft6Status | ImuStatus | PowerStatus | SafetyEvent
 Body = RequestBody | Reply | StreamBody
 

@@ -96,6 +96,7 @@ from marmctl.protocol.messages import (
     MessageType,
     RefFlag,
     ReleaseBrakes,
+    ResetFaults,
     SafetyAction,
     SafetyCause,
     SafetyEvent,
@@ -766,6 +767,8 @@ class MarmServer:
             release = isinstance(body, ReleaseBrakes)
             ids = body.motor_ids
             return self._later(request, lambda: bridge.set_brakes(ids, release))
+        if isinstance(body, ResetFaults):
+            return self._later(request, lambda: self._reset_faults(body))
         if isinstance(body, SetGains):
             return bridge.set_gains(body.motors)
         if isinstance(body, SetLeds):
@@ -780,6 +783,15 @@ class MarmServer:
             node_id = body.node_id
             return self._later(request, lambda: bridge.sdo_info(node_id))
         return CommandResult.nack(Status.INTERNAL, f"{cmd.name} has no handler")
+
+    def _reset_faults(self, body: ResetFaults) -> CommandResult:
+        """RESET_FAULTS in the worker: the bridge's CiA 402 fault reset, logged."""
+        bridge = self.bridge
+        assert bridge is not None
+        result = bridge.reset_faults(body.motor_ids)
+        LOG.info("fault reset of %s: %s", ", ".join(map(str, body.motor_ids)) or "every drive",
+                 "done" if result.status == Status.OK else result.reason)
+        return result
 
     def _later(self, request: CommandRequest,
                job: Callable[[], CommandResult]) -> CommandResult | None:

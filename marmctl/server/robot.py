@@ -126,6 +126,10 @@ BRAKE_ENGAGE = 2
 #: controlwords the bridge writes besides the CiA 402 walk
 CW_DISABLE_VOLTAGE = 0x0000
 CW_DISABLE_OPERATION = 0x0007
+#: CiA 402 fault reset: a rising edge of controlword bit 7 (from disable voltage)
+CW_FAULT_RESET = 0x0080
+#: bits a fault reset does not clear and need not: warnings (the drive still runs)
+_WARNING_BITS = int(FaultBits.TEMPERATURE_WARNING)
 #: an image confirms a demand only if its SYNC is this many cycles after the write
 #: (the RPDO goes out at the end of the cycle in progress, the drive applies it at the
 #: next SYNC, the TPDO of the SYNC after that shows the effect)
@@ -503,11 +507,6 @@ class RobotBridge:
         if unknown:
             return CommandResult.nack(Status.UNKNOWN_MOTOR,
                                       f"motor {self._not_on_bus_reason(unknown)}")
-        idle = [m.motor_id for m in motors if m.control_mode == ControlMode.IDLE]
-        if idle:
-            return CommandResult.nack(Status.OUT_OF_RANGE,
-                                      f"motor(s) {_names(idle)}: control mode IDLE cannot "
-                                      "be started")
         for m in motors:
             if not all(math.isfinite(g) for g in m.gains):
                 return CommandResult.nack(Status.OUT_OF_RANGE,
@@ -519,7 +518,8 @@ class RobotBridge:
         position reference = the measured position (refreshed every cycle until the
         drive is enabled), then the CiA 402 walk until every listed drive reports
         OPERATION ENABLED (see :meth:`start_timeout`). On a timeout the listed drives
-        are brought back to SWITCH ON DISABLED."""
+        are brought back to SWITCH ON DISABLED. IDLE is the paper's GUI start: enabled,
+        no torque, brake engaged, telemetry flowing."""
         refusal = self.check_start(motors)
         if refusal is not None:
             return refusal
@@ -772,6 +772,65 @@ class RobotBridge:
             Status.TIMEOUT, f"brake {what} not confirmed within {self.brake_timeout_s:.1f} s "
                             f"by drive(s): {details}"
                             + ("; brakes engaged again" if release else ""))
+
+    # --- fault reset -----------------------------------------------------------------
+
+    def reset_faults(self, ids: Sequence[int]) -> CommandResult:
+        """RESET_FAULTS: a CiA 402 fault reset of drives that are not running (empty:
+        every drive). Controlword 0x80 (a rising edge of bit 7 after disable voltage)
+        until every listed drive shows neither FAULT (nor FAULT REACTION ACTIVE) nor a
+        fault bit other than warnings for :data:`CONFIRM_CYCLES` images in a row, then
+        disable voltage again. A drive whose cause is still there faults again: NACK
+        TIMEOUT naming it and its fault bits."""
+        wanted = list(ids) if ids else list(self.drive_ids)
+        unknown = self._unknown(wanted)
+        if unknown:
+            return CommandResult.nack(Status.UNKNOWN_MOTOR,
+                                      f"motor {self._not_on_bus_reason(unknown)}")
+        try:
+            running = [n for n in self.operation_enabled(self._image()) if n in wanted]
+        except MasterError as exc:
+            return CommandResult.nack(Status.INTERNAL, f"no process image: {exc}")
+        if running:
+            return CommandResult.nack(Status.WRONG_STATE,
+                                      f"motor(s) {_names(running)} are operation enabled: "
+                                      "stop them first (a fault reset never runs under a "
+                                      "controller)")
+        gen = self._gen
+        self._disable(wanted, gen, CW_FAULT_RESET)
+        clean_images = [0]
+
+        def clean(image: ProcessImage) -> bool:
+            values = image.values
+            for n in wanted:
+                tp = self._tp[n]
+                row = values[tp.slot]
+                if int(row[tp.statusword]) & 0x4F in (0x08, 0x0F) or (
+                        tp.fault_bits is not None
+                        and int(row[tp.fault_bits]) & ~_WARNING_BITS):
+                    clean_images[0] = 0
+                    return False
+            clean_images[0] += 1
+            return clean_images[0] >= CONFIRM_CYCLES
+
+        try:
+            ok, image = self._wait(clean, self.stop_timeout_s, gen, min_cycles=CONFIRM_CYCLES)
+        except _Aborted:
+            return self._aborted("RESET_FAULTS")
+        finally:
+            self._disable(wanted, gen, CW_DISABLE_VOLTAGE)
+        if ok:
+            return CommandResult.ok()
+        return CommandResult.nack(
+            Status.TIMEOUT, f"fault(s) still present after a fault reset and "
+                            f"{self.stop_timeout_s:.1f} s (the cause is still there): "
+                            + "; ".join(self._describe_drive(image, n) for n in wanted
+                                        if self.faulted(image, [n])
+                                        or self._fault_bits(image, n) & ~_WARNING_BITS))
+
+    def _fault_bits(self, image: ProcessImage, node_id: int) -> int:
+        tp = self._tp[node_id]
+        return 0 if tp.fault_bits is None else int(image.values[tp.slot][tp.fault_bits])
 
     # --- gains, LEDs ----------------------------------------------------------------
 

@@ -28,6 +28,13 @@ def port(sim_server: Any) -> int:
     return ready_port(sim_server)
 
 
+def wait_until(cond: Any, timeout_s: float) -> None:
+    end = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < end, "timed out"
+        time.sleep(0.02)
+
+
 def _motor_status(port: int, ids: str) -> list[dict[str, Any]]:
     r = run_cli(port, "--json", "motors", "status", ids)
     assert r.code == 0, r.err
@@ -66,9 +73,16 @@ def test_motors_start_bad_gains_and_idle_mode(port: int) -> None:
     assert r.code == 2 and "gains are 5 finite numbers" in r.err
     r = run_cli(port, "motors", "start", "16", "--mode", "position", "--gains", "1,2,x,4,5")
     assert r.code == 2 and "gains are 5 numbers" in r.err
-    r = run_cli(port, "motors", "start", "16", "--mode", "idle")
-    assert r.code == 4
-    assert "control mode IDLE cannot be started" in r.err
+
+
+def test_motors_start_in_idle_mode(sim_server: Any, port: int) -> None:
+    """Issue 14.4: idle was offered and always refused. As the paper's GUI does: the
+    drives enabled, no torque, brakes engaged, telemetry flowing."""
+    r = run_cli(port, "--json", "motors", "start", "16,26", "--mode", "idle", "--hold", "0.3")
+    assert r.code == 0, r.err
+    assert [d["mode"] for d in r.json()["started"]] == ["IDLE", "IDLE"]
+    wait_idle(sim_server)
+    assert sim_server.safety_events == []
 
 
 def test_motors_stop_without_started_motors(port: int) -> None:
@@ -219,3 +233,35 @@ def test_a_safety_stop_during_a_move_exits_6(sim_server: Any, port: int,
     wait_idle(sim_server)
     assert any(e.cause.name == "COMM_BREAK" for e in sim_server.safety_events)
     assert sim_server.session.state == ServerState.IDLE
+
+
+def test_motors_reset_clears_a_latched_encoder_fault(sim_server: Any, port: int) -> None:
+    """Issue 14.3: a latched drive fault used to need a server restart. `motors reset`
+    is a CiA 402 fault reset: refused (exit 4, the drive named) while the cause is
+    there, done once the fault bits and the FAULT state are gone."""
+    faults = sim_server.bench.faults
+    faults.encoder_fault(16)
+    try:
+        wait_until(lambda: _motor_status(port, "16")[0]["cia402_state"] == "FAULT", 2.0)
+        assert "LINK_ENCODER" in _motor_status(port, "16")[0]["faults"]
+        r = run_cli(port, "motors", "reset", "16")
+        assert r.code == 4, r.err
+        assert "fault(s) still present after a fault reset" in r.err
+        assert "16 fault" in r.err and "LINK_ENCODER" in r.err
+    finally:
+        faults.encoder_fault(16, False)
+    time.sleep(0.1)
+    latched = _motor_status(port, "16")[0]
+    assert latched["cia402_state"] == "FAULT" and "LINK_ENCODER" in latched["faults"]
+    r = run_cli(port, "--json", "motors", "reset", "16")
+    assert r.code == 0, r.err
+    doc = r.json()
+    assert doc["reset"] == [16]
+    assert doc["motors"] == [{"motor_id": 16, "cia402_state": "SWITCH_ON_DISABLED",
+                              "faults": []}]
+    after = _motor_status(port, "16")[0]
+    assert after["faults"] == [] and after["cia402_state"] != "FAULT"
+    # and the drive works again
+    r = run_cli(port, "move", "16", "--by", "0.05", "--time", "0.3")
+    assert r.code == 0, r.err
+    wait_idle(sim_server)

@@ -147,3 +147,18 @@ def test_shell_completions() -> None:
     assert shell.completions("--json sdo read 11 statusw") == ["Statusword"]
     assert "--filter" in shell.completions("sdo info 11 --fi")
     assert shell.completions("help mo") == ["monitor", "motors", "move"]
+
+
+def test_shell_fault_reset_is_refused_while_motors_run(sim_server: Any, port: int) -> None:
+    """Issue 14.3: the shell offers the fault reset (`motors reset`), never under running
+    motors."""
+    script = ("motors start 16 --mode position\nmotors reset 16\nmotors stop\n"
+              "--json motors reset 16\n")
+    r = run_cli(port, "shell", "--history-file", os.devnull, input=script)
+    assert r.code == 0, r.err
+    assert ("marmctl: motors reset: not allowed in state MOTORS_STARTED (allowed in "
+            "SLAVES_MAPPED, MOTORS_STOPPED); a fault reset is refused while motors run: "
+            "stop them first (`motors stop`)") in r.err
+    (doc,) = [d for d in _json_docs(r.out) if isinstance(d, dict) and "reset" in d]
+    assert doc["reset"] == [16] and doc["motors"][0]["faults"] == []
+    wait_idle(sim_server)

@@ -16,12 +16,12 @@ from typing import Any
 import pytest
 
 from marmctl import MarmClient
-from marmctl.apps.runner import wait_for
+from marmctl.apps.runner import snapshot, wait_for
 from marmctl.cli import main
 from marmctl.procedures.report import StepStatus
 from marmctl.procedures.runner import run_procedure
 from marmctl.procedures.schema import load_procedure
-from marmctl.protocol.messages import BrakeStatus, Cia402State
+from marmctl.protocol.messages import BrakeStatus, Cia402State, FaultBits
 from marmctl.protocol.states import ClientState
 from marmctl.testing import retry_on_stall
 
@@ -197,3 +197,40 @@ def test_a_move_past_the_joint_limit_is_refused_before_the_joint_moves(
     assert "stream" not in failure.details  # not one reference of the move was sent
     assert after == pytest.approx(before, abs=0.005)
     assert ok
+
+
+RESET = """\
+name: fault reset
+steps:
+  - connect
+  - discover
+  - reset_faults: {joints: [16]}
+  - expect: {no_faults: [16]}
+  - start_motors: {joints: [16], mode: position}
+  - stop_motors
+"""
+
+
+def test_a_reset_faults_step_clears_a_latched_encoder_fault(marm_server: Any,
+                                                            marm_bench: Any,
+                                                            tmp_path: Path) -> None:
+    """Issue 14.3: a procedure can clear a latched drive fault (it used to fail on it
+    until the server restarted)."""
+    path = tmp_path / "reset.yaml"
+    path.write_text(RESET, encoding="utf-8")
+    proc = load_procedure(path)
+    with MarmClient(*marm_server.address) as client:
+        client.connect(0.004)
+        client.retrieve_slave_info()
+        marm_bench.faults.encoder_fault(16)
+        try:
+            snap = wait_for(client, lambda s: s.states.get(16) == Cia402State.FAULT, 2.0)
+        finally:
+            marm_bench.faults.encoder_fault(16, False)  # repaired, the fault stays latched
+        assert snap is not None and snap.states[16] == Cia402State.FAULT
+        latched = snapshot(client)
+        assert latched is not None and latched.faults[16] & FaultBits.LINK_ENCODER
+        report = run_procedure(client, proc)
+    assert report.ok, report.to_json()
+    reset = next(s for s in report.steps if s.kind == "reset_faults")
+    assert reset.message == "fault reset of 16: no fault left (acknowledged)"

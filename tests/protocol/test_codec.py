@@ -84,6 +84,7 @@ SAMPLES: list[Any] = [
                            m.PERIOD_MIN_S, m.PERIOD_MAX_S, 0.1)),
     m.Reply(8, MessageType.START_MOTORS, Status.WRONG_STATE, "START_MOTORS not allowed",
             ServerState.CONNECTED, (ServerState.SLAVES_DESCRIBED, ServerState.MOTORS_STOPPED)),
+    m.ResetFaults((16,)),
     m.Reply(9, MessageType.PING, Status.OK, "", ServerState.CONNECTED, (), m.PingReply(5.25)),
     m.Reply(10, MessageType.GET_SERVER_STATUS, Status.OK, "", ServerState.CONNECTED, (),
             _STATUS),

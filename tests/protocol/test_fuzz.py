@@ -65,6 +65,7 @@ REQUESTS: list[Any] = [
     m.SetGains((m.MotorGains(11, (100.0, 0.0, 5.0, 0.0, 0.0)),)), _refs(),
     _refs(flags=RefFlag.LAST_REF), m.SdoRead((m.SdoKey(11, "Statusword"),)),
     m.SdoWrite((m.SdoAssignment(11, "led", 1),)), m.SdoInfo(11), m.SetLeds((16,), True),
+    m.ResetFaults(),
 ]
 #: and some the server sends (a client never should)
 STREAMS: list[Any] = [
@@ -241,7 +242,8 @@ class Recorder:
         ids: tuple[int, ...] = ()
         if isinstance(body, (m.StartMotors, m.SetGains)):
             ids = tuple(x.motor_id for x in body.motors)
-        elif isinstance(body, (m.StopMotors, m.ReleaseBrakes, m.EngageBrakes)):
+        elif isinstance(body, (m.StopMotors, m.ReleaseBrakes, m.EngageBrakes,
+                               m.ResetFaults)):
             ids = body.motor_ids
         unknown = sorted(set(ids) - set(IDS))
         if unknown:

@@ -603,8 +603,6 @@ def test_command_refusals_name_the_problem(make_server: Any) -> None:
     d.call(m.GetSlavesDescription())
     unknown = d.fail(m.StartMotors((m.MotorStart(99, ControlMode.POSITION),)))
     assert unknown.error.status == Status.UNKNOWN_MOTOR and "99" in unknown.error.reason
-    idle = d.fail(m.StartMotors((m.MotorStart(11, ControlMode.IDLE),)))
-    assert idle.error.status == Status.OUT_OF_RANGE
     srv.bench.faults.encoder_fault(14)
     faulted = d.fail(starts({i: ControlMode.POSITION for i in IDS[:6]},
                             dict.fromkeys(IDS[:6], POSITION_GAINS)))

@@ -96,6 +96,30 @@ def test_encoder_fault_sends_emcy_and_sets_the_fault_bits() -> None:
         _emcy(raw, 11, 0x0000)  # error reset
 
 
+def test_a_refused_gain_latches_params_out_of_range_until_a_fault_reset() -> None:
+    """A negative gain in the RPDO (below the EDS low limit 0 of 0x2002) is refused and
+    latches fault bit 4 without a fault reaction; a fault reset (rising edge of bit 7)
+    acknowledges it in that state too (it used to stay until the emulator restarted)."""
+    params = 1 << 4
+    with running_bench() as (_, raw, _):
+        raw.wait_count(0x70B, 1)
+        raw.nmt(0x01, 11)
+        bad = (-50.0, 0.0, 10.0, 0.0, 0.0)
+        frames = raw.run_cycles(
+            3, rpdos=lambda c: {0x20B: drive_rpdo(0x00, 0x3B, gains=bad)}, watch=0x18B
+        )
+        last = DriveTpdo.decode(frames[-1])
+        assert last.fault_bits & params and last.statusword & 0x4F == 0x40  # no FAULT
+        frames = raw.run_cycles(3, rpdos=lambda c: {0x20B: drive_rpdo(0x00, 0x3B)}, watch=0x18B)
+        assert DriveTpdo.decode(frames[-1]).fault_bits & params  # latched
+        frames = raw.run_cycles(
+            3, rpdos=lambda c: {0x20B: drive_rpdo((0x80, 0x00, 0x00)[c], 0x3B)}, watch=0x18B
+        )
+        last = DriveTpdo.decode(frames[-1])
+        assert last.fault_bits == 0 and last.statusword & 0x4F == 0x40
+        _emcy(raw, 11, 0x0000)  # error reset
+
+
 def test_over_temperature_warning_then_error() -> None:
     with running_bench() as (bench, raw, _):
         raw.wait_count(0x70D, 1)
