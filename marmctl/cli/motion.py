@@ -1,6 +1,7 @@
 """Motor, brake and LED commands, and ``marmctl move``.
 
 ``motors start IDS --mode ...``, ``motors stop [IDS]``, ``motors status [IDS]``,
+``motors reset [IDS]`` (CiA 402 fault reset),
 ``brakes release|engage IDS``, ``leds on|off IDS`` and ``move IDS --to RAD --time S``.
 
 Safety shapes these commands: the server stops the motors (brakes engaged, actuators
@@ -101,11 +102,13 @@ def motors() -> None:
 @motors.command("start")
 @click.argument("ids", type=DRIVE_IDS)
 @click.option("--mode", type=click.Choice(_MODES, case_sensitive=False), required=True,
-              help="Control mode of the joint controllers.")
+              help="Control mode of the joint controllers (idle: enabled, no torque, "
+                   "brakes kept engaged).")
 @click.option("--gains", metavar="G1,G2,G3,G4,G5",
               help="The 5 gains (position: Kp,Ki,Kd,0,0 — default 200,0,10,0,0; "
                    "impedance: stiffness,damping,tau_p,tau_f,tau_d — default "
-                   "1000,10,1.0,0.7,0.007; other modes: zeros).")
+                   "1000,10,1.0,0.7,0.007; other modes: zeros), checked against the EDS "
+                   "limits of 0x2002 (none negative).")
 @click.option("--hold", "hold_s", type=click.FloatRange(0.0, 86400.0), default=0.0,
               show_default=True,
               help="One-shot only: keep the motors running this many seconds (Ctrl-C ends "
@@ -115,7 +118,8 @@ def motors_start(obj: CliContext, ids: tuple[int, ...], mode: str, gains: str | 
                  hold_s: float) -> None:
     """START_MOTORS: start the controllers of IDS (11,12 / 11-16 / arm1 / all).
 
-    Brakes stay engaged (release them with `brakes release IDS`). As a one-shot command
+    Brakes stay engaged (release them with `brakes release IDS`; not in idle mode,
+    whose joints have no torque and would fall). As a one-shot command
     (outside `marmctl shell`) the whole sequence runs in one session because
     disconnecting stops the motors (safety): start, report, keep them for --hold
     seconds, then engage the brakes and stop them. In the shell they keep running until

@@ -200,8 +200,9 @@ def list_cmd(obj: CliContext) -> None:
 @click.argument("name")
 @click.pass_obj
 def check_cmd(obj: CliContext, name: str) -> None:
-    """Validate a procedure file without a robot: every key, type, id and the order of
-    the steps (errors name the file and the line). Exit 0 when valid."""
+    """Validate a procedure file without a robot: every key, type, id, literal targets
+    and gains against the URDF and EDS limits, and the order of the steps. Every error
+    is reported, one line each with the file and the line. Exit 0 when valid."""
     from marmctl.cli.session import emit, robot_config
     from marmctl.procedures.schema import load_procedure
 
