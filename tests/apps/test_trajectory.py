@@ -246,3 +246,22 @@ def test_plan_tracks_on_the_simulated_robot() -> None:
     assert summary["samples"] == plan.n_samples
     assert summary["max_abs_error_rad"] < 0.15, summary
     assert summary["rms_error_rad"] < 0.05, summary
+
+
+def test_the_plan_goes_through_the_shared_motion_check() -> None:
+    """run_trajectory checks every segment with the client's limits (the check every
+    motion path shares) and names every problem before anything moves."""
+    from marmctl import MarmClient
+    from marmctl.apps.runner import check_plan
+    from marmctl.errors import MotionRefused
+
+    start = dict.fromkeys(IDS, 0.0)
+    start[11] = 2.8
+    client = MarmClient()  # never connected: only its limits are used
+    check_plan(client, TrajectoryPlan.from_config(_config(homing_time_s=6.0), start))
+    with pytest.raises(MotionRefused) as info:
+        check_plan(client, TrajectoryPlan.from_config(_config(homing_time_s=1.0), start))
+    text = str(info.value)
+    assert text.startswith("trajectory plan: homing segment 0: joint 11 would peak at "
+                           "6.656 rad/s, above its velocity limit 2.000 rad/s")
+    assert text.endswith("; nothing was moved")
