@@ -332,30 +332,31 @@ class MotionLimits:
         values = [float(g) for g in gains]
         if len(values) != 5:
             return [f"joint {joint}: gains are 5 numbers, got {len(values)}"]
+        return [p for k, value in enumerate(values)
+                if (p := self.gain_problem(joint, mode, k, value)) is not None]
+
+    def gain_problem(self, joint: int, mode: ControlMode | int, index: int,
+                     value: float) -> str | None:
+        """What is wrong with gain ``index`` (0-based) of ``joint`` in ``mode`` (None:
+        fine)."""
         try:
             mode = ControlMode(mode)
         except ValueError:
-            return [f"joint {joint}: unknown control mode {mode!r}"]
-        names = gain_names(mode)
+            return f"joint {joint}: unknown control mode {mode!r}"
+        what = f"joint {joint}: {mode.name.lower()} gain {gain_names(mode)[index]} = {value:g}"
+        if not math.isfinite(value):
+            return f"{what} is not a finite number"
         table = self._gains.get(joint, self._gains.get(None, ()))
-        out = []
-        for k, value in enumerate(values):
-            what = f"joint {joint}: {mode.name.lower()} gain {names[k]} = {value:g}"
-            if not math.isfinite(value):
-                out.append(f"{what} is not a finite number")
-                continue
-            if k < len(table):
-                g = table[k]
-                obj = f"EDS 0x{GAINS_INDEX:04X}:{g.sub} {g.name}"
-                if g.low is not None and value < g.low:
-                    out.append(f"{what} is below {g.low:g}, the low limit of {obj}")
-                    continue
-                if g.high is not None and value > g.high:
-                    out.append(f"{what} is above {g.high:g}, the high limit of {obj}")
-                    continue
-            if k in NON_NEGATIVE_GAINS.get(mode, ()) and value < 0:
-                out.append(f"{what} is negative: it would make the controller unstable")
-        return out
+        if index < len(table):
+            g = table[index]
+            obj = f"EDS 0x{GAINS_INDEX:04X}:{g.sub} {g.name}"
+            if g.low is not None and value < g.low:
+                return f"{what} is below {g.low:g}, the low limit of {obj}"
+            if g.high is not None and value > g.high:
+                return f"{what} is above {g.high:g}, the high limit of {obj}"
+        if index in NON_NEGATIVE_GAINS.get(mode, ()) and value < 0:
+            return f"{what} is negative: it would make the controller unstable"
+        return None
 
     @staticmethod
     def brake_release_problems(modes: Mapping[int, ControlMode | int],

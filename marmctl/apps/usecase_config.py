@@ -28,8 +28,9 @@ drives of the robot (topology from :func:`marmctl.config.load_robot_config`) or 
 the URDF; positions outside the URDF's joint limits; ``homing_position`` and
 ``trajectory`` naming different joints; times shorter than two periods; a period
 outside 2.0-4.44 ms (225-500 Hz, the server's safety band); a control mode that is not
-position/velocity/impedance/torque/idle; gains that are not 5 finite numbers >= 0; LED
-ids that are not drives.
+position/velocity/impedance/torque/idle; gains that are not 5 finite numbers, or outside
+the EDS limits of 0x2002 or the mode's meaning (the shared check of
+:mod:`marmctl.motion_limits`); LED ids that are not drives.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from __future__ import annotations
 import math
 import os
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
@@ -330,11 +331,23 @@ class _UseCaseReader(YamlReader):
         values = []
         for i, item in enumerate(items):
             value = self.number(item, f"{where}[{i}]")
-            if not math.isfinite(value) or value < 0:
-                raise self.error(item, f"{where}[{i}]",
-                                 f"{value!r} must be a finite number >= 0")
+            if not math.isfinite(value):
+                raise self.error(item, f"{where}[{i}]", f"{value!r} must be a finite number")
             values.append(value)
         return (values[0], values[1], values[2], values[3], values[4])
+
+    def check_gains(self, node: _Node, mode: ControlMode, gains: Gains,
+                    joints: Sequence[int], where: str = "gains") -> None:
+        """The shared gain check (:mod:`marmctl.motion_limits`: the EDS limits of 0x2002
+        and the mode's meaning), at the first gain that fails."""
+        from marmctl.motion_limits import MotionLimits
+
+        limits = MotionLimits.default(self.robot.source_path)
+        for k, item in enumerate(self.sequence(node, where)):
+            problems = dict.fromkeys(p.split(": ", 1)[1] for j in joints
+                                     if (p := limits.gain_problem(j, mode, k, gains[k])))
+            if problems:
+                raise self.error(item, f"{where}[{k}]", "; ".join(problems))
 
     def drive_id(self, node: _Node, where: str) -> int:
         """A joint id that must be a drive of the robot."""
@@ -460,6 +473,7 @@ class _UseCaseReader(YamlReader):
                                 model.urdf_path)
         trajectory = self.positions(f["trajectory"], "trajectory", limits,
                                     model.urdf_path)
+        self.check_gains(f["gains"], mode, gains, tuple(homing))
         missing = [j for j in homing if j not in trajectory]
         extra = [j for j in trajectory if j not in homing]
         if missing or extra:
@@ -503,6 +517,7 @@ class _UseCaseReader(YamlReader):
                     node, where = urdf_node, "model.urdf_path"
                 raise self.error(node, where,
                                  f"joint {joint_id} is not in the URDF {model.urdf_path}")
+        self.check_gains(f["gains"], ControlMode.IMPEDANCE, gains, joints)
         duration_node = f["duration_sec"]
         duration = (None if self.is_null(duration_node)
                     else self.duration(duration_node, "duration_sec", period_ms))

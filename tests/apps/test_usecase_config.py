@@ -392,6 +392,15 @@ def test_bad_gains(workdir: Path, gains: str, key: str) -> None:
                                   f"\n{new}"), key, new)
 
 
+def test_gains_go_through_the_shared_check(workdir: Path) -> None:
+    """The EDS limits of 0x2002 and the mode's meaning, with the gain named."""
+    new = "gains: [200.0, 0.0, -10.0, 0.0, 0.0]"
+    message = _traj_error(workdir, _replace(TRAJ_TEXT, "\ngains: [200.0, 0.0, 10.0, 0.0, 0.0]",
+                                            f"\n{new}"), "gains[2]", new)
+    assert ("position gain Kd = -10 is below 0, the low limit of EDS 0x2002:3 "
+            "gains.gain_3") in message
+
+
 @pytest.mark.parametrize(("leds", "key", "text"), [
     ("[16, 27, 35]", "slave_id_led[1]", "ft6, not a drive"),
     ("[16, 99]", "slave_id_led[1]", "not a joint of the robot"),
