@@ -33,6 +33,7 @@ earlier, clearer one.
 from __future__ import annotations
 
 import math
+import re
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -74,6 +75,7 @@ NON_NEGATIVE_GAINS: Mapping[ControlMode, tuple[int, ...]] = {
 }
 _BRAKE_RELEASE = int(AuxOp.BRAKE_RELEASE)
 _IDLE = int(ControlMode.IDLE)
+_JOINT_NAME = re.compile(r"^arm(\d+)_joint(\d)$")
 #: Positions of references may exceed a limit by this much (float32 on the wire).
 _WIRE_TOLERANCE = 1e-5
 
@@ -95,9 +97,7 @@ def joint_id_of(name: str) -> int | None:
     :returns: ``None`` for a name that does not follow the pattern (fixed joints such
         as ``arm1_ft_joint`` or ``imu_joint``) or has joint index 0.
     """
-    import re
-
-    match = re.match(r"^arm(\d+)_joint(\d)$", name)
+    match = _JOINT_NAME.match(name)
     if match is None or match.group(2) == "0":
         return None
     return 10 * int(match.group(1)) + int(match.group(2))
@@ -466,8 +466,3 @@ def _mode_or_int(value: int) -> ControlMode | int:
 
 
 _DEFAULTS: dict[Path, MotionLimits] = {}
-
-
-def as_float_mapping(ids: Sequence[int], values: Any) -> dict[int, float]:
-    """``{id: value}`` from ids and a vector of the same length."""
-    return {int(j): float(v) for j, v in zip(ids, values, strict=True)}

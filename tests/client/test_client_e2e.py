@@ -234,3 +234,35 @@ def test_the_example_program_runs(server: Any) -> None:
                         "--timeout-ms", str(TIMEOUT_S * 1000),
                         "--joint", "26",
                         "--delta", "-0.15", "--duration", "0.8"]) == 0
+
+
+def test_the_client_refuses_motion_past_a_limit_before_sending(server: Any) -> None:
+    """Issue 14.1/14.3: MarmClient checks every start, gains and reference with its
+    motion limits (URDF, EDS 0x2002): nothing past a limit reaches the server."""
+    from marmctl.errors import MotionRefused
+
+    feedback = server.bench.nodes[JOINT].store
+    with MarmClient(*server.address, client_name="pytest-limits",
+                    timeout_s=TIMEOUT_S) as client:
+        client.connect(PERIOD_S)
+        client.retrieve_slave_info()
+        wait_for(lambda: client.motor(JOINT) is not None)
+        with pytest.raises(MotionRefused, match=rf"start_motors: joint {JOINT}: position "
+                                                r"gain Kp = -50 is below 0"):
+            client.start_motors({JOINT: (ControlMode.POSITION, (-50, 0, 10, 0, 0))})
+        assert client.state == ClientState.SLAVES_MAPPED
+        assert server.session.state == ServerState.SLAVES_DESCRIBED  # nothing was sent
+        client.start_motors({JOINT: ControlMode.POSITION})
+        time.sleep(0.05)
+        held = float(feedback.get((0x2009, 1)))  # the reference the drive applies
+        with pytest.raises(MotionRefused, match=rf"target \+9\.0000 rad of joint {JOINT} "
+                                                r"is outside its limits"):
+            client.feed_motors({JOINT: 9.0})
+        with pytest.raises(MotionRefused, match=r"position gain Kd = -10"):
+            client.set_gains({JOINT: (200, 0, -10, 0, 0)})
+        assert client.state == ClientState.MOTORS_STARTED
+        assert server.session.state == ServerState.MOTORS_STARTED  # no reference arrived
+        time.sleep(0.05)
+        assert float(feedback.get((0x2009, 1))) == pytest.approx(held, abs=1e-6)
+        assert float(feedback.get((0x2002, 3))) == pytest.approx(10.0)
+        client.stop_motors()
