@@ -30,6 +30,8 @@ _EXIT_CODES: tuple[tuple[type[BaseException], ExitCode], ...] = (
     (errors.CommandRejected, ExitCode.NACK),
     (errors.SdoValidationError, ExitCode.USAGE),  # refused before sending
     (errors.MessageError, ExitCode.USAGE),  # a value the wire cannot carry, not sent
+    # a value past a limit, refused before anything was sent: like `move --to 50`
+    (errors.MotionRefused, ExitCode.USAGE),
     (errors.MarmError, ExitCode.ERROR),
 )
 

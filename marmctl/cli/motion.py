@@ -1,6 +1,7 @@
 """Motor, brake and LED commands, and ``marmctl move``.
 
 ``motors start IDS --mode ...``, ``motors stop [IDS]``, ``motors status [IDS]``,
+``motors reset [IDS]`` (CiA 402 fault reset),
 ``brakes release|engage IDS``, ``leds on|off IDS`` and ``move IDS --to RAD --time S``.
 
 Safety shapes these commands: the server stops the motors (brakes engaged, actuators
@@ -33,7 +34,6 @@ from marmctl.cli.session import (
     print_table,
     robot_config,
     safe_stop,
-    sdo_read,
     wait_for_motors,
 )
 from marmctl.errors import MarmError
@@ -102,11 +102,13 @@ def motors() -> None:
 @motors.command("start")
 @click.argument("ids", type=DRIVE_IDS)
 @click.option("--mode", type=click.Choice(_MODES, case_sensitive=False), required=True,
-              help="Control mode of the joint controllers.")
+              help="Control mode of the joint controllers (idle: enabled, no torque, "
+                   "brakes kept engaged).")
 @click.option("--gains", metavar="G1,G2,G3,G4,G5",
               help="The 5 gains (position: Kp,Ki,Kd,0,0 — default 200,0,10,0,0; "
                    "impedance: stiffness,damping,tau_p,tau_f,tau_d — default "
-                   "1000,10,1.0,0.7,0.007; other modes: zeros).")
+                   "1000,10,1.0,0.7,0.007; other modes: zeros), checked against the EDS "
+                   "limits of 0x2002 (none negative).")
 @click.option("--hold", "hold_s", type=click.FloatRange(0.0, 86400.0), default=0.0,
               show_default=True,
               help="One-shot only: keep the motors running this many seconds (Ctrl-C ends "
@@ -116,7 +118,8 @@ def motors_start(obj: CliContext, ids: tuple[int, ...], mode: str, gains: str | 
                  hold_s: float) -> None:
     """START_MOTORS: start the controllers of IDS (11,12 / 11-16 / arm1 / all).
 
-    Brakes stay engaged (release them with `brakes release IDS`). As a one-shot command
+    Brakes stay engaged (release them with `brakes release IDS`; not in idle mode,
+    whose joints have no torque and would fall). As a one-shot command
     (outside `marmctl shell`) the whole sequence runs in one session because
     disconnecting stops the motors (safety): start, report, keep them for --hold
     seconds, then engage the brakes and stop them. In the shell they keep running until
@@ -199,6 +202,29 @@ def motors_stop(obj: CliContext, ids: tuple[int, ...] | None) -> None:
         client.stop_motors(wanted if ids else None)
     emit(obj, {"stopped": wanted}, lambda: obj.out.print(
         f"motors stopped: {format_ids(wanted)} (brakes engaged)", highlight=False))
+
+
+@motors.command("reset")
+@click.argument("ids", type=DRIVE_IDS, required=False)
+@click.pass_obj
+def motors_reset(obj: CliContext, ids: tuple[int, ...] | None) -> None:
+    """CiA 402 fault reset of IDS (default: every drive): clears a latched drive fault
+    (LINK_ENCODER, PARAMS_OUT_OF_RANGE, ...) once its cause is gone.
+
+    Done once the fault bits and the FAULT state are gone; a fault whose cause is still
+    there is reported (exit 4). Refused while motors run: `motors stop` first.
+    """
+    from marmctl.protocol.messages import FaultBits
+
+    wanted = list(ids) if ids else list(robot_config(obj).drive_ids)
+    with open_client(obj, describe=True) as client:
+        client.reset_faults(ids or None)
+        found = wait_for_motors(client, wanted)
+    docs = [{"motor_id": i, "cia402_state": found[i].cia402_state.name,
+             "faults": [f.name for f in FaultBits if int(found[i].fault_bits) & int(f)]}
+            for i in wanted]
+    emit(obj, {"reset": wanted, "motors": docs}, lambda: obj.out.print(
+        f"fault reset: {format_ids(wanted)} (no fault left)", highlight=False))
 
 
 @motors.command("status")
@@ -335,6 +361,25 @@ def max_lag_periods_for(period_s: float, window: int) -> float:
     return float(max(1, min(math.floor(budget), math.floor(_MAX_CATCH_UP_S / period_s))))
 
 
+def _check_move(client: MarmClient, ids: Sequence[int], start: Sequence[float],
+                target: Sequence[float], duration_s: float, hint: str) -> None:
+    """The shared check of a move (:mod:`marmctl.motion_limits`) as a usage error."""
+    from marmctl.errors import MotionRefused
+
+    try:
+        client.motion_limits.check_move(dict(zip(ids, start, strict=True)),
+                                        dict(zip(ids, target, strict=True)), duration_s)
+    except MotionRefused as exc:
+        speed = any("would peak at" in p for p in exc.problems)
+        raise click.BadParameter(
+            "; ".join(p.replace("the move needs", "use --time").replace(" s or more",
+                                                                        " or more")
+                      for p in exc.problems)
+            + "; nothing was moved",
+            param_hint="--time" if speed and not any("outside" in p for p in exc.problems)
+            else hint) from None
+
+
 class _Positions:
     """The measured link positions of some motors from the latest MOTOR_STATUS, cheaply
     (one index per telemetry message, no per-motor record objects)."""
@@ -363,41 +408,6 @@ class _Positions:
         pos = rec["link_position_rad"]
         return np.array([float(pos[k]) if k >= 0 else math.nan for k in self._rows])
 
-
-
-def _joint_limits(client: MarmClient, ids: Sequence[int]) -> dict[int, tuple[float, ...]]:
-    """{id: (position_min, position_max, velocity_max)} read by SDO (0x2010:1..3)."""
-    from marmctl.protocol.messages import SdoKey
-
-    subs = ("0x2010:1", "0x2010:2", "0x2010:3")
-    results = sdo_read(client, [SdoKey(i, s) for i in ids for s in subs])
-    out: dict[int, tuple[float, ...]] = {}
-    for k, i in enumerate(ids):
-        vals = results[3 * k:3 * k + 3]
-        out[i] = tuple(float(r.value) if isinstance(r.value, (int, float)) else math.nan
-                       for r in vals)
-    return out
-
-
-def _check_targets(ids: Sequence[int], q0: Sequence[float], q1: Sequence[float],
-                   duration_s: float, limits: dict[int, tuple[float, ...]],
-                   hint: str) -> None:
-    from marmctl.apps.trajectory import QUINTIC_PEAK_VELOCITY_FACTOR
-
-    for i, a, b in zip(ids, q0, q1, strict=True):
-        lo, hi, vmax = limits[i]
-        if math.isfinite(lo) and math.isfinite(hi) and not lo <= b <= hi:
-            raise click.BadParameter(
-                f"target {b:+.4f} rad of joint {i} is outside its limits {lo:+.4f}.."
-                f"{hi:+.4f} rad (joint_limits 0x2010:1..2); nothing was moved",
-                param_hint=hint)
-        peak = QUINTIC_PEAK_VELOCITY_FACTOR * abs(b - a) / duration_s
-        if math.isfinite(vmax) and vmax > 0 and peak > vmax:
-            need = QUINTIC_PEAK_VELOCITY_FACTOR * abs(b - a) / vmax
-            raise click.BadParameter(
-                f"joint {i} would peak at {peak:.3f} rad/s, above its velocity_max_rad_s "
-                f"{vmax:.3f} (0x2010:3); use --time {math.ceil(need * 100) / 100:g} or more",
-                param_hint="--time")
 
 
 @click.command()
@@ -433,8 +443,10 @@ def move(obj: CliContext, ids: tuple[int, ...], to: str | None, by: str | None,
     one-shot command cannot leave them running): start the motors if they are not
     (position mode, default gains), release the brakes, stream the references every
     --period-ms, hold the target until the joints settle (--tolerance), LAST_REF,
-    engage the brakes, and stop the motors it started. Targets are checked against the
-    joint limits (0x2010) first. Ctrl-C stops the references and engages the brakes.
+    engage the brakes, and stop the motors it started. The targets and the peak speed
+    of the move are checked against the URDF joint and velocity limits first, and
+    --gains against the EDS limits of 0x2002: nothing moves when one is past its limit.
+    Ctrl-C stops the references and engages the brakes.
     """
     import numpy as np
 
@@ -454,7 +466,7 @@ def move(obj: CliContext, ids: tuple[int, ...], to: str | None, by: str | None,
         start = [float(status[i].link_position_rad) for i in ids]
         target = values if to is not None else [a + d for a, d in zip(start, values,
                                                                       strict=True)]
-        _check_targets(ids, start, target, duration_s, _joint_limits(client, ids), hint)
+        _check_move(client, ids, start, target, duration_s, hint)
         started = client.started_motors
         wrong = [i for i in ids if i in started and started[i].control_mode
                  not in (ControlMode.POSITION, ControlMode.IMPEDANCE)]

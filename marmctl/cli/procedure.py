@@ -90,8 +90,11 @@ def _client(obj: CliContext) -> Any:
         authenticator = HmacAuthenticator(key) if key is not None else None
     except ImportError:  # pragma: no cover - no authentication in this build
         pass
+    from marmctl.motion_limits import MotionLimits
+
     return MarmClient(obj.host, obj.port, timeout_s=obj.timeout_s,
-                      authenticator=authenticator, client_name="marmctl procedure")
+                      authenticator=authenticator, client_name="marmctl procedure",
+                      motion_limits=lambda: MotionLimits.default(obj.config_path))
 
 
 @click.group("procedure")
@@ -205,8 +208,9 @@ def list_cmd(obj: CliContext) -> None:
 @click.argument("name")
 @click.pass_obj
 def check_cmd(obj: CliContext, name: str) -> None:
-    """Validate a procedure file without a robot: every key, type, id and the order of
-    the steps (errors name the file and the line). Exit 0 when valid."""
+    """Validate a procedure file without a robot: every key, type, id, literal targets
+    and gains against the URDF and EDS limits, and the order of the steps. Every error
+    is reported, one line each with the file and the line. Exit 0 when valid."""
     from marmctl.cli.session import emit, robot_config
     from marmctl.procedures.schema import load_procedure
 

@@ -139,6 +139,8 @@ _HINTS: dict[str, str] = {
     "SDO_WRITE": "SDO writes are allowed only while no motors run: stop them first "
                  "(`motors stop`)",
     "SET_PERIOD": "the period cannot change while references are streamed",
+    "RESET_FAULTS": "a fault reset is refused while motors run: stop them first "
+                    "(`motors stop`)",
 }
 
 
@@ -313,11 +315,13 @@ def _client_name() -> str:
 
 def _connect(obj: CliContext, role: str, name: str) -> MarmClient:
     from marmctl.client import MarmClient
+    from marmctl.motion_limits import MotionLimits
     from marmctl.protocol.messages import Status
 
     authenticator = _authenticator(obj)
     client = MarmClient(obj.host, obj.port, timeout_s=obj.timeout_s,
-                        authenticator=authenticator, role=role, client_name=name)
+                        authenticator=authenticator, role=role, client_name=name,
+                        motion_limits=lambda: MotionLimits.default(obj.config_path))
     try:
         info = client.connect(takeover=obj.takeover and role == "controller")
     except CommandTimeout as exc:

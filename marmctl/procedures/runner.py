@@ -81,6 +81,7 @@ from marmctl.procedures.schema import (
     Procedure,
     RecordStep,
     ReleaseBrakesStep,
+    ResetFaultsStep,
     SdoReadStep,
     SdoWriteStep,
     StartMotorsStep,
@@ -337,6 +338,12 @@ class _Runner:
         result.message = (f"{len(step.joints)} motor(s) in {step.mode.name.lower()}, "
                           f"gains {list(gains)}")
 
+    def do_reset_faults(self, step: ResetFaultsStep, result: StepResult) -> None:
+        self.client.reset_faults(step.joints)
+        which = "every drive" if step.joints is None else \
+            ", ".join(str(j) for j in step.joints)
+        result.message = f"fault reset of {which}: no fault left (acknowledged)"
+
     def do_stop_motors(self, step: Step, result: StepResult) -> None:
         if self.client.state == ClientState.MOTORS_CONTROLLED and self.hold is not None:
             self.client.feed_motors(self.hold, RefFlag.LAST_REF)
@@ -389,6 +396,11 @@ class _Runner:
         target = np.array([step.positions[j] for j in joints])
         if step.relative:
             target = q0 + target
+        # the shared check of the whole move before its first reference: a target past
+        # a limit would otherwise be clamped at the limit after the joint got there
+        self.client.motion_limits.check_move(dict(zip(joints, q0.tolist(), strict=True)),
+                                             dict(zip(joints, target.tolist(), strict=True)),
+                                             step.duration_s, "move_to")
         groups, _ = self.builders(joints)
         duration = step.duration_s
         stream = ReferenceStream(self.client)

@@ -16,12 +16,12 @@ from typing import Any
 import pytest
 
 from marmctl import MarmClient
-from marmctl.apps.runner import wait_for
+from marmctl.apps.runner import snapshot, wait_for
 from marmctl.cli import main
 from marmctl.procedures.report import StepStatus
 from marmctl.procedures.runner import run_procedure
 from marmctl.procedures.schema import load_procedure
-from marmctl.protocol.messages import BrakeStatus, Cia402State
+from marmctl.protocol.messages import BrakeStatus, Cia402State, FaultBits
 from marmctl.protocol.states import ClientState
 from marmctl.testing import retry_on_stall
 
@@ -145,3 +145,92 @@ def test_cli_exit_code_and_junit_file(marm_server: Any, tmp_path: Path,
     bad.write_text("steps:\n  - connect\n  - move_to: {positions: {16: 0.1}}\n")
     assert main(["procedure", "check", str(bad)]) == 1
     assert f"{bad}:3: steps[1] move_to: no motor is started" in capsys.readouterr().err
+
+
+def _joint16(client: MarmClient) -> float:
+    snap = wait_for(client, lambda s: 16 in s.positions, 1.0)
+    assert snap is not None
+    return float(snap.positions[16])
+
+
+@pytest.mark.parametrize("move", [
+    # the issue's YAML, as a program would build it (load_procedure refuses it offline)
+    {"positions": {16: 9.0}, "duration_s": 1.0},
+    # a relative move slow enough offline, whose end is past +3.0 rad from where 16 is
+    {"positions": {16: 5.0}, "relative": True, "duration_s": 4.0},
+])
+def test_a_move_past_the_joint_limit_is_refused_before_the_joint_moves(
+        marm_server: Any, move: dict[str, Any]) -> None:
+    """Issue 14.1: `procedure run` drove 16 from -0.75 to +2.999 (the limit is 3.0) and
+    reported only "errors {16: -6.001} rad"; the shared check refuses the whole move
+    before its first reference."""
+    from marmctl.procedures.schema import (
+        ConnectStep,
+        DiscoverStep,
+        EngageBrakesStep,
+        MoveToStep,
+        Procedure,
+        ReleaseBrakesStep,
+        StartMotorsStep,
+        StopMotorsStep,
+    )
+    from marmctl.protocol.messages import ControlMode
+
+    steps = (ConnectStep("connect", 2), DiscoverStep("discover", 3),
+             StartMotorsStep("start", 4, (16,), ControlMode.POSITION),
+             ReleaseBrakesStep("release", 5, (16,)),
+             MoveToStep("past the limit", 6, **move),
+             EngageBrakesStep("engage", 7), StopMotorsStep("stop", 8))
+    proc = Procedure("past_the_limit", "", 4.0, steps)
+    with MarmClient(*marm_server.address) as client:
+        client.connect(0.004)
+        client.retrieve_slave_info()
+        before = _joint16(client)
+        report = run_procedure(client, proc)
+        after = _joint16(client)
+        ok, _ = stopped_safely(client)
+    failure = report.first_failure
+    assert failure is not None and failure.name == "past the limit"
+    assert failure.status is StepStatus.ERROR
+    assert "of joint 16 is outside its limits -3.0000..+3.0000 rad" in failure.message
+    assert "nothing was moved" in failure.message
+    assert "stream" not in failure.details  # not one reference of the move was sent
+    assert after == pytest.approx(before, abs=0.005)
+    assert ok
+
+
+RESET = """\
+name: fault reset
+steps:
+  - connect
+  - discover
+  - reset_faults: {joints: [16]}
+  - expect: {no_faults: [16]}
+  - start_motors: {joints: [16], mode: position}
+  - stop_motors
+"""
+
+
+def test_a_reset_faults_step_clears_a_latched_encoder_fault(marm_server: Any,
+                                                            marm_bench: Any,
+                                                            tmp_path: Path) -> None:
+    """Issue 14.3: a procedure can clear a latched drive fault (it used to fail on it
+    until the server restarted)."""
+    path = tmp_path / "reset.yaml"
+    path.write_text(RESET, encoding="utf-8")
+    proc = load_procedure(path)
+    with MarmClient(*marm_server.address) as client:
+        client.connect(0.004)
+        client.retrieve_slave_info()
+        marm_bench.faults.encoder_fault(16)
+        try:
+            snap = wait_for(client, lambda s: s.states.get(16) == Cia402State.FAULT, 2.0)
+        finally:
+            marm_bench.faults.encoder_fault(16, False)  # repaired, the fault stays latched
+        assert snap is not None and snap.states[16] == Cia402State.FAULT
+        latched = snapshot(client)
+        assert latched is not None and latched.faults[16] & FaultBits.LINK_ENCODER
+        report = run_procedure(client, proc)
+    assert report.ok, report.to_json()
+    reset = next(s for s in report.steps if s.kind == "reset_faults")
+    assert reset.message == "fault reset of 16: no fault left (acknowledged)"
