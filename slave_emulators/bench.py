@@ -61,6 +61,7 @@ from typing import Any, Literal
 import can
 
 from .drive import DriveSlave
+from .drive_bank import DriveBank
 from .faults import FaultInjector
 from .nmt import NmtState
 from .persistence import ParameterStorage
@@ -219,6 +220,13 @@ class Bench:
         self._drives: tuple[DriveSlave, ...] = tuple(
             n for n in self._slaves if isinstance(n, DriveSlave)
         )
+        self._others: tuple[Slave, ...] = tuple(
+            n for n in self._slaves if not isinstance(n, DriveSlave)
+        )
+        self._drive_bank = DriveBank(self._drives, self.physics)
+        #: The drives' cyclic work on arrays (:mod:`slave_emulators.drive_bank`);
+        #: ``False`` runs it node by node (the reference the tests compare it with).
+        self.vectorised_drives = True
         self._rpdo_routes: dict[int, Slave] = {}
         for node in self._slaves:
             node.on_pdo_config_changed = self._reroute
@@ -397,8 +405,14 @@ class Bench:
         counters.tpdos_sent += len(frames)
         counters.sync_response_s.append(time.perf_counter() - started)
         with self.lock:
+            if self.vectorised_drives:
+                self._drive_bank.apply_rpdos()
+                for node in self._others:
+                    node.apply_rpdos()
+            else:
+                for node in self._slaves:
+                    node.apply_rpdos()
             for node in self._slaves:
-                node.apply_rpdos()
                 node.on_sync()
             if self.mode == "lockstep":
                 with self.physics_lock:
@@ -467,13 +481,23 @@ class Bench:
 
     def _control(self) -> None:
         """Every node hands its demand to the physics (both locks held)."""
+        if self.vectorised_drives:
+            self._drive_bank.control()
+            for node in self._others:
+                node.control()
+            return
         for node in self._slaves:
             node.control()
 
     def _measure(self) -> None:
         """Every node reads the physics back (both locks held)."""
-        for node in self._slaves:
-            node.measure()
+        if self.vectorised_drives:
+            self._drive_bank.measure()
+            for node in self._others:
+                node.measure()
+        else:
+            for node in self._slaves:
+                node.measure()
         self.counters.physics_steps += 1
 
     # ------------------------------------------------------------------ threads

@@ -97,6 +97,7 @@ __all__ = [
 ]
 
 FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.intp]
 
 #: Armature that locks a braked joint (kg m^2).
 BRAKE_LOCK_ARMATURE_KGM2 = 1.0e6
@@ -440,6 +441,7 @@ class RobotPhysics:
         self._kd = np.zeros(n)
         self._ki = np.zeros(n)
         self._ff = np.zeros(n)
+        self._ff_per_torque_ref = np.zeros(n)  # ff = this * torque_ref (set_references)
         self._qr = np.zeros(n)
         self._vr = np.zeros(n)
         self._sel_pos = np.zeros(n)  # integrate the position error
@@ -608,6 +610,10 @@ class RobotPhysics:
             elif mode == ControlMode.CURRENT:
                 ff = float(self._kt[i]) * float(cmd.torque_ref_Nm)
         self._kp[i], self._kd[i], self._ki[i], self._ff[i] = kp, kd, ki, ff
+        # how ff follows the torque reference in this mode (the same products as above)
+        self._ff_per_torque_ref[i] = (
+            (float(self._kt[i]) if mode == ControlMode.CURRENT else 1.0) if active else 0.0
+        )
         self._sel_pos[i], self._sel_vel[i] = sel_pos, sel_vel
         self._qr[i] = float(cmd.position_ref_rad)
         self._vr[i] = float(cmd.velocity_ref_rad_s)
@@ -616,6 +622,41 @@ class RobotPhysics:
         if release != self._brake_demand_release[i]:
             self._brake_demand_release[i] = release
             self._schedule_brake(i)
+
+    def joint_indices(self, joint_ids: Sequence[int]) -> IntArray:
+        """The positions of ``joint_ids`` in the per-joint arrays (:meth:`set_references`,
+        :meth:`measurement_arrays`).
+
+        :raises KeyError: for an unknown joint id.
+        """
+        return np.array([self._joint_index(j) for j in joint_ids], dtype=np.intp)
+
+    def set_references(
+        self,
+        indices: IntArray,
+        position_rad: FloatArray,
+        velocity_rad_s: FloatArray,
+        torque_Nm: FloatArray,
+    ) -> None:
+        """New references for several joints at once, everything else of their last
+        :meth:`set_command` kept (mode, gains, enable, brake demand): what
+        ``set_command`` with only the references changed does, without a
+        :class:`JointCommand` per joint (the emulated drives' cyclic path).
+
+        :param indices: from :meth:`joint_indices`.
+        :raises ValueError: for a non-finite reference (nothing changes).
+        """
+        if not (np.isfinite(position_rad).all() and np.isfinite(velocity_rad_s).all()
+                and np.isfinite(torque_Nm).all()):
+            raise ValueError("references must be finite")
+        self._qr[indices] = position_rad
+        self._vr[indices] = velocity_rad_s
+        per_ref = self._ff_per_torque_ref[indices]
+        self._ff[indices] = np.where(per_ref == 0.0, 0.0, per_ref * torque_Nm)
+        keys = self._command_keys
+        for i in indices.tolist():
+            keys[i] = None  # the next set_command applies whatever it brings
+        self._h = -1.0
 
     # ------------------------------------------------------------------ faults
     def set_brake_fault(
@@ -664,6 +705,11 @@ class RobotPhysics:
         self._any_encoder_fault = bool(self._encoder_fault.any())
         self._h = -1.0
         self._state_cache = None
+
+    @property
+    def encoder_faults(self) -> npt.NDArray[np.bool_]:
+        """Per joint (:meth:`joint_indices` order): a link-encoder fault is injected."""
+        return self._encoder_fault
 
     def encoder_fault(self, joint_id: int) -> bool:
         """Whether a link-encoder fault is injected (the drive raises fault bit 8).
@@ -937,23 +983,29 @@ class RobotPhysics:
             amb + b.battery_thermal_resistance_K_per_W * b.internal_resistance_ohm * current**2,
         )
 
-    def _build_states(self) -> list[JointState]:
+    def measurement_arrays(self) -> tuple[FloatArray, ...]:
+        """What every joint's drive measures now, as arrays over the joints (the fields
+        of :class:`JointState` in order, the brake status as floats): link position,
+        motor position, link velocity, motor velocity, torque, current, motor
+        temperature, board temperature, brake status."""
         q = np.where(self._encoder_fault, self._q_stuck, self._q) if self._any_encoder_fault \
             else self._q
         v = np.where(self._encoder_fault, 0.0, self._v) if self._any_encoder_fault else self._v
-        cols = zip(
-            q.tolist(),
-            (self._q + self._deflection).tolist(),
-            v.tolist(),
-            self._motor_velocity.tolist(),
-            self._tau_sensor.tolist(),
-            (self._tau_motor / self._kt).tolist(),
-            (self._t_motor + self._temp_offset).tolist(),
-            self._t_board.tolist(),
-            self._brake_status,
-            strict=True,
+        return (
+            q,
+            self._q + self._deflection,
+            v,
+            self._motor_velocity,
+            self._tau_sensor,
+            self._tau_motor / self._kt,
+            self._t_motor + self._temp_offset,
+            self._t_board,
+            np.array(self._brake_status, dtype=float),
         )
-        return [JointState(*row) for row in cols]
+
+    def _build_states(self) -> list[JointState]:
+        columns = [a.tolist() for a in self.measurement_arrays()[:8]]
+        return [JointState(*row) for row in zip(*columns, self._brake_status, strict=True)]
 
     def joint_state(self, joint_id: int) -> JointState:
         """What the joint's drive measures now.

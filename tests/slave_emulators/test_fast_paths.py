@@ -1,8 +1,9 @@
 """The bench's cyclic fast paths change nothing a master can observe.
 
-* RPDO fields whose bytes did not change are skipped (``Slave.skip_unchanged_rpdo_fields``):
-  a long random scenario (RPDOs, SDO writes, NMT, injected faults) gives bit-identical
-  frames and objects with and without the skipping.
+* RPDO fields whose bytes did not change are skipped (``Slave.skip_unchanged_rpdo_fields``)
+  and the drives' cyclic work runs on arrays (``Bench.vectorised_drives``,
+  :mod:`slave_emulators.drive_bank`): a long random scenario (RPDOs, SDO writes, NMT,
+  injected faults) gives bit-identical frames and objects with and without either.
 * In realtime mode a master at the physics rate drives the physics steps from the SYNC.
 """
 
@@ -125,8 +126,11 @@ def _barrier(raw: RawMaster) -> None:
     assert raw.sdo(41, struct.pack("<BHB", 0x40, 0x1000, 0), timeout=2.0) is not None
 
 
-def _run(plan: list[tuple[dict[int, bytes], list[Action]]], skip: bool) -> tuple[list, dict]:
+def _run(
+    plan: list[tuple[dict[int, bytes], list[Action]]], skip: bool, vectorised: bool
+) -> tuple[list, dict]:
     with running_bench() as (bench, raw, _):
+        bench.vectorised_drives = vectorised
         for node in bench.nodes.values():
             node.skip_unchanged_rpdo_fields = skip
         raw.wait_count(0x700 + 41, 1)
@@ -163,19 +167,37 @@ def _run(plan: list[tuple[dict[int, bytes], list[Action]]], skip: bool) -> tuple
         }
         applied = sum(node.rpdos_applied for node in bench.nodes.values())
         unchanged = sum(node.rpdos_unchanged for node in bench.nodes.values())
-    state = {"objects": objects, "applied": applied, "unchanged": unchanged}
+        bank = bench._drive_bank
+        phases = (bank.fast_phases, bank.per_node_phases)
+    state = {"objects": objects, "applied": applied, "unchanged": unchanged, "phases": phases}
     return frames + [(0, r) for r in responses], state
 
 
 def test_skipping_unchanged_rpdo_fields_changes_nothing() -> None:
     plan = _scenario(seed=20240601, cycles=400)
-    fast, fast_state = _run(plan, skip=True)
-    reference, reference_state = _run(plan, skip=False)
+    fast, fast_state = _run(plan, skip=True, vectorised=False)
+    reference, reference_state = _run(plan, skip=False, vectorised=False)
     assert len(fast) == len(reference) > 400 * 20
     assert fast == reference
     assert fast_state["unchanged"] > 300 and reference_state["unchanged"] == 0
     assert fast_state["applied"] == reference_state["applied"]
     assert fast_state["objects"] == reference_state["objects"]
+
+
+@pytest.mark.parametrize("seed", [20240601, 7])
+def test_drives_on_arrays_change_nothing(seed: int) -> None:
+    """The vectorised drives against the node-by-node reference (no skipping either)."""
+    plan = _scenario(seed=seed, cycles=400)
+    fast, fast_state = _run(plan, skip=True, vectorised=True)
+    reference, reference_state = _run(plan, skip=False, vectorised=False)
+    assert len(fast) == len(reference) > 400 * 20
+    assert fast == reference
+    assert fast_state["applied"] == reference_state["applied"]
+    assert fast_state["objects"] == reference_state["objects"]
+    on_arrays, per_node = fast_state["phases"]
+    # most phases ran on the arrays, the scenario's events node by node
+    assert on_arrays > 3 * per_node > 0, fast_state["phases"]
+    assert reference_state["phases"] == (0, 0)
 
 
 def test_sdo_write_between_identical_rpdos_is_overwritten_by_the_next_one() -> None:

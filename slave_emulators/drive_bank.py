@@ -1,0 +1,447 @@
+"""The cyclic work of all emulated drives at once, on arrays.
+
+Theory of operation
+-------------------
+Each :class:`~slave_emulators.drive.DriveSlave` stays the one place its behaviour is
+written down (CiA 402, hooks, faults, SDO, NMT, store/restore) and the reference the
+tests compare this module with. Per cycle, though, a drive mostly does the same few
+things: take three new references from its RPDO, hand them to the physics, read the
+joint back into ~20 objects and recompute its statusword. :class:`DriveBank` does that
+for every drive in a handful of numpy operations, from a *snapshot* of everything else
+the cycle depends on (state, modes, gains, limits, calibration, brake demand, latched
+fault bits), taken from the node.
+
+A snapshot stays valid while the node's RPDO generation (bumped by every SDO or
+internal write, NMT change, reset and state transition: see
+:mod:`slave_emulators.slave`) has not moved and the bank has not sent the node down
+its own per-node path since. A drive whose snapshot is not valid, or for which
+something other than the references happens in a cycle (another RPDO field changed, a
+reference the limits refuse, a fault to latch, a brake that does not open, a remapped
+RPDO), runs that phase through its own ``apply_rpdos`` / ``control`` / ``measure``,
+exactly as it would without the bank; its snapshot is taken again after the cycle's
+measurement, and its first control after that is per-node too (so the physics command
+matches the new snapshot). The results are the same bits either way
+(tests/slave_emulators/test_fast_paths.py runs a random scenario both ways).
+
+The objects stay the source of truth: every fast phase writes what it computed into the
+nodes' object dictionaries (an SDO upload or a TPDO between two cycles reads them as
+always) and into the few node attributes the per-node path reads.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from .cia402 import SW_INTERNAL_LIMIT, SW_REMOTE, SW_TARGET_REACHED, SW_WARNING, State402
+from .cia402 import state_bits as cia402_state_bits
+from .drive import (
+    BRAKE_FAILURE_MARGIN_S,
+    BRAKE_STATUS,
+    CAL_ENCODER_OFFSET,
+    CAL_TEMP_OFFSET,
+    CAL_TORQUE_GAIN,
+    CAL_TORQUE_OFFSET,
+    CONTROL_MODE_ACTUAL,
+    FAULT_BITS,
+    FB_HARDWARE,
+    FB_LINK_ENCODER,
+    FB_OUT_OF_LIMITS,
+    FB_TEMPERATURE_ERROR,
+    FB_TEMPERATURE_WARNING,
+    FEEDBACK,
+    LIMITS,
+    MEAS,
+    MODE_MARM,
+    MODES,
+    MODES_DISPLAY,
+    POSITION_ACTUAL,
+    REF_POSITION,
+    REF_TORQUE,
+    REF_VELOCITY,
+    STATUSWORD,
+    TARGET_POSITION_WINDOW_RAD,
+    TARGET_VELOCITY_WINDOW_RAD_S,
+    TORQUE_ACTUAL,
+    VELOCITY_ACTUAL,
+    DriveSlave,
+)
+from .nmt import NmtState
+from .physics import BrakeStatus, ControlMode, RobotPhysics
+from .slave import _HOOKED
+
+#: The drive's default RPDO1 (docs/object-dictionary.md): controlword, control mode,
+#: brake command, the 3 references, the 5 gains, the LED; 37 bytes in a 48-byte frame.
+DEFAULT_RPDO_KEYS = (
+    (0x6040, 0), (0x2000, 0), (0x2006, 0), REF_POSITION, REF_VELOCITY, REF_TORQUE,
+    *((0x2002, s) for s in range(1, 6)), (0x2008, 0),
+)
+DEFAULT_RPDO_FORMAT = "<HBBffffffffB11x"  # as compile_pdo spells it
+#: Where the references sit in that frame (three little-endian float32).
+_REFS = slice(4, 16)
+_HEAD, _TAIL = slice(0, 4), slice(16, None)
+
+#: What a measurement writes: floats, then integers (DriveBank._floats / _ints rows).
+_FLOAT_KEYS = (*MEAS, *FEEDBACK)
+_INT_KEYS = (POSITION_ACTUAL, VELOCITY_ACTUAL, TORQUE_ACTUAL, BRAKE_STATUS,
+             CONTROL_MODE_ACTUAL, MODES_DISPLAY, FAULT_BITS, STATUSWORD)
+_KEYS = _FLOAT_KEYS + _INT_KEYS
+#: Fault bits a measurement leaves as they are (it decides these three).
+_MEASURED_KEEP = ~(FB_OUT_OF_LIMITS | FB_TEMPERATURE_WARNING | FB_HARDWARE)
+#: Fault bit 10 (temperature warning) shifted onto statusword bit 7 (warning).
+_WARNING_SHIFT = FB_TEMPERATURE_WARNING.bit_length() - SW_WARNING.bit_length()
+_REF_BITS = 0x7
+_LIMIT_BITS = _REF_BITS | FB_OUT_OF_LIMITS
+_RELEASED = float(BrakeStatus.RELEASED)
+#: Target-reached rule per mode (drive._target_reached): position window, velocity
+#: window only, always.
+_POSITION_LIKE, _VELOCITY_LIKE, _ALWAYS = 0, 1, 2
+_TARGET_RULE = {ControlMode.POSITION: _POSITION_LIKE, ControlMode.IMPEDANCE: _POSITION_LIKE,
+                ControlMode.VELOCITY: _VELOCITY_LIKE}
+
+
+class DriveBank:
+    """The per-cycle work of ``drives`` on arrays (see the module notes).
+
+    :param drives: the bench's drives, in node id order.
+    :param physics: their shared physics.
+    """
+
+    def __init__(self, drives: Sequence[DriveSlave], physics: RobotPhysics) -> None:
+        self.drives = tuple(drives)
+        self.physics = physics
+        n = len(self.drives)
+        self._n = n
+        self._joints = physics.joint_indices([d.joint_id for d in self.drives])
+        #: Node RPDO generation each snapshot was taken at (-1: none yet).
+        self._generation = [-1] * n
+        #: Went down its per-node path since its snapshot: not valid until retaken.
+        self._stale = [True] * n
+        #: The next control is per-node (the physics command follows a new snapshot).
+        self._control_per_node = [True] * n
+        #: The last RPDO data applied and the node generation right after it (None:
+        #: the next application writes every field, per node).
+        self._last_data: list[bytes | None] = [None] * n
+        self._data_generation = [-1] * n
+        #: The node's own RPDO plan was told it remembers a frame older than ours.
+        self._plan_invalidated = [False] * n
+        self._rpdo_ok = [False] * n
+        self._cob = [0x200 + d.node_id for d in self.drives]
+        zeros = np.zeros(n)
+        # snapshot
+        self._enabled = np.zeros(n, dtype=bool)
+        self._faulted = np.zeros(n, dtype=bool)
+        self._state_bits = np.zeros(n, dtype=np.int64)
+        self._marm = np.zeros(n, dtype=bool)
+        self._fixed_refs = np.zeros((n, 3))
+        self._torque_offset = zeros.copy()
+        self._encoder_offset = zeros.copy()
+        self._torque_gain = zeros.copy()
+        self._torque_cal_offset = zeros.copy()
+        self._temperature_offset = zeros.copy()
+        self._limits = np.zeros((n, 7))
+        self._rated_Nm = np.ones(n)
+        self._brake_release = np.zeros(n, dtype=bool)
+        self._release_started = np.full(n, np.nan)
+        self._failure_reported = np.zeros(n, dtype=bool)
+        self._brake_limit = np.array(
+            [d._brake_release_time_s + BRAKE_FAILURE_MARGIN_S for d in self.drives])
+        self._fault_bits = np.zeros(n, dtype=np.int64)
+        self._rejected = np.zeros((n, 2), dtype=np.int64)
+        self._accepted = np.zeros((n, 3))
+        #: References last handed to the physics by the bank (NaN: unknown).
+        self._sent_refs = np.full((n, 3), np.nan)
+        self._all_joints = n == len(physics.joint_ids) and bool(
+            (self._joints == np.arange(n)).all())
+        self._no_position_window = np.ones(n, dtype=bool)
+        self._no_velocity_window = np.ones(n, dtype=bool)
+        # measurement outputs, one row per object; ints 4-5 come from the snapshot
+        self._floats = np.zeros((len(_FLOAT_KEYS), n))
+        self._ints = np.zeros((len(_INT_KEYS), n), dtype=np.int64)
+        self._scaled = np.zeros((3, n))
+        # 0x6064, 0x606C (INTEGER32), 0x6077 (INTEGER16)
+        self._int_low = np.array([[-(2.0**31)], [-(2.0**31)], [-(2.0**15)]])
+        self._int_high = np.array([[2.0**31 - 1], [2.0**31 - 1], [2.0**15 - 1]])
+        #: Counters: drive phases (RPDO application, control, measurement) done on the
+        #: arrays and node by node.
+        self.fast_phases = 0
+        self.per_node_phases = 0
+
+    # ------------------------------------------------------------------ snapshot
+    def _valid(self) -> list[bool]:
+        stale, gens = self._stale, self._generation
+        return [not stale[i] and d._rpdo_generation == gens[i]
+                for i, d in enumerate(self.drives)]
+
+    def _take_snapshot(self, i: int) -> None:
+        node = self.drives[i]
+        values = node.store.values
+        state = node.device.state
+        enabled = state is State402.OPERATION_ENABLED
+        mode = node._active_mode()
+        op = int(values[MODES])
+        self._enabled[i] = enabled
+        self._faulted[i] = node.device.faulted
+        self._state_bits[i] = cia402_state_bits(state) | SW_REMOTE
+        self._marm[i] = op == MODE_MARM
+        rule = _TARGET_RULE.get(mode, _ALWAYS)
+        self._no_position_window[i] = rule != _POSITION_LIKE
+        self._no_velocity_window[i] = rule == _ALWAYS
+        self._ints[4, i] = int(mode) if enabled else 0  # 0x2001
+        self._ints[5, i] = op  # 0x6061
+        self._fixed_refs[i] = node._references()
+        self._torque_offset[i] = int(values[(0x60B2, 0)]) * node._rated_torque_Nm() / 1000.0
+        self._encoder_offset[i] = float(values[CAL_ENCODER_OFFSET])
+        self._torque_gain[i] = float(values[CAL_TORQUE_GAIN])
+        self._torque_cal_offset[i] = float(values[CAL_TORQUE_OFFSET])
+        self._temperature_offset[i] = int(values[CAL_TEMP_OFFSET]) / 100.0
+        self._limits[i] = [float(values[key]) for key in LIMITS]
+        self._rated_Nm[i] = node._rated_torque_Nm()
+        self._brake_release[i] = node._brake_release
+        started = node._release_started_s
+        self._release_started[i] = math.nan if started is None else started
+        self._failure_reported[i] = node._brake_failure_reported
+        self._fault_bits[i] = node._fault_bits
+        self._rejected[i] = node._rejected
+        self._accepted[i] = node._accepted
+        self._rpdo_ok[i] = self._default_rpdo(node)
+        self._generation[i] = node._rpdo_generation
+        self._stale[i] = False
+        self._control_per_node[i] = True
+
+    def _default_rpdo(self, node: DriveSlave) -> bool:
+        """The node's RPDO at 0x200 + id is the default one, and its references take the
+        hook path only (no validator, no EDS limits)."""
+        if not node.skip_unchanged_rpdo_fields or node.nmt_state is not NmtState.OPERATIONAL:
+            return False
+        rpdos = node.pdo.rpdos
+        pdo = rpdos.get(0x200 + node.node_id)
+        if (pdo is None or len(rpdos) != 1 or pdo.keys != DEFAULT_RPDO_KEYS
+                or pdo.codec.format != DEFAULT_RPDO_FORMAT or not pdo.synchronous):
+            return False
+        plan = node._rpdo_plans.get(pdo.cob_id)
+        if plan is None or plan.pdo is not pdo:
+            plan = node._rpdo_plan(pdo)
+        return all(field[2] == _HOOKED and field[6] for field in plan.fields[3:6])
+
+    # ------------------------------------------------------------------ RPDO
+    def apply_rpdos(self) -> None:
+        """Every drive writes the RPDO data received before this SYNC to its objects."""
+        valid = self._valid()
+        fast: list[int] = []
+        datas: list[bytes] = []
+        for i, node in enumerate(self.drives):
+            if node.nmt_state is not NmtState.OPERATIONAL:
+                continue
+            pending = node.pdo._pending
+            if not pending:
+                continue
+            cob = self._cob[i]
+            last = self._last_data[i]
+            if (valid[i] and self._rpdo_ok[i] and last is not None and len(pending) == 1
+                    and self._data_generation[i] == node._rpdo_generation):
+                data = pending.get(cob)
+                if (data is not None and len(data) == 48 and data[_HEAD] == last[_HEAD]
+                        and data[_TAIL] == last[_TAIL]):
+                    node.pdo._pending = {}
+                    fast.append(i)
+                    datas.append(data)
+                    continue
+            self._apply_per_node(i, node)
+        if fast:
+            self._apply_references(fast, datas)
+
+    def _apply_per_node(self, i: int, node: DriveSlave) -> None:
+        self.per_node_phases += 1
+        cob = self._cob[i]
+        applied = None
+        for pdo, data in node.pdo.take_pending():
+            generation = node._rpdo_generation
+            node._apply_rpdo(pdo, data)
+            if pdo.cob_id == cob:
+                moved = node._rpdo_generation != generation
+                applied = None if moved else bytes(data)
+        self._last_data[i] = applied
+        self._data_generation[i] = node._rpdo_generation
+        self._plan_invalidated[i] = False
+        self._stale[i] = True
+
+    def _apply_references(self, fast: list[int], datas: list[bytes]) -> None:
+        """The drives ``fast`` got an RPDO that differs from their last one only in the
+        references: drive._on_marm_reference for the three, on arrays."""
+        self.fast_phases += len(fast)
+        idx = np.array(fast, dtype=np.intp)
+        raw = np.frombuffer(b"".join(datas), dtype=np.uint8).reshape(len(fast), 48)
+        refs = raw[:, _REFS].copy().view("<f4").astype(np.float64)
+        limits = self._limits[idx]
+        number = refs.copy()
+        number[:, 0] -= self._encoder_offset[idx]
+        ok = np.isfinite(number)
+        ok[:, 0] &= (limits[:, 0] <= number[:, 0]) & (number[:, 0] <= limits[:, 1])
+        ok[:, 1] &= np.abs(number[:, 1]) <= limits[:, 2]
+        ok[:, 2] &= np.abs(number[:, 2]) <= limits[:, 3]
+        accepted = np.where(ok, number, self._accepted[idx])
+        self._accepted[idx] = accepted
+        rejected = (~ok[:, 0]) * 1 + (~ok[:, 1]) * 2 + (~ok[:, 2]) * 4
+        rejected0 = (self._rejected[idx, 0] & ~_REF_BITS) | rejected
+        self._rejected[idx, 0] = rejected0
+        source = np.where(self._marm[idx], rejected0, self._rejected[idx, 1])
+        bits = (self._fault_bits[idx] & ~_REF_BITS) | source
+        rows = zip(fast, datas, refs.tolist(), accepted.tolist(), rejected0.tolist(),
+                   bits.tolist(), strict=True)
+        drives, last_data = self.drives, self._last_data
+        for i, data, ref, acc, rej, word in rows:
+            node = drives[i]
+            values = node.store.values
+            values[REF_POSITION], values[REF_VELOCITY], values[REF_TORQUE] = ref
+            values[FAULT_BITS] = word
+            node._accepted[:] = acc
+            node._rejected[0] = rej
+            node.rpdos_applied += 1
+            if data == last_data[i]:
+                node.rpdos_unchanged += 1
+            last_data[i] = data
+            if not self._plan_invalidated[i]:
+                # the node's plan remembers an older frame: its next use writes all
+                plan = node._rpdo_plans.get(self._cob[i])
+                if plan is not None:
+                    plan.generation = -1
+                self._plan_invalidated[i] = True
+
+    # ------------------------------------------------------------------ control
+    def _references(self) -> np.ndarray:
+        marm = self._marm
+        refs = np.where(marm[:, None], self._accepted, self._fixed_refs)
+        # only where it applies: x + 0.0 would turn a -0.0 feedback into 0.0
+        refs[:, 2] = np.where(marm, self._accepted[:, 2] + self._torque_offset, refs[:, 2])
+        return refs
+
+    def control(self) -> None:
+        """Every drive hands its demand to the physics (before a physics step)."""
+        valid = self._valid()
+        refs = self._references()
+        send: list[int] = []
+        per_node = self._control_per_node
+        enabled = self._enabled
+        sent = self._sent_refs
+        for i, node in enumerate(self.drives):
+            if not valid[i] or per_node[i]:
+                before = (node._rpdo_generation, node._fault_bits, node._release_started_s)
+                node.control()
+                self.per_node_phases += 1
+                per_node[i] = False
+                sent[i] = math.nan
+                if (node._rpdo_generation, node._fault_bits, node._release_started_s) \
+                        != before:
+                    self._stale[i] = True
+            else:
+                self.fast_phases += 1
+                if enabled[i]:
+                    send.append(i)
+        if not send:
+            return
+        idx = np.array(send, dtype=np.intp)
+        changed = (refs[idx] != sent[idx]).any(axis=1)
+        if not changed.any():
+            return
+        idx = idx[changed]
+        new = refs[idx]
+        self.physics.set_references(self._joints[idx], new[:, 0], new[:, 1], new[:, 2])
+        sent[idx] = new
+        drives = self.drives
+        for i in idx.tolist():
+            drives[i]._control_key = None  # its next per-node control sends everything
+
+    # ------------------------------------------------------------------ measure
+    def measure(self) -> None:
+        """Every drive reads the joint back and checks for faults (after a step)."""
+        valid = self._valid()
+        physics = self.physics
+        arrays = physics.measurement_arrays()
+        encoder_fault = physics.encoder_faults
+        if not self._all_joints:
+            arrays = tuple(a[self._joints] for a in arrays)
+            encoder_fault = encoder_fault[self._joints]
+        link_q, motor_q, link_v, motor_v, tau, current, t_motor, t_board, brake = arrays
+        offset = self._encoder_offset
+        limits = self._limits
+        # the objects' values, one row per object (_FLOAT_KEYS then _INT_KEYS)
+        floats, ints, scaled = self._floats, self._ints, self._scaled
+        position = np.add(link_q, offset, out=floats[0])
+        np.add(motor_q, offset, out=floats[1])
+        floats[2] = link_v
+        floats[3] = motor_v
+        torque = np.multiply(self._torque_gain, tau, out=floats[4])
+        torque += self._torque_cal_offset
+        floats[5] = current
+        motor_temperature = np.add(t_motor, self._temperature_offset, out=floats[6])
+        floats[7] = t_board
+        refs = self._references()
+        np.add(refs[:, 0], offset, out=floats[8])
+        floats[9] = refs[:, 1]
+        floats[10] = refs[:, 2]
+        np.multiply(position, 1e6, out=scaled[0])
+        np.multiply(link_v, 1e6, out=scaled[1])
+        np.divide(torque, self._rated_Nm, out=scaled[2])
+        scaled[2] *= 1000.0
+        # drive._clamp_int: rounded half to even like round(), clamped, 0 if not finite
+        ints[0:3] = np.where(np.isfinite(scaled),
+                             np.rint(np.clip(scaled, self._int_low, self._int_high)), 0.0)
+        ints[3] = brake
+        # fault bits (drive.measure and drive._check_brake)
+        old = self._fault_bits
+        out_of_limits = ~((limits[:, 0] <= link_q) & (link_q <= limits[:, 1]))
+        warm = motor_temperature > limits[:, 5]
+        pending = self._brake_release & (brake != _RELEASED)  # a release not there yet
+        late = None
+        if pending.any():
+            # NaN start (none): never overdue
+            overdue = (physics.time_s - self._release_started) > self._brake_limit
+            late = pending & overdue
+            hardware = pending & (late | ((old & FB_HARDWARE) != 0))
+        else:
+            hardware = pending
+        bits = ((old & _MEASURED_KEEP) | out_of_limits * FB_OUT_OF_LIMITS
+                | warm * FB_TEMPERATURE_WARNING | hardware * FB_HARDWARE)
+        faulted = self._faulted
+        event = None
+        if encoder_fault.any():
+            event = encoder_fault & (~faulted | ((bits & FB_LINK_ENCODER) == 0))
+        too_hot = motor_temperature > limits[:, 6]
+        if too_hot.any():
+            hot = too_hot & (~faulted | ((bits & FB_TEMPERATURE_ERROR) == 0))
+            event = hot if event is None else event | hot
+        if late is not None and late.any():
+            unreported = late & ~self._failure_reported
+            event = unreported if event is None else event | unreported
+        published = (bits & ~_REF_BITS) | np.where(self._marm, self._rejected[:, 0],
+                                                   self._rejected[:, 1])
+        # drive._target_reached, on the measured (offset in, offset out) position
+        position_ok = np.abs(refs[:, 0] - (position - offset)) < TARGET_POSITION_WINDOW_RAD
+        velocity_ok = np.abs(refs[:, 1] - link_v) < TARGET_VELOCITY_WINDOW_RAD_S
+        reached = self._enabled & (self._no_position_window | position_ok) & (
+            self._no_velocity_window | velocity_ok)
+        ints[6] = published
+        ints[7] = (self._state_bits | ((published & FB_TEMPERATURE_WARNING) >> _WARNING_SHIFT)
+                   | reached * SW_TARGET_REACHED
+                   | ((published & _LIMIT_BITS) != 0) * SW_INTERNAL_LIMIT)
+        slow = [not ok for ok in valid]
+        if event is not None:
+            slow = [a or b for a, b in zip(slow, event.tolist(), strict=True)]
+        self._fault_bits = bits
+        rows = zip(self.drives, slow, floats.T.tolist(), ints.T.tolist(), bits.tolist(),
+                   strict=True)
+        for i, (node, per_node, float_row, int_row, node_bits) in enumerate(rows):
+            if per_node:
+                node.measure()
+                self.per_node_phases += 1
+                self._stale[i] = True
+                continue
+            node.store.values.update(zip(_KEYS, float_row + int_row, strict=True))
+            node._fault_bits = node_bits
+        self.fast_phases += slow.count(False)
+        for i, ok in enumerate(valid):
+            if not ok or self._stale[i]:
+                self._take_snapshot(i)
