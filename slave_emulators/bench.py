@@ -60,7 +60,7 @@ from typing import Any, Literal
 
 import can
 
-from .drive import DriveSlave
+from .drive import MASTER_LOSS_TIMEOUT_S, DriveSlave
 from .drive_bank import DriveBank
 from .faults import FaultInjector
 from .nmt import NmtState
@@ -368,6 +368,7 @@ class Bench:
                 if node is not None:
                     counters.sdo_requests += 1
                     with self.lock:
+                        self._drive_bank.write_back(node.node_id)
                         node.on_sdo(bytes(message.data))
             else:
                 target = self._rpdo_routes.get(cob)
@@ -384,6 +385,7 @@ class Bench:
         self.counters.nmt_commands += 1
         command, target = data[0], data[1]
         with self.lock, self.physics_lock:  # a reset node restarts the application
+            self._drive_bank.write_back(None if target == 0 else target)
             if target == 0:
                 for node in self._slaves:
                     node.on_nmt(command)
@@ -398,9 +400,11 @@ class Bench:
         counters.syncs += 1
         frames: list[can.Message] = []
         with self.lock:
+            drive_tpdos = self._drive_bank.sample_tpdos() if self.vectorised_drives else {}
             for node in self._slaves:
                 if node.nmt_state is NmtState.OPERATIONAL:
-                    frames.extend(node.sample_tpdos())
+                    tpdos = drive_tpdos.get(node.node_id)
+                    frames.extend(node.sample_tpdos() if tpdos is None else tpdos)
         self._transmit(frames)
         counters.tpdos_sent += len(frames)
         counters.sync_response_s.append(time.perf_counter() - started)
@@ -463,8 +467,10 @@ class Bench:
                 last_sync = self._last_sync
                 if last_sync is not None:
                     since = time.monotonic() - last_sync
-                    for drive in self._drives:
-                        drive.check_master(since)
+                    if since > MASTER_LOSS_TIMEOUT_S:  # else no drive reacts
+                        self._drive_bank.write_back()
+                        for drive in self._drives:
+                            drive.check_master(since)
             return True
         finally:
             self._step_lock.release()
@@ -473,7 +479,7 @@ class Bench:
     def cycle_period_s(self) -> float:
         """The drives' communication cycle period (0x1006 of the first drive), seconds."""
         for node in self._drives:
-            micros = int(node.store.get((0x1006, 0)))
+            micros = int(node.store.values[(0x1006, 0)])  # not a measured object
             if micros > 0:
                 return micros / 1e6
             break

@@ -23,16 +23,22 @@ measurement, and its first control after that is per-node too (so the physics co
 matches the new snapshot). The results are the same bits either way
 (tests/slave_emulators/test_fast_paths.py runs a random scenario both ways).
 
-The objects stay the source of truth: every fast phase writes what it computed into the
-nodes' object dictionaries (an SDO upload or a TPDO between two cycles reads them as
-always) and into the few node attributes the per-node path reads.
+Between two cycles the bank keeps what its fast phases computed (the measured objects,
+the statusword, the fault bits, the references and what the drive made of them) in its
+arrays, and the default TPDO1 of a drive is packed from them, all drives in one go. They
+are written into the node (its object dictionary, the attributes its own code reads)
+whenever anything else is about to look: before an SDO request or an NMT command to it
+(the bench calls :meth:`DriveBank.write_back`), before any of its per-node paths, before
+``store.get`` / an SDO upload (``ObjectStore.before_read``), and before a TPDO that is
+not the default one.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
+import can
 import numpy as np
 
 from .cia402 import SW_INTERNAL_LIMIT, SW_REMOTE, SW_TARGET_REACHED, SW_WARNING, State402
@@ -70,7 +76,7 @@ from .drive import (
 )
 from .nmt import NmtState
 from .physics import BrakeStatus, ControlMode, RobotPhysics
-from .slave import _HOOKED
+from .slave import _HOOKED, _fd_frame
 
 #: The drive's default RPDO1 (docs/object-dictionary.md): controlword, control mode,
 #: brake command, the 3 references, the 5 gains, the LED; 37 bytes in a 48-byte frame.
@@ -79,8 +85,22 @@ DEFAULT_RPDO_KEYS = (
     *((0x2002, s) for s in range(1, 6)), (0x2008, 0),
 )
 DEFAULT_RPDO_FORMAT = "<HBBffffffffB11x"  # as compile_pdo spells it
+#: The drive's default TPDO1: statusword, mode display, control mode actual, the 8
+#: measurements, fault bits, brake status, the 3 reference feedbacks, error register.
+ERROR_REGISTER = (0x1001, 0)
+DEFAULT_TPDO_KEYS = (
+    STATUSWORD, MODES_DISPLAY, CONTROL_MODE_ACTUAL, *MEAS, FAULT_BITS, BRAKE_STATUS,
+    *FEEDBACK, ERROR_REGISTER,
+)
+DEFAULT_TPDO_FORMAT = "<HbBffffffffHBfffB12x"  # as compile_pdo spells it
+_TPDO_DTYPE = np.dtype([
+    ("statusword", "<u2"), ("modes_display", "i1"), ("control_mode_actual", "u1"),
+    ("measurements", "<f4", (8,)), ("fault_bits", "<u2"), ("brake_status", "u1"),
+    ("feedback", "<f4", (3,)), ("error_register", "u1"), ("padding", "V12"),
+])
 #: Where the references sit in that frame (three little-endian float32).
-_REFS = slice(4, 16)
+_RPDO_DTYPE = np.dtype([("head", "V4"), ("references", "<f4", (3,)), ("tail", "V32")])
+_REF_BIT_VALUES = np.array([1, 2, 4])  # fault bits 0-2: position, velocity, torque
 _HEAD, _TAIL = slice(0, 4), slice(16, None)
 
 #: What a measurement writes: floats, then integers (DriveBank._floats / _ints rows).
@@ -142,6 +162,9 @@ class DriveBank:
         self._torque_cal_offset = zeros.copy()
         self._temperature_offset = zeros.copy()
         self._limits = np.zeros((n, 7))
+        self._ref_low = np.zeros((n, 3))
+        self._ref_high = np.zeros((n, 3))
+        self._ref_offset = np.zeros((n, 3))
         self._rated_Nm = np.ones(n)
         self._brake_release = np.zeros(n, dtype=bool)
         self._release_started = np.full(n, np.nan)
@@ -151,8 +174,10 @@ class DriveBank:
         self._fault_bits = np.zeros(n, dtype=np.int64)
         self._rejected = np.zeros((n, 2), dtype=np.int64)
         self._accepted = np.zeros((n, 3))
-        #: References last handed to the physics by the bank (NaN: unknown).
+        #: References last handed to the physics by the bank (NaN: unknown), and the
+        #: drives whose own control has not seen them (it must send its whole command).
         self._sent_refs = np.full((n, 3), np.nan)
+        self._bank_sent = np.zeros(n, dtype=bool)
         self._all_joints = n == len(physics.joint_ids) and bool(
             (self._joints == np.arange(n)).all())
         self._no_position_window = np.ones(n, dtype=bool)
@@ -168,6 +193,64 @@ class DriveBank:
         #: arrays and node by node.
         self.fast_phases = 0
         self.per_node_phases = 0
+        # what the node has not been told yet (see the module notes)
+        self._unwritten_references = [False] * n  # 0x2003, 0x2005, _accepted, _rejected
+        self._unwritten_measurements = [False] * n  # _KEYS, _fault_bits
+        self._raw_refs = np.zeros((n, 3))  # 0x2003:1..3 as received
+        self._applied_count = [0] * n  # rpdos_applied
+        self._unchanged_count = [0] * n  # rpdos_unchanged
+        self._tpdo_count = [0] * n  # tpdos_sent, the PDO engine's SYNC count
+        self._tpdo_ok = [False] * n
+        self._tpdo = np.zeros(n, dtype=_TPDO_DTYPE)
+        self._tpdo_messages = [_fd_frame(0x180 + d.node_id, bytes(64)) for d in self.drives]
+        self._position = {d.node_id: i for i, d in enumerate(self.drives)}
+        for i, node in enumerate(self.drives):
+            node.store.before_read = self._read_hook(i)
+
+    # ------------------------------------------------------------------ write-back
+    def _read_hook(self, i: int) -> Callable[[], None]:
+        lock = self.drives[i].store.lock
+
+        def before_read() -> None:
+            if self._unwritten_references[i] or self._unwritten_measurements[i]:
+                with lock:  # the bench holds it during a cycle's phases
+                    self._write_back(i)
+
+        return before_read
+
+    def write_back(self, node_id: int | None = None) -> None:
+        """Write what the arrays hold into drive ``node_id`` (every drive if ``None``;
+        nothing for a node that is not a drive); the caller holds the bench lock."""
+        if node_id is None:
+            for i in range(self._n):
+                self._write_back(i)
+            return
+        index = self._position.get(node_id)
+        if index is not None:
+            self._write_back(index)
+
+    def _write_back(self, i: int) -> None:
+        node = self.drives[i]
+        values = node.store.values
+        if self._unwritten_references[i]:
+            self._unwritten_references[i] = False
+            values[REF_POSITION], values[REF_VELOCITY], values[REF_TORQUE] = \
+                self._raw_refs[i].tolist()
+            values[FAULT_BITS] = int(self._ints[6, i])
+            node._accepted[:] = self._accepted[i].tolist()
+            node._rejected[0] = int(self._rejected[i, 0])
+            node.rpdos_applied += self._applied_count[i]
+            node.rpdos_unchanged += self._unchanged_count[i]
+            self._applied_count[i] = self._unchanged_count[i] = 0
+        if self._unwritten_measurements[i]:
+            self._unwritten_measurements[i] = False
+            values.update(zip(_KEYS, self._floats[:, i].tolist() + self._ints[:, i].tolist(),
+                              strict=True))
+            node._fault_bits = int(self._fault_bits[i])
+        if self._tpdo_count[i]:
+            node.tpdos_sent += self._tpdo_count[i]
+            node.pdo._sync_count += self._tpdo_count[i]
+            self._tpdo_count[i] = 0
 
     # ------------------------------------------------------------------ snapshot
     def _valid(self) -> list[bool]:
@@ -176,6 +259,7 @@ class DriveBank:
                 for i, d in enumerate(self.drives)]
 
     def _take_snapshot(self, i: int) -> None:
+        self._write_back(i)
         node = self.drives[i]
         values = node.store.values
         state = node.device.state
@@ -197,7 +281,12 @@ class DriveBank:
         self._torque_gain[i] = float(values[CAL_TORQUE_GAIN])
         self._torque_cal_offset[i] = float(values[CAL_TORQUE_OFFSET])
         self._temperature_offset[i] = int(values[CAL_TEMP_OFFSET]) / 100.0
-        self._limits[i] = [float(values[key]) for key in LIMITS]
+        limits = [float(values[key]) for key in LIMITS]
+        self._limits[i] = limits
+        # drive._on_marm_reference: position in [min, max], |velocity|, |torque| <= max
+        self._ref_low[i] = (limits[0], -limits[2], -limits[3])
+        self._ref_high[i] = (limits[1], limits[2], limits[3])
+        self._ref_offset[i, 0] = self._encoder_offset[i]
         self._rated_Nm[i] = node._rated_torque_Nm()
         self._brake_release[i] = node._brake_release
         started = node._release_started_s
@@ -207,6 +296,11 @@ class DriveBank:
         self._rejected[i] = node._rejected
         self._accepted[i] = node._accepted
         self._rpdo_ok[i] = self._default_rpdo(node)
+        tpdos = node.pdo.tpdos
+        self._tpdo_ok[i] = (
+            len(tpdos) == 1 and tpdos[0].cob_id == 0x180 + node.node_id
+            and tpdos[0].keys == DEFAULT_TPDO_KEYS and tpdos[0].trans_type <= 1
+            and tpdos[0].codec.format == DEFAULT_TPDO_FORMAT)
         self._generation[i] = node._rpdo_generation
         self._stale[i] = False
         self._control_per_node[i] = True
@@ -255,6 +349,7 @@ class DriveBank:
 
     def _apply_per_node(self, i: int, node: DriveSlave) -> None:
         self.per_node_phases += 1
+        self._write_back(i)
         cob = self._cob[i]
         applied = None
         for pdo, data in node.pdo.take_pending():
@@ -272,40 +367,33 @@ class DriveBank:
         """The drives ``fast`` got an RPDO that differs from their last one only in the
         references: drive._on_marm_reference for the three, on arrays."""
         self.fast_phases += len(fast)
-        idx = np.array(fast, dtype=np.intp)
-        raw = np.frombuffer(b"".join(datas), dtype=np.uint8).reshape(len(fast), 48)
-        refs = raw[:, _REFS].copy().view("<f4").astype(np.float64)
-        limits = self._limits[idx]
-        number = refs.copy()
-        number[:, 0] -= self._encoder_offset[idx]
-        ok = np.isfinite(number)
-        ok[:, 0] &= (limits[:, 0] <= number[:, 0]) & (number[:, 0] <= limits[:, 1])
-        ok[:, 1] &= np.abs(number[:, 1]) <= limits[:, 2]
-        ok[:, 2] &= np.abs(number[:, 2]) <= limits[:, 3]
-        accepted = np.where(ok, number, self._accepted[idx])
-        self._accepted[idx] = accepted
-        rejected = (~ok[:, 0]) * 1 + (~ok[:, 1]) * 2 + (~ok[:, 2]) * 4
-        rejected0 = (self._rejected[idx, 0] & ~_REF_BITS) | rejected
+        frames = np.frombuffer(b"".join(datas), dtype=_RPDO_DTYPE)
+        refs = frames["references"].astype(np.float64)
+        every = len(fast) == self._n  # the usual case: no gather / scatter
+        idx = slice(None) if every else np.array(fast, dtype=np.intp)
+        # the position reference is checked without the encoder offset (x - 0.0 == x)
+        number = refs - self._ref_offset[idx]
+        ok = np.isfinite(number) & (self._ref_low[idx] <= number) & (
+            number <= self._ref_high[idx])
+        self._accepted[idx] = np.where(ok, number, self._accepted[idx])
+        rejected = self._rejected[idx]
+        rejected0 = (rejected[:, 0] & ~_REF_BITS) | (~ok) @ _REF_BIT_VALUES
         self._rejected[idx, 0] = rejected0
-        source = np.where(self._marm[idx], rejected0, self._rejected[idx, 1])
-        bits = (self._fault_bits[idx] & ~_REF_BITS) | source
-        rows = zip(fast, datas, refs.tolist(), accepted.tolist(), rejected0.tolist(),
-                   bits.tolist(), strict=True)
-        drives, last_data = self.drives, self._last_data
-        for i, data, ref, acc, rej, word in rows:
-            node = drives[i]
-            values = node.store.values
-            values[REF_POSITION], values[REF_VELOCITY], values[REF_TORQUE] = ref
-            values[FAULT_BITS] = word
-            node._accepted[:] = acc
-            node._rejected[0] = rej
-            node.rpdos_applied += 1
+        source = np.where(self._marm[idx], rejected0, rejected[:, 1])
+        self._ints[6, idx] = (self._fault_bits[idx] & ~_REF_BITS) | source  # 0x2005
+        self._raw_refs[idx] = refs
+        last_data, applied, unchanged = self._last_data, self._applied_count, \
+            self._unchanged_count
+        unwritten = self._unwritten_references
+        for i, data in zip(fast, datas, strict=True):
+            applied[i] += 1
             if data == last_data[i]:
-                node.rpdos_unchanged += 1
+                unchanged[i] += 1
             last_data[i] = data
+            unwritten[i] = True
             if not self._plan_invalidated[i]:
                 # the node's plan remembers an older frame: its next use writes all
-                plan = node._rpdo_plans.get(self._cob[i])
+                plan = self.drives[i]._rpdo_plans.get(self._cob[i])
                 if plan is not None:
                     plan.generation = -1
                 self._plan_invalidated[i] = True
@@ -321,13 +409,17 @@ class DriveBank:
     def control(self) -> None:
         """Every drive hands its demand to the physics (before a physics step)."""
         valid = self._valid()
-        refs = self._references()
-        send: list[int] = []
         per_node = self._control_per_node
-        enabled = self._enabled
+        slow = [not ok or again for ok, again in zip(valid, per_node, strict=True)]
         sent = self._sent_refs
-        for i, node in enumerate(self.drives):
-            if not valid[i] or per_node[i]:
+        if True in slow:
+            for i, node in enumerate(self.drives):
+                if not slow[i]:
+                    continue
+                self._write_back(i)
+                if self._bank_sent[i]:
+                    node._control_key = None  # the physics has our references, not its
+                    self._bank_sent[i] = False
                 before = (node._rpdo_generation, node._fault_bits, node._release_started_s)
                 node.control()
                 self.per_node_phases += 1
@@ -336,23 +428,18 @@ class DriveBank:
                 if (node._rpdo_generation, node._fault_bits, node._release_started_s) \
                         != before:
                     self._stale[i] = True
-            else:
-                self.fast_phases += 1
-                if enabled[i]:
-                    send.append(i)
-        if not send:
+            send = self._enabled & ~np.array(slow)
+        else:
+            send = self._enabled
+        self.fast_phases += slow.count(False)
+        refs = self._references()
+        send = send & (refs != sent).any(axis=1)  # only what changed
+        if not send.any():
             return
-        idx = np.array(send, dtype=np.intp)
-        changed = (refs[idx] != sent[idx]).any(axis=1)
-        if not changed.any():
-            return
-        idx = idx[changed]
-        new = refs[idx]
-        self.physics.set_references(self._joints[idx], new[:, 0], new[:, 1], new[:, 2])
-        sent[idx] = new
-        drives = self.drives
-        for i in idx.tolist():
-            drives[i]._control_key = None  # its next per-node control sends everything
+        new = refs[send]
+        self.physics.set_references(self._joints[send], new[:, 0], new[:, 1], new[:, 2])
+        sent[send] = new
+        self._bank_sent[send] = True
 
     # ------------------------------------------------------------------ measure
     def measure(self) -> None:
@@ -427,21 +514,55 @@ class DriveBank:
         ints[7] = (self._state_bits | ((published & FB_TEMPERATURE_WARNING) >> _WARNING_SHIFT)
                    | reached * SW_TARGET_REACHED
                    | ((published & _LIMIT_BITS) != 0) * SW_INTERNAL_LIMIT)
+        self._fault_bits = bits
+        self._unwritten_measurements = [True] * self._n
         slow = [not ok for ok in valid]
         if event is not None:
             slow = [a or b for a, b in zip(slow, event.tolist(), strict=True)]
-        self._fault_bits = bits
-        rows = zip(self.drives, slow, floats.T.tolist(), ints.T.tolist(), bits.tolist(),
-                   strict=True)
-        for i, (node, per_node, float_row, int_row, node_bits) in enumerate(rows):
+        drives = self.drives
+        for i, per_node in enumerate(slow):
             if per_node:
-                node.measure()
+                self._unwritten_measurements[i] = False  # the arrays are not its values
+                self._write_back(i)
+                drives[i].measure()
                 self.per_node_phases += 1
                 self._stale[i] = True
-                continue
-            node.store.values.update(zip(_KEYS, float_row + int_row, strict=True))
-            node._fault_bits = node_bits
         self.fast_phases += slow.count(False)
         for i, ok in enumerate(valid):
             if not ok or self._stale[i]:
                 self._take_snapshot(i)
+
+    # ------------------------------------------------------------------ TPDO
+    def sample_tpdos(self) -> dict[int, list[can.Message]]:
+        """The TPDO frames of every OPERATIONAL drive at this SYNC, by node id: the
+        default TPDO1 from the arrays, any other mapping per node."""
+        out: dict[int, list[can.Message]] = {}
+        fast: list[int] = []
+        for i, node in enumerate(self.drives):
+            if node.nmt_state is not NmtState.OPERATIONAL:
+                continue
+            if self._tpdo_ok[i] and self._unwritten_measurements[i] and not node.silent:
+                fast.append(i)
+            else:
+                self._write_back(i)
+                out[node.node_id] = node.sample_tpdos()
+        if not fast:
+            return out
+        tpdo, floats, ints = self._tpdo, self._floats, self._ints
+        tpdo["statusword"] = ints[7]
+        tpdo["modes_display"] = ints[5]
+        tpdo["control_mode_actual"] = ints[4]
+        tpdo["measurements"] = floats[0:8].T
+        tpdo["fault_bits"] = ints[6]
+        tpdo["brake_status"] = ints[3]
+        tpdo["feedback"] = floats[8:11].T
+        drives = self.drives
+        tpdo["error_register"] = [d.store.values[ERROR_REGISTER] for d in drives]
+        frames = tpdo.tobytes()
+        messages, counts = self._tpdo_messages, self._tpdo_count
+        for i in fast:
+            msg = messages[i]
+            msg.data = frames[64 * i:64 * i + 64]  # type: ignore[assignment]  # bytes
+            counts[i] += 1
+            out[drives[i].node_id] = [msg]
+        return out

@@ -339,6 +339,9 @@ class ObjectStore:
         }
         #: The live values. The PDO engine reads and writes this dict directly.
         self.values: dict[Key, Value] = dict(self._defaults)
+        #: Called before :meth:`get` and :meth:`read_bytes` read: a node that keeps some
+        #: of its values elsewhere between cycles (the drives' arrays) writes them here.
+        self.before_read: Callable[[], None] | None = None
         self._validators: dict[Key, list[Validator]] = {}
 
     @classmethod
@@ -490,6 +493,8 @@ class ObjectStore:
         info = self.resolve(index, subindex)
         self.check_readable(info)
         with self.lock:
+            if self.before_read is not None:
+                self.before_read()
             value = self.values[info.key]
         return self.encode(info, value)
 
@@ -508,6 +513,8 @@ class ObjectStore:
 
     def get(self, key: Key) -> Value:
         """The current value of ``key`` (no access check)."""
+        if self.before_read is not None:
+            self.before_read()
         return self.values[key]
 
     def set(self, key: Key, value: Value) -> None:

@@ -534,7 +534,7 @@ class Slave:
         """Producer heartbeat time (0x1017) in seconds (0: disabled)."""
         if (0x1017, 0) not in self.store:
             return 0.0
-        return int(self.store.get((0x1017, 0))) / 1000.0
+        return int(self.store.values[(0x1017, 0)]) / 1000.0
 
     def poll(self, now: float) -> tuple[float, list[can.Message]]:
         """Heartbeat and SDO timeout housekeeping.

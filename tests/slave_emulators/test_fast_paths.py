@@ -160,7 +160,7 @@ def _run(
         frames = [(m.arbitration_id, bytes(m.data)) for m in raw.frames(wanted)]
         objects = {
             node_id: {
-                info.key: node.store.encode(info, node.store.values[info.key])
+                info.key: node.store.encode(info, node.store.get(info.key))
                 for info in node.store
             }
             for node_id, node in bench.nodes.items()
@@ -253,8 +253,8 @@ def test_rpdo_value_rejected_by_a_validator_is_flagged_every_time_it_changes() -
         bad = drive_rpdo(0x00, 0x55, 0)  # no such control mode
         raw.run_cycles(2, rpdos=lambda c: {0x20B: bad})
         node = bench.nodes[11]
-        assert node.store.values[(0x2000, 0)] == 0  # refused, kept
-        assert node.store.values[(0x2005, 0)] & (1 << 4)  # parameter out of range
+        assert node.store.get((0x2000, 0)) == 0  # refused, kept
+        assert node.store.get((0x2005, 0)) & (1 << 4)  # parameter out of range
         with pytest.raises(SdoAbort):
             node.store.check_range(node.store.info((0x2000, 0)), 0x55)
 
