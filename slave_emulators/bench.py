@@ -224,13 +224,24 @@ class Bench:
             n for n in self._slaves if not isinstance(n, DriveSlave)
         )
         self._drive_bank = DriveBank(self._drives, self.physics)
-        #: The drives' cyclic work on arrays (:mod:`slave_emulators.drive_bank`);
-        #: ``False`` runs it node by node (the reference the tests compare it with).
-        self.vectorised_drives = True
+        self._vectorised_drives = True
         self._rpdo_routes: dict[int, Slave] = {}
         for node in self._slaves:
             node.on_pdo_config_changed = self._reroute
         self.faults = FaultInjector(self)
+
+    @property
+    def vectorised_drives(self) -> bool:
+        """The drives' cyclic work runs on arrays (:mod:`slave_emulators.drive_bank`);
+        ``False`` runs it node by node (the reference the tests compare it with)."""
+        return self._vectorised_drives
+
+    @vectorised_drives.setter
+    def vectorised_drives(self, on: bool) -> None:
+        with self.lock:
+            self._drive_bank.write_back()  # the nodes' own objects are complete again
+            self._drive_bank.invalidate()  # and the bank takes its snapshots anew
+            self._vectorised_drives = bool(on)
 
     def _make_node(self, spec: NodeSpec, sdo_timeout_s: float) -> Slave:
         common: dict[str, Any] = {
@@ -330,8 +341,10 @@ class Bench:
 
     def _reroute(self, node: Slave) -> None:
         routes = {cob: n for cob, n in self._rpdo_routes.items() if n is not node}
+        sync = self.topology.sync_cob_id
         for cob in node.pdo.rpdos:
-            routes[cob] = node
+            if cob not in (sync, 0x000) and not 0x600 < cob < 0x680:  # those come first
+                routes[cob] = node
         self._rpdo_routes = routes
 
     def _receive_loop(self) -> None:
@@ -359,7 +372,12 @@ class Bench:
         counters.frames_received += 1
         cob = message.arbitration_id
         try:
-            if cob == self.topology.sync_cob_id:
+            target = self._rpdo_routes.get(cob)  # the most frequent frames first
+            if target is not None:
+                counters.rpdos_received += 1
+                with self.lock:
+                    target.on_rpdo(cob, bytes(message.data))
+            elif cob == self.topology.sync_cob_id:
                 self._on_sync()
             elif cob == 0x000:
                 self._on_nmt(bytes(message.data))
@@ -370,12 +388,6 @@ class Bench:
                     with self.lock:
                         self._drive_bank.write_back(node.node_id)
                         node.on_sdo(bytes(message.data))
-            else:
-                target = self._rpdo_routes.get(cob)
-                if target is not None:
-                    counters.rpdos_received += 1
-                    with self.lock:
-                        target.on_rpdo(cob, bytes(message.data))
         except Exception:  # a bad frame must not kill the bench
             LOG.exception("bench: error handling frame 0x%03X", cob)
 
@@ -400,7 +412,7 @@ class Bench:
         counters.syncs += 1
         frames: list[can.Message] = []
         with self.lock:
-            drive_tpdos = self._drive_bank.sample_tpdos() if self.vectorised_drives else {}
+            drive_tpdos = self._drive_bank.sample_tpdos() if self._vectorised_drives else {}
             for node in self._slaves:
                 if node.nmt_state is NmtState.OPERATIONAL:
                     tpdos = drive_tpdos.get(node.node_id)
@@ -409,7 +421,7 @@ class Bench:
         counters.tpdos_sent += len(frames)
         counters.sync_response_s.append(time.perf_counter() - started)
         with self.lock:
-            if self.vectorised_drives:
+            if self._vectorised_drives:
                 self._drive_bank.apply_rpdos()
                 for node in self._others:
                     node.apply_rpdos()
@@ -487,7 +499,7 @@ class Bench:
 
     def _control(self) -> None:
         """Every node hands its demand to the physics (both locks held)."""
-        if self.vectorised_drives:
+        if self._vectorised_drives:
             self._drive_bank.control()
             for node in self._others:
                 node.control()
@@ -497,7 +509,7 @@ class Bench:
 
     def _measure(self) -> None:
         """Every node reads the physics back (both locks held)."""
-        if self.vectorised_drives:
+        if self._vectorised_drives:
             self._drive_bank.measure()
             for node in self._others:
                 node.measure()

@@ -253,6 +253,11 @@ class DriveBank:
             self._tpdo_count[i] = 0
 
     # ------------------------------------------------------------------ snapshot
+    def invalidate(self) -> None:
+        """Forget every snapshot (the drives ran without the bank meanwhile)."""
+        self._stale = [True] * self._n
+        self._last_data = [None] * self._n
+
     def _valid(self) -> list[bool]:
         stale, gens = self._stale, self._generation
         return [not stale[i] and d._rpdo_generation == gens[i]

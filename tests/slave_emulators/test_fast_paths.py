@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import can
 import pytest
-from benchkit import RawMaster, abort_code, drive_rpdo, running_bench
+from benchkit import TPDO_DRIVE, RawMaster, abort_code, drive_rpdo, running_bench
 
 from slave_emulators.od_store import SdoAbort
 from slave_emulators.slave import _raw_format
@@ -198,6 +198,35 @@ def test_drives_on_arrays_change_nothing(seed: int) -> None:
     # most phases ran on the arrays, the scenario's events node by node
     assert on_arrays > 3 * per_node > 0, fast_state["phases"]
     assert reference_state["phases"] == (0, 0)
+
+
+def test_objects_kept_on_arrays_are_what_an_sdo_upload_and_store_get_read() -> None:
+    """Between cycles the drives' measured objects and references live in the bank's
+    arrays (the TPDO comes from there); an SDO upload and ``store.get`` see them."""
+    with running_bench() as (bench, raw, _):
+        raw.wait_count(0x70C, 1)
+        raw.nmt(0x01, 12)
+        words = (0x06, 0x07, 0x0F)
+
+        def rpdos(cycle: int) -> dict[int, bytes]:
+            ref = 0.001 * cycle
+            return {0x20C: drive_rpdo(words[min(cycle, 2)], POSITION, 1, (ref, 0.0, 0.0))}
+
+        raw.run_cycles(40, rpdos=rpdos, watch=0x18C)
+        bank = bench._drive_bank
+        assert bank.fast_phases > 3 * 40 and bank._unwritten_measurements[1]
+        position = raw.sdo(12, struct.pack("<BHB", 0x40, 0x2004, 1))  # link position
+        statusword = raw.sdo(12, struct.pack("<BHB", 0x40, 0x6041, 0))
+        node = bench.nodes[12]
+        reference, feedback = node.store.get((0x2003, 1)), node.store.get((0x2009, 1))
+        # the next SYNC's TPDO samples the objects as the last cycle left them
+        tpdo = TPDO_DRIVE.unpack(raw.run_cycles(1, watch=0x18C)[0])
+        assert position is not None and abort_code(position) is None
+        assert struct.unpack_from("<f", position, 4)[0] == tpdo[3]
+        assert statusword is not None and struct.unpack_from("<H", statusword, 4)[0] == tpdo[0]
+        assert tpdo[0] & 0x6F == 0x27  # operation enabled
+        assert reference == pytest.approx(0.039, abs=1e-6)
+        assert struct.unpack("<f", struct.pack("<f", feedback))[0] == tpdo[13]
 
 
 def test_sdo_write_between_identical_rpdos_is_overwritten_by_the_next_one() -> None:
