@@ -520,6 +520,7 @@ class DriveBank:
                    | reached * SW_TARGET_REACHED
                    | ((published & _LIMIT_BITS) != 0) * SW_INTERNAL_LIMIT)
         self._fault_bits = bits
+        previous = self._unwritten_measurements
         self._unwritten_measurements = [True] * self._n
         slow = [not ok for ok in valid]
         if event is not None:
@@ -527,8 +528,12 @@ class DriveBank:
         drives = self.drives
         for i, per_node in enumerate(slow):
             if per_node:
-                self._unwritten_measurements[i] = False  # the arrays are not its values
+                # its own measure() writes every measured object; the fault bits it
+                # starts from are those of the last (fast) measurement
+                self._unwritten_measurements[i] = False
                 self._write_back(i)
+                if previous[i]:
+                    drives[i]._fault_bits = int(old[i])
                 drives[i].measure()
                 self.per_node_phases += 1
                 self._stale[i] = True

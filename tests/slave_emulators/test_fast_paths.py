@@ -55,6 +55,7 @@ Action = tuple[str, tuple[object, ...]]
 def _scenario(seed: int, cycles: int) -> list[tuple[dict[int, bytes], list[Action]]]:
     """Per cycle: the RPDOs sent before its SYNC, and what happens after it."""
     rng = random.Random(seed)
+    heat = random.Random(seed + 1)
     outputs = {node: _DriveOutputs() for node in DRIVES}
     plan: list[tuple[dict[int, bytes], list[Action]]] = []
     special = (math.nan, math.inf, -math.inf, 1e30, -0.0, 0.0)
@@ -71,7 +72,8 @@ def _scenario(seed: int, cycles: int) -> list[tuple[dict[int, bytes], list[Actio
                 out.brake = rng.choice((0, 1, 2))
             if rng.random() < 0.3:
                 kind = rng.randrange(3)
-                value = rng.choice(special) if rng.random() < 0.1 else rng.uniform(-2.5, 2.5)
+                spread = 200.0 if kind == 2 else 2.5  # Nm: beyond the wrists' limits
+                value = rng.choice(special) if rng.random() < 0.1 else rng.uniform(-spread, spread)
                 out.refs[kind] = value
             if rng.random() < 0.02:
                 out.gains[rng.randrange(5)] = rng.choice((math.nan, 0.0, 50.0, 200.0, 3000.0))
@@ -108,6 +110,9 @@ def _scenario(seed: int, cycles: int) -> list[tuple[dict[int, bytes], list[Actio
                 actions.append(("nmt", (rng.choice((0x02, 0x80, 0x01)), node)))
             else:
                 actions.append(("nmt", (0x01, node)))
+        if cycle > 3 and heat.random() < 0.02:  # its own stream: the rest stays as it was
+            delta = heat.choice((0.0, 60.0, 200.0))  # clear, warning, error
+            actions.append(("fault", ("over_temperature", heat.choice(DRIVES), delta)))
         plan.append((rpdos, actions))
     return plan
 
