@@ -18,7 +18,10 @@ on the ``virtual`` interface). Threads:
 
 At a SYNC the bench first samples and sends every node's TPDOs (one batch: the inputs
 latched at the SYNC, so the answer is fast), then writes the RPDO data received before
-the SYNC to the objects (the outputs actuated at the SYNC). Then:
+the SYNC to the objects (the outputs actuated at the SYNC). The drives do their share of
+this and of every physics step (demand, measurement) all at once on arrays
+(:mod:`slave_emulators.drive_bank`), node by node only for what is not a plain cycle.
+Then:
 
 * **lockstep**: every node hands its demand to the physics, the physics advances by the
   drives' communication cycle period (0x1006, µs), every node reads it back. Physics time

@@ -222,14 +222,18 @@ def abort_code(response: bytes | None) -> int | None:
 
 @contextlib.contextmanager
 def running_bench(
-    mode: Mode = "lockstep", state_dir: Path | None = None, **kwargs: object
+    mode: Mode = "lockstep",
+    state_dir: Path | None = None,
+    config: Path = CONFIG,
+    **kwargs: object,
 ) -> Iterator[tuple[Bench, RawMaster, str]]:
-    """A started bench on a fresh virtual channel with a raw master attached before boot."""
+    """A started bench (of the topology ``config``) on a fresh virtual channel with a raw
+    master attached before boot."""
     channel = unique_channel()
     bench_bus = can.Bus(interface="virtual", channel=channel)
     master_bus = can.Bus(interface="virtual", channel=channel)
     master = RawMaster(master_bus)
-    bench = Bench(CONFIG, bench_bus, mode=mode, state_dir=state_dir, **kwargs)  # type: ignore[arg-type]
+    bench = Bench(config, bench_bus, mode=mode, state_dir=state_dir, **kwargs)  # type: ignore[arg-type]
     try:
         bench.start()
         yield bench, master, channel

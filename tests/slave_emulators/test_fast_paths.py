@@ -14,13 +14,17 @@ import random
 import struct
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import can
 import pytest
-from benchkit import TPDO_DRIVE, RawMaster, abort_code, drive_rpdo, running_bench
+import yaml
+from benchkit import CONFIG, TPDO_DRIVE, RawMaster, abort_code, drive_rpdo, running_bench
 
+from slave_emulators.bench import build_physics
 from slave_emulators.od_store import SdoAbort
 from slave_emulators.slave import _raw_format
+from slave_emulators.topology import load_topology
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -203,6 +207,40 @@ def test_drives_on_arrays_change_nothing(seed: int) -> None:
     # most phases ran on the arrays, the scenario's events node by node
     assert on_arrays > 3 * per_node > 0, fast_state["phases"]
     assert reference_state["phases"] == (0, 0)
+
+
+def test_drives_on_arrays_for_a_subset_of_the_nodes(tmp_path: Path) -> None:
+    """A bench of arm 2's drives and the power board only (a partial set-up): on arrays
+    it answers with the same TPDOs as node by node."""
+    data = yaml.safe_load(CONFIG.read_text())
+    arm2 = (21, 22, 23, 24, 25, 26)
+    data["robot"]["urdf"] = str(CONFIG.parent / data["robot"]["urdf"])
+    data["nodes"] = [dict(n, eds=str(CONFIG.parent / n["eds"]))
+                     for n in data["nodes"] if n["id"] in (*arm2, 41)]
+    config = tmp_path / "arm2.yaml"
+    config.write_text(yaml.safe_dump(data))
+    words = (0x06, 0x07, 0x0F)
+
+    def rpdos(cycle: int) -> dict[int, bytes]:
+        return {0x200 + n: drive_rpdo(words[min(cycle, 2)], POSITION, 1,
+                                      (0.002 * cycle * (n % 10), 0.0, 0.0)) for n in arm2}
+
+    def run(vectorised: bool) -> list[tuple[int, bytes]]:
+        physics = build_physics(load_topology(CONFIG))  # the whole robot moves
+        with running_bench(config=config, physics=physics) as (bench, raw, _):
+            assert sorted(bench.nodes) == [*arm2, 41]
+            bench.vectorised_drives = vectorised
+            raw.wait_count(0x700 + 41, 1)
+            raw.nmt(0x01, 0)
+            raw.run_cycles(80, rpdos=rpdos, watch=POWER_TPDO)
+            if vectorised:
+                assert bench._drive_bank.fast_phases > 2 * 80 * len(arm2)
+            return [(m.arbitration_id, bytes(m.data))
+                    for m in raw.frames(lambda m: 0x180 < m.arbitration_id < 0x200)]
+
+    fast, reference = run(True), run(False)
+    assert len(fast) == len(reference) == 80 * 7
+    assert fast == reference
 
 
 def test_objects_kept_on_arrays_are_what_an_sdo_upload_and_store_get_read() -> None:
