@@ -439,7 +439,7 @@ class DriveBank:
         self.fast_phases += slow.count(False)
         refs = self._references()
         send = send & (refs != sent).any(axis=1)  # only what changed
-        if not send.any():
+        if True not in send.tolist():  # (faster than .any() on 18 elements)
             return
         new = refs[send]
         self.physics.set_references(self._joints[send], new[:, 0], new[:, 1], new[:, 2])
@@ -479,8 +479,8 @@ class DriveBank:
         np.divide(torque, self._rated_Nm, out=scaled[2])
         scaled[2] *= 1000.0
         # drive._clamp_int: rounded half to even like round(), clamped, 0 if not finite
-        ints[0:3] = np.where(np.isfinite(scaled),
-                             np.rint(np.clip(scaled, self._int_low, self._int_high)), 0.0)
+        clamped = np.minimum(np.maximum(scaled, self._int_low), self._int_high)
+        ints[0:3] = np.where(np.isfinite(scaled), np.rint(clamped), 0.0)
         ints[3] = brake
         # fault bits (drive.measure and drive._check_brake)
         old = self._fault_bits
@@ -488,7 +488,7 @@ class DriveBank:
         warm = motor_temperature > limits[:, 5]
         pending = self._brake_release & (brake != _RELEASED)  # a release not there yet
         late = None
-        if pending.any():
+        if True in pending.tolist():
             # NaN start (none): never overdue
             overdue = (physics.time_s - self._release_started) > self._brake_limit
             late = pending & overdue
@@ -499,13 +499,13 @@ class DriveBank:
                 | warm * FB_TEMPERATURE_WARNING | hardware * FB_HARDWARE)
         faulted = self._faulted
         event = None
-        if encoder_fault.any():
+        if True in encoder_fault.tolist():
             event = encoder_fault & (~faulted | ((bits & FB_LINK_ENCODER) == 0))
         too_hot = motor_temperature > limits[:, 6]
-        if too_hot.any():
+        if True in too_hot.tolist():
             hot = too_hot & (~faulted | ((bits & FB_TEMPERATURE_ERROR) == 0))
             event = hot if event is None else event | hot
-        if late is not None and late.any():
+        if late is not None and True in late.tolist():
             unreported = late & ~self._failure_reported
             event = unreported if event is None else event | unreported
         published = (bits & ~_REF_BITS) | np.where(self._marm, self._rejected[:, 0],
