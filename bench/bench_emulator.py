@@ -14,6 +14,14 @@ nothing from ``marmctl``), so that the figures are the emulator's:
   ``time.time()``; same machine, same clock) p50/p99/max, the cycles in which a TPDO
   was missing or sent after the 0.8 × period deadline, the round trip seen here, and
   the bench's own counters (``stats`` on its stdin).
+* **diagnostic** (only with ``MARM_BENCH_EMULATOR_DIAGNOSTIC_SECONDS`` > 0), the same run
+  again for that long with a canary per CPU (:class:`bench.bench_machine.StallWatch`,
+  SCHED_FIFO above every thread of ours): a missed cycle within two periods of one of
+  its stalls was the machine's. The canaries disturb this run a lot (measured: 169 of
+  5000 missed with them, 0 without, minutes apart), so it is not the figure run and is
+  off by default. Figures: ``emulator.diagnostic_missed_cycles``,
+  ``emulator.diagnostic_missed_in_machine_stalls``, ``emulator.diagnostic_machine_stalls``,
+  ``emulator.diagnostic_machine_stall_max_ms``.
 * **lockstep**, in process on a ``virtual`` bus: the same cycle back to back for
   ``MARM_BENCH_EMULATOR_CYCLES`` (default 2000) cycles of 0x1006 = 2 ms: wall time per
   cycle, realtime factor (2 ms / wall per cycle) and the CPU time of the bench's
@@ -30,6 +38,7 @@ Run: ``python -m bench.bench_emulator [--realtime-only | --lockstep-only]`` (or
 from __future__ import annotations
 
 import bisect
+import contextlib
 import json
 import math
 import os
@@ -44,6 +53,7 @@ from typing import Any
 import can
 
 from bench import write_results
+from bench.bench_machine import StallWatch
 from marmctl.sim_process import SimProcess
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -52,6 +62,7 @@ PERIOD_S = 0.002
 TPDO_DEADLINE = 0.8
 SECONDS = float(os.environ.get("MARM_BENCH_EMULATOR_SECONDS", "10"))
 LOCKSTEP_CYCLES = int(os.environ.get("MARM_BENCH_EMULATOR_CYCLES", "2000"))
+DIAGNOSTIC_SECONDS = float(os.environ.get("MARM_BENCH_EMULATOR_DIAGNOSTIC_SECONDS", "0"))
 
 DRIVE_IDS = tuple(10 * arm + j for arm in (1, 2, 3) for j in range(1, 7))
 SENSOR_IDS = (17, 27, 37, 40, 41)
@@ -174,8 +185,10 @@ class LeanMaster:
         self.stale_stamps: list[float] = []
 
 
-def _response_figures(master: LeanMaster, all_stamps: list[float]) -> dict[str, float]:
-    """Pair every TPDO (by its send stamp) with the latest SYNC sent before it."""
+def _response_figures(master: LeanMaster, all_stamps: list[float]) -> dict[str, Any]:
+    """Pair every TPDO (by its send stamp) with the latest SYNC sent before it.
+
+    ``missed_at``: the wall-clock times of the SYNCs of the incomplete and late cycles."""
     syncs = master.sync_times
     per_cycle: list[list[float]] = [[] for _ in syncs]
     for stamp in all_stamps:
@@ -186,14 +199,17 @@ def _response_figures(master: LeanMaster, all_stamps: list[float]) -> dict[str, 
     last = [max(c) for c in per_cycle if len(c) >= len(NODE_IDS)]
     incomplete = sum(1 for c in per_cycle if len(c) < len(NODE_IDS))
     late = sum(1 for c in per_cycle if len(c) >= len(NODE_IDS) and max(c) > deadline)
+    missed_at = [sync for sync, c in zip(syncs, per_cycle, strict=True)
+                 if len(c) < len(NODE_IDS) or max(c) > deadline]
     pct = _percentiles([x * 1e6 for x in last])
     return {"p50_us": pct["p50"], "p99_us": pct["p99"], "max_us": pct["max"],
             "cycles": float(len(syncs)), "incomplete": float(incomplete),
-            "late": float(late)}
+            "late": float(late), "missed_at": missed_at}
 
 
-def realtime(seconds: float = SECONDS) -> dict[str, Any]:
-    """The bench in its own process, 500 Hz for ``seconds``."""
+def realtime(seconds: float = SECONDS, *, watch_machine: bool = False) -> dict[str, Any]:
+    """The bench in its own process, 500 Hz for ``seconds`` (``watch_machine``: with the
+    stall canaries, and which missed cycles fell in the machine's stalls)."""
     bench = SimProcess(CONFIG).start()
     try:
         bus = bench.join(reconnect=False)
@@ -215,12 +231,14 @@ def realtime(seconds: float = SECONDS) -> dict[str, Any]:
                 deadline = time.monotonic() + period
                 t0 = time.monotonic()
                 skipped = 0
+                skipped_at: list[tuple[float, int]] = []  # (perf time, slots)
                 for cycle in range(warmup + cycles):
                     if cycle == warmup:
                         master.reset_records()
                         stamps.clear()
                         rtt.clear()
                         skipped = 0
+                        skipped_at.clear()
                         cpu0 = time.thread_time()
                         wall0 = time.monotonic()
                         bench_cpu0 = bench.cpu_s()
@@ -238,6 +256,7 @@ def realtime(seconds: float = SECONDS) -> dict[str, Any]:
                     late = time.monotonic() - deadline
                     if late > period:
                         skipped += int(late // period)
+                        skipped_at.append((time.perf_counter(), int(late // period)))
                         deadline += int(late // period) * period
                 time.sleep(0.01)
                 while (msg := bus.recv(0.0)) is not None:
@@ -246,13 +265,16 @@ def realtime(seconds: float = SECONDS) -> dict[str, Any]:
                 result["resp"] = _response_figures(master, stamps + master.stale_stamps)
                 result["rtt"] = _percentiles(rtt)
                 result["skipped"] = skipped
+                result["skipped_at"] = skipped_at
                 wall = time.monotonic() - wall0
                 result["master_cpu_pct"] = 100.0 * (time.thread_time() - cpu0) / wall
                 result["bench_cpu_pct"] = 100.0 * (bench.cpu_s() - bench_cpu0) / wall
 
-            thread = threading.Thread(target=loop, name="lean-master")
-            thread.start()
-            thread.join()
+            watch = StallWatch()
+            with watch if watch_machine else contextlib.nullcontext():
+                thread = threading.Thread(target=loop, name="lean-master")
+                thread.start()
+                thread.join()
             reply = bench.inject("stats")
             stats = dict(json.loads(reply.split(" ", 1)[1])) if reply.startswith("stats ") else {}
         finally:
@@ -260,6 +282,14 @@ def realtime(seconds: float = SECONDS) -> dict[str, Any]:
     finally:
         bench.stop()
     resp = result["resp"]
+    # which missed cycles fell in a stall of the machine (perf_counter is the canaries'
+    # clock; the SYNC times are wall-clock)
+    offset = time.time() - time.perf_counter()
+    window = 2 * PERIOD_S
+    in_stalls = sum(1 for t in resp["missed_at"]
+                    if watch.overlapping(t - offset - window, t - offset + window))
+    in_stalls += sum(slots for t, slots in result["skipped_at"]
+                     if watch.overlapping(t - (slots + 2) * PERIOD_S, t))
     return {
         "sync_to_last_tpdo_p50_us": resp["p50_us"],
         "sync_to_last_tpdo_p99_us": resp["p99_us"],
@@ -269,6 +299,9 @@ def realtime(seconds: float = SECONDS) -> dict[str, Any]:
         "realtime_incomplete_cycles": resp["incomplete"],
         "realtime_late_cycles": resp["late"],
         "realtime_master_skipped_slots": float(result["skipped"]),
+        "realtime_missed_in_machine_stalls": float(in_stalls),
+        "realtime_machine_stalls": float(len(watch.stalls)),
+        "realtime_machine_stall_max_ms": watch.longest_ms(),
         "realtime_round_trip_p50_us": result["rtt"]["p50"],
         "realtime_round_trip_p99_us": result["rtt"]["p99"],
         "realtime_round_trip_max_us": result["rtt"]["max"],
@@ -335,7 +368,7 @@ def run(results: dict[str, Any], *, do_realtime: bool = True, do_lockstep: bool 
     figures: dict[str, Any] = {}
     if do_realtime:
         rt = realtime()
-        figures.update(rt)
+        figures.update({k: v for k, v in rt.items() if "machine" not in k})
         bench_resp = rt["realtime_bench_sync_response"]
         print(f"   realtime, bench in its own process, {SECONDS:g} s at "
               f"{1 / PERIOD_S:.0f} Hz, 18 drives enabled on sines: SYNC -> last of 23 TPDOs "
@@ -351,6 +384,19 @@ def run(results: dict[str, Any], *, do_realtime: bool = True, do_lockstep: bool 
               f"p50 {bench_resp.get('p50_us', 0):.0f} µs p99 {bench_resp.get('p99_us', 0):.0f}"
               f" µs; bench late physics steps {rt['realtime_bench_late_steps']}; bench process "
               f"CPU {rt['realtime_bench_cpu_pct']:.0f}% of one core", flush=True)
+        if DIAGNOSTIC_SECONDS > 0:
+            diag = realtime(DIAGNOSTIC_SECONDS, watch_machine=True)
+            figures["diagnostic_cycles"] = diag["realtime_cycles"]
+            figures["diagnostic_missed_cycles"] = diag["realtime_missed_cycles"]
+            for key in ("missed_in_machine_stalls", "machine_stalls", "machine_stall_max_ms"):
+                figures[f"diagnostic_{key}"] = diag[f"realtime_{key}"]
+            print(f"   diagnostic, the same for {DIAGNOSTIC_SECONDS:g} s with a canary per CPU "
+                  f"at SCHED_FIFO 60 (which disturbs it): missed cycles "
+                  f"{diag['realtime_missed_cycles']:.0f} of {diag['realtime_cycles']:.0f}, "
+                  f"{diag['realtime_missed_in_machine_stalls']:.0f} of them in a stall of the "
+                  f"machine (the canaries woke > 0.5 ms late {diag['realtime_machine_stalls']:.0f}"
+                  f" times, the longest {diag['realtime_machine_stall_max_ms']:.1f} ms)",
+                  flush=True)
     if do_lockstep:
         lk = lockstep()
         figures.update(lk)
