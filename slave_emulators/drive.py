@@ -175,6 +175,10 @@ class DriveSlave(Slave):
         self._clear_application_state()
 
     def _clear_application_state(self) -> None:
+        # slave_emulators.drive_bank does the cyclic part of control(), measure() and
+        # _on_marm_reference() for all drives on arrays, from a snapshot of these: new
+        # state they depend on goes into DriveBank._take_snapshot as well (the random
+        # scenario of test_fast_paths compares the two bit for bit).
         self._fault_bits = 0  # latched and live fault bits (3-15)
         self._rejected = [0, 0]  # reference bits 0-2 per source: MARM, CiA 402
         self._brake_release = False

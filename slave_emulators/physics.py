@@ -577,6 +577,7 @@ class RobotPhysics:
         :raises ValueError: for gains that are not 5 finite numbers, non-finite
             references or an unknown mode; the previous command then stays in force.
         """
+        # set_references() repeats what this does with the references: keep them alike
         i = self._joint_index(joint_id)
         gains = cmd.gains if type(cmd.gains) is tuple else tuple(cmd.gains)
         key = (cmd.enabled, cmd.mode, gains, cmd.position_ref_rad, cmd.velocity_ref_rad_s,
