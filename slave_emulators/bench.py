@@ -18,7 +18,10 @@ on the ``virtual`` interface). Threads:
 
 At a SYNC the bench first samples and sends every node's TPDOs (one batch: the inputs
 latched at the SYNC, so the answer is fast), then writes the RPDO data received before
-the SYNC to the objects (the outputs actuated at the SYNC). Then:
+the SYNC to the objects (the outputs actuated at the SYNC). The drives do their share of
+this and of every physics step (demand, measurement) all at once on arrays
+(:mod:`slave_emulators.drive_bank`), node by node only for what is not a plain cycle.
+Then:
 
 * **lockstep**: every node hands its demand to the physics, the physics advances by the
   drives' communication cycle period (0x1006, µs), every node reads it back. Physics time
@@ -60,7 +63,8 @@ from typing import Any, Literal
 
 import can
 
-from .drive import DriveSlave
+from .drive import MASTER_LOSS_TIMEOUT_S, DriveSlave
+from .drive_bank import DriveBank
 from .faults import FaultInjector
 from .nmt import NmtState
 from .persistence import ParameterStorage
@@ -227,10 +231,28 @@ class Bench:
         self._drives: tuple[DriveSlave, ...] = tuple(
             n for n in self._slaves if isinstance(n, DriveSlave)
         )
+        self._others: tuple[Slave, ...] = tuple(
+            n for n in self._slaves if not isinstance(n, DriveSlave)
+        )
+        self._drive_bank = DriveBank(self._drives, self.physics)
+        self._vectorised_drives = True
         self._rpdo_routes: dict[int, Slave] = {}
         for node in self._slaves:
             node.on_pdo_config_changed = self._reroute
         self.faults = FaultInjector(self)
+
+    @property
+    def vectorised_drives(self) -> bool:
+        """The drives' cyclic work runs on arrays (:mod:`slave_emulators.drive_bank`);
+        ``False`` runs it node by node (the reference the tests compare it with)."""
+        return self._vectorised_drives
+
+    @vectorised_drives.setter
+    def vectorised_drives(self, on: bool) -> None:
+        with self.lock:
+            self._drive_bank.write_back()  # the nodes' own objects are complete again
+            self._drive_bank.invalidate()  # and the bank takes its snapshots anew
+            self._vectorised_drives = bool(on)
 
     def _make_node(self, spec: NodeSpec, sdo_timeout_s: float) -> Slave:
         common: dict[str, Any] = {
@@ -330,8 +352,10 @@ class Bench:
 
     def _reroute(self, node: Slave) -> None:
         routes = {cob: n for cob, n in self._rpdo_routes.items() if n is not node}
+        sync = self.topology.sync_cob_id
         for cob in node.pdo.rpdos:
-            routes[cob] = node
+            if cob not in (sync, 0x000) and not 0x600 < cob < 0x680:  # those come first
+                routes[cob] = node
         self._rpdo_routes = routes
 
     def _receive_loop(self) -> None:
@@ -359,7 +383,12 @@ class Bench:
         counters.frames_received += 1
         cob = message.arbitration_id
         try:
-            if cob == self.topology.sync_cob_id:
+            target = self._rpdo_routes.get(cob)  # the most frequent frames first
+            if target is not None:
+                counters.rpdos_received += 1
+                with self.lock:
+                    target.on_rpdo(cob, bytes(message.data))
+            elif cob == self.topology.sync_cob_id:
                 self._on_sync()
             elif cob == 0x000:
                 self._on_nmt(bytes(message.data))
@@ -368,13 +397,8 @@ class Bench:
                 if node is not None:
                     counters.sdo_requests += 1
                     with self.lock:
+                        self._drive_bank.write_back(node.node_id)
                         node.on_sdo(bytes(message.data))
-            else:
-                target = self._rpdo_routes.get(cob)
-                if target is not None:
-                    counters.rpdos_received += 1
-                    with self.lock:
-                        target.on_rpdo(cob, bytes(message.data))
         except Exception:  # a bad frame must not kill the bench
             LOG.exception("bench: error handling frame 0x%03X", cob)
 
@@ -384,6 +408,7 @@ class Bench:
         self.counters.nmt_commands += 1
         command, target = data[0], data[1]
         with self.lock, self.physics_lock:  # a reset node restarts the application
+            self._drive_bank.write_back(None if target == 0 else target)
             if target == 0:
                 for node in self._slaves:
                     node.on_nmt(command)
@@ -398,15 +423,23 @@ class Bench:
         counters.syncs += 1
         frames: list[can.Message] = []
         with self.lock:
+            drive_tpdos = self._drive_bank.sample_tpdos() if self._vectorised_drives else {}
             for node in self._slaves:
                 if node.nmt_state is NmtState.OPERATIONAL:
-                    frames.extend(node.sample_tpdos())
+                    tpdos = drive_tpdos.get(node.node_id)
+                    frames.extend(node.sample_tpdos() if tpdos is None else tpdos)
         self._transmit(frames)
         counters.tpdos_sent += len(frames)
         counters.sync_response_s.append(time.perf_counter() - started)
         with self.lock:
+            if self._vectorised_drives:
+                self._drive_bank.apply_rpdos()
+                for node in self._others:
+                    node.apply_rpdos()
+            else:
+                for node in self._slaves:
+                    node.apply_rpdos()
             for node in self._slaves:
-                node.apply_rpdos()
                 node.on_sync()
             if self.mode == "lockstep":
                 with self.physics_lock:
@@ -457,8 +490,10 @@ class Bench:
                 last_sync = self._last_sync
                 if last_sync is not None:
                     since = time.monotonic() - last_sync
-                    for drive in self._drives:
-                        drive.check_master(since)
+                    if since > MASTER_LOSS_TIMEOUT_S:  # else no drive reacts
+                        self._drive_bank.write_back()
+                        for drive in self._drives:
+                            drive.check_master(since)
             return True
         finally:
             self._step_lock.release()
@@ -467,7 +502,7 @@ class Bench:
     def cycle_period_s(self) -> float:
         """The drives' communication cycle period (0x1006 of the first drive), seconds."""
         for node in self._drives:
-            micros = int(node.store.get((0x1006, 0)))
+            micros = int(node.store.values[(0x1006, 0)])  # not a measured object
             if micros > 0:
                 return micros / 1e6
             break
@@ -475,13 +510,23 @@ class Bench:
 
     def _control(self) -> None:
         """Every node hands its demand to the physics (both locks held)."""
+        if self._vectorised_drives:
+            self._drive_bank.control()
+            for node in self._others:
+                node.control()
+            return
         for node in self._slaves:
             node.control()
 
     def _measure(self) -> None:
         """Every node reads the physics back (both locks held)."""
-        for node in self._slaves:
-            node.measure()
+        if self._vectorised_drives:
+            self._drive_bank.measure()
+            for node in self._others:
+                node.measure()
+        else:
+            for node in self._slaves:
+                node.measure()
         self.counters.physics_steps += 1
 
     # ------------------------------------------------------------------ threads

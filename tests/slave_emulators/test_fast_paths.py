@@ -1,8 +1,9 @@
 """The bench's cyclic fast paths change nothing a master can observe.
 
-* RPDO fields whose bytes did not change are skipped (``Slave.skip_unchanged_rpdo_fields``):
-  a long random scenario (RPDOs, SDO writes, NMT, injected faults) gives bit-identical
-  frames and objects with and without the skipping.
+* RPDO fields whose bytes did not change are skipped (``Slave.skip_unchanged_rpdo_fields``)
+  and the drives' cyclic work runs on arrays (``Bench.vectorised_drives``,
+  :mod:`slave_emulators.drive_bank`): a long random scenario (RPDOs, SDO writes, NMT,
+  injected faults) gives bit-identical frames and objects with and without either.
 * In realtime mode a master at the physics rate drives the physics steps from the SYNC.
 """
 
@@ -13,13 +14,17 @@ import random
 import struct
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import can
 import pytest
-from benchkit import RawMaster, abort_code, drive_rpdo, running_bench
+import yaml
+from benchkit import CONFIG, TPDO_DRIVE, RawMaster, abort_code, drive_rpdo, running_bench
 
+from slave_emulators.bench import build_physics
 from slave_emulators.od_store import SdoAbort
 from slave_emulators.slave import _raw_format
+from slave_emulators.topology import load_topology
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -54,6 +59,7 @@ Action = tuple[str, tuple[object, ...]]
 def _scenario(seed: int, cycles: int) -> list[tuple[dict[int, bytes], list[Action]]]:
     """Per cycle: the RPDOs sent before its SYNC, and what happens after it."""
     rng = random.Random(seed)
+    heat = random.Random(seed + 1)
     outputs = {node: _DriveOutputs() for node in DRIVES}
     plan: list[tuple[dict[int, bytes], list[Action]]] = []
     special = (math.nan, math.inf, -math.inf, 1e30, -0.0, 0.0)
@@ -70,7 +76,8 @@ def _scenario(seed: int, cycles: int) -> list[tuple[dict[int, bytes], list[Actio
                 out.brake = rng.choice((0, 1, 2))
             if rng.random() < 0.3:
                 kind = rng.randrange(3)
-                value = rng.choice(special) if rng.random() < 0.1 else rng.uniform(-2.5, 2.5)
+                spread = 200.0 if kind == 2 else 2.5  # Nm: beyond the wrists' limits
+                value = rng.choice(special) if rng.random() < 0.1 else rng.uniform(-spread, spread)
                 out.refs[kind] = value
             if rng.random() < 0.02:
                 out.gains[rng.randrange(5)] = rng.choice((math.nan, 0.0, 50.0, 200.0, 3000.0))
@@ -107,6 +114,9 @@ def _scenario(seed: int, cycles: int) -> list[tuple[dict[int, bytes], list[Actio
                 actions.append(("nmt", (rng.choice((0x02, 0x80, 0x01)), node)))
             else:
                 actions.append(("nmt", (0x01, node)))
+        if cycle > 3 and heat.random() < 0.02:  # its own stream: the rest stays as it was
+            delta = heat.choice((0.0, 60.0, 200.0))  # clear, warning, error
+            actions.append(("fault", ("over_temperature", heat.choice(DRIVES), delta)))
         plan.append((rpdos, actions))
     return plan
 
@@ -125,8 +135,11 @@ def _barrier(raw: RawMaster) -> None:
     assert raw.sdo(41, struct.pack("<BHB", 0x40, 0x1000, 0), timeout=2.0) is not None
 
 
-def _run(plan: list[tuple[dict[int, bytes], list[Action]]], skip: bool) -> tuple[list, dict]:
+def _run(
+    plan: list[tuple[dict[int, bytes], list[Action]]], skip: bool, vectorised: bool
+) -> tuple[list, dict]:
     with running_bench() as (bench, raw, _):
+        bench.vectorised_drives = vectorised
         for node in bench.nodes.values():
             node.skip_unchanged_rpdo_fields = skip
         raw.wait_count(0x700 + 41, 1)
@@ -156,26 +169,107 @@ def _run(plan: list[tuple[dict[int, bytes], list[Action]]], skip: bool) -> tuple
         frames = [(m.arbitration_id, bytes(m.data)) for m in raw.frames(wanted)]
         objects = {
             node_id: {
-                info.key: node.store.encode(info, node.store.values[info.key])
+                info.key: node.store.encode(info, node.store.get(info.key))
                 for info in node.store
             }
             for node_id, node in bench.nodes.items()
         }
         applied = sum(node.rpdos_applied for node in bench.nodes.values())
         unchanged = sum(node.rpdos_unchanged for node in bench.nodes.values())
-    state = {"objects": objects, "applied": applied, "unchanged": unchanged}
+        bank = bench._drive_bank
+        phases = (bank.fast_phases, bank.per_node_phases)
+    state = {"objects": objects, "applied": applied, "unchanged": unchanged, "phases": phases}
     return frames + [(0, r) for r in responses], state
 
 
 def test_skipping_unchanged_rpdo_fields_changes_nothing() -> None:
     plan = _scenario(seed=20240601, cycles=400)
-    fast, fast_state = _run(plan, skip=True)
-    reference, reference_state = _run(plan, skip=False)
+    fast, fast_state = _run(plan, skip=True, vectorised=False)
+    reference, reference_state = _run(plan, skip=False, vectorised=False)
     assert len(fast) == len(reference) > 400 * 20
     assert fast == reference
     assert fast_state["unchanged"] > 300 and reference_state["unchanged"] == 0
     assert fast_state["applied"] == reference_state["applied"]
     assert fast_state["objects"] == reference_state["objects"]
+
+
+@pytest.mark.parametrize("seed", [20240601, 7])
+def test_drives_on_arrays_change_nothing(seed: int) -> None:
+    """The vectorised drives against the node-by-node reference (no skipping either)."""
+    plan = _scenario(seed=seed, cycles=400)
+    fast, fast_state = _run(plan, skip=True, vectorised=True)
+    reference, reference_state = _run(plan, skip=False, vectorised=False)
+    assert len(fast) == len(reference) > 400 * 20
+    assert fast == reference
+    assert fast_state["applied"] == reference_state["applied"]
+    assert fast_state["objects"] == reference_state["objects"]
+    on_arrays, per_node = fast_state["phases"]
+    # most phases ran on the arrays, the scenario's events node by node
+    assert on_arrays > 3 * per_node > 0, fast_state["phases"]
+    assert reference_state["phases"] == (0, 0)
+
+
+def test_drives_on_arrays_for_a_subset_of_the_nodes(tmp_path: Path) -> None:
+    """A bench of arm 2's drives and the power board only (a partial set-up): on arrays
+    it answers with the same TPDOs as node by node."""
+    data = yaml.safe_load(CONFIG.read_text())
+    arm2 = (21, 22, 23, 24, 25, 26)
+    data["robot"]["urdf"] = str(CONFIG.parent / data["robot"]["urdf"])
+    data["nodes"] = [dict(n, eds=str(CONFIG.parent / n["eds"]))
+                     for n in data["nodes"] if n["id"] in (*arm2, 41)]
+    config = tmp_path / "arm2.yaml"
+    config.write_text(yaml.safe_dump(data))
+    words = (0x06, 0x07, 0x0F)
+
+    def rpdos(cycle: int) -> dict[int, bytes]:
+        return {0x200 + n: drive_rpdo(words[min(cycle, 2)], POSITION, 1,
+                                      (0.002 * cycle * (n % 10), 0.0, 0.0)) for n in arm2}
+
+    def run(vectorised: bool) -> list[tuple[int, bytes]]:
+        physics = build_physics(load_topology(CONFIG))  # the whole robot moves
+        with running_bench(config=config, physics=physics) as (bench, raw, _):
+            assert sorted(bench.nodes) == [*arm2, 41]
+            bench.vectorised_drives = vectorised
+            raw.wait_count(0x700 + 41, 1)
+            raw.nmt(0x01, 0)
+            raw.run_cycles(80, rpdos=rpdos, watch=POWER_TPDO)
+            if vectorised:
+                assert bench._drive_bank.fast_phases > 2 * 80 * len(arm2)
+            return [(m.arbitration_id, bytes(m.data))
+                    for m in raw.frames(lambda m: 0x180 < m.arbitration_id < 0x200)]
+
+    fast, reference = run(True), run(False)
+    assert len(fast) == len(reference) == 80 * 7
+    assert fast == reference
+
+
+def test_objects_kept_on_arrays_are_what_an_sdo_upload_and_store_get_read() -> None:
+    """Between cycles the drives' measured objects and references live in the bank's
+    arrays (the TPDO comes from there); an SDO upload and ``store.get`` see them."""
+    with running_bench() as (bench, raw, _):
+        raw.wait_count(0x70C, 1)
+        raw.nmt(0x01, 12)
+        words = (0x06, 0x07, 0x0F)
+
+        def rpdos(cycle: int) -> dict[int, bytes]:
+            ref = 0.001 * cycle
+            return {0x20C: drive_rpdo(words[min(cycle, 2)], POSITION, 1, (ref, 0.0, 0.0))}
+
+        raw.run_cycles(40, rpdos=rpdos, watch=0x18C)
+        bank = bench._drive_bank
+        assert bank.fast_phases > 3 * 40 and bank._unwritten_measurements[1]
+        position = raw.sdo(12, struct.pack("<BHB", 0x40, 0x2004, 1))  # link position
+        statusword = raw.sdo(12, struct.pack("<BHB", 0x40, 0x6041, 0))
+        node = bench.nodes[12]
+        reference, feedback = node.store.get((0x2003, 1)), node.store.get((0x2009, 1))
+        # the next SYNC's TPDO samples the objects as the last cycle left them
+        tpdo = TPDO_DRIVE.unpack(raw.run_cycles(1, watch=0x18C)[0])
+        assert position is not None and abort_code(position) is None
+        assert struct.unpack_from("<f", position, 4)[0] == tpdo[3]
+        assert statusword is not None and struct.unpack_from("<H", statusword, 4)[0] == tpdo[0]
+        assert tpdo[0] & 0x6F == 0x27  # operation enabled
+        assert reference == pytest.approx(0.039, abs=1e-6)
+        assert struct.unpack("<f", struct.pack("<f", feedback))[0] == tpdo[13]
 
 
 def test_sdo_write_between_identical_rpdos_is_overwritten_by_the_next_one() -> None:
@@ -231,8 +325,8 @@ def test_rpdo_value_rejected_by_a_validator_is_flagged_every_time_it_changes() -
         bad = drive_rpdo(0x00, 0x55, 0)  # no such control mode
         raw.run_cycles(2, rpdos=lambda c: {0x20B: bad})
         node = bench.nodes[11]
-        assert node.store.values[(0x2000, 0)] == 0  # refused, kept
-        assert node.store.values[(0x2005, 0)] & (1 << 4)  # parameter out of range
+        assert node.store.get((0x2000, 0)) == 0  # refused, kept
+        assert node.store.get((0x2005, 0)) & (1 << 4)  # parameter out of range
         with pytest.raises(SdoAbort):
             node.store.check_range(node.store.info((0x2000, 0)), 0x55)
 
