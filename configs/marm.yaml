@@ -69,3 +69,4 @@ safety:
   comm_break_hold_periods: 0        # then hold the last reference N periods (0: no hold)
   comm_break_controlled_stop_ms: 0  # then come to rest at the measured position (0: none)
   first_ref_max_jump_rad: 0.1       # first reference after START_MOTORS vs measured (0: off)
+  client_silence_after_trip_ms: 3000  # a silent controller after a safety stop: dropped

@@ -130,6 +130,10 @@ class SafetyConfig:
     #: after START_MOTORS, a motor's first position reference may be at most this far
     #: from its measured position (position and impedance modes; 0: no check)
     first_ref_max_jump_rad: float = 0.1
+    #: a controller whose motors a safety stop stopped, and that has sent nothing since,
+    #: loses its session after this much silence (instead of the idle 30 s), so that a
+    #: killed client does not lock the robot out
+    client_silence_after_trip_ms: float = 3000.0
 
 
 #: The keys of the ``safety`` section and their ranges (inclusive).
@@ -139,6 +143,7 @@ SAFETY_RANGES: Mapping[str, tuple[float, float]] = MappingProxyType({
     "comm_break_hold_periods": (0, 100_000),
     "comm_break_controlled_stop_ms": (0.0, 10_000.0),
     "first_ref_max_jump_rad": (0.0, 10.0),
+    "client_silence_after_trip_ms": (100.0, 600_000.0),
 })
 
 

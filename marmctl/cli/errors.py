@@ -33,6 +33,16 @@ def exit_code_for(exc: BaseException) -> ExitCode:
     return ExitCode.ERROR
 
 
+def _interrupted(exc: BaseException) -> int:
+    """Ctrl-C (130) or SIGTERM/SIGHUP (128 + the signal), after the command's safe stop."""
+    from marmctl.cli.signals import interruption_message
+
+    signalled = interruption_message(exc)
+    message, code = signalled or ("interrupted", int(ExitCode.INTERRUPTED))
+    click.echo(f"marmctl: {message}", err=True)
+    return code
+
+
 def run_with_exit_codes(group: click.Group, argv: list[str]) -> int:
     """Run the click group; map expected failures to one stderr line and an exit code."""
     debug = "--debug" in argv
@@ -40,17 +50,15 @@ def run_with_exit_codes(group: click.Group, argv: list[str]) -> int:
         # Without standalone mode click returns the code of ctx.exit(n) instead of
         # raising it.
         returned = group.main(args=argv, prog_name="marmctl", standalone_mode=False)
-    except click.exceptions.Abort:
-        click.echo("marmctl: interrupted", err=True)
-        return ExitCode.INTERRUPTED
+    except click.exceptions.Abort as exc:
+        return _interrupted(exc)
     except click.ClickException as exc:
         exc.show()
         return exc.exit_code
     except click.exceptions.Exit as exc:
         return exc.exit_code
-    except KeyboardInterrupt:
-        click.echo("marmctl: interrupted", err=True)
-        return ExitCode.INTERRUPTED
+    except KeyboardInterrupt as exc:
+        return _interrupted(exc)
     except errors.MarmError as exc:
         if debug:
             traceback.print_exc()

@@ -9,10 +9,43 @@ the references are stopped (LAST_REF), the brakes engaged and the controllers st
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
+from typing import Any
+
 import click
 
 from marmctl.cli.context import CliContext
+from marmctl.cli.signals import TERMINATING_SIGNALS, Terminated
 from marmctl.errors import MarmError
+
+
+@contextlib.contextmanager
+def _exit_on_termination(app: Any) -> Iterator[list[int]]:
+    """SIGTERM/SIGHUP while the app runs: leave it as Ctrl+Q does (an exception raised in
+    its event loop would not unwind it cleanly); yields the signals received."""
+    received: list[int] = []
+
+    def leave(signum: int, frame: object) -> None:
+        received.append(signum)
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # the app's loop is not running: nothing to unwind
+            raise Terminated(signum) from None
+        loop.call_soon_threadsafe(app.exit)
+
+    previous: dict[signal.Signals, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in TERMINATING_SIGNALS:
+            previous[sig] = signal.signal(sig, leave)
+    try:
+        yield received
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 @click.command()
@@ -67,7 +100,10 @@ def gui(obj: CliContext, period_ms: float, observer: bool, refresh_ms: float) ->
         app = MarmGui(model, server=f"{obj.host}:{obj.port}", refresh_s=refresh_ms / 1e3,
                       configured=configured)
         try:
-            app.run()
+            with _exit_on_termination(app) as received:
+                app.run()
         finally:
             for line in app.shutdown():
                 obj.progress(f"gui: {line}")
+        if received:  # leave like Ctrl+Q, then stop safely (open_client) and exit 128+N
+            raise Terminated(received[0])

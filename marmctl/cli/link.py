@@ -3,6 +3,7 @@ figures, counters)."""
 
 from __future__ import annotations
 
+import datetime
 import math
 import statistics
 import time
@@ -73,9 +74,19 @@ def ping(obj: CliContext, count: int, interval_s: float) -> None:
         raise CommandTimeout(MessageType.PING, 3 * count, count * obj.timeout_s * 3)
 
 
+def _safety_record(record: Any, asked_at: float) -> dict[str, Any]:
+    """One of the server's last safety events as ``status`` shows it."""
+    ev = record.event
+    return {"cause": ev.cause.name, "action": ev.action.name, "node_id": ev.node_id,
+            "detail": ev.detail, "age_s": round(record.age_s, 3),
+            "time": datetime.datetime.fromtimestamp(asked_at - record.age_s).astimezone()
+            .isoformat(timespec="milliseconds")}
+
+
 def _status_doc(obj: CliContext, client: Any) -> dict[str, Any]:
     status = client.get_server_status()
-    event = client.last_safety_event
+    asked_at = time.time()
+    recent = [_safety_record(r, asked_at) for r in status.recent_safety_events]
     info = client.server_info
     doc: dict[str, Any] = {
         "server": f"{obj.host}:{obj.port}",
@@ -95,9 +106,8 @@ def _status_doc(obj: CliContext, client: Any) -> dict[str, Any]:
             "comm_breaks": status.comm_breaks,
             "comm_gaps_absorbed": status.comm_gaps_absorbed,
             "refs_jump_refused": status.refs_jump_refused,
-            "last_event": None if event is None else {
-                "cause": event.cause.name, "action": event.action.name,
-                "node_id": event.node_id, "detail": event.detail},
+            "last_event": recent[-1] if recent else None,
+            "recent_events": recent,
         },
         "counters": {
             "refs_received": status.refs_received,
@@ -116,12 +126,27 @@ def _status_doc(obj: CliContext, client: Any) -> dict[str, Any]:
     return doc
 
 
+def _event_text(event: dict[str, Any]) -> str:
+    when = event["time"][11:23]  # HH:MM:SS.mmm of the ISO time
+    return (f"{event['cause']} ({event['action']}) at {when}, {_age(event['age_s'])} ago: "
+            f"{event['detail']}")
+
+
+def _age(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.1f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
 @click.command()
 @click.pass_obj
 def status(obj: CliContext) -> None:
     """Show the server state, its safety figures (reference rate, window, violations,
     comm breaks, gaps absorbed by the comm-break hold, first references refused for a
-    jump, last safety event) and its counters."""
+    jump), its last safety events (cause, time, detail: the server keeps the last 8,
+    whoever was connected) and its counters."""
     with open_client(obj, describe=False, role="observer") as client:
         doc = _status_doc(obj, client)
 
@@ -148,7 +173,9 @@ def status(obj: CliContext) -> None:
             ("comm gaps absorbed (hold)", str(safety["comm_gaps_absorbed"])),
             ("first references refused (jump)", str(safety["refs_jump_refused"])),
             ("last safety event", "none" if safety["last_event"] is None else
-             "{cause} ({action}): {detail}".format(**safety["last_event"])),
+             _event_text(safety["last_event"])),
+            *((f"  earlier ({k})", _event_text(ev)) for k, ev in enumerate(
+                reversed(safety["recent_events"][:-1]), 1)),
             ("references received", str(counters["refs_received"])),
             ("references rejected", str(counters["refs_rejected"])),
             ("cycle overruns", str(counters["overruns"])),

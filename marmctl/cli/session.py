@@ -401,32 +401,38 @@ def open_client(obj: CliContext, *, describe: bool = True,
 
 @contextlib.contextmanager
 def defer_sigint() -> Iterator[None]:
-    """Ignore Ctrl-C while a safe stop runs (only the main thread gets signals)."""
+    """Ignore Ctrl-C, SIGTERM and SIGHUP while a safe stop runs (only the main thread
+    gets signals): the stop itself must not be interrupted."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
+    from marmctl.cli.signals import TERMINATING_SIGNALS
+
     pressed: list[int] = []
 
     def remember(signum: int, frame: object) -> None:
         pressed.append(signum)
 
+    previous: dict[signal.Signals, Any] = {}
     try:
-        previous = signal.signal(signal.SIGINT, remember)
+        for sig in (signal.SIGINT, *TERMINATING_SIGNALS):
+            previous[sig] = signal.signal(sig, remember)
     except ValueError:  # not in the main interpreter
-        yield
-        return
+        pass
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def safe_stop(client: MarmClient, obj: CliContext, *, stop_motors: bool,
               hold: Mapping[int, float] | None = None, why: str = "stopping safely"
               ) -> list[str]:
     """End a motion safely: LAST_REF (holding ``hold`` or the measured positions), engage
-    the brakes of every started motor (unless the telemetry shows them all engaged
-    already) and, if ``stop_motors``, stop them.
+    the brakes of every started motor (unless the server acknowledged them all engaged
+    since the last release: :attr:`MarmClient.brakes_maybe_released`) and, if
+    ``stop_motors``, stop them.
 
     Ctrl-C is ignored meanwhile. Failures are reported on stderr, never raised (the
     server's own recovery still runs on disconnect and comm break).
@@ -434,7 +440,7 @@ def safe_stop(client: MarmClient, obj: CliContext, *, stop_motors: bool,
     :returns: what was done (``["references stopped", "brakes engaged (16)"]``).
     """
     from marmctl.cli.ids import format_ids
-    from marmctl.protocol.messages import BrakeStatus, RefFlag
+    from marmctl.protocol.messages import RefFlag
     from marmctl.protocol.states import ClientState
 
     started = sorted(client.started_motors)
@@ -458,8 +464,8 @@ def safe_stop(client: MarmClient, obj: CliContext, *, stop_motors: bool,
                     done.append("references stopped")
             except MarmError as exc:
                 _warn(obj, f"stopping the references failed: {exc}")
-        free = [i for i in started if (m := client.motor(i)) is None
-                or m.brake_status != BrakeStatus.ENGAGED]
+        # from acknowledged state, never from telemetry: a sample can predate a release
+        free = sorted(client.brakes_maybe_released.intersection(started))
         if free and client.state in (ClientState.MOTORS_STARTED,
                                      ClientState.MOTORS_CONTROLLED,
                                      ClientState.MOTORS_STOPPED):

@@ -28,7 +28,6 @@ import collections
 import contextlib
 import os
 import shlex
-import signal
 import sys
 import traceback
 from pathlib import Path
@@ -38,6 +37,7 @@ import click
 
 from marmctl.cli.context import CliContext
 from marmctl.cli.session import SHARED_CLIENT_KEY, open_client, safe_stop
+from marmctl.cli.signals import Terminated, terminate_like_ctrl_c
 from marmctl.errors import MarmError
 
 if TYPE_CHECKING:
@@ -48,34 +48,6 @@ NOT_IN_SHELL = frozenset({"shell", "server", "sim", "chaos", "gui"})
 BUILTINS = ("help", "exit", "quit", "reconnect")
 DEFAULT_HISTORY = Path("~/.marmctl_history")
 _PROMPT_STATES = {"SLAVES_MAPPED": "SLAVES_DESCRIBED", "IDLE": "DISCONNECTED"}
-
-
-class Terminated(BaseException):
-    """SIGTERM/SIGHUP in the shell: leave it (safe stop, disconnect) whatever runs.
-
-    A ``BaseException`` so that no command's error handling swallows it.
-    """
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(f"terminated by signal {signum}")
-        self.signum = signum
-
-
-def _catch_termination() -> dict[int, Any]:
-    """Make SIGTERM and SIGHUP raise :class:`Terminated` (main thread only)."""
-    def raise_terminated(signum: int, frame: object) -> None:
-        raise Terminated(signum)
-
-    previous: dict[int, Any] = {}
-    for name in ("SIGTERM", "SIGHUP"):
-        sig = getattr(signal, name, None)
-        if sig is None:
-            continue
-        try:
-            previous[sig] = signal.signal(sig, raise_terminated)
-        except ValueError:  # not the main thread
-            break
-    return previous
 
 
 class Shell:
@@ -116,43 +88,43 @@ class Shell:
         """
         from marmctl.protocol.messages import MessageType
 
-        previous = _catch_termination()
-        self.client.register_handler(MessageType.SAFETY_EVENT, self._on_safety)
-        if self.interactive:
-            self._setup_readline()
-            self.obj.progress("marmctl shell: commands without the 'marmctl' prefix; "
-                              "'help' lists them, Tab completes, Ctrl-D leaves")
-        try:
-            while True:
-                self._flush_events()
-                try:
-                    line = self._read()
-                except KeyboardInterrupt:  # at the prompt: a fresh line
-                    click.echo("", err=True)
-                    continue
-                except EOFError:
-                    if self.interactive:
+        with terminate_like_ctrl_c():
+            self.client.register_handler(MessageType.SAFETY_EVENT, self._on_safety)
+            if self.interactive:
+                self._setup_readline()
+                self.obj.progress("marmctl shell: commands without the 'marmctl' prefix; "
+                                  "'help' lists them, Tab completes, Ctrl-D leaves")
+            try:
+                while True:
+                    self._flush_events()
+                    try:
+                        line = self._read()
+                    except Terminated:
+                        raise
+                    except KeyboardInterrupt:  # at the prompt: a fresh line
                         click.echo("", err=True)
-                    break
-                if line is None:
-                    break
-                text = line.strip()
-                if not text or text.startswith("#"):
-                    continue
-                try:
-                    tokens = shlex.split(text)
-                except ValueError as exc:
-                    click.echo(f"marmctl: cannot parse the line: {exc}", err=True)
-                    self.last_code = 2
-                    continue
-                if tokens[0] in ("exit", "quit"):
-                    break
-                self.last_code = self.execute(tokens)
-        finally:
-            self.client.unregister_handler(MessageType.SAFETY_EVENT, self._on_safety)
-            self._save_history()
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
+                        continue
+                    except EOFError:
+                        if self.interactive:
+                            click.echo("", err=True)
+                        break
+                    if line is None:
+                        break
+                    text = line.strip()
+                    if not text or text.startswith("#"):
+                        continue
+                    try:
+                        tokens = shlex.split(text)
+                    except ValueError as exc:
+                        click.echo(f"marmctl: cannot parse the line: {exc}", err=True)
+                        self.last_code = 2
+                        continue
+                    if tokens[0] in ("exit", "quit"):
+                        break
+                    self.last_code = self.execute(tokens)
+            finally:
+                self.client.unregister_handler(MessageType.SAFETY_EVENT, self._on_safety)
+                self._save_history()
         return self.last_code
 
     def _read(self) -> str | None:
@@ -199,6 +171,8 @@ class Shell:
         except click.ClickException as exc:
             exc.show()
             return exc.exit_code
+        except Terminated:  # leave the shell (the caller stops safely)
+            raise
         except (KeyboardInterrupt, click.exceptions.Abort):
             self._interrupted()
             return ExitCode.INTERRUPTED
@@ -225,15 +199,11 @@ class Shell:
     def _interrupted(self) -> None:
         """After Ctrl-C in a command: stop references and engage the brakes (motors stay
         started), unless the command already did."""
-        from marmctl.protocol.messages import BrakeStatus
         from marmctl.protocol.states import ClientState
 
         client = self.client
-        state = client.state
-        started = sorted(client.started_motors)
-        free = [i for i in started if (s := client.motor(i)) is None
-                or s.brake_status != BrakeStatus.ENGAGED]
-        if state == ClientState.MOTORS_CONTROLLED or (started and free):
+        free = client.brakes_maybe_released.intersection(client.started_motors)
+        if client.state == ClientState.MOTORS_CONTROLLED or free:
             safe_stop(client, self.obj, stop_motors=False, why="interrupted")
         click.echo("marmctl: interrupted", err=True)
 

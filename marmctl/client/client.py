@@ -361,6 +361,9 @@ class MarmClient:
         self._control_lost: SafetyEvent | None = None
         self._slaves: SlavesDescription | None = None
         self._started: dict[int, MotorStart] = {}
+        #: motors whose brakes a RELEASE_BRAKES was sent for since the server last
+        #: acknowledged them engaged (see :attr:`brakes_maybe_released`)
+        self._maybe_released: set[int] = set()
         self._ref_template: Records = np.zeros(0, dtype=MOTOR_REF_DTYPE)
         self._ref_rows: dict[int, int] = {}
         #: datagrams that could not be sent (full buffer, ICMP refused); retried by the
@@ -412,6 +415,15 @@ class MarmClient:
         """The motors started (and how), as acknowledged by the server (a copy)."""
         with self._lock:
             return dict(self._started)
+
+    @property
+    def brakes_maybe_released(self) -> frozenset[int]:
+        """Motors whose brakes may be released, from acknowledged state only: a
+        RELEASE_BRAKES was sent for them (ACKed or not: a lost ACK may hide a release)
+        and no ACK of ENGAGE_BRAKES, START_MOTORS or STOP_MOTORS for them, nor a safety
+        recovery, came since. Telemetry is not used: a sample can predate the release."""
+        with self._lock:
+            return frozenset(self._maybe_released)
 
     @property
     def rtt_s(self) -> float | None:
@@ -1056,6 +1068,8 @@ class MarmClient:
                 raise CommandError(f"{cmd.name}: the client is not running (connect() "
                                    "first)", command=cmd)
             sent = self._session.request(body, time.monotonic(), timeout_s=timeout_s)
+            if isinstance(body, ReleaseBrakes):  # released once sent, whatever the reply
+                self._maybe_released.update(body.motor_ids or self._started)
             self._waiters[sent.seq] = waiter
             self._send(sent.data)
         self._wake()
@@ -1114,9 +1128,19 @@ class MarmClient:
 
     def _on_ack(self, body: RequestBody, reply: Reply) -> None:
         """Client-side bookkeeping of an ACK (under the lock, before the caller wakes)."""
+        if isinstance(body, (EngageBrakes, StartMotors, StopMotors)):
+            # the server acknowledges these with every listed brake engaged
+            ids = getattr(body, "motor_ids", None) or ()
+            if isinstance(body, StartMotors):
+                ids = tuple(m.motor_id for m in body.motors)
+            if ids:
+                self._maybe_released.difference_update(ids)
+            else:
+                self._maybe_released.clear()
         if isinstance(body, (Connect, Takeover)):
             self._safety_stopped = None
             self._control_lost = None
+            self._maybe_released.clear()
             self._started.clear()
             self._rebuild_ref_template()
         elif isinstance(body, StartMotors):  # the started set is exactly these motors
@@ -1323,6 +1347,7 @@ class MarmClient:
             elif isinstance(ev, SafetyEventReceived) and \
                     ev.event.action == SafetyAction.RECOVERY:
                 self._safety_stopped = ev.event
+                self._maybe_released.clear()  # the recovery engaged every brake
             elif isinstance(ev, ControlLost):
                 self._control_lost = ev.event
                 self._started.clear()

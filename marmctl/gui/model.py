@@ -386,8 +386,7 @@ class GuiModel:
         done: list[str] = []
         if self.streaming:
             done.append(self.stop_references().split(":")[0])
-        free = [i for i in targets if (m := self.client.motor(i)) is None
-                or m.brake_status != BrakeStatus.ENGAGED]
+        free = sorted(self.client.brakes_maybe_released.intersection(targets))
         if free:
             self.client.engage_brakes(free)
             done.append(f"brakes engaged ({_ids_text(free)})")

@@ -39,6 +39,7 @@ __all__ = [
     "PERIOD_MIN_S",
     "POWER_DTYPE",
     "PROTOCOL_VERSION",
+    "SAFETY_HISTORY",
     "AuxOp",
     "BrakeStatus",
     "Cia402State",
@@ -74,6 +75,7 @@ __all__ = [
     "SafetyAction",
     "SafetyCause",
     "SafetyEvent",
+    "SafetyRecord",
     "SdoAssignment",
     "SdoInfo",
     "SdoInfoReply",
@@ -1106,16 +1108,21 @@ class ServerStatus:
     comm_gaps_absorbed: U64 = 0
     #: first references after START_MOTORS refused: too far from the measured position
     refs_jump_refused: U64 = 0
+    #: the server's last safety events, newest last: in the ACK of GET_SERVER_STATUS
+    #: (empty in the periodic status)
+    recent_safety_events: Annotated[tuple[SafetyRecord, ...],
+                                    SeqS(SafetyRecord, SAFETY_HISTORY)] = ()
 
     @classmethod
     def make(cls, state: ServerState, rx_seq: int, period_s: float, decode_errors: int,
-             figures: StatusFigures) -> ServerStatus:
+             figures: StatusFigures,
+             recent_safety_events: tuple[SafetyRecord, ...] = ()) -> ServerStatus:
         """Combine the session's figures with the core's."""
         return cls(state, rx_seq, period_s, decode_errors, figures.cycle, figures.uptime_s,
                    figures.ref_period_mean_s, figures.ref_window, figures.refs_received,
                    figures.refs_rejected, figures.rate_violations, figures.comm_breaks,
                    figures.overruns, figures.cycle_jitter_p99_s, figures.comm_gaps_absorbed,
-                   figures.refs_jump_refused)
+                   figures.refs_jump_refused, recent_safety_events)
 
 
 @dataclass(frozen=True, eq=False)
@@ -1198,6 +1205,18 @@ class SafetyEvent:
     detail: Text  #: one human-readable line
     #: the numbers behind it, SI units in the keys
     figures: Annotated[dict[str, float], FloatMapS(16)]
+
+
+#: how many safety events a server keeps for GET_SERVER_STATUS
+SAFETY_HISTORY = 8
+
+
+@dataclass(frozen=True)
+class SafetyRecord:
+    """One of the server's last safety events, as GET_SERVER_STATUS reports it."""
+
+    age_s: Seconds  #: how long before this reply the server raised it
+    event: SafetyEvent  #: the event as it was streamed
 
 
 # --- the reply -------------------------------------------------------------------------

@@ -61,7 +61,7 @@ from __future__ import annotations
 
 import math
 import secrets
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable, Hashable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol
@@ -81,6 +81,7 @@ from marmctl.protocol.messages import (
     PERIOD_MAX_S,
     PERIOD_MIN_S,
     PROTOCOL_VERSION,
+    SAFETY_HISTORY,
     Connect,
     ConnectReply,
     Ft6Status,
@@ -96,6 +97,7 @@ from marmctl.protocol.messages import (
     SafetyAction,
     SafetyCause,
     SafetyEvent,
+    SafetyRecord,
     SdoReadReply,
     SdoWriteReply,
     ServerStatus,
@@ -882,6 +884,9 @@ class ServerSession:
         self._period_s = 0.004
         self._figures = StatusFigures()
         self._last_ref_report = -math.inf
+        #: (when, event) of the last safety events streamed, oldest first
+        self._safety_history: deque[tuple[float, SafetyEvent]] = deque(
+            maxlen=SAFETY_HISTORY)
 
     # -- properties ----------------------------------------------------------------
 
@@ -944,6 +949,8 @@ class ServerSession:
         """
         if isinstance(body, _TELEMETRY) and self._state not in _TELEMETRY_STATES:
             return []
+        if isinstance(body, SafetyEvent):
+            self._remember_safety(body, now)
         out: list[Datagram] = []
         ctl = self._ctl
         if ctl is not None and self._state != ServerState.IDLE:
@@ -952,10 +959,28 @@ class ServerSession:
             out.append(Datagram(obs.peer, self._encode(body, obs.session_id, now)))
         return out
 
-    def status(self) -> ServerStatus:
-        """The SERVER_STATUS body as of now (the last figures given to send_status)."""
+    def _remember_safety(self, event: SafetyEvent, now: float) -> None:
+        """Keep the event for GET_SERVER_STATUS; a run of REF_REJECTED keeps only its
+        newest (rejections are counted in ``refs_rejected``: they must not push a trip
+        out of the history)."""
+        history = self._safety_history
+        if history and event.cause == SafetyCause.REF_REJECTED and \
+                history[-1][1].cause == SafetyCause.REF_REJECTED:
+            history.pop()
+        history.append((now, event))
+
+    @property
+    def safety_history(self) -> tuple[SafetyEvent, ...]:
+        """The last safety events streamed (at most ``SAFETY_HISTORY``), oldest first."""
+        return tuple(event for _, event in self._safety_history)
+
+    def status(self, now: float | None = None) -> ServerStatus:
+        """The SERVER_STATUS body as of now (the last figures given to send_status);
+        with ``now``, the last safety events too (the ACK of GET_SERVER_STATUS)."""
+        recent: tuple[SafetyRecord, ...] = () if now is None else tuple(
+            SafetyRecord(max(0.0, now - at), event) for at, event in self._safety_history)
         return ServerStatus.make(self._state, self.rx_seq, self._period_s,
-                                 self.stats.decode_errors, self._figures)
+                                 self.stats.decode_errors, self._figures, recent)
 
     def send_status(self, now: float, figures: StatusFigures | None = None) -> list[Datagram]:
         """The periodic SERVER_STATUS (the heartbeat); ``figures`` from the core's safety
@@ -1114,7 +1139,7 @@ class ServerSession:
         if cmd == MessageType.PING:
             data: Any = PingReply(now)
         elif cmd == MessageType.GET_SERVER_STATUS:
-            data = self.status()
+            data = self.status(now)
         else:
             data = None
         entry.reply = self._reply_bytes(seq, cmd, Status.OK, "", obs.session_id, now, data)
@@ -1299,7 +1324,7 @@ class ServerSession:
         if cmd == MessageType.PING:
             return CommandResult.ok(PingReply(now))
         if cmd == MessageType.GET_SERVER_STATUS:
-            return CommandResult.ok(self.status())
+            return CommandResult.ok(self.status(now))
         if cmd == MessageType.QUIT_SERVER and not self.allow_quit:
             return CommandResult.nack(Status.NOT_ALLOWED,
                                       "the server was not started with quit allowed")

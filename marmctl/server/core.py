@@ -262,6 +262,10 @@ class MarmServer:
         (0 disables).
     :param idle_timeout_s: with motors off, a silent controller loses its session after
         this long (0 disables).
+    :param client_silence_after_trip_s: after a safety stop stopped the motors, a
+        controller silent for this long loses its session (None: the configuration's
+        ``safety.client_silence_after_trip_ms``): a killed client must not lock the robot
+        out for ``idle_timeout_s``.
     :param brake_timeout_s: how long a brake command waits for the brake status.
     :param idle_period_s: the cyclic period while no client is connected (the loop keeps
         running — drives expect their SYNC — but slower: an idle ``--sim`` server then
@@ -286,6 +290,7 @@ class MarmServer:
                  allow_quit: bool = False, allow_takeover: bool = True, sim: bool = False,
                  status_period_s: float = 0.1,
                  client_silence_s: float = 1.0, idle_timeout_s: float = 30.0,
+                 client_silence_after_trip_s: float | None = None,
                  brake_timeout_s: float = 1.0, idle_period_s: float = 0.010,
                  authenticator: Authenticator | None = None,
                  switch_interval_s: float | None = None,
@@ -319,6 +324,12 @@ class MarmServer:
         self.status_period_s = status_period_s
         self.client_silence_s = client_silence_s
         self.idle_timeout_s = idle_timeout_s
+        if client_silence_after_trip_s is None:
+            client_silence_after_trip_s = safety.client_silence_after_trip_ms / 1e3
+        self.client_silence_after_trip_s = client_silence_after_trip_s
+        #: a safety stop stopped this controller's motors (and it has not started them
+        #: again): its silence limit is ``client_silence_after_trip_s``
+        self._tripped = False
         self.brake_timeout_s = brake_timeout_s
         self.idle_period_s = idle_period_s
         self.switch_interval_s = switch_interval_s
@@ -634,6 +645,7 @@ class MarmServer:
                 self._disarm()
         elif isinstance(event, ClientConnected):
             self._last_rx = now
+            self._tripped = False
             LOG.info("client %r connected from %s (session %d)", event.client_name,
                      _peer(event.peer), event.session_id)
         elif isinstance(event, ClientDisconnected):
@@ -799,6 +811,7 @@ class MarmServer:
         assert bridge is not None
         result = bridge.start_motors(motors)
         if result.status == Status.OK:
+            self._tripped = False
             self.rate.reset()
             self._disarm()
         return result
@@ -923,7 +936,7 @@ class MarmServer:
                 self._drive_fault(faulted, image, now)
         controller = session.controller
         if controller is not None and not self._jobs_running:
-            limit = self.client_silence_s if motors_on else self.idle_timeout_s
+            limit = self._silence_limit_s(motors_on)
             if limit > 0 and now - self._last_rx > limit:
                 self._client_silent(now, motors_on)
         if controller is not None and state in _TELEMETRY_STATES:
@@ -1116,6 +1129,7 @@ class MarmServer:
                 self.rate.reset()
                 out.extend(session.fire(ServerEvent.SAFETY_STOP, now, detail))
                 action = SafetyAction.RECOVERY
+                self._tripped = True
                 figures = {**figures, "motors_stopped": float(len(started))}
             event = SafetyEvent(cause, action, session.state, node_id, emcy_code,
                                 detail[:512], dict(itertools.islice(figures.items(), 16)))
@@ -1128,6 +1142,18 @@ class MarmServer:
         else:
             LOG.warning("SAFETY %s: %s", cause.name, detail)
 
+    def _silence_limit_s(self, motors_on: bool) -> float:
+        """How long the controller may stay silent (0: no limit): ``client_silence_s``
+        while motors run, ``client_silence_after_trip_s`` once a safety stop stopped its
+        motors, else ``idle_timeout_s``."""
+        if motors_on:
+            return self.client_silence_s
+        idle = self.idle_timeout_s
+        if self._tripped and self.client_silence_after_trip_s > 0:
+            return min(idle, self.client_silence_after_trip_s) if idle > 0 else \
+                self.client_silence_after_trip_s
+        return idle
+
     def _client_silent(self, now: float, motors_on: bool) -> None:
         with self._lock:
             silence = now - self._last_rx
@@ -1137,6 +1163,7 @@ class MarmServer:
                               f"(limit {self.client_silence_s:.2f} s)",
                               {"silence_s": silence, "limit_s": self.client_silence_s}, now)
             if self.session.controller is not None:
-                reason = f"client silent for {silence:.1f} s"
+                reason = f"client silent for {silence:.1f} s" + (
+                    " after a safety stop" if self._tripped and not motors_on else "")
                 LOG.warning("client lost: %s", reason)
                 self._dispatch(self.session.fire(ServerEvent.CLIENT_LOST, now, reason), now)

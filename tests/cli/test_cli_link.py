@@ -3,6 +3,7 @@ in-process simulated MARM; the server-absent and busy error paths."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -174,3 +175,32 @@ def test_signed_session_with_a_key_file(tmp_path: Path) -> None:
         other.chmod(0o600)
         r = run_cli(signed_port, "--timeout", "0.1", "--key-file", str(other), "ping")
         assert r.code == 3 and "does it use the same key?" in r.err
+
+
+def test_status_shows_the_last_safety_event(sim_server: Any, port: int) -> None:
+    """A comm break of another client's session: `status` (an observer beside it) shows
+    the server's record of it, with the cause, the time and the detail."""
+    from marmctl.protocol.messages import ControlMode, SafetyCause
+
+    with MarmClient("127.0.0.1", port, client_name="tripping") as client:
+        client.connect()
+        client.retrieve_slave_info()
+        client.start_motors({16: ControlMode.POSITION})
+        motor = client.motor(16)
+        assert motor is not None
+        client.feed_motors({16: float(motor.link_position_rad)})  # then silence
+        end = time.monotonic() + 5.0
+        while (client.last_safety_event is None
+               or client.last_safety_event.cause != SafetyCause.COMM_BREAK):
+            assert time.monotonic() < end, "no comm break"
+            time.sleep(0.01)
+        table = run_cli(port, "status")
+        doc = run_cli(port, "--json", "status")
+    assert table.code == 0, table.err
+    row = next(ln for ln in table.out.splitlines() if "last safety event" in ln)
+    assert "COMM_BREAK (RECOVERY) at " in row and " s ago: communication break" in row
+    last = doc.json()["safety"]["last_event"]
+    assert last["cause"] == "COMM_BREAK" and last["action"] == "RECOVERY"
+    assert "communication break: no reference for" in last["detail"]
+    assert 0 <= last["age_s"] < 10 and last["time"][:4].isdigit()
+    assert doc.json()["safety"]["recent_events"][-1] == last
