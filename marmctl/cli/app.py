@@ -71,7 +71,7 @@ def cli(
 
     Data goes to stdout, progress and errors to stderr. Exit codes: 0 ok, 1 error,
     2 usage, 3 timeout, 4 NACK (command refused), 5 SDO abort, 6 safety stop,
-    130 interrupted.
+    130 interrupted, 143/129 SIGTERM/SIGHUP (both after the same safe stop).
     """
     ctx.obj = CliContext(
         host=host,
