@@ -211,7 +211,7 @@ def motors_status(obj: CliContext, ids: tuple[int, ...] | None) -> None:
 
     wanted = list(ids) if ids else list(robot_config(obj).drive_ids)
     names = _names(obj)
-    with open_client(obj, describe=True) as client:
+    with open_client(obj, describe=True, role="observer") as client:
         found = wait_for_motors(client, wanted)
         started = client.started_motors
     docs: list[dict[str, Any]] = []

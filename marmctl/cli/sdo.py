@@ -105,7 +105,7 @@ def read(obj: CliContext, node: int, objects: tuple[str, ...]) -> None:
             raise SdoValidationError(f"node {node}: {exc}") from None
     keys = [SdoKey(node, e.address) for e in entries]
     values: list[Any] = []
-    with open_client(obj, describe=False) as client:
+    with open_client(obj, describe=False, role="observer") as client:
         for start in range(0, len(keys), _CHUNK):
             try:
                 results = sdo_read(client, keys[start:start + _CHUNK])
@@ -193,7 +193,7 @@ def info(obj: CliContext, node: int, text: str | None, values: bool) -> None:
     (and the current value with --values)."""
     from marmctl.protocol.messages import SdoKey
 
-    with open_client(obj, describe=False) as client:
+    with open_client(obj, describe=False, role="observer") as client:
         reply = client.sdo_info(node)
         objects = list(reply.objects)
         if text:

@@ -134,7 +134,7 @@ def dump_command(obj: CliContext, nodes: tuple[int, ...], output: Path | None,
     dicts = load_dictionaries(obj)
     rows: list[dict[str, Any]] = []
     failed: list[int] = []
-    with open_client(obj, describe=False) as client, \
+    with open_client(obj, describe=False, role="observer") as client, \
             _progress(obj, len(ids) > 1) as progress:
         task = progress.add_task("dump", total=len(ids))
         for done, node in enumerate(ids):  # each file is written as soon as it is read
@@ -205,7 +205,7 @@ def diff_command(obj: CliContext, node: int, dcf_file: Path, include_readonly: b
     target = node
     dicts = load_dictionaries(obj)
     parsed = dcf_module.read_dcf(dcf_file, dicts[target], node_id=target)
-    with open_client(obj, describe=False) as client:
+    with open_client(obj, describe=False, role="observer") as client:
         differences = diff_session(client, target, parsed, dictionaries=dicts,
                                    include_readonly=include_readonly,
                                    include_volatile=include_volatile,

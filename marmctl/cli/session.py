@@ -347,6 +347,29 @@ def _connect(obj: CliContext, role: str, name: str) -> MarmClient:
     return client
 
 
+def _control_if_free(obj: CliContext, client: MarmClient) -> MarmClient:
+    """An observer that needs telemetry: the same command as the controller when nobody
+    controls the robot (then nothing streams to observers), else the observer."""
+    from marmctl.protocol.messages import Role, Status
+    from marmctl.protocol.states import ServerState
+
+    if client.role != Role.OBSERVER:
+        return client
+    try:
+        free = client.get_server_status().state == ServerState.IDLE
+    except MarmError:
+        return client
+    if not free:
+        return client
+    client.stop_client()
+    try:
+        return _connect(obj, "controller", _client_name())
+    except CommandRejected as exc:
+        if exc.status != Status.BUSY:
+            raise
+        return _connect(obj, "observer", _client_name())  # a controller came meanwhile
+
+
 @contextlib.contextmanager
 def open_client(obj: CliContext, *, describe: bool = True,
                 role: str = "controller") -> Iterator[MarmClient]:
@@ -360,9 +383,13 @@ def open_client(obj: CliContext, *, describe: bool = True,
 
     :param describe: retrieve the slave description first (needed for telemetry and for
         starting motors).
-    :param role: ``"controller"`` or ``"observer"`` (streams only; falls back to the
-        controller role with a server that refuses observers). A controller connects
-        with TAKEOVER when the global ``--takeover`` is given.
+    :param role: ``"controller"`` or ``"observer"`` (streams, slave description and SDO
+        reads: read-only commands work beside another client's control; falls back to
+        the controller role with a server that refuses observers). An observer that
+        wants the description (``describe``) while nobody controls the robot connects
+        as the controller instead: the server streams telemetry only to a described
+        session. A controller connects with TAKEOVER when the global ``--takeover`` is
+        given.
     :raises ServerUnreachable: no reply to CONNECT (exit 3).
     :raises WrongState: the body sent a command the session's state does not allow.
     :raises CommandRejected: CONNECT refused (BUSY: another client controls the robot).
@@ -381,6 +408,8 @@ def open_client(obj: CliContext, *, describe: bool = True,
         return
     _configure_logging(obj)
     client = _connect(obj, role, _client_name())
+    if role == "observer" and describe:
+        client = _control_if_free(obj, client)
     try:
         if describe:
             with _spinner(obj, "describing the bus"):
@@ -506,9 +535,12 @@ def wait_for_motors(client: MarmClient, ids: Iterable[int], timeout_s: float = 2
             from marmctl.cli.ids import format_ids
 
             missing = [i for i in wanted if i not in found]
+            why = ("is the node on the bus? see `marmctl slaves`" if found or
+                   client.role.name != "OBSERVER" else
+                   "another client controls the robot and the server streams telemetry "
+                   "only once it has described the slaves (`slaves` in its session)")
             raise NoTelemetry(f"no motor status from {format_ids(missing)} within "
-                              f"{timeout_s:.1f} s (is the node on the bus? see "
-                              "`marmctl slaves`)", timeout_s)
+                              f"{timeout_s:.1f} s ({why})", timeout_s)
         time.sleep(0.01)
 
 

@@ -92,7 +92,7 @@ def slaves(obj: CliContext, no_sdo: bool) -> None:
     from marmctl.protocol.messages import SdoKey
 
     config = robot_config(obj)
-    with open_client(obj, describe=True) as client:
+    with open_client(obj, describe=True, role="observer") as client:
         desc = client.slaves
         assert desc is not None
         # the telemetry starts with the description: give every stream a moment

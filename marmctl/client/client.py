@@ -151,10 +151,12 @@ _ZERO_GAINS = (0.0, 0.0, 0.0, 0.0, 0.0)
 _STREAMS = frozenset({MessageType.SERVER_STATUS, MessageType.MOTOR_STATUS,
                       MessageType.FT6_STATUS, MessageType.IMU_STATUS,
                       MessageType.POWER_STATUS, MessageType.SAFETY_EVENT})
-#: what an observer may send (TAKEOVER: to become the controller, :meth:`take_control`)
+#: what an observer may send (TAKEOVER: to become the controller, :meth:`take_control`;
+#: the reads go through the server's command queue and never move its state)
 _OBSERVER_COMMANDS = frozenset({MessageType.CONNECT, MessageType.DISCONNECT,
                                 MessageType.PING, MessageType.GET_SERVER_STATUS,
-                                MessageType.TAKEOVER})
+                                MessageType.TAKEOVER, MessageType.GET_SLAVES_DESCRIPTION,
+                                MessageType.SDO_READ, MessageType.SDO_INFO})
 _SESSION_OPENERS = frozenset({MessageType.CONNECT, MessageType.TAKEOVER})
 _MAX_WAIT_S = 0.1  #: the receive thread re-checks its stop flag at least this often
 _RECV_BATCH = 64  #: datagrams read per wake-up before the timers run
@@ -1042,7 +1044,9 @@ class MarmClient:
     def _check_role(self, cmd: MessageType) -> None:
         if self.role == Role.OBSERVER and cmd not in _OBSERVER_COMMANDS:
             raise CommandRejected(cmd, Status.NOT_ALLOWED,
-                                  "an observer receives streams only")
+                                  f"an observer may not send {cmd.name}: it watches and "
+                                  "reads (slaves, SDO reads); commands that move or write "
+                                  "need control")
         lost = self._control_lost
         if lost is not None and cmd not in _SESSION_OPENERS:
             raise CommandRejected(cmd, Status.NOT_CONTROLLER,

@@ -183,7 +183,8 @@ class Status(IntEnum):
 
 class Role(IntEnum):
     """What a client asks to be in CONNECT: the one controller, or an observer (streams
-    only; PING, GET_SERVER_STATUS, DISCONNECT and TAKEOVER are all it may send)."""
+    and reads: PING, GET_SERVER_STATUS, GET_SLAVES_DESCRIPTION, SDO_READ, SDO_INFO,
+    DISCONNECT and TAKEOVER are all it may send)."""
 
     CONTROLLER = 0  #: commands the robot; at most one at a time
     OBSERVER = 1  #: receives the streams next to the controller (up to 8)

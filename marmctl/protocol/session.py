@@ -37,12 +37,13 @@ that SAFETY_EVENT ends the session (:class:`ControlLost`; commands still waiting
 with NOT_CONTROLLER). Next to the controller, up to ``max_observers``
 observers (CONNECT with role OBSERVER) receive the same streams (SERVER_STATUS in every
 state, telemetry where it flows to the controller, SAFETY_EVENT); their CONNECT does not
-touch the server state or period. An observer may only send PING, GET_SERVER_STATUS and
-DISCONNECT, answered by the session itself, and TAKEOVER (to become the controller, the
-rules above): anything else is NACK NOT_CONTROLLER and its
-references are counted rejections; none of it reaches the handler (SDO reads are refused
-too: they would go through the controller's master and could disturb it). An observer
-silent for ``observer_timeout_s`` is dropped by :meth:`ServerSession.poll`.
+touch the server state or period. An observer may send PING, GET_SERVER_STATUS and
+DISCONNECT, answered by the session itself; the read-only GET_SLAVES_DESCRIPTION, SDO_READ
+and SDO_INFO, handed to the handler (the server queues them with the controller's
+commands, off the cyclic loop) in any state, never moving it; and TAKEOVER (to become
+the controller, the rules above). Anything else is NACK NOT_CONTROLLER and its
+references are counted rejections. An observer silent for ``observer_timeout_s`` is
+dropped by :meth:`ServerSession.poll`.
 
 Per peer, a bounded reply cache maps the request's sequence number to the reply bytes: a
 retried request (same seq, same bytes) is answered from the cache and the handler is NOT
@@ -602,7 +603,11 @@ class ClientSession:
         # older than the state shown (a retry answered from the reply cache after a status
         # or a safety event told a later state): the state of its time is history
         newer = is_connect or seq_after(reply_seq, self._state_seq)
-        if newer and (self._state, event) in CLIENT_TABLE and self._change(event, events):
+        # an observer's reads move nothing: it watches any state and stays CONNECTED
+        moves = self.role != Role.OBSERVER or is_connect or p.cmd in (
+            MessageType.DISCONNECT, MessageType.QUIT_SERVER)
+        if moves and newer and (self._state, event) in CLIENT_TABLE and \
+                self._change(event, events):
             self._last_change_seq, self._last_change_at = p.seq, now
             self._state_seq = reply_seq
         if is_connect:
@@ -736,6 +741,7 @@ class CommandRequest:
     state: ServerState
     now: float
     token: int
+    observer: bool = False  #: a read-only command of an observer (not the controller)
 
 
 @dataclass(frozen=True)
@@ -761,8 +767,9 @@ class CommandResult:
 class CommandHandler(Protocol):
     """What the server plugs in: the robot side of every command.
 
-    The session calls it only for commands that are legal in the current state and
-    come from the controller, and never twice for the same request.
+    The session calls it for commands of the controller that are legal in the current
+    state, and for the read-only commands of observers (``request.observer``: in any
+    state), never twice for the same request.
     """
 
     def handle_command(self, request: CommandRequest) -> CommandResult | None:
@@ -804,6 +811,7 @@ class _PeerSession:
     last_ref_seq: int | None = None
     connected: bool = False  #: the CONNECT was ACKed
     last_rx: float = 0.0  #: (observers) when the peer was last heard
+    observer: bool = False  #: an observer's session (its commands never move the state)
 
 
 _SCHEMA_CATEGORIES = frozenset({
@@ -816,9 +824,13 @@ _TELEMETRY_STATES = frozenset({ServerState.SLAVES_DESCRIBED, ServerState.MOTORS_
 _NEVER_BLOCKED = frozenset({ServerEvent.DISCONNECT, ServerEvent.QUIT_SERVER})
 #: requests that open a session (sent with session id 0)
 _SESSION_OPENERS = frozenset({MessageType.CONNECT, MessageType.TAKEOVER})
-#: what an observer may send (answered by the session, never by the handler)
+#: what an observer may send that the session answers itself
 _OBSERVER_COMMANDS = frozenset({MessageType.PING, MessageType.GET_SERVER_STATUS,
                                 MessageType.DISCONNECT})
+#: the read-only commands an observer may send: handed to the handler (the server's
+#: command queue, like the controller's), in any state, never moving the state
+_OBSERVER_READS = frozenset({MessageType.GET_SLAVES_DESCRIPTION, MessageType.SDO_READ,
+                             MessageType.SDO_INFO})
 
 
 class ServerSession:
@@ -1126,14 +1138,17 @@ class ServerSession:
             self.stats.record(RejectCategory.BAD_SESSION)
             return self._nack_now(peer, seq, cmd, Status.BAD_SESSION,
                                   f"session {sid} is not the current one", 0, now)
+        if cmd in _OBSERVER_READS:
+            return self._observer_read(obs, cmd, body, seq, digest, now)
         if cmd not in _OBSERVER_COMMANDS:
             self.stats.record(RejectCategory.NOT_CONTROLLER)
             return [Rejected(RejectCategory.NOT_CONTROLLER, f"{cmd.name} from an observer",
                              peer),
                     *self._nack_now(peer, seq, cmd, Status.NOT_CONTROLLER,
                                     f"an observer may not send {cmd.name} (only PING, "
-                                    "GET_SERVER_STATUS, DISCONNECT, TAKEOVER)",
-                                    obs.session_id, now)]
+                                    "GET_SERVER_STATUS, GET_SLAVES_DESCRIPTION, SDO_READ, "
+                                    "SDO_INFO, DISCONNECT, TAKEOVER); commands that move "
+                                    "or write need control", obs.session_id, now)]
         entry = _Entry(seq, cmd, _SERVER_EVENT[cmd], body, digest)
         self._cache(obs, entry)
         if cmd == MessageType.PING:
@@ -1148,11 +1163,32 @@ class ServerSession:
             self._drop_observer(obs, "DISCONNECT", out)
         return out
 
+    def _observer_read(self, obs: _PeerSession, cmd: MessageType, body: Any, seq: int,
+                       digest: int, now: float) -> list[Datagram | Event]:
+        """A read-only command of an observer: to the handler like the controller's, but
+        in any state and without a state change (:meth:`_finish` knows observers)."""
+        if not obs.rx_seq or seq_after(seq, obs.rx_seq):
+            obs.rx_seq = seq
+        entry = _Entry(seq, cmd, _SERVER_EVENT[cmd], body, digest)
+        self._cache(obs, entry)
+        token = self._next_token
+        self._next_token += 1
+        entry.token = token
+        result = self.handler.handle_command(CommandRequest(
+            obs.peer, seq, cmd, body, self._state, now, token, observer=True))
+        if result is None:
+            entry.deadline = now + self.pending_timeout_s
+            self._pending[token] = (obs, entry)
+            return []
+        return self._finish(obs, entry, result, now)
+
     def _drop_observer(self, obs: _PeerSession, reason: str,
                        out: list[Datagram | Event]) -> None:
         """End an observer's session; its cache keeps answering retries."""
         if self._observers.get(obs.peer) is not obs:
             return
+        for token in [t for t, (p, _) in self._pending.items() if p is obs]:
+            del self._pending[token]
         del self._observers[obs.peer]
         self._closed[obs.peer] = obs
         self._closed.move_to_end(obs.peer)
@@ -1169,7 +1205,7 @@ class ServerSession:
                                   f"(at most {self.max_observers})", 0, now)
         sid = self._session_ids() & _MAX_SEQ or 1
         obs = _PeerSession(peer, sid, body.client_name, connected=True, last_rx=now,
-                           rx_seq=seq)
+                           rx_seq=seq, observer=True)
         self._closed.pop(peer, None)
         self._observers[peer] = obs
         entry = _Entry(seq, cmd, ServerEvent.CONNECT, body, digest)
@@ -1353,10 +1389,14 @@ class ServerSession:
                 allowed: tuple[ServerState, ...] = ()) -> list[Datagram | Event]:
         """Apply an ACK's transition, build and cache the reply bytes."""
         out: list[Datagram | Event] = []
-        if self._busy == entry.token and entry.token:
-            self._busy = None
         status, reason, data = result.status, result.reason, result.data
         cmd, event = entry.cmd, entry.event
+        if ps.observer:  # a read: no transition, no session change
+            entry.reply = self._reply_bytes(entry.seq, cmd, status, reason, ps.session_id,
+                                            now, data)
+            return [Datagram(ps.peer, entry.reply)]
+        if self._busy == entry.token and entry.token:
+            self._busy = None
         if status == Status.OK:
             target = SERVER_TABLE.get((self._state, event))
             if target is None:  # the state moved while the handler worked

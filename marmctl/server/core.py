@@ -362,7 +362,10 @@ class MarmServer:
         self._jobs: collections.deque[tuple[int, MessageType, Callable[[], CommandResult]]] \
             = collections.deque()
         self._jobs_ready = threading.Condition()
-        self._jobs_running = 0
+        self._jobs_running = 0  #: the controller's (and the server's own) queued jobs
+        #: tokens of observers' queued reads: they neither pause nor reset the
+        #: controller's silence clock
+        self._observer_jobs: set[int] = set()
         self._threads: list[threading.Thread] = []
         self._closing = threading.Event()
         self._quit = threading.Event()
@@ -796,14 +799,18 @@ class MarmServer:
     def _later(self, request: CommandRequest,
                job: Callable[[], CommandResult]) -> CommandResult | None:
         """Queue a waiting command for the worker (None: the session answers later)."""
-        self._queue(request.token, request.cmd, job)
+        self._queue(request.token, request.cmd, job, observer=request.observer)
         return None
 
-    def _queue(self, token: int, cmd: MessageType, job: Callable[[], CommandResult]) -> None:
+    def _queue(self, token: int, cmd: MessageType, job: Callable[[], CommandResult], *,
+               observer: bool = False) -> None:
         """Queue a job for the worker (token 0: the server's own, no reply)."""
         with self._jobs_ready:
             self._jobs.append((token, cmd, job))
-            self._jobs_running += 1
+            if observer:
+                self._observer_jobs.add(token)
+            else:
+                self._jobs_running += 1
             self._jobs_ready.notify()
 
     def _start_motors(self, motors: Any) -> CommandResult:
@@ -854,9 +861,14 @@ class MarmServer:
                 result = CommandResult.nack(Status.INTERNAL, f"{cmd.name} failed: {exc!r}")
             now = time.monotonic()
             with self._lock:
-                self._last_rx = max(self._last_rx, now)
+                observer = token in self._observer_jobs
+                if observer:
+                    self._observer_jobs.discard(token)
+                else:
+                    self._last_rx = max(self._last_rx, now)
                 self._dispatch(self.session.complete(token, result, now), now)
-                self._jobs_running -= 1
+                if not observer:
+                    self._jobs_running -= 1
             if self._info and token:
                 LOG.info("send request reply %s %s%s", cmd.name, result.status.name,
                          f": {result.reason}" if result.reason else "")

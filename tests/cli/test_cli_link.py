@@ -134,12 +134,46 @@ def test_bad_host_is_an_error_not_a_traceback() -> None:
 def test_busy_when_another_client_controls(sim_server: Any, port: int) -> None:
     with MarmClient("127.0.0.1", port, client_name="pytest-holder") as holder:
         holder.connect()
-        r = run_cli(port, "slaves")  # needs control: refused
+        r = run_cli(port, "leds", "on", "16")  # needs control: refused
         observed = run_cli(port, "--json", "status")  # an observer: allowed
     assert r.code == 4
     assert "BUSY" in r.err and "another client controls the robot" in r.err
     assert observed.code == 0, observed.err
     assert observed.json()["state"] == "CONNECTED"
+
+
+def test_read_only_commands_work_beside_a_controller(sim_server: Any, port: int) -> None:
+    """Another client controls the robot, its motor 16 started: `motors status`, `slaves`,
+    `sdo read` and `sdo info --values` connect as observers and answer, and nothing in
+    the controller's session moves."""
+    from marmctl.protocol.messages import ControlMode
+
+    with MarmClient("127.0.0.1", port, client_name="pytest-holder") as holder:
+        holder.connect()
+        holder.retrieve_slave_info()
+        holder.start_motors({16: ControlMode.POSITION})
+        motors = run_cli(port, "--json", "motors", "status", "16")
+        read = run_cli(port, "--json", "sdo", "read", "16", "Statusword",
+                       "calibration.torque_sensor_gain")
+        slaves = run_cli(port, "--json", "slaves")
+        info = run_cli(port, "--json", "sdo", "info", "16", "--filter", "gains", "--values")
+        refused = run_cli(port, "sdo", "write", "16", "user_data.int8_value", "1")
+        assert holder.state.name == "MOTORS_STARTED" and holder.alive
+        assert sorted(holder.started_motors) == [16]
+        assert sim_server.session.controller is not None
+        assert sim_server.session.state.name == "MOTORS_STARTED"
+        holder.stop_motors()
+    assert motors.code == 0, motors.err
+    (status,) = motors.json()
+    assert status["motor_id"] == 16  # "started" is about this (observer) session
+    assert status["cia402_state"] == "OPERATION_ENABLED"
+    assert read.code == 0, read.err
+    statusword, gain = read.json()
+    assert statusword["value"] & 0x6F == 0x27 and gain["value"] == pytest.approx(1.0)
+    assert slaves.code == 0, slaves.err
+    assert len([r for r in slaves.json()["slaves"] if r["present"]]) == 23
+    assert info.code == 0, info.err
+    assert refused.code == 4 and "observer" not in refused.err  # writes need control
 
 
 def test_env_vars_give_the_global_options(port: int) -> None:

@@ -158,18 +158,33 @@ def test_observer_watches_a_controlled_robot_and_cannot_touch_it() -> None:
     status = net.ok(OBS, m.GetServerStatus()).reply.data
     assert isinstance(status, m.ServerStatus) and status.state == ServerState.MOTORS_CONTROLLED
 
-    # refused: every other command, never reaching the handler
-    for body in (m.StopMotors(), m.EngageBrakes(), m.SdoRead((m.SdoKey(16, "0x6041"),)),
-                 m.GetSlavesDescription(), m.QuitServer()):
+    # refused: every command that moves or writes, never reaching the handler
+    for body in (m.StopMotors(), m.EngageBrakes(), m.QuitServer(),
+                 m.SdoWrite((m.SdoAssignment(16, "user_data.int8_value", 1),)),
+                 m.SetLeds((16,), True), m.SetPeriod(0.003)):
         (nack,) = net.raw(OBS, body)
         assert nack.status == Status.NOT_CONTROLLER, body
-    assert net.server.stats.counts[RejectCategory.NOT_CONTROLLER] >= 5
+        assert "commands that move or write need control" in nack.reason
+    assert net.server.stats.counts[RejectCategory.NOT_CONTROLLER] >= 6
     # references from the observer: a counted rejection, never applied
     n = net.server.stats.counts[RejectCategory.NOT_CONTROLLER]
     net.refs(OBS)
     assert net.server.stats.counts[RejectCategory.NOT_CONTROLLER] == n + 1
     assert len(net.handler.refs) == refs_before
     assert net.handler.calls == calls_before and OBS not in net.handler.peers
+
+    # allowed: the reads, through the handler (the server's command queue), in any state,
+    # moving neither the server's state nor the observer client's
+    desc = net.ok(OBS, m.GetSlavesDescription()).reply.data
+    assert isinstance(desc, m.SlavesDescription) and len(desc.slaves) == len(IDS)
+    net.ok(OBS, m.SdoRead((m.SdoKey(16, "0x6041"),)))
+    net.ok(OBS, m.SdoInfo(16))
+    assert net.handler.calls - calls_before == Counter({
+        MessageType.GET_SLAVES_DESCRIPTION: 1, MessageType.SDO_READ: 1,
+        MessageType.SDO_INFO: 1})
+    assert OBS in net.handler.peers
+    assert net.server.state == ServerState.MOTORS_CONTROLLED
+    assert net.clients[OBS].state == ClientState.CONNECTED
 
     # the controller is unaffected
     assert net.server.state == ServerState.MOTORS_CONTROLLED and net.server.controller == CTL
@@ -222,3 +237,48 @@ def test_silent_observer_expires_through_poll() -> None:
     # commands from the expired observer are refused
     (nack,) = net.raw(OBS, m.Ping())
     assert nack.status == Status.NOT_CONTROLLER
+
+
+class _LaterHandler(Handler):
+    """Answers SDO_READ later (the server's worker), everything else at once."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.later: list[CommandRequest] = []
+
+    def handle_command(self, request: CommandRequest) -> CommandResult | None:
+        if request.cmd == MessageType.SDO_READ:
+            self.calls[request.cmd] += 1
+            self.later.append(request)
+            return None
+        return super().handle_command(request)
+
+
+def test_an_observer_read_answered_later_blocks_nothing_and_moves_nothing() -> None:
+    net = Net()
+    net.handler = handler = _LaterHandler()
+    net.server.handler = handler
+    net.ok(CTL, m.Connect(0.004, "ctl"))
+    net.ok(CTL, m.GetSlavesDescription())
+    net.ok(OBS, m.Connect(0.004, "obs", role=Role.OBSERVER))
+    sent = net.clients[OBS].request(m.SdoRead((m.SdoKey(16, "0x6041"),)), net.now)
+    net.deliver(net.server.receive(sent.data, OBS, net.now))
+    (pending,) = handler.later
+    assert pending.observer and pending.peer == OBS
+    # the controller's state-changing command is not held up by the observer's read
+    net.ok(CTL, m.StartMotors(tuple(m.MotorStart(i, ControlMode.POSITION,
+                                                  (200, 0, 10, 0, 0)) for i in IDS)))
+    assert net.server.state == ServerState.MOTORS_STARTED
+    result = m.SdoReadReply((m.SdoResult(16, "0x6041", 0x6041, 0, 0x27, 0, ""),))
+    net.deliver(net.server.complete(pending.token, CommandResult.ok(result), net.now))
+    (reply,) = [e for e in net.events[OBS] if isinstance(e, ReplyReceived)
+                and e.seq == sent.seq]
+    assert reply.reply.data == result
+    assert net.server.state == ServerState.MOTORS_STARTED
+    assert net.clients[OBS].state == ClientState.CONNECTED
+    # a read still pending when its observer leaves is forgotten
+    sent = net.clients[OBS].request(m.SdoRead((m.SdoKey(16, "0x6041"),)), net.now)
+    net.deliver(net.server.receive(sent.data, OBS, net.now))
+    net.ok(OBS, m.Disconnect())
+    assert net.server.complete(handler.later[-1].token, CommandResult.ok(result),
+                               net.now) == []
