@@ -593,7 +593,7 @@ def stop_procedure(client: MarmClient, log: StepLog, joints: Sequence[int] | Non
     :raises KeyboardInterrupt: propagated (after the step is logged).
     """
     state = client.state
-    if state in (ClientState.IDLE, ClientState.CONNECTED, ClientState.SLAVES_MAPPED):
+    if state in (ClientState.IDLE, ClientState.CONNECTED, ClientState.SLAVES_DESCRIBED):
         log.add("stop procedure", "stop", StepStatus.PASSED,
                 f"nothing to stop (client {state.name})", stop_procedure=True)
         return True

@@ -33,7 +33,7 @@ Everything goes through the server's SDO commands (several objects per request):
   stored are stored again, so the persisted parameters go back as well.
 
 SDO writes are allowed only while the motors are off (client states CONNECTED,
-SLAVES_MAPPED, MOTORS_STOPPED); load and rollback check that before writing anything.
+SLAVES_DESCRIBED, MOTORS_STOPPED); load and rollback check that before writing anything.
 
 On a busy bus (:class:`_Sdo`): a request's reply timeout grows with its number of
 objects; an SDO timeout is retried after a growing pause (a late response left behind

@@ -93,7 +93,7 @@ def gui(obj: CliContext, period_ms: float, observer: bool, refresh_ms: float) ->
     with open_client(obj, describe=not observer, role=role) as client:
         period_s = period_ms / 1e3
         if client.role.name == "CONTROLLER" and abs(client.period_s - period_s) > 1e-9 and \
-                client.state in (ClientState.CONNECTED, ClientState.SLAVES_MAPPED,
+                client.state in (ClientState.CONNECTED, ClientState.SLAVES_DESCRIBED,
                                  ClientState.MOTORS_STARTED, ClientState.MOTORS_STOPPED):
             client.set_period(period_s)
         model = GuiModel(client, names=names, drive_ids=config.drive_ids)

@@ -34,6 +34,8 @@ from marmctl.cli.session import (
     robot_config,
     safe_stop,
     sdo_read,
+    stale_after_s,
+    telemetry_age_s,
     wait_for_motors,
 )
 from marmctl.errors import MarmError
@@ -214,6 +216,8 @@ def motors_status(obj: CliContext, ids: tuple[int, ...] | None) -> None:
     with open_client(obj, describe=True, role="observer") as client:
         found = wait_for_motors(client, wanted)
         started = client.started_motors
+        age = telemetry_age_s(client) or 0.0
+        stale = age > stale_after_s(client)
     docs: list[dict[str, Any]] = []
     for i in wanted:
         s = found[i]
@@ -225,12 +229,18 @@ def motors_status(obj: CliContext, ids: tuple[int, ...] | None) -> None:
             "velocity_rad_s": round(s.link_velocity_rad_s, 6),
             "torque_Nm": round(s.torque_Nm, 4),
             "motor_temperature_degC": round(s.motor_temperature_degC, 2),
-            "faults": faults, "error_register": s.error_register})
+            "faults": faults, "error_register": s.error_register,
+            "age_s": round(age, 4), "stale": stale})
+    if stale:  # the server went quiet (or this session was busy): say so, with the age
+        obj.err.print(f"marmctl: warning: this motor data is {age:.2f} s old (stale: the "
+                      "server sends it every period; is it still running?)",
+                      highlight=False)
 
     def render() -> None:
         from rich.table import Table
 
-        table = Table(title="motors")
+        table = Table(title="motors" + (f" (stale: data {age:.2f} s old)" if stale
+                                        else ""))
         for col in ("id", "name", "CiA 402", "mode", "brake", "pos rad", "vel rad/s",
                     "torque Nm", "temp °C", "faults"):
             table.add_column(col)

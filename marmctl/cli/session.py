@@ -69,6 +69,8 @@ __all__ = [
     "safe_stop",
     "sdo_read",
     "shared_client",
+    "stale_after_s",
+    "telemetry_age_s",
     "wait_for_motors",
 ]
 
@@ -519,15 +521,42 @@ def _warn(obj: CliContext, message: str) -> None:
     obj.err.print(f"marmctl: {message}", highlight=False, markup=False)
 
 
+#: telemetry older than this many periods (and 0.1 s) is shown as stale, with its age
+STALE_PERIODS = 10
+
+
+def stale_after_s(client: MarmClient) -> float:
+    """The age above which telemetry is stale: :data:`STALE_PERIODS` periods, 0.1 s at
+    least (the streams come every period; a loaded client may lag a few)."""
+    return max(0.1, STALE_PERIODS * client.period_s)
+
+
+def telemetry_age_s(client: MarmClient) -> float | None:
+    """How old the latest motor telemetry is (s), None when there is none."""
+    latest = client.motor_status()
+    return None if latest is None else max(0.0, time.monotonic() - latest.received_at_s)
+
+
 def wait_for_motors(client: MarmClient, ids: Iterable[int], timeout_s: float = 2.0
                     ) -> dict[int, MotorStatusRecord]:
     """The latest status of every motor in ``ids``, waiting for telemetry if needed.
 
+    :raises NotAliveError: the server is not answering (no status for 1.5 s): whatever
+        telemetry the client still holds is history, not the robot's state.
     :raises NoTelemetry: some motor reported nothing within ``timeout_s``.
     """
+    from marmctl.errors import NotAliveError
+    from marmctl.protocol.states import ClientState
+
     wanted = list(ids)
     end = time.monotonic() + timeout_s
     while True:
+        if client.state == ClientState.NOT_ALIVE:
+            age = telemetry_age_s(client)
+            last = "" if age is None else f"; its last motor data is {age:.1f} s old"
+            raise NotAliveError(f"{_command_path()}: the server is not answering (no "
+                                f"status for 1.5 s{last}); check that 'marmctl server' "
+                                "runs, then `reconnect` in the shell")
         found = {i: s for i in wanted if (s := client.motor(i)) is not None}
         if len(found) == len(wanted):
             return found

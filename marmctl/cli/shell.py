@@ -7,8 +7,12 @@ commands as ``marmctl`` — without the ``marmctl`` prefix — sharing the shell
 0.2 --time 2`` works: the motors keep running between commands. A line may start with
 ``--json`` for JSON output of that command.
 
-The prompt shows the server state as the session knows it (``marm[MOTORS_STARTED]> ``;
-``NOT_ALIVE`` when the server is silent). History lives in ``~/.marmctl_history`` (or
+The prompt shows the server state as the session knows it, by the name errors and
+documents give it (``marm[SLAVES_DESCRIBED]> ``, ``marm[MOTORS_STARTED]> ``;
+``NOT_ALIVE`` when the server is silent). Data is never shown as live when it is not:
+``motors status`` marks telemetry older than ten periods (0.1 s at least) as stale with
+its age, and in ``NOT_ALIVE`` it says that the server is not answering (exit 3) instead
+of printing the last tables. History lives in ``~/.marmctl_history`` (or
 ``--history-file`` / ``MARM_HISTORY``); Tab completes commands, options, node ids and
 EDS object names (click's completion, the same as for bash). Safety events that arrive
 between commands are printed before the next prompt.
@@ -47,7 +51,6 @@ if TYPE_CHECKING:
 NOT_IN_SHELL = frozenset({"shell", "server", "sim", "chaos", "gui"})
 BUILTINS = ("help", "exit", "quit", "reconnect")
 DEFAULT_HISTORY = Path("~/.marmctl_history")
-_PROMPT_STATES = {"SLAVES_MAPPED": "SLAVES_DESCRIBED", "IDLE": "DISCONNECTED"}
 
 
 class Shell:
@@ -74,12 +77,9 @@ class Shell:
     # -- the loop ---------------------------------------------------------------------
 
     def prompt(self) -> str:
-        """``marm[STATE]> `` with the server state as this session knows it."""
-        from marmctl.protocol.states import ClientState
-
-        state = self.client.state
-        name = state.name if state != ClientState.NOT_ALIVE else "NOT_ALIVE"
-        return f"marm[{_PROMPT_STATES.get(name, name)}]> "
+        """``marm[STATE]> `` with the server state as this session knows it (the state's
+        name, as errors and documents give it)."""
+        return f"marm[{self.client.state.name}]> "
 
     def run(self) -> int:
         """Read and run lines until EOF, ``exit`` or ``quit``; returns the last status.

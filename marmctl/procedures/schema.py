@@ -886,7 +886,7 @@ class _SequenceCheck:
                 assert isinstance(step, StartMotorsStep)
                 if not described:
                     raise fail(i, "needs the slaves first: put a 'discover' step before "
-                                  "(figure 5: Slaves Mapped)")
+                                  "(state SLAVES_DESCRIBED)")
                 if started:
                     raise fail(i, "motors are already started: stop_motors first")
                 started = dict.fromkeys(step.joints, step.mode)

@@ -71,15 +71,20 @@ class ServerState(IntEnum):
 
 
 class ClientState(IntEnum):
-    """Client state (figure 5)."""
+    """Client state (figure 5). Each state has the name of the server state it mirrors
+    (figure 5's "Slaves Mapped" is ``SLAVES_DESCRIBED``), so that prompts, errors and
+    documents use one name per state."""
 
     IDLE = 0
     CONNECTED = 1  #: "client ready"
-    SLAVES_MAPPED = 2
+    SLAVES_DESCRIBED = 2  #: figure 5's "Slaves Mapped"
     MOTORS_STARTED = 3
     MOTORS_CONTROLLED = 4
     MOTORS_STOPPED = 5
     NOT_ALIVE = 6  #: no server status for ``not_alive_after_s`` (1.5 s)
+    #: the former name of SLAVES_DESCRIBED, an alias for code written against it (its
+    #: ``name`` is SLAVES_DESCRIBED)
+    SLAVES_MAPPED = 2
 
 
 class ServerEvent(IntEnum):
@@ -136,7 +141,7 @@ class ClientEvent(IntEnum):
     STATUS_TIMEOUT = 0x300  #: no server status for not_alive_after_s
     SYNC_IDLE = 0x310  #: the server reports IDLE
     SYNC_CONNECTED = 0x311
-    SYNC_SLAVES_MAPPED = 0x312
+    SYNC_SLAVES_DESCRIBED = 0x312
     SYNC_MOTORS_STARTED = 0x313
     SYNC_MOTORS_CONTROLLED = 0x314
     SYNC_MOTORS_STOPPED = 0x315
@@ -194,16 +199,16 @@ SERVER_TABLE: Mapping[tuple[ServerState, ServerEvent], ServerState] = {
 
 C = ClientState
 CE = ClientEvent
-_C_CONNECTED = (C.CONNECTED, C.SLAVES_MAPPED, C.MOTORS_STARTED, C.MOTORS_CONTROLLED,
+_C_CONNECTED = (C.CONNECTED, C.SLAVES_DESCRIBED, C.MOTORS_STARTED, C.MOTORS_CONTROLLED,
                 C.MOTORS_STOPPED)
-_C_NOT_OPERATIVE = (C.CONNECTED, C.SLAVES_MAPPED, C.MOTORS_STOPPED)
+_C_NOT_OPERATIVE = (C.CONNECTED, C.SLAVES_DESCRIBED, C.MOTORS_STOPPED)
 _C_MOTORS_ON = (C.MOTORS_STARTED, C.MOTORS_CONTROLLED)
 
 #: server state -> the client state that mirrors it
 _MIRROR: Mapping[ServerState, ClientState] = {
     S.IDLE: C.IDLE,
     S.CONNECTED: C.CONNECTED,
-    S.SLAVES_DESCRIBED: C.SLAVES_MAPPED,
+    S.SLAVES_DESCRIBED: C.SLAVES_DESCRIBED,
     S.MOTORS_STARTED: C.MOTORS_STARTED,
     S.MOTORS_CONTROLLED: C.MOTORS_CONTROLLED,
     S.MOTORS_STOPPED: C.MOTORS_STOPPED,
@@ -211,7 +216,7 @@ _MIRROR: Mapping[ServerState, ClientState] = {
 _SYNC: Mapping[ServerState, ClientEvent] = {
     S.IDLE: CE.SYNC_IDLE,
     S.CONNECTED: CE.SYNC_CONNECTED,
-    S.SLAVES_DESCRIBED: CE.SYNC_SLAVES_MAPPED,
+    S.SLAVES_DESCRIBED: CE.SYNC_SLAVES_DESCRIBED,
     S.MOTORS_STARTED: CE.SYNC_MOTORS_STARTED,
     S.MOTORS_CONTROLLED: CE.SYNC_MOTORS_CONTROLLED,
     S.MOTORS_STOPPED: CE.SYNC_MOTORS_STOPPED,
@@ -237,11 +242,11 @@ CLIENT_TABLE: Mapping[tuple[ClientState, ClientEvent], ClientState] = {
     **{(s, CE.QUIT_SERVER): C.IDLE for s in _C_NOT_OPERATIVE},
     **_cstay((*_C_CONNECTED, C.NOT_ALIVE), CE.PING),
     **_cstay((*_C_CONNECTED, C.NOT_ALIVE), CE.GET_SERVER_STATUS),
-    **_cstay((C.CONNECTED, C.SLAVES_MAPPED, C.MOTORS_STARTED, C.MOTORS_STOPPED),
+    **_cstay((C.CONNECTED, C.SLAVES_DESCRIBED, C.MOTORS_STARTED, C.MOTORS_STOPPED),
              CE.SET_PERIOD),
-    (C.CONNECTED, CE.GET_SLAVES_DESCRIPTION): C.SLAVES_MAPPED,
+    (C.CONNECTED, CE.GET_SLAVES_DESCRIPTION): C.SLAVES_DESCRIBED,
     **_cstay(_C_CONNECTED[1:], CE.GET_SLAVES_DESCRIPTION),
-    (C.SLAVES_MAPPED, CE.START_MOTORS): C.MOTORS_STARTED,
+    (C.SLAVES_DESCRIBED, CE.START_MOTORS): C.MOTORS_STARTED,
     (C.MOTORS_STOPPED, CE.START_MOTORS): C.MOTORS_STARTED,
     (C.MOTORS_STARTED, CE.STOP_MOTORS): C.MOTORS_STOPPED,
     (C.MOTORS_CONTROLLED, CE.STOP_MOTORS): C.MOTORS_STOPPED,

@@ -75,7 +75,7 @@ def test_scripted_shell_keeps_one_session(sim_server: Any, port: int) -> None:
     assert "motors started: 16" in r.out
     # the motors stayed started across lines: SDO writes are refused meanwhile
     assert ("marmctl: sdo write: not allowed in state MOTORS_STARTED (allowed in "
-            "CONNECTED, SLAVES_MAPPED, MOTORS_STOPPED); SDO writes are allowed only while "
+            "CONNECTED, SLAVES_DESCRIBED, MOTORS_STOPPED); SDO writes are allowed only while "
             "no motors run: stop them first (`motors stop`)") in r.err
     status, engaged = _json_docs(r.out)
     assert status[0]["started"] and status[0]["cia402_state"] == "OPERATION_ENABLED"
@@ -147,3 +147,53 @@ def test_shell_completions() -> None:
     assert shell.completions("--json sdo read 11 statusw") == ["Statusword"]
     assert "--filter" in shell.completions("sdo info 11 --fi")
     assert shell.completions("help mo") == ["monitor", "motors", "move"]
+
+
+def test_the_shell_marks_stale_data_and_says_when_the_server_is_gone(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """The server dies under a shell: `motors status` first shows the data as stale with
+    its age, then — NOT_ALIVE — says the server is not answering instead of a table."""
+    import io
+    import time
+
+    from rich.console import Console
+
+    from marmctl.client import MarmClient
+    from marmctl.config import load_robot_config
+    from marmctl.protocol.states import ClientState
+    from marmctl.server.core import MarmServer
+
+    srv = MarmServer(load_robot_config(CONFIG), sim=True, port=0,
+                     switch_interval_s=0.0005).start()
+    out, err = io.StringIO(), io.StringIO()
+    obj = CliContext(port=int(srv.address[1]), config_path=CONFIG,
+                     out=Console(file=out, width=200), err=Console(file=err, width=200))
+    client = MarmClient("127.0.0.1", int(srv.address[1]), client_name="stale")
+    try:
+        client.connect()
+        client.retrieve_slave_info()
+        shell = Shell(cli, obj, client, history_file=None)
+        assert shell.prompt() == "marm[SLAVES_DESCRIBED]> "  # the state's one name
+        assert shell.execute(["--json", "motors", "status", "16"]) == 0
+        (fresh,) = json.loads(capsys.readouterr().out)
+        assert not fresh["stale"] and fresh["age_s"] < 1.0
+        srv.close()
+        time.sleep(0.3)  # > 10 periods without telemetry, < 1.5 s: not yet NOT_ALIVE
+        assert client.state != ClientState.NOT_ALIVE
+        assert shell.execute(["motors", "status", "16"]) == 0
+        assert "stale: data " in out.getvalue()
+        assert "marmctl: warning: this motor data is " in err.getvalue()
+        end = time.monotonic() + 5.0
+        while client.state != ClientState.NOT_ALIVE:
+            assert time.monotonic() < end, "never NOT_ALIVE"
+            time.sleep(0.02)
+        shown = out.getvalue()
+        assert shell.execute(["motors", "status", "16"]) == 3
+        assert out.getvalue() == shown  # no table of old data
+        message = capsys.readouterr().err
+        assert "motors status: the server is not answering (no status for 1.5 s; its " \
+            "last motor data is " in message
+        assert shell.prompt() == "marm[NOT_ALIVE]> "
+    finally:
+        client.stop_client()
+        srv.close()

@@ -312,7 +312,7 @@ def test_figure_6_sequence_of_commands(server: UdpServer, client: MarmClient) ->
     assert server.session.period_s == pytest.approx(0.003)
     desc = client.retrieve_slave_info()
     assert [s.node_id for s in desc.slaves] == list(IDS) and client.slaves is desc
-    assert client.state == ClientState.SLAVES_MAPPED
+    assert client.state == ClientState.SLAVES_DESCRIBED
     client.start_motors({16: ControlMode.POSITION,
                          26: (ControlMode.IMPEDANCE, [500, 5, 1, 0.7, 0.007])})
     assert client.state == ClientState.MOTORS_STARTED
@@ -391,7 +391,7 @@ def test_nack_raises_command_rejected_with_status_reason_and_server_state(
     assert err.value.reason == "motor 17 is not on the bus"
     assert err.value.server_state == ServerState.SLAVES_DESCRIBED
     assert err.value.command == MessageType.START_MOTORS
-    assert client.state == ClientState.SLAVES_MAPPED  # a NACK changes nothing
+    assert client.state == ClientState.SLAVES_DESCRIBED  # a NACK changes nothing
 
 
 def test_wrong_state_nack_names_the_allowed_states(server: UdpServer) -> None:
@@ -464,7 +464,7 @@ def test_bad_input_is_refused_before_sending(server: UdpServer, client: MarmClie
     time.sleep(0.05)
     assert [msg for msg in server.received[n:]
             if msg.msg_type != MessageType.PING] == []  # nothing was sent (but keep-alives)
-    assert client.state == ClientState.SLAVES_MAPPED
+    assert client.state == ClientState.SLAVES_DESCRIBED
 
 
 # --- timeouts and retries -------------------------------------------------------------
@@ -663,7 +663,7 @@ def test_handlers_called_for_streams_and_accessors_hold_the_latest(
     assert len(got["telemetry"]) == 4
     assert [(e.old, e.new) for e in got["state"]] == [
         (ClientState.IDLE, ClientState.CONNECTED),
-        (ClientState.CONNECTED, ClientState.SLAVES_MAPPED)]
+        (ClientState.CONNECTED, ClientState.SLAVES_DESCRIBED)]
     ms = client.motor_status()
     assert ms is not None and ms.cycle == 7 and len(ms.records) == 18
     assert not ms.records.flags.writeable
@@ -782,7 +782,7 @@ def test_feed_motors_refused_in_the_wrong_state(server: UdpServer,
     client.retrieve_slave_info()
     with pytest.raises(IllegalTransition) as err:
         client.feed_motors({16: 0.0})
-    assert err.value.state == ClientState.SLAVES_MAPPED
+    assert err.value.state == ClientState.SLAVES_DESCRIBED
     assert set(err.value.allowed) == {ClientState.MOTORS_STARTED,
                                       ClientState.MOTORS_CONTROLLED}
     client.start_motors({16: ControlMode.POSITION})

@@ -100,7 +100,7 @@ def test_figure_6_sequence_through_marm_client(server: Any) -> None:
         drives = [s.node_id for s in desc.slaves if s.device_class == DeviceClass.DRIVE]
         assert drives == [11, 12, 13, 14, 15, 16, 21, 22, 23, 24, 25, 26,
                           31, 32, 33, 34, 35, 36]
-        assert client.state == ClientState.SLAVES_MAPPED
+        assert client.state == ClientState.SLAVES_DESCRIBED
         wait_for(lambda: client.motor(JOINT) is not None)  # telemetry flows
 
         client.start_motors({JOINT: ControlMode.POSITION})
@@ -146,8 +146,8 @@ def test_figure_6_sequence_through_marm_client(server: Any) -> None:
     assert server.safety_events[safety_before:] == []
     assert states == [
         (ClientState.IDLE, ClientState.CONNECTED),
-        (ClientState.CONNECTED, ClientState.SLAVES_MAPPED),
-        (ClientState.SLAVES_MAPPED, ClientState.MOTORS_STARTED),
+        (ClientState.CONNECTED, ClientState.SLAVES_DESCRIBED),
+        (ClientState.SLAVES_DESCRIBED, ClientState.MOTORS_STARTED),
         (ClientState.MOTORS_STARTED, ClientState.MOTORS_CONTROLLED),
         (ClientState.MOTORS_CONTROLLED, ClientState.MOTORS_STARTED),
         (ClientState.MOTORS_STARTED, ClientState.MOTORS_STOPPED),

@@ -61,7 +61,7 @@ def test_connect_with_takeover_replaces_the_controller(server: UdpServer,
         assert refused.value.status == Status.NOT_CONTROLLER
         assert "take control back" in refused.value.reason
     # the new controller follows the server's state and commands the robot
-    wait_until(lambda: beta.state == ClientState.SLAVES_MAPPED)
+    wait_until(lambda: beta.state == ClientState.SLAVES_DESCRIBED)
     beta.start_motors({i: ControlMode.POSITION for i in IDS})
     assert beta.state == ClientState.MOTORS_STARTED
     kinds = [type(e) for e in server.events if isinstance(e, ControlTakenOver)]
@@ -98,13 +98,15 @@ def test_an_observer_takes_control(server: UdpServer, clients: dict[str, MarmCli
     alpha.connect()
     watcher.connect()
     assert watcher.role == Role.OBSERVER
+    watcher.retrieve_slave_info()  # an observer may read: it stays CONNECTED
+    assert watcher.state == ClientState.CONNECTED
     with pytest.raises(CommandRejected):
-        watcher.retrieve_slave_info()  # an observer may not command
+        watcher.start_motors({16: 0x3B})  # but not command
     info = watcher.take_control()
     assert info.role == Role.CONTROLLER and watcher.role == Role.CONTROLLER
     assert watcher.state == ClientState.CONNECTED
     watcher.retrieve_slave_info()
-    assert watcher.state == ClientState.SLAVES_MAPPED
+    assert watcher.state == ClientState.SLAVES_DESCRIBED
     wait_until(lambda: alpha.control_lost is not None)
     with pytest.raises(CommandRejected) as again:
         watcher.take_control()

@@ -56,7 +56,7 @@ def test_gui_shows_errors_as_messages_and_highlights_faults(sim: Any) -> None:
             await pilot.click("#start")
             await until(pilot, lambda: said(app, "gain 2 (damping): 'abc' is not a number",
                                             "error"))
-            assert client.state == ClientState.SLAVES_MAPPED  # nothing was started
+            assert client.state == ClientState.SLAVES_DESCRIBED  # nothing was started
             app.query_one("#gain-1", Input).value = "10"
             await pilot.click("#start")
             await until(pilot, lambda: said(app, f"{JOINT} in IMPEDANCE mode", "ok"))

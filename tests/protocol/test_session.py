@@ -268,7 +268,7 @@ def test_sequence_of_figure_6_keeps_both_machines_in_step() -> None:
 
     desc = h.ok(m.GetSlavesDescription()).reply.data
     assert isinstance(desc, m.SlavesDescription) and len(desc.slaves) == 18
-    assert h.client.state == ClientState.SLAVES_MAPPED
+    assert h.client.state == ClientState.SLAVES_DESCRIBED
 
     # telemetry now flows
     rec = m.make_records(m.MOTOR_STATUS_DTYPE, 18, motor_id=IDS, cia402_state=4)
@@ -480,7 +480,7 @@ def test_not_alive_after_silence_and_recovery_when_status_resumes() -> None:
     last = h.client.next_deadline()
     assert last is not None
     h.run(1.4)
-    assert h.client.state == ClientState.SLAVES_MAPPED
+    assert h.client.state == ClientState.SLAVES_DESCRIBED
     h.run(0.2)
     assert h.client.state == ClientState.NOT_ALIVE
     (na,) = [e for e in h.client_events if isinstance(e, NotAlive)]
@@ -491,7 +491,7 @@ def test_not_alive_after_silence_and_recovery_when_status_resumes() -> None:
     h.status_on = True
     h.next_status = h.now
     h.run(0.05)
-    assert h.client.state == ClientState.SLAVES_MAPPED
+    assert h.client.state == ClientState.SLAVES_DESCRIBED
     assert any(isinstance(e, Alive) for e in h.client_events)
     h.ok(start_all())
 
@@ -543,7 +543,7 @@ def test_nack_becomes_command_rejected_with_server_state() -> None:
     err = res.error
     assert (err.status, err.server_state) == (Status.UNKNOWN_MOTOR, ServerState.SLAVES_DESCRIBED)
     assert "motor 99" in str(err)
-    assert h.client.state == ClientState.SLAVES_MAPPED == client_state_for(h.server.state)
+    assert h.client.state == ClientState.SLAVES_DESCRIBED == client_state_for(h.server.state)
 
 
 def test_safety_stop_nack_raises_safety_stop() -> None:

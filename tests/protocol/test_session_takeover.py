@@ -172,7 +172,7 @@ def test_takeover_is_granted_when_the_motors_are_not_started() -> None:
     new_client = net.clients[NEW]
     assert new_client.state == ClientState.CONNECTED
     net.status()
-    assert new_client.state == ClientState.SLAVES_MAPPED
+    assert new_client.state == ClientState.SLAVES_DESCRIBED
     net.ok(NEW, START)
     assert net.server.state == ServerState.MOTORS_STARTED
 

@@ -82,7 +82,7 @@ def test_figure_4_server_path() -> None:
 
 def test_figure_5_client_path() -> None:
     _path(CLIENT_TABLE, C.IDLE, [
-        (CE.CONNECT, C.CONNECTED), (CE.GET_SLAVES_DESCRIPTION, C.SLAVES_MAPPED),
+        (CE.CONNECT, C.CONNECTED), (CE.GET_SLAVES_DESCRIPTION, C.SLAVES_DESCRIBED),
         (CE.START_MOTORS, C.MOTORS_STARTED), (CE.REFS_MULTI, C.MOTORS_CONTROLLED),
         (CE.REFS_LAST, C.MOTORS_STARTED), (CE.REFS_MULTI, C.MOTORS_CONTROLLED),
         (CE.STATUS_TIMEOUT, C.NOT_ALIVE), (CE.SYNC_MOTORS_CONTROLLED, C.MOTORS_CONTROLLED),
@@ -103,12 +103,12 @@ def test_rules_of_the_issue() -> None:
         assert allowed_states(SERVER_TABLE, ev) == (S.MOTORS_STARTED, S.MOTORS_CONTROLLED)
     # not alive from every connected client state; recovery goes where the server is
     assert allowed_states(CLIENT_TABLE, CE.STATUS_TIMEOUT) == (
-        C.CONNECTED, C.SLAVES_MAPPED, C.MOTORS_STARTED, C.MOTORS_CONTROLLED,
+        C.CONNECTED, C.SLAVES_DESCRIBED, C.MOTORS_STARTED, C.MOTORS_CONTROLLED,
         C.MOTORS_STOPPED)
     for server_state in ServerState:
         target = client_state_for(server_state)
         assert CLIENT_TABLE[(C.NOT_ALIVE, sync_event_for(server_state))] == target
-        assert target.name.replace("SLAVES_MAPPED", "SLAVES_DESCRIBED") == server_state.name
+        assert target.name.replace("SLAVES_DESCRIBED", "SLAVES_DESCRIBED") == server_state.name
     # a NOT_ALIVE client may only probe, reconnect or leave
     assert {e for (s, e) in CLIENT_TABLE if s == C.NOT_ALIVE and not e.name.startswith(
         "SYNC_")} == {CE.CONNECT, CE.DISCONNECT, CE.PING, CE.GET_SERVER_STATUS, CE.RESET}
@@ -116,7 +116,7 @@ def test_rules_of_the_issue() -> None:
 
 def test_client_table_mirrors_the_server_table_for_commands() -> None:
     """The client allows a command exactly where the server does, and expects the same
-    next state (client SLAVES_MAPPED <-> server SLAVES_DESCRIBED)."""
+    next state (client SLAVES_DESCRIBED <-> server SLAVES_DESCRIBED)."""
     mirror = {s: client_state_for(s) for s in ServerState}
     for event in ServerEvent:
         if event in (SE.SAFETY_STOP, SE.CLIENT_LOST):

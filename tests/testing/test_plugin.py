@@ -52,7 +52,7 @@ def test_parse_target() -> None:
 
 def test_the_fixtures_give_a_connected_client(marm_server: Any, marm_client: MarmClient,
                                               marm_bench: Any) -> None:
-    assert marm_client.state == ClientState.SLAVES_MAPPED
+    assert marm_client.state == ClientState.SLAVES_DESCRIBED
     assert marm_client.slaves is not None and len(marm_client.slaves.slaves) == 23
     assert marm_client.motor_status() is not None
     assert marm_client.period_s == pytest.approx(0.004)
