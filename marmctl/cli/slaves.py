@@ -88,7 +88,9 @@ def node_faults(stream: str, rec: Any) -> list[str]:
 @click.pass_obj
 def slaves(obj: CliContext, no_sdo: bool) -> None:
     """Discover the bus: one row per node (id, class, EDS, identity, NMT state, data age,
-    faults). Configured nodes that did not answer are shown as ABSENT."""
+    faults). Configured nodes that did not answer are shown as ABSENT; a node that
+    rebooted under the server shows whether it is re-joining (the server configures it
+    again: PDO mapping, 0x1006, heartbeat, NMT start), re-joined, or why that failed."""
     from marmctl.protocol.messages import SdoKey
 
     config = robot_config(obj)
@@ -157,6 +159,10 @@ def slaves(obj: CliContext, no_sdo: bool) -> None:
         elif isinstance(reg, str):
             faults.append(f"0x1001 unreadable: {reg}")
         row["error_register"] = reg if s is not None and not no_sdo else None
+        rejoin = getattr(s, "rejoin", "") if s is not None else ""
+        row["rejoin"] = rejoin  # the server's word after the node rebooted under it
+        if rejoin and not rejoin.startswith("re-joined"):
+            faults.append(rejoin)  # not usable until configured again
         row["faults"] = faults
         rows.append(row)
 
@@ -177,6 +183,8 @@ def slaves(obj: CliContext, no_sdo: bool) -> None:
             age = "—" if r["age_s"] is None else f"{r['age_s'] * 1e3:.0f} ms"
             nmt = r["nmt_state"]
             style = "red" if nmt == "ABSENT" or r["faults"] else None
+            if r["rejoin"].startswith("re-joined"):
+                nmt += f" ({r['rejoin']})"
             table.add_row(str(r["node_id"]), r["name"], r["device_class"], r["eds"],
                           *hexed, nmt, age, ", ".join(r["faults"]) or "none", style=style)
         print_table(obj, table)

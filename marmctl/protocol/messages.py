@@ -982,6 +982,9 @@ class SlaveInfo:
     nmt_state: Annotated[NmtState, EnumS(NmtState)] = NmtState.UNKNOWN
     #: seconds since its latest heartbeat, when the description was made (nil: none heard)
     heartbeat_age_s: Annotated[float | None, OptS(FloatS(lo=0.0))] = None
+    #: "" when configured at start-up; after the node rebooted under the server, what
+    #: the server did: "re-joining ...", "re-joined ...", "re-join failed ...: why"
+    rejoin: Text = ""
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,10 @@ them), ``SAFETY_STOP`` fired (state MOTORS_STOPPED), a SAFETY_EVENT with the cau
 figures, a log line. Nothing resumes by itself: motors must be started again. A client
 that stays silent longer than ``client_silence_s`` while motors run (no command of its
 own in progress) gets the same recovery and loses its session; an idle client (motors
-off) loses it after ``idle_timeout_s``. A DISCONNECT while motors run stops them first.
+off) loses it after ``idle_timeout_s`` (``client_silence_after_trip_s`` once a safety stop
+stopped its motors). A DISCONNECT while motors run stops them first. A node that reboots
+under the server (boot-up, or back in PRE-OPERATIONAL) is configured again by the worker
+(:meth:`MarmServer._rejoin_nodes`); START_MOTORS naming it waits for that.
 
 ``sim=True`` embeds the emulated MARM (:class:`slave_emulators.bench.Bench`, lockstep:
 its physics advances by 0x1006 per SYNC, so SYNCs at the wall-clock period make it real
@@ -106,6 +109,7 @@ from marmctl.protocol.messages import (
     SetLeds,
     SetMotorRefs,
     SetPeriod,
+    SlavesDescription,
     StartMotors,
     Status,
     StatusFigures,
@@ -230,6 +234,24 @@ def bus_config_from_spec(spec: str, base: BusConfig) -> BusConfig:
         raise ServerError(f"--bus {spec!r}: marmsim needs HOST:PORT "
                           "(e.g. marmsim:127.0.0.1:29536)")
     return dataclasses.replace(base, interface=interface, channel=channel or base.channel)
+
+
+@dataclasses.dataclass
+class _Rejoin:
+    """A node that rebooted under the running server (it lost its configuration)."""
+
+    why: str  #: what showed it ("boot-up message", "back in PRE_OPERATIONAL")
+    since: float  #: monotonic time it was seen
+    stage: str = "re-joining"  #: "re-joining", "re-joined" or "re-join failed"
+    problem: str = ""  #: why the re-join failed
+    again: bool = False  #: it booted again while being re-joined
+    configuring: bool = False  #: the worker is configuring it now
+
+    def note(self, now: float) -> str:
+        """What ``slaves`` shows for the node."""
+        if self.stage == "re-join failed":
+            return f"re-join failed ({self.why}): {self.problem}"[:512]
+        return f"{self.stage} after a reboot ({self.why}, {now - self.since:.0f} s ago)"
 
 
 class MarmServer:
@@ -389,6 +411,9 @@ class MarmServer:
         self._debug = LOG.isEnabledFor(logging.DEBUG)
         self._last_mean_log = 0.0
         self._safety_log: list[SafetyEvent] = []
+        #: nodes that rebooted under the server and what it did about it (rejoin)
+        self._rejoin: dict[int, _Rejoin] = {}
+        self._rejoin_queued = False
 
     # --- life cycle -------------------------------------------------------------------
 
@@ -764,9 +789,10 @@ class MarmServer:
         if cmd == MessageType.QUIT_SERVER:
             return CommandResult.ok()
         if cmd == MessageType.GET_SLAVES_DESCRIPTION:
-            return self._later(request, bridge.describe)
+            return self._later(request, self._describe)
         if isinstance(body, StartMotors):
-            refusal = bridge.check_start(body.motors)
+            refusal = bridge.check_start(body.motors) or self._rejoin_refusal(
+                m.motor_id for m in body.motors)
             if refusal is not None:
                 return refusal
             motors = body.motors
@@ -1073,6 +1099,8 @@ class MarmServer:
             self._recover(SafetyCause.COMM_BREAK, trip.describe(), figures, now)
 
     def _heartbeat_event(self, event: HeartbeatEvent, now: float) -> None:
+        if self._rejoin_after_reboot(event, now):
+            return
         if isinstance(event, NodeRecovered):
             self._lost.discard(event.node_id)
             LOG.warning("node %d is back (NMT %s)", event.node_id,
@@ -1102,6 +1130,134 @@ class MarmServer:
         else:
             return
         self._recover(SafetyCause.NODE_LOST, detail, figures, now, node_id=event.node_id)
+
+    # --- nodes that rebooted under the server: re-join them --------------------------------
+
+    def _rejoin_after_reboot(self, event: HeartbeatEvent, now: float) -> bool:
+        """A boot-up, or a node back (or dropping) in PRE_OPERATIONAL or INITIALISING, means
+        it rebooted and lost its configuration (the boot-up itself is missed when the bus
+        comes back after the node, e.g. a simulator restarted under the server): queue
+        :meth:`_rejoin_nodes`. True when the event is the server's own doing (a node it is
+        configuring passes through PRE_OPERATIONAL): nothing else to report; otherwise
+        the event goes on to the safety checks as before."""
+        node = event.node_id
+        if node not in self.present:
+            return False
+        record = self._rejoin.get(node)
+        pending = record is not None and record.stage == "re-joining"
+        if isinstance(event, BootUp):
+            why = "boot-up message"
+        elif isinstance(event, (NodeRecovered, NodeStateChanged)):
+            state = event.state if isinstance(event, NodeRecovered) else event.new
+            if state not in (NmtState.PRE_OPERATIONAL, NmtState.INITIALISING):
+                return False
+            if pending:
+                assert record is not None
+                return record.configuring  # the re-join's own ENTER_PRE_OPERATIONAL
+            why = f"back in {state.name}" if isinstance(event, NodeRecovered) else \
+                f"dropped to {state.name}"
+        else:
+            return False
+        with self._lock:
+            if pending:
+                assert record is not None
+                record.again = True  # booted again meanwhile: one more pass
+            else:
+                self._rejoin[node] = _Rejoin(why, now)
+                LOG.warning("node %d rebooted (%s): it lost its configuration; re-joining "
+                            "it (PDO mapping, 0x1006, heartbeat, NMT start)", node, why)
+            if not self._rejoin_queued:
+                self._rejoin_queued = True
+                self._queue(0, MessageType.GET_SLAVES_DESCRIPTION, self._rejoin_nodes)
+        return False
+
+    def _rejoin_nodes(self) -> CommandResult:
+        """Configure the rebooted nodes again as at start-up (worker thread): PRE-
+        OPERATIONAL, the PDO mappings the cyclic exchange decodes, 0x1006 at the current
+        period, the heartbeat producer 0x1017, NMT START."""
+        master, cyclic = self.master, self.cyclic
+        assert master is not None and cyclic is not None
+        with self._lock:
+            self._rejoin_queued = False
+            nodes = sorted(n for n, r in self._rejoin.items() if r.stage == "re-joining")
+            for n in nodes:
+                self._rejoin[n].again = False
+                self._rejoin[n].configuring = True
+        if not nodes:
+            return CommandResult.ok()
+        failed: dict[int, str] = {}
+        codecs = [c for n in nodes for c in (cyclic.tpdo_codecs.get(n),
+                                             cyclic.rpdo_codecs.get(n)) if c is not None]
+        try:
+            master.configure_pdos(codecs)  # ENTER_PRE_OPERATIONAL first
+        except MarmError as exc:
+            failed = dict.fromkeys(nodes, f"PDO mapping: {exc}")
+        period_us = round(cyclic.period_s * 1e6)
+        heartbeat_ms = self.config.bus.heartbeat_period_ms
+        for n in nodes:
+            if n in failed:
+                continue
+            od = master.dictionaries[n]
+            try:
+                for index, value in ((0x1006, period_us), (0x1017, heartbeat_ms)):
+                    entry = od.get(index)
+                    if entry is not None and entry.writable and (index != 0x1017 or value):
+                        master.sdo_write(n, index, value)
+            except MarmError as exc:
+                failed[n] = f"0x1006/0x1017: {exc}"
+        started = [n for n in nodes if n not in failed]
+        if started:
+            try:
+                master.nmt_all(NmtCommand.START, timeout_s=1.0, node_ids=started)
+            except MarmError as exc:
+                failed.update(dict.fromkeys(started, f"NMT start: {exc}"))
+        with self._lock:
+            for n in nodes:
+                record = self._rejoin[n]
+                record.configuring = False
+                if record.again:  # booted again meanwhile: its pass is queued
+                    continue
+                if n in failed:
+                    record.stage, record.problem = "re-join failed", failed[n]
+                else:
+                    record.stage = "re-joined"
+        done = [n for n in nodes if n not in failed]
+        if done:
+            LOG.warning("node(s) %s re-joined after a reboot: PDO mapping, 0x1006 %d us, "
+                        "heartbeat %d ms, NMT OPERATIONAL", ", ".join(map(str, done)),
+                        period_us, heartbeat_ms)
+        for n, why in sorted(failed.items()):
+            LOG.warning("node %d: re-join after a reboot failed: %s (retried at its next "
+                        "boot-up or state change)", n, why)
+        return CommandResult.ok()
+
+    def _rejoin_refusal(self, ids: Iterable[int]) -> CommandResult | None:
+        """START_MOTORS of a node that is re-joining (or failed to): say which, and why."""
+        now = time.monotonic()
+        with self._lock:
+            waiting = {n: r for n in ids if (r := self._rejoin.get(n)) is not None
+                       and r.stage != "re-joined"}
+        if not waiting:
+            return None
+        text = "; ".join(f"node {n} {r.note(now)}" for n, r in sorted(waiting.items()))
+        return CommandResult.nack(Status.IN_PROGRESS, f"{text}: its configuration is being "
+                                  "restored; try again in a moment (see `marmctl slaves`)"
+                                  [:512])
+
+    def _describe(self) -> CommandResult:
+        """GET_SLAVES_DESCRIPTION with each re-joined node's note (``SlaveInfo.rejoin``)."""
+        bridge = self.bridge
+        assert bridge is not None
+        result = bridge.describe()
+        data = result.data
+        if not self._rejoin or not isinstance(data, SlavesDescription):
+            return result
+        now = time.monotonic()
+        with self._lock:
+            notes = {n: r.note(now) for n, r in self._rejoin.items()}
+        slaves = tuple(dataclasses.replace(s, rejoin=notes[s.node_id])
+                       if s.node_id in notes else s for s in data.slaves)
+        return CommandResult.ok(dataclasses.replace(data, slaves=slaves))
 
     def _emcy_event(self, event: EmcyEvent, now: float) -> None:
         if event.is_reset:
