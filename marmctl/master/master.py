@@ -170,15 +170,16 @@ class Master:
         return report
 
     def nmt_all(self, command: NmtCommand, timeout_s: float = 1.0,
-                node_ids: Iterable[int] | None = None) -> None:
+                node_ids: Iterable[int] | None = None, *, broadcast: bool = True) -> None:
         """Send an NMT command to all (or the given) configured nodes and wait until their
-        heartbeats confirm the new state.
+        heartbeats confirm the new state. ``broadcast=False`` addresses each given node
+        on its own: the others keep their state.
 
         :raises MasterError: not sent, or some nodes did not confirm in time.
         """
         ids = list(node_ids) if node_ids is not None else [n.node_id for n in
                                                            self.config.nodes]
-        self.nmt.command_and_wait(command, ids, timeout_s)
+        self.nmt.command_and_wait(command, ids, timeout_s, broadcast=broadcast)
 
     def nmt_state(self, node_id: int) -> NmtState | None:
         """The NMT state of a node's last heartbeat (None if never heard)."""
@@ -313,14 +314,16 @@ class Master:
             return self.setup_cyclic()
         return self._cyclic
 
-    def configure_pdos(self, codecs: Sequence[PdoCodec]) -> None:
-        """Write PDO mappings to their nodes over SDO (the nodes go PRE-OPERATIONAL).
+    def configure_pdos(self, codecs: Sequence[PdoCodec], *, broadcast: bool = True) -> None:
+        """Write PDO mappings to their nodes over SDO (the nodes go PRE-OPERATIONAL; with
+        ``broadcast=False`` only these nodes, see :meth:`nmt_all`).
 
         :raises PdoError: a step failed.
         """
         node_ids = sorted({c.node_id for c in codecs})
         try:
-            self.nmt_all(NmtCommand.ENTER_PRE_OPERATIONAL, node_ids=node_ids)
+            self.nmt_all(NmtCommand.ENTER_PRE_OPERATIONAL, node_ids=node_ids,
+                         broadcast=broadcast)
         except MasterError as exc:
             raise PdoError(f"PDO configuration: {exc}") from exc
         for codec in codecs:

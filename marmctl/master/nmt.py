@@ -119,10 +119,13 @@ class NmtController:
         command: NmtCommand,
         node_ids: Iterable[int],
         timeout_s: float = 1.0,
+        *,
+        broadcast: bool = True,
     ) -> None:
         """Send ``command`` to all nodes (one broadcast when several) and wait until every
         node in ``node_ids`` reports the resulting state; after a reset, wait for the
-        boot-ups first.
+        boot-ups first. ``broadcast=False``: one command per listed node, so that the
+        other nodes keep their state (a node re-joining while the others run).
 
         :raises MasterError: not sent, or some nodes did not reach the state in time.
         """
@@ -140,8 +143,9 @@ class NmtController:
         if resetting:
             self.heartbeat.subscribe(on_event)
         try:
-            if len(ids) == 1:
-                self.send(command, ids[0])
+            if len(ids) == 1 or not broadcast:
+                for node_id in ids:
+                    self.send(command, node_id)
             else:
                 self.send(command, 0)
             started = time.monotonic()

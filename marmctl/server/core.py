@@ -414,6 +414,7 @@ class MarmServer:
         #: nodes that rebooted under the server and what it did about it (rejoin)
         self._rejoin: dict[int, _Rejoin] = {}
         self._rejoin_queued = False
+        self._configured_at = math.inf  #: when start-up had configured the nodes
 
     # --- life cycle -------------------------------------------------------------------
 
@@ -500,6 +501,7 @@ class MarmServer:
                         "" if self.sim else "; did you mean --sim?")
         else:
             master.nmt_all(NmtCommand.START, timeout_s=1.0, node_ids=self.present)
+        self._configured_at = time.monotonic()  # heartbeat news from before: start-up
         tpdos, rpdos = master.compile_pdos()
         keep = set(self.present)
         cyclic = CyclicExchange(master.network,
@@ -1141,7 +1143,10 @@ class MarmServer:
         configuring passes through PRE_OPERATIONAL): nothing else to report; otherwise
         the event goes on to the safety checks as before."""
         node = event.node_id
-        if node not in self.present:
+        at = event.detected_at if isinstance(event, NodeLost) else event.at
+        if node not in self.present or at < self._configured_at:
+            return False  # the start-up's own boot-ups and NMT changes
+        if isinstance(event, NodeStateChanged) and event.old is None:
             return False
         record = self._rejoin.get(node)
         pending = record is not None and record.stage == "re-joining"
@@ -1189,7 +1194,8 @@ class MarmServer:
         codecs = [c for n in nodes for c in (cyclic.tpdo_codecs.get(n),
                                              cyclic.rpdo_codecs.get(n)) if c is not None]
         try:
-            master.configure_pdos(codecs)  # ENTER_PRE_OPERATIONAL first
+            # ENTER_PRE_OPERATIONAL first, node by node: the others keep running
+            master.configure_pdos(codecs, broadcast=False)
         except MarmError as exc:
             failed = dict.fromkeys(nodes, f"PDO mapping: {exc}")
         period_us = round(cyclic.period_s * 1e6)
@@ -1208,7 +1214,8 @@ class MarmServer:
         started = [n for n in nodes if n not in failed]
         if started:
             try:
-                master.nmt_all(NmtCommand.START, timeout_s=1.0, node_ids=started)
+                master.nmt_all(NmtCommand.START, timeout_s=1.0, node_ids=started,
+                               broadcast=False)
             except MarmError as exc:
                 failed.update(dict.fromkeys(started, f"NMT start: {exc}"))
         with self._lock:

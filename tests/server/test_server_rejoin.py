@@ -95,6 +95,8 @@ def test_a_restarted_simulator_is_configured_again(
         again.stop()
     logged = caplog.text
     assert f"node {NODE} rebooted (" in logged and "re-joining it (PDO mapping" in logged
+    # once per node: re-joining one node never knocks the others back (no NMT broadcast)
+    assert logged.count(f"node {NODE} rebooted (") == 1, logged
     assert "re-joined after a reboot: PDO mapping, 0x1006" in logged
 
 
