@@ -50,6 +50,7 @@ __all__ = [
     "retry_on_stall",
     "scheduling_stall",
     "start_sim_server",
+    "wait_until",
     "wait_until_described",
 ]
 
@@ -143,6 +144,20 @@ def start_sim_server(config_path: Path | str | None = None, *,
     if outcome:
         raise outcome[0]
     return server
+
+
+def wait_until(predicate: Callable[[], object], timeout_s: float, what: str,
+               interval_s: float = 0.01) -> None:
+    """Poll ``predicate`` until it is true.
+
+    :raises AssertionError: still false after ``timeout_s`` ("timed out waiting for
+        WHAT"), so that a test fails with what it waited for.
+    """
+    end = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(interval_s)
 
 
 def wait_until_described(address: tuple[str, int], nodes: int, timeout_s: float = 30.0,

@@ -17,6 +17,7 @@ from cli_fixtures import MARMCTL, ROOT, in_process_server, ready_port
 from marmctl.client import MarmClient
 from marmctl.protocol.messages import BrakeStatus
 from marmctl.protocol.states import ServerState
+from marmctl.testing import wait_until
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -29,14 +30,6 @@ def sim_server() -> Iterator[Any]:
 
 def _brake(srv: Any, node: int) -> BrakeStatus:
     return BrakeStatus(int(srv.bench.physics.joint_state(node).brake_status))
-
-
-def _wait(predicate: Any, timeout_s: float, what: str) -> None:
-    end = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.01)
 
 
 def _ignore_sigint() -> None:
@@ -59,7 +52,7 @@ def test_a_signalled_move_stops_safely_and_frees_the_robot(
         env=dict(os.environ, NO_COLOR="1"),
         preexec_fn=_ignore_sigint if ignored_sigint else None)
     try:
-        _wait(lambda: sim_server.session.state == ServerState.MOTORS_CONTROLLED
+        wait_until(lambda: sim_server.session.state == ServerState.MOTORS_CONTROLLED
               and _brake(sim_server, node) == BrakeStatus.RELEASED, 30.0,
               "the move streaming with the brake released")
         proc.send_signal(sig)
@@ -74,7 +67,7 @@ def test_a_signalled_move_stops_safely_and_frees_the_robot(
     assert "move interrupted: references stopped, brakes engaged (16), motors stopped" \
         in err
     # the safe stop ran before the exit: the drive's brake is engaged on the emulator
-    _wait(lambda: _brake(sim_server, node) == BrakeStatus.ENGAGED, 1.0, "brake engaged")
+    wait_until(lambda: _brake(sim_server, node) == BrakeStatus.ENGAGED, 1.0, "brake engaged")
     # and the session ended with a DISCONNECT: the next client connects at once
     signalled = time.monotonic()
     with MarmClient("127.0.0.1", port, client_name="next") as client:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
-from typing import Any
 
 import pytest
 from serverkit import Driver, hold
@@ -16,6 +15,7 @@ from marmctl.protocol import messages as m
 from marmctl.protocol.messages import ControlMode, SafetyAction, SafetyCause
 from marmctl.protocol.states import ServerState
 from marmctl.server.core import MarmServer
+from marmctl.testing import wait_until
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -31,14 +31,6 @@ def server() -> Iterator[MarmServer]:
     with MarmServer(config, sim=True, port=0, switch_interval_s=0.0005,
                     comm_break_threshold_s=0.1) as srv:
         yield srv
-
-
-def _wait(predicate: Any, timeout_s: float, what: str) -> None:
-    end = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.01)
 
 
 def _comm_break(d: Driver) -> m.SafetyEvent:
@@ -62,7 +54,7 @@ def test_a_silent_controller_loses_control_seconds_after_a_safety_stop(
         tripped = time.monotonic()
         assert server.session.state == ServerState.MOTORS_STOPPED
         # the driver sends nothing more (no keep-alive): dropped after ~3 s, not 30 s
-        _wait(lambda: server.session.controller is None, 6.0, "the silent controller "
+        wait_until(lambda: server.session.controller is None, 6.0, "the silent controller "
               "dropped")
         assert time.monotonic() - tripped >= 2.5  # the limit, not an immediate drop
     finally:
@@ -76,7 +68,7 @@ def test_a_silent_controller_loses_control_seconds_after_a_safety_stop(
 
 
 def test_get_server_status_reports_the_last_safety_events(server: MarmServer) -> None:
-    _wait(lambda: server.session.controller is None, 10.0, "no controller")
+    wait_until(lambda: server.session.controller is None, 10.0, "no controller")
     d = Driver(server.address, name="tripping")
     try:
         _comm_break(d)

@@ -45,6 +45,7 @@ from marmctl.protocol import messages as m
 from marmctl.protocol.messages import BrakeStatus, ControlMode, RefFlag, SafetyCause, Status
 from marmctl.protocol.states import ClientState, ServerState
 from marmctl.server.core import MarmServer
+from marmctl.testing import wait_until
 
 PERIOD = 0.004
 THRESHOLD = 0.010
@@ -107,14 +108,6 @@ def drive_states(srv: MarmServer) -> dict[int, str]:
 
 def bench_brakes(srv: MarmServer) -> dict[int, BrakeStatus]:
     return {n: BrakeStatus(int(srv.bench.physics.joint_state(n).brake_status)) for n in IDS}
-
-
-def wait_until(predicate: Any, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.01)
 
 
 # --- the figure-6 sequence -------------------------------------------------------------
