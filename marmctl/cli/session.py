@@ -64,6 +64,7 @@ __all__ = [
     "make_progress",
     "open_client",
     "print_table",
+    "require_alive",
     "robot_config",
     "robot_config_at",
     "safe_stop",
@@ -537,6 +538,23 @@ def telemetry_age_s(client: MarmClient) -> float | None:
     return None if latest is None else max(0.0, time.monotonic() - latest.received_at_s)
 
 
+def require_alive(client: MarmClient) -> None:
+    """Refuse to show data when the server is not answering: whatever telemetry the
+    client still holds is history, not the robot's state.
+
+    :raises NotAliveError: the client is NOT_ALIVE (no server status for 1.5 s).
+    """
+    from marmctl.errors import NotAliveError
+    from marmctl.protocol.states import ClientState
+
+    if client.state == ClientState.NOT_ALIVE:
+        age = telemetry_age_s(client)
+        last = "" if age is None else f"; its last motor data is {age:.1f} s old"
+        raise NotAliveError(f"{_command_path()}: the server is not answering (no status "
+                            f"for 1.5 s{last}); check that 'marmctl server' runs, then "
+                            "`reconnect` in the shell")
+
+
 def wait_for_motors(client: MarmClient, ids: Iterable[int], timeout_s: float = 2.0
                     ) -> dict[int, MotorStatusRecord]:
     """The latest status of every motor in ``ids``, waiting for telemetry if needed.
@@ -545,18 +563,10 @@ def wait_for_motors(client: MarmClient, ids: Iterable[int], timeout_s: float = 2
         telemetry the client still holds is history, not the robot's state.
     :raises NoTelemetry: some motor reported nothing within ``timeout_s``.
     """
-    from marmctl.errors import NotAliveError
-    from marmctl.protocol.states import ClientState
-
     wanted = list(ids)
     end = time.monotonic() + timeout_s
     while True:
-        if client.state == ClientState.NOT_ALIVE:
-            age = telemetry_age_s(client)
-            last = "" if age is None else f"; its last motor data is {age:.1f} s old"
-            raise NotAliveError(f"{_command_path()}: the server is not answering (no "
-                                f"status for 1.5 s{last}); check that 'marmctl server' "
-                                "runs, then `reconnect` in the shell")
+        require_alive(client)
         found = {i: s for i in wanted if (s := client.motor(i)) is not None}
         if len(found) == len(wanted):
             return found

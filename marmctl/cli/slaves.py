@@ -27,6 +27,7 @@ from marmctl.cli.session import (
     make_progress,
     open_client,
     print_table,
+    require_alive,
     robot_config,
     sdo_read,
 )
@@ -95,6 +96,7 @@ def slaves(obj: CliContext, no_sdo: bool) -> None:
 
     config = robot_config(obj)
     with open_client(obj, describe=True, role="observer") as client:
+        require_alive(client)  # in the shell: the last description is history
         desc = client.slaves
         assert desc is not None
         # the telemetry starts with the description: give every stream a moment

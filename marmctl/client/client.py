@@ -56,6 +56,7 @@ from marmctl.protocol.codec import Authenticator, DecodeStats, Limits
 from marmctl.protocol.messages import (
     DEFAULT_PORT,
     MOTOR_REF_DTYPE,
+    AuxOp,
     Connect,
     ConnectReply,
     ControlMode,
@@ -421,9 +422,10 @@ class MarmClient:
     @property
     def brakes_maybe_released(self) -> frozenset[int]:
         """Motors whose brakes may be released, from acknowledged state only: a
-        RELEASE_BRAKES was sent for them (ACKed or not: a lost ACK may hide a release)
-        and no ACK of ENGAGE_BRAKES, START_MOTORS or STOP_MOTORS for them, nor a safety
-        recovery, came since. Telemetry is not used: a sample can predate the release."""
+        RELEASE_BRAKES (or a reference with the aux op BRAKE_RELEASE) was sent for them
+        (ACKed or not: a lost ACK may hide a release) and no ACK of ENGAGE_BRAKES,
+        START_MOTORS or STOP_MOTORS for them, nor a safety recovery, came since.
+        Telemetry is not used: a sample can predate the release."""
         with self._lock:
             return frozenset(self._maybe_released)
 
@@ -998,6 +1000,10 @@ class MarmClient:
                 transition(CLIENT_TABLE, old, event)  # raises IllegalTransition
             message = self._refs_message(refs, flag)
             data = self._session.send_references(message, time.monotonic())
+            aux = message.records["aux_op"]
+            if aux.any():  # a brake released by a reference's aux op (not acknowledged)
+                released = message.records["motor_id"][aux == int(AuxOp.BRAKE_RELEASE)]
+                self._maybe_released.update(int(i) for i in released)
             new = self._session.state
             for _ in range(self.last_ref_copies if flag == RefFlag.LAST_REF else 1):
                 self._send(data)

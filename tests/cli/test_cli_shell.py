@@ -194,6 +194,57 @@ def test_the_shell_marks_stale_data_and_says_when_the_server_is_gone(
         assert "motors status: the server is not answering (no status for 1.5 s; its " \
             "last motor data is " in message
         assert shell.prompt() == "marm[NOT_ALIVE]> "
+        assert shell.execute(["slaves", "--no-sdo"]) == 3  # no old description either
+        assert out.getvalue() == shown
+        assert "slaves: the server is not answering" in capsys.readouterr().err
     finally:
         client.stop_client()
         srv.close()
+
+
+def test_the_safe_stop_decides_from_acknowledged_brake_state(
+        sim_server: Any, port: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 18's flake: telemetry that predates the release shows the brake ENGAGED; the
+    safe stop must engage it all the same (the server acknowledged the release)."""
+    import dataclasses
+
+    from marmctl.cli.session import safe_stop
+    from marmctl.client import MarmClient
+    from marmctl.protocol.messages import (
+        MOTOR_REF_DTYPE,
+        AuxOp,
+        BrakeStatus,
+        ControlMode,
+        RefFlag,
+        make_records,
+    )
+
+    with MarmClient("127.0.0.1", port, client_name="stale-brake") as client:
+        client.connect()
+        client.retrieve_slave_info()
+        client.start_motors({26: ControlMode.POSITION})
+        assert client.brakes_maybe_released == frozenset()
+        client.release_brakes([26])
+        assert client.brakes_maybe_released == {26}
+        fresh = client.motor
+        monkeypatch.setattr(client, "motor", lambda i: None if (m := fresh(i)) is None
+                            else dataclasses.replace(m, brake_status=BrakeStatus.ENGAGED))
+        done = safe_stop(client, CliContext(config_path=CONFIG), stop_motors=False)
+        assert done == ["brakes engaged (26)"]
+        assert client.brakes_maybe_released == frozenset()  # the ENGAGE was acknowledged
+        # a brake released by a reference's aux op counts too (references get no ACK)
+        here = fresh(26)
+        assert here is not None
+        client.feed_motors(make_records(
+            MOTOR_REF_DTYPE, 1, motor_id=[26], control_mode=int(ControlMode.POSITION),
+            position_ref_rad=[here.link_position_rad], gains=[(200, 0, 10, 0, 0)],
+            aux_op=int(AuxOp.BRAKE_RELEASE)), RefFlag.LAST_REF)
+        assert client.brakes_maybe_released == {26}
+        assert safe_stop(client, CliContext(config_path=CONFIG), stop_motors=False) == [
+            "brakes engaged (26)"]
+        assert client.brakes_maybe_released == frozenset()
+        assert safe_stop(client, CliContext(config_path=CONFIG), stop_motors=True) == [
+            "motors stopped"]  # nothing to engage: acknowledged engaged
+    wait_idle(sim_server)
+    node = sim_server.bench.physics.joint_state(26)
+    assert BrakeStatus(int(node.brake_status)) == BrakeStatus.ENGAGED
