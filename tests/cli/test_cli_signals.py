@@ -73,3 +73,30 @@ def test_a_signalled_move_stops_safely_and_frees_the_robot(
     with MarmClient("127.0.0.1", port, client_name="next") as client:
         client.connect()
         assert time.monotonic() - signalled < 5.0
+
+
+def test_a_signalled_shell_stops_safely(sim_server: Any) -> None:
+    """SIGTERM while a shell holds a released brake: the shell leaves the safe way."""
+    port = ready_port(sim_server)
+    node = 26
+    proc = subprocess.Popen(
+        [str(MARMCTL), "--port", str(port), "shell", "--history-file", os.devnull],
+        cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True, env=dict(os.environ, NO_COLOR="1"))
+    try:
+        assert proc.stdin is not None
+        proc.stdin.write(f"motors start {node} --mode position\nbrakes release {node}\n")
+        proc.stdin.flush()  # stdin stays open: the shell waits for the next line
+        wait_until(lambda: _brake(sim_server, node) == BrakeStatus.RELEASED, 30.0,
+                   "the brake released")
+        proc.send_signal(signal.SIGTERM)
+        _out, err = proc.communicate(timeout=15)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    assert proc.returncode == 143, err
+    assert "marmctl: shell terminated by SIGTERM" in err
+    assert f"brakes engaged ({node}), motors stopped" in err
+    wait_until(lambda: _brake(sim_server, node) == BrakeStatus.ENGAGED, 1.0, "brake engaged")
+    wait_until(lambda: sim_server.session.controller is None, 5.0, "the session ended")
