@@ -157,6 +157,7 @@ def test_read_only_commands_work_beside_a_controller(sim_server: Any, port: int)
                        "calibration.torque_sensor_gain")
         slaves = run_cli(port, "--json", "slaves")
         info = run_cli(port, "--json", "sdo", "info", "16", "--filter", "gains", "--values")
+        dump = run_cli(port, "sdo", "dump", "16")
         refused = run_cli(port, "sdo", "write", "16", "user_data.int8_value", "1")
         assert holder.state.name == "MOTORS_STARTED" and holder.alive
         assert sorted(holder.started_motors) == [16]
@@ -173,6 +174,8 @@ def test_read_only_commands_work_beside_a_controller(sim_server: Any, port: int)
     assert slaves.code == 0, slaves.err
     assert len([r for r in slaves.json()["slaves"] if r["present"]]) == 23
     assert info.code == 0, info.err
+    assert dump.code == 0, dump.err
+    assert "[DeviceComissioning]" in dump.out and "NodeID=16" in dump.out
     assert refused.code == 4 and "observer" not in refused.err  # writes need control
 
 
