@@ -1235,21 +1235,29 @@ class MarmServer:
                         period_us, heartbeat_ms)
         for n, why in sorted(failed.items()):
             LOG.warning("node %d: re-join after a reboot failed: %s (retried at its next "
-                        "boot-up or state change)", n, why)
+                        "boot-up or state change, or when START_MOTORS names it)", n, why)
         return CommandResult.ok()
 
     def _rejoin_refusal(self, ids: Iterable[int]) -> CommandResult | None:
-        """START_MOTORS of a node that is re-joining (or failed to): say which, and why."""
+        """START_MOTORS of a node that is re-joining (or failed to: then it is tried
+        again): say which, and why."""
         now = time.monotonic()
         with self._lock:
             waiting = {n: r for n in ids if (r := self._rejoin.get(n)) is not None
                        and r.stage != "re-joined"}
-        if not waiting:
-            return None
-        text = "; ".join(f"node {n} {r.note(now)}" for n, r in sorted(waiting.items()))
-        return CommandResult.nack(Status.IN_PROGRESS, f"{text}: its configuration is being "
-                                  "restored; try again in a moment (see `marmctl slaves`)"
-                                  [:512])
+            if not waiting:
+                return None
+            text = "; ".join(f"node {n} {r.note(now)}" for n, r in sorted(waiting.items()))
+            failed = [r for r in waiting.values() if r.stage == "re-join failed"]
+            for record in failed:  # the START asks for it: one more pass
+                record.stage, record.problem = "re-joining", ""
+            if failed and not self._rejoin_queued:
+                self._rejoin_queued = True
+                self._queue(0, MessageType.GET_SLAVES_DESCRIPTION, self._rejoin_nodes)
+        return CommandResult.nack(Status.IN_PROGRESS, (
+            f"{text}: its configuration is being restored"
+            + (" (trying again now)" if failed else "")
+            + "; try again in a moment (see `marmctl slaves`)")[:512])
 
     def _describe(self) -> CommandResult:
         """GET_SLAVES_DESCRIPTION with each re-joined node's note (``SlaveInfo.rejoin``)."""

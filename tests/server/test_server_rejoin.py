@@ -21,6 +21,7 @@ from marmctl.protocol import messages as m
 from marmctl.protocol.messages import ControlMode, Status
 from marmctl.server.core import MarmServer, bus_config_from_spec
 from marmctl.sim_process import SimProcess
+from marmctl.testing import wait_until
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -118,8 +119,16 @@ def test_start_motors_names_the_node_still_re_joining(
         assert refused.value.status == Status.IN_PROGRESS
         assert f"node {NODE} re-joining after a reboot (boot-up message" in str(
             refused.value)
+        # a failed re-join: the refusal says why, and the START asks for another pass,
+        # which configures the node (PRE-OPERATIONAL, mappings, 0x1006, NMT START) for real
         with srv._lock:
-            srv._rejoin[NODE].stage = "re-joined"
+            srv._rejoin[NODE].stage = "re-join failed"
+            srv._rejoin[NODE].problem = "NMT start: no heartbeat"
+        with pytest.raises(CommandRejected) as refused:
+            _start_and_stop(d)
+        assert "re-join failed (boot-up message): NMT start: no heartbeat" in str(
+            refused.value) and "(trying again now)" in str(refused.value)
+        wait_until(lambda: srv._rejoin[NODE].stage == "re-joined", 10.0, "the new pass")
         _start_and_stop(d)
         d.call(m.Disconnect())
     finally:
