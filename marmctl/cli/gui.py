@@ -54,8 +54,9 @@ def _exit_on_termination(app: Any) -> Iterator[list[int]]:
               help="Reference period of the GUI's moves. The server allows a rolling mean "
                    "of 2.0-4.44 ms; 3 ms leaves a margin on both sides.")
 @click.option("--observer", is_flag=True,
-              help="Watch only (telemetry pages): never takes the robot, so it runs next "
-                   "to another controlling client; actions are refused by the server.")
+              help="Watch only (telemetry pages, the bus, SDO reads): never takes the "
+                   "robot, so it runs next to another controlling client; actions that "
+                   "move or write are refused by the server.")
 @click.option("--refresh-ms", "refresh_ms", type=click.FloatRange(50.0, 5000.0),
               default=250.0, show_default=True, help="Redraw period of the pages.")
 @click.pass_obj
@@ -91,6 +92,9 @@ def gui(obj: CliContext, period_ms: float, observer: bool, refresh_ms: float) ->
     names = {n.node_id: n.name for n in config.nodes}
     role = "observer" if observer else "controller"
     with open_client(obj, describe=not observer, role=role) as client:
+        if observer:  # an observer may read the description too (never takes control)
+            with contextlib.suppress(MarmError):  # an older server refuses it
+                client.retrieve_slave_info()
         period_s = period_ms / 1e3
         if client.role.name == "CONTROLLER" and abs(client.period_s - period_s) > 1e-9 and \
                 client.state in (ClientState.CONNECTED, ClientState.SLAVES_DESCRIBED,
