@@ -91,6 +91,7 @@ def cli(
       5    SDO abort from a device
       6    safety stop
       130  interrupted (after the safe stop)
+      143  SIGTERM, 129 SIGHUP (after the same safe stop)
     """
     ctx.obj = CliContext(
         host=host,

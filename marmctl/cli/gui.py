@@ -9,10 +9,43 @@ the references are stopped (LAST_REF), the brakes engaged and the controllers st
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
+from typing import Any
+
 import click
 
 from marmctl.cli.context import CliContext
+from marmctl.cli.signals import TERMINATING_SIGNALS, Terminated
 from marmctl.errors import MarmError
+
+
+@contextlib.contextmanager
+def _exit_on_termination(app: Any) -> Iterator[list[int]]:
+    """SIGTERM/SIGHUP while the app runs: leave it as Ctrl+Q does (an exception raised in
+    its event loop would not unwind it cleanly); yields the signals received."""
+    received: list[int] = []
+
+    def leave(signum: int, frame: object) -> None:
+        received.append(signum)
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # the app's loop is not running: nothing to unwind
+            raise Terminated(signum) from None
+        loop.call_soon_threadsafe(app.exit)
+
+    previous: dict[signal.Signals, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in TERMINATING_SIGNALS:
+            previous[sig] = signal.signal(sig, leave)
+    try:
+        yield received
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 @click.command()
@@ -21,8 +54,9 @@ from marmctl.errors import MarmError
               help="Reference period of the GUI's moves. The server allows a rolling mean "
                    "of 2.0-4.44 ms; 3 ms leaves a margin on both sides.")
 @click.option("--observer", is_flag=True,
-              help="Watch only (telemetry pages): never takes the robot, so it runs next "
-                   "to another controlling client; actions are refused by the server.")
+              help="Watch only (telemetry pages, the bus, SDO reads): never takes the "
+                   "robot, so it runs next to another controlling client; actions that "
+                   "move or write are refused by the server.")
 @click.option("--refresh-ms", "refresh_ms", type=click.FloatRange(50.0, 5000.0),
               default=250.0, show_default=True, help="Redraw period of the pages.")
 @click.pass_obj
@@ -58,16 +92,22 @@ def gui(obj: CliContext, period_ms: float, observer: bool, refresh_ms: float) ->
     names = {n.node_id: n.name for n in config.nodes}
     role = "observer" if observer else "controller"
     with open_client(obj, describe=not observer, role=role) as client:
+        if observer:  # an observer may read the description too (never takes control)
+            with contextlib.suppress(MarmError):  # an older server refuses it
+                client.retrieve_slave_info()
         period_s = period_ms / 1e3
         if client.role.name == "CONTROLLER" and abs(client.period_s - period_s) > 1e-9 and \
-                client.state in (ClientState.CONNECTED, ClientState.SLAVES_MAPPED,
+                client.state in (ClientState.CONNECTED, ClientState.SLAVES_DESCRIBED,
                                  ClientState.MOTORS_STARTED, ClientState.MOTORS_STOPPED):
             client.set_period(period_s)
         model = GuiModel(client, names=names, drive_ids=config.drive_ids)
         app = MarmGui(model, server=f"{obj.host}:{obj.port}", refresh_s=refresh_ms / 1e3,
                       configured=configured)
         try:
-            app.run()
+            with _exit_on_termination(app) as received:
+                app.run()
         finally:
             for line in app.shutdown():
                 obj.progress(f"gui: {line}")
+        if received:  # leave like Ctrl+Q, then stop safely (open_client) and exit 128+N
+            raise Terminated(received[0])

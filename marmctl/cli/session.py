@@ -64,11 +64,14 @@ __all__ = [
     "make_progress",
     "open_client",
     "print_table",
+    "require_alive",
     "robot_config",
     "robot_config_at",
     "safe_stop",
     "sdo_read",
     "shared_client",
+    "stale_after_s",
+    "telemetry_age_s",
     "wait_for_motors",
 ]
 
@@ -351,6 +354,29 @@ def _connect(obj: CliContext, role: str, name: str) -> MarmClient:
     return client
 
 
+def _control_if_free(obj: CliContext, client: MarmClient) -> MarmClient:
+    """An observer that needs telemetry: the same command as the controller when nobody
+    controls the robot (then nothing streams to observers), else the observer."""
+    from marmctl.protocol.messages import Role, Status
+    from marmctl.protocol.states import ServerState
+
+    if client.role != Role.OBSERVER:
+        return client
+    try:
+        free = client.get_server_status().state == ServerState.IDLE
+    except MarmError:
+        return client
+    if not free:
+        return client
+    client.stop_client()
+    try:
+        return _connect(obj, "controller", _client_name())
+    except CommandRejected as exc:
+        if exc.status != Status.BUSY:
+            raise
+        return _connect(obj, "observer", _client_name())  # a controller came meanwhile
+
+
 @contextlib.contextmanager
 def open_client(obj: CliContext, *, describe: bool = True,
                 role: str = "controller") -> Iterator[MarmClient]:
@@ -364,9 +390,13 @@ def open_client(obj: CliContext, *, describe: bool = True,
 
     :param describe: retrieve the slave description first (needed for telemetry and for
         starting motors).
-    :param role: ``"controller"`` or ``"observer"`` (streams only; falls back to the
-        controller role with a server that refuses observers). A controller connects
-        with TAKEOVER when the global ``--takeover`` is given.
+    :param role: ``"controller"`` or ``"observer"`` (streams, slave description and SDO
+        reads: read-only commands work beside another client's control; falls back to
+        the controller role with a server that refuses observers). An observer that
+        wants the description (``describe``) while nobody controls the robot connects
+        as the controller instead: the server streams telemetry only to a described
+        session. A controller connects with TAKEOVER when the global ``--takeover`` is
+        given.
     :raises ServerUnreachable: no reply to CONNECT (exit 3).
     :raises WrongState: the body sent a command the session's state does not allow.
     :raises CommandRejected: CONNECT refused (BUSY: another client controls the robot).
@@ -385,6 +415,8 @@ def open_client(obj: CliContext, *, describe: bool = True,
         return
     _configure_logging(obj)
     client = _connect(obj, role, _client_name())
+    if role == "observer" and describe:
+        client = _control_if_free(obj, client)
     try:
         if describe:
             with _spinner(obj, "describing the bus"):
@@ -405,32 +437,38 @@ def open_client(obj: CliContext, *, describe: bool = True,
 
 @contextlib.contextmanager
 def defer_sigint() -> Iterator[None]:
-    """Ignore Ctrl-C while a safe stop runs (only the main thread gets signals)."""
+    """Ignore Ctrl-C, SIGTERM and SIGHUP while a safe stop runs (only the main thread
+    gets signals): the stop itself must not be interrupted."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
+    from marmctl.cli.signals import TERMINATING_SIGNALS
+
     pressed: list[int] = []
 
     def remember(signum: int, frame: object) -> None:
         pressed.append(signum)
 
+    previous: dict[signal.Signals, Any] = {}
     try:
-        previous = signal.signal(signal.SIGINT, remember)
+        for sig in (signal.SIGINT, *TERMINATING_SIGNALS):
+            previous[sig] = signal.signal(sig, remember)
     except ValueError:  # not in the main interpreter
-        yield
-        return
+        pass
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def safe_stop(client: MarmClient, obj: CliContext, *, stop_motors: bool,
               hold: Mapping[int, float] | None = None, why: str = "stopping safely"
               ) -> list[str]:
     """End a motion safely: LAST_REF (holding ``hold`` or the measured positions), engage
-    the brakes of every started motor (unless the telemetry shows them all engaged
-    already) and, if ``stop_motors``, stop them.
+    the brakes of every started motor (unless the server acknowledged them all engaged
+    since the last release: :attr:`MarmClient.brakes_maybe_released`) and, if
+    ``stop_motors``, stop them.
 
     Ctrl-C is ignored meanwhile. Failures are reported on stderr, never raised (the
     server's own recovery still runs on disconnect and comm break).
@@ -438,7 +476,7 @@ def safe_stop(client: MarmClient, obj: CliContext, *, stop_motors: bool,
     :returns: what was done (``["references stopped", "brakes engaged (16)"]``).
     """
     from marmctl.cli.ids import format_ids
-    from marmctl.protocol.messages import BrakeStatus, RefFlag
+    from marmctl.protocol.messages import RefFlag
     from marmctl.protocol.states import ClientState
 
     started = sorted(client.started_motors)
@@ -462,8 +500,8 @@ def safe_stop(client: MarmClient, obj: CliContext, *, stop_motors: bool,
                     done.append("references stopped")
             except MarmError as exc:
                 _warn(obj, f"stopping the references failed: {exc}")
-        free = [i for i in started if (m := client.motor(i)) is None
-                or m.brake_status != BrakeStatus.ENGAGED]
+        # from acknowledged state, never from telemetry: a sample can predate a release
+        free = sorted(client.brakes_maybe_released.intersection(started))
         if free and client.state in (ClientState.MOTORS_STARTED,
                                      ClientState.MOTORS_CONTROLLED,
                                      ClientState.MOTORS_STOPPED):
@@ -488,15 +526,51 @@ def _warn(obj: CliContext, message: str) -> None:
     obj.err.print(f"marmctl: {message}", highlight=False, markup=False)
 
 
+#: telemetry older than this many periods (and 0.1 s) is shown as stale, with its age
+STALE_PERIODS = 10
+
+
+def stale_after_s(client: MarmClient) -> float:
+    """The age above which telemetry is stale: :data:`STALE_PERIODS` periods, 0.1 s at
+    least (the streams come every period; a loaded client may lag a few)."""
+    return max(0.1, STALE_PERIODS * client.period_s)
+
+
+def telemetry_age_s(client: MarmClient) -> float | None:
+    """How old the latest motor telemetry is (s), None when there is none."""
+    latest = client.motor_status()
+    return None if latest is None else max(0.0, time.monotonic() - latest.received_at_s)
+
+
+def require_alive(client: MarmClient) -> None:
+    """Refuse to show data when the server is not answering: whatever telemetry the
+    client still holds is history, not the robot's state.
+
+    :raises NotAliveError: the client is NOT_ALIVE (no server status for 1.5 s).
+    """
+    from marmctl.errors import NotAliveError
+    from marmctl.protocol.states import ClientState
+
+    if client.state == ClientState.NOT_ALIVE:
+        age = telemetry_age_s(client)
+        last = "" if age is None else f"; its last motor data is {age:.1f} s old"
+        raise NotAliveError(f"{_command_path()}: the server is not answering (no status "
+                            f"for 1.5 s{last}); check that 'marmctl server' runs, then "
+                            "`reconnect` in the shell")
+
+
 def wait_for_motors(client: MarmClient, ids: Iterable[int], timeout_s: float = 2.0
                     ) -> dict[int, MotorStatusRecord]:
     """The latest status of every motor in ``ids``, waiting for telemetry if needed.
 
+    :raises NotAliveError: the server is not answering (no status for 1.5 s): whatever
+        telemetry the client still holds is history, not the robot's state.
     :raises NoTelemetry: some motor reported nothing within ``timeout_s``.
     """
     wanted = list(ids)
     end = time.monotonic() + timeout_s
     while True:
+        require_alive(client)
         found = {i: s for i in wanted if (s := client.motor(i)) is not None}
         if len(found) == len(wanted):
             return found
@@ -504,9 +578,12 @@ def wait_for_motors(client: MarmClient, ids: Iterable[int], timeout_s: float = 2
             from marmctl.cli.ids import format_ids
 
             missing = [i for i in wanted if i not in found]
+            why = ("is the node on the bus? see `marmctl slaves`" if found or
+                   client.role.name != "OBSERVER" else
+                   "another client controls the robot and the server streams telemetry "
+                   "only once it has described the slaves (`slaves` in its session)")
             raise NoTelemetry(f"no motor status from {format_ids(missing)} within "
-                              f"{timeout_s:.1f} s (is the node on the bus? see "
-                              "`marmctl slaves`)", timeout_s)
+                              f"{timeout_s:.1f} s ({why})", timeout_s)
         time.sleep(0.01)
 
 

@@ -57,6 +57,7 @@ from marmctl.protocol.codec import Authenticator, DecodeStats, Limits
 from marmctl.protocol.messages import (
     DEFAULT_PORT,
     MOTOR_REF_DTYPE,
+    AuxOp,
     Connect,
     ConnectReply,
     ControlMode,
@@ -153,10 +154,12 @@ _ZERO_GAINS = (0.0, 0.0, 0.0, 0.0, 0.0)
 _STREAMS = frozenset({MessageType.SERVER_STATUS, MessageType.MOTOR_STATUS,
                       MessageType.FT6_STATUS, MessageType.IMU_STATUS,
                       MessageType.POWER_STATUS, MessageType.SAFETY_EVENT})
-#: what an observer may send (TAKEOVER: to become the controller, :meth:`take_control`)
+#: what an observer may send (TAKEOVER: to become the controller, :meth:`take_control`;
+#: the reads go through the server's command queue and never move its state)
 _OBSERVER_COMMANDS = frozenset({MessageType.CONNECT, MessageType.DISCONNECT,
                                 MessageType.PING, MessageType.GET_SERVER_STATUS,
-                                MessageType.TAKEOVER})
+                                MessageType.TAKEOVER, MessageType.GET_SLAVES_DESCRIPTION,
+                                MessageType.SDO_READ, MessageType.SDO_INFO})
 _SESSION_OPENERS = frozenset({MessageType.CONNECT, MessageType.TAKEOVER})
 _MAX_WAIT_S = 0.1  #: the receive thread re-checks its stop flag at least this often
 _RECV_BATCH = 64  #: datagrams read per wake-up before the timers run
@@ -371,6 +374,9 @@ class MarmClient:
         self._control_lost: SafetyEvent | None = None
         self._slaves: SlavesDescription | None = None
         self._started: dict[int, MotorStart] = {}
+        #: motors whose brakes a RELEASE_BRAKES was sent for since the server last
+        #: acknowledged them engaged (see :attr:`brakes_maybe_released`)
+        self._maybe_released: set[int] = set()
         self._ref_template: Records = np.zeros(0, dtype=MOTOR_REF_DTYPE)
         self._ref_rows: dict[int, int] = {}
         #: datagrams that could not be sent (full buffer, ICMP refused); retried by the
@@ -435,6 +441,16 @@ class MarmClient:
         """The motors started (and how), as acknowledged by the server (a copy)."""
         with self._lock:
             return dict(self._started)
+
+    @property
+    def brakes_maybe_released(self) -> frozenset[int]:
+        """Motors whose brakes may be released, from acknowledged state only: a
+        RELEASE_BRAKES (or a reference with the aux op BRAKE_RELEASE) was sent for them
+        (ACKed or not: a lost ACK may hide a release) and no ACK of ENGAGE_BRAKES,
+        START_MOTORS or STOP_MOTORS for them, nor a safety recovery, came since.
+        Telemetry is not used: a sample can predate the release."""
+        with self._lock:
+            return frozenset(self._maybe_released)
 
     @property
     def rtt_s(self) -> float | None:
@@ -1041,6 +1057,10 @@ class MarmClient:
             message = self._refs_message(refs, flag)
             self.motion_limits.check_records(message.records)
             data = self._session.send_references(message, time.monotonic())
+            aux = message.records["aux_op"]
+            if aux.any():  # a brake released by a reference's aux op (not acknowledged)
+                released = message.records["motor_id"][aux == int(AuxOp.BRAKE_RELEASE)]
+                self._maybe_released.update(int(i) for i in released)
             new = self._session.state
             for _ in range(self.last_ref_copies if flag == RefFlag.LAST_REF else 1):
                 self._send(data)
@@ -1087,7 +1107,9 @@ class MarmClient:
     def _check_role(self, cmd: MessageType) -> None:
         if self.role == Role.OBSERVER and cmd not in _OBSERVER_COMMANDS:
             raise CommandRejected(cmd, Status.NOT_ALLOWED,
-                                  "an observer receives streams only")
+                                  f"an observer may not send {cmd.name}: it watches and "
+                                  "reads (slaves, SDO reads); commands that move or write "
+                                  "need control")
         lost = self._control_lost
         if lost is not None and cmd not in _SESSION_OPENERS:
             raise CommandRejected(cmd, Status.NOT_CONTROLLER,
@@ -1113,6 +1135,8 @@ class MarmClient:
                 raise CommandError(f"{cmd.name}: the client is not running (connect() "
                                    "first)", command=cmd)
             sent = self._session.request(body, time.monotonic(), timeout_s=timeout_s)
+            if isinstance(body, ReleaseBrakes):  # released once sent, whatever the reply
+                self._maybe_released.update(body.motor_ids or self._started)
             self._waiters[sent.seq] = waiter
             self._send(sent.data)
         self._wake()
@@ -1171,9 +1195,19 @@ class MarmClient:
 
     def _on_ack(self, body: RequestBody, reply: Reply) -> None:
         """Client-side bookkeeping of an ACK (under the lock, before the caller wakes)."""
+        if isinstance(body, (EngageBrakes, StartMotors, StopMotors)):
+            # the server acknowledges these with every listed brake engaged
+            ids = getattr(body, "motor_ids", None) or ()
+            if isinstance(body, StartMotors):
+                ids = tuple(m.motor_id for m in body.motors)
+            if ids:
+                self._maybe_released.difference_update(ids)
+            else:
+                self._maybe_released.clear()
         if isinstance(body, (Connect, Takeover)):
             self._safety_stopped = None
             self._control_lost = None
+            self._maybe_released.clear()
             self._started.clear()
             self._rebuild_ref_template()
         elif isinstance(body, StartMotors):  # the started set is exactly these motors
@@ -1380,6 +1414,7 @@ class MarmClient:
             elif isinstance(ev, SafetyEventReceived) and \
                     ev.event.action == SafetyAction.RECOVERY:
                 self._safety_stopped = ev.event
+                self._maybe_released.clear()  # the recovery engaged every brake
             elif isinstance(ev, ControlLost):
                 self._control_lost = ev.event
                 self._started.clear()

@@ -71,11 +71,13 @@ class ServerState(IntEnum):
 
 
 class ClientState(IntEnum):
-    """Client state (figure 5)."""
+    """Client state (figure 5). Each state has the name of the server state it mirrors
+    (figure 5's "Slaves Mapped" is ``SLAVES_DESCRIBED``), so that prompts, errors and
+    documents use one name per state."""
 
     IDLE = 0
     CONNECTED = 1  #: "client ready"
-    SLAVES_MAPPED = 2
+    SLAVES_DESCRIBED = 2  #: figure 5's "Slaves Mapped"
     MOTORS_STARTED = 3
     MOTORS_CONTROLLED = 4
     MOTORS_STOPPED = 5
@@ -138,7 +140,7 @@ class ClientEvent(IntEnum):
     STATUS_TIMEOUT = 0x300  #: no server status for not_alive_after_s
     SYNC_IDLE = 0x310  #: the server reports IDLE
     SYNC_CONNECTED = 0x311
-    SYNC_SLAVES_MAPPED = 0x312
+    SYNC_SLAVES_DESCRIBED = 0x312
     SYNC_MOTORS_STARTED = 0x313
     SYNC_MOTORS_CONTROLLED = 0x314
     SYNC_MOTORS_STOPPED = 0x315
@@ -198,16 +200,16 @@ SERVER_TABLE: Mapping[tuple[ServerState, ServerEvent], ServerState] = {
 
 C = ClientState
 CE = ClientEvent
-_C_CONNECTED = (C.CONNECTED, C.SLAVES_MAPPED, C.MOTORS_STARTED, C.MOTORS_CONTROLLED,
+_C_CONNECTED = (C.CONNECTED, C.SLAVES_DESCRIBED, C.MOTORS_STARTED, C.MOTORS_CONTROLLED,
                 C.MOTORS_STOPPED)
-_C_NOT_OPERATIVE = (C.CONNECTED, C.SLAVES_MAPPED, C.MOTORS_STOPPED)
+_C_NOT_OPERATIVE = (C.CONNECTED, C.SLAVES_DESCRIBED, C.MOTORS_STOPPED)
 _C_MOTORS_ON = (C.MOTORS_STARTED, C.MOTORS_CONTROLLED)
 
 #: server state -> the client state that mirrors it
 _MIRROR: Mapping[ServerState, ClientState] = {
     S.IDLE: C.IDLE,
     S.CONNECTED: C.CONNECTED,
-    S.SLAVES_DESCRIBED: C.SLAVES_MAPPED,
+    S.SLAVES_DESCRIBED: C.SLAVES_DESCRIBED,
     S.MOTORS_STARTED: C.MOTORS_STARTED,
     S.MOTORS_CONTROLLED: C.MOTORS_CONTROLLED,
     S.MOTORS_STOPPED: C.MOTORS_STOPPED,
@@ -215,7 +217,7 @@ _MIRROR: Mapping[ServerState, ClientState] = {
 _SYNC: Mapping[ServerState, ClientEvent] = {
     S.IDLE: CE.SYNC_IDLE,
     S.CONNECTED: CE.SYNC_CONNECTED,
-    S.SLAVES_DESCRIBED: CE.SYNC_SLAVES_MAPPED,
+    S.SLAVES_DESCRIBED: CE.SYNC_SLAVES_DESCRIBED,
     S.MOTORS_STARTED: CE.SYNC_MOTORS_STARTED,
     S.MOTORS_CONTROLLED: CE.SYNC_MOTORS_CONTROLLED,
     S.MOTORS_STOPPED: CE.SYNC_MOTORS_STOPPED,
@@ -241,11 +243,11 @@ CLIENT_TABLE: Mapping[tuple[ClientState, ClientEvent], ClientState] = {
     **{(s, CE.QUIT_SERVER): C.IDLE for s in _C_NOT_OPERATIVE},
     **_cstay((*_C_CONNECTED, C.NOT_ALIVE), CE.PING),
     **_cstay((*_C_CONNECTED, C.NOT_ALIVE), CE.GET_SERVER_STATUS),
-    **_cstay((C.CONNECTED, C.SLAVES_MAPPED, C.MOTORS_STARTED, C.MOTORS_STOPPED),
+    **_cstay((C.CONNECTED, C.SLAVES_DESCRIBED, C.MOTORS_STARTED, C.MOTORS_STOPPED),
              CE.SET_PERIOD),
-    (C.CONNECTED, CE.GET_SLAVES_DESCRIPTION): C.SLAVES_MAPPED,
+    (C.CONNECTED, CE.GET_SLAVES_DESCRIPTION): C.SLAVES_DESCRIBED,
     **_cstay(_C_CONNECTED[1:], CE.GET_SLAVES_DESCRIPTION),
-    (C.SLAVES_MAPPED, CE.START_MOTORS): C.MOTORS_STARTED,
+    (C.SLAVES_DESCRIBED, CE.START_MOTORS): C.MOTORS_STARTED,
     (C.MOTORS_STOPPED, CE.START_MOTORS): C.MOTORS_STARTED,
     (C.MOTORS_STARTED, CE.STOP_MOTORS): C.MOTORS_STOPPED,
     (C.MOTORS_CONTROLLED, CE.STOP_MOTORS): C.MOTORS_STOPPED,
@@ -260,7 +262,7 @@ CLIENT_TABLE: Mapping[tuple[ClientState, ClientEvent], ClientState] = {
     **_cstay(_C_NOT_OPERATIVE, CE.SDO_WRITE),
     **_cstay(_C_CONNECTED, CE.SDO_INFO),
     **_cstay(_C_CONNECTED, CE.SET_LEDS),
-    **_cstay((C.SLAVES_MAPPED, C.MOTORS_STOPPED), CE.RESET_FAULTS),
+    **_cstay((C.SLAVES_DESCRIBED, C.MOTORS_STOPPED), CE.RESET_FAULTS),
     **{(s, CE.STATUS_TIMEOUT): C.NOT_ALIVE for s in _C_CONNECTED},
     **{
         (s, _SYNC[server]): client

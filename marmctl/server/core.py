@@ -36,7 +36,10 @@ them), ``SAFETY_STOP`` fired (state MOTORS_STOPPED), a SAFETY_EVENT with the cau
 figures, a log line. Nothing resumes by itself: motors must be started again. A client
 that stays silent longer than ``client_silence_s`` while motors run (no command of its
 own in progress) gets the same recovery and loses its session; an idle client (motors
-off) loses it after ``idle_timeout_s``. A DISCONNECT while motors run stops them first.
+off) loses it after ``idle_timeout_s`` (``client_silence_after_trip_s`` once a safety stop
+stopped its motors). A DISCONNECT while motors run stops them first. A node that reboots
+under the server (boot-up, or back in PRE-OPERATIONAL) is configured again by the worker
+(:meth:`MarmServer._rejoin_nodes`); START_MOTORS naming it waits for that.
 
 ``sim=True`` embeds the emulated MARM (:class:`slave_emulators.bench.Bench`, lockstep:
 its physics advances by 0x1006 per SYNC, so SYNCs at the wall-clock period make it real
@@ -107,6 +110,7 @@ from marmctl.protocol.messages import (
     SetLeds,
     SetMotorRefs,
     SetPeriod,
+    SlavesDescription,
     StartMotors,
     Status,
     StatusFigures,
@@ -233,6 +237,24 @@ def bus_config_from_spec(spec: str, base: BusConfig) -> BusConfig:
     return dataclasses.replace(base, interface=interface, channel=channel or base.channel)
 
 
+@dataclasses.dataclass
+class _Rejoin:
+    """A node that rebooted under the running server (it lost its configuration)."""
+
+    why: str  #: what showed it ("boot-up message", "back in PRE_OPERATIONAL")
+    since: float  #: monotonic time it was seen
+    stage: str = "re-joining"  #: "re-joining", "re-joined" or "re-join failed"
+    problem: str = ""  #: why the re-join failed
+    again: bool = False  #: it booted again while being re-joined
+    configuring: bool = False  #: the worker is configuring it now
+
+    def note(self, now: float) -> str:
+        """What ``slaves`` shows for the node."""
+        if self.stage == "re-join failed":
+            return f"re-join failed ({self.why}): {self.problem}"[:512]
+        return f"{self.stage} after a reboot ({self.why}, {now - self.since:.0f} s ago)"
+
+
 class MarmServer:
     """The MARM server: UDP protocol, command worker, cyclic loop and safety.
 
@@ -263,6 +285,10 @@ class MarmServer:
         (0 disables).
     :param idle_timeout_s: with motors off, a silent controller loses its session after
         this long (0 disables).
+    :param client_silence_after_trip_s: after a safety stop stopped the motors, a
+        controller silent for this long loses its session (None: the configuration's
+        ``safety.client_silence_after_trip_ms``): a killed client must not lock the robot
+        out for ``idle_timeout_s``.
     :param brake_timeout_s: how long a brake command waits for the brake status.
     :param idle_period_s: the cyclic period while no client is connected (the loop keeps
         running — drives expect their SYNC — but slower: an idle ``--sim`` server then
@@ -287,6 +313,7 @@ class MarmServer:
                  allow_quit: bool = False, allow_takeover: bool = True, sim: bool = False,
                  status_period_s: float = 0.1,
                  client_silence_s: float = 1.0, idle_timeout_s: float = 30.0,
+                 client_silence_after_trip_s: float | None = None,
                  brake_timeout_s: float = 1.0, idle_period_s: float = 0.010,
                  authenticator: Authenticator | None = None,
                  switch_interval_s: float | None = None,
@@ -320,6 +347,12 @@ class MarmServer:
         self.status_period_s = status_period_s
         self.client_silence_s = client_silence_s
         self.idle_timeout_s = idle_timeout_s
+        if client_silence_after_trip_s is None:
+            client_silence_after_trip_s = safety.client_silence_after_trip_ms / 1e3
+        self.client_silence_after_trip_s = client_silence_after_trip_s
+        #: a safety stop stopped this controller's motors (and it has not started them
+        #: again): its silence limit is ``client_silence_after_trip_s``
+        self._tripped = False
         self.brake_timeout_s = brake_timeout_s
         self.idle_period_s = idle_period_s
         self.switch_interval_s = switch_interval_s
@@ -352,7 +385,10 @@ class MarmServer:
         self._jobs: collections.deque[tuple[int, MessageType, Callable[[], CommandResult]]] \
             = collections.deque()
         self._jobs_ready = threading.Condition()
-        self._jobs_running = 0
+        self._jobs_running = 0  #: the controller's (and the server's own) queued jobs
+        #: tokens of observers' queued reads: they neither pause nor reset the
+        #: controller's silence clock
+        self._observer_jobs: set[int] = set()
         self._threads: list[threading.Thread] = []
         self._closing = threading.Event()
         self._quit = threading.Event()
@@ -376,6 +412,10 @@ class MarmServer:
         self._debug = LOG.isEnabledFor(logging.DEBUG)
         self._last_mean_log = 0.0
         self._safety_log: list[SafetyEvent] = []
+        #: nodes that rebooted under the server and what it did about it (rejoin)
+        self._rejoin: dict[int, _Rejoin] = {}
+        self._rejoin_queued = False
+        self._configured_at = math.inf  #: when start-up had configured the nodes
 
     # --- life cycle -------------------------------------------------------------------
 
@@ -462,6 +502,7 @@ class MarmServer:
                         "" if self.sim else "; did you mean --sim?")
         else:
             master.nmt_all(NmtCommand.START, timeout_s=1.0, node_ids=self.present)
+        self._configured_at = time.monotonic()  # heartbeat news from before: start-up
         tpdos, rpdos = master.compile_pdos()
         keep = set(self.present)
         cyclic = CyclicExchange(master.network,
@@ -635,6 +676,7 @@ class MarmServer:
                 self._disarm()
         elif isinstance(event, ClientConnected):
             self._last_rx = now
+            self._tripped = False
             LOG.info("client %r connected from %s (session %d)", event.client_name,
                      _peer(event.peer), event.session_id)
         elif isinstance(event, ClientDisconnected):
@@ -750,9 +792,10 @@ class MarmServer:
         if cmd == MessageType.QUIT_SERVER:
             return CommandResult.ok()
         if cmd == MessageType.GET_SLAVES_DESCRIPTION:
-            return self._later(request, bridge.describe)
+            return self._later(request, self._describe)
         if isinstance(body, StartMotors):
-            refusal = bridge.check_start(body.motors)
+            refusal = bridge.check_start(body.motors) or self._rejoin_refusal(
+                m.motor_id for m in body.motors)
             if refusal is not None:
                 return refusal
             motors = body.motors
@@ -796,14 +839,18 @@ class MarmServer:
     def _later(self, request: CommandRequest,
                job: Callable[[], CommandResult]) -> CommandResult | None:
         """Queue a waiting command for the worker (None: the session answers later)."""
-        self._queue(request.token, request.cmd, job)
+        self._queue(request.token, request.cmd, job, observer=request.observer)
         return None
 
-    def _queue(self, token: int, cmd: MessageType, job: Callable[[], CommandResult]) -> None:
+    def _queue(self, token: int, cmd: MessageType, job: Callable[[], CommandResult], *,
+               observer: bool = False) -> None:
         """Queue a job for the worker (token 0: the server's own, no reply)."""
         with self._jobs_ready:
             self._jobs.append((token, cmd, job))
-            self._jobs_running += 1
+            if observer:
+                self._observer_jobs.add(token)
+            else:
+                self._jobs_running += 1
             self._jobs_ready.notify()
 
     def _start_motors(self, motors: Any) -> CommandResult:
@@ -811,6 +858,7 @@ class MarmServer:
         assert bridge is not None
         result = bridge.start_motors(motors)
         if result.status == Status.OK:
+            self._tripped = False
             self.rate.reset()
             self._disarm()
         return result
@@ -853,9 +901,14 @@ class MarmServer:
                 result = CommandResult.nack(Status.INTERNAL, f"{cmd.name} failed: {exc!r}")
             now = time.monotonic()
             with self._lock:
-                self._last_rx = max(self._last_rx, now)
+                observer = token in self._observer_jobs
+                if observer:
+                    self._observer_jobs.discard(token)
+                else:
+                    self._last_rx = max(self._last_rx, now)
                 self._dispatch(self.session.complete(token, result, now), now)
-                self._jobs_running -= 1
+                if not observer:
+                    self._jobs_running -= 1
             if self._info and token:
                 LOG.info("send request reply %s %s%s", cmd.name, result.status.name,
                          f": {result.reason}" if result.reason else "")
@@ -935,7 +988,7 @@ class MarmServer:
                 self._drive_fault(faulted, image, now)
         controller = session.controller
         if controller is not None and not self._jobs_running:
-            limit = self.client_silence_s if motors_on else self.idle_timeout_s
+            limit = self._silence_limit_s(motors_on)
             if limit > 0 and now - self._last_rx > limit:
                 self._client_silent(now, motors_on)
         if controller is not None and state in _TELEMETRY_STATES:
@@ -1060,6 +1113,8 @@ class MarmServer:
             self._recover(SafetyCause.COMM_BREAK, trip.describe(), figures, now)
 
     def _heartbeat_event(self, event: HeartbeatEvent, now: float) -> None:
+        if self._rejoin_after_reboot(event, now):
+            return
         if isinstance(event, NodeRecovered):
             self._lost.discard(event.node_id)
             LOG.warning("node %d is back (NMT %s)", event.node_id,
@@ -1089,6 +1144,147 @@ class MarmServer:
         else:
             return
         self._recover(SafetyCause.NODE_LOST, detail, figures, now, node_id=event.node_id)
+
+    # --- nodes that rebooted under the server: re-join them --------------------------------
+
+    def _rejoin_after_reboot(self, event: HeartbeatEvent, now: float) -> bool:
+        """A boot-up, or a node back (or dropping) in PRE_OPERATIONAL or INITIALISING, means
+        it rebooted and lost its configuration (the boot-up itself is missed when the bus
+        comes back after the node, e.g. a simulator restarted under the server): queue
+        :meth:`_rejoin_nodes`. True when the event is the server's own doing (a node it is
+        configuring passes through PRE_OPERATIONAL): nothing else to report; otherwise
+        the event goes on to the safety checks as before."""
+        node = event.node_id
+        at = event.detected_at if isinstance(event, NodeLost) else event.at
+        if node not in self.present or at < self._configured_at:
+            return False  # the start-up's own boot-ups and NMT changes
+        if isinstance(event, NodeStateChanged) and event.old is None:
+            return False
+        record = self._rejoin.get(node)
+        pending = record is not None and record.stage == "re-joining"
+        if isinstance(event, BootUp):
+            why = "boot-up message"
+        elif isinstance(event, (NodeRecovered, NodeStateChanged)):
+            state = event.state if isinstance(event, NodeRecovered) else event.new
+            if state not in (NmtState.PRE_OPERATIONAL, NmtState.INITIALISING):
+                return False
+            if pending:
+                assert record is not None
+                return record.configuring  # the re-join's own ENTER_PRE_OPERATIONAL
+            why = f"back in {state.name}" if isinstance(event, NodeRecovered) else \
+                f"dropped to {state.name}"
+        else:
+            return False
+        with self._lock:
+            if pending:
+                assert record is not None
+                record.again = True  # booted again meanwhile: one more pass
+            else:
+                self._rejoin[node] = _Rejoin(why, now)
+                LOG.warning("node %d rebooted (%s): it lost its configuration; re-joining "
+                            "it (PDO mapping, 0x1006, heartbeat, NMT start)", node, why)
+            if not self._rejoin_queued:
+                self._rejoin_queued = True
+                self._queue(0, MessageType.GET_SLAVES_DESCRIPTION, self._rejoin_nodes)
+        return False
+
+    def _rejoin_nodes(self) -> CommandResult:
+        """Configure the rebooted nodes again as at start-up (worker thread): PRE-
+        OPERATIONAL, the PDO mappings the cyclic exchange decodes, 0x1006 at the current
+        period, the heartbeat producer 0x1017, NMT START."""
+        master, cyclic = self.master, self.cyclic
+        assert master is not None and cyclic is not None
+        with self._lock:
+            self._rejoin_queued = False
+            nodes = sorted(n for n, r in self._rejoin.items() if r.stage == "re-joining")
+            for n in nodes:
+                self._rejoin[n].again = False
+                self._rejoin[n].configuring = True
+        if not nodes:
+            return CommandResult.ok()
+        failed: dict[int, str] = {}
+        codecs = [c for n in nodes for c in (cyclic.tpdo_codecs.get(n),
+                                             cyclic.rpdo_codecs.get(n)) if c is not None]
+        try:
+            # ENTER_PRE_OPERATIONAL first, node by node: the others keep running
+            master.configure_pdos(codecs, broadcast=False)
+        except MarmError as exc:
+            failed = dict.fromkeys(nodes, f"PDO mapping: {exc}")
+        period_us = round(cyclic.period_s * 1e6)
+        heartbeat_ms = self.config.bus.heartbeat_period_ms
+        for n in nodes:
+            if n in failed:
+                continue
+            od = master.dictionaries[n]
+            try:
+                for index, value in ((0x1006, period_us), (0x1017, heartbeat_ms)):
+                    entry = od.get(index)
+                    if entry is not None and entry.writable and (index != 0x1017 or value):
+                        master.sdo_write(n, index, value)
+            except MarmError as exc:
+                failed[n] = f"0x1006/0x1017: {exc}"
+        started = [n for n in nodes if n not in failed]
+        if started:
+            try:
+                master.nmt_all(NmtCommand.START, timeout_s=1.0, node_ids=started,
+                               broadcast=False)
+            except MarmError as exc:
+                failed.update(dict.fromkeys(started, f"NMT start: {exc}"))
+        with self._lock:
+            for n in nodes:
+                record = self._rejoin[n]
+                record.configuring = False
+                if record.again:  # booted again meanwhile: its pass is queued
+                    continue
+                if n in failed:
+                    record.stage, record.problem = "re-join failed", failed[n]
+                else:
+                    record.stage = "re-joined"
+        done = [n for n in nodes if n not in failed]
+        if done:
+            LOG.warning("node(s) %s re-joined after a reboot: PDO mapping, 0x1006 %d us, "
+                        "heartbeat %d ms, NMT OPERATIONAL", ", ".join(map(str, done)),
+                        period_us, heartbeat_ms)
+        for n, why in sorted(failed.items()):
+            LOG.warning("node %d: re-join after a reboot failed: %s (retried at its next "
+                        "boot-up or state change, or when START_MOTORS names it)", n, why)
+        return CommandResult.ok()
+
+    def _rejoin_refusal(self, ids: Iterable[int]) -> CommandResult | None:
+        """START_MOTORS of a node that is re-joining (or failed to: then it is tried
+        again): say which, and why."""
+        now = time.monotonic()
+        with self._lock:
+            waiting = {n: r for n in ids if (r := self._rejoin.get(n)) is not None
+                       and r.stage != "re-joined"}
+            if not waiting:
+                return None
+            text = "; ".join(f"node {n} {r.note(now)}" for n, r in sorted(waiting.items()))
+            failed = [r for r in waiting.values() if r.stage == "re-join failed"]
+            for record in failed:  # the START asks for it: one more pass
+                record.stage, record.problem = "re-joining", ""
+            if failed and not self._rejoin_queued:
+                self._rejoin_queued = True
+                self._queue(0, MessageType.GET_SLAVES_DESCRIPTION, self._rejoin_nodes)
+        return CommandResult.nack(Status.IN_PROGRESS, (
+            f"{text}: its configuration is being restored"
+            + (" (trying again now)" if failed else "")
+            + "; try again in a moment (see `marmctl slaves`)")[:512])
+
+    def _describe(self) -> CommandResult:
+        """GET_SLAVES_DESCRIPTION with each re-joined node's note (``SlaveInfo.rejoin``)."""
+        bridge = self.bridge
+        assert bridge is not None
+        result = bridge.describe()
+        data = result.data
+        if not self._rejoin or not isinstance(data, SlavesDescription):
+            return result
+        now = time.monotonic()
+        with self._lock:
+            notes = {n: r.note(now) for n, r in self._rejoin.items()}
+        slaves = tuple(dataclasses.replace(s, rejoin=notes[s.node_id])
+                       if s.node_id in notes else s for s in data.slaves)
+        return CommandResult.ok(dataclasses.replace(data, slaves=slaves))
 
     def _emcy_event(self, event: EmcyEvent, now: float) -> None:
         if event.is_reset:
@@ -1128,6 +1324,7 @@ class MarmServer:
                 self.rate.reset()
                 out.extend(session.fire(ServerEvent.SAFETY_STOP, now, detail))
                 action = SafetyAction.RECOVERY
+                self._tripped = True
                 figures = {**figures, "motors_stopped": float(len(started))}
             event = SafetyEvent(cause, action, session.state, node_id, emcy_code,
                                 detail[:512], dict(itertools.islice(figures.items(), 16)))
@@ -1140,6 +1337,18 @@ class MarmServer:
         else:
             LOG.warning("SAFETY %s: %s", cause.name, detail)
 
+    def _silence_limit_s(self, motors_on: bool) -> float:
+        """How long the controller may stay silent (0: no limit): ``client_silence_s``
+        while motors run, ``client_silence_after_trip_s`` once a safety stop stopped its
+        motors, else ``idle_timeout_s``."""
+        if motors_on:
+            return self.client_silence_s
+        idle = self.idle_timeout_s
+        if self._tripped and self.client_silence_after_trip_s > 0:
+            return min(idle, self.client_silence_after_trip_s) if idle > 0 else \
+                self.client_silence_after_trip_s
+        return idle
+
     def _client_silent(self, now: float, motors_on: bool) -> None:
         with self._lock:
             silence = now - self._last_rx
@@ -1149,6 +1358,7 @@ class MarmServer:
                               f"(limit {self.client_silence_s:.2f} s)",
                               {"silence_s": silence, "limit_s": self.client_silence_s}, now)
             if self.session.controller is not None:
-                reason = f"client silent for {silence:.1f} s"
+                reason = f"client silent for {silence:.1f} s" + (
+                    " after a safety stop" if self._tripped and not motors_on else "")
                 LOG.warning("client lost: %s", reason)
                 self._dispatch(self.session.fire(ServerEvent.CLIENT_LOST, now, reason), now)

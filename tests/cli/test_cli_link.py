@@ -3,6 +3,7 @@ in-process simulated MARM; the server-absent and busy error paths."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -133,12 +134,49 @@ def test_bad_host_is_an_error_not_a_traceback() -> None:
 def test_busy_when_another_client_controls(sim_server: Any, port: int) -> None:
     with MarmClient("127.0.0.1", port, client_name="pytest-holder") as holder:
         holder.connect()
-        r = run_cli(port, "slaves")  # needs control: refused
+        r = run_cli(port, "leds", "on", "16")  # needs control: refused
         observed = run_cli(port, "--json", "status")  # an observer: allowed
     assert r.code == 4
     assert "BUSY" in r.err and "another client controls the robot" in r.err
     assert observed.code == 0, observed.err
     assert observed.json()["state"] == "CONNECTED"
+
+
+def test_read_only_commands_work_beside_a_controller(sim_server: Any, port: int) -> None:
+    """Another client controls the robot, its motor 16 started: `motors status`, `slaves`,
+    `sdo read` and `sdo info --values` connect as observers and answer, and nothing in
+    the controller's session moves."""
+    from marmctl.protocol.messages import ControlMode
+
+    with MarmClient("127.0.0.1", port, client_name="pytest-holder") as holder:
+        holder.connect()
+        holder.retrieve_slave_info()
+        holder.start_motors({16: ControlMode.POSITION})
+        motors = run_cli(port, "--json", "motors", "status", "16")
+        read = run_cli(port, "--json", "sdo", "read", "16", "Statusword",
+                       "calibration.torque_sensor_gain")
+        slaves = run_cli(port, "--json", "slaves")
+        info = run_cli(port, "--json", "sdo", "info", "16", "--filter", "gains", "--values")
+        dump = run_cli(port, "sdo", "dump", "16")
+        refused = run_cli(port, "sdo", "write", "16", "user_data.int8_value", "1")
+        assert holder.state.name == "MOTORS_STARTED" and holder.alive
+        assert sorted(holder.started_motors) == [16]
+        assert sim_server.session.controller is not None
+        assert sim_server.session.state.name == "MOTORS_STARTED"
+        holder.stop_motors()
+    assert motors.code == 0, motors.err
+    (status,) = motors.json()
+    assert status["motor_id"] == 16  # "started" is about this (observer) session
+    assert status["cia402_state"] == "OPERATION_ENABLED"
+    assert read.code == 0, read.err
+    statusword, gain = read.json()
+    assert statusword["value"] & 0x6F == 0x27 and gain["value"] == pytest.approx(1.0)
+    assert slaves.code == 0, slaves.err
+    assert len([r for r in slaves.json()["slaves"] if r["present"]]) == 23
+    assert info.code == 0, info.err
+    assert dump.code == 0, dump.err
+    assert "[DeviceComissioning]" in dump.out and "NodeID=16" in dump.out
+    assert refused.code == 4 and "observer" not in refused.err  # writes need control
 
 
 def test_env_vars_give_the_global_options(port: int) -> None:
@@ -174,3 +212,32 @@ def test_signed_session_with_a_key_file(tmp_path: Path) -> None:
         other.chmod(0o600)
         r = run_cli(signed_port, "--timeout", "0.1", "--key-file", str(other), "ping")
         assert r.code == 3 and "does it use the same key?" in r.err
+
+
+def test_status_shows_the_last_safety_event(sim_server: Any, port: int) -> None:
+    """A comm break of another client's session: `status` (an observer beside it) shows
+    the server's record of it, with the cause, the time and the detail."""
+    from marmctl.protocol.messages import ControlMode, SafetyCause
+
+    with MarmClient("127.0.0.1", port, client_name="tripping") as client:
+        client.connect()
+        client.retrieve_slave_info()
+        client.start_motors({16: ControlMode.POSITION})
+        motor = client.motor(16)
+        assert motor is not None
+        client.feed_motors({16: float(motor.link_position_rad)})  # then silence
+        end = time.monotonic() + 5.0
+        while (client.last_safety_event is None
+               or client.last_safety_event.cause != SafetyCause.COMM_BREAK):
+            assert time.monotonic() < end, "no comm break"
+            time.sleep(0.01)
+        table = run_cli(port, "status")
+        doc = run_cli(port, "--json", "status")
+    assert table.code == 0, table.err
+    row = next(ln for ln in table.out.splitlines() if "last safety event" in ln)
+    assert "COMM_BREAK (RECOVERY) at " in row and " s ago: communication break" in row
+    last = doc.json()["safety"]["last_event"]
+    assert last["cause"] == "COMM_BREAK" and last["action"] == "RECOVERY"
+    assert "communication break: no reference for" in last["detail"]
+    assert 0 <= last["age_s"] < 10 and last["time"][:4].isdigit()
+    assert doc.json()["safety"]["recent_events"][-1] == last

@@ -75,7 +75,7 @@ def test_scripted_shell_keeps_one_session(sim_server: Any, port: int) -> None:
     assert "motors started: 16" in r.out
     # the motors stayed started across lines: SDO writes are refused meanwhile
     assert ("marmctl: sdo write: not allowed in state MOTORS_STARTED (allowed in "
-            "CONNECTED, SLAVES_MAPPED, MOTORS_STOPPED); SDO writes are allowed only while "
+            "CONNECTED, SLAVES_DESCRIBED, MOTORS_STOPPED); SDO writes are allowed only while "
             "no motors run: stop them first (`motors stop`)") in r.err
     status, engaged = _json_docs(r.out)
     assert status[0]["started"] and status[0]["cia402_state"] == "OPERATION_ENABLED"
@@ -157,8 +157,109 @@ def test_shell_fault_reset_is_refused_while_motors_run(sim_server: Any, port: in
     r = run_cli(port, "shell", "--history-file", os.devnull, input=script)
     assert r.code == 0, r.err
     assert ("marmctl: motors reset: not allowed in state MOTORS_STARTED (allowed in "
-            "SLAVES_MAPPED, MOTORS_STOPPED); a fault reset is refused while motors run: "
+            "SLAVES_DESCRIBED, MOTORS_STOPPED); a fault reset is refused while motors run: "
             "stop them first (`motors stop`)") in r.err
     (doc,) = [d for d in _json_docs(r.out) if isinstance(d, dict) and "reset" in d]
     assert doc["reset"] == [16] and doc["motors"][0]["faults"] == []
     wait_idle(sim_server)
+
+
+def test_the_shell_marks_stale_data_and_says_when_the_server_is_gone(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """The server dies under a shell: `motors status` first shows the data as stale with
+    its age, then — NOT_ALIVE — says the server is not answering instead of a table."""
+    import io
+    import time
+
+    from rich.console import Console
+
+    from marmctl.client import MarmClient
+    from marmctl.config import load_robot_config
+    from marmctl.protocol.states import ClientState
+    from marmctl.server.core import MarmServer
+
+    srv = MarmServer(load_robot_config(CONFIG), sim=True, port=0,
+                     switch_interval_s=0.0005).start()
+    out, err = io.StringIO(), io.StringIO()
+    obj = CliContext(port=int(srv.address[1]), config_path=CONFIG,
+                     out=Console(file=out, width=200), err=Console(file=err, width=200))
+    client = MarmClient("127.0.0.1", int(srv.address[1]), client_name="stale")
+    try:
+        client.connect()
+        client.retrieve_slave_info()
+        shell = Shell(cli, obj, client, history_file=None)
+        assert shell.prompt() == "marm[SLAVES_DESCRIBED]> "  # the state's one name
+        assert shell.execute(["--json", "motors", "status", "16"]) == 0
+        (fresh,) = json.loads(capsys.readouterr().out)
+        assert not fresh["stale"] and fresh["age_s"] < 1.0
+        srv.close()
+        time.sleep(0.3)  # > 10 periods without telemetry, < 1.5 s: not yet NOT_ALIVE
+        assert client.state != ClientState.NOT_ALIVE
+        assert shell.execute(["motors", "status", "16"]) == 0
+        assert "stale: data " in out.getvalue()
+        assert "marmctl: warning: this motor data is " in err.getvalue()
+        end = time.monotonic() + 5.0
+        while client.state != ClientState.NOT_ALIVE:
+            assert time.monotonic() < end, "never NOT_ALIVE"
+            time.sleep(0.02)
+        shown = out.getvalue()
+        assert shell.execute(["motors", "status", "16"]) == 3
+        assert out.getvalue() == shown  # no table of old data
+        message = capsys.readouterr().err
+        assert "motors status: the server is not answering (no status for 1.5 s; its " \
+            "last motor data is " in message
+        assert shell.prompt() == "marm[NOT_ALIVE]> "
+        assert shell.execute(["slaves", "--no-sdo"]) == 3  # no old description either
+        assert out.getvalue() == shown
+        assert "slaves: the server is not answering" in capsys.readouterr().err
+    finally:
+        client.stop_client()
+        srv.close()
+
+
+def test_the_safe_stop_decides_from_acknowledged_brake_state(
+        sim_server: Any, port: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 18's flake: telemetry that predates the release shows the brake ENGAGED; the
+    safe stop must engage it all the same (the server acknowledged the release)."""
+    import dataclasses
+
+    from marmctl.cli.session import safe_stop
+    from marmctl.client import MarmClient
+    from marmctl.protocol.messages import (
+        MOTOR_REF_DTYPE,
+        AuxOp,
+        BrakeStatus,
+        ControlMode,
+        RefFlag,
+        make_records,
+    )
+
+    with MarmClient("127.0.0.1", port, client_name="stale-brake") as client:
+        client.connect()
+        client.retrieve_slave_info()
+        client.start_motors({26: ControlMode.POSITION})
+        assert client.brakes_maybe_released == frozenset()
+        client.release_brakes([26])
+        assert client.brakes_maybe_released == {26}
+        fresh = client.motor
+        monkeypatch.setattr(client, "motor", lambda i: None if (m := fresh(i)) is None
+                            else dataclasses.replace(m, brake_status=BrakeStatus.ENGAGED))
+        done = safe_stop(client, CliContext(config_path=CONFIG), stop_motors=False)
+        assert done == ["brakes engaged (26)"]
+        assert client.brakes_maybe_released == frozenset()  # the ENGAGE was acknowledged
+        # a brake released by a reference's aux op counts too (references get no ACK)
+        here = fresh(26)
+        assert here is not None
+        client.feed_motors(make_records(
+            MOTOR_REF_DTYPE, 1, motor_id=[26], control_mode=int(ControlMode.POSITION),
+            position_ref_rad=[here.link_position_rad], gains=[(200, 0, 10, 0, 0)],
+            aux_op=int(AuxOp.BRAKE_RELEASE)), RefFlag.LAST_REF)
+        assert client.brakes_maybe_released == {26}
+        assert safe_stop(client, CliContext(config_path=CONFIG), stop_motors=False) == [
+            "brakes engaged (26)"]
+        assert client.brakes_maybe_released == frozenset()
+        assert safe_stop(client, CliContext(config_path=CONFIG), stop_motors=True) == [
+            "motors stopped"]  # nothing to engage: acknowledged engaged
+    wait_idle(sim_server)
+    node = sim_server.bench.physics.joint_state(26)
+    assert BrakeStatus(int(node.brake_status)) == BrakeStatus.ENGAGED

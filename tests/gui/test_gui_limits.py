@@ -39,7 +39,7 @@ def test_bad_gains_and_targets_past_the_limits_are_refused(model: GuiModel) -> N
     client = model.client
     with pytest.raises(MotionRefused, match=r"position gain Kp = -50 is below 0"):
         model.start([JOINT], ControlMode.POSITION, (-50, 0, 10, 0, 0))
-    assert client.state == ClientState.SLAVES_MAPPED  # nothing was sent
+    assert client.state == ClientState.SLAVES_DESCRIBED  # nothing was sent
     model.start([JOINT], ControlMode.POSITION, (200, 0, 10, 0, 0))
     try:
         assert model.limits[JOINT].high_rad == 3.0  # the URDF's, for the slider too
