@@ -6,6 +6,8 @@ exit codes in one place::
 
     MarmError                  base of everything marmctl raises on purpose
     ├── ConfigError            a configuration file is missing, malformed or inconsistent
+    ├── EdsError               an EDS or DCF file cannot be read (file, section, key named)
+    │   └── DcfError           a DCF cannot be read, or does not fit the node
     ├── MasterError            the CANopen master (marmctl.master)
     │   ├── SdoError           an SDO transfer failed
     │   │   ├── SdoValidationError   refused before sending (EDS access, type, limits, name)
@@ -41,7 +43,9 @@ __all__ = [
     "CommandRejected",
     "CommandTimeout",
     "ConfigError",
+    "DcfError",
     "DiscoveryError",
+    "EdsError",
     "IllegalTransition",
     "MarmError",
     "MasterError",
@@ -151,6 +155,20 @@ class SafetyStop(CommandError):
         super().__init__(f"{what}safety stop: {reason}", command=command, seq=seq)
         self.cause = cause
         self.reason = reason
+
+
+# --- object dictionary (marmctl.od) ------------------------------------------------
+
+
+class EdsError(MarmError, ValueError):
+    """An EDS or DCF file cannot be read or used (not INI, an object section the
+    CiA 306 rules cannot make sense of); the message names the file, section and key.
+    Also a ValueError: callers of the older readers caught that."""
+
+
+class DcfError(EdsError):
+    """A DCF cannot be read, a ParameterValue does not parse, or the file is for another
+    device (the message names the file, the section and the key)."""
 
 
 # --- CANopen master (marmctl.master) ----------------------------------------------

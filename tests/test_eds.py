@@ -10,14 +10,14 @@ from typing import Any
 import canopen
 import pytest
 
-from marmctl.master.eds_check import (
-    DATA_TYPE_BITS,
+from marmctl.od.check import (
     Identity,
     parse_eds,
     read_identity,
     stored_parameters,
     validate_eds,
 )
+from marmctl.od.tables import DataType
 
 ROOT = Path(__file__).resolve().parent.parent
 EDS_DIR = ROOT / "eds"
@@ -193,7 +193,7 @@ def test_default_pdo_mapping_matches_the_doc(path: Path) -> None:
                 f"{e >> 16:04X}") and eds.get(f"{e >> 16:04X}", "ObjectType") == "0x7" \
                 else f"{e >> 16:04X}sub{(e >> 8) & 0xFF:X}"
             assert eds.get(section, "PDOMapping") == "1"
-            assert DATA_TYPE_BITS[int(eds.get(section, "DataType"), 0)] == e & 0xFF
+            assert DataType(int(eds.get(section, "DataType"), 0)).bits == e & 0xFF
 
 
 def _entry(eds: configparser.RawConfigParser, index: int, sub: int) -> str | None:
@@ -312,7 +312,7 @@ def _broken(tmp_path: Path, old: str, new: str, name: str = "marm_drive.eds") ->
         ("DefaultValue=-1\nLowLimit=-1", "DefaultValue=-129\nLowLimit=-1",
          "does not fit data type"),
         ("AccessType=const", "AccessType=readonly", "unknown AccessType"),
-        ("[6502]", "[6502]\n[6502]", "cannot parse"),
+        ("[6502]", "[6502]\n[6502]", "section [6502] again"),
     ],
 )
 def test_validator_detects(tmp_path: Path, old: str, new: str, expect: str) -> None:

@@ -3,26 +3,23 @@
 ::
 
     MarmError
+    ├── EdsError
+    │   └── DcfError            a DCF cannot be read, or does not fit the node
+    │                           (marmctl.errors, raised by marmctl.od.dcf)
     └── CalibrationError        a calibration session cannot go on (bad input, state)
-        ├── DcfError            a DCF cannot be read, or does not fit the node
         ├── JournalError        a journal cannot be written, or is not a journal
         └── VerifyError         a value read back after a write is not the value written
 """
 
 from __future__ import annotations
 
-from marmctl.errors import MarmError
+from marmctl.errors import DcfError, MarmError
 
 __all__ = ["CalibrationError", "DcfError", "JournalError", "VerifyError"]
 
 
 class CalibrationError(MarmError):
     """A calibration session (dump, diff, load, rollback) cannot go on."""
-
-
-class DcfError(CalibrationError):
-    """A DCF cannot be read, a ParameterValue does not parse, or the file is for another
-    device (the message names the file, the section and the key)."""
 
 
 class JournalError(CalibrationError):

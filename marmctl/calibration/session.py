@@ -50,13 +50,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from marmctl.calibration.dcf import (
-    Dcf,
-    Key,
-    check_identity,
-    read_dcf,
-    values_equal,
-)
 from marmctl.calibration.errors import CalibrationError, JournalError, VerifyError
 from marmctl.calibration.journal import JournalWriter, journal_name, read_journal, utc_now
 from marmctl.client import MarmClient
@@ -67,7 +60,16 @@ from marmctl.errors import (
     SdoAbortError,
     SdoValidationError,
 )
-from marmctl.master.od import EdsDictionary, ObjectEntry, load_eds, to_python
+from marmctl.od.dcf import (
+    Dcf,
+    Key,
+    check_identity,
+    read_dcf,
+    values_equal,
+)
+from marmctl.od.dictionary import EdsDictionary, ObjectEntry, load_eds
+from marmctl.od.tables import SDO_PROTOCOL_TIMED_OUT
+from marmctl.od.values import to_python
 from marmctl.protocol.messages import SdoKey, SdoResult, SdoValue
 from marmctl.protocol.states import CLIENT_TABLE, ClientEvent, allowed_states, is_allowed
 
@@ -103,7 +105,7 @@ _STORE_ATTEMPTS = 5
 #: first pause between attempts of an SDO call that timed out (abort 0x05040000); it
 #: triples at each attempt
 _RETRY_PAUSE_S = 0.1
-_SDO_TIMEOUT = 0x05040000
+_SDO_TIMEOUT = SDO_PROTOCOL_TIMED_OUT
 #: reply time allowed per object of a request, on top of the client's reply timeout
 _PER_OBJECT_S = 0.6
 _T = TypeVar("_T")

@@ -267,7 +267,7 @@ def _object_items(ctx: click.Context, incomplete: str) -> list[CompletionItem]:
     if not isinstance(node, int) or config is None:
         return []
     try:
-        from marmctl.master.od import load_eds
+        from marmctl.od.dictionary import load_eds
 
         eds = load_eds(config.node(node).eds_path)
     except Exception:

@@ -31,7 +31,7 @@ from marmctl.cli.session import (
 from marmctl.errors import SdoAbortError, SdoValidationError
 
 if TYPE_CHECKING:
-    from marmctl.master.od import EdsDictionary, ObjectEntry
+    from marmctl.od.dictionary import EdsDictionary, ObjectEntry
 
 _CHUNK = 64  #: objects per SDO_READ request (the protocol's limit)
 

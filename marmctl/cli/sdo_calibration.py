@@ -42,7 +42,7 @@ from marmctl.cli.session import (
     print_table,
     robot_config,
 )
-from marmctl.master.od import EdsDictionary
+from marmctl.od.dictionary import EdsDictionary
 
 __all__ = ["CALIBRATION_COMMANDS"]
 

@@ -38,6 +38,7 @@ import click
 
 from marmctl.cli.context import CliContext
 from marmctl.errors import CommandRejected, CommandTimeout, IllegalTransition, MarmError
+from marmctl.od.tables import SDO_PROTOCOL_TIMED_OUT
 
 if TYPE_CHECKING:
     from rich.console import RenderableType
@@ -45,7 +46,7 @@ if TYPE_CHECKING:
 
     from marmctl.client import MarmClient
     from marmctl.config import RobotConfig
-    from marmctl.master.od import EdsDictionary
+    from marmctl.od.dictionary import EdsDictionary
     from marmctl.protocol.codec import Authenticator
     from marmctl.protocol.messages import MotorStatusRecord, SdoKey, SdoResult
 
@@ -244,7 +245,7 @@ def dictionary_for(obj: CliContext, node_id: int) -> EdsDictionary:
 
 
 def _load(path: Path) -> EdsDictionary:
-    from marmctl.master.od import load_eds
+    from marmctl.od.dictionary import load_eds
 
     try:
         return load_eds(path)
@@ -507,7 +508,7 @@ def wait_for_motors(client: MarmClient, ids: Iterable[int], timeout_s: float = 2
 
 
 #: CiA 301 "SDO protocol timed out": the one abort worth a retry of an (idempotent) read
-SDO_TIMEOUT_ABORT = 0x05040000
+SDO_TIMEOUT_ABORT = SDO_PROTOCOL_TIMED_OUT
 
 
 def sdo_read(client: MarmClient, keys: Sequence[SdoKey], *, retries: int = 1

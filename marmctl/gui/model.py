@@ -147,7 +147,9 @@ def parse_sdo_value(info: SdoObjectInfo, text: str, eds_name: str = "the EDS") -
 
     :raises SdoValidationError: read-only, unknown type, does not convert or out of range.
     """
-    from marmctl.master.od import DataType, ObjectEntry, to_python
+    from marmctl.od.dictionary import ObjectEntry
+    from marmctl.od.tables import DataType
+    from marmctl.od.values import to_python
 
     try:
         data_type = DataType[info.data_type]

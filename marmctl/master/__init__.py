@@ -48,10 +48,10 @@ from marmctl.master.heartbeat import (
 from marmctl.master.master import Master
 from marmctl.master.network import MasterNetwork, open_bus
 from marmctl.master.nmt import NmtCommand, NmtController
-from marmctl.master.od import DataType, EdsDictionary, ObjectAddress, ObjectEntry, load_eds
 from marmctl.master.pdo import PdoCodec, PdoDirection, compile_default_pdo, fd_length
 from marmctl.master.sdo import ObjectInfo, SdoService
-from marmctl.master.sdo_abort_codes import abort_text, emcy_text
+from marmctl.od.dictionary import EdsDictionary, ObjectAddress, ObjectEntry, load_eds
+from marmctl.od.tables import DataType, abort_text, emcy_text
 
 __all__ = [
     "BootUp",

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from enum import Enum, IntEnum
 
+from marmctl.od.tables import CIA402_STATUSWORD_MASKS
+
 __all__ = ["Controlword", "DriveState", "controlword_towards", "drive_state"]
 
 
@@ -42,16 +44,9 @@ class Controlword(IntEnum):
     FAULT_RESET = 0x0080
 
 
-_MASKS = (
-    (0x4F, 0x00, DriveState.NOT_READY_TO_SWITCH_ON),
-    (0x4F, 0x40, DriveState.SWITCH_ON_DISABLED),
-    (0x6F, 0x21, DriveState.READY_TO_SWITCH_ON),
-    (0x6F, 0x23, DriveState.SWITCHED_ON),
-    (0x6F, 0x27, DriveState.OPERATION_ENABLED),
-    (0x6F, 0x07, DriveState.QUICK_STOP_ACTIVE),
-    (0x4F, 0x0F, DriveState.FAULT_REACTION_ACTIVE),
-    (0x4F, 0x08, DriveState.FAULT),
-)
+#: the CiA 402 masks of :mod:`marmctl.od.tables`, naming this module's states
+_MASKS = tuple((mask, value, DriveState[state.name])
+               for mask, value, state in CIA402_STATUSWORD_MASKS)
 
 
 def drive_state(statusword: int) -> DriveState | None:

@@ -55,8 +55,9 @@ import can
 
 from marmctl.errors import MasterError, PdoError
 from marmctl.master.network import MasterNetwork
-from marmctl.master.od import ObjectAddress, to_python
 from marmctl.master.pdo import PdoCodec
+from marmctl.od.dictionary import ObjectAddress
+from marmctl.od.values import to_python
 
 __all__ = [
     "CycleHook",

@@ -34,11 +34,10 @@ from typing import Any
 
 from marmctl.config import NodeConfig
 from marmctl.errors import DiscoveryError
-from marmctl.master.eds_check import Identity
 from marmctl.master.heartbeat import HeartbeatConsumer, NmtState
 from marmctl.master.network import MasterNetwork
-from marmctl.master.od import EdsDictionary
-from marmctl.master.sdo_abort_codes import abort_text
+from marmctl.od.dictionary import EdsDictionary, Identity
+from marmctl.od.tables import abort_text
 
 __all__ = [
     "Discovery",

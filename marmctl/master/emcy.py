@@ -15,7 +15,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from marmctl.master.sdo_abort_codes import emcy_text
+from marmctl.od.tables import emcy_text
 
 __all__ = ["EmcyConsumer", "EmcyEvent", "decode_emcy", "error_register_text"]
 

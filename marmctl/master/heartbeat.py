@@ -22,7 +22,9 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from enum import Enum, IntEnum
+from enum import Enum
+
+from marmctl.od.tables import NmtState
 
 __all__ = [
     "BootUp",
@@ -34,26 +36,6 @@ __all__ = [
     "NodeRecovered",
     "NodeStateChanged",
 ]
-
-
-class NmtState(IntEnum):
-    """CiA 301 NMT states as the heartbeat byte carries them."""
-
-    INITIALISING = 0x00  # boot-up
-    STOPPED = 0x04
-    OPERATIONAL = 0x05
-    PRE_OPERATIONAL = 0x7F
-
-    @classmethod
-    def from_byte(cls, value: int) -> NmtState | None:
-        """The state of a heartbeat byte (toggle bit 7 ignored for 0x04/0x05), or None."""
-        try:
-            return cls(value)
-        except ValueError:
-            try:
-                return cls(value & 0x7F)
-            except ValueError:
-                return None
 
 
 class Liveness(Enum):

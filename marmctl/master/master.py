@@ -34,9 +34,10 @@ from marmctl.master.emcy import EmcyConsumer, EmcyEvent
 from marmctl.master.heartbeat import HeartbeatConsumer, HeartbeatEvent, NmtState
 from marmctl.master.network import MasterNetwork, open_bus
 from marmctl.master.nmt import NmtCommand, NmtController
-from marmctl.master.od import EdsDictionary, ObjectAddress, load_eds
 from marmctl.master.pdo import PdoCodec, PdoDirection, compile_default_pdo, configure_pdo
 from marmctl.master.sdo import ObjectInfo, SdoService
+from marmctl.od.check import log_eds_findings
+from marmctl.od.dictionary import EdsDictionary, ObjectAddress, load_eds
 
 __all__ = ["Master"]
 
@@ -76,6 +77,8 @@ class Master:
             except (OSError, ValueError) as exc:
                 raise ConfigError(f"node {node.node_id} ({node.name}): cannot read "
                                   f"{node.eds_path}: {exc}") from exc
+        for path in sorted({node.eds_path for node in config.nodes}):
+            log_eds_findings(path)
         self.network = MasterNetwork(self.bus, fd=config.bus.fd)
         self.sdo = SdoService(self.network, self.dictionaries, sdo_timeout_s, sdo_attempts)
         self.heartbeat = HeartbeatConsumer(lost_after=lost_after_periods)

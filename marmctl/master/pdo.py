@@ -26,7 +26,8 @@ from enum import Enum
 from typing import Any
 
 from marmctl.errors import PdoError, SdoValidationError
-from marmctl.master.od import DataType, EdsDictionary, ObjectAddress, ObjectEntry, PdoMapEntry
+from marmctl.od.dictionary import EdsDictionary, ObjectAddress, ObjectEntry, PdoMapEntry
+from marmctl.od.tables import DataType
 
 __all__ = [
     "FD_LENGTHS",
@@ -167,7 +168,7 @@ def _matches(entry: ObjectEntry, obj: ObjectAddress) -> bool:
         return (entry.index, entry.sub) == obj
     if isinstance(obj, int):
         return (entry.index, entry.sub) == (obj, 0)
-    from marmctl.master.od import parse_address
+    from marmctl.od.dictionary import parse_address
 
     address = parse_address(obj)
     return address is not None and (entry.index, entry.sub) == address

@@ -3,7 +3,7 @@
 Theory of operation
 -------------------
 :class:`SdoService` resolves an object against the node's EDS
-(:class:`~marmctl.master.od.EdsDictionary`), converts and checks the value (access,
+(:class:`~marmctl.od.dictionary.EdsDictionary`), converts and checks the value (access,
 data type range, EDS ``LowLimit``/``HighLimit``) and only then transfers it with
 canopen's SDO client (expedited or segmented). Nothing reaches the bus for a refused
 request: :class:`~marmctl.errors.SdoValidationError`, quoting the EDS.
@@ -41,8 +41,9 @@ from marmctl.errors import (
     UnknownNodeError,
 )
 from marmctl.master.network import MasterNetwork
-from marmctl.master.od import EdsDictionary, ObjectAddress, ObjectEntry, decode
-from marmctl.master.sdo_abort_codes import abort_text
+from marmctl.od.dictionary import EdsDictionary, ObjectAddress, ObjectEntry
+from marmctl.od.tables import abort_text
+from marmctl.od.values import decode
 
 __all__ = ["ObjectInfo", "SdoService"]
 

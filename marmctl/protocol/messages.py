@@ -26,6 +26,7 @@ from typing import Annotated, Any, ClassVar, TypeVar
 import numpy as np
 import numpy.typing as npt
 
+from marmctl.od.tables import Cia402State, NmtState
 from marmctl.protocol.states import ServerState
 
 __all__ = [
@@ -222,50 +223,6 @@ class BrakeStatus(IntEnum):
     RELEASED = 0b01
     ENGAGED = 0b10
     ERROR = 0b11
-
-
-class NmtState(IntEnum):
-    """CiA 301 NMT state of a node, as its latest heartbeat showed it (the heartbeat byte)."""
-
-    INITIALISING = 0x00  #: boot-up
-    STOPPED = 0x04
-    OPERATIONAL = 0x05
-    PRE_OPERATIONAL = 0x7F
-    UNKNOWN = 0xFF  #: no heartbeat heard yet
-
-
-class Cia402State(IntEnum):
-    """CiA 402 power state machine state, decoded from the statusword."""
-
-    NOT_READY_TO_SWITCH_ON = 0
-    SWITCH_ON_DISABLED = 1
-    READY_TO_SWITCH_ON = 2
-    SWITCHED_ON = 3
-    OPERATION_ENABLED = 4
-    QUICK_STOP_ACTIVE = 5
-    FAULT_REACTION_ACTIVE = 6
-    FAULT = 7
-    UNKNOWN = 255
-
-    @classmethod
-    def from_statusword(cls, statusword: int) -> Cia402State:
-        """The state a statusword shows (CiA 402 masks)."""
-        for mask, value, state in _CIA402_MASKS:
-            if statusword & mask == value:
-                return state
-        return cls.UNKNOWN
-
-
-_CIA402_MASKS = (
-    (0x4F, 0x00, Cia402State.NOT_READY_TO_SWITCH_ON),
-    (0x4F, 0x40, Cia402State.SWITCH_ON_DISABLED),
-    (0x6F, 0x21, Cia402State.READY_TO_SWITCH_ON),
-    (0x6F, 0x23, Cia402State.SWITCHED_ON),
-    (0x6F, 0x27, Cia402State.OPERATION_ENABLED),
-    (0x6F, 0x07, Cia402State.QUICK_STOP_ACTIVE),
-    (0x4F, 0x0F, Cia402State.FAULT_REACTION_ACTIVE),
-    (0x4F, 0x08, Cia402State.FAULT),
-)
 
 
 class FaultBits(IntFlag):

@@ -87,7 +87,8 @@ from marmctl.master.cia402 import DriveState, controlword_towards, drive_state
 from marmctl.master.cyclic import CyclicExchange, ProcessImage
 from marmctl.master.discovery import DiscoveryReport, parallel_upload
 from marmctl.master.master import Master
-from marmctl.master.od import decode
+from marmctl.od.tables import SDO_PROTOCOL_TIMED_OUT, abort_text
+from marmctl.od.values import decode
 from marmctl.protocol.messages import (
     AuxOp,
     BrakeStatus,
@@ -131,8 +132,8 @@ CW_DISABLE_OPERATION = 0x0007
 #: next SYNC, the TPDO of the SYNC after that shows the effect)
 CONFIRM_CYCLES = 3
 #: CiA 301 abort code for an SDO request the device did not answer in time
-SDO_TIMEOUT_ABORT = 0x05040000
-_SDO_TIMEOUT_TEXT = "SDO protocol timed out"
+SDO_TIMEOUT_ABORT = SDO_PROTOCOL_TIMED_OUT
+_SDO_TIMEOUT_TEXT = abort_text(SDO_PROTOCOL_TIMED_OUT)
 
 LOG = logging.getLogger("marmctl.server")
 

@@ -27,6 +27,7 @@ import numpy.typing as npt
 from marmctl.config import DeviceClass, RobotConfig
 from marmctl.master.cyclic import ProcessImage
 from marmctl.master.pdo import PdoCodec
+from marmctl.od.tables import CIA402_STATUSWORD_MASKS
 from marmctl.protocol.messages import (
     FT6_DTYPE,
     IMU_DTYPE,
@@ -47,17 +48,7 @@ def _state_table() -> npt.NDArray[np.uint8]:
     table = np.full(65536, int(Cia402State.UNKNOWN), dtype=np.uint8)
     # later masks win: apply in reverse priority so that the first matching mask of
     # Cia402State.from_statusword is what remains
-    masks = (
-        (0x4F, 0x00, Cia402State.NOT_READY_TO_SWITCH_ON),
-        (0x4F, 0x40, Cia402State.SWITCH_ON_DISABLED),
-        (0x6F, 0x21, Cia402State.READY_TO_SWITCH_ON),
-        (0x6F, 0x23, Cia402State.SWITCHED_ON),
-        (0x6F, 0x27, Cia402State.OPERATION_ENABLED),
-        (0x6F, 0x07, Cia402State.QUICK_STOP_ACTIVE),
-        (0x4F, 0x0F, Cia402State.FAULT_REACTION_ACTIVE),
-        (0x4F, 0x08, Cia402State.FAULT),
-    )
-    for mask, value, state in reversed(masks):
+    for mask, value, state in reversed(CIA402_STATUSWORD_MASKS):
         table[(words & mask) == value] = int(state)
     return table
 

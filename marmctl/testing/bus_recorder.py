@@ -32,8 +32,8 @@ import can
 from marmctl.config import RobotConfig
 from marmctl.errors import MarmError
 from marmctl.master import try_realtime_scheduling
-from marmctl.master.od import load_eds
 from marmctl.master.pdo import PdoCodec, PdoDirection, compile_default_pdo
+from marmctl.od.dictionary import load_eds
 
 #: the drive objects recorded, by their EDS names (RPDO, then TPDO), in field order
 RPDO_OBJECTS = ("Controlword", "control_mode", "brake_command",

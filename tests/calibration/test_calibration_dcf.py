@@ -11,7 +11,10 @@ from typing import Any
 import canopen
 import pytest
 
-from marmctl.calibration.dcf import (
+from marmctl.calibration.dcf import write_dcf
+from marmctl.errors import DcfError
+from marmctl.od.check import validate_eds
+from marmctl.od.dcf import (
     COMMISSIONING,
     check_identity,
     format_value,
@@ -19,11 +22,8 @@ from marmctl.calibration.dcf import (
     read_dcf,
     sha256_file,
     values_equal,
-    write_dcf,
 )
-from marmctl.calibration.errors import DcfError
-from marmctl.master.eds_check import validate_eds
-from marmctl.master.od import EdsDictionary, load_eds
+from marmctl.od.dictionary import EdsDictionary, load_eds
 
 ROOT = Path(__file__).resolve().parents[2]
 DRIVE = load_eds(ROOT / "eds" / "marm_drive.eds")
@@ -224,7 +224,7 @@ def test_bad_node_id_and_not_ini(tmp_path: Path, dcf_path: Path) -> None:
     with pytest.raises(DcfError, match="NodeID='eleven'"):
         read_dcf(bad, DRIVE)
     bad.write_text("this is not an ini file\n")
-    with pytest.raises(DcfError, match="not a valid DCF"):
+    with pytest.raises(DcfError, match="not an EDS/DCF file"):
         read_dcf(bad, DRIVE)
 
 

@@ -42,7 +42,7 @@ from marmctl.calibration import (
 )
 from marmctl.client import MarmClient
 from marmctl.errors import CommandRejected, SdoAbortError
-from marmctl.master.od import EdsDictionary
+from marmctl.od.dictionary import EdsDictionary
 
 pytestmark = pytest.mark.timeout(180)
 

@@ -16,7 +16,7 @@ from marmctl.master.heartbeat import (
     NodeRecovered,
     NodeStateChanged,
 )
-from marmctl.master.sdo_abort_codes import abort_text, emcy_text
+from marmctl.od.tables import abort_text, emcy_text
 
 
 def test_heartbeat_lost_within_three_periods():

@@ -9,7 +9,9 @@ from pathlib import Path
 import pytest
 
 from marmctl.errors import SdoValidationError
-from marmctl.master.od import DataType, decode, encode, load_eds, parse_address, to_python
+from marmctl.od.dictionary import load_eds, parse_address
+from marmctl.od.tables import DataType
+from marmctl.od.values import decode, encode, to_python
 
 EDS = Path(__file__).resolve().parents[2] / "eds"
 
