@@ -11,6 +11,7 @@ import click
 
 from marmctl.cli.chaos import chaos
 from marmctl.cli.context import DEFAULT_PORT, CliContext
+from marmctl.cli.eds import eds
 from marmctl.cli.gui import gui
 from marmctl.cli.link import ping, status
 from marmctl.cli.monitor import monitor
@@ -92,6 +93,7 @@ cli.add_command(ping)
 cli.add_command(status)
 cli.add_command(slaves)
 cli.add_command(sdo)
+cli.add_command(eds)
 cli.add_command(motors)
 cli.add_command(brakes)
 cli.add_command(leds)

@@ -565,9 +565,9 @@ def check_eds(path: str | Path, profile: Profile | None = None,
     try:
         ini = read_ini(source)
     except (OSError, EdsError) as exc:
-        text = str(exc).removeprefix(f"{source.name}")
+        text = re.sub(r"^:(\d+):", r"line \1:", str(exc).removeprefix(source.name))
         return [Finding(Severity.ERROR, source.name, None,
-                        f"cannot parse: {text.lstrip(':').strip()}")]
+                        f"cannot parse: {text.lstrip(': ')}")]
     return _Checker(ini, chosen).run(expected)
 
 

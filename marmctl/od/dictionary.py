@@ -38,6 +38,7 @@ import io
 import logging
 import re
 import threading
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -149,14 +150,16 @@ class ObjectEntry:
     def default_for(self, node_id: int) -> Any:
         """The EDS default converted to its Python value for one node (``$NODEID``
         resolved); ``None`` when the EDS has none or it does not parse."""
-        return self._value(self.default_text, node_id)
+        return self.parse_text(self.default_text, node_id)
 
     def value_for(self, node_id: int | None) -> Any:
         """The DCF ``ParameterValue`` for one node; ``None`` without one (or when it does
         not parse, or needs a node id and none is given)."""
-        return self._value(self.value_text, node_id)
+        return self.parse_text(self.value_text, node_id)
 
-    def _value(self, text: str | None, node_id: int | None) -> Any:
+    def parse_text(self, text: str | None, node_id: int | None) -> Any:
+        """An EDS value text of this entry as its Python value; ``None`` when there is
+        none, it does not parse, or it needs a node id and none is given."""
         if text is None:
             return None
         if not text.strip() and self.data_type.bits is not None:
@@ -233,7 +236,9 @@ class EdsDictionary:
         level = od_logger.level
         od_logger.setLevel(logging.ERROR)
         try:
-            return cod.import_od(text, node_id=None)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)  # canopen's logger.warn
+                return cod.import_od(text, node_id=None)
         except Exception as exc:  # canopen raises many kinds of errors on a bad file
             raise EdsError(f"{self.file_name}: cannot be read as CiA 306: "
                            f"{type(exc).__name__}: {exc}") from None
