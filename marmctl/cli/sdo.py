@@ -29,6 +29,7 @@ from marmctl.cli.session import (
     sdo_read,
 )
 from marmctl.errors import SdoAbortError, SdoValidationError
+from marmctl.od.dictionary import parse_address
 
 if TYPE_CHECKING:
     from marmctl.od.dictionary import EdsDictionary, ObjectEntry
@@ -65,12 +66,24 @@ def sdo() -> None:
     """Read, write and list the objects of a node's dictionary (names as in the EDS)."""
 
 
-def _resolve(eds: EdsDictionary, node: int, name: str) -> ObjectEntry:
+def _resolve(eds: EdsDictionary, node: int, name: str, data_type: str | None = None
+             ) -> ObjectEntry:
     try:
-        return eds.resolve(name)
+        return eds.resolve_typed(name, data_type)
     except SdoValidationError as exc:
+        hint = (" or give --type for an object the EDS lacks" if data_type is None
+                and parse_address(name) is not None else "")
         raise SdoValidationError(f"node {node}: {exc} (list them: marmctl sdo info "
-                                 f"{node})") from None
+                                 f"{node}{hint})") from None
+
+
+def _type_option(f: Any) -> Any:
+    from marmctl.od.tables import RAW_TYPES
+
+    return click.option(
+        "--type", "data_type", type=click.Choice(list(RAW_TYPES)),
+        help="Raw access by 0xINDEX:SUB with this type: reaches objects the EDS lacks "
+             "(the device answers; writes are not checked against the EDS).")(f)
 
 
 def _renamed_abort(exc: SdoAbortError, node: int, entry: ObjectEntry | None) -> SdoAbortError:
@@ -91,19 +104,21 @@ def _entry_doc(node: int, entry: ObjectEntry, value: Any) -> dict[str, Any]:
 @click.argument("node", type=NODE)
 @click.argument("objects", nargs=-1, required=True, metavar="OBJ...",
                 shell_complete=complete_object_names)
+@_type_option
 @click.pass_obj
-def read(obj: CliContext, node: int, objects: tuple[str, ...]) -> None:
-    """Read objects of NODE (EDS names or 0xINDEX[:SUB]); values typed per the EDS."""
+def read(obj: CliContext, node: int, objects: tuple[str, ...], data_type: str | None) -> None:
+    """Read objects of NODE (EDS names or 0xINDEX[:SUB]); values typed per the EDS, or
+    per --type (then also objects the EDS lacks: `sdo read 11 0x5FFE:0 --type u32`)."""
     from marmctl.protocol.messages import SdoKey
 
     eds = dictionary_for(obj, node)
-    entries = [_resolve(eds, node, o) for o in objects]
+    entries = [_resolve(eds, node, o, data_type) for o in objects]
     for e in entries:
         try:
             eds.check_read(e)
         except SdoValidationError as exc:
             raise SdoValidationError(f"node {node}: {exc}") from None
-    keys = [SdoKey(node, e.address) for e in entries]
+    keys = [SdoKey(node, e.address, data_type or "") for e in entries]
     values: list[Any] = []
     with open_client(obj, describe=False) as client:
         for start in range(0, len(keys), _CHUNK):
@@ -134,14 +149,16 @@ def read(obj: CliContext, node: int, objects: tuple[str, ...]) -> None:
 @click.argument("node", type=NODE)
 @click.argument("pairs", nargs=-1, required=True, metavar="OBJ VALUE [OBJ VALUE]...",
                 shell_complete=complete_sdo_pairs)
+@_type_option
 @click.pass_obj
-def write(obj: CliContext, node: int, pairs: tuple[str, ...]) -> None:
+def write(obj: CliContext, node: int, pairs: tuple[str, ...], data_type: str | None) -> None:
     """Write objects of NODE, in order: OBJ VALUE [OBJ VALUE ...].
 
     Every value is checked first (access, data type, EDS limits): a refusal writes
     nothing. The device may still abort one write (its code and CiA text are printed;
     the writes before it were done). Allowed while no motors run. Negative values need
-    no quoting: `sdo write 12 user_data.int8_value -5`.
+    no quoting: `sdo write 12 user_data.int8_value -5`. With --type, an object the EDS
+    lacks is written with that type and no EDS checks (said on stderr).
     """
     from marmctl.protocol.messages import SdoAssignment
 
@@ -150,16 +167,20 @@ def write(obj: CliContext, node: int, pairs: tuple[str, ...]) -> None:
     eds = dictionary_for(obj, node)
     staged: list[tuple[ObjectEntry, Any]] = []
     for name, text in zip(pairs[::2], pairs[1::2], strict=True):
-        entry = _resolve(eds, node, name)
+        entry = _resolve(eds, node, name, data_type)
         try:
-            value, _ = eds.check_write(entry, text)
+            value, _ = eds.check_write(entry, text, node)
         except SdoValidationError as exc:
             raise SdoValidationError(f"node {node}: {exc}; nothing was written") from None
         staged.append((entry, value))
+    for e, _ in staged:
+        if not e.in_eds:
+            click.echo(f"marmctl: node {node}: {e.address} is not in {eds.file_name}: "
+                       f"written as {e.data_type.name} without EDS checks", err=True)
     with open_client(obj, describe=False) as client:
         try:
             results = client.sdo_write_many(
-                [SdoAssignment(node, e.address, v) for e, v in staged])
+                [SdoAssignment(node, e.address, v, data_type or "") for e, v in staged])
         except SdoAbortError as exc:
             failed = next((e for e, _ in staged
                            if e.address.lower() == str(exc.context).lower()), None)

@@ -191,6 +191,20 @@ def _version() -> str:
         return ""
 
 
+def _sdo_type(data_type: str | None) -> str:
+    """The wire's type name of a raw SDO access ("" = the EDS type).
+
+    :raises MessageError: not a key of :data:`marmctl.od.tables.RAW_TYPES`.
+    """
+    from marmctl.od.tables import RAW_TYPES
+
+    if not data_type:
+        return ""
+    if data_type not in RAW_TYPES:
+        raise MessageError(f"unknown SDO type {data_type!r} (one of: {', '.join(RAW_TYPES)})")
+    return data_type
+
+
 def _obj_name(obj: SdoObject) -> str:
     """An SDO object as the wire names it (a name or ``0xINDEX[:SUB]``)."""
     if isinstance(obj, bool):
@@ -799,21 +813,25 @@ class MarmClient:
 
     @overload
     def read_sdo(self, node: int, obj: SdoObject, /, *,
-                 timeout_s: float | None = ...) -> SdoValue: ...
+                 timeout_s: float | None = ..., data_type: str | None = ...) -> SdoValue: ...
 
     @overload
     def read_sdo(self, node: int, obj: SdoObject, obj2: SdoObject, /, *objects: SdoObject,
-                 timeout_s: float | None = ...) -> tuple[SdoValue, ...]: ...
+                 timeout_s: float | None = ..., data_type: str | None = ...
+                 ) -> tuple[SdoValue, ...]: ...
 
-    def read_sdo(self, node: int, *objects: SdoObject,
-                 timeout_s: float | None = None) -> SdoValue | tuple[SdoValue, ...]:
+    def read_sdo(self, node: int, *objects: SdoObject, timeout_s: float | None = None,
+                 data_type: str | None = None) -> SdoValue | tuple[SdoValue, ...]:
         """SDO_READ of one node: one object -> its value; several -> a tuple of values.
 
         Objects are EDS names (``"gains.gain_1"``), ``"0x2011:2"``, an index (``0x6041``)
         or ``(index, sub)``. Allowed in every connected state. For several nodes or the
-        resolved index/sub, use :meth:`sdo_read_many`.
+        resolved index/sub, use :meth:`sdo_read_many`. ``data_type`` (``u8``, ``u16``,
+        ``u32``, ``i8``, ``i16``, ``i32``, ``f32``, ``str``, ``hex``, ...: the keys of
+        :data:`marmctl.od.tables.RAW_TYPES`) also reaches objects the EDS lacks; the
+        device answers.
 
-        :raises MessageError: no object, or a malformed one.
+        :raises MessageError: no object, a malformed one, or an unknown ``data_type``.
         :raises SdoAbortError: the device aborted (``.code``, ``.text``, ``.node_id``).
         :raises CommandRejected: UNKNOWN_MOTOR (no such node), ...
         :raises CommandTimeout: no reply after every attempt.
@@ -821,7 +839,8 @@ class MarmClient:
         """
         if not objects:
             raise MessageError("read_sdo: name at least one object")
-        results = self.sdo_read_many([SdoKey(node, _obj_name(o)) for o in objects],
+        type_name = _sdo_type(data_type)
+        results = self.sdo_read_many([SdoKey(node, _obj_name(o), type_name) for o in objects],
                                      timeout_s=timeout_s)
         values = tuple(r.value for r in results)
         if any(v is None for v in values):  # an abort is a NACK; this is a server bug
@@ -845,12 +864,16 @@ class MarmClient:
         return data.results
 
     def write_sdo(self, node: int, values: Mapping[SdoObject, SdoValue], *,
-                  timeout_s: float | None = None) -> tuple[SdoResult, ...]:
+                  timeout_s: float | None = None, data_type: str | None = None
+                  ) -> tuple[SdoResult, ...]:
         """SDO_WRITE ``{object: value}`` to one node, in order (stops at the first abort).
 
         Allowed only before the operative states or in Motors Stopped (figure 5).
+        ``data_type`` as in :meth:`read_sdo`: an object outside the EDS is written with
+        that type, without EDS checks.
 
-        :raises MessageError: no value, a malformed object, NaN/inf.
+        :raises MessageError: no value, a malformed object, NaN/inf, an unknown
+            ``data_type``.
         :raises SdoAbortError: the device aborted (read-only, out of range, ...).
         :raises CommandRejected: WRONG_STATE, UNKNOWN_MOTOR, ...
         :raises CommandTimeout: no reply after every attempt.
@@ -859,7 +882,8 @@ class MarmClient:
         """
         if not values:
             raise MessageError("write_sdo: give at least one {object: value}")
-        return self.sdo_write_many([SdoAssignment(node, _obj_name(o), v)
+        type_name = _sdo_type(data_type)
+        return self.sdo_write_many([SdoAssignment(node, _obj_name(o), v, type_name)
                                     for o, v in values.items()], timeout_s=timeout_s)
 
     def sdo_write_many(self, assignments: Sequence[SdoAssignment], *,

@@ -189,18 +189,21 @@ class Master:
 
     # --- SDO --------------------------------------------------------------------------
 
-    def sdo_read(self, node_id: int, obj: ObjectAddress) -> Any:
-        """Read an object by EDS name or ``0xINDEX:SUB``, converted by its data type.
+    def sdo_read(self, node_id: int, obj: ObjectAddress, data_type: str | None = None) -> Any:
+        """Read an object by EDS name or ``0xINDEX:SUB``, converted by its data type (or
+        by ``data_type``, for an object outside the EDS).
 
         :raises UnknownNodeError: the node is not configured.
         :raises SdoValidationError: no such object, or write-only (nothing sent).
         :raises SdoAbortError: the device aborted (code and CiA text).
         :raises SdoTimeoutError: no response in time.
         """
-        return self.sdo.read(node_id, obj)
+        return self.sdo.read(node_id, obj, data_type)
 
-    def sdo_write(self, node_id: int, obj: ObjectAddress, value: Any) -> Any:
-        """Write an object (value or string, converted and checked against the EDS).
+    def sdo_write(self, node_id: int, obj: ObjectAddress, value: Any,
+                  data_type: str | None = None) -> Any:
+        """Write an object (value or string, converted and checked against the EDS; with
+        ``data_type`` also an object outside the EDS).
 
         :return: the value written.
         :raises UnknownNodeError: the node is not configured.
@@ -208,7 +211,7 @@ class Master:
         :raises SdoAbortError: the device aborted (code and CiA text).
         :raises SdoTimeoutError: no response in time.
         """
-        return self.sdo.write(node_id, obj, value)
+        return self.sdo.write(node_id, obj, value, data_type)
 
     def sdo_info(self, node_id: int) -> list[ObjectInfo]:
         """The objects of a node's EDS (index, sub, name, type, access, limits, ...).

@@ -137,21 +137,24 @@ class SdoService:
             raise UnknownNodeError(f"node {node_id} is not configured (configured: {known})")
         return od
 
-    def resolve(self, node_id: int, obj: ObjectAddress) -> ObjectEntry:
-        """Resolve a name or address against the node's EDS.
+    def resolve(self, node_id: int, obj: ObjectAddress, data_type: str | None = None
+                ) -> ObjectEntry:
+        """Resolve a name or address against the node's EDS (with ``data_type``, a key of
+        :data:`marmctl.od.tables.RAW_TYPES`, an index the EDS lacks too).
 
         :raises UnknownNodeError: the node is not configured.
-        :raises SdoValidationError: no such object.
+        :raises SdoValidationError: no such object, or a type the EDS contradicts.
         """
         try:
-            return self.dictionary(node_id).resolve(obj)
+            return self.dictionary(node_id).resolve_typed(obj, data_type)
         except SdoValidationError as exc:
             raise SdoValidationError(f"node {node_id}: {exc}") from None
 
     # --- typed access ---------------------------------------------------------------
 
-    def read(self, node_id: int, obj: ObjectAddress) -> Any:
-        """Read an object and convert it by its EDS data type.
+    def read(self, node_id: int, obj: ObjectAddress, data_type: str | None = None) -> Any:
+        """Read an object and convert it by its EDS data type (or by ``data_type``, for
+        an object outside the EDS: see :meth:`resolve`).
 
         :raises UnknownNodeError: the node is not configured.
         :raises SdoValidationError: no such object, or it is write-only (nothing sent).
@@ -159,7 +162,7 @@ class SdoService:
         :raises SdoTimeoutError: no response in time.
         """
         od = self.dictionary(node_id)
-        entry = self.resolve(node_id, obj)
+        entry = self.resolve(node_id, obj, data_type)
         try:
             od.check_read(entry)
         except SdoValidationError as exc:
@@ -170,8 +173,10 @@ class SdoService:
         except SdoValidationError as exc:
             raise SdoValidationError(f"node {node_id}: {exc}") from None
 
-    def write(self, node_id: int, obj: ObjectAddress, value: Any) -> Any:
-        """Convert, check and write a value (a Python value or a string to parse).
+    def write(self, node_id: int, obj: ObjectAddress, value: Any,
+              data_type: str | None = None) -> Any:
+        """Convert, check and write a value (a Python value or a string to parse); with
+        ``data_type`` also to an object outside the EDS (converted by that type only).
 
         :return: the value as written (converted to the data type).
         :raises UnknownNodeError: the node is not configured.
@@ -181,9 +186,9 @@ class SdoService:
         :raises SdoTimeoutError: no response in time.
         """
         od = self.dictionary(node_id)
-        entry = self.resolve(node_id, obj)
+        entry = self.resolve(node_id, obj, data_type)
         try:
-            converted, data = od.check_write(entry, value)
+            converted, data = od.check_write(entry, value, node_id)
         except SdoValidationError as exc:
             raise SdoValidationError(f"node {node_id}: {exc}") from None
         self._transfer(node_id, entry.index, entry.sub, data, entry.describe())

@@ -33,6 +33,7 @@ refused with the candidates listed, never resolved to one of them silently.
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import io
 import logging
@@ -46,7 +47,7 @@ from typing import Any
 
 from marmctl.errors import EdsError, SdoValidationError
 from marmctl.od.ini import IniFile, read_ini
-from marmctl.od.tables import DataType
+from marmctl.od.tables import RAW_TYPES, DataType
 from marmctl.od.values import has_node_id, parse_eds_value
 
 __all__ = [
@@ -100,6 +101,12 @@ class ObjectEntry:
     low_text: str | None = None  #: the raw LowLimit
     high_text: str | None = None  #: the raw HighLimit
     value_text: str | None = None  #: the raw ParameterValue (a DCF's configured value)
+    in_eds: bool = True  #: False for an object addressed with a type the EDS lacks
+
+    @property
+    def name_or_address(self) -> str:
+        """The name, or the address of an object outside the EDS."""
+        return self.name if self.in_eds else self.address
 
     @property
     def address(self) -> str:
@@ -438,6 +445,44 @@ class EdsDictionary:
             else ""
         )
         raise SdoValidationError(f"no object {text!r} in {self.file_name}{hint}")
+
+    def resolve_typed(self, obj: ObjectAddress, type_name: str | None) -> ObjectEntry:
+        """:meth:`resolve`, or with ``type_name`` (a key of :data:`RAW_TYPES`) an object
+        by index that the EDS may lack: raw SDO access to what the EDS forgot. An entry
+        outside the EDS is ``rw`` without limits (the device decides); for an entry the
+        EDS has, the type must agree with it (``hex`` reads any entry as its bytes).
+
+        :raises SdoValidationError: an unknown type name, a name (not an index) that the
+            EDS lacks, or a type that contradicts the EDS.
+        """
+        if not type_name:
+            return self.resolve(obj)
+        data_type = RAW_TYPES.get(type_name)
+        if data_type is None:
+            raise SdoValidationError(f"unknown SDO type {type_name!r} (one of: "
+                                     f"{', '.join(RAW_TYPES)})")
+        if isinstance(obj, tuple):
+            key: tuple[int, int] | None = obj
+        elif isinstance(obj, int):
+            key = (obj, 0)
+        else:
+            key = parse_address(obj)
+        if key is None:
+            named = self.resolve(obj)
+            key = (named.index, named.sub)
+        entry = self._entries.get(key)
+        if entry is None:
+            index, sub = key
+            return ObjectEntry(index, sub, f"0x{index:04X}:{sub}", data_type, "rw", None, None,
+                               None, False, False, True, self.file_name, in_eds=False)
+        if data_type is DataType.OCTET_STRING and entry.data_type is not data_type:
+            return dataclasses.replace(entry, data_type=data_type, low=None, high=None,
+                                       low_text=None, high_text=None)
+        if entry.data_type is not data_type:
+            raise SdoValidationError(
+                f"{entry.describe()} per {self.file_name}: --type {type_name} "
+                f"({data_type.name}) contradicts it; drop --type or give the EDS type")
+        return entry
 
     def _by_index(self, index: int, sub: int, text: str) -> ObjectEntry:
         entry = self._entries.get((index, sub))

@@ -17,6 +17,7 @@ __all__ = [
     "EMCY_CODES",
     "MARM_VENDOR_ID",
     "MAX_PDO_BYTES",
+    "RAW_TYPES",
     "SDO_PROTOCOL_TIMED_OUT",
     "Cia402State",
     "DataType",
@@ -306,3 +307,13 @@ def emcy_text(code: int) -> str:
         if text is not None:
             return text
     return "unknown error code"
+
+
+#: The ``--type`` names of raw SDO access (objects outside the EDS) -> data type.
+RAW_TYPES: dict[str, DataType] = {
+    "u8": DataType.UNSIGNED8, "u16": DataType.UNSIGNED16, "u32": DataType.UNSIGNED32,
+    "u64": DataType.UNSIGNED64, "i8": DataType.INTEGER8, "i16": DataType.INTEGER16,
+    "i32": DataType.INTEGER32, "i64": DataType.INTEGER64, "f32": DataType.REAL32,
+    "f64": DataType.REAL64, "bool": DataType.BOOLEAN, "str": DataType.VISIBLE_STRING,
+    "hex": DataType.OCTET_STRING,
+}

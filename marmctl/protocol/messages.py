@@ -381,6 +381,8 @@ Name = Annotated[str, StrS(64)]
 Text = Annotated[str, StrS(512)]
 ObjName = Annotated[str, StrS(128, 1)]
 SdoValue = int | float | bool | str | bytes
+#: the type of a raw SDO access ("" = the EDS type): a key of marmctl.od.tables.RAW_TYPES
+SdoTypeName = Annotated[str, StrS(8)]
 Records = npt.NDArray[np.void]
 
 
@@ -851,6 +853,9 @@ class SdoKey:
 
     node_id: NodeId
     obj: ObjName  #: EDS name (``Statusword``, ``gains.gain_1``) or ``0x6041``, ``0x2011:2``
+    #: "" = the EDS type; else u8/u16/u32/u64/i8/i16/i32/i64/f32/f64/bool/str/hex, which
+    #: also reaches an index the EDS lacks
+    data_type: SdoTypeName = ""
 
 
 @dataclass(frozen=True)
@@ -868,6 +873,7 @@ class SdoAssignment:
     node_id: NodeId
     obj: ObjName  #: as in SdoKey
     value: Annotated[SdoValue, ScalarS()]  #: checked against the EDS type and limits by the server
+    data_type: SdoTypeName = ""  #: as in SdoKey (outside the EDS: no limits to check)
 
 
 @dataclass(frozen=True)

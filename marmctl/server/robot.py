@@ -134,6 +134,9 @@ CONFIRM_CYCLES = 3
 #: CiA 301 abort code for an SDO request the device did not answer in time
 SDO_TIMEOUT_ABORT = SDO_PROTOCOL_TIMED_OUT
 _SDO_TIMEOUT_TEXT = abort_text(SDO_PROTOCOL_TIMED_OUT)
+#: CiA 301 "Data type does not match, length of service parameter does not match": what
+#: an upload whose length does not fit the type (the EDS's or the raw --type) reports
+_TYPE_MISMATCH_ABORT = 0x06070010
 
 LOG = logging.getLogger("marmctl.server")
 
@@ -1013,7 +1016,7 @@ class RobotBridge:
         entries = []
         for item in items:
             try:
-                entry = self.master.sdo.resolve(item.node_id, item.obj)
+                entry = self.master.sdo.resolve(item.node_id, item.obj, item.data_type)
                 self.master.dictionaries[item.node_id].check_read(entry)
             except SdoValidationError as exc:
                 return CommandResult.nack(Status.BAD_REQUEST, _node_text(item.node_id, exc))
@@ -1023,13 +1026,20 @@ class RobotBridge:
         with self._sdo_lock:
             for item, entry in zip(items, entries, strict=True):
                 try:
-                    value = self.master.sdo_read(item.node_id, (entry.index, entry.sub))
+                    value = self.master.sdo_read(item.node_id, (entry.index, entry.sub),
+                                                 item.data_type)
                     results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
                                              _wire_value(value), 0, ""))
                 except SdoAbortError as exc:
                     failed = True
                     results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
                                              None, exc.code, exc.text[:512]))
+                except SdoValidationError as exc:  # the answer does not fit the type
+                    failed = True
+                    results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
+                                             None, _TYPE_MISMATCH_ABORT,
+                                             f"{abort_text(_TYPE_MISMATCH_ABORT)}: {exc}"
+                                             [:512]))
                 except (SdoTimeoutError, SdoError) as exc:
                     failed = True
                     results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
@@ -1050,11 +1060,12 @@ class RobotBridge:
         staged = []
         for item in items:
             try:
-                entry = self.master.sdo.resolve(item.node_id, item.obj)
+                entry = self.master.sdo.resolve(item.node_id, item.obj, item.data_type)
             except SdoValidationError as exc:
                 return CommandResult.nack(Status.BAD_REQUEST, _node_text(item.node_id, exc))
             try:
-                self.master.dictionaries[item.node_id].check_write(entry, item.value)
+                self.master.dictionaries[item.node_id].check_write(entry, item.value,
+                                                                   item.node_id)
             except SdoValidationError as exc:
                 return CommandResult.nack(Status.OUT_OF_RANGE, _node_text(item.node_id, exc))
             codec = self.cyclic.outputs.codecs.get(item.node_id)
@@ -1072,7 +1083,7 @@ class RobotBridge:
                     self.invalidate_limits(item.node_id)
                 try:
                     value = self.master.sdo_write(item.node_id, (entry.index, entry.sub),
-                                                  item.value)
+                                                  item.value, item.data_type)
                     results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
                                              _wire_value(value), 0, ""))
                 except SdoAbortError as exc:
