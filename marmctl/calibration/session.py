@@ -455,7 +455,9 @@ def _expand(paths: str | Path | Sequence[str | Path]) -> list[Path]:
 def _plan_file(sdo: _Sdo, path: Path, node: int | None,
                dictionaries: Mapping[int, EdsDictionary], include_volatile: bool,
                report: LoadReport) -> list[Change]:
-    first = read_dcf(path)
+    # the node the caller names resolves $NODEID from the first read on (CiA 306 lets a
+    # DCF have no NodeID)
+    first = read_dcf(path, node_id=node)
     target = node if node is not None else first.node_id
     if target is None:
         raise CalibrationError(f"{path.name} has no [DeviceComissioning] NodeID: give "
@@ -465,6 +467,7 @@ def _plan_file(sdo: _Sdo, path: Path, node: int | None,
     if dcf.sha256 != first.sha256:
         raise CalibrationError(f"{path} changed while it was being read")
     check_identity(dcf, dictionary, target)
+    report.warnings.extend(dcf.warnings)
     for u in dcf.unknown:
         report.warnings.append(f"{path.name}: [{u.section}] is not in "
                                f"{dictionary.file_name} (node {target}): skipped")
@@ -480,7 +483,7 @@ def _plan_file(sdo: _Sdo, path: Path, node: int | None,
             continue
         value = dcf.values[key]
         try:
-            converted = to_python(entry, value)
+            converted = to_python(entry, value, target)
         except SdoValidationError as exc:
             problems.append(f"[{dcf.sections[key]}] {exc}")
             continue

@@ -355,6 +355,28 @@ def test_only_stored_parameters_are_loaded_and_dry_run_writes_nothing(
         assert read(client, NODE, "0x6007") == 3
 
 
+def test_a_dcf_without_node_id_loads_with_node(robot: tuple[Any, Any], tmp_path: Path
+                                               ) -> None:
+    """CiA 306 lets a DCF have no NodeID and empty values: --node names the node from the
+    first read on ($NODEID resolves with it); an empty value is skipped with a warning."""
+    server, _ = robot
+    dcf = tmp_path / "node_11.dcf"
+    with connected(server) as client:
+        dump_node(client, dcf)
+        text = dcf.read_text()
+        assert "\nNodeID=11\n" in text
+        dcf.write_text(text.replace("\nNodeID=11\n", "\n"))
+        set_parameter_value(dcf, "1014", "$NODEID+0x80")
+        set_parameter_value(dcf, "2011sub3", "")
+        set_parameter_value(dcf, "2011sub2", "1.5")
+        with pytest.raises(DcfError, match="no NodeID: give the node"):
+            load(client, dcf, dry_run=True, dictionaries=DICTS)
+        plan = load(client, dcf, node=NODE, dry_run=True, dictionaries=DICTS)
+        assert [(c.node, c.address, c.status) for c in plan.changes] == [
+            (NODE, "0x2011:2", "planned")]
+        assert "node_11.dcf: [2011sub3] ParameterValue is empty: skipped" in plan.warnings
+
+
 def test_dump_several_nodes_of_every_class(robot: tuple[Any, Any], tmp_path: Path) -> None:
     server, _ = robot
     nodes = [16, 17, 40, 41]
