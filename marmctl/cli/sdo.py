@@ -298,8 +298,11 @@ def _address(index: int, sub: int, name: str) -> str:
 
 
 def _calibration_commands() -> list[click.Command]:
-    """The calibration commands (dump/diff/load/rollback) of their own module, if any."""
+    """The calibration commands (dump/diff/load/rollback) of their own module, if any,
+    and ``drift``."""
     import importlib
+
+    from marmctl.cli.sdo_drift import DRIFT_COMMANDS
 
     name = "marmctl.cli.sdo_calibration"
     try:
@@ -307,5 +310,5 @@ def _calibration_commands() -> list[click.Command]:
     except ModuleNotFoundError as exc:
         if exc.name != name:
             raise
-        return []  # not written yet
-    return list(getattr(module, "CALIBRATION_COMMANDS", []))
+        return list(DRIFT_COMMANDS)  # not written yet
+    return list(getattr(module, "CALIBRATION_COMMANDS", [])) + list(DRIFT_COMMANDS)
