@@ -53,12 +53,15 @@ JOINTS_PER_ARM = 6
 
 
 class DeviceClass(Enum):
-    """The class of a fieldbus node; each class has one EDS in ``eds/``."""
+    """The class of a fieldbus node; each MARM class has one EDS in ``eds/``. ``generic``
+    is any other CANopen device, with its own EDS: SDO, NMT and heartbeat, no PDOs in
+    the cyclic image, never part of the drive bridge."""
 
     DRIVE = "drive"
     FT6 = "ft6"
     IMU = "imu"
     POWER_BOARD = "power_board"
+    GENERIC = "generic"
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,9 @@ class NodeConfig:
     device_class: DeviceClass
     name: str
     eds_path: Path
+    #: discovery compares 0x1000 and 0x1018:1..2 with the EDS (``check_identity: false``
+    #: in the topology skips it: a generic device whose EDS is not its own exact one)
+    check_identity: bool = True
 
     @property
     def arm(self) -> int:
@@ -396,7 +402,8 @@ class _Reader:
         classes = ", ".join(c.value for c in DeviceClass)
         for i, item in enumerate(node.value):
             where = f"nodes[{i}]"
-            f = self.fields(item, where, ("id", "class", "name", "eds"))
+            f = self.fields(item, where, ("id", "class", "name", "eds"),
+                            optional=("check_identity",))
             node_id = self.integer(f["id"], f"{where}.id", MIN_NODE_ID, MAX_NODE_ID)
             if node_id in ids:
                 raise self.error(f["id"], f"{where}.id", f"duplicate node id {node_id} "
@@ -414,7 +421,9 @@ class _Reader:
                                  f"(first at line {self.line(names[name])})")
             names[name] = f["name"]
             eds = self.file(f["eds"], f"{where}.eds", must_exist=True)
-            result.append((NodeConfig(node_id, device_class, name, eds), item))
+            check = (self.boolean(f["check_identity"], f"{where}.check_identity")
+                     if "check_identity" in f else True)
+            result.append((NodeConfig(node_id, device_class, name, eds, check), item))
         return result
 
     def actuators(self, node: _Node) -> dict[int, ActuatorConfig]:

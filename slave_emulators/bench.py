@@ -62,6 +62,7 @@ import can
 
 from .drive import DriveSlave
 from .faults import FaultInjector
+from .generic import GenericSlave
 from .nmt import NmtState
 from .persistence import ParameterStorage
 from .physics import ActuatorParams, RobotPhysics
@@ -246,7 +247,7 @@ class Bench:
             return ImuSlave(spec, physics=self.physics, **common)
         if spec.device_class == "power_board":
             return PowerBoardSlave(spec, physics=self.physics, **common)
-        return Slave(spec, **common)
+        return GenericSlave(spec, **common)
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> Bench:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import configparser
 import enum
 import functools
+import io
 import math
 import re
 import struct
@@ -221,6 +222,53 @@ def _parse_number(text: str, data_type: int) -> float | None:
     return number
 
 
+def _read_raw(path: Path) -> configparser.RawConfigParser:
+    """The INI sections of an EDS as real files come: UTF-8 with or without BOM, else
+    Latin-1; a key given twice keeps the later value."""
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        text = data.decode("latin-1")
+    raw = configparser.RawConfigParser(inline_comment_prefixes=(";",), strict=False,
+                                       interpolation=None)
+    raw.optionxform = str  # type: ignore[assignment,method-assign]
+    raw.read_string(text, source=str(path))
+    return raw
+
+
+def _canopen_text(raw: configparser.RawConfigParser, path: Path) -> io.StringIO:
+    """The file as canopen's strict importer reads it: no duplicate, no [Comments] (it
+    needs every LineN), no empty key other than the values."""
+    out = configparser.RawConfigParser(interpolation=None)
+    out.optionxform = str  # type: ignore[assignment,method-assign]
+    for section in raw.sections():
+        if section.lower() == "comments":
+            continue
+        out.add_section(section)
+        for key, value in raw.items(section):
+            if value.strip() or key in ("DefaultValue", "ParameterValue", "ParameterName"):
+                out.set(section, key, value)
+    text = io.StringIO()
+    out.write(text, space_around_delimiters=False)
+    text.seek(0)
+    text.name = path.name  # import_od picks the reader by the suffix
+    return text
+
+
+def _compact_count(raw: configparser.RawConfigParser, sections: Mapping[str, str],
+                   obj: object) -> int:
+    """N of an ARRAY written ``CompactSubObj=N`` (0 for any other object)."""
+    if not isinstance(obj, cod.ODArray):
+        return 0
+    section = sections.get(f"{obj.index:04x}")
+    text = raw.get(section, "CompactSubObj", fallback="") if section else ""
+    try:
+        return max(0, min(254, int(text.strip(), 0))) if text.strip() else 0
+    except ValueError:
+        return 0
+
+
 def _section_name(index: int, subindex: int, is_var: bool) -> str:
     return f"{index:04X}" if is_var else f"{index:04X}sub{subindex:X}"
 
@@ -230,22 +278,28 @@ class EdsTemplate:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        od = cod.import_od(str(path), node_id=None)
-        raw = configparser.RawConfigParser(inline_comment_prefixes=(";",), strict=False)
-        raw.optionxform = str  # type: ignore[assignment,method-assign]
-        raw.read(path)
+        raw = _read_raw(path)
+        od = cod.import_od(_canopen_text(raw, path), node_id=None)
+        # [1018Sub0] and [1018sub0] alike
+        sections = {name.lower(): name for name in raw.sections()}
         has_store_key = any(raw.has_option(s, "ParameterStore") for s in raw.sections())
         self.device_name: str = str(raw.get("DeviceInfo", "ProductName", fallback=path.stem))
         entries: dict[int, ObjectEntry] = {}
         for obj in od.values():
+            compact = _compact_count(raw, sections, obj)
             if isinstance(obj, cod.ODVariable):
                 variables = [(obj, True)]
+            elif compact:
+                # canopen creates sub 1 only (the others on access): every member here
+                variables = [(obj[sub], False) for sub in range(compact + 1)]
             else:
                 variables = [(v, False) for v in obj.values()]
             members: dict[int, ObjectInfo] = {}
             for var, is_var in variables:
                 sub = 0 if is_var else int(var.subindex)
-                section = _section_name(var.index, sub, is_var)
+                section = sections.get(_section_name(var.index, sub, is_var).lower(), "")
+                if compact and sub > 0:
+                    section = sections.get(f"{var.index:04x}", "")  # the array's keys
                 data_type = int(var.data_type or 0)
                 low = high = None
                 if raw.has_section(section):
@@ -253,7 +307,7 @@ class EdsTemplate:
                     high = _parse_number(raw.get(section, "HighLimit", fallback=""), data_type)
                 access = str(var.access_type).lower()
                 if has_store_key:
-                    stored = raw.has_section(section) and raw.get(
+                    stored = bool(section) and raw.get(
                         section, "ParameterStore", fallback="0"
                     ).strip() in ("1", "0x1", "0x01")
                 else:
@@ -262,7 +316,10 @@ class EdsTemplate:
                         and 0x2000 <= var.index <= 0x5FFF
                         and var.index not in _NOT_STORED_BY_RULE
                     )
-                default_raw = raw.get(section, "DefaultValue", fallback=None)
+                default_raw = (raw.get(section, "DefaultValue", fallback=None) if section
+                               else None)
+                if compact and sub == 0:
+                    default_raw, access = str(compact), "ro"
                 members[sub] = ObjectInfo(
                     index=int(var.index),
                     subindex=sub,
@@ -287,7 +344,8 @@ class EdsTemplate:
         data_type = info.data_type
         if data_type == dt.VISIBLE_STRING or data_type == dt.UNICODE_STRING:
             return raw or ""
-        if data_type in (dt.OCTET_STRING, dt.DOMAIN):
+        if data_type in (dt.OCTET_STRING, dt.DOMAIN) or data_type not in _FORMAT:
+            # bytes, also for the types the emulator does not decode (TIME_OF_DAY, ...)
             text = (raw or "").replace(" ", "")
             try:
                 return bytes.fromhex(text)

@@ -14,7 +14,8 @@ from typing import Any
 
 import yaml
 
-DEVICE_CLASSES = ("drive", "ft6", "imu", "power_board")
+#: the MARM classes and ``generic``: any CANopen device emulated from its EDS alone
+DEVICE_CLASSES = ("drive", "ft6", "imu", "power_board", "generic")
 
 
 class TopologyError(ValueError):

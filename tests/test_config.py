@@ -273,7 +273,22 @@ def test_unknown_device_class(tmp_path: Path) -> None:
     message = _error(tmp_path, text)
     assert f":{_line_of(text, 'gripper')}: nodes[21].class: unknown device class 'gripper'" \
         in message
-    assert "drive, ft6, imu, power_board" in message
+    assert "drive, ft6, imu, power_board, generic" in message
+
+
+def test_generic_device_with_an_optional_identity_check(tmp_path: Path) -> None:
+    servo = ROOT / "tests" / "od" / "corpus" / "vendor_servo.eds"
+    text = _text().replace("\nactuators:", f"\n  - {{id: 50, class: generic, name: servo, "
+                                          f"eds: {servo}, check_identity: false}}\n"
+                                          f"  - {{id: 51, class: generic, name: io, "
+                                          f"eds: {servo}}}\n\nactuators:", 1)
+    cfg = load_robot_config(_write(tmp_path, text))
+    servo_node, io_node = cfg.node(50), cfg.node(51)
+    assert servo_node.device_class is DeviceClass.GENERIC and not servo_node.check_identity
+    assert io_node.check_identity  # the default
+    assert 50 not in cfg.drive_ids
+    bad = text.replace("check_identity: false", "check_identity: maybe")
+    assert "nodes[23].check_identity: expected true or false" in _error(tmp_path, bad)
 
 
 def test_duplicate_yaml_key(tmp_path: Path) -> None:

@@ -389,6 +389,10 @@ class Discovery:
             values = answers[node_id]
             identity = NodeIdentity(*(_u32(v) for v in values))
             expected = od.identity
+            if not node.check_identity:  # the topology says: any device is this node
+                report.found.append(FoundNode(node_id, node.name, cls, od.file_name,
+                                              identity, self.heartbeat.state(node_id), ()))
+                continue
             if expected is None:
                 report.missing.append(MissingNode(node_id, node.name, cls, od.file_name,
                                                   f"{od.file_name} has no identity objects"))

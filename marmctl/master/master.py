@@ -26,7 +26,7 @@ from typing import Any
 
 import can
 
-from marmctl.config import NodeConfig, RobotConfig
+from marmctl.config import DeviceClass, NodeConfig, RobotConfig
 from marmctl.errors import MasterError, PdoError, UnknownNodeError
 from marmctl.master.cyclic import CyclicExchange
 from marmctl.master.discovery import Discovery, DiscoveryReport
@@ -139,8 +139,11 @@ class Master:
                                    ) from None
 
     def heartbeat_period_s(self, node_id: int) -> float:
-        """The expected heartbeat period of a node: the bus config, else the EDS 0x1017."""
-        if self.config.bus.heartbeat_period_ms > 0:
+        """The expected heartbeat period of a node: the bus config, else the EDS 0x1017
+        (always the EDS for a generic device: the bus setting is the MARM nodes')."""
+        generic = any(n.node_id == node_id and n.device_class is DeviceClass.GENERIC
+                      for n in self.config.nodes)
+        if self.config.bus.heartbeat_period_ms > 0 and not generic:
             return self.config.bus.heartbeat_period_ms / 1000.0
         od = self.dictionaries.get(node_id)
         value = od.default_int(0x1017, 0, node_id) if od else None
@@ -237,7 +240,8 @@ class Master:
         self,
         mappings: Mapping[int, Mapping[str, Sequence[ObjectAddress]]] | None = None,
     ) -> tuple[dict[int, PdoCodec], dict[int, PdoCodec]]:
-        """Compile PDO 1 of every configured node: TPDOs and RPDOs.
+        """Compile PDO 1 of every configured node: TPDOs and RPDOs (a generic device's
+        only when ``mappings`` names it: its default PDOs are not the robot's).
 
         :param mappings: node id -> {"tpdo": [objects], "rpdo": [objects]} to override the
             EDS default mapping of some nodes.
@@ -249,6 +253,8 @@ class Master:
         for node in self.config.nodes:
             od = self.dictionaries[node.node_id]
             custom = (mappings or {}).get(node.node_id, {})
+            if node.device_class is DeviceClass.GENERIC and not custom:
+                continue
             for direction, target in ((PdoDirection.TPDO, tpdos), (PdoDirection.RPDO, rpdos)):
                 codec = compile_default_pdo(od, node.node_id, direction, fd=fd,
                                             objects=custom.get(direction.value))
@@ -289,6 +295,8 @@ class Master:
         if write_cycle_period:
             period_us = round(period_s * 1e6)
             for node in self.config.nodes:
+                if node.device_class is DeviceClass.GENERIC:
+                    continue  # a third-party device keeps its own cycle period
                 od = self.dictionaries[node.node_id]
                 entry = od.get(0x1006)
                 if entry is not None and entry.writable:

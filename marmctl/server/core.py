@@ -68,7 +68,7 @@ from typing import Any
 import can
 import numpy as np
 
-from marmctl.config import BusConfig, RobotConfig, SafetyConfig
+from marmctl.config import BusConfig, DeviceClass, RobotConfig, SafetyConfig
 from marmctl.errors import MarmError, ServerError
 from marmctl.master.cyclic import (
     CyclicExchange,
@@ -579,6 +579,8 @@ class MarmServer:
             return
         micros = round(period_s * 1e6)
         for n in self.present:
+            if self.config.node(n).device_class is DeviceClass.GENERIC:
+                continue  # a third-party device keeps its own cycle period
             entry = master.dictionaries[n].get(0x1006)
             if entry is None or not entry.writable:
                 continue

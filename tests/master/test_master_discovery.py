@@ -110,3 +110,34 @@ def test_mismatched_identity_is_reported(rig: Rig, tmp_path: Path) -> None:
     assert "node 11 (arm1_joint1) is configured as ft6 (marm_ft6.eds" in line
     assert "it matches drive (marm_drive.eds)" in line
     assert len(report.found) == 22
+
+
+@pytest.mark.parametrize("check", [True, False])
+def test_a_generic_node_without_identity_check(rig: Rig, tmp_path: Path, check: bool) -> None:
+    # node 11 (a MARM drive on the bench) configured as a generic device with another
+    # vendor's EDS: refused as mismatched, unless the topology says check_identity: false
+    servo = ROOT / "tests" / "od" / "corpus" / "vendor_servo.eds"
+    flag = "" if check else ", check_identity: false"
+    text = CONFIG_PATH.read_text().replace("../eds/", f"{ROOT / 'eds'}/").replace(
+        "{id: 11, class: drive, name: arm1_joint1, eds: " + f"{ROOT / 'eds'}/marm_drive.eds}}",
+        "{id: 11, class: generic, name: arm1_joint1, eds: " + f"{servo}{flag}}}",
+    )
+    path = tmp_path / "robot.yaml"
+    path.write_text(text)
+    (tmp_path / "urdf").symlink_to(ROOT / "configs" / "urdf")
+    config = load_robot_config(path)
+    bus = can.Bus(interface="virtual", channel=rig.channel, fd=True)
+    try:
+        with Master(config, bus) as master:
+            report = master.discover()
+            tpdos, rpdos = master.compile_pdos()
+    finally:
+        bus.shutdown()
+    assert 11 not in tpdos and 11 not in rpdos  # no PDOs of a generic device by default
+    if check:
+        assert [m.node_id for m in report.mismatched] == [11]
+    else:
+        found = next(f for f in report.found if f.node_id == 11)
+        assert found.device_class == "generic"
+        assert found.identity.vendor_id == 0x4D41524D  # what the device answered
+        assert report.mismatched == []
