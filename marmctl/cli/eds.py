@@ -131,13 +131,9 @@ def _show(value: Any, data_type: str) -> str:
 
 
 def _limits(low: Any, high: Any, data_type: str) -> str:
-    if low is not None and high is not None:
-        return f"{_show(low, data_type)}..{_show(high, data_type)}"
-    if low is not None:
-        return f">= {_show(low, data_type)}"
-    if high is not None:
-        return f"<= {_show(high, data_type)}"
-    return ""
+    from marmctl.od.values import limits_text
+
+    return limits_text(low, high, lambda v: _show(v, data_type))
 
 
 def _dcf_node(dictionary: EdsDictionary) -> int | None:

@@ -31,11 +31,9 @@ from marmctl.cli.session import (
     sdo_read,
 )
 from marmctl.errors import CommandRejected, CommandTimeout, SdoAbortError
+from marmctl.od.tables import ERROR_REGISTER_BITS
 from marmctl.protocol.messages import NmtState
 
-#: Error register (0x1001) bits, CiA 301.
-_ERROR_REGISTER_BITS = {0: "generic", 1: "current", 2: "voltage", 3: "temperature",
-                        4: "communication", 5: "device profile", 7: "manufacturer"}
 _FT_STATUS_BITS = {0: "saturated", 1: "sensor fault"}
 _POWER_STATUS_BITS = {0: "undervoltage", 1: "overcurrent", 2: "overtemperature"}
 FRESH_S = 0.5  #: telemetry younger than this: the node's PDOs flow (OPERATIONAL)
@@ -153,7 +151,7 @@ def slaves(obj: CliContext, no_sdo: bool) -> None:
             faults += node_faults(tel[0], tel[1])
         reg = error_registers.get(node.node_id)
         if isinstance(reg, int):
-            faults += _bits(reg, _ERROR_REGISTER_BITS, "error register")
+            faults += _bits(reg, ERROR_REGISTER_BITS, "error register")
         elif isinstance(reg, str):
             faults.append(f"0x1001 unreadable: {reg}")
         row["error_register"] = reg if s is not None and not no_sdo else None

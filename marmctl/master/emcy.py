@@ -15,26 +15,11 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from marmctl.od.tables import emcy_text
+from marmctl.od.tables import emcy_text, error_register_text
 
 __all__ = ["EmcyConsumer", "EmcyEvent", "decode_emcy", "error_register_text"]
 
 _EMCY = struct.Struct("<HB")
-_REGISTER_BITS = (
-    (0, "generic"),
-    (1, "current"),
-    (2, "voltage"),
-    (3, "temperature"),
-    (4, "communication"),
-    (5, "device profile specific"),
-    (7, "manufacturer specific"),
-)
-
-
-def error_register_text(register: int) -> str:
-    """``"generic, temperature"`` for the set bits of an error register, ``"none"``."""
-    names = [name for bit, name in _REGISTER_BITS if register & (1 << bit)]
-    return ", ".join(names) if names else "none"
 
 
 @dataclass(frozen=True)

@@ -48,7 +48,7 @@ from typing import Any
 from marmctl.errors import EdsError, SdoValidationError
 from marmctl.od.ini import IniFile, read_ini
 from marmctl.od.tables import RAW_TYPES, DataType
-from marmctl.od.values import has_node_id, parse_eds_value
+from marmctl.od.values import has_node_id, limits_text, parse_eds_value
 
 __all__ = [
     "EdsDictionary",
@@ -146,13 +146,7 @@ class ObjectEntry:
         if low is None and high is None and node_id is None:
             low = self.low_text if has_node_id(self.low_text) else None
             high = self.high_text if has_node_id(self.high_text) else None
-        if low is not None and high is not None:
-            return f"{low}..{high}"
-        if low is not None:
-            return f">= {low}"
-        if high is not None:
-            return f"<= {high}"
-        return ""
+        return limits_text(low, high)
 
     def default_for(self, node_id: int) -> Any:
         """The EDS default converted to its Python value for one node (``$NODEID``

@@ -15,6 +15,7 @@ __all__ = [
     "ABORT_CODES",
     "CIA402_STATUSWORD_MASKS",
     "EMCY_CODES",
+    "ERROR_REGISTER_BITS",
     "MARM_VENDOR_ID",
     "MAX_PDO_BYTES",
     "RAW_TYPES",
@@ -24,6 +25,7 @@ __all__ = [
     "NmtState",
     "abort_text",
     "emcy_text",
+    "error_register_text",
 ]
 
 #: Largest PDO payload (a CAN FD frame; classical CAN carries 8).
@@ -317,3 +319,16 @@ RAW_TYPES: dict[str, DataType] = {
     "f64": DataType.REAL64, "bool": DataType.BOOLEAN, "str": DataType.VISIBLE_STRING,
     "hex": DataType.OCTET_STRING,
 }
+
+
+#: Error register (0x1001) bit -> name, CiA 301 (bit 6 is reserved).
+ERROR_REGISTER_BITS: dict[int, str] = {
+    0: "generic", 1: "current", 2: "voltage", 3: "temperature", 4: "communication",
+    5: "device profile specific", 7: "manufacturer specific",
+}
+
+
+def error_register_text(register: int) -> str:
+    """``"generic, temperature"`` for the set bits of an error register, ``"none"``."""
+    names = [name for bit, name in ERROR_REGISTER_BITS.items() if register & (1 << bit)]
+    return ", ".join(names) if names else "none"

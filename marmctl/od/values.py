@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import re
 import struct
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from marmctl.errors import SdoValidationError
@@ -29,6 +30,7 @@ __all__ = [
     "decode",
     "encode",
     "format_value",
+    "limits_text",
     "normalize",
     "parse_eds_value",
     "parse_value",
@@ -43,6 +45,17 @@ _TRUE = frozenset({"true", "1", "on", "yes"})
 _FALSE = frozenset({"false", "0", "off", "no"})
 _NODEID = re.compile(r"\$NODEID", re.IGNORECASE)
 _BAD_STRING = re.compile(r"[;\r\n\x00-\x1f\x7f]")
+
+
+def limits_text(low: Any, high: Any, show: Callable[[Any], str] = str) -> str:
+    """``0.5..2.0``, ``>= 1``, ``<= 3`` or ``""`` without limits."""
+    if low is not None and high is not None:
+        return f"{show(low)}..{show(high)}"
+    if low is not None:
+        return f">= {show(low)}"
+    if high is not None:
+        return f"<= {show(high)}"
+    return ""
 
 
 def has_node_id(text: str | None) -> bool:
