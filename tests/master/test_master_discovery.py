@@ -113,10 +113,12 @@ def test_mismatched_identity_is_reported(rig: Rig, tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("check", [True, False])
-def test_a_generic_node_without_identity_check(rig: Rig, tmp_path: Path, check: bool) -> None:
+def test_a_generic_node_without_identity_check(rig: Rig, tmp_path: Path, check: bool,
+                                               caplog: pytest.LogCaptureFixture) -> None:
     # node 11 (a MARM drive on the bench) configured as a generic device with another
     # vendor's EDS: refused as mismatched, unless the topology says check_identity: false
-    servo = ROOT / "tests" / "od" / "corpus" / "vendor_servo.eds"
+    servo = tmp_path / "vendor_servo.eds"  # a file of its own: checked once per file
+    servo.write_bytes((ROOT / "tests" / "od" / "corpus" / "vendor_servo.eds").read_bytes())
     flag = "" if check else ", check_identity: false"
     text = CONFIG_PATH.read_text().replace("../eds/", f"{ROOT / 'eds'}/").replace(
         "{id: 11, class: drive, name: arm1_joint1, eds: " + f"{ROOT / 'eds'}/marm_drive.eds}}",
@@ -134,6 +136,9 @@ def test_a_generic_node_without_identity_check(rig: Rig, tmp_path: Path, check: 
     finally:
         bus.shutdown()
     assert 11 not in tpdos and 11 not in rpdos  # no PDOs of a generic device by default
+    # the master checked the EDS it loaded and logged what it found
+    assert "EDS check: vendor_servo.eds [2001]: unsupported DataType 0x0040 (read as " \
+           "DOMAIN)" in [r.getMessage() for r in caplog.records]
     if check:
         assert [m.node_id for m in report.mismatched] == [11]
     else:
