@@ -9,7 +9,7 @@ import can
 import pytest
 from master_helpers import CONFIG_PATH, ROOT, RawResponder, Rig
 
-from marmctl.config import DeviceClass, load_robot_config
+from marmctl.config import DeviceClass, RobotConfig, load_robot_config
 from marmctl.errors import DiscoveryError
 from marmctl.master import Master
 
@@ -84,16 +84,21 @@ def test_unknown_node_seen_only_by_heartbeat(rig: Rig) -> None:
         (98, "heartbeat", None)]
 
 
-def test_mismatched_identity_is_reported(rig: Rig, tmp_path: Path) -> None:
-    # configure node 11 (a drive on the bench) as an FT6 sensor
+def _node_11_as(tmp_path: Path, rest: str) -> RobotConfig:
+    """The default topology with node 11 (a drive on the bench) configured as
+    ``{id: 11, class: REST}``."""
     text = CONFIG_PATH.read_text().replace("../eds/", f"{ROOT / 'eds'}/").replace(
         "{id: 11, class: drive, name: arm1_joint1, eds: " + f"{ROOT / 'eds'}/marm_drive.eds}}",
-        "{id: 11, class: ft6, name: arm1_joint1, eds: " + f"{ROOT / 'eds'}/marm_ft6.eds}}",
-    )
+        "{id: 11, class: " + rest + "}")
     path = tmp_path / "robot.yaml"
     path.write_text(text)
     (tmp_path / "urdf").symlink_to(ROOT / "configs" / "urdf")
-    config = load_robot_config(path)
+    return load_robot_config(path)
+
+
+def test_mismatched_identity_is_reported(rig: Rig, tmp_path: Path) -> None:
+    # configure node 11 (a drive on the bench) as an FT6 sensor
+    config = _node_11_as(tmp_path, f"ft6, name: arm1_joint1, eds: {ROOT / 'eds'}/marm_ft6.eds")
     assert config.node(11).device_class is DeviceClass.FT6
     bus = can.Bus(interface="virtual", channel=rig.channel, fd=True)
     try:
@@ -120,14 +125,7 @@ def test_a_generic_node_without_identity_check(rig: Rig, tmp_path: Path, check: 
     servo = tmp_path / "vendor_servo.eds"  # a file of its own: checked once per file
     servo.write_bytes((ROOT / "tests" / "od" / "corpus" / "vendor_servo.eds").read_bytes())
     flag = "" if check else ", check_identity: false"
-    text = CONFIG_PATH.read_text().replace("../eds/", f"{ROOT / 'eds'}/").replace(
-        "{id: 11, class: drive, name: arm1_joint1, eds: " + f"{ROOT / 'eds'}/marm_drive.eds}}",
-        "{id: 11, class: generic, name: arm1_joint1, eds: " + f"{servo}{flag}}}",
-    )
-    path = tmp_path / "robot.yaml"
-    path.write_text(text)
-    (tmp_path / "urdf").symlink_to(ROOT / "configs" / "urdf")
-    config = load_robot_config(path)
+    config = _node_11_as(tmp_path, f"generic, name: arm1_joint1, eds: {servo}{flag}")
     bus = can.Bus(interface="virtual", channel=rig.channel, fd=True)
     try:
         with Master(config, bus) as master:
