@@ -4,6 +4,7 @@ MARM: names as in the EDS, values typed by the EDS, checks before sending, abort
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -167,3 +168,56 @@ def test_process_data_object_is_refused_by_the_server(port: int) -> None:
     r = run_cli(port, "sdo", "write", "11", "Controlword", "6")
     assert r.code == 4
     assert "process data (RPDO)" in r.err and "Traceback" not in r.err
+
+
+# --- sdo drift: EDS default vs DCF vs live ----------------------------------------------
+
+DRIFT_NODE = "13"
+
+
+def drift_rows(result: Any) -> dict[str, dict[str, Any]]:
+    return {o["address"]: o for o in result.json()["objects"]}
+
+
+def test_drift_since_the_last_dump_after_a_write(port: int, tmp_path: Path) -> None:
+    dumped = run_cli(port, "sdo", "dump", DRIFT_NODE, "-o", str(tmp_path))
+    assert dumped.code == 0, dumped.err
+    assert (tmp_path / f"node_{DRIFT_NODE}.dcf").is_file()
+    same = run_cli(port, "--json", "sdo", "drift", DRIFT_NODE, "--dumps", str(tmp_path))
+    assert same.code == 0, same.out + same.err
+    doc = same.json()
+    assert doc["differs"] == 0 and doc["dcf"] == str(tmp_path / f"node_{DRIFT_NODE}.dcf")
+    # process data differs from the EDS and is shown, never counted
+    statusword = drift_rows(same)["0x6041:0"]
+    assert statusword["counted"] is False and "PDO-mapped" in statusword["why"]
+
+    wrote = run_cli(port, "sdo", "write", DRIFT_NODE, "calibration.torque_sensor_gain", "1.25")
+    assert wrote.code == 0, wrote.err
+    try:
+        after = run_cli(port, "--json", "sdo", "drift", DRIFT_NODE, "--dumps", str(tmp_path))
+        assert after.code == 1
+        assert after.json()["differs"] == 1
+        gain = drift_rows(after)["0x2011:2"]
+        assert (gain["default"], gain["dcf"], gain["live"]) == (1.0, 1.0, 1.25)
+        assert gain["differs"] == ["live≠dcf", "live≠eds"] and gain["counted"]
+        assert gain["why"] == "stored by 0x1010: survives a reset"
+        dcf = tmp_path / f"node_{DRIFT_NODE}.dcf"
+        table = run_cli(port, "sdo", "drift", DRIFT_NODE, "--dcf", str(dcf))
+        assert table.code == 1
+        assert "calibration.torque_sensor_gain" in table.out and "live≠dcf" in table.out
+        assert "1 difference(s) that matter" in table.err
+    finally:
+        assert run_cli(port, "sdo", "write", DRIFT_NODE, "calibration.torque_sensor_gain",
+                       "1.0").code == 0
+
+
+def test_drift_without_a_dcf_compares_with_the_eds(port: int, tmp_path: Path) -> None:
+    r = run_cli(port, "--json", "sdo", "drift", DRIFT_NODE, "--dumps", str(tmp_path))
+    assert r.json()["dcf"] is None
+    found = drift_rows(r)
+    # the drive's per-joint torque limit is not the EDS default: that is drift from the EDS
+    limit = found["0x2010:4"]
+    assert limit["differs"] == ["live≠eds"] and limit["counted"]
+    assert r.code == 1
+    # the master configures the cycle period: rw, not stored
+    assert found["0x1006:0"]["why"] == "rw, not stored: lost at the next reset"
