@@ -90,6 +90,7 @@ Key = tuple[int, int]
 COMMISSIONING = "DeviceComissioning"
 
 _VAR_TYPES = (0x7, 0x2)  # VAR, DOMAIN
+_VALUE_SECTION = re.compile(r"^([0-9A-Fa-f]{4})Value$")
 
 
 # --- writing --------------------------------------------------------------------------
@@ -110,6 +111,49 @@ def _section_key(section: str) -> Key | None:
     if key is None:
         return None
     return key[0], key[1] if key[1] is not None else 0
+
+
+def _compact_arrays(raw: configparser.RawConfigParser) -> dict[int, int]:
+    """index -> N of each ARRAY written ``CompactSubObj=N`` (its members have no
+    sections: a DCF carries their values in ``[xxxxValue]``, CiA 306)."""
+    found: dict[int, int] = {}
+    for section in raw.sections():
+        key = object_key(section)
+        text = raw.get(section, "CompactSubObj", fallback="").strip()
+        if key is None or key[1] is not None or not text:
+            continue
+        try:
+            found[key[0]] = int(text, 0)
+        except ValueError:
+            continue
+    return found
+
+
+def _add_compact_values(out: configparser.RawConfigParser, dictionary: EdsDictionary,
+                        index: int, count: int, values: Mapping[Key, Any],
+                        omitted: list[tuple[Key, str]], file_name: str) -> int:
+    """``[xxxxValue]`` of a CompactSubObj array: ``NrOfEntries`` and ``sub=value``."""
+    lines: list[tuple[str, str]] = []
+    for sub in range(1, count + 1):
+        entry = dictionary.get(index, sub)
+        if entry is None or (index, sub) not in values:
+            continue
+        try:
+            text = format_value(entry, values[(index, sub)])
+        except ValueError as exc:
+            raise DcfError(f"{file_name}: [{index:04X}Value] {sub}: {exc}") from None
+        if text is None:
+            omitted.append(((index, sub), "the string cannot be written exactly in INI"))
+            continue
+        lines.append((str(sub), text))
+    if not lines:
+        return 0
+    section = f"{index:04X}Value"
+    out.add_section(section)
+    out.set(section, "NrOfEntries", str(len(lines)))
+    for sub_text, text in lines:
+        out.set(section, sub_text, text)
+    return len(lines)
 
 
 def _highest_baudrate(raw: configparser.RawConfigParser) -> int | None:
@@ -165,7 +209,10 @@ def render_dcf(
         if isinstance(serial, int) and not isinstance(serial, bool):
             out.set(COMMISSIONING, "LSS_SerialNumber", f"0x{serial:08X}")
 
+    compact = _compact_arrays(raw)
     for section in (s for s in raw.sections() if s != COMMISSIONING):
+        if section.lower() in {f"{i:04x}value" for i in compact}:
+            continue  # written below, from the values read
         out.add_section(section)
         if section == "FileInfo":
             info = dict(raw.items("FileInfo"))
@@ -204,6 +251,9 @@ def render_dcf(
             written += 1
         if section == "DeviceInfo":
             add_commissioning()
+        if key is not None and object_key(section) == (key[0], None) and key[0] in compact:
+            written += _add_compact_values(out, dictionary, key[0], compact[key[0]], values,
+                                           omitted, file_name)
     if not out.has_section(COMMISSIONING):
         add_commissioning()
 
@@ -253,6 +303,25 @@ class Dcf:
     sections: dict[Key, str] = field(default_factory=dict)  #: where each value is
     unknown: tuple[DcfUnknown, ...] = ()  #: values of entries the EDS does not have
     warnings: tuple[str, ...] = ()  #: what was read leniently (encoding, empty values)
+
+
+def _parameter_values(raw: configparser.RawConfigParser
+                      ) -> list[tuple[str, Key, str]]:
+    """(where, key, text) of every ``ParameterValue``, those of ``[xxxxValue]`` (the
+    members of a CompactSubObj array) included."""
+    found: list[tuple[str, Key, str]] = []
+    for section in raw.sections():
+        m = _VALUE_SECTION.match(section)
+        if m:
+            index = int(m.group(1), 16)
+            for option, text in raw.items(section):
+                if option.isdigit():
+                    found.append((f"{section}] [{option}", (index, int(option)), text))
+            continue
+        key = _section_key(section)
+        if key is not None and raw.has_option(section, "ParameterValue"):
+            found.append((section, key, raw.get(section, "ParameterValue")))
+    return found
 
 
 def sha256_file(path: str | Path) -> str:
@@ -323,13 +392,7 @@ def read_dcf(
     texts: dict[Key, str] = {}
     where: dict[Key, str] = {}
     unknown: list[DcfUnknown] = []
-    for section in raw.sections():
-        if not raw.has_option(section, "ParameterValue"):
-            continue
-        key = _section_key(section)
-        if key is None:
-            continue
-        value_text = raw.get(section, "ParameterValue")
+    for section, key, value_text in _parameter_values(raw):
         entry = dictionary.get(*key)
         if entry is None:
             unknown.append(DcfUnknown(key[0], key[1], section, value_text))

@@ -300,8 +300,8 @@ class EdsDictionary:
             leaf = names.get(str(sub)) or str(var.name)
             raw = _Raw(section.section, dict(section.keys))
             value = values.get(str(sub))
-            if value is not None:
-                raw.keys["DefaultValue"] = value
+            if value is not None:  # [xxxxValue]: a DCF's configured values (CiA 306)
+                raw.keys["ParameterValue"] = value
             members.append(self._add(var, index, sub, f"{name}.{leaf.strip()}", raw, True,
                                      has_store_key))
         return members

@@ -245,3 +245,25 @@ def test_dcf_values_are_in_the_dictionary_of_the_dcf() -> None:
     entry: ObjectEntry = dictionary.resolve("Producer heartbeat time")
     assert entry.value_text == "250" and entry.value_for(None) == 250
     assert dictionary.resolve("COB-ID EMCY").value_for(9) == 0x89
+
+
+def test_compact_array_values_round_trip_through_a_dcf(tmp_path: Path) -> None:
+    from marmctl.od.dcf import render_dcf
+
+    eds = EdsDictionary(PROFILE)
+    values = {(0x2110, 5): -7, (0x2110, 16): 999, (0x1016, 2): 0x00050064,
+              (0x1017, 0): 150}
+    text, written, omitted = render_dcf(eds, NODE, values, file_name="node_5.dcf")
+    assert (written, omitted) == (4, ())
+    assert "[2110Value]\nNrOfEntries=2\n5=-7\n16=999\n" in text
+    path = tmp_path / "node_5.dcf"
+    path.write_text(text)
+    dcf = read_dcf(path, eds)
+    assert dcf.node_id == NODE and dcf.values == values
+    assert EdsDictionary(path).get(0x2110, 5).value_for(NODE) == -7  # type: ignore[union-attr]
+    path.write_text(text.replace("16=999", "16=1001"))
+    dcf = read_dcf(path, eds)  # read as written; the limits are the load's business
+    assert dcf.values[(0x2110, 16)] == 1001
+    path.write_text(text.replace("16=999", "16=x"))
+    with pytest.raises(DcfError, match=r"\[2110Value\] \[16\] ParameterValue='x'"):
+        read_dcf(path, eds)
