@@ -66,6 +66,7 @@ import can
 from .drive import MASTER_LOSS_TIMEOUT_S, DriveSlave
 from .drive_bank import DriveBank
 from .faults import FaultInjector
+from .generic import GenericSlave
 from .nmt import NmtState
 from .persistence import ParameterStorage
 from .physics import ActuatorParams, RobotPhysics
@@ -276,7 +277,7 @@ class Bench:
             return ImuSlave(spec, physics=self.physics, **common)
         if spec.device_class == "power_board":
             return PowerBoardSlave(spec, physics=self.physics, **common)
-        return Slave(spec, **common)
+        return GenericSlave(spec, **common)
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> Bench:

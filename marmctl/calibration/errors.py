@@ -4,8 +4,10 @@ but 2 for values refused before anything was written, as every refused value).
 ::
 
     MarmError
+    ├── EdsError
+    │   └── DcfError            a DCF cannot be read, or does not fit the node
+    │                           (marmctl.errors, raised by marmctl.od.dcf)
     └── CalibrationError        a calibration session cannot go on (bad input, state)
-        ├── DcfError            a DCF cannot be read, or does not fit the node
         ├── JournalError        a journal cannot be written, or is not a journal
         ├── ValuesRefused       DCF values a load refuses (type, EDS limits, NaN): nothing
         │                       was written (also an SdoValidationError)
@@ -14,18 +16,13 @@ but 2 for values refused before anything was written, as every refused value).
 
 from __future__ import annotations
 
-from marmctl.errors import MarmError, SdoValidationError
+from marmctl.errors import DcfError, MarmError, SdoValidationError
 
 __all__ = ["CalibrationError", "DcfError", "JournalError", "ValuesRefused", "VerifyError"]
 
 
 class CalibrationError(MarmError):
     """A calibration session (dump, diff, load, rollback) cannot go on."""
-
-
-class DcfError(CalibrationError):
-    """A DCF cannot be read, a ParameterValue does not parse, or the file is for another
-    device (the message names the file, the section and the key)."""
 
 
 class JournalError(CalibrationError):

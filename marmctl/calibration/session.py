@@ -51,13 +51,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from marmctl.calibration.dcf import (
-    Dcf,
-    Key,
-    check_identity,
-    read_dcf,
-    values_equal,
-)
 from marmctl.calibration.errors import CalibrationError, JournalError, ValuesRefused, VerifyError
 from marmctl.calibration.journal import JournalWriter, journal_name, read_journal, utc_now
 from marmctl.client import MarmClient
@@ -68,7 +61,16 @@ from marmctl.errors import (
     SdoAbortError,
     SdoValidationError,
 )
-from marmctl.master.od import EdsDictionary, ObjectEntry, load_eds, to_python
+from marmctl.od.dcf import (
+    Dcf,
+    Key,
+    check_identity,
+    read_dcf,
+    values_equal,
+)
+from marmctl.od.dictionary import EdsDictionary, ObjectEntry, load_eds
+from marmctl.od.tables import SDO_PROTOCOL_TIMED_OUT
+from marmctl.od.values import to_python
 from marmctl.protocol.messages import SdoKey, SdoResult, SdoValue
 from marmctl.protocol.states import CLIENT_TABLE, ClientEvent, allowed_states, is_allowed
 
@@ -105,7 +107,7 @@ _STORE_ATTEMPTS = 5
 #: first pause between attempts of an SDO call that timed out (abort 0x05040000); it
 #: triples at each attempt
 _RETRY_PAUSE_S = 0.1
-_SDO_TIMEOUT = 0x05040000
+_SDO_TIMEOUT = SDO_PROTOCOL_TIMED_OUT
 #: reply time allowed per object of a request, on top of the client's reply timeout
 _PER_OBJECT_S = 0.6
 _T = TypeVar("_T")
@@ -293,11 +295,13 @@ def load_action(entry: ObjectEntry, include_volatile: bool = False) -> str | Non
     return None
 
 
-def loadable_value(entry: ObjectEntry, value: Any) -> tuple[Any, str | None]:
-    """A DCF value as :func:`load` would write it: ``(converted, None)``, or
-    ``(None, why)`` when the load would refuse it (data type, EDS limits, NaN/inf)."""
+def loadable_value(entry: ObjectEntry, value: Any,
+                   node_id: int | None = None) -> tuple[Any, str | None]:
+    """A DCF value as :func:`load` would write it to node ``node_id`` (whose id resolves
+    ``$NODEID`` in the EDS limits): ``(converted, None)``, or ``(None, why)`` when the
+    load would refuse it (data type, EDS limits, NaN/inf)."""
     try:
-        converted = to_python(entry, value)
+        converted = to_python(entry, value, node_id)
     except SdoValidationError as exc:
         return None, str(exc)
     if isinstance(converted, float) and not math.isfinite(converted):
@@ -383,7 +387,7 @@ def diff(
         reason = load_action(entry, include_volatile)
         action = "load" if reason is None else f"skip: {reason}"
         if reason is None:
-            refusal = loadable_value(entry, parsed.values[key])[1]
+            refusal = loadable_value(entry, parsed.values[key], node)[1]
             if refusal is not None:  # load refuses the whole file for it
                 action = f"refused: {refusal}"
         if key in errors:
@@ -472,7 +476,9 @@ def _expand(paths: str | Path | Sequence[str | Path]) -> list[Path]:
 def _plan_file(sdo: _Sdo, path: Path, node: int | None,
                dictionaries: Mapping[int, EdsDictionary], include_volatile: bool,
                report: LoadReport) -> list[Change]:
-    first = read_dcf(path)
+    # the node the caller names resolves $NODEID from the first read on (CiA 306 lets a
+    # DCF have no NodeID)
+    first = read_dcf(path, node_id=node)
     target = node if node is not None else first.node_id
     if target is None:
         raise CalibrationError(f"{path.name} has no [DeviceComissioning] NodeID: give "
@@ -482,6 +488,7 @@ def _plan_file(sdo: _Sdo, path: Path, node: int | None,
     if dcf.sha256 != first.sha256:
         raise CalibrationError(f"{path} changed while it was being read")
     check_identity(dcf, dictionary, target)
+    report.warnings.extend(dcf.warnings)
     for u in dcf.unknown:
         report.warnings.append(f"{path.name}: [{u.section}] is not in "
                                f"{dictionary.file_name} (node {target}): skipped")
@@ -495,7 +502,7 @@ def _plan_file(sdo: _Sdo, path: Path, node: int | None,
         if reason is not None:
             skipped[reason] = skipped.get(reason, 0) + 1
             continue
-        converted, refusal = loadable_value(entry, dcf.values[key])
+        converted, refusal = loadable_value(entry, dcf.values[key], target)
         if refusal is not None:
             problems.append(f"[{dcf.sections[key]}] {refusal}")
             continue

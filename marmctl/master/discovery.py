@@ -34,11 +34,10 @@ from typing import Any
 
 from marmctl.config import NodeConfig
 from marmctl.errors import DiscoveryError
-from marmctl.master.eds_check import Identity
 from marmctl.master.heartbeat import HeartbeatConsumer, NmtState
 from marmctl.master.network import MasterNetwork
-from marmctl.master.od import EdsDictionary
-from marmctl.master.sdo_abort_codes import abort_text
+from marmctl.od.dictionary import EdsDictionary, Identity
+from marmctl.od.tables import abort_text
 
 __all__ = [
     "Discovery",
@@ -390,6 +389,10 @@ class Discovery:
             values = answers[node_id]
             identity = NodeIdentity(*(_u32(v) for v in values))
             expected = od.identity
+            if not node.check_identity:  # the topology says: any device is this node
+                report.found.append(FoundNode(node_id, node.name, cls, od.file_name,
+                                              identity, self.heartbeat.state(node_id), ()))
+                continue
             if expected is None:
                 report.missing.append(MissingNode(node_id, node.name, cls, od.file_name,
                                                   f"{od.file_name} has no identity objects"))

@@ -26,7 +26,7 @@ from typing import Any
 
 import can
 
-from marmctl.config import NodeConfig, RobotConfig
+from marmctl.config import DeviceClass, NodeConfig, RobotConfig
 from marmctl.errors import MasterError, PdoError, UnknownNodeError
 from marmctl.master.cyclic import CyclicExchange
 from marmctl.master.discovery import Discovery, DiscoveryReport
@@ -34,9 +34,10 @@ from marmctl.master.emcy import EmcyConsumer, EmcyEvent
 from marmctl.master.heartbeat import HeartbeatConsumer, HeartbeatEvent, NmtState
 from marmctl.master.network import MasterNetwork, open_bus
 from marmctl.master.nmt import NmtCommand, NmtController
-from marmctl.master.od import EdsDictionary, ObjectAddress, load_eds
 from marmctl.master.pdo import PdoCodec, PdoDirection, compile_default_pdo, configure_pdo
 from marmctl.master.sdo import ObjectInfo, SdoService
+from marmctl.od.check import log_eds_findings
+from marmctl.od.dictionary import EdsDictionary, ObjectAddress, load_eds
 
 __all__ = ["Master"]
 
@@ -76,6 +77,8 @@ class Master:
             except (OSError, ValueError) as exc:
                 raise ConfigError(f"node {node.node_id} ({node.name}): cannot read "
                                   f"{node.eds_path}: {exc}") from exc
+        for path in sorted({node.eds_path for node in config.nodes}):
+            log_eds_findings(path)
         self.network = MasterNetwork(self.bus, fd=config.bus.fd)
         self.sdo = SdoService(self.network, self.dictionaries, sdo_timeout_s, sdo_attempts)
         self.heartbeat = HeartbeatConsumer(lost_after=lost_after_periods)
@@ -136,8 +139,11 @@ class Master:
                                    ) from None
 
     def heartbeat_period_s(self, node_id: int) -> float:
-        """The expected heartbeat period of a node: the bus config, else the EDS 0x1017."""
-        if self.config.bus.heartbeat_period_ms > 0:
+        """The expected heartbeat period of a node: the bus config, else the EDS 0x1017
+        (always the EDS for a generic device: the bus setting is the MARM nodes')."""
+        generic = any(n.node_id == node_id and n.device_class is DeviceClass.GENERIC
+                      for n in self.config.nodes)
+        if self.config.bus.heartbeat_period_ms > 0 and not generic:
             return self.config.bus.heartbeat_period_ms / 1000.0
         od = self.dictionaries.get(node_id)
         value = od.default_int(0x1017, 0, node_id) if od else None
@@ -187,18 +193,21 @@ class Master:
 
     # --- SDO --------------------------------------------------------------------------
 
-    def sdo_read(self, node_id: int, obj: ObjectAddress) -> Any:
-        """Read an object by EDS name or ``0xINDEX:SUB``, converted by its data type.
+    def sdo_read(self, node_id: int, obj: ObjectAddress, data_type: str | None = None) -> Any:
+        """Read an object by EDS name or ``0xINDEX:SUB``, converted by its data type (or
+        by ``data_type``, for an object outside the EDS).
 
         :raises UnknownNodeError: the node is not configured.
         :raises SdoValidationError: no such object, or write-only (nothing sent).
         :raises SdoAbortError: the device aborted (code and CiA text).
         :raises SdoTimeoutError: no response in time.
         """
-        return self.sdo.read(node_id, obj)
+        return self.sdo.read(node_id, obj, data_type)
 
-    def sdo_write(self, node_id: int, obj: ObjectAddress, value: Any) -> Any:
-        """Write an object (value or string, converted and checked against the EDS).
+    def sdo_write(self, node_id: int, obj: ObjectAddress, value: Any,
+                  data_type: str | None = None) -> Any:
+        """Write an object (value or string, converted and checked against the EDS; with
+        ``data_type`` also an object outside the EDS).
 
         :return: the value written.
         :raises UnknownNodeError: the node is not configured.
@@ -206,7 +215,7 @@ class Master:
         :raises SdoAbortError: the device aborted (code and CiA text).
         :raises SdoTimeoutError: no response in time.
         """
-        return self.sdo.write(node_id, obj, value)
+        return self.sdo.write(node_id, obj, value, data_type)
 
     def sdo_info(self, node_id: int) -> list[ObjectInfo]:
         """The objects of a node's EDS (index, sub, name, type, access, limits, ...).
@@ -232,7 +241,8 @@ class Master:
         self,
         mappings: Mapping[int, Mapping[str, Sequence[ObjectAddress]]] | None = None,
     ) -> tuple[dict[int, PdoCodec], dict[int, PdoCodec]]:
-        """Compile PDO 1 of every configured node: TPDOs and RPDOs.
+        """Compile PDO 1 of every configured node: TPDOs and RPDOs (a generic device's
+        only when ``mappings`` names it: its default PDOs are not the robot's).
 
         :param mappings: node id -> {"tpdo": [objects], "rpdo": [objects]} to override the
             EDS default mapping of some nodes.
@@ -244,6 +254,8 @@ class Master:
         for node in self.config.nodes:
             od = self.dictionaries[node.node_id]
             custom = (mappings or {}).get(node.node_id, {})
+            if node.device_class is DeviceClass.GENERIC and not custom:
+                continue
             for direction, target in ((PdoDirection.TPDO, tpdos), (PdoDirection.RPDO, rpdos)):
                 codec = compile_default_pdo(od, node.node_id, direction, fd=fd,
                                             objects=custom.get(direction.value))
@@ -284,6 +296,8 @@ class Master:
         if write_cycle_period:
             period_us = round(period_s * 1e6)
             for node in self.config.nodes:
+                if node.device_class is DeviceClass.GENERIC:
+                    continue  # a third-party device keeps its own cycle period
                 od = self.dictionaries[node.node_id]
                 entry = od.get(0x1006)
                 if entry is not None and entry.writable:

@@ -26,6 +26,7 @@ from typing import Annotated, Any, ClassVar, TypeVar
 import numpy as np
 import numpy.typing as npt
 
+from marmctl.od.tables import Cia402State, NmtState
 from marmctl.protocol.states import ServerState
 
 __all__ = [
@@ -229,50 +230,6 @@ class BrakeStatus(IntEnum):
     ERROR = 0b11
 
 
-class NmtState(IntEnum):
-    """CiA 301 NMT state of a node, as its latest heartbeat showed it (the heartbeat byte)."""
-
-    INITIALISING = 0x00  #: boot-up
-    STOPPED = 0x04
-    OPERATIONAL = 0x05
-    PRE_OPERATIONAL = 0x7F
-    UNKNOWN = 0xFF  #: no heartbeat heard yet
-
-
-class Cia402State(IntEnum):
-    """CiA 402 power state machine state, decoded from the statusword."""
-
-    NOT_READY_TO_SWITCH_ON = 0
-    SWITCH_ON_DISABLED = 1
-    READY_TO_SWITCH_ON = 2
-    SWITCHED_ON = 3
-    OPERATION_ENABLED = 4
-    QUICK_STOP_ACTIVE = 5
-    FAULT_REACTION_ACTIVE = 6
-    FAULT = 7
-    UNKNOWN = 255
-
-    @classmethod
-    def from_statusword(cls, statusword: int) -> Cia402State:
-        """The state a statusword shows (CiA 402 masks)."""
-        for mask, value, state in _CIA402_MASKS:
-            if statusword & mask == value:
-                return state
-        return cls.UNKNOWN
-
-
-_CIA402_MASKS = (
-    (0x4F, 0x00, Cia402State.NOT_READY_TO_SWITCH_ON),
-    (0x4F, 0x40, Cia402State.SWITCH_ON_DISABLED),
-    (0x6F, 0x21, Cia402State.READY_TO_SWITCH_ON),
-    (0x6F, 0x23, Cia402State.SWITCHED_ON),
-    (0x6F, 0x27, Cia402State.OPERATION_ENABLED),
-    (0x6F, 0x07, Cia402State.QUICK_STOP_ACTIVE),
-    (0x4F, 0x0F, Cia402State.FAULT_REACTION_ACTIVE),
-    (0x4F, 0x08, Cia402State.FAULT),
-)
-
-
 class FaultBits(IntFlag):
     """The drive's fault bits (0x2005, uint16)."""
 
@@ -429,6 +386,8 @@ Name = Annotated[str, StrS(64)]
 Text = Annotated[str, StrS(512)]
 ObjName = Annotated[str, StrS(128, 1)]
 SdoValue = int | float | bool | str | bytes
+#: the type of a raw SDO access ("" = the EDS type): a key of marmctl.od.tables.RAW_TYPES
+SdoTypeName = Annotated[str, StrS(8)]
 Records = npt.NDArray[np.void]
 
 
@@ -910,6 +869,9 @@ class SdoKey:
 
     node_id: NodeId
     obj: ObjName  #: EDS name (``Statusword``, ``gains.gain_1``) or ``0x6041``, ``0x2011:2``
+    #: "" = the EDS type; else u8/u16/u32/u64/i8/i16/i32/i64/f32/f64/bool/str/hex, which
+    #: also reaches an index the EDS lacks
+    data_type: SdoTypeName = ""
 
 
 @dataclass(frozen=True)
@@ -927,6 +889,7 @@ class SdoAssignment:
     node_id: NodeId
     obj: ObjName  #: as in SdoKey
     value: Annotated[SdoValue, ScalarS()]  #: checked against the EDS type and limits by the server
+    data_type: SdoTypeName = ""  #: as in SdoKey (outside the EDS: no limits to check)
 
 
 @dataclass(frozen=True)

@@ -87,7 +87,8 @@ from marmctl.master.cia402 import DriveState, controlword_towards, drive_state
 from marmctl.master.cyclic import CyclicExchange, ProcessImage
 from marmctl.master.discovery import DiscoveryReport, parallel_upload
 from marmctl.master.master import Master
-from marmctl.master.od import decode
+from marmctl.od.tables import SDO_PROTOCOL_TIMED_OUT, abort_text
+from marmctl.od.values import decode
 from marmctl.protocol.messages import (
     AuxOp,
     BrakeStatus,
@@ -135,8 +136,11 @@ _WARNING_BITS = int(FaultBits.TEMPERATURE_WARNING)
 #: next SYNC, the TPDO of the SYNC after that shows the effect)
 CONFIRM_CYCLES = 3
 #: CiA 301 abort code for an SDO request the device did not answer in time
-SDO_TIMEOUT_ABORT = 0x05040000
-_SDO_TIMEOUT_TEXT = "SDO protocol timed out"
+SDO_TIMEOUT_ABORT = SDO_PROTOCOL_TIMED_OUT
+_SDO_TIMEOUT_TEXT = abort_text(SDO_PROTOCOL_TIMED_OUT)
+#: CiA 301 "Data type does not match, length of service parameter does not match": what
+#: an upload whose length does not fit the type (the EDS's or the raw --type) reports
+_TYPE_MISMATCH_ABORT = 0x06070010
 
 LOG = logging.getLogger("marmctl.server")
 
@@ -1071,7 +1075,7 @@ class RobotBridge:
         entries = []
         for item in items:
             try:
-                entry = self.master.sdo.resolve(item.node_id, item.obj)
+                entry = self.master.sdo.resolve(item.node_id, item.obj, item.data_type)
                 self.master.dictionaries[item.node_id].check_read(entry)
             except SdoValidationError as exc:
                 return CommandResult.nack(Status.BAD_REQUEST, _node_text(item.node_id, exc))
@@ -1081,13 +1085,20 @@ class RobotBridge:
         with self._sdo_lock:
             for item, entry in zip(items, entries, strict=True):
                 try:
-                    value = self.master.sdo_read(item.node_id, (entry.index, entry.sub))
+                    value = self.master.sdo_read(item.node_id, (entry.index, entry.sub),
+                                                 item.data_type)
                     results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
                                              _wire_value(value), 0, ""))
                 except SdoAbortError as exc:
                     failed = True
                     results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
                                              None, exc.code, exc.text[:512]))
+                except SdoValidationError as exc:  # the answer does not fit the type
+                    failed = True
+                    results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
+                                             None, _TYPE_MISMATCH_ABORT,
+                                             f"{abort_text(_TYPE_MISMATCH_ABORT)}: {exc}"
+                                             [:512]))
                 except (SdoTimeoutError, SdoError) as exc:
                     failed = True
                     results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
@@ -1108,11 +1119,12 @@ class RobotBridge:
         staged = []
         for item in items:
             try:
-                entry = self.master.sdo.resolve(item.node_id, item.obj)
+                entry = self.master.sdo.resolve(item.node_id, item.obj, item.data_type)
             except SdoValidationError as exc:
                 return CommandResult.nack(Status.BAD_REQUEST, _node_text(item.node_id, exc))
             try:
-                self.master.dictionaries[item.node_id].check_write(entry, item.value)
+                self.master.dictionaries[item.node_id].check_write(entry, item.value,
+                                                                   item.node_id)
             except SdoValidationError as exc:
                 return CommandResult.nack(Status.OUT_OF_RANGE, _node_text(item.node_id, exc))
             codec = self.cyclic.outputs.codecs.get(item.node_id)
@@ -1130,7 +1142,7 @@ class RobotBridge:
                     self.invalidate_limits(item.node_id)
                 try:
                     value = self.master.sdo_write(item.node_id, (entry.index, entry.sub),
-                                                  item.value)
+                                                  item.value, item.data_type)
                     results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
                                              _wire_value(value), 0, ""))
                 except SdoAbortError as exc:
