@@ -206,6 +206,7 @@ def render_enums() -> str:
     out = []
     for e in (m.MessageType, m.Status, states.ServerState, m.Role, m.ControlMode, m.RefFlag,
               m.AuxOp, m.BrakeStatus, m.NmtState, m.Cia402State, m.FaultBits, m.SafetyCause,
+              m.FaultKind,
               m.SafetyAction, m.DeviceClass):
         notes = _comments(e)
         out += [f"#### `{e.__name__}`", "", _doc(e), "", "| value | name | notes |",

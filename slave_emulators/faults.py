@@ -13,7 +13,8 @@ What each fault does on the bus:
   after a release, fault bit 3 and EMCY 0x7121 follow.
 * :meth:`~FaultInjector.sdo_timeout`: the node never answers SDO requests for that
   object (the master sees an SDO timeout); other objects are served.
-* :meth:`~FaultInjector.emcy`: the node sends an arbitrary EMCY.
+* :meth:`~FaultInjector.emcy`: the node sends an arbitrary EMCY
+  (:meth:`~FaultInjector.clear_emcy`: the "error reset" EMCY).
 """
 
 from __future__ import annotations
@@ -95,6 +96,17 @@ class FaultInjector:
         """Make ``node_id`` report error ``code`` (EMCY frame, 0x1001, 0x1003)."""
         with self._bench.lock:
             self._node(node_id).emcy.report(code, register, manufacturer)
+
+    def clear_emcy(self, node_id: int) -> None:
+        """Forget the node's active errors and send the EMCY "error reset" (0x0000)."""
+        with self._bench.lock:
+            self._node(node_id).emcy.reset()
+
+    def clear_sdo(self, node_id: int) -> None:
+        """Answer every SDO request of ``node_id`` again."""
+        with self._bench.lock:
+            self._node(node_id).sdo.unmute_all()
+            self._sdo = {t for t in self._sdo if t[0] != node_id}
 
     def clear_all(self) -> None:
         """Undo every injected fault (latched drive faults still need a fault reset)."""

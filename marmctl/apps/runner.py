@@ -201,6 +201,7 @@ class StreamStats:
     late: int
     overruns: int
     realtime: bool
+    period_p99_s: float = 0.0  #: the 99th percentile of the intervals between references
 
     def within(self, low_hz: float = RATE_MIN_HZ, high_hz: float = RATE_MAX_HZ) -> bool:
         """The rolling-mean rate stayed within ``low_hz..high_hz`` (default 225-500 Hz)."""
@@ -216,6 +217,7 @@ class StreamStats:
             "rolling_min_hz": self.rolling_min_hz, "rolling_max_hz": self.rolling_max_hz,
             "max_gap_s": self.max_gap_s, "late": self.late, "overruns": self.overruns,
             "realtime": self.realtime, "within_band": self.within(),
+            "period_p99_s": self.period_p99_s,
         }
 
 
@@ -360,7 +362,8 @@ class ReferenceStream:
             rolling_min_hz=float(1.0 / rolling.max()),
             rolling_max_hz=float(1.0 / max(rolling.min(), 1e-9)),
             max_gap_s=float(intervals.max()), late=self.late,
-            overruns=self.overruns, realtime=self._fifo)
+            overruns=self.overruns, realtime=self._fifo,
+            period_p99_s=float(np.percentile(intervals, 99)))
 
 
 @contextlib.contextmanager

@@ -98,13 +98,16 @@ def _configure_logging(verbosity: int) -> None:
               help="Write every CAN frame the master sends and receives (SYNC, PDOs, SDO, "
                    "NMT, heartbeats, EMCY) to a python-can log, without ever blocking the "
                    "cyclic loop.")
+@click.option("--report-real-bus", "report_real_bus", is_flag=True,
+              help="Tell clients this is a real robot even on the simulator (CONNECT "
+                   "reply; fault injection refused): to test confirmations and refusals.")
 @click.pass_obj
 def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
            bus_spec: str | None, rolling_window: int | None, comm_break_ms: float | None,
            comm_break_hold_periods: int | None, comm_break_stop_ms: float | None,
            first_ref_max_jump_rad: float | None, status_period_ms: float,
            client_silence_ms: float, allow_quit: bool, allow_takeover: bool,
-           sim: bool, can_trace: Path | None) -> None:
+           sim: bool, can_trace: Path | None, report_real_bus: bool) -> None:
     """Run the MARM server: UDP + msgpack protocol, CANopen master, safety checks.
 
     The cyclic loop (SYNC -> TPDOs -> safety -> RPDOs -> telemetry) runs at the client's
@@ -150,7 +153,8 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
                      sim=sim, status_period_s=status_period_ms / 1e3,
                      client_silence_s=client_silence_ms / 1e3,
                      authenticator=HmacAuthenticator(key) if key is not None else None,
-                     switch_interval_s=SERVER_SWITCH_INTERVAL_S, can_trace=can_trace)
+                     switch_interval_s=SERVER_SWITCH_INTERVAL_S, can_trace=can_trace,
+                     report_real_bus=report_real_bus)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:

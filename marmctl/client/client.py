@@ -61,8 +61,10 @@ from marmctl.protocol.messages import (
     ControlMode,
     Disconnect,
     EngageBrakes,
+    FaultKind,
     GetServerStatus,
     GetSlavesDescription,
+    InjectFault,
     MessageType,
     MotorGains,
     MotorRef,
@@ -931,6 +933,32 @@ class MarmClient:
         :raises IllegalTransition: not allowed in the client state (motors on).
         """
         self._command(QuitServer(), timeout_s)
+
+    def inject_fault(self, node: int, fault: FaultKind | str, *, clear: bool = False,
+                     delta_degC: float = 0.0, code: int = 0,
+                     timeout_s: float | None = None) -> None:
+        """INJECT_FAULT (simulator only): inject, or with ``clear`` undo, a fault of the
+        server's embedded emulated MARM; ACKed once the fault is in force.
+
+        :param fault: a :class:`~marmctl.protocol.messages.FaultKind` (or its name,
+            ``"node_lost"``).
+        :param delta_degC: OVER_TEMPERATURE: the rise.
+        :param code: EMCY: the error code; SDO_TIMEOUT: the object index.
+        :raises ValueError: an unknown fault name.
+        :raises CommandRejected: NOT_ALLOWED (a real bus, or no embedded emulator),
+            UNKNOWN_MOTOR (no such node), OUT_OF_RANGE (the fault does not fit the node).
+        :raises CommandTimeout: no reply after every attempt.
+        """
+        if isinstance(fault, str):
+            try:
+                kind = FaultKind[fault.upper()]
+            except KeyError:
+                raise ValueError(f"unknown fault {fault!r} (faults: "
+                                 f"{', '.join(f.name.lower() for f in FaultKind)})") from None
+        else:
+            kind = FaultKind(fault)
+        self._command(InjectFault(int(node), kind, bool(clear), float(delta_degC),
+                                  int(code)), timeout_s)
 
     # -- references ------------------------------------------------------------------
 

@@ -38,6 +38,7 @@ from rich.table import Table
 from rich.text import Text
 
 __all__ = [
+    "Measurement",
     "ProcedureReport",
     "StepFailed",
     "StepLog",
@@ -77,6 +78,65 @@ class StepFailed(Exception):
         self.details: dict[str, Any] = dict(details or {})
 
 
+@dataclass(frozen=True)
+class Measurement:
+    """One named figure a step measured, with its limits and verdict (OpenHTF's
+    measurements): ``position_error_rad[16] = -0.0021 rad in -0.01..0.01 -> pass``.
+
+    :ivar name: what was measured; ``[id]`` names the node (``temperature_degC[12]``).
+    :ivar value: a number, or a text (a brake status, a state name), None: not seen.
+    :ivar unit: SI unit (``rad``, ``s``, ``degC``; ``""`` for counts and names).
+    :ivar low: the lowest value that passes (None: no lower limit).
+    :ivar high: the highest value that passes (None: no upper limit).
+    :ivar expected: for a text or an exact value: what it had to be.
+    :ivar passed: the verdict (None: recorded only, no limit).
+    """
+
+    name: str
+    value: Any
+    unit: str = ""
+    low: float | None = None
+    high: float | None = None
+    expected: Any = None
+    passed: bool | None = None
+
+    @classmethod
+    def within(cls, name: str, value: float | None, unit: str, low: float | None = None,
+               high: float | None = None) -> Measurement:
+        """A number checked against ``low..high`` (None value: not seen, fails)."""
+        ok = value is not None and math.isfinite(value) \
+            and (low is None or value >= low) and (high is None or value <= high)
+        return cls(name, value, unit, low, high, None, ok)
+
+    @classmethod
+    def equals(cls, name: str, value: Any, expected: Any, unit: str = "") -> Measurement:
+        """A value that must equal ``expected``."""
+        return cls(name, value, unit, None, None, expected, value == expected)
+
+    @property
+    def limits(self) -> str:
+        """``-0.01..0.01``, ``== ENGAGED``, ``..0.05``, or ``""``."""
+        if self.expected is not None:
+            return f"== {self.expected}"
+        if self.low is None and self.high is None:
+            return ""
+        lo = "" if self.low is None else f"{self.low:g}"
+        hi = "" if self.high is None else f"{self.high:g}"
+        return f"{lo}..{hi}"
+
+    @property
+    def outcome(self) -> str:
+        """``pass``, ``fail`` or ``info`` (no verdict)."""
+        return "info" if self.passed is None else ("pass" if self.passed else "fail")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        return {"name": self.name, "value": _jsonable(self.value), "unit": self.unit,
+                "low": _jsonable(self.low), "high": _jsonable(self.high),
+                "expected": _jsonable(self.expected), "passed": self.passed,
+                "outcome": self.outcome}
+
+
 @dataclass
 class StepResult:
     """One step of a report.
@@ -86,6 +146,8 @@ class StepResult:
     :ivar kind: the step type (``start_motors``, ``expect``, ``sdo_read`` ...).
     :ivar line: the line of the step in its YAML file (None: not from a file).
     :ivar stop_procedure: the step belongs to the stop procedure (brakes, motors).
+    :ivar measurements: the named figures of its checks (and of its link, for motion).
+    :ivar started_at: when it started (monotonic; the recordings' time line).
     """
 
     index: int
@@ -97,6 +159,8 @@ class StepResult:
     details: dict[str, Any] = field(default_factory=dict)
     line: int | None = None
     stop_procedure: bool = False
+    measurements: list[Measurement] = field(default_factory=list)
+    started_at: float = 0.0
 
     @property
     def passed(self) -> bool:
@@ -115,6 +179,7 @@ class StepResult:
             "status": self.status.value, "duration_s": round(self.duration_s, 6),
             "message": self.message, "line": self.line,
             "stop_procedure": self.stop_procedure, "details": _jsonable(self.details),
+            "measurements": [m.to_dict() for m in self.measurements],
         }
 
 
@@ -140,7 +205,7 @@ class StepLog:
         result = StepResult(len(self.steps) + 1, name, kind, line=line,
                             stop_procedure=stop_procedure)
         self.steps.append(result)
-        t0 = time.monotonic()
+        t0 = result.started_at = time.monotonic()
         try:
             yield result
         except StepFailed as exc:
@@ -188,6 +253,8 @@ class ProcedureReport:
         failure; a normal end may still stop the motors as a final step).
     :ivar branch: for procedures with a decision (GMV): the branch taken.
     :ivar started_at: wall-clock start (ISO 8601, UTC).
+    :ivar robot: the robot under test (server version, simulator or real, the nodes'
+        0x1018 identities, SHA-256 of the EDS and DCF files, marmctl's version).
     """
 
     name: str
@@ -199,6 +266,7 @@ class ProcedureReport:
         timespec="seconds"))
     duration_s: float = 0.0
     details: dict[str, Any] = field(default_factory=dict)
+    robot: dict[str, Any] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -228,6 +296,7 @@ class ProcedureReport:
         """A JSON-ready dict of the whole report."""
         failure = self.first_failure
         return {
+            "robot": _jsonable(self.robot),
             "name": self.name, "source": self.source, "ok": self.ok,
             "started_at": self.started_at, "duration_s": round(self.duration_s, 6),
             "stop_reason": self.stop_reason, "branch": self.branch,
@@ -261,7 +330,7 @@ class ProcedureReport:
         })
         props = ET.SubElement(suite, "properties")
         for key, value in (("source", self.source), ("stop_reason", self.stop_reason or ""),
-                           ("branch", self.branch or "")):
+                           ("branch", self.branch or ""), *_robot_properties(self.robot)):
             ET.SubElement(props, "property", {"name": key, "value": value})
         for step in self.steps:
             classname = f"marmctl.procedure.{suite_name}" + (".stop" if step.stop_procedure
@@ -274,6 +343,9 @@ class ProcedureReport:
             if step.line is not None:
                 case.set("file", self.source)
                 case.set("line", str(step.line))
+            if step.measurements:
+                _measurement_properties(ET.SubElement(case, "properties"),
+                                        step.measurements)
             body = _details_text(step)
             if step.status is StepStatus.FAILED:
                 el = ET.SubElement(case, "failure", {
@@ -297,7 +369,8 @@ class ProcedureReport:
     def render(self) -> RenderableType:
         """A rich renderable: the step table and a one-line verdict."""
         table = render_steps(self.steps, title=f"procedure {self.name}"
-                             + (f"  ({self.source})" if self.source else ""))
+                             + (f"  ({self.source})" if self.source else "")
+                             + (f"\n{describe_robot(self.robot)}" if self.robot else ""))
         counts = self.counts()
         verdict = Text()
         if self.ok:
@@ -318,6 +391,20 @@ class ProcedureReport:
         console.print(self.render())
 
 
+def describe_robot(robot: Mapping[str, Any]) -> str:
+    """``robot: marmctl-server 0.1.0 (simulator), 23 nodes, 4 EDS, marmctl 0.1.0``."""
+    parts = [str(robot.get("server_version", "?"))
+             + (" (simulator)" if robot.get("simulator") else " (real bus)")]
+    if "nodes" in robot:
+        parts.append(f"{len(robot['nodes'])} nodes")
+    if robot.get("eds_sha256"):
+        parts.append(f"{len(robot['eds_sha256'])} EDS")
+    if robot.get("dcf_sha256"):
+        parts.append(f"{len(robot['dcf_sha256'])} DCF")
+    parts.append(f"marmctl {robot.get('marmctl_version', '?')}")
+    return "robot: " + ", ".join(parts)
+
+
 def render_steps(steps: list[StepResult], title: str = "") -> Table:
     """The steps as a rich table (``#``, step, kind, result, time, message)."""
     table = Table(title=title or None, title_justify="left", expand=False)
@@ -333,6 +420,35 @@ def render_steps(steps: list[StepResult], title: str = "") -> Table:
                       Text(_MARK[step.status], style=_STYLE[step.status]),
                       Text(f"{step.duration_s:.2f} s"), Text(step.message))
     return table
+
+
+def _measurement_properties(props: ET.Element, measurements: list[Measurement]) -> None:
+    """``<property name="reaction_s" value="0.049"/>`` plus ``.unit``, ``.limits`` and
+    ``.outcome`` (JUnit properties are name/value pairs)."""
+    for m in measurements:
+        value = _jsonable(m.value)
+        for key, text in ((m.name, "" if value is None else str(value)),
+                          (f"{m.name}.unit", m.unit), (f"{m.name}.limits", m.limits),
+                          (f"{m.name}.outcome", m.outcome)):
+            if text or key == m.name:
+                ET.SubElement(props, "property", {"name": key, "value": text})
+
+
+def _robot_properties(robot: Mapping[str, Any]) -> list[tuple[str, str]]:
+    """The robot under test as suite properties (``robot.server_version`` ...)."""
+    out = []
+    for key in ("server_version", "marmctl_version", "simulator"):
+        if key in robot:
+            out.append((f"robot.{key}", str(robot[key]).lower() if isinstance(
+                robot[key], bool) else str(robot[key])))
+    for node in robot.get("nodes", ()):
+        out.append((f"robot.node[{node['node_id']}]",
+                    f"vendor 0x{node['vendor_id']:08X} product 0x{node['product_code']:08X} "
+                    f"revision 0x{node['revision']:08X} serial 0x{node['serial_number']:08X}"))
+    for group in ("eds_sha256", "dcf_sha256"):
+        for path, digest in robot.get(group, {}).items():
+            out.append((f"robot.{group}[{path}]", str(digest)))
+    return out
 
 
 def _junit_name(name: str) -> str:

@@ -58,8 +58,10 @@ from marmctl.apps.runner import (
 from marmctl.apps.trajectory import quintic
 from marmctl.client import MarmClient, SdoObject
 from marmctl.config import RobotConfig, load_robot_config
-from marmctl.errors import ConfigError, MarmError
+from marmctl.errors import CommandRejected, ConfigError, MarmError, SafetyStop
+from marmctl.procedures.measure import link_quality, robot_identity
 from marmctl.procedures.report import (
+    Measurement,
     ProcedureReport,
     StepFailed,
     StepLog,
@@ -75,12 +77,14 @@ from marmctl.procedures.schema import (
     ExpectStep,
     FtCheck,
     HoldStep,
+    InjectStep,
     MoveToStep,
     NoFaultsCheck,
     PositionCheck,
     Procedure,
     RecordStep,
     ReleaseBrakesStep,
+    SafetyEventCheck,
     SdoReadStep,
     SdoWriteStep,
     StartMotorsStep,
@@ -90,7 +94,15 @@ from marmctl.procedures.schema import (
     TorqueTrajectoryStep,
     WaitStep,
 )
-from marmctl.protocol.messages import ControlMode, FaultBits, RefFlag
+from marmctl.protocol.messages import (
+    ControlMode,
+    FaultBits,
+    FaultKind,
+    MessageType,
+    RefFlag,
+    SafetyEvent,
+    ServerStatus,
+)
 from marmctl.protocol.states import ClientState
 
 __all__ = ["StepCallback", "run_procedure"]
@@ -106,7 +118,8 @@ def run_procedure(client: MarmClient, procedure: Procedure, *,
                   robot: RobotConfig | None = None,
                   progress: ProgressCallback | None = None,
                   on_step: StepCallback | None = None,
-                  stop_event: threading.Event | None = None) -> ProcedureReport:
+                  stop_event: threading.Event | None = None,
+                  dcf_paths: Sequence[Path] = ()) -> ProcedureReport:
     """Run ``procedure`` on ``client``; see the module docstring.
 
     :param client: a client; the ``connect`` step connects it (a client already
@@ -118,14 +131,26 @@ def run_procedure(client: MarmClient, procedure: Procedure, *,
     :param on_step: called when each step starts and ends.
     :param stop_event: set it to interrupt (the running step fails, then the stop
         procedure).
+    :param dcf_paths: the DCF files loaded on the robot (their SHA-256 go into the
+        report's robot section, with the EDS files').
     :returns: the report; ``report.ok`` only if every step passed.
     :raises KeyboardInterrupt: after the stop procedure.
     """
-    return _Runner(client, procedure, robot, progress, on_step, stop_event).run()
+    runner = _Runner(client, procedure, robot, progress, on_step, stop_event)
+    runner.dcf_paths = tuple(Path(p) for p in dcf_paths)
+    return runner.run()
 
 
 class _Interrupted(Exception):  # an outcome, never leaves the runner
     pass
+
+
+class _Refused(Exception):  # the step cannot be carried out here (an ERROR outcome)
+    pass
+
+
+#: steps after which an ``expect`` still times its reaction from the latest injection
+_REACTION_STEPS = frozenset({"inject", "expect", "wait"})
 
 
 class _Runner:
@@ -149,6 +174,13 @@ class _Runner:
         self.hold: Records | None = None
         self.recorders: list[tuple[Any, float | None]] = []  # (recorder, stop at)
         self.throttle = _Throttle(progress)
+        #: when the latest fault was injected (monotonic; None: no reaction is timed)
+        self.injected_at: float | None = None
+        #: safety events are checked from here on (the latest injection, or the start)
+        self.events_since = time.monotonic()
+        self.safety_events: list[tuple[float, SafetyEvent]] = []
+        self.faults_in_force = False
+        self.dcf_paths: tuple[Path, ...] = ()
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -230,10 +262,14 @@ class _Runner:
                 self.on_step(result, finished)
 
     # ------------------------------------------------------------------ the run
+    def _on_safety_event(self, event: Any) -> None:
+        self.safety_events.append((time.monotonic(), event.event))
+
     def run(self) -> ProcedureReport:
         t0 = time.monotonic()
         steps = self.procedure.steps
         failed: StepResult | None = None
+        self.client.register_handler(MessageType.SAFETY_EVENT, self._on_safety_event)
         try:
             for i, step in enumerate(steps):
                 if failed is not None:
@@ -255,9 +291,22 @@ class _Runner:
             self.safe_stop()
             raise
         finally:
+            self.clear_faults()
+            self.client.unregister_handler(MessageType.SAFETY_EVENT, self._on_safety_event)
             self.poll_recorders(force=True)
             self.report.duration_s = time.monotonic() - t0
         return self.report
+
+    def clear_faults(self) -> None:
+        """Undo every injected fault the procedure left in force (best effort: the
+        simulator is not left broken for the next run)."""
+        if not self.faults_in_force:
+            return
+        try:
+            self.client.inject_fault(0, FaultKind.ALL, clear=True)
+            self.faults_in_force = False
+        except MarmError as exc:
+            self.report.details["faults_left"] = f"could not clear the faults: {exc}"
 
     def safe_stop(self) -> None:
         before = len(self.log.steps)
@@ -268,6 +317,8 @@ class _Runner:
     def run_step(self, step: Step) -> StepResult:
         handler = getattr(self, f"do_{step.kind}")
         result: StepResult | None = None
+        if step.kind not in _REACTION_STEPS:
+            self.injected_at = None
         try:
             with self.log.step(step.name, step.kind, line=step.line) as result:
                 self._emit(result, False)
@@ -277,6 +328,10 @@ class _Runner:
             assert result is not None
             result.status = StepStatus.ERROR
             result.message = "interrupted (Ctrl-C)"
+        except _Refused as exc:
+            assert result is not None
+            result.status = StepStatus.ERROR
+            result.message = str(exc)
         except MarmError:
             pass  # logged as ERROR by the step log
         assert result is not None
@@ -298,6 +353,19 @@ class _Runner:
             if not math.isclose(client.period_s, period, abs_tol=1e-9):
                 client.set_period(period)
             result.message = f"already connected; period {period * 1e3:g} ms"
+        self.report.robot.update(robot_identity(client, self.robot, self.dcf_paths))
+        self.refuse_faults_on_real_robot()
+
+    def refuse_faults_on_real_robot(self) -> None:
+        """A procedure with fault steps runs on the simulator only: refused at the
+        connection, before anything moves."""
+        lines = [s.line for s in self.procedure.steps if isinstance(s, InjectStep)]
+        info = self.client.server_info
+        if lines and info is not None and not info.simulator:
+            raise _Refused(f"this procedure injects faults (line(s) "
+                           f"{', '.join(map(str, lines))}) and the server "
+                           f"({info.server_version}) reports a real bus: fault steps run "
+                           "on the simulator only (marmctl server --sim)")
 
     def do_disconnect(self, step: Step, result: StepResult) -> None:
         self.client.stop_client()
@@ -305,6 +373,7 @@ class _Runner:
 
     def do_discover(self, step: DiscoverStep, result: StepResult) -> None:
         desc = self.client.retrieve_slave_info()
+        self.report.robot.update(robot_identity(self.client, self.robot, self.dcf_paths))
         found: dict[str, set[int]] = {}
         for s in desc.slaves:
             found.setdefault(s.device_class, set()).add(s.node_id)
@@ -359,6 +428,9 @@ class _Runner:
                                      self.feedforward(step.gravity_torque, snap, q))
             self.client.feed_motors(self.hold, RefFlag.LAST_REF)
             self.last_refs.update(q)
+            if step.expect_refusal:
+                self.release_refused(joints, result)
+                return
             self.client.release_brakes(joints)
             result.message = "RELEASE_BRAKES acknowledged: brake status RELEASED"
             return
@@ -375,12 +447,25 @@ class _Runner:
             self.last_refs.update({j: snap.positions[j] for j in builder.joint_ids})
             if out.released:
                 stream.send(out.last, RefFlag.LAST_REF)
-        result.details["stream"] = stream.stats().to_dict()
+        self.record_link(result, stream, None)
         result.details["waited_s"] = out.waited_s
         if not out.released:
             raise StepFailed(out.problem)
         result.message = (f"aux op BRAKE_RELEASE without waiting; brake status RELEASED "
                           f"after {out.waited_s * 1e3:.0f} ms ({out.references} references)")
+
+    def release_refused(self, joints: list[int], result: StepResult) -> None:
+        """A release that must be refused (a brake known not to open)."""
+        sent = time.monotonic()
+        try:
+            self.client.release_brakes(joints)
+        except (CommandRejected, SafetyStop) as exc:
+            self.injected_at = sent  # the reaction is timed from the release demand
+            result.details["refused_after_s"] = time.monotonic() - sent
+            result.message = f"refused as expected: {exc}"
+            return
+        raise StepFailed("RELEASE_BRAKES was acknowledged although a brake should not "
+                         "open")
 
     def do_move_to(self, step: MoveToStep, result: StepResult) -> None:
         joints = list(step.positions)
@@ -392,7 +477,7 @@ class _Runner:
         groups, _ = self.builders(joints)
         duration = step.duration_s
         stream = ReferenceStream(self.client)
-        with stream, _stats_into(result, stream):
+        with self.link_into(result, stream), stream:
             while True:
                 self.check_stop()
                 t = min(stream.ticks * stream.period_s, duration)
@@ -423,6 +508,9 @@ class _Runner:
         assert end is not None
         errors = {j: float(end.positions[j] - target[k]) for k, j in enumerate(joints)}
         result.details["error_rad"] = errors
+        result.measurements.extend(
+            Measurement.within(f"position_error_rad[{j}]", e, "rad", -tol, tol)
+            for j, e in errors.items())
         worst = max(abs(e) for e in errors.values())
         if worst > tol:
             bad = {j: round(e, 4) for j, e in errors.items() if abs(e) > tol}
@@ -437,7 +525,7 @@ class _Runner:
         groups, _ = self.builders(joints)
         zero = dict.fromkeys(joints, 0.0)
         stream = ReferenceStream(self.client)
-        with stream, _stats_into(result, stream):
+        with self.link_into(result, stream), stream:
             while True:
                 self.check_stop()
                 t = stream.ticks * stream.period_s
@@ -465,7 +553,7 @@ class _Runner:
         builder = RefBuilder(order, mode, started[order[0]][1], limits)
         gains = np.array([started[j][1] for j in order], dtype=float)
         stream = ReferenceStream(self.client)
-        with stream, _stats_into(result, stream):
+        with self.link_into(result, stream), stream:
             out = torque_trajectory(self.client, stream, builder, model, gains, step.ramp_s,
                                     step.duration_s, gravity=step.gravity,
                                     offsets=step.offsets, stop_event=self.stop_event,
@@ -475,6 +563,10 @@ class _Runner:
                                for k, j in enumerate(order)})
         result.details["drift_rad"] = out.drift_rad
         result.details["compensating_s"] = out.compensating_s
+        result.measurements.extend(
+            Measurement.within(f"drift_rad[{j}]", d, "rad", None, step.drift_limit_rad)
+            if step.drift_limit_rad is not None else Measurement(f"drift_rad[{j}]", d, "rad")
+            for j, d in out.drift_rad.items())
         result.message = (f"{out.compensating_s:.2f} s at zero stiffness and damping, max "
                           f"drift {out.max_drift_rad:.4f} rad")
         if out.interrupted:
@@ -493,6 +585,11 @@ class _Runner:
         result.message = f"{step.object} of node {step.node} = {value!r}"
         if step.expect is not None:
             problem = step.expect.check(value)
+            e = step.expect
+            result.measurements.append(Measurement(
+                f"sdo[{step.node}].{step.object}", value, "", e.min, e.max,
+                e.equals if e.equals is not None else (
+                    list(e.one_of) if e.one_of is not None else None), problem is None))
             if problem is not None:
                 raise StepFailed(f"{step.object} of node {step.node}: {problem} (expected "
                                  f"{step.expect.describe()})", {"value": value})
@@ -511,116 +608,155 @@ class _Runner:
             time.sleep(min(left, 0.05))
         result.message = f"waited {step.seconds:g} s"
 
+    def do_inject(self, step: InjectStep, result: StepResult) -> None:
+        self.refuse_faults_on_real_robot()
+        what = step.fault.name.lower() + ("" if step.fault is FaultKind.ALL
+                                          else f" on node {step.node}")
+        sent = time.monotonic()
+        self.client.inject_fault(step.node, step.fault, clear=step.clear,
+                                 delta_degC=step.delta_degC, code=step.code)
+        acked = time.monotonic()
+        if step.clear:
+            if step.fault is FaultKind.ALL:
+                self.faults_in_force = False
+            result.message = f"cleared {what}"
+            return
+        self.faults_in_force = True
+        # the reaction is timed from the moment the request left: an upper bound
+        self.injected_at = self.events_since = sent
+        result.details["ack_latency_s"] = acked - sent
+        result.message = f"injected {what} (ACK after {(acked - sent) * 1e3:.1f} ms)"
+
     def do_expect(self, step: ExpectStep, result: StepResult) -> None:
-        deadline = time.monotonic() + step.within_s
+        start = self.injected_at if self.injected_at is not None else time.monotonic()
+        deadline = start + step.within_s
         while True:
             self.check_stop()
-            problems, passed = self.evaluate(step.checks)
-            if not problems or time.monotonic() >= deadline:
+            now = time.monotonic()  # the checks see the telemetry of this moment
+            outcome = self.evaluate(step.checks)
+            if not outcome.problems or now >= deadline:
                 break
-            time.sleep(0.01)
+            # a reaction bound of tens of ms needs a finer look than a human's 10 ms
+            time.sleep(0.002 if self.injected_at is not None else 0.01)
+        problems, passed = outcome.problems, outcome.passed
+        result.measurements.extend(outcome.measurements)
+        if self.injected_at is not None:
+            reaction = now - self.injected_at
+            result.details["reaction_s"] = reaction
+            result.details["within_s"] = step.within_s
+            result.measurements.append(Measurement.within(
+                "reaction_s", reaction if not problems else None, "s", 0.0, step.within_s))
+            if problems or reaction > step.within_s:
+                raise StepFailed(f"no reaction within {step.within_s * 1e3:g} ms of the "
+                                 f"injection (looked for {reaction * 1e3:.1f} ms)"
+                                 + "".join(f"; {p}" for p in problems),
+                                 {"passed": passed, "failed": problems})
+            passed.append(f"reaction {reaction * 1e3:.1f} ms <= {step.within_s * 1e3:g} ms")
         if problems:
             raise StepFailed("; ".join(problems), {"passed": passed, "failed": problems})
         result.message = "; ".join(passed)
 
-    def evaluate(self, checks: Sequence[Check]) -> tuple[list[str], list[str]]:
-        problems: list[str] = []
-        passed: list[str] = []
+    def check_safety_event(self, check: SafetyEventCheck, out: _Outcome) -> None:
+        seen = [e for t, e in list(self.safety_events) if t >= self.events_since]
+        match = [e for e in seen if e.cause == check.cause
+                 and (check.node is None or e.node_id == check.node)]
+        what = check.cause.name + ("" if check.node is None else f" of node {check.node}")
+        name = "safety_event" + ("" if check.node is None else f"[{check.node}]")
+        got = match[0].cause.name if match else (seen[-1].cause.name if seen else None)
+        out.add(Measurement.equals(name, got, check.cause.name),
+                f"safety event {what} ({match[0].action.name.lower()})" if match else
+                "no safety event " + what + " (got: " + (", ".join(
+                    f"{e.cause.name} node {e.node_id}" for e in seen) or "none") + ")")
+
+    def evaluate(self, checks: Sequence[Check]) -> _Outcome:
+        """Every check on the latest telemetry: what passed, what failed, and one
+        measurement per joint and figure."""
+        out = _Outcome()
         snap = snapshot(self.client)
         for check in checks:
             if isinstance(check, StateCheck):
                 state = self.client.state.name.lower()
-                (passed if state == check.state else problems).append(
-                    f"client state {state}" + ("" if state == check.state
-                                               else f" (expected {check.state})"))
+                out.add(Measurement.equals("client_state", state, check.state),
+                        f"client state {state}" + ("" if state == check.state
+                                                   else f" (expected {check.state})"))
                 continue
             if isinstance(check, FtCheck):
-                self.check_ft(check, problems, passed)
+                self.check_ft(check, out)
+                continue
+            if isinstance(check, SafetyEventCheck):
+                self.check_safety_event(check, out)
+                continue
+            if isinstance(check, TemperatureCheck):
+                self.check_temperature(check, out)
                 continue
             if snap is None:
-                problems.append("no motor telemetry")
+                out.problems.append("no motor telemetry")
                 continue
             if isinstance(check, PositionCheck):
-                bad = {j: round(snap.positions[j] - q, 4)
-                       for j, q in check.positions.items()
-                       if j not in snap.positions
-                       or not abs(snap.positions[j] - q) <= check.tolerance_rad}
-                if bad:
-                    problems.append(f"position not within {check.tolerance_rad:g} rad: "
-                                    f"errors {bad} rad")
-                else:
-                    passed.append(f"{len(check.positions)} joint(s) within "
-                                  f"{check.tolerance_rad:g} rad")
+                tol = check.tolerance_rad
+                errors = {j: (snap.positions[j] - q if j in snap.positions else None)
+                          for j, q in check.positions.items()}
+                ms = [Measurement.within(f"position_error_rad[{j}]", e, "rad", -tol, tol)
+                      for j, e in errors.items()]
+                bad = {j: (None if e is None else round(e, 4))
+                       for (j, e), m in zip(errors.items(), ms, strict=True) if not m.passed}
+                out.extend(ms, f"position not within {tol:g} rad: errors {bad} rad" if bad
+                           else f"{len(check.positions)} joint(s) within {tol:g} rad")
             elif isinstance(check, NoFaultsCheck):
-                bad_f = {j: _bits(snap.faults.get(j, 0) & ~check.ignore)
-                         for j in check.joints if snap.faults.get(j, 0) & ~check.ignore}
-                if bad_f:
-                    problems.append(f"fault bits set: {bad_f}")
-                else:
-                    passed.append(f"no fault bits on {len(check.joints)} joint(s)")
+                bits = {j: snap.faults.get(j, 0) & ~check.ignore for j in check.joints}
+                ms = [Measurement.equals(f"fault_bits[{j}]", b, 0) for j, b in bits.items()]
+                bad_f = {j: _bits(b) for j, b in bits.items() if b}
+                out.extend(ms, f"fault bits set: {bad_f}" if bad_f
+                           else f"no fault bits on {len(check.joints)} joint(s)")
             elif isinstance(check, BrakesCheck):
-                bad_b = {j: snap.brakes[j].name if j in snap.brakes else "missing"
-                         for j in check.joints if snap.brakes.get(j) != check.status}
-                if bad_b:
-                    problems.append(f"brakes not {check.status.name}: {bad_b}")
-                else:
-                    passed.append(f"{len(check.joints)} brake(s) {check.status.name}")
-            elif isinstance(check, TemperatureCheck):
-                self.check_temperature(check, problems, passed)
-        return problems, passed
+                status = {j: snap.brakes[j].name if j in snap.brakes else None
+                          for j in check.joints}
+                ms = [Measurement.equals(f"brake[{j}]", b, check.status.name)
+                      for j, b in status.items()]
+                bad_b = {j: b or "missing" for j, b in status.items()
+                         if b != check.status.name}
+                out.extend(ms, f"brakes not {check.status.name}: {bad_b}" if bad_b
+                           else f"{len(check.joints)} brake(s) {check.status.name}")
+        return out
 
-    def check_temperature(self, check: TemperatureCheck, problems: list[str],
-                          passed: list[str]) -> None:
+    def check_temperature(self, check: TemperatureCheck, out: _Outcome) -> None:
         t = self.client.motor_status()
         if t is None:
-            problems.append("no motor telemetry")
+            out.problems.append("no motor telemetry")
             return
-        rec = t.records
-        hot: dict[int, float] = {}
-        worst = -math.inf
-        for row in rec:
-            jid = int(row["motor_id"])
-            if jid not in check.joints:
-                continue
-            temp = max(float(row["motor_temperature_degC"]),
-                       float(row["board_temperature_degC"]))
-            worst = max(worst, temp)
-            if not temp < check.below_degC:
-                hot[jid] = round(temp, 1)
-        if hot:
-            problems.append(f"temperature not below {check.below_degC:g} degC: {hot}")
-        else:
-            passed.append(f"temperatures below {check.below_degC:g} degC "
-                          f"(max {worst:.1f} degC)")
+        temps = {int(row["motor_id"]): max(float(row["motor_temperature_degC"]),
+                                           float(row["board_temperature_degC"]))
+                 for row in t.records if int(row["motor_id"]) in check.joints}
+        ms = [Measurement(f"temperature_degC[{j}]", temps.get(j), "degC", None,
+                          check.below_degC, None,
+                          j in temps and temps[j] < check.below_degC) for j in check.joints]
+        hot = {m.name: m.value for m in ms if not m.passed}
+        worst = max(temps.values(), default=math.nan)
+        out.extend(ms, f"temperature not below {check.below_degC:g} degC: {hot}" if hot
+                   else f"temperatures below {check.below_degC:g} degC "
+                        f"(max {worst:.1f} degC)")
 
-    def check_ft(self, check: FtCheck, problems: list[str], passed: list[str]) -> None:
+    def check_ft(self, check: FtCheck, out: _Outcome) -> None:
         t = self.client.ft6()
         if t is None:
-            problems.append("no FT6 telemetry")
+            out.problems.append("no FT6 telemetry")
             return
         rows = {int(r["node_id"]): r for r in t.records}
-        bad: dict[int, str] = {}
+        ms: list[Measurement] = []
         for node in check.nodes:
             row = rows.get(node)
-            if row is None:
-                bad[node] = "missing"
-                continue
-            out = []
-            for bounds, names in ((check.force_N, ("force_x_N", "force_y_N", "force_z_N")),
-                                  (check.torque_Nm, ("torque_x_Nm", "torque_y_Nm",
-                                                     "torque_z_Nm"))):
+            for bounds, unit, names in (
+                    (check.force_N, "N", ("force_x_N", "force_y_N", "force_z_N")),
+                    (check.torque_Nm, "Nm", ("torque_x_Nm", "torque_y_Nm", "torque_z_Nm"))):
                 if bounds is None:
                     continue
                 for name in names:
-                    v = float(row[name])
-                    if not bounds[0] <= v <= bounds[1]:
-                        out.append(f"{name} {v:.2f}")
-            if out:
-                bad[node] = ", ".join(out)
-        if bad:
-            problems.append(f"FT outside bounds: {bad}")
-        else:
-            passed.append(f"{len(check.nodes)} FT6 within bounds")
+                    value = None if row is None else float(row[name])
+                    ms.append(Measurement.within(f"{name}[{node}]", value, unit, *bounds))
+        bad = [f"{m.name} {'missing' if m.value is None else f'{m.value:.2f}'}"
+               for m in ms if not m.passed]
+        out.extend(ms, f"FT outside bounds: {', '.join(bad)}" if bad
+                   else f"{len(check.nodes)} FT6 within bounds")
 
     def do_record(self, step: RecordStep, result: StepResult) -> None:
         from marmctl.recording import TelemetryRecorder
@@ -635,6 +771,34 @@ class _Runner:
         result.message = f"recording to {path}" + (
             f" for {step.duration_s:g} s" if step.duration_s is not None
             else " until the end")
+
+    def server_counters(self) -> ServerStatus | None:
+        """The server's reference counters now (None: not available)."""
+        try:
+            return self.client.get_server_status()
+        except MarmError:
+            return None
+
+    @contextlib.contextmanager
+    def link_into(self, result: StepResult, stream: ReferenceStream) -> Iterator[None]:
+        """The step's reference-stream figures and link quality into its details and
+        measurements, also on an exception."""
+        before = self.server_counters()
+        try:
+            yield
+        finally:
+            self.record_link(result, stream, before)
+
+    def record_link(self, result: StepResult, stream: ReferenceStream,
+                    before: ServerStatus | None) -> None:
+        stats = stream.stats()
+        result.details["stream"] = stats.to_dict()
+        after = self.server_counters() if before is not None else None
+        threshold = self.robot.safety.comm_break_threshold_ms / 1e3
+        figures, measurements = link_quality(stats, stats.period_p99_s, before, after,
+                                             threshold)
+        result.details["link"] = figures
+        result.measurements.extend(measurements)
 
     def poll_recorders(self, force: bool) -> None:
         keep = []
@@ -651,13 +815,22 @@ class _Runner:
         self.recorders = keep
 
 
-@contextlib.contextmanager
-def _stats_into(result: StepResult, stream: ReferenceStream) -> Iterator[None]:
-    """The step's reference-stream figures into its details, also on an exception."""
-    try:
-        yield
-    finally:
-        result.details["stream"] = stream.stats().to_dict()
+class _Outcome:
+    """What an evaluation found: passed / failed texts and the measurements."""
+
+    def __init__(self) -> None:
+        self.problems: list[str] = []
+        self.passed: list[str] = []
+        self.measurements: list[Measurement] = []
+
+    def add(self, measurement: Measurement, text: str) -> None:
+        self.extend([measurement], text)
+
+    def extend(self, measurements: Sequence[Measurement], text: str) -> None:
+        self.measurements.extend(measurements)
+        (self.passed if all(m.passed for m in measurements) else self.problems).append(text)
+
+
 
 
 def _bits(value: int) -> str:

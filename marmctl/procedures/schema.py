@@ -41,7 +41,14 @@ import yaml
 
 from marmctl.config import RobotConfig, YamlReader, load_robot_config
 from marmctl.errors import ConfigError
-from marmctl.protocol.messages import PERIOD_MAX_S, PERIOD_MIN_S, BrakeStatus, ControlMode
+from marmctl.protocol.messages import (
+    PERIOD_MAX_S,
+    PERIOD_MIN_S,
+    BrakeStatus,
+    ControlMode,
+    FaultKind,
+    SafetyCause,
+)
 
 __all__ = [
     "CONTROL_MODES",
@@ -55,12 +62,14 @@ __all__ = [
     "FtCheck",
     "GravityCompStep",
     "HoldStep",
+    "InjectStep",
     "MoveToStep",
     "NoFaultsCheck",
     "PositionCheck",
     "Procedure",
     "RecordStep",
     "ReleaseBrakesStep",
+    "SafetyEventCheck",
     "SdoExpectation",
     "SdoReadStep",
     "SdoWriteStep",
@@ -167,6 +176,10 @@ class ReleaseBrakesStep(Step):
     confirm: str = "ack"
     gravity_torque: bool = True
     timeout_s: float = 0.5
+    #: (``confirm: ack``) a brake is known not to open (an injected ``brake_stuck``):
+    #: the step passes when the server refuses the release (a NACK or a safety stop)
+    #: and fails when it acknowledges; the next ``expect`` times the reaction from it
+    expect_refusal: bool = False
 
 
 @dataclass(frozen=True)
@@ -304,6 +317,35 @@ class WaitStep(Step):
     seconds: float = 0.0
 
 
+#: Faults of an ``inject`` step by their YAML name.
+FAULTS: Mapping[str, FaultKind] = MappingProxyType({f.name.lower(): f for f in FaultKind})
+#: Faults that only a drive has.
+_DRIVE_FAULTS = frozenset({FaultKind.ENCODER, FaultKind.OVER_TEMPERATURE,
+                           FaultKind.BRAKE_STUCK})
+#: Safety causes of a ``safety_event`` check by their YAML name.
+SAFETY_CAUSES: Mapping[str, SafetyCause] = MappingProxyType(
+    {c.name.lower(): c for c in SafetyCause})
+
+
+@dataclass(frozen=True)
+class InjectStep(Step):
+    """``inject`` (simulator only): inject ``fault`` on ``node`` -- or undo it with
+    ``clear`` -- through the server's embedded emulator. The next ``expect`` steps time
+    their ``within_s`` from this injection (the reaction time).
+
+    :ivar delta_degC: ``over_temperature``: the rise (default 80).
+    :ivar code: ``emcy``: the error code (default 0x5000, device hardware);
+        ``sdo_timeout``: the object index.
+    """
+
+    kind: ClassVar[str] = "inject"
+    fault: FaultKind = FaultKind.NODE_LOST
+    node: int = 0
+    clear: bool = False
+    delta_degC: float = 80.0
+    code: int = 0x5000
+
+
 @dataclass(frozen=True)
 class PositionCheck:
     """Joints within ``tolerance_rad`` of their positions."""
@@ -353,7 +395,17 @@ class StateCheck:
     state: str
 
 
-Check = PositionCheck | NoFaultsCheck | BrakesCheck | TemperatureCheck | FtCheck | StateCheck
+@dataclass(frozen=True)
+class SafetyEventCheck:
+    """The server sent a SAFETY_EVENT with ``cause`` (and about ``node``, when given)
+    since the latest ``inject`` (or since the procedure started)."""
+
+    cause: SafetyCause
+    node: int | None = None
+
+
+Check = (PositionCheck | NoFaultsCheck | BrakesCheck | TemperatureCheck | FtCheck
+         | StateCheck | SafetyEventCheck)
 
 
 @dataclass(frozen=True)
@@ -399,7 +451,8 @@ STEP_KINDS: Mapping[str, tuple[tuple[str, ...], tuple[str, ...]]] = MappingProxy
     "discover": ((), ("expect", "exact")),
     "start_motors": (("joints",), ("mode", "gains")),
     "stop_motors": ((), ()),
-    "release_brakes": ((), ("joints", "confirm", "gravity_torque", "timeout_s")),
+    "release_brakes": ((), ("joints", "confirm", "gravity_torque", "timeout_s",
+                            "expect_refusal")),
     "engage_brakes": ((), ("joints",)),
     "move_to": (("positions",), ("duration_s", "relative", "tolerance_rad", "settle_s",
                                  "gravity_feedforward")),
@@ -411,8 +464,9 @@ STEP_KINDS: Mapping[str, tuple[tuple[str, ...], tuple[str, ...]]] = MappingProxy
     "sdo_write": (("node", "values"), ()),
     "wait": (("seconds",), ()),
     "expect": ((), ("within_s", "position", "no_faults", "brakes", "temperature",
-                    "ft", "state")),
+                    "ft", "state", "safety_event")),
     "record": (("path",), ("duration_s",)),
+    "inject": (("fault",), ("node", "clear", "delta_degC", "code")),
 })
 
 
@@ -650,7 +704,8 @@ class _ProcedureReader(YamlReader):
                 self.boolean(f["gravity_torque"], w(where, "gravity_torque"))
                 if "gravity_torque" in f else True,
                 self.positive(f["timeout_s"], w(where, "timeout_s"))
-                if "timeout_s" in f else 0.5)
+                if "timeout_s" in f else 0.5,
+                self.expect_refusal(f, where))
         if kind == "engage_brakes":
             return EngageBrakesStep(name, line, opt_joints("joints"))
         if kind == "move_to":
@@ -712,6 +767,8 @@ class _ProcedureReader(YamlReader):
                                                       allow_zero=True))
         if kind == "expect":
             return self.expect(f, where, name, line, node)
+        if kind == "inject":
+            return self.inject_step(f, where, name, line, node)
         if kind == "record":
             path = Path(self.string(f["path"], w(where, "path")))
             if path.suffix.lower() not in (".mcap", ".csv"):
@@ -721,6 +778,61 @@ class _ProcedureReader(YamlReader):
                 if "duration_s" in f else None
             return RecordStep(name, line, path, duration)
         raise AssertionError(kind)  # pragma: no cover - STEP_KINDS is exhaustive
+
+    def expect_refusal(self, f: Mapping[str, _Node], where: str) -> bool:
+        if "expect_refusal" not in f:
+            return False
+        at = self.join(where, "expect_refusal")
+        value = self.boolean(f["expect_refusal"], at)
+        if value and "confirm" in f and self.scalar(f["confirm"], at) != "ack":
+            raise self.error(f["expect_refusal"], at, "only with confirm: ack")
+        return value
+
+    def inject_step(self, f: Mapping[str, _Node], where: str, name: str, line: int,
+                    node: _Node) -> InjectStep:
+        w = self.join
+        fault = FAULTS[self.choice(f["fault"], w(where, "fault"), tuple(FAULTS))]
+        clear = self.boolean(f["clear"], w(where, "clear")) if "clear" in f else False
+        if fault is FaultKind.ALL:
+            if not clear:
+                raise self.error(f["fault"], w(where, "fault"),
+                                 "'all' only clears faults: add 'clear: true'")
+            if "node" in f:
+                raise self.error(f["node"], w(where, "node"), "'all' takes no node")
+            return InjectStep(name, line, fault, 0, True)
+        if "node" not in f:
+            raise self.error(node, w(where, "node"), "missing key 'node'")
+        node_id = self.node_id(f["node"], w(where, "node"),
+                               "drive" if fault in _DRIVE_FAULTS else None)
+        delta = InjectStep.delta_degC
+        if "delta_degC" in f:
+            if fault is not FaultKind.OVER_TEMPERATURE:
+                raise self.error(f["delta_degC"], w(where, "delta_degC"),
+                                 "only for fault over_temperature")
+            delta = self.positive(f["delta_degC"], w(where, "delta_degC"))
+            if delta > 1000:
+                raise self.error(f["delta_degC"], w(where, "delta_degC"),
+                                 f"{delta:g} degC: at most 1000")
+        code = 0 if fault is FaultKind.SDO_TIMEOUT else InjectStep.code
+        if "code" in f:
+            if fault not in (FaultKind.EMCY, FaultKind.SDO_TIMEOUT):
+                raise self.error(f["code"], w(where, "code"),
+                                 "only for faults emcy and sdo_timeout")
+            code = self.integer(f["code"], w(where, "code"), 1, 0xFFFF)
+        elif fault is FaultKind.SDO_TIMEOUT and not clear:
+            raise self.error(node, w(where, "code"), "sdo_timeout needs 'code' (the "
+                             "object index, e.g. 0x6041)")
+        return InjectStep(name, line, fault, node_id, clear, delta, code)
+
+    def safety_event_check(self, node: _Node, where: str) -> SafetyEventCheck:
+        if isinstance(node, yaml.ScalarNode):  # safety_event: node_lost
+            return SafetyEventCheck(SAFETY_CAUSES[self.choice(node, where,
+                                                              tuple(SAFETY_CAUSES))])
+        g = self.section(node, where, ("cause",), ("node",))
+        cause = SAFETY_CAUSES[self.choice(g["cause"], self.join(where, "cause"),
+                                          tuple(SAFETY_CAUSES))]
+        node_id = self.node_id(g["node"], self.join(where, "node")) if "node" in g else None
+        return SafetyEventCheck(cause, node_id)
 
     def object_name(self, node: _Node, where: str) -> str:
         value = self.scalar(node, where)
@@ -844,9 +956,12 @@ class _ProcedureReader(YamlReader):
             checks.append(FtCheck(nodes, force, torque))
         if "state" in f:
             checks.append(StateCheck(self.choice(f["state"], w(where, "state"), _STATES)))
+        if "safety_event" in f:
+            checks.append(self.safety_event_check(f["safety_event"],
+                                                  w(where, "safety_event")))
         if not checks:
             raise self.error(node, where, "expect needs at least one check (position, "
-                             "no_faults, brakes, temperature, ft, state)")
+                             "no_faults, brakes, temperature, ft, state, safety_event)")
         within = self.positive(f["within_s"], w(where, "within_s"), allow_zero=True) \
             if "within_s" in f else 0.0
         return ExpectStep(name, line, tuple(checks), within)
@@ -929,5 +1044,12 @@ class _SequenceCheck:
                 if started:
                     raise fail(i, "SDO writes are refused while motors are started "
                                   "(figure 5): stop_motors first")
-            elif kind in ("sdo_read", "expect"):
+            elif kind == "expect":
+                assert isinstance(step, ExpectStep)
+                if any(isinstance(c, StateCheck) and c.state == "motors_stopped"
+                       for c in step.checks):
+                    # it passes only once the server stopped them (a safety reaction)
+                    started = {}
+                    stopped_once = True
+            elif kind == "sdo_read":
                 continue

@@ -49,6 +49,7 @@ __all__ = [
     "Disconnect",
     "EngageBrakes",
     "FaultBits",
+    "FaultKind",
     "FieldLayout",
     "Ft6Record",
     "Ft6Status",
@@ -56,6 +57,7 @@ __all__ = [
     "GetSlavesDescription",
     "ImuRecord",
     "ImuStatus",
+    "InjectFault",
     "MessageType",
     "MotorGains",
     "MotorRef",
@@ -138,6 +140,9 @@ class MessageType(IntEnum):
     SDO_INFO = 0x10
     SET_LEDS = 0x11
     TAKEOVER = 0x12  #: become the controller in place of the current one
+    #: simulator only: inject or clear an emulator fault (the top of the request range,
+    #: kept clear of the robot's own commands)
+    INJECT_FAULT = 0x3F
     REPLY = 0x40  #: ACK (status 0) or NACK of one request
     SERVER_STATUS = 0x80  #: periodic; also the heartbeat
     MOTOR_STATUS = 0x81
@@ -307,6 +312,19 @@ class SafetyAction(IntEnum):
     NONE = 0  #: reported only
     RECOVERY = 1  #: brakes engaged, actuators idle, state MOTORS_STOPPED
     REFERENCE_DROPPED = 2  #: the offending reference message was not applied
+
+
+class FaultKind(IntEnum):
+    """The faults of the emulated MARM an INJECT_FAULT may inject (simulator only); the
+    names in lower case are the procedures' (``node_lost``)."""
+
+    NODE_LOST = 1  #: the node goes silent (no heartbeat, PDO or SDO)
+    ENCODER = 2  #: a drive's link encoder freezes (fault bit 8, EMCY 0x7305)
+    OVER_TEMPERATURE = 3  #: + ``delta_degC`` on a drive's motor (fault bits 10/11)
+    BRAKE_STUCK = 4  #: a drive's brake never opens (fault bit 3, EMCY 0x7121)
+    EMCY = 5  #: the node sends EMCY ``code`` (clear: the "error reset" EMCY)
+    SDO_TIMEOUT = 6  #: the node never answers SDO for object index ``code``
+    ALL = 7  #: with ``clear``: every injected fault (node_id 0)
 
 
 class DeviceClass(StrEnum):
@@ -939,6 +957,21 @@ class SetLeds:
     on: bool  #: true: on
 
 
+@dataclass(frozen=True)
+class InjectFault:
+    """Simulator only: inject (or, with ``clear``, undo) a fault of the embedded emulated
+    MARM, as the emulator's fault injector does. A server on a real bus answers NACK
+    NOT_ALLOWED and changes nothing."""
+
+    MSG_TYPE: ClassVar[MessageType] = MessageType.INJECT_FAULT
+    node_id: Annotated[int, IntS(0, 127)]  #: the node (0 only with fault ALL)
+    fault: FaultKind  #: which fault
+    clear: bool = False  #: undo the fault instead
+    #: OVER_TEMPERATURE: the rise in degC
+    delta_degC: Annotated[float, FloatS(lo=0.0, hi=1000.0)] = 0.0
+    code: U16 = 0  #: EMCY: the error code; SDO_TIMEOUT: the object index
+
+
 # --- reply data ----------------------------------------------------------------------
 
 
@@ -954,6 +987,9 @@ class ConnectReply:
     period_min_s: Seconds  #: the allowed range (0.002)
     period_max_s: Seconds  #: ... (0.00444)
     status_period_s: Seconds  #: how often SERVER_STATUS is sent
+    #: the server's bus is the simulator (emulated drives): false on a real robot, where
+    #: clients ask before moving it (``--yes``)
+    simulator: bool = False
 
 
 @dataclass(frozen=True)
@@ -1250,7 +1286,8 @@ BODY_TYPES: Mapping[MessageType, type] = {
     for cls in (
         Connect, Disconnect, QuitServer, Ping, GetServerStatus, SetPeriod,
         GetSlavesDescription, StartMotors, StopMotors, ReleaseBrakes, EngageBrakes,
-        SetGains, SetMotorRefs, SdoRead, SdoWrite, SdoInfo, SetLeds, Takeover, Reply,
+        SetGains, SetMotorRefs, SdoRead, SdoWrite, SdoInfo, SetLeds, Takeover,
+        InjectFault, Reply,
         ServerStatus,
         MotorStatus, Ft6Status, ImuStatus, PowerStatus, SafetyEvent,
     )
@@ -1259,7 +1296,7 @@ BODY_TYPES: Mapping[MessageType, type] = {
 RequestBody = (Connect | Disconnect | QuitServer | Ping | GetServerStatus | SetPeriod
                | GetSlavesDescription | StartMotors | StopMotors | ReleaseBrakes
                | EngageBrakes | SetGains | SetMotorRefs | SdoRead | SdoWrite | SdoInfo
-               | SetLeds | Takeover)
+               | SetLeds | Takeover | InjectFault)
 StreamBody = ServerStatus | MotorStatus | Ft6Status | ImuStatus | PowerStatus | SafetyEvent
 Body = RequestBody | Reply | StreamBody
 

@@ -861,6 +861,8 @@ class ServerSession:
         self.observer_timeout_s = observer_timeout_s
         self._observers: dict[Peer, _PeerSession] = {}
         self.server_version = server_version
+        #: told to every client in the CONNECT ACK: the bus is the simulator
+        self.simulator = False
         self.allow_quit = allow_quit
         self.status_period_s = status_period_s
         self.period_range_s = period_range_s
@@ -1151,7 +1153,7 @@ class ServerSession:
         self._cache(obs, entry)
         data = ConnectReply(sid, self.server_version[:64], PROTOCOL_VERSION, Role.OBSERVER,
                             self._period_s, self.period_range_s[0], self.period_range_s[1],
-                            self.status_period_s)
+                            self.status_period_s, self.simulator)
         entry.reply = self._reply_bytes(seq, cmd, Status.OK, "", sid, now, data)
         return [Datagram(peer, entry.reply), ObserverConnected(peer, sid, body.client_name)]
 
@@ -1344,7 +1346,7 @@ class ServerSession:
                     data = ConnectReply(ps.session_id, self.server_version[:64],
                                         PROTOCOL_VERSION, Role.CONTROLLER, self._period_s,
                                         self.period_range_s[0], self.period_range_s[1],
-                                        self.status_period_s)
+                                        self.status_period_s, self.simulator)
                     ps.connected = True
                     out.append(ClientConnected(ps.peer, ps.session_id, ps.client_name))
                 elif cmd == MessageType.SET_PERIOD:

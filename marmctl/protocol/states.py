@@ -104,6 +104,7 @@ class ServerEvent(IntEnum):
     SDO_INFO = 0x10
     SET_LEDS = 0x11
     TAKEOVER = 0x12
+    INJECT_FAULT = 0x3F  #: simulator only
     REFS_MULTI = 0x0D  #: SET_MOTOR_REFS with MULTI_REF
     REFS_LAST = 0x10D  #: SET_MOTOR_REFS with LAST_REF
     SAFETY_STOP = 0x200  #: internal: a safety check ran the recovery
@@ -131,6 +132,7 @@ class ClientEvent(IntEnum):
     SDO_INFO = 0x10
     SET_LEDS = 0x11
     TAKEOVER = 0x12
+    INJECT_FAULT = 0x3F
     REFS_MULTI = 0x0D
     REFS_LAST = 0x10D
     STATUS_TIMEOUT = 0x300  #: no server status for not_alive_after_s
@@ -187,6 +189,8 @@ SERVER_TABLE: Mapping[tuple[ServerState, ServerEvent], ServerState] = {
     **_stay(_S_NOT_OPERATIVE, SE.SDO_WRITE),
     **_stay(_S_CONNECTED, SE.SDO_INFO),
     **_stay(_S_CONNECTED, SE.SET_LEDS),
+    # the safety reaction to the fault (SAFETY_STOP) is a transition of its own
+    **_stay(_S_CONNECTED, SE.INJECT_FAULT),
     (S.MOTORS_STARTED, SE.SAFETY_STOP): S.MOTORS_STOPPED,
     (S.MOTORS_CONTROLLED, SE.SAFETY_STOP): S.MOTORS_STOPPED,
     **{(s, SE.CLIENT_LOST): S.IDLE for s in _S_CONNECTED},
@@ -256,6 +260,7 @@ CLIENT_TABLE: Mapping[tuple[ClientState, ClientEvent], ClientState] = {
     **_cstay(_C_NOT_OPERATIVE, CE.SDO_WRITE),
     **_cstay(_C_CONNECTED, CE.SDO_INFO),
     **_cstay(_C_CONNECTED, CE.SET_LEDS),
+    **_cstay(_C_CONNECTED, CE.INJECT_FAULT),
     **{(s, CE.STATUS_TIMEOUT): C.NOT_ALIVE for s in _C_CONNECTED},
     **{
         (s, _SYNC[server]): client

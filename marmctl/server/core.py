@@ -93,6 +93,8 @@ from marmctl.protocol.messages import (
     DEFAULT_PORT,
     Connect,
     EngageBrakes,
+    FaultKind,
+    InjectFault,
     MessageType,
     RefFlag,
     ReleaseBrakes,
@@ -212,6 +214,51 @@ def server_version() -> str:
         return "marmctl-server"
 
 
+#: python-can interfaces that only ever carry emulated nodes
+_SIMULATED_INTERFACES = frozenset({"virtual", "marmlocal", "marmsim"})
+
+
+def _is_simulated_bus(sim: bool, bus: can.BusABC | None, config: RobotConfig) -> bool:
+    """The server's bus is the simulator: the embedded one, or an emulator-only interface
+    (a given bus: by its python-can class)."""
+    if sim:
+        return True
+    if bus is not None:
+        kind = type(bus).__module__
+        return kind.startswith(("can.interfaces.virtual", "slave_emulators."))
+    return config.bus.interface in _SIMULATED_INTERFACES
+
+
+def apply_fault(faults: Any, body: InjectFault) -> None:
+    """Carry out an INJECT_FAULT on an emulator's ``FaultInjector``.
+
+    :raises KeyError: no such node on the bench.
+    :raises ValueError: the fault does not fit the node (not a drive).
+    """
+    node, on = body.node_id, not body.clear
+    kind = body.fault
+    if kind is FaultKind.ALL:
+        faults.clear_all()
+    elif kind is FaultKind.NODE_LOST:
+        (faults.drop_node if on else faults.restore_node)(node)
+    elif kind is FaultKind.ENCODER:
+        faults.encoder_fault(node, on)
+    elif kind is FaultKind.OVER_TEMPERATURE:
+        faults.over_temperature(node, body.delta_degC if on else 0.0)
+    elif kind is FaultKind.BRAKE_STUCK:
+        faults.brake_fails(node, on)
+    elif kind is FaultKind.EMCY:
+        if on:
+            faults.emcy(node, body.code)
+        else:
+            faults.clear_emcy(node)
+    elif kind is FaultKind.SDO_TIMEOUT:
+        if on:
+            faults.sdo_timeout(node, body.code)
+        else:
+            faults.clear_sdo(node)
+
+
 def bus_config_from_spec(spec: str, base: BusConfig) -> BusConfig:
     """The bus of a ``--bus`` option: ``virtual[:CHANNEL]``, ``marmsim:HOST:PORT``,
     ``socketcan:can0``, any ``INTERFACE[:CHANNEL]`` python-can knows. CAN FD, SYNC id and
@@ -273,6 +320,9 @@ class MarmServer:
     :param can_trace: write every frame the master sends and receives (from discovery
         on) to this python-can log (``.blf``, ``.asc`` or ``.log``), formatted in a
         writer process so that the cyclic loop never waits for the disk.
+    :param report_real_bus: tell clients the bus is a real robot even when it is the
+        simulator (CONNECT ``simulator`` false; INJECT_FAULT refused): for testing what
+        clients do against a real robot.
     :raises ValueError: a bad parameter (e.g. a CAN trace that is not .blf/.asc/.log).
     """
 
@@ -289,7 +339,8 @@ class MarmServer:
                  brake_timeout_s: float = 1.0, idle_period_s: float = 0.010,
                  authenticator: Authenticator | None = None,
                  switch_interval_s: float | None = None,
-                 can_trace: Path | str | None = None) -> None:
+                 can_trace: Path | str | None = None,
+                 report_real_bus: bool = False) -> None:
         if can_trace is not None:
             check_trace_path(Path(can_trace))
         if status_period_s <= 0 or not math.isfinite(status_period_s):
@@ -335,6 +386,9 @@ class MarmServer:
                                      allow_quit=allow_quit, status_period_s=status_period_s,
                                      authenticator=authenticator, pending_timeout_s=20.0,
                                      allow_takeover=allow_takeover)
+        #: the bus is the simulator (what CONNECT tells clients; fault injection needs it)
+        self.simulator = not report_real_bus and _is_simulated_bus(sim, bus, config)
+        self.session.simulator = self.simulator
         self._given_bus = bus
         self._owned_buses: list[can.BusABC] = []
         self.bench: Any = None  #: the embedded emulator (``sim``), else None
@@ -779,7 +833,35 @@ class MarmServer:
         if isinstance(body, SdoInfo):
             node_id = body.node_id
             return self._later(request, lambda: bridge.sdo_info(node_id))
+        if isinstance(body, InjectFault):
+            return self._inject_fault(request, body)
         return CommandResult.nack(Status.INTERNAL, f"{cmd.name} has no handler")
+
+    def _inject_fault(self, request: CommandRequest, body: InjectFault) -> CommandResult | None:
+        """INJECT_FAULT: the embedded emulator's fault injector, simulator only."""
+        if not self.simulator or self.bench is None:
+            why = ("this server reports a real bus" if not self.simulator
+                   else "the emulator runs in another process (marmctl sim): inject its "
+                        "faults there")
+            return CommandResult.nack(Status.NOT_ALLOWED, f"fault injection needs the "
+                                      f"embedded simulator (marmctl server --sim): {why}")
+        if body.fault is not FaultKind.ALL and body.node_id not in self.bench.nodes:
+            return CommandResult.nack(Status.UNKNOWN_MOTOR,
+                                      f"no node {body.node_id} on the emulated bus")
+        if body.fault is FaultKind.ALL and not body.clear:
+            return CommandResult.nack(Status.BAD_REQUEST, "fault 'all' only with clear")
+        faults = self.bench.faults
+        LOG.warning("fault injection: %s %s on node %d", "clear" if body.clear else "inject",
+                    body.fault.name.lower(), body.node_id)
+
+        def inject() -> CommandResult:
+            try:
+                apply_fault(faults, body)
+            except (KeyError, ValueError) as exc:
+                return CommandResult.nack(Status.OUT_OF_RANGE, str(exc).strip("'\""))
+            return CommandResult.ok()
+
+        return self._later(request, inject)
 
     def _later(self, request: CommandRequest,
                job: Callable[[], CommandResult]) -> CommandResult | None:

@@ -13,9 +13,11 @@ from marmctl.procedures.schema import (
     ExpectStep,
     FtCheck,
     GravityCompStep,
+    InjectStep,
     MoveToStep,
     NoFaultsCheck,
     ReleaseBrakesStep,
+    SafetyEventCheck,
     SdoExpectation,
     SdoReadStep,
     StartMotorsStep,
@@ -23,7 +25,7 @@ from marmctl.procedures.schema import (
     WaitStep,
     load_procedure,
 )
-from marmctl.protocol.messages import BrakeStatus, ControlMode
+from marmctl.protocol.messages import BrakeStatus, ControlMode, FaultKind, SafetyCause
 
 ROOT = Path(__file__).resolve().parents[2]
 PROCEDURES = ROOT / "configs" / "procedures"
@@ -38,7 +40,7 @@ def write(tmp_path: Path, text: str, name: str = "p.yaml") -> Path:
     return path
 
 
-@pytest.mark.parametrize("name", ["smoke", "calibration_check", "gmv"])
+@pytest.mark.parametrize("name", ["smoke", "calibration_check", "gmv", "fault_reactions"])
 def test_shipped_procedures_are_valid(name: str) -> None:
     proc = load_procedure(PROCEDURES / f"{name}.yaml")
     assert proc.steps and proc.steps[0].kind == "connect"
@@ -161,3 +163,44 @@ def test_sdo_expectations() -> None:
     assert SdoExpectation(one_of=(1, 2)).check(3) == "3 not one of [1, 2]"
     assert SdoExpectation(min=0).check("text") is not None  # not a number
     assert SdoExpectation(equals=5, tolerance=0.5).describe() == "== 5 ± 0.5"
+
+
+def test_fault_steps_and_safety_event_checks_are_parsed() -> None:
+    proc = load_procedure(PROCEDURES / "fault_reactions.yaml")
+    injects = [s for s in proc.steps if isinstance(s, InjectStep)]
+    assert [(s.fault, s.node, s.clear) for s in injects][:3] == [
+        (FaultKind.NODE_LOST, 23, False), (FaultKind.NODE_LOST, 23, True),
+        (FaultKind.EMCY, 12, False)]
+    assert injects[-1].fault is FaultKind.ALL and injects[-1].clear
+    checks = [c for s in proc.steps if isinstance(s, ExpectStep) for c in s.checks
+              if isinstance(c, SafetyEventCheck)]
+    assert checks[0] == SafetyEventCheck(SafetyCause.NODE_LOST, 23)
+    refused = [s for s in proc.steps if isinstance(s, ReleaseBrakesStep) and s.expect_refusal]
+    assert len(refused) == 1
+
+
+@pytest.mark.parametrize(("body", "fragment"), [
+    ("  - inject: {node: 12, fault: gremlins}\n", "'gremlins' is not one of"),
+    ("  - inject: {node: 40, fault: brake_stuck}\n", "node 40 is the imu"),
+    ("  - inject: {fault: node_lost}\n", "missing key 'node'"),
+    ("  - inject: {fault: all}\n", "'all' only clears faults"),
+    ("  - inject: {node: 12, fault: emcy, delta_degC: 5}\n", "only for fault over_temperature"),
+    ("  - inject: {node: 12, fault: node_lost, code: 5}\n", "only for faults emcy and"),
+    ("  - inject: {node: 12, fault: sdo_timeout}\n", "sdo_timeout needs 'code'"),
+    ("  - expect: {safety_event: {cause: meteor}}\n", "'meteor' is not one of"),
+    ("  - expect: {safety_event: {cause: emcy, node: 99}}\n", "node 99 is not in the robot"),
+    ("  - start_motors: {joints: [11]}\n  - release_brakes: {confirm: telemetry, "
+     "expect_refusal: true}\n", "only with confirm: ack"),
+])
+def test_fault_step_mistakes_are_refused(tmp_path: Path, body: str, fragment: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        load_procedure(write(tmp_path, HEAD + body))
+    assert fragment in str(info.value)
+    assert ":5: " in str(info.value) or ":6: " in str(info.value)
+
+
+def test_an_expected_safety_stop_ends_the_started_motors(tmp_path: Path) -> None:
+    text = HEAD + ("  - start_motors: {joints: [11]}\n  - inject: {node: 12, fault: emcy}\n"
+                   "  - expect: {state: motors_stopped, within_s: 0.1}\n"
+                   "  - start_motors: {joints: [11]}\n")
+    assert load_procedure(write(tmp_path, text)).steps[-1].kind == "start_motors"

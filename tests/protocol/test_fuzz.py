@@ -126,7 +126,7 @@ HOSTILE = st.recursive(
         st.sampled_from(FIELD_NAMES) | st.text(max_size=10), c, max_size=6),
     max_leaves=12)
 MSG_TYPES = st.sampled_from([int(t) for t in MessageType]) | st.sampled_from(
-    [0, 0x12, 0x3F, 0x41, 0x7F, 0x86, 0xBF, 0xC0, 0xFF, 0x100, -1, 2**32]) | st.integers(
+    [0, 0x12, 0x3E, 0x41, 0x7F, 0x86, 0xBF, 0xC0, 0xFF, 0x100, -1, 2**32]) | st.integers(
     -(2**63), 2**64 - 1)
 
 

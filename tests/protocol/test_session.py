@@ -1036,6 +1036,7 @@ _COMMANDS: dict[ServerEvent, Any] = {
     ServerEvent.SDO_INFO: m.SdoInfo(11),
     ServerEvent.SET_LEDS: m.SetLeds((16,), True),
     ServerEvent.TAKEOVER: m.Takeover(0.004, "other"),
+    ServerEvent.INJECT_FAULT: m.InjectFault(12, m.FaultKind.EMCY, code=0x5000),
 }
 _WIRE_EVENTS = [e for e in ServerEvent if e not in (ServerEvent.SAFETY_STOP,
                                                     ServerEvent.CLIENT_LOST)]
