@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from marmctl.cli.context import CliContext
 from marmctl.cli.output import dump_json
+
+if TYPE_CHECKING:
+    from marmctl.recording.reader import Recording
 
 
 def _joint_list(ctx: click.Context, param: click.Parameter, value: str | None
@@ -24,6 +28,20 @@ def _joint_list(ctx: click.Context, param: click.Parameter, value: str | None
     return ids
 
 
+def _one_step(recording: Recording, path: Path, step: str) -> tuple[Recording, str]:
+    """The part of ``recording`` during ``step`` and a title naming it.
+
+    :raises RecordingError: no such step (the message lists the recorded ones).
+    """
+    part = recording.step(step)
+    info = next(s for s in recording.steps() if step in (s["name"], str(s["step"])))
+    start, end = recording.step_range(step)
+    title = (f"{path.name}: step {info['step']} {info['name']!r} ({info['kind']}"
+             + (f", {info['status']}" if info["status"] else "")
+             + f"), {(end - start) * 1e-9:.2f} s")
+    return part, title
+
+
 @click.command()
 @click.argument("path", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--joints", callback=_joint_list, metavar="ID,ID,...",
@@ -35,12 +53,16 @@ def _joint_list(ctx: click.Context, param: click.Parameter, value: str | None
                    "the PNG is written).")
 @click.option("--window", type=click.IntRange(1), default=100, show_default=True,
               help="Rolling-mean window of the period panel.")
+@click.option("--step", "step", metavar="NAME|N",
+              help="Only this step of a procedure recording (`procedure run --record`): "
+                   "its name or number in the report.")
 @click.pass_obj
 def plot(obj: CliContext, path: Path, joints: list[int] | None, output: Path | None,
-         show: bool, window: int) -> None:
+         show: bool, window: int, step: str | None) -> None:
     """Plot a recording (.mcap or .csv): position vs reference, torque, temperatures and
     the reference period with its rolling mean and the 2.0-4.44 ms band (the paper's
-    figure 7). Prints the PNG written."""
+    figure 7). Prints the PNG written. --step cuts one step of a procedure recording out
+    by its start and end on /marm/procedure."""
     from marmctl.recording.plots import interactive_available, plot_recording
     from marmctl.recording.reader import load_recording
 
@@ -52,7 +74,11 @@ def plot(obj: CliContext, path: Path, joints: list[int] | None, output: Path | N
     if show and not interactive_available():
         obj.progress("no display available: writing a PNG instead of opening a window")
         show = False
-    written = plot_recording(recording, joints, output, show=show, window=window)
+    title = None
+    if step is not None:
+        recording, title = _one_step(recording, path, step)
+    written = plot_recording(recording, joints, output, show=show, window=window,
+                             title=title)
     if obj.json:
         click.echo(dump_json({"output": None if written is None else str(written),
                               "shown": show, **recording.describe()}))

@@ -104,11 +104,22 @@ def procedure() -> None:
 @click.option("--junit", "junit_path", type=click.Path(dir_okay=False, path_type=Path),
               help="Write the report as JUnit XML here (one test case per step).")
 @click.option("--json", "json_flag", is_flag=True, help="The report as JSON on stdout.")
+@click.option("--record", "record_path", metavar="FILE.mcap|.csv",
+              type=click.Path(dir_okay=False, path_type=Path),
+              help="Record the whole run: telemetry and, in MCAP, each step's start and "
+                   "end (topic /marm/procedure; `marmctl plot FILE --step NAME`).")
+@click.option("--dcf", "dcf_paths", metavar="FILE", multiple=True,
+              type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="A DCF loaded on the robot: its SHA-256 goes into the report's robot "
+                   "section (repeatable).")
 @click.pass_obj
-def run_cmd(obj: CliContext, name: str, junit_path: Path | None, json_flag: bool) -> None:
+def run_cmd(obj: CliContext, name: str, junit_path: Path | None, json_flag: bool,
+            record_path: Path | None, dcf_paths: tuple[Path, ...]) -> None:
     """Run NAME (gmv, a name in configs/procedures/) or FILE (a procedure YAML).
 
-    Exit code 0 only if every step passed.
+    The report opens with the robot under test (server version, simulator or real, the
+    nodes' 0x1018 identities, EDS/DCF SHA-256, marmctl's version); every check is a
+    named measurement (value, unit, limits). Exit code 0 only if every step passed.
     """
     from marmctl.apps.runner import interrupt_event
     from marmctl.cli.exit_codes import ExitCode
@@ -116,6 +127,13 @@ def run_cmd(obj: CliContext, name: str, junit_path: Path | None, json_flag: bool
     from marmctl.cli.session import emit, print_table, robot_config
 
     what = resolve(name)
+    if record_path is not None:
+        if isinstance(what, str):
+            raise click.UsageError("--record is for procedure files (the built-in gmv "
+                                   "has no steps to mark); use `marmctl record`")
+        if record_path.suffix.lower() not in (".mcap", ".csv"):
+            raise click.BadParameter(f"{record_path}: the suffix must be .mcap or .csv",
+                                     param_hint="--record")
     robot = robot_config(obj)
     client = _client(obj)
     title = what if isinstance(what, str) else what.stem
@@ -139,9 +157,12 @@ def run_cmd(obj: CliContext, name: str, junit_path: Path | None, json_flag: bool
                 display.note(f"procedure {proc.name} ({what}): {len(proc.steps)} steps; "
                              f"server {obj.host}:{obj.port}")
                 report = run_procedure(client, proc, robot=robot, progress=display,
-                                       on_step=printer, stop_event=stop)
+                                       on_step=printer, stop_event=stop,
+                                       dcf_paths=dcf_paths, record_path=record_path)
     finally:
         client.stop_client()
+    if record_path is not None:
+        obj.progress(f"recording written to {record_path}")
     if junit_path is not None:
         junit_path.write_text(report.to_junit_xml(), encoding="utf-8")
         obj.progress(f"JUnit report written to {junit_path}")

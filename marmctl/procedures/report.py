@@ -37,6 +37,8 @@ from rich.console import Console, Group, RenderableType
 from rich.table import Table
 from rich.text import Text
 
+from marmctl.recording.writer import wall_clock_ns  # the recordings' clock
+
 __all__ = [
     "Measurement",
     "ProcedureReport",
@@ -147,7 +149,9 @@ class StepResult:
     :ivar line: the line of the step in its YAML file (None: not from a file).
     :ivar stop_procedure: the step belongs to the stop procedure (brakes, motors).
     :ivar measurements: the named figures of its checks (and of its link, for motion).
-    :ivar started_at: when it started (monotonic; the recordings' time line).
+    :ivar start_ns: when it started, ns since the epoch on the recordings' clock
+        (:func:`marmctl.recording.writer.wall_clock_ns`; MCAP log times); 0: not run.
+    :ivar end_ns: when it ended (same clock).
     """
 
     index: int
@@ -160,7 +164,8 @@ class StepResult:
     line: int | None = None
     stop_procedure: bool = False
     measurements: list[Measurement] = field(default_factory=list)
-    started_at: float = 0.0
+    start_ns: int = 0
+    end_ns: int = 0
 
     @property
     def passed(self) -> bool:
@@ -180,6 +185,7 @@ class StepResult:
             "message": self.message, "line": self.line,
             "stop_procedure": self.stop_procedure, "details": _jsonable(self.details),
             "measurements": [m.to_dict() for m in self.measurements],
+            "start_ns": self.start_ns, "end_ns": self.end_ns,
         }
 
 
@@ -205,7 +211,8 @@ class StepLog:
         result = StepResult(len(self.steps) + 1, name, kind, line=line,
                             stop_procedure=stop_procedure)
         self.steps.append(result)
-        t0 = result.started_at = time.monotonic()
+        result.start_ns = wall_clock_ns()
+        t0 = time.monotonic()
         try:
             yield result
         except StepFailed as exc:
@@ -218,6 +225,7 @@ class StepLog:
             raise
         finally:
             result.duration_s = time.monotonic() - t0
+            result.end_ns = wall_clock_ns()
 
     def add(self, name: str, kind: str, status: StepStatus, message: str = "", *,
             line: int | None = None, stop_procedure: bool = False,

@@ -31,6 +31,7 @@ Ctrl-C) runs the stop procedure, then propagates. A ``stop_event`` set during th
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import threading
 import time
@@ -119,7 +120,8 @@ def run_procedure(client: MarmClient, procedure: Procedure, *,
                   progress: ProgressCallback | None = None,
                   on_step: StepCallback | None = None,
                   stop_event: threading.Event | None = None,
-                  dcf_paths: Sequence[Path] = ()) -> ProcedureReport:
+                  dcf_paths: Sequence[Path] = (),
+                  record_path: Path | None = None) -> ProcedureReport:
     """Run ``procedure`` on ``client``; see the module docstring.
 
     :param client: a client; the ``connect`` step connects it (a client already
@@ -133,11 +135,17 @@ def run_procedure(client: MarmClient, procedure: Procedure, *,
         procedure).
     :param dcf_paths: the DCF files loaded on the robot (their SHA-256 go into the
         report's robot section, with the EDS files').
+    :param record_path: record the whole run here (``.mcap``: the telemetry plus each
+        step's start and end on ``/marm/procedure``; ``.csv``: the telemetry only).
     :returns: the report; ``report.ok`` only if every step passed.
     :raises KeyboardInterrupt: after the stop procedure.
+    :raises ValueError: ``record_path`` is not .mcap or .csv.
+    :raises OSError: ``record_path`` cannot be created.
     """
     runner = _Runner(client, procedure, robot, progress, on_step, stop_event)
     runner.dcf_paths = tuple(Path(p) for p in dcf_paths)
+    if record_path is not None:
+        runner.start_run_recording(Path(record_path))
     return runner.run()
 
 
@@ -181,6 +189,7 @@ class _Runner:
         self.safety_events: list[tuple[float, SafetyEvent]] = []
         self.faults_in_force = False
         self.dcf_paths: tuple[Path, ...] = ()
+        self.run_recorder: Any = None  #: the whole run's recorder (``record_path``)
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -256,7 +265,38 @@ class _Runner:
         if self.stop_event is not None and self.stop_event.is_set():
             raise _Interrupted
 
+    def start_run_recording(self, path: Path) -> None:
+        from marmctl.recording import TelemetryRecorder
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        recorder = TelemetryRecorder(path, metadata={
+            "procedure": self.procedure.name,
+            "source": str(self.procedure.source_path or "")})
+        recorder.attach(self.client)
+        self.run_recorder = recorder
+        # closed (and its figures reported) with the step recorders at the end
+        self.recorders.append((recorder, None))
+
+    def record_phase(self, result: StepResult, finished: bool) -> None:
+        """The step's start or end on the run recording's ``/marm/procedure``."""
+        from marmctl.recording.writer import ProcedurePhase
+
+        rec = self.run_recorder
+        if rec is None:
+            return
+        phase = ProcedurePhase(result.index, result.name, result.kind, "start", "",
+                               result.line or 0, result.stop_procedure)
+        if not finished:
+            rec.record_phase(phase, result.start_ns or None)
+            return
+        if result.start_ns == 0 or result.stop_procedure:  # never announced: do it now
+            rec.record_phase(phase, result.start_ns or result.end_ns or None)
+        rec.record_phase(dataclasses.replace(phase, phase="end",
+                                             status=result.status.value),
+                         result.end_ns or None)
+
     def _emit(self, result: StepResult, finished: bool) -> None:
+        self.record_phase(result, finished)
         if self.on_step is not None:
             with contextlib.suppress(Exception):
                 self.on_step(result, finished)
@@ -773,11 +813,22 @@ class _Runner:
             else " until the end")
 
     def server_counters(self) -> ServerStatus | None:
-        """The server's reference counters now (None: not available)."""
+        """The server's reference counters with every reference sent so far counted
+        (None: not available). The server refreshes its figures with each SERVER_STATUS
+        (0.1 s): the first refresh after a GET_SERVER_STATUS was answered counts every
+        reference that arrived before that request."""
         try:
-            return self.client.get_server_status()
+            asked = self.client.get_server_status()
         except MarmError:
             return None
+        end = time.monotonic() + 3 * max(self.client.server_info.status_period_s
+                                         if self.client.server_info else 0.1, 0.05)
+        while time.monotonic() < end:
+            status = self.client.server_status()
+            if status is not None and status.cycle > asked.cycle:
+                return status
+            time.sleep(0.005)
+        return None
 
     @contextlib.contextmanager
     def link_into(self, result: StepResult, stream: ReferenceStream) -> Iterator[None]:

@@ -16,6 +16,7 @@ per-sample arrays.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -27,7 +28,7 @@ import numpy as np
 import numpy.typing as npt
 
 from marmctl.recording import RecordingError
-from marmctl.recording.writer import CSV_COMMON, STREAMS, StreamSpec, stream_spec
+from marmctl.recording.writer import CSV_COMMON, PHASE_TOPIC, STREAMS, StreamSpec, stream_spec
 
 __all__ = ["EventStream", "RecordStream", "Recording", "load_recording"]
 
@@ -76,6 +77,15 @@ class RecordStream:
         sample_of_row = np.searchsorted(self.offsets, rows, side="right") - 1
         return self.log_time_ns[sample_of_row], self.records[name][rows]
 
+    def between(self, start_ns: int, end_ns: int) -> RecordStream:
+        """The samples logged in ``start_ns..end_ns`` (inclusive)."""
+        a = int(np.searchsorted(self.log_time_ns, start_ns, side="left"))
+        b = int(np.searchsorted(self.log_time_ns, end_ns, side="right"))
+        lo, hi = int(self.offsets[a]), int(self.offsets[b])
+        return RecordStream(self.spec, self.log_time_ns[a:b], self.cycle[a:b],
+                            self.seq[a:b], self.server_time_s[a:b], self.records[lo:hi],
+                            self.offsets[a:b + 1] - lo)
+
 
 @dataclass
 class EventStream:
@@ -97,6 +107,13 @@ class EventStream:
         """
         return np.array([getattr(b, name) for b in self.bodies])
 
+    def between(self, start_ns: int, end_ns: int) -> EventStream:
+        """The messages logged in ``start_ns..end_ns`` (inclusive)."""
+        a = int(np.searchsorted(self.log_time_ns, start_ns, side="left"))
+        b = int(np.searchsorted(self.log_time_ns, end_ns, side="right"))
+        return EventStream(self.spec, self.log_time_ns[a:b], self.seq[a:b],
+                           self.server_time_s[a:b], self.bodies[a:b])
+
 
 @dataclass
 class Recording:
@@ -109,6 +126,51 @@ class Recording:
     complete: bool = True  #: False: the file ends early (crash); read up to the damage
     problem: str | None = None  #: why reading stopped early
     skipped: int = 0  #: messages that could not be decoded (or of unknown topics)
+    #: procedure phases (``/marm/procedure``): dicts of ProcedurePhase + ``log_time_ns``
+    phases: list[dict[str, Any]] = field(default_factory=list)
+
+    def steps(self) -> list[dict[str, Any]]:
+        """Each procedure step of the recording with its time range: ``{step, name,
+        kind, status, line, start_ns, end_ns}`` (``end_ns`` None: it never ended)."""
+        out: dict[int, dict[str, Any]] = {}
+        for ph in self.phases:
+            entry = out.setdefault(int(ph["step"]), {
+                "step": int(ph["step"]), "name": ph["name"], "kind": ph["kind"],
+                "line": ph.get("line", 0), "stop_procedure": ph.get("stop_procedure", False),
+                "status": "", "start_ns": None, "end_ns": None})
+            if ph["phase"] == "start":
+                entry["start_ns"] = int(ph["log_time_ns"])
+            else:
+                entry["end_ns"] = int(ph["log_time_ns"])
+                entry["status"] = ph.get("status", "")
+        return [out[k] for k in sorted(out)]
+
+    def step(self, name: str) -> Recording:
+        """The part of the recording during the step named (or numbered) ``name``.
+
+        :raises RecordingError: no such step (the message lists the steps).
+        """
+        start, end = self.step_range(name)
+        return dataclasses.replace(
+            self, streams={k: v.between(start, end) for k, v in self.streams.items()},
+            phases=[p for p in self.phases if start <= int(p["log_time_ns"]) <= end])
+
+    def step_range(self, name: str) -> tuple[int, int]:
+        """``(start_ns, end_ns)`` of the step named (or numbered) ``name``.
+
+        :raises RecordingError: no such step in the recording (the message lists them).
+        """
+        steps = self.steps()
+        for s in steps:
+            if name in (s["name"], str(s["step"])) and s["start_ns"] is not None:
+                end = s["end_ns"]
+                if end is None:
+                    last = [int(x.log_time_ns[-1]) for x in self.streams.values() if len(x)]
+                    end = max(last, default=s["start_ns"])
+                return int(s["start_ns"]), int(end)
+        known = ", ".join(f"{s['step']} {s['name']!r}" for s in steps) or "none (not a " \
+            "procedure recording)"
+        raise RecordingError(f"{self.path}: no step {name!r} (steps: {known})")
 
     def _records(self, name: str) -> RecordStream:
         s = self.streams[name]
@@ -280,6 +342,9 @@ def _accumulators() -> dict[str, _RecordAcc | _EventAcc]:
 # --- MCAP -------------------------------------------------------------------------------
 
 
+_PHASES = "\0procedure"  # the channel of the phases (never a stream name)
+
+
 def _load_mcap(path: Path) -> Recording:
     from mcap.exceptions import InvalidMagic
     from mcap.records import Channel, Footer, Message, Metadata
@@ -288,6 +353,7 @@ def _load_mcap(path: Path) -> Recording:
     accs = _accumulators()
     channels: dict[int, str | None] = {}
     metadata: dict[str, dict[str, str]] = {}
+    phases: list[dict[str, Any]] = []
     complete = False
     problem = None
     skipped = 0
@@ -296,6 +362,13 @@ def _load_mcap(path: Path) -> Recording:
             for record in StreamReader(f, skip_magic=False, validate_crcs=True).records:
                 if isinstance(record, Message):
                     name = channels.get(record.channel_id)
+                    if name == _PHASES:
+                        try:
+                            phases.append({**json.loads(record.data),
+                                           "log_time_ns": record.log_time})
+                        except ValueError:
+                            skipped += 1
+                        continue
                     if name is None:
                         skipped += 1
                         continue
@@ -304,6 +377,9 @@ def _load_mcap(path: Path) -> Recording:
                     except (ValueError, KeyError, TypeError):
                         skipped += 1
                 elif isinstance(record, Channel):
+                    if record.topic == PHASE_TOPIC:
+                        channels[record.id] = _PHASES
+                        continue
                     try:
                         channels[record.id] = stream_spec(record.topic).name
                     except ValueError:
@@ -319,7 +395,7 @@ def _load_mcap(path: Path) -> Recording:
     if problem is None and not complete:
         problem = "no footer (the recorder did not close the file)"
     return Recording(path, "mcap", {n: a.build() for n, a in accs.items()}, metadata,
-                     complete and problem is None, problem, skipped)
+                     complete and problem is None, problem, skipped, phases)
 
 
 def _add_json(acc: _RecordAcc | _EventAcc, log_time_ns: int, data: bytes) -> None:

@@ -30,6 +30,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -67,8 +68,10 @@ from marmctl.recording import RecordingError
 __all__ = [
     "CSV_COLUMNS",
     "FORMAT_VERSION",
+    "PHASE_TOPIC",
     "STREAMS",
     "Column",
+    "ProcedurePhase",
     "RecorderStats",
     "RecordingError",
     "ScalarField",
@@ -208,6 +211,36 @@ STREAMS: tuple[StreamSpec, ...] = (
     StreamSpec("safety_events", "/marm/safety_events", MessageType.SAFETY_EVENT,
                SafetyEvent, "marm.SafetyEvent", scalars=_scalars(SafetyEvent)),
 )
+
+#: The MCAP topic of procedure phases (not a server stream: the runner writes them).
+PHASE_TOPIC = "/marm/procedure"
+_PHASE_INDEX = len(STREAMS)  #: its queue index, after the streams'
+
+
+@dataclass(frozen=True)
+class ProcedurePhase:
+    """One step of a procedure starting or ending (MCAP topic :data:`PHASE_TOPIC`), so
+    that a step can be cut out of the recording by time."""
+
+    step: int  #: the 1-based step index of the report
+    name: str  #: the step's name
+    kind: str  #: the step type (``move_to``)
+    phase: Literal["start", "end"]
+    status: str = ""  #: at the end: passed, failed, error, skipped
+    line: int = 0  #: the step's line in its YAML file (0: none)
+    stop_procedure: bool = False  #: a step of the stop procedure
+
+
+_PHASE_SCHEMA: dict[str, Any] = {
+    "type": "object", "title": "marm.ProcedurePhase",
+    "description": "a procedure step starting or ending (log time = when)",
+    "properties": {"step": {"type": "integer"}, "name": {"type": "string"},
+                   "kind": {"type": "string"},
+                   "phase": {"type": "string", "enum": ["start", "end"]},
+                   "status": {"type": "string"}, "line": {"type": "integer"},
+                   "stop_procedure": {"type": "boolean"}},
+    "required": ["step", "name", "kind", "phase"],
+}
 
 _INDEX_BY_KEY: dict[object, int] = {}
 for _i, _s in enumerate(STREAMS):
@@ -504,12 +537,20 @@ class _McapSink:
             self._channels.append(self._w.register_channel(
                 topic=spec.topic, message_encoding="json", schema_id=sid,
                 metadata={"marmctl.stream": spec.name}))
+        sid = self._w.register_schema(name="marm.ProcedurePhase", encoding="jsonschema",
+                                      data=json.dumps(_PHASE_SCHEMA, indent=1).encode())
+        self._channels.append(self._w.register_channel(
+            topic=PHASE_TOPIC, message_encoding="json", schema_id=sid,
+            metadata={"marmctl.stream": "procedure"}))
         self._w.add_metadata("marmctl", dict(metadata))
         self.flush()
 
     def write(self, index: int, body: Any, log_time_ns: int, msg_index: int, seq: int,
               server_time_s: float) -> int:
-        data = encode_json(STREAMS[index], body, seq, server_time_s)
+        if index == _PHASE_INDEX:
+            data = json.dumps(dataclasses.asdict(body)).encode()
+        else:
+            data = encode_json(STREAMS[index], body, seq, server_time_s)
         self._w.add_message(self._channels[index], log_time=log_time_ns, data=data,
                             publish_time=log_time_ns, sequence=seq & 0xFFFF_FFFF)
         return len(data)
@@ -540,6 +581,8 @@ class _CsvSink:
 
     def write(self, index: int, body: Any, log_time_ns: int, msg_index: int, seq: int,
               server_time_s: float) -> int:
+        if index == _PHASE_INDEX:  # the long CSV layout has no place for them: MCAP only
+            return 0
         data = self._enc.rows(STREAMS[index], body, log_time_ns, msg_index, seq,
                               server_time_s).encode()
         self._stream.write(data)
@@ -662,7 +705,7 @@ class TelemetryRecorder:
         self.fmt: RecordingFormat = fmt
         self.queue_size = queue_size
         self.flush_interval_s = flush_interval_s
-        n = len(STREAMS)
+        n = len(STREAMS) + 1  # + the procedure phases
         self._c = _Counters([0] * n, [0] * n, [0] * n, next_index=[0] * n)
         self._queue: deque[tuple[int, Any, int, int, float]] = deque()
         self._drop_lock = threading.Lock()
@@ -736,6 +779,23 @@ class TelemetryRecorder:
         return self.record(None, body, log_time_ns, seq=event.seq,
                            server_time_s=event.timestamp_s)
 
+    def record_phase(self, phase: ProcedurePhase, log_time_ns: int | None = None) -> bool:
+        """Queue a procedure phase (MCAP topic :data:`PHASE_TOPIC`; a CSV recording
+        leaves it out). Never blocks.
+
+        :returns: as :meth:`record`.
+        """
+        if self._closing.is_set():
+            return False
+        q = self._queue
+        if len(q) >= self.queue_size or self._error is not None:
+            with self._drop_lock:
+                self._c.dropped[_PHASE_INDEX] += 1
+            return False
+        q.append((_PHASE_INDEX, phase, wall_clock_ns() if log_time_ns is None
+                  else log_time_ns, 0, math.nan))
+        return True
+
     def attach(self, client: Any) -> None:
         """Register :meth:`record_event` as the client's handler of every recorded stream
         (``client.register_handler(MessageType.X, ...)``)."""
@@ -762,11 +822,14 @@ class TelemetryRecorder:
     def stats(self) -> RecorderStats:
         """Counters so far (exact once :meth:`close` returned)."""
         c = self._c
-        names = [s.name for s in STREAMS]
+        names = [*(s.name for s in STREAMS), "procedure"]
+        # the phases count only in a recording that has them (a procedure run's)
+        n = len(names) if c.written[_PHASE_INDEX] or c.dropped[_PHASE_INDEX] \
+            or c.errors[_PHASE_INDEX] else len(STREAMS)
         with self._drop_lock:
-            dropped = dict(zip(names, c.dropped, strict=True))
-        return RecorderStats(dict(zip(names, c.written, strict=True)), dropped,
-                             dict(zip(names, c.errors, strict=True)),
+            dropped = dict(zip(names[:n], c.dropped[:n], strict=True))
+        return RecorderStats(dict(zip(names[:n], c.written[:n], strict=True)), dropped,
+                             dict(zip(names[:n], c.errors[:n], strict=True)),
                              max(c.max_depth, len(self._queue)), c.bytes_written,
                              None if self._error is None else repr(self._error))
 

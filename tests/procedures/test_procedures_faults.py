@@ -5,6 +5,8 @@ before anything moves, and so is INJECT_FAULT itself."""
 
 from __future__ import annotations
 
+import json
+import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +64,13 @@ def test_fault_reactions_procedure_passes_with_reaction_times(marm_server: Any) 
     assert reactions["recovery after node 23 lost"] > 0.1
     events = [s for s in report.steps if s.kind == "inject" and "injected" in s.message]
     assert len(events) == 4
+    # the reaction times are named measurements in the JSON and JUnit properties
+    data = json.loads(report.to_json())
+    timed = [m for s in data["steps"] for m in s["measurements"] if m["name"] == "reaction_s"]
+    assert len(timed) == 4 and all(m["passed"] and m["unit"] == "s" for m in timed)
+    props = [p for p in ET.fromstring(report.to_junit_xml()).iter("property")
+             if p.get("name") == "reaction_s"]
+    assert sorted(float(p.get("value", "nan")) for p in props) == sorted(reactions.values())
 
 
 def test_a_tighter_bound_fails_and_names_the_step(marm_server: Any,
@@ -76,6 +85,8 @@ def test_a_tighter_bound_fails_and_names_the_step(marm_server: Any,
     assert failure.status is StepStatus.FAILED
     assert "no reaction within 5 ms of the injection" in failure.message
     assert failure.details["reaction_s"] > 0.005
+    measured = {m.name: m for m in failure.measurements}
+    assert measured["reaction_s"].passed is False and measured["reaction_s"].high == 0.005
     assert "brakes within 5 ms" in report.to_junit_xml()
     assert [s.status for s in report.steps if s.name == "never runs"] == \
         [StepStatus.SKIPPED]
