@@ -46,6 +46,10 @@ from marmctl.cli.slaves import slaves
               help="Connect with TAKEOVER: take control from the client that controls the "
                    "robot now (granted only while its motors are not started; it is told "
                    "and disconnected) [env MARM_TAKEOVER].")
+@click.option("-y", "--yes", is_flag=True, envvar="MARM_YES",
+              help="Do not ask before commands that move a real robot or write to its "
+                   "devices (needed off a terminal when the server is not the simulator) "
+                   "[env MARM_YES].")
 @click.option("-v", "--verbose", count=True, help="More log output (repeatable).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress output on stderr.")
 @click.option("--json", "json_output", is_flag=True, envvar="MARM_JSON",
@@ -62,6 +66,7 @@ def cli(
     timeout_s: float,
     key_file: Path | None,
     takeover: bool,
+    yes: bool,
     verbose: int,
     quiet: bool,
     json_output: bool,
@@ -83,6 +88,7 @@ def cli(
         debug=debug,
         key_file=key_file,
         takeover=takeover,
+        yes=yes,
     )
 
 

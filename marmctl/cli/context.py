@@ -25,6 +25,7 @@ class CliContext:
     debug: bool = False
     key_file: Path | None = None
     takeover: bool = False  #: connect with TAKEOVER (replace the current controller)
+    yes: bool = False  #: do not ask before moving a real robot (``--yes``, MARM_YES=1)
     out: Console = field(default_factory=lambda: make_consoles()[0])
     err: Console = field(default_factory=lambda: make_consoles()[1])
 

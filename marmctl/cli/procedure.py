@@ -94,6 +94,22 @@ def _client(obj: CliContext) -> Any:
                       authenticator=authenticator, client_name="marmctl procedure")
 
 
+def _confirm(obj: CliContext) -> None:
+    """Against a real robot, ask first (or need --yes): a short observer connection
+    learns from the CONNECT reply whether the server runs the simulator."""
+    from marmctl.cli.gating import confirm_real_robot, gated_action
+    from marmctl.cli.session import _connect
+
+    if obj.yes or gated_action("procedure run") is None:
+        return
+    probe = _connect(obj, "observer", "marmctl procedure (probe)")
+    try:
+        info = probe.server_info
+    finally:
+        probe.stop_client()
+    confirm_real_robot(obj, info, "procedure run")
+
+
 @click.group("procedure")
 def procedure() -> None:
     """Scripted test procedures (YAML steps + expectations) and the GMV test procedure."""
@@ -135,6 +151,7 @@ def run_cmd(obj: CliContext, name: str, junit_path: Path | None, json_flag: bool
             raise click.BadParameter(f"{record_path}: the suffix must be .mcap or .csv",
                                      param_hint="--record")
     robot = robot_config(obj)
+    _confirm(obj)
     client = _client(obj)
     title = what if isinstance(what, str) else what.stem
     report = None

@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING, Any
 import click
 
 from marmctl.cli.context import CliContext
+from marmctl.cli.gating import confirm_real_robot
 from marmctl.errors import CommandRejected, CommandTimeout, IllegalTransition, MarmError
 
 if TYPE_CHECKING:
@@ -381,6 +382,11 @@ def open_client(obj: CliContext, *, describe: bool = True,
         return
     _configure_logging(obj)
     client = _connect(obj, role, _client_name())
+    try:  # a command that moves a real robot or writes to it asks first (--yes)
+        confirm_real_robot(obj, client.server_info, _command_path())
+    except BaseException:
+        client.stop_client()  # nothing was sent but CONNECT
+        raise
     try:
         if describe:
             with _spinner(obj, "describing the bus"):
