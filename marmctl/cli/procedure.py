@@ -14,6 +14,7 @@ The format is documented in ``docs/procedures.md``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -94,20 +95,33 @@ def _client(obj: CliContext) -> Any:
                       authenticator=authenticator, client_name="marmctl procedure")
 
 
-def _confirm(obj: CliContext) -> None:
-    """Against a real robot, ask first (or need --yes): a short observer connection
-    learns from the CONNECT reply whether the server runs the simulator."""
-    from marmctl.cli.gating import confirm_real_robot, gated_action
+def _confirm(obj: CliContext) -> Callable[[Any], None]:
+    """Against a real robot, ask first (or need --yes), before the progress display: a
+    short observer connection learns from the CONNECT reply whether the server runs the
+    simulator. Returns the check the run's own connection repeats (without asking): it
+    refuses when the server could not be asked here or answers otherwise there."""
+    from marmctl.cli.gating import confirm_real_robot
     from marmctl.cli.session import _connect
+    from marmctl.errors import MarmError
 
-    if obj.yes or gated_action("procedure run") is None:
-        return
-    probe = _connect(obj, "observer", "marmctl procedure (probe)")
-    try:
-        info = probe.server_info
-    finally:
-        probe.stop_client()
-    confirm_real_robot(obj, info, "procedure run")
+    asked: Any = None
+    if not obj.yes:
+        try:
+            probe = _connect(obj, "observer", "marmctl procedure (probe)")
+        except MarmError:
+            probe = None  # unreachable: the run's connect step reports it
+        if probe is not None:
+            try:
+                asked = probe.server_info
+            finally:
+                probe.stop_client()
+            confirm_real_robot(obj, asked, "procedure run")
+
+    def again(info: Any) -> None:
+        if asked is None or bool(info.simulator) != bool(asked.simulator):
+            confirm_real_robot(obj, info, "procedure run", interactive=False)
+
+    return again
 
 
 @click.group("procedure")
@@ -151,7 +165,7 @@ def run_cmd(obj: CliContext, name: str, junit_path: Path | None, json_flag: bool
             raise click.BadParameter(f"{record_path}: the suffix must be .mcap or .csv",
                                      param_hint="--record")
     robot = robot_config(obj)
-    _confirm(obj)
+    confirm = _confirm(obj)
     client = _client(obj)
     title = what if isinstance(what, str) else what.stem
     report = None
@@ -175,7 +189,8 @@ def run_cmd(obj: CliContext, name: str, junit_path: Path | None, json_flag: bool
                              f"server {obj.host}:{obj.port}")
                 report = run_procedure(client, proc, robot=robot, progress=display,
                                        on_step=printer, stop_event=stop,
-                                       dcf_paths=dcf_paths, record_path=record_path)
+                                       dcf_paths=dcf_paths, record_path=record_path,
+                                       confirm=confirm)
     finally:
         client.stop_client()
     if record_path is not None:

@@ -96,6 +96,7 @@ from marmctl.procedures.schema import (
     WaitStep,
 )
 from marmctl.protocol.messages import (
+    ConnectReply,
     ControlMode,
     FaultBits,
     FaultKind,
@@ -121,7 +122,9 @@ def run_procedure(client: MarmClient, procedure: Procedure, *,
                   on_step: StepCallback | None = None,
                   stop_event: threading.Event | None = None,
                   dcf_paths: Sequence[Path] = (),
-                  record_path: Path | None = None) -> ProcedureReport:
+                  record_path: Path | None = None,
+                  confirm: Callable[[ConnectReply], None] | None = None
+                  ) -> ProcedureReport:
     """Run ``procedure`` on ``client``; see the module docstring.
 
     :param client: a client; the ``connect`` step connects it (a client already
@@ -137,6 +140,9 @@ def run_procedure(client: MarmClient, procedure: Procedure, *,
         report's robot section, with the EDS files').
     :param record_path: record the whole run here (``.mcap``: the telemetry plus each
         step's start and end on ``/marm/procedure``; ``.csv``: the telemetry only).
+    :param confirm: called with the CONNECT reply right after the connection, before
+        anything moves (the CLI's real-robot gating); an exception it raises (a
+        MarmError) fails the ``connect`` step and ends the run.
     :returns: the report; ``report.ok`` only if every step passed.
     :raises KeyboardInterrupt: after the stop procedure.
     :raises ValueError: ``record_path`` is not .mcap or .csv.
@@ -144,6 +150,7 @@ def run_procedure(client: MarmClient, procedure: Procedure, *,
     """
     runner = _Runner(client, procedure, robot, progress, on_step, stop_event)
     runner.dcf_paths = tuple(Path(p) for p in dcf_paths)
+    runner.confirm = confirm
     if record_path is not None:
         runner.start_run_recording(Path(record_path))
     return runner.run()
@@ -190,6 +197,7 @@ class _Runner:
         self.faults_in_force = False
         self.dcf_paths: tuple[Path, ...] = ()
         self.run_recorder: Any = None  #: the whole run's recorder (``record_path``)
+        self.confirm: Callable[[ConnectReply], None] | None = None
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -394,6 +402,8 @@ class _Runner:
                 client.set_period(period)
             result.message = f"already connected; period {period * 1e3:g} ms"
         self.report.robot.update(robot_identity(client, self.robot, self.dcf_paths))
+        if self.confirm is not None and client.server_info is not None:
+            self.confirm(client.server_info)
         self.refuse_faults_on_real_robot()
 
     def refuse_faults_on_real_robot(self) -> None:

@@ -112,3 +112,27 @@ def test_on_a_terminal_it_asks(real_port: int, tmp_path: Path) -> None:
     child.close()
     assert child.exitstatus == 0, child.before
     assert scratch_value(real_port) == int(value)  # confirmed: written
+
+
+def test_a_procedure_is_refused_at_its_own_connection(real_port: int) -> None:
+    """The run's connect step repeats the check (the CLI's probe may not have reached
+    the server): refused there, nothing after it runs."""
+    from marmctl.cli.context import CliContext
+    from marmctl.cli.gating import confirm_real_robot
+    from marmctl.procedures.report import StepStatus
+    from marmctl.procedures.runner import run_procedure
+    from marmctl.procedures.schema import load_procedure
+
+    def confirm(info: object) -> None:
+        confirm_real_robot(CliContext(port=real_port), info,  # type: ignore[arg-type]
+                           "procedure run", interactive=False)
+
+    with MarmClient("127.0.0.1", real_port) as client:
+        report = run_procedure(client, load_procedure(ROOT / "configs" / "procedures" /
+                                                      "smoke.yaml"), confirm=confirm)
+        assert client.started_motors == {}
+    first = report.steps[0]
+    assert first.kind == "connect" and first.status is StepStatus.ERROR
+    assert "NotConfirmed: refused:" in first.message
+    assert all(s.status is StepStatus.SKIPPED for s in report.steps[1:]
+               if not s.stop_procedure)
