@@ -7,7 +7,10 @@
   :class:`~marmctl.client.MarmClient`; any failing step runs the stop procedure
   (brakes engaged, motors stopped) before the report;
 * :mod:`marmctl.procedures.report` -- :class:`ProcedureReport`: rich rendering, JUnit
-  XML for CI, JSON (also the report of the GMV test procedure, :mod:`marmctl.apps.gmv`).
+  XML for CI, JSON (also the report of the GMV test procedure, :mod:`marmctl.apps.gmv`),
+  named measurements per step;
+* :mod:`marmctl.procedures.measure` -- the robot under test and the link quality of
+  motion steps.
 
 Names are resolved on first use, so importing this package stays cheap.
 """

@@ -26,6 +26,11 @@ against the robot topology, and the *sequence* against the client's state machin
 (figure 5): ``discover`` before ``start_motors``, motion only on started joints in a
 mode that fits (``move_to``: position or impedance; ``torque_trajectory`` and
 ``gravity_comp``: impedance), ``sdo_write`` only while the motors are not started.
+
+Fault steps (simulator only): ``inject: {node: 23, fault: node_lost}`` (``clear: true``
+undoes it), then ``expect: {safety_event: {cause: node_lost, node: 23}, brakes: engaged,
+state: motors_stopped, within_s: 0.5}`` times the reaction from the injection; an
+expected ``state: motors_stopped`` ends the started motors for the sequence check.
 """
 
 from __future__ import annotations
