@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING, Any
 import click
 
 from marmctl.cli.context import CliContext
+from marmctl.cli.gating import confirm_real_robot
 from marmctl.errors import CommandRejected, CommandTimeout, IllegalTransition, MarmError
 from marmctl.od.tables import SDO_PROTOCOL_TIMED_OUT
 
@@ -418,6 +419,11 @@ def open_client(obj: CliContext, *, describe: bool = True,
     client = _connect(obj, role, _client_name())
     if role == "observer" and describe:
         client = _control_if_free(obj, client)
+    try:  # a command that moves a real robot or writes to it asks first (--yes)
+        confirm_real_robot(obj, client.server_info, _command_path())
+    except BaseException:
+        client.stop_client()  # nothing was sent but CONNECT
+        raise
     try:
         if describe:
             with _spinner(obj, "describing the bus"):

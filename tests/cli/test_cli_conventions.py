@@ -267,11 +267,15 @@ def _check_history(port: int, tmp_path: Path) -> None:
             os.environ["MARM_HISTORY"] = saved
 
 
+def _check_yes(port: int, tmp_path: Path) -> None:  # e2e: test_cli_gating.py
+    assert _root_params({"MARM_YES": "1"})["yes"] is True
+
+
 CHECKS: dict[str, Callable[[int, Path], None]] = {
     "MARM_HOST": _check_host, "MARM_PORT": _check_port, "MARM_TIMEOUT": _check_timeout,
     "MARM_CONFIG": _check_config, "MARM_KEY_FILE": _check_key_file, "MARM_KEY": _check_key,
     "MARM_JSON": _check_json, "MARM_DEBUG": _check_debug, "MARM_TAKEOVER": _check_takeover,
-    "MARM_HISTORY": _check_history,
+    "MARM_HISTORY": _check_history, "MARM_YES": _check_yes,
 }
 
 

@@ -1056,6 +1056,7 @@ _COMMANDS: dict[ServerEvent, Any] = {
     ServerEvent.SET_LEDS: m.SetLeds((16,), True),
     ServerEvent.TAKEOVER: m.Takeover(0.004, "other"),
     ServerEvent.RESET_FAULTS: m.ResetFaults((16,)),
+    ServerEvent.INJECT_FAULT: m.InjectFault(12, m.FaultKind.EMCY, code=0x5000),
 }
 _WIRE_EVENTS = [e for e in ServerEvent if e not in (ServerEvent.SAFETY_STOP,
                                                     ServerEvent.CLIENT_LOST)]
