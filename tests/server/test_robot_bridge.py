@@ -24,6 +24,7 @@ from marmctl.protocol.codec import Codec
 from marmctl.protocol.messages import AuxOp, BrakeStatus, Cia402State, ControlMode, RefFlag, Status
 from marmctl.server.robot import BRAKE_ENGAGE, BRAKE_RELEASE, RobotBridge
 from marmctl.server.telemetry import TelemetryEncoder
+from marmctl.testing import wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG_PATH = ROOT / "configs" / "marm.yaml"
@@ -229,8 +230,10 @@ def test_the_safe_stop_interrupts_a_waiting_command(rig: Rig) -> None:
         assert row[out.field(n, "control_mode")] == 0
         assert row[out.field(n, "brake_command")] == BRAKE_ENGAGE
         assert row[out.field(n, "Controlword")] == 0x07  # disable operation
-    time.sleep(0.05)
-    assert "OPERATION_ENABLED" not in {rig.state(n) for n in ARM1}
+    # the drives leave OPERATION ENABLED once the cyclic exchange has carried the
+    # controlword: a few cycles, which a loaded machine can stretch past a fixed sleep
+    wait_until(lambda: "OPERATION_ENABLED" not in {rig.state(n) for n in ARM1}, 2.0,
+               "arm 1's drives to leave OPERATION ENABLED")
 
 
 def test_stop_motors_stops_all_started_motors(rig: Rig) -> None:
