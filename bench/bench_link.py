@@ -20,6 +20,9 @@
   server CPU % of one core (``/proc/PID/stat`` of the server process), cycle jitter p99
   (the server status figure ``cycle_jitter_p99_s``, last 8192 cycles), telemetry gaps %
   (MOTOR_STATUS messages missing against one per period of the run).
+* **the band's edge**: a MarmClient at 2.0 ms with the default Rate against ``marmctl
+  server --sim`` for ``MARM_BENCH_EDGE_SECONDS`` (default 600): ``link.edge_rate_trips``,
+  ``link.edge_safety_events`` (target 0), the rolling mean's range.
 * **an observer next to the controller**: the same 500 Hz loop for
   ``MARM_BENCH_OBSERVER_SECONDS`` (default 17: more than the server's 8192-cycle jitter
   window) without, then with a read-only MarmClient observer receiving the streams: cycle
@@ -65,6 +68,8 @@ TRIALS = int(os.environ.get("MARM_BENCH_LINK_TRIALS", "5"))
 #: each of the two stretches of the observer figure (> 8192 cycles at 500 Hz: the server's
 #: jitter window then holds that stretch only)
 OBSERVER_SECONDS = float(os.environ.get("MARM_BENCH_OBSERVER_SECONDS", "17"))
+#: the 500 Hz MarmClient run at the rate band's edge (0: skipped)
+EDGE_SECONDS = float(os.environ.get("MARM_BENCH_EDGE_SECONDS", "600"))
 IDS = (11, 12, 13, 14, 15, 16, 21, 22, 23, 24, 25, 26, 31, 32, 33, 34, 35, 36)
 REACTION_PERIOD_S = 0.004
 THRESHOLD_S = 0.010
@@ -225,8 +230,8 @@ def _feed(client: Any, period_s: float, seconds: float, q0: dict[int, float],
           restart: Any = None) -> float:
     """MULTI_REF at ``period_s`` for ``seconds`` (MarmClient's Rate); the last send time.
 
-    Near 500 Hz a late tick is skipped (``max_lag_periods=0``: a catch-up burst would pull
-    the server's rolling mean under 2.0 ms); at slower rates the Rate catches up. After
+    The default Rate (a late loop catches up; the server's rate check judges a window by
+    its least-squares period too, so a catch-up burst does not trip it at 2.0 ms). After
     a safety stop, ``restart()`` (if given) starts the motors again and returns the
     measured positions, from which feeding goes on (the server refuses a first reference
     far from them).
@@ -234,7 +239,7 @@ def _feed(client: Any, period_s: float, seconds: float, q0: dict[int, float],
     from marmctl.client import Rate
     from marmctl.errors import SafetyStop
 
-    rate = Rate(period_s, max_lag_periods=0 if period_s < 0.003 else 4)
+    rate = Rate(period_s)
     end = time.monotonic() + seconds
     last = time.time()
     while time.monotonic() < end:
@@ -441,7 +446,79 @@ def run_rig(results: dict[str, Any]) -> None:
             recorder.close()
 
 
+# --- the band's edge: 500 Hz for minutes ----------------------------------------------
+
+
+def run_edge(results: dict[str, Any]) -> None:
+    """A new user's 500 Hz loop (MarmClient, the default Rate) against ``marmctl server
+    --sim`` for ``MARM_BENCH_EDGE_SECONDS`` (default 600): safety events by cause, the
+    rolling mean's range in the server status, client stalls (restarts after a comm
+    break that followed a send gap beyond the allowance)."""
+    from marmctl.client import MarmClient, Rate
+    from marmctl.errors import SafetyStop
+    from marmctl.protocol.messages import ControlMode, MessageType, RefFlag, SafetyCause
+
+    if EDGE_SECONDS <= 0:
+        return
+    period = 0.002
+    events: list[Any] = []
+    means: list[float] = []
+    fifo = try_realtime_scheduling(30)
+    try:
+        with server_process("--sim") as (_proc, (host, port)), \
+                MarmClient(host, port, period_s=period, client_name="bench-edge") as client:
+            client.register_handler(MessageType.SAFETY_EVENT, lambda ev: events.append(ev.event))
+            client.register_handler(MessageType.SERVER_STATUS, lambda ev: means.append(
+                ev.status.ref_period_mean_s) if ev.status.ref_period_mean_s else None)
+            client.connect()
+            client.retrieve_slave_info()
+            motors = dict.fromkeys(IDS, (ControlMode.POSITION, (200.0, 0.0, 10.0, 0.0, 0.0)))
+
+            def start() -> dict[int, float]:
+                client.start_motors(motors)
+                client.release_brakes()
+                status = client.motor_status()
+                assert status is not None
+                return {int(r["motor_id"]): float(r["link_position_rad"])
+                        for r in status.records}
+
+            q0 = start()
+            rate = Rate(period)
+            end = time.monotonic() + EDGE_SECONDS
+            restarts = 0
+            while time.monotonic() < end:
+                try:
+                    client.feed_motors(q0)
+                except SafetyStop:
+                    restarts += 1
+                    time.sleep(0.2)
+                    q0 = start()
+                    rate.reset()
+                    continue
+                rate.sleep()
+            client.feed_motors(q0, RefFlag.LAST_REF)
+            client.engage_brakes()
+            client.stop_motors()
+    finally:
+        if fifo:
+            normal_scheduling()
+    rate_trips = sum(1 for e in events if e.cause == SafetyCause.RATE_DEGRADED)
+    results.update({
+        "link.edge_seconds": EDGE_SECONDS,
+        "link.edge_rate_trips": float(rate_trips),
+        "link.edge_safety_events": float(len(events)),
+        "link.edge_restarts": float(restarts),
+        "link.edge_mean_min_ms": min(means) * 1e3 if means else float("nan"),
+        "link.edge_mean_max_ms": max(means) * 1e3 if means else float("nan"),
+    })
+    print(f"   500 Hz MarmClient + Rate for {EDGE_SECONDS:.0f} s: rate trips {rate_trips}, "
+          f"safety events {[e.cause.name for e in events]}, restarts {restarts}; rolling "
+          f"mean {results['link.edge_mean_min_ms']:.3f}-{results['link.edge_mean_max_ms']:.3f}"
+          " ms (target: no safety event)")
+
+
 def run(results: dict[str, Any]) -> None:
     """Every figure of this module into ``results``."""
     run_ping(results)
     run_rig(results)
+    run_edge(results)

@@ -42,10 +42,10 @@ __all__ = ["DEMO_COMM_BREAK_MS", "DEMO_PERIOD_S", "ServerProcess", "demo_traject
 
 #: The demo server's comm-break threshold (see the module docstring).
 DEMO_COMM_BREAK_MS = 50.0
-#: The demo's reference period: 3 ms, the middle of the server's 2.0-4.44 ms band. At the
-#: configs' 4 ms the rolling mean has 0.44 ms of room on its slow side, and one hiccup of
-#: a shared machine (~50 ms) pushed it out (a rate trip); here it has 1.44 ms.
-DEMO_PERIOD_S = 0.003
+#: The demo's reference period: 2 ms, the paper's top rate (500 Hz) at the band's edge.
+#: The rate check judges a window's mean only when its least-squares period agrees
+#: (docs/safety.md), so a loop's catch-up after a hiccup does not trip it.
+DEMO_PERIOD_S = 0.002
 _LISTENING = re.compile(r"listening on udp://([^:\s]+):(\d+)")
 
 

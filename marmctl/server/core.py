@@ -992,7 +992,8 @@ class MarmServer:
             return
         self._rate_violations += 1
         self._recover(SafetyCause.RATE_DEGRADED, trip.describe(), {
-            "ref_period_mean_s": trip.mean_period_s, "window": float(trip.window),
+            "ref_period_mean_s": trip.mean_period_s,
+            "ref_period_fitted_s": trip.fitted_period_s, "window": float(trip.window),
             "min_period_s": trip.min_period_s, "max_period_s": trip.max_period_s,
         }, now)
 

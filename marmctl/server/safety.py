@@ -8,7 +8,15 @@ read here) and polled once per cycle.
   over a window (default 100 samples, as boost's ``rolling_mean`` in the original). Once
   the window is full, a mean period outside the allowed band — 2.0 ms to 4.44 ms, i.e.
   225 Hz to 500 Hz — is a trip. Before the window is full nothing is judged: a handful of
-  samples says nothing about a rate.
+  samples says nothing about a rate. The rolling mean telescopes to the window's span
+  over its sample count, ``(t[N] - t[0]) / N``: only its two end arrivals count, so one
+  reference that arrived late by ``d`` (a client hiccup its ``Rate`` then catches up)
+  moves the mean by ``d / N`` while it sits at the window's start, e.g. 2.0 -> 1.92 ms
+  for 8 ms. At the band's edge that is a false trip. So a mean outside the band is
+  confirmed by the least-squares period of the same window (the slope of arrival time
+  over sample number, through all ``N + 1`` arrivals): one late arrival moves it by at
+  most ``~6 d / N**2``, a steady rate gives both the same figure. A trip needs both
+  outside the band: never more trips than the paper's own rolling mean.
 * :class:`CommBreakWatchdog` trips when the time since the last reference exceeds the
   client's period by more than a threshold (default 10 ms).
 * :class:`CommBreakLadder` is what the server runs: the watchdog's detection followed by
@@ -47,6 +55,9 @@ from collections import deque
 from dataclasses import dataclass, field
 from enum import IntEnum
 
+import numpy as np
+import numpy.typing as npt
+
 MIN_PERIOD_S = 1.0 / 500.0  # 2.0 ms: the fastest allowed reference rate
 MAX_PERIOD_S = 1.0 / 225.0  # 4.44 ms: the slowest allowed reference rate
 DEFAULT_WINDOW = 100
@@ -58,20 +69,30 @@ BAND_TOLERANCE = 0.02
 
 @dataclass(frozen=True)
 class RateTrip:
-    """The rolling mean left the allowed band."""
+    """The rolling mean left the allowed band (confirmed by the window's fitted period)."""
 
     mean_period_s: float
     window: int
     min_period_s: float
     max_period_s: float
+    #: the least-squares period of the same window (NaN: not computed)
+    fitted_period_s: float = math.nan
 
     def describe(self) -> str:
         """One line for logs and safety events."""
+        fitted = "" if math.isnan(self.fitted_period_s) else \
+            f" (least-squares fit {self.fitted_period_s * 1e3:.3f} ms)"
         return (
             f"reference rate out of band: rolling mean period {self.mean_period_s * 1e3:.3f} ms "
-            f"over {self.window} samples, allowed {self.min_period_s * 1e3:.2f}–"
+            f"over {self.window} samples{fitted}, allowed {self.min_period_s * 1e3:.2f}–"
             f"{self.max_period_s * 1e3:.2f} ms"
         )
+
+
+def _fit_weights(window: int) -> npt.NDArray[np.float64]:
+    """Weights that turn ``window + 1`` arrival times into their least-squares slope."""
+    k = np.arange(window + 1, dtype=np.float64) - window / 2.0
+    return k / float(np.dot(k, k))
 
 
 @dataclass(frozen=True)
@@ -110,12 +131,15 @@ class ReferenceRateMonitor:
         self._low = min_period_s * (1.0 - tolerance)
         self._high = max_period_s * (1.0 + tolerance)
         self._intervals: deque[float] = deque(maxlen=window)
+        self._arrivals: deque[float] = deque(maxlen=window + 1)
+        self._fit = _fit_weights(window)
         self._sum = 0.0
         self._last_arrival: float | None = None
 
     def reset(self) -> None:
         """Forget all samples (a new motion session starts)."""
         self._intervals.clear()
+        self._arrivals.clear()
         self._sum = 0.0
         self._last_arrival = None
 
@@ -135,9 +159,21 @@ class ReferenceRateMonitor:
         """Whether the window holds enough samples to be judged."""
         return len(self._intervals) == self.window
 
+    def fitted_period_s(self) -> float | None:
+        """The least-squares period of the window's arrivals (None: not full)."""
+        arrivals = self._arrivals
+        if len(arrivals) <= self.window:
+            return None
+        t = np.fromiter(arrivals, dtype=np.float64, count=self.window + 1)
+        return float(np.dot(t - t[0], self._fit))
+
+    def _out_of_band(self, period_s: float) -> bool:
+        return period_s < self._low or period_s > self._high
+
     def on_reference(self, now: float) -> RateTrip | None:
         """Record a reference arrival; return a trip when the full window is out of band."""
         last, self._last_arrival = self._last_arrival, now
+        self._arrivals.append(now)
         if last is None:
             return None
         interval = now - last
@@ -150,9 +186,14 @@ class ReferenceRateMonitor:
         # Re-sum now and then would cure drift; the window is short enough that the
         # running sum's error stays far below a microsecond over hours.
         mean = self._sum / self.window
-        if mean < self._low or mean > self._high:
-            return RateTrip(mean, self.window, self.min_period_s, self.max_period_s)
-        return None
+        if not self._out_of_band(mean):
+            return None
+        # rare: the fit runs only when the paper's mean is already out of band
+        fitted = self.fitted_period_s()
+        if fitted is not None and not self._out_of_band(fitted):
+            return None  # the window's end samples' jitter, not its rate
+        return RateTrip(mean, self.window, self.min_period_s, self.max_period_s,
+                        math.nan if fitted is None else fitted)
 
 
 class CommBreakWatchdog:

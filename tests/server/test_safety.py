@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
 import random
 
 import pytest
 
 from marmctl.server.safety import (
+    BAND_TOLERANCE,
     CommBreakWatchdog,
     ReferenceRateMonitor,
 )
@@ -58,6 +60,68 @@ def test_short_burst_of_slow_samples_is_absorbed_by_the_window() -> None:
     _, now = feed(monitor, 0.003, 200)
     trips, _ = feed(monitor, 0.008, 5, start=now)
     assert trips == []
+
+
+def rate_client_arrivals(period_s: float, count: int, hiccups: dict[int, float],
+                         rng: random.Random) -> list[float]:
+    """Send times of a client loop on :class:`marmctl.client.Rate` (default catch-up)
+    whose work takes 50-150 us, stalled by ``hiccups[i]`` seconds before sample ``i``."""
+    from marmctl.client import Rate
+
+    clock = [100.0]
+
+    def sleep(dt: float) -> None:
+        clock[0] += dt
+
+    rate = Rate(period_s, clock=lambda: clock[0], sleep=sleep)
+    out = []
+    for i in range(count):
+        clock[0] += hiccups.get(i, 0.0)
+        out.append(clock[0])
+        clock[0] += rng.uniform(50e-6, 150e-6)
+        rate.sleep()
+    return out
+
+
+def test_rate_catch_up_after_a_hiccup_at_the_band_edge_does_not_trip() -> None:
+    # A 2.0 ms client stalled for 7 ms now and then catches up (Rate): while the late
+    # sample opens the window the rolling mean is 2.0 - 7/100 = 1.93 ms, beyond the 2 %
+    # tolerance; the fitted period of the same window stays at 2.0 ms.
+    rng = random.Random(3)
+    arrivals = rate_client_arrivals(0.002, 3000, {i: 0.007 for i in range(150, 3000, 230)},
+                                    rng)
+    monitor = ReferenceRateMonitor(window=100)
+    lowest = math.inf
+    for now in arrivals:
+        assert monitor.on_reference(now) is None
+        if monitor.window_full:
+            lowest = min(lowest, monitor.mean_period_s or math.inf)
+            fitted = monitor.fitted_period_s()
+            assert fitted is not None and abs(fitted - 0.002) < 0.002 * 0.01
+    assert lowest < 0.002 * (1 - BAND_TOLERANCE)  # the paper's mean alone would trip
+
+
+@pytest.mark.parametrize("period_s", [0.0019, 0.0046])
+def test_steady_streams_just_outside_the_band_trip_when_the_window_fills(
+        period_s: float) -> None:
+    rng = random.Random(5)
+    arrivals = rate_client_arrivals(period_s, 400, {}, rng)
+    monitor = ReferenceRateMonitor(window=100)
+    trips = [(i, t) for i, now in enumerate(arrivals)
+             if (t := monitor.on_reference(now)) is not None]
+    assert trips and trips[0][0] == 100
+    trip = trips[0][1]
+    assert trip.mean_period_s == pytest.approx(period_s, rel=0.01)
+    assert trip.fitted_period_s == pytest.approx(period_s, rel=0.01)
+    assert "least-squares fit" in trip.describe()
+
+
+def test_a_slowed_down_stream_trips_although_it_started_fast() -> None:
+    # degradation: 2.5 ms, then the client slows to 6 ms; both figures follow the rate
+    monitor = ReferenceRateMonitor(window=100)
+    _, now = feed(monitor, 0.0025, 300)
+    trips, _ = feed(monitor, 0.006, 200, start=now)
+    assert trips
 
 
 def test_reset_forgets_the_window() -> None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import math
 import re
 import sys
 import time
@@ -216,6 +217,62 @@ def test_figure6_sequence_with_the_robot_in_one_process() -> None:
     assert safety == []
 
 
+EDGE_RUN_S = 60.0
+
+
+@pytest.mark.timeout(EDGE_RUN_S + 90)
+def test_marmclient_at_500_hz_with_rate_streams_60_s_without_a_rate_trip() -> None:
+    """A new user's 500 Hz loop: ``MarmClient(period_s=0.002)``, start, release, then
+    ``feed_motors`` + the default :class:`Rate` (catch-up) for 60 s against ``marmctl
+    server --sim``: the rate check at the band's edge (2.0 ms) never trips. A COMM_BREAK
+    is accepted only where this loaded machine stalled the client itself beyond the
+    comm-break allowance (then the motors are started again and the run goes on)."""
+    from marmctl.client import MarmClient, Rate
+
+    period = 0.002
+    safety: list[m.SafetyEvent] = []
+    stalls = 0
+    streamed = 0.0
+    with server_process() as (_proc, (host, port)), realtime(), \
+            MarmClient(host, port, period_s=period, client_name="edge") as client:
+        client.register_handler(m.MessageType.SAFETY_EVENT,
+                                lambda ev: safety.append(ev.event))
+        client.connect()
+        client.retrieve_slave_info()
+
+        def start() -> dict[int, float]:
+            client.start_motors(dict.fromkeys(IDS, (ControlMode.POSITION, POSITION_GAINS)))
+            client.release_brakes()
+            return {int(r["motor_id"]): float(r["link_position_rad"])
+                    for r in client.motor_status().records}
+
+        q0 = start()
+        rate = Rate(client.period_s)
+        last = t_start = time.monotonic()
+        gap = 0.0
+        while time.monotonic() - t_start < EDGE_RUN_S and stalls < 5:
+            try:
+                client.feed_motors(q0)
+            except SafetyStop:
+                assert gap > period + 0.9 * THRESHOLD, (safety, f"largest gap {gap:.4f}")
+                stalls += 1
+                q0, gap = start(), 0.0
+                rate.reset()
+                last = time.monotonic()
+                continue
+            now = time.monotonic()
+            gap, last = max(gap, now - last), now
+            streamed += period
+            rate.sleep()
+        client.feed_motors(q0, RefFlag.LAST_REF)
+        status = client.get_server_status()
+        client.engage_brakes()
+        client.stop_motors()
+    assert status.rate_violations == 0, [e.detail for e in safety]
+    assert [e.cause for e in safety if e.cause != SafetyCause.COMM_BREAK] == []
+    assert stalls < 5 and streamed >= 0.8 * EDGE_RUN_S, (stalls, streamed)
+
+
 def test_verbose_logging_in_the_spirit_of_figure_8() -> None:
     with server_process(global_args=["-v"]) as (proc, address):
         d = Driver(address)
@@ -344,17 +401,20 @@ def test_references_at_225_and_500_hz_run_without_a_trip(rig: Rig, rig_driver: D
     d.call(m.StopMotors())
 
 
-def test_200_hz_trips_the_rate_check_once_the_window_is_full(rig: Rig,
-                                                            rig_driver: Driver) -> None:
+@pytest.mark.parametrize("period_s", [0.005, 0.0046, 0.0019])
+def test_rates_outside_the_band_trip_the_rate_check_once_the_window_is_full(
+        rig: Rig, rig_driver: Driver, period_s: float) -> None:
+    """200 Hz, and steady streams just outside the band at both ends (4.6 ms, 1.9 ms)."""
     d = rig_driver
     q0 = ready(d, PERIOD, POSITION_ONLY, POSITION_GAINS_ALL)
     for _attempt in range(3):  # a stall of this machine longer than the comm-break
         d.got.safety.clear()   # allowance stops the robot first: then once more
-        times = d.stream(0.005, 1.5, hold(q0), POSITION_ONLY, POSITION_GAINS_ALL,
+        times = d.stream(period_s, 1.5, hold(q0), POSITION_ONLY, POSITION_GAINS_ALL,
                          stop=lambda: bool(d.got.safety))
         d.wait_for(lambda: bool(d.got.safety), 2.0, "a safety event")
         gap = max(b - a for a, b in itertools.pairwise(times))
-        if d.got.safety[0][1].cause == SafetyCause.RATE_DEGRADED or gap < 0.005 + THRESHOLD:
+        if d.got.safety[0][1].cause == SafetyCause.RATE_DEGRADED or \
+                gap < period_s + THRESHOLD:
             break
         d.wait_for(lambda: d.session.state == ClientState.MOTORS_STOPPED, 2.0,
                    "the client in MOTORS_STOPPED")
@@ -364,10 +424,12 @@ def test_200_hz_trips_the_rate_check_once_the_window_is_full(rig: Rig,
     ev = d.wait_safety(SafetyCause.RATE_DEGRADED)
     assert d.got.safety[0][1] is ev, d.got.safety
     assert ev.action == m.SafetyAction.RECOVERY and ev.state == ServerState.MOTORS_STOPPED
-    assert ev.figures["ref_period_mean_s"] == pytest.approx(0.005, rel=0.05)
+    assert ev.figures["ref_period_mean_s"] == pytest.approx(period_s, rel=0.05)
+    assert ev.figures["ref_period_fitted_s"] == pytest.approx(period_s, rel=0.05)
     assert ev.figures["window"] == 100
-    # the 101st reference completes the window of 100 intervals: not one before
-    assert 101 <= len(times) <= 106, len(times)
+    # the 101st reference completes the window of 100 intervals: not one before (the
+    # client hears of the trip within ~10 ms)
+    assert 101 <= len(times) <= 101 + math.ceil(0.010 / period_s), len(times)
     # (references sent before the client saw the event are refused: REF_REJECTED)
     assert [e.cause for _, e in d.got.safety
             if e.cause != SafetyCause.REF_REJECTED] == [SafetyCause.RATE_DEGRADED]
