@@ -17,9 +17,9 @@ Targets (``--target``, several allowed; default ``session server``):
     with references at 250 Hz. Phases: a baseline without attack; 10 000 each of
     unsigned, wrongly signed, replayed and foreign-session datagrams (none accepted, the
     trajectory unaffected: no safety event, still Motors Controlled); the hostile corpus
-    (no crash, no hang, no drive enabled that the client did not start; a safe stop when
-    the flood starves the realtime loop is reported as a warning). The flood comes from a
-    third process. After each phase the server still answers ping, and its counters must
+    (no crash, no hang, no drive enabled that the client did not start, no safety event:
+    a safe stop under the flood is a failure as in the other phases). The flood comes
+    from a third process. After each phase the server still answers ping, and its counters must
     list every rejected class.
 ``udp HOST:PORT``
     The hostile corpus against an externally started server (``marmctl server --sim``);
@@ -92,7 +92,10 @@ KEYED_EXPECTED = {
     "bad_auth", "replayed", "missing_field", "extra_field", "wrong_type", "bad_value",
     "too_deep", "wrong_direction", "not_controller", "bad_session",
 }
-ATTACK_EXPECTED = {"unsigned", "bad_auth", "replayed", "not_controller"}
+#: the server's gate drops the wrongly signed and the replayed datagrams of the attack
+#: phase (the controller's session id from the flooder's address) as not_controller
+#: before any HMAC; the session phases and the hostile corpus still count both classes
+ATTACK_EXPECTED = {"unsigned", "not_controller"}
 
 
 def refs_body(q: float = 0.0, flags: RefFlag = RefFlag.MULTI_REF,
@@ -884,11 +887,7 @@ def _server_phases(srv: Any, to_client: Any, from_client: Any, flooder: Flooder,
             r.extra["warnings"] = timing
         elif timing and baseline_tripped:
             r.extra["warnings"] = [*timing, "(the baseline tripped too: machine too busy)"]
-        elif timing and spec["kind"] == "corpus":
-            # the flood may starve the realtime loop of this one process; the server then
-            # stops the robot safely: allowed here (no actuation), not in the attack phase
-            r.extra["warnings"] = [*timing, "(a safe stop under the flood)"]
-        else:
+        else:  # a flood must not cost the controller the robot, in any phase
             r.failures.extend(timing)
         hostile_enabled = [i for i in check["enabled"] if i != joint]
         if hostile_enabled:

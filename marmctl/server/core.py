@@ -5,8 +5,14 @@ Theory of operation
 :class:`MarmServer` wires the sans-IO :class:`~marmctl.protocol.session.ServerSession` to
 the world. Three threads of its own plus the master's:
 
-* **receive** — blocks in ``recvmsg`` on the UDP socket (short timeout). Each datagram
-  goes to ``session.receive`` under the session lock with its *arrival time*: the
+* **receive** — waits in ``select`` on the UDP socket (4 MB receive buffer), then drains
+  it in rounds of up to 256 datagrams (``MSG_DONTWAIT``). Each datagram first passes the
+  gate (:mod:`marmctl.server.gate`: a wrong tag length, or the controller's session id
+  from another address, is dropped and counted from the raw bytes, before any decode or
+  HMAC); the round then handles the controller's and the observers' datagrams first and
+  strangers' after them, within 1 ms per round (the rest wait, a bounded backlog), so a
+  flood never puts the controller's references behind junk. Each goes to
+  ``session.receive`` under the session lock with its *arrival time*: the
   kernel's receive timestamp (``SO_TIMESTAMPNS``) mapped to the monotonic clock, so the
   reference-rate monitor measures the link, not this process's scheduling. The replies
   are sent at once. References are validated and stored for the next RPDOs here
@@ -130,6 +136,7 @@ from marmctl.protocol.session import (
 )
 from marmctl.protocol.states import ServerEvent, ServerState
 from marmctl.recording.can_trace import CanTraceRecorder, CanTraceStats, check_trace_path
+from marmctl.server.gate import DatagramGate, RxBatch
 from marmctl.server.robot import RobotBridge, StopPlan
 from marmctl.server.safety import (
     CommBreakLadder,
@@ -152,6 +159,9 @@ _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _TIMESPEC = struct.Struct("@qq")
 _ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size)
 _RECV_TIMEOUT_S = 0.05
+#: datagrams taken from the socket per receive round at most
+_RX_BATCH = 256
+_RCVBUF_BYTES = 4 << 20
 #: how often the receive thread re-reads the wall-clock/monotonic offset (NTP slews it)
 _CLOCK_OFFSET_REFRESH_S = 0.5
 _RX_FIFO_PRIORITY = 40
@@ -370,6 +380,13 @@ class MarmServer:
         self._last_gap_log = -math.inf
         self._lost: set[int] = set()
         self._rx_busy = False
+        #: when the receive thread last found the socket empty (monotonic)
+        self._rx_drained_at = 0.0
+        self._clock_offset, self._clock_offset_at = _clock_offset(), time.monotonic()
+        tag_len = getattr(authenticator, "tag_len", None)
+        self._gate = DatagramGate(tag_len if isinstance(tag_len, int) else None,
+                                  self.session.stats)
+        self._rx_batch = RxBatch()
         self._old_switch: float | None = None
         self._info = LOG.isEnabledFor(logging.INFO)
         self._debug = LOG.isEnabledFor(logging.DEBUG)
@@ -490,7 +507,9 @@ class MarmServer:
     def _start_network(self) -> None:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            # room for a flood's bursts while the receive thread sorts a batch (the
+            # kernel caps it at net.core.rmem_max)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF_BYTES)
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
             sock.bind((self.bind, self.port))
@@ -498,7 +517,9 @@ class MarmServer:
             sock.close()
             raise ServerError(f"cannot bind udp://{self.bind}:{self.port}: "
                               f"{exc.strerror or exc}") from exc
-        sock.settimeout(_RECV_TIMEOUT_S)
+        # non-blocking: the receive thread waits in select and drains with MSG_DONTWAIT
+        # (a timeout socket would turn each EAGAIN into a wait of its timeout)
+        sock.setblocking(False)
         self._sock = sock
         for target, name in ((self._rx_loop, "marm-server-rx"),
                              (self._worker_loop, "marm-server-worker")):
@@ -670,51 +691,81 @@ class MarmServer:
         sock = self._sock
         assert sock is not None
         session = self.session
-        lock = self._lock
+        gate, batch = self._gate, self._rx_batch
         monotonic = time.monotonic
-        unpack = _TIMESPEC.unpack
         wait = select.select
-        offset, offset_at = _clock_offset(), monotonic()
+        dontwait = socket.MSG_DONTWAIT
         while not self._closing.is_set():
+            # Wait without taking a datagram (unless strangers' datagrams are waiting),
+            # then flag BEFORE taking them: once recvmsg has returned, a datagram is no
+            # longer visible to the cyclic thread's look into the socket, and this thread
+            # may still be waiting for the GIL; the flag covers that (_check_comm_break).
             try:
-                # Wait without taking the datagram, then flag it BEFORE taking it: once
-                # recvmsg has returned, the datagram is no longer visible to the cyclic
-                # thread's look into the socket, and this thread may still be waiting for
-                # the GIL; the flag covers that window (see _check_comm_break).
-                if not wait([sock], [], [], _RECV_TIMEOUT_S)[0]:
-                    raise TimeoutError
-                self._rx_busy = True  # arrived, not yet handled
-                data, ancillary, _flags, peer = sock.recvmsg(65536, _ANC_SIZE)
-            except TimeoutError:
-                self._rx_busy = False
-                data = None
+                if not batch.strangers and not wait([sock], [], [], _RECV_TIMEOUT_S)[0]:
+                    self._rx_drained_at = monotonic()
+                    self._poll_session(monotonic())
+                    continue
             except (OSError, ValueError):
-                self._rx_busy = False
                 if self._closing.is_set():
                     return
                 time.sleep(0.01)
                 continue
-            now = monotonic()
-            if data is not None:
-                arrival = now
-                for level, kind, cdata in ancillary:
-                    if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and \
-                            len(cdata) >= _TIMESPEC.size:
-                        if now - offset_at > _CLOCK_OFFSET_REFRESH_S:
-                            offset, offset_at = _clock_offset(), now
-                        sec, nsec = unpack(cdata[:_TIMESPEC.size])
-                        arrival = min(now, sec + nsec * 1e-9 - offset)
-                if self._info:
-                    self._log_request(data)
-                with lock:
-                    if peer == session.controller:
-                        self._last_rx = now
-                    self._dispatch(session.receive(data, peer, arrival), now)
-                self._rx_busy = False
-            deadline = session.next_deadline()
-            if deadline is not None and now >= deadline:
-                with lock:
-                    self._dispatch(session.poll(now), now)
+            self._rx_busy = True  # arrived, not yet handled
+            controller, sid = session.controller, session.session_id
+            known = {controller, *session.observers} if controller is not None else \
+                set(session.observers)
+            # drain the socket (bounded): every datagram is sorted before any is handled,
+            # so the controller's never wait behind a backlog of junk
+            for _ in range(_RX_BATCH):
+                try:
+                    data, ancillary, _flags, peer = sock.recvmsg(65536, _ANC_SIZE, dontwait)
+                except BlockingIOError:
+                    self._rx_drained_at = monotonic()
+                    break
+                except (OSError, ValueError):
+                    break
+                if gate.admit(data, peer, controller, sid):
+                    batch.add(data, peer, self._arrival(ancillary), known)
+            for data, peer, arrival in batch.known:
+                self._handle_datagram(data, peer, arrival)
+            batch.known.clear()
+            self._rx_busy = False
+            end = monotonic() + batch.stranger_budget_s
+            strangers = batch.strangers
+            while strangers:
+                data, peer, arrival = strangers.popleft()
+                self._handle_datagram(data, peer, arrival)
+                if monotonic() >= end:
+                    break
+            self._poll_session(monotonic())
+
+    def _arrival(self, ancillary: list[tuple[int, int, bytes]]) -> float:
+        """The kernel's receive timestamp on the monotonic clock (now without one)."""
+        now = time.monotonic()
+        for level, kind, cdata in ancillary:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and \
+                    len(cdata) >= _TIMESPEC.size:
+                if now - self._clock_offset_at > _CLOCK_OFFSET_REFRESH_S:
+                    self._clock_offset, self._clock_offset_at = _clock_offset(), now
+                sec, nsec = _TIMESPEC.unpack(cdata[:_TIMESPEC.size])
+                return min(now, sec + nsec * 1e-9 - self._clock_offset)
+        return now
+
+    def _handle_datagram(self, data: bytes, peer: Any, arrival: float) -> None:
+        if self._info:
+            self._log_request(data)
+        session = self.session
+        now = time.monotonic()
+        with self._lock:
+            if peer == session.controller:
+                self._last_rx = now
+            self._dispatch(session.receive(data, peer, arrival), now)
+
+    def _poll_session(self, now: float) -> None:
+        deadline = self.session.next_deadline()
+        if deadline is not None and now >= deadline:
+            with self._lock:
+                self._dispatch(self.session.poll(now), now)
 
     def _log_request(self, data: bytes) -> None:
         # envelope: fixarray(7), version, msg_type (a positive fixint for requests)
@@ -1009,8 +1060,11 @@ class MarmServer:
             # one more threshold) before acting on the drives
             if self._rx_busy:
                 return
+            # something waits in the socket and the receive thread has not emptied it
+            # since the deadline passed (once it has, the silence is the client's: junk
+            # of a flood keeps the socket readable and must not defer the reaction)
             with contextlib.suppress(OSError, ValueError):
-                if select.select([sock], [], [], 0)[0]:
+                if self._rx_drained_at < deadline and select.select([sock], [], [], 0)[0]:
                     return
         with self._lock:
             if self.session.state != ServerState.MOTORS_CONTROLLED:
