@@ -33,8 +33,8 @@ the SYNC to the objects (the outputs actuated at the SYNC). Then:
   the SYNC -> TPDO path, for the GIL or for ``bench.lock``, and the next SYNC finds it
   done. Then the physics thread steps only when no SYNC did for 2.5 periods (a SYNC more
   than 1.5 periods late); without a master, or with one slower than 1.25 periods, it
-  steps once per period. Drives whose master stopped sending SYNC for > 100 ms react
-  per 0x6007.
+  steps once per period. Drives whose master stopped sending SYNC for > 100 ms, or whose
+  heartbeat consumer (0x1016) lost the master's heartbeat, react per 0x6007.
 
 Locks, always taken in this order: ``bench._step_lock`` makes one realtime step at a
 time, ``bench.lock`` guards every object store (each frame is handled under it),
@@ -355,6 +355,10 @@ class Bench:
                 self._on_sync()
             elif cob == 0x000:
                 self._on_nmt(bytes(message.data))
+            elif 0x700 < cob < 0x780:  # a heartbeat: the drives' consumers (0x1016)
+                now = time.monotonic()
+                for drive in self._drives:
+                    drive.on_heartbeat(cob - 0x700, now)
             elif 0x600 < cob < 0x680:
                 node = self.nodes.get(cob - 0x600)
                 if node is not None:
@@ -447,8 +451,11 @@ class Bench:
             with self.lock, self.physics_lock:
                 self._measure()
                 last_sync = self._last_sync
+                now = time.monotonic()
+                for drive in self._drives:
+                    drive.check_heartbeat(now)
                 if last_sync is not None:
-                    since = time.monotonic() - last_sync
+                    since = now - last_sync
                     for drive in self._drives:
                         drive.check_master(since)
             return True

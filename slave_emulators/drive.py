@@ -33,8 +33,11 @@ The drive maps its object dictionary onto one joint of :class:`RobotPhysics`:
   (warning bit 10 above 0x2010:6, statusword bit 7; error bit 11 + FAULT + EMCY 0x4310
   above 0x2010:7), joint outside its limits (bit 7, statusword bit 11).
 * **Master loss** (realtime bench only): when the SYNC stops for more than 100 ms while
-  operation is enabled (and a SYNC was seen since it was enabled), 0x6007 decides:
-  0 nothing, 1 fault (EMCY 0x8130), 2 disable voltage, 3 quick stop.
+  operation is enabled (and a SYNC was seen since it was enabled), or when the heartbeat
+  consumer 0x1016:1 (producer node id in bits 16-23, time in ms in bits 0-15) has seen
+  the producer's heartbeat and then none for longer than its time while operation is
+  enabled, 0x6007 decides: 0 nothing, 1 fault (EMCY 0x8130), 2 disable voltage, 3 quick
+  stop (the default; leaving OPERATION ENABLED engages the brake).
 
 The joint limits 0x2010:1..5 and the drive info 0x2012 are commissioned from the URDF and
 the actuator table at construction: they are the node's factory values (its defaults),
@@ -113,6 +116,7 @@ RATED_TORQUE = (0x6076, 0)
 POSITION_ACTUAL, VELOCITY_ACTUAL, TORQUE_ACTUAL = (0x6064, 0), (0x606C, 0), (0x6077, 0)
 DIGITAL_OUTPUTS, DIGITAL_MASK = (0x60FE, 1), (0x60FE, 2)
 ABORT_OPTION = (0x6007, 0)
+HEARTBEAT_CONSUMER = (0x1016, 1)
 
 _MODE_OF_CIA = {
     MODE_CSP: ControlMode.POSITION,
@@ -172,6 +176,8 @@ class DriveSlave(Slave):
         self._control_key: tuple[Any, ...] | None = None
         self._rated_raw: Value | None = None
         self._rated_Nm = 0.001
+        #: when the consumed producer's (0x1016:1) last heartbeat came (None: none yet)
+        self._producer_heartbeat_at: float | None = None
         self._clear_application_state()
 
     def _clear_application_state(self) -> None:
@@ -614,6 +620,27 @@ class DriveSlave(Slave):
             and self.device.operation_enabled
             and since_last_sync_s > MASTER_LOSS_TIMEOUT_S
         ):
+            self.master_lost()
+
+    def _consumer(self) -> tuple[int, float]:
+        """0x1016:1 as (producer node id, time in s); (0, 0.0) when not configured."""
+        value = int(self.store.values.get(HEARTBEAT_CONSUMER, 0))
+        return (value >> 16) & 0xFF, (value & 0xFFFF) / 1000.0
+
+    def on_heartbeat(self, producer: int, now: float) -> None:
+        """Another node's heartbeat on the bus (the bench routes them all here)."""
+        if producer == self._consumer()[0]:
+            self._producer_heartbeat_at = now
+
+    def check_heartbeat(self, now: float) -> None:
+        """Heartbeat consumer: react per 0x6007 when the producer fell silent while
+        operation is enabled (a producer never heard is not watched, as CiA 301)."""
+        last = self._producer_heartbeat_at
+        if last is None or not self.device.operation_enabled:
+            return
+        producer, time_s = self._consumer()
+        if producer and time_s > 0 and now - last > time_s:
+            self._producer_heartbeat_at = None
             self.master_lost()
 
     def master_lost(self) -> None:

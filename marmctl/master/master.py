@@ -11,7 +11,10 @@ side of the bus: the configuration and the EDS files are all it uses.
   frames: heartbeats (0x701..0x77F) to the :class:`HeartbeatConsumer`, EMCY
   (0x081..0x0FF) to the :class:`EmcyConsumer`, TPDOs to the cyclic exchange, everything
   else (SDO responses) to canopen;
-* a heartbeat poller thread reports lost nodes (every ``period / 10``);
+* a heartbeat poller thread reports lost nodes (every ``period / 10``) and produces the
+  master's own heartbeat (node :data:`MASTER_NODE_ID`, the bus's heartbeat period);
+  :meth:`Master.configure_heartbeat_consumers` makes the drives consume it (0x1016), so
+  they stop by their 0x6007 reaction when the master's process is gone;
 * SDO by name or index through :class:`~marmctl.master.sdo.SdoService`;
 * :attr:`Master.cyclic` compiles one TPDO decoder per node and one RPDO encoder per
   node with an RPDO, from the EDS default mappings (or the ``mappings`` argument).
@@ -19,6 +22,7 @@ side of the bus: the configuration and the EDS files are all it uses.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -38,7 +42,12 @@ from marmctl.master.od import EdsDictionary, ObjectAddress, load_eds
 from marmctl.master.pdo import PdoCodec, PdoDirection, compile_default_pdo, configure_pdo
 from marmctl.master.sdo import ObjectInfo, SdoService
 
-__all__ = ["Master"]
+__all__ = ["CONSUMER_TIME_PERIODS", "MASTER_NODE_ID", "Master"]
+
+#: the node id of the master's own heartbeat (0x700 + id), consumed by the drives
+MASTER_NODE_ID = 0x7F
+#: the drives' consumer time (0x1016) in the master's heartbeat periods
+CONSUMER_TIME_PERIODS = 2.5
 
 
 class Master:
@@ -119,8 +128,37 @@ class Master:
     def _poll_heartbeats(self) -> None:
         periods = [self.heartbeat_period_s(n.node_id) for n in self.config.nodes]
         interval = max(0.002, min([p for p in periods if p > 0] or [0.1]) / 10)
+        produce_s = self.config.bus.heartbeat_period_ms / 1000.0
+        next_beat = time.monotonic()
         while not self._closed.wait(interval):
-            self.heartbeat.poll(time.monotonic())
+            now = time.monotonic()
+            self.heartbeat.poll(now)
+            if produce_s > 0 and now >= next_beat:
+                # the master's own heartbeat (NMT OPERATIONAL): the drives' consumers
+                # (0x1016) stop them by 0x6007 when this process is gone
+                next_beat = max(next_beat + produce_s, now)
+                with contextlib.suppress(MasterError, can.CanError):
+                    self.network.send_message(0x700 + MASTER_NODE_ID, b"\x05")
+
+    def configure_heartbeat_consumers(self, node_ids: Iterable[int]) -> list[int]:
+        """Make every node that has 0x1016 consume the master's heartbeat (producer
+        :data:`MASTER_NODE_ID`, :data:`CONSUMER_TIME_PERIODS` heartbeat periods); the
+        nodes configured. Nothing when the master produces no heartbeat.
+
+        :raises MasterError: an SDO write failed.
+        """
+        period_ms = self.config.bus.heartbeat_period_ms
+        if period_ms <= 0:
+            return []
+        value = (MASTER_NODE_ID << 16) | min(0xFFFF, round(CONSUMER_TIME_PERIODS * period_ms))
+        done = []
+        for node_id in node_ids:
+            od = self.dictionaries.get(node_id)
+            if od is None or od.get(0x1016, 1) is None:
+                continue
+            self.sdo_write(node_id, (0x1016, 1), value)
+            done.append(node_id)
+        return done
 
     # --- configuration ----------------------------------------------------------------
 

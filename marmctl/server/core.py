@@ -478,6 +478,10 @@ class MarmServer:
                         "" if self.sim else "; did you mean --sim?")
         else:
             master.nmt_all(NmtCommand.START, timeout_s=1.0, node_ids=self.present)
+            try:
+                master.configure_heartbeat_consumers(self.present)
+            except MarmError as exc:
+                LOG.warning("configuring the drives' heartbeat consumers (0x1016): %s", exc)
         tpdos, rpdos = master.compile_pdos()
         keep = set(self.present)
         cyclic = CyclicExchange(master.network,

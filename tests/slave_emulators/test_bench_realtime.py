@@ -85,6 +85,53 @@ def test_master_loss_quick_stops_the_drive() -> None:
         assert _read(raw, 16, 0x2007, 0, "B") == 2  # brake engaged
 
 
+def test_a_lost_master_heartbeat_quick_stops_the_drive_although_sync_goes_on() -> None:
+    """The heartbeat consumer 0x1016:1 (master 0x7F, 150 ms): while SYNC keeps coming,
+    the master's heartbeat stops; the drive reacts per 0x6007 (quick stop, then the
+    brake), and not before its consumer time."""
+    with running_bench("realtime") as (_, raw, _):
+        raw.wait_count(0x710, 1)
+        raw.nmt(0x01, 16)
+        _write(raw, 16, 0x1016, 1, "I", (0x7F << 16) | 150)
+        _write(raw, 16, 0x2000, 0, "B", 0x3B)
+        for controlword in (0x06, 0x07, 0x0F):
+            _write(raw, 16, 0x6040, 0, "H", controlword)
+        _write(raw, 16, 0x2006, 0, "B", 1)
+        for i in range(50):  # a master that syncs and produces its heartbeat
+            raw.sync()
+            if i % 10 == 0 or i == 49:
+                raw.send(0x77F, b"\x05")
+                silent_from = time.monotonic()
+            time.sleep(0.004)
+        assert _read(raw, 16, 0x6041, 0, "H") & 0x6F == 0x27  # type: ignore[operator]
+        states = []
+        while time.monotonic() - silent_from < 0.6:  # SYNC goes on, no heartbeat
+            raw.sync()
+            time.sleep(0.004)
+            if not states or time.monotonic() - states[-1][0] > 0.02:
+                word = int(_read(raw, 16, 0x6041, 0, "H"))  # type: ignore[call-overload]
+                states.append((time.monotonic(), word & 0x6F))
+        stopped = [t - silent_from for t, w in states if w == 0x07]
+        assert stopped, states  # QUICK STOP ACTIVE
+        assert stopped[0] > 0.12, stopped[0]  # not before the consumer time (150 ms)
+        time.sleep(0.1)
+        assert _read(raw, 16, 0x2007, 0, "B") == 2  # brake engaged
+
+
+def test_without_a_heard_producer_the_consumer_watches_nothing() -> None:
+    with running_bench("realtime") as (_, raw, _):
+        raw.wait_count(0x710, 1)
+        raw.nmt(0x01, 16)
+        _write(raw, 16, 0x1016, 1, "I", (0x7F << 16) | 50)
+        _write(raw, 16, 0x2000, 0, "B", 0x3B)
+        for controlword in (0x06, 0x07, 0x0F):
+            _write(raw, 16, 0x6040, 0, "H", controlword)
+        for _ in range(60):  # SYNC only: no heartbeat of 0x7F ever
+            raw.sync()
+            time.sleep(0.004)
+        assert _read(raw, 16, 0x6041, 0, "H") & 0x6F == 0x27  # type: ignore[operator]
+
+
 def test_realtime_sync_answer_in_process() -> None:
     with running_bench("realtime") as (bench, raw, _):
         raw.wait_count(0x70B, 1)
