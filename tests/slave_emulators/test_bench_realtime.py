@@ -85,6 +85,13 @@ def test_master_loss_quick_stops_the_drive() -> None:
         assert _read(raw, 16, 0x2007, 0, "B") == 2  # brake engaged
 
 
+def _enable(raw: RawMaster, node: int) -> None:
+    """Position mode, then the CiA 402 walk to OPERATION ENABLED, by SDO."""
+    _write(raw, node, 0x2000, 0, "B", 0x3B)
+    for controlword in (0x06, 0x07, 0x0F):
+        _write(raw, node, 0x6040, 0, "H", controlword)
+
+
 def test_a_lost_master_heartbeat_quick_stops_the_drive_although_sync_goes_on() -> None:
     """The heartbeat consumer 0x1016:1 (master 0x7F, 150 ms): while SYNC keeps coming,
     the master's heartbeat stops; the drive reacts per 0x6007 (quick stop, then the
@@ -93,9 +100,7 @@ def test_a_lost_master_heartbeat_quick_stops_the_drive_although_sync_goes_on() -
         raw.wait_count(0x710, 1)
         raw.nmt(0x01, 16)
         _write(raw, 16, 0x1016, 1, "I", (0x7F << 16) | 150)
-        _write(raw, 16, 0x2000, 0, "B", 0x3B)
-        for controlword in (0x06, 0x07, 0x0F):
-            _write(raw, 16, 0x6040, 0, "H", controlword)
+        _enable(raw, 16)
         _write(raw, 16, 0x2006, 0, "B", 1)
         for i in range(50):  # a master that syncs and produces its heartbeat
             raw.sync()
@@ -123,9 +128,7 @@ def test_without_a_heard_producer_the_consumer_watches_nothing() -> None:
         raw.wait_count(0x710, 1)
         raw.nmt(0x01, 16)
         _write(raw, 16, 0x1016, 1, "I", (0x7F << 16) | 50)
-        _write(raw, 16, 0x2000, 0, "B", 0x3B)
-        for controlword in (0x06, 0x07, 0x0F):
-            _write(raw, 16, 0x6040, 0, "H", controlword)
+        _enable(raw, 16)
         for _ in range(60):  # SYNC only: no heartbeat of 0x7F ever
             raw.sync()
             time.sleep(0.004)
