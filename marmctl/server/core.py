@@ -718,8 +718,9 @@ class MarmServer:
             controller, sid = session.controller, session.session_id
             known = {controller, *session.observers} if controller is not None else \
                 set(session.observers)
-            # drain the socket (bounded): every datagram is sorted before any is handled,
-            # so the controller's never wait behind a backlog of junk
+            # drain the socket (bounded): the known peers' datagrams are handled as they
+            # come (a reply goes out before the next read), everybody else's wait for
+            # the end of the round, so the controller's never wait behind junk
             for _ in range(_RX_BATCH):
                 try:
                     data, ancillary, _flags, peer = sock.recvmsg(65536, _ANC_SIZE, dontwait)
@@ -730,9 +731,9 @@ class MarmServer:
                     break
                 if gate.admit(data, peer, controller, sid):
                     batch.add(data, peer, self._arrival(ancillary), known)
-            for data, peer, arrival in batch.known:
-                self._handle_datagram(data, peer, arrival)
-            batch.known.clear()
+                    for data, peer, arrival in batch.known:
+                        self._handle_datagram(data, peer, arrival)
+                    batch.known.clear()
             self._rx_busy = False
             end = monotonic() + batch.stranger_budget_s
             strangers = batch.strangers

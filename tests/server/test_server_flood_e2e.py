@@ -29,7 +29,7 @@ def test_the_server_phases_of_make_fuzz_hold_at_a_reduced_count() -> None:
         sys.path.remove(str(ROOT / "fuzz"))
     assert len(results) == 3, [r.as_dict() for r in results]
     for r in results:
-        assert r.ok, r.as_dict()
+        assert r.ok, (r.name, r.failures, r.missing, r.counters, r.extra)
     attack = results[1]
     assert attack.sent == 10000
     # the gate dropped the wrongly signed and the replayed captures before any HMAC
