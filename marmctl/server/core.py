@@ -9,7 +9,7 @@ the world. Three threads of its own plus the master's:
   it in rounds of up to 256 datagrams (``MSG_DONTWAIT``). Each datagram first passes the
   gate (:mod:`marmctl.server.gate`: a wrong tag length, or the controller's session id
   from another address, is dropped and counted from the raw bytes, before any decode or
-  HMAC); the round then handles the controller's and the observers' datagrams first and
+  HMAC); the round handles the controller's and the observers' datagrams as they are read,
   strangers' after them, within 1 ms per round (the rest wait, a bounded backlog), so a
   flood never puts the controller's references behind junk. Each goes to
   ``session.receive`` under the session lock with its *arrival time*: the

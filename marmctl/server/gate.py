@@ -15,10 +15,10 @@ be answered anyway:
   capture: a UDP peer cannot move to another address and keep its session), counted
   ``not_controller``.
 
-Everything else goes on to the session, in order of :meth:`DatagramGate.priority`: the
-controller's and the observers' own addresses first, everybody else after them and
-within a time budget per receive round (:class:`RxBatch`), so the controller's datagrams
-never wait behind a backlog of junk. The envelope header is read by :func:`peek_header`
+Everything else goes on to the session: the receive thread handles the controller's and
+the observers' datagrams as it reads them, everybody else's after them and within a time
+budget per receive round (:class:`RxBatch`), so the controller's datagrams never wait
+behind a backlog of junk. The envelope header is read by :func:`peek_header`
 (``[version, msg_type, seq, timestamp, session_id, ...]`` as the codec writes it: a
 fixarray of 7, positive fixints, ``uint`` and ``float 64``); any other encoding is left
 to the codec.
