@@ -64,6 +64,10 @@ class Snapshot:
     names: tuple[tuple[int, str], ...] = ()  #: joint names, when known
 
 
+#: server states in which observers get the telemetry at a lower rate (protocol.md)
+_SAMPLED_STATES = frozenset({"IDLE", "CONNECTED"})
+
+
 class MonitorFeed:
     """Collects the streams of a connected client for :meth:`snapshot` (handlers run in
     the client's receive thread and only count)."""
@@ -86,10 +90,14 @@ class MonitorFeed:
 
     def _on_motors(self, event: TelemetryReceived) -> None:
         cycle = int(event.body.cycle)
+        status = self.client.server_status()
+        # while nobody described the slaves the server streams to observers at a lower
+        # rate: the cycles in between are skipped on purpose, not lost
+        sampled = status is not None and status.state.name in _SAMPLED_STATES
         with self._lock:
             self._messages += 1
             last = self._last_cycle
-            if last is not None and cycle > last + 1:
+            if last is not None and cycle > last + 1 and not sampled:
                 self._gaps += cycle - last - 1
             if last is None or cycle > last:
                 self._last_cycle = cycle
@@ -304,12 +312,12 @@ def snapshot_document(snap: Snapshot) -> dict[str, Any]:
 
 
 def wait_first_data(feed: MonitorFeed, timeout_s: float) -> None:
-    """Wait (at most ``timeout_s``) for a status and, if the server streams, telemetry."""
+    """Wait (at most ``timeout_s``) for a status and the motor telemetry (an observer
+    gets it in every server state, an idle robot's at a lower rate)."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         snap = feed.snapshot()
-        if snap.status is not None and (snap.motors is not None or snap.status.state.name
-                                        in ("IDLE", "CONNECTED")):
+        if snap.status is not None and snap.motors is not None:
             return
         time.sleep(0.02)
 
@@ -331,12 +339,19 @@ def monitor(obj: CliContext, once: bool, duration_s: float | None, fps: float) -
     from rich.live import Live
 
     from marmctl.cli.output import dump_json
-    from marmctl.cli.session import open_client, print_table
+    from marmctl.cli.session import (
+        FIRST_TELEMETRY_WAIT_S,
+        open_client,
+        print_table,
+        warn_if_no_telemetry,
+    )
 
     with open_client(obj, describe=False, role="observer") as client:
         feed = MonitorFeed(client)
         try:
-            wait_first_data(feed, max(1.0, 3 * obj.timeout_s) if once else 1.0)
+            wait_first_data(feed, max(FIRST_TELEMETRY_WAIT_S, 3 * obj.timeout_s)
+                            if once else FIRST_TELEMETRY_WAIT_S)
+            warn_if_no_telemetry(obj, client, "monitor")
             feed.ping(obj.timeout_s)
             if once or obj.json:
                 if obj.json:

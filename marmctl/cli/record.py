@@ -37,6 +37,8 @@ def record(obj: CliContext, output: Path, duration_s: float | None, role: str,
            period_ms: float, queue_size: int, force: bool) -> None:
     """Record the telemetry streams (motor status, FT6, IMU, power, server status) and
     the safety events, with receive timestamps, until Ctrl-C or --duration.
+    An observer gets the telemetry of an idle robot too (at most every 20 ms while
+    nobody has described the slaves); when none arrives within a second, stderr says so.
 
     The recorder never slows down the client: if the disk cannot keep up, samples are
     dropped and counted (the summary shows them). The file is closed properly on Ctrl-C
@@ -45,6 +47,7 @@ def record(obj: CliContext, output: Path, duration_s: float | None, role: str,
     given and Ctrl-C cut the recording short (the file is still complete).
     """
     from marmctl import client as client_module
+    from marmctl.cli.session import FIRST_TELEMETRY_WAIT_S, warn_if_no_telemetry
     from marmctl.errors import CommandRejected
     from marmctl.protocol.messages import Status
     from marmctl.recording.writer import STREAMS, TelemetryRecorder
@@ -93,8 +96,14 @@ def record(obj: CliContext, output: Path, duration_s: float | None, role: str,
             started = time.monotonic()  # the recording starts now that the streams flow
             deadline = None if duration_s is None else started + duration_s
             next_note = started + 1.0
+            telemetry_checked = False
             while not stop.is_set():
                 now = time.monotonic()
+                if not telemetry_checked and (
+                        now - started >= FIRST_TELEMETRY_WAIT_S
+                        or (deadline is not None and now >= deadline)):
+                    telemetry_checked = True
+                    warn_if_no_telemetry(obj, client, "record")
                 if deadline is not None and now >= deadline:
                     break
                 wait = 0.1 if deadline is None else min(0.1, max(0.0, deadline - now))

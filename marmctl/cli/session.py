@@ -356,29 +356,6 @@ def _connect(obj: CliContext, role: str, name: str) -> MarmClient:
     return client
 
 
-def _control_if_free(obj: CliContext, client: MarmClient) -> MarmClient:
-    """An observer that needs telemetry: the same command as the controller when nobody
-    controls the robot (then nothing streams to observers), else the observer."""
-    from marmctl.protocol.messages import Role, Status
-    from marmctl.protocol.states import ServerState
-
-    if client.role != Role.OBSERVER:
-        return client
-    try:
-        free = client.get_server_status().state == ServerState.IDLE
-    except MarmError:
-        return client
-    if not free:
-        return client
-    client.stop_client()
-    try:
-        return _connect(obj, "controller", _client_name())
-    except CommandRejected as exc:
-        if exc.status != Status.BUSY:
-            raise
-        return _connect(obj, "observer", _client_name())  # a controller came meanwhile
-
-
 @contextlib.contextmanager
 def open_client(obj: CliContext, *, describe: bool = True,
                 role: str = "controller") -> Iterator[MarmClient]:
@@ -394,11 +371,9 @@ def open_client(obj: CliContext, *, describe: bool = True,
         starting motors).
     :param role: ``"controller"`` or ``"observer"`` (streams, slave description and SDO
         reads: read-only commands work beside another client's control; falls back to
-        the controller role with a server that refuses observers). An observer that
-        wants the description (``describe``) while nobody controls the robot connects
-        as the controller instead: the server streams telemetry only to a described
-        session. A controller connects with TAKEOVER when the global ``--takeover`` is
-        given.
+        the controller role with a server that refuses observers; observers get the
+        telemetry whether or not anyone described the slaves). A controller connects
+        with TAKEOVER when the global ``--takeover`` is given.
     :raises ServerUnreachable: no reply to CONNECT (exit 3).
     :raises WrongState: the body sent a command the session's state does not allow.
     :raises CommandRejected: CONNECT refused (BUSY: another client controls the robot).
@@ -417,8 +392,6 @@ def open_client(obj: CliContext, *, describe: bool = True,
         return
     _configure_logging(obj)
     client = _connect(obj, role, _client_name())
-    if role == "observer" and describe:
-        client = _control_if_free(obj, client)
     try:  # a command that moves a real robot or writes to it asks first (--yes)
         confirm_real_robot(obj, client.server_info, _command_path())
     except BaseException:
@@ -547,6 +520,25 @@ def telemetry_age_s(client: MarmClient) -> float | None:
     """How old the latest motor telemetry is (s), None when there is none."""
     latest = client.motor_status()
     return None if latest is None else max(0.0, time.monotonic() - latest.received_at_s)
+
+
+#: how long ``record`` and ``monitor`` wait for the first telemetry before saying so
+FIRST_TELEMETRY_WAIT_S = 1.0
+
+
+def warn_if_no_telemetry(obj: CliContext, client: MarmClient, command: str) -> bool:
+    """Say on stderr that no motor telemetry arrived (the server state and what to
+    check), instead of a command finishing silently with nothing; True if it warned."""
+    if client.motor_status() is not None:
+        return False
+    status = client.server_status()
+    state = status.state.name if status is not None else "unknown (no server status)"
+    _warn(obj, f"{command}: no telemetry arrived within {FIRST_TELEMETRY_WAIT_S:g} s "
+               f"(server state {state}): the cyclic exchange may be stopped or no node "
+               "answers (see `marmctl status` and `marmctl slaves`); a server older than "
+               "this client streams telemetry only to a controller that described the "
+               "slaves")
+    return True
 
 
 def require_alive(client: MarmClient) -> None:

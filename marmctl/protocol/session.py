@@ -957,17 +957,17 @@ class ServerSession:
             return self._encode(reply, sid, now)
 
     def stream(self, body: StreamBody, now: float) -> list[Datagram]:
-        """Encode a stream message for the controller and every observer. Telemetry only
-        flows once the slaves are described (SLAVES_DESCRIBED and after); without a
-        controller, only observers get status (and safety events).
+        """Encode a stream message for the controller and every observer. Telemetry
+        reaches the controller once it has described the slaves (SLAVES_DESCRIBED and
+        after); observers get it whatever the controller did (an idle robot is watched
+        too). Without a controller, only observers get status (and safety events).
         """
-        if isinstance(body, _TELEMETRY) and self._state not in _TELEMETRY_STATES:
-            return []
         if isinstance(body, SafetyEvent):
             self._remember_safety(body, now)
         out: list[Datagram] = []
         ctl = self._ctl
-        if ctl is not None and self._state != ServerState.IDLE:
+        if ctl is not None and self._state != ServerState.IDLE and not (
+                isinstance(body, _TELEMETRY) and self._state not in _TELEMETRY_STATES):
             out.append(Datagram(ctl.peer, self._encode(body, ctl.session_id, now)))
         for obs in self._observers.values():
             out.append(Datagram(obs.peer, self._encode(body, obs.session_id, now)))

@@ -18,8 +18,10 @@ the world. Three threads of its own plus the master's:
 * **cyclic** — the master's realtime :class:`~marmctl.master.cyclic.CyclicExchange`
   (SYNC → TPDOs → hook → RPDOs, absolute deadlines, SCHED_FIFO tried) at the client's
   period. The hook (:meth:`MarmServer._on_cycle`) runs the safety checks, then streams
-  the telemetry (four messages built from the process image as numpy records) and, every
-  ``status_period_s``, the server status (the heartbeat) with the figures.
+  the telemetry (four messages built from the process image as numpy records; every
+  cycle once the controller described the slaves, else every ``IDLE_TELEMETRY_PERIOD_S``
+  to the observers alone) and, every ``status_period_s``, the server status (the
+  heartbeat) with the figures.
 
 Safety (paper section 3). Every accepted reference feeds a
 :class:`~marmctl.server.safety.ReferenceRateMonitor` (rolling mean over the window) and a
@@ -152,6 +154,8 @@ __all__ = ["MarmServer", "bus_config_from_spec", "server_version"]
 LOG = logging.getLogger("marmctl.server")
 
 _MOTORS_ON = frozenset({ServerState.MOTORS_STARTED, ServerState.MOTORS_CONTROLLED})
+#: the telemetry period for observers while no controller has described the slaves
+IDLE_TELEMETRY_PERIOD_S = 0.02
 _TELEMETRY_STATES = frozenset({ServerState.SLAVES_DESCRIBED, ServerState.MOTORS_STARTED,
                                ServerState.MOTORS_CONTROLLED, ServerState.MOTORS_STOPPED})
 #: Linux SO_TIMESTAMPNS / SCM_TIMESTAMPNS (Python's socket module lacks the constant)
@@ -452,6 +456,7 @@ class MarmServer:
         self._t0 = time.monotonic()
         self._cycle = 0
         self._next_status = 0.0
+        self._next_idle_telemetry = 0.0
         self._last_sync: float | None = None
         self._jitter = np.zeros(_JITTER_HISTORY)
         self._jitter_n = 0
@@ -1075,15 +1080,24 @@ class MarmServer:
             if limit > 0 and now - self._last_rx > limit:
                 self._client_silent(now, motors_on)
         if controller is not None and state in _TELEMETRY_STATES:
-            telemetry = self._telemetry
-            assert telemetry is not None
-            bodies = telemetry.build(image, self._cycle)
-            with self._lock:
-                for body in bodies:
-                    self._dispatch(session.stream(body, now), now)
+            self._stream_telemetry(image, now)
+        elif now >= self._next_idle_telemetry and session.observers:
+            # nobody described the slaves: observers still see the robot, at a lower rate
+            self._next_idle_telemetry = now + IDLE_TELEMETRY_PERIOD_S
+            self._stream_telemetry(image, now)
         if now >= self._next_status:
             self._next_status = max(self._next_status + self.status_period_s, now)
             self._send_status(now)
+
+    def _stream_telemetry(self, image: ProcessImage, now: float) -> None:
+        """The four telemetry messages of this cycle to whoever the session streams to."""
+        telemetry = self._telemetry
+        assert telemetry is not None
+        bodies = telemetry.build(image, self._cycle)
+        session = self.session
+        with self._lock:
+            for body in bodies:
+                self._dispatch(session.stream(body, now), now)
 
     def _send_status(self, now: float) -> None:
         figures = self.figures(now)

@@ -4,11 +4,13 @@ highlighted, and the controller never notices the observer."""
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -25,6 +27,7 @@ pytestmark = pytest.mark.timeout(90)
 JOINT = 16  # the wrist of arm 1
 FAULTY = 26  # a drive the controller did not start
 AMPLITUDE_RAD = 0.15
+DRIVES = sorted(a * 10 + j for a in (1, 2, 3) for j in range(1, 7))
 
 
 def wait_for(cond: Callable[[], bool], timeout_s: float = 5.0) -> None:
@@ -169,3 +172,39 @@ def test_monitor_follows_a_moving_joint_and_highlights_a_fault(sim_server: Any) 
         mover.close()
     assert mover.error is None
     wait_for(lambda: sim_server.session.observers == ())
+
+
+def test_an_observer_monitors_and_records_an_idle_robot(sim_server: Any,
+                                                        tmp_path: Path) -> None:
+    """Nobody controls the robot, nobody described the slaves: the observer still gets
+    the motor telemetry (at the idle rate) and stays an observer."""
+    from mcap.reader import make_reader
+
+    port = ready_port(sim_server)
+    session = sim_server.session
+    assert session.state == ServerState.IDLE and session.controller is None
+
+    r = run_cli(port, "--json", "monitor", "--once")
+    assert r.code == 0, r.err
+    assert "no telemetry" not in r.err
+    doc = r.json()
+    assert doc["server"]["state"] == "IDLE"
+    assert sorted(m["motor_id"] for m in doc["motors"]) == DRIVES
+
+    out = tmp_path / "idle.mcap"
+    r = run_cli(port, "record", "-o", str(out), "--duration", "1.5")
+    assert r.code == 0, r.err
+    assert "no telemetry" not in r.err
+    assert session.controller is None  # the recorder never took control
+    cycles: list[int] = []
+    with out.open("rb") as f:
+        for _schema, _channel, message in make_reader(f).iter_messages(
+                topics=["/marm/motor_status"]):
+            sample = json.loads(message.data)
+            assert sorted(sample["motor_id"]) == DRIVES  # one column entry per motor
+            assert all(isinstance(q, (int, float)) for q in sample["link_position_rad"])
+            cycles.append(int(sample["cycle"]))
+    # the idle rate (one cycle's telemetry every 20 ms at most): ~75 in 1.5 s
+    assert len(cycles) >= 15, len(cycles)
+    assert cycles == sorted(cycles) and len(set(cycles)) == len(cycles)
+    assert session.state == ServerState.IDLE

@@ -208,7 +208,8 @@ def test_observers_get_status_without_a_controller_and_the_count_is_bounded() ->
     out = net.server.send_status(net.now)
     assert [d.peer for d in out] == [OBS]
     rec = m.make_records(m.MOTOR_STATUS_DTYPE, 1, motor_id=16)
-    assert net.server.stream(m.MotorStatus(1, rec), net.now) == []  # no telemetry in IDLE
+    # an idle robot's telemetry reaches the observer (nobody described the slaves)
+    assert [d.peer for d in net.server.stream(m.MotorStatus(1, rec), net.now)] == [OBS]
     net.deliver(out)
     assert net.clients[OBS].state == ClientState.CONNECTED  # an IDLE status does not end it
     res = net.request(OBS2, m.Connect(0.004, "obs2", role=Role.OBSERVER))
@@ -217,6 +218,8 @@ def test_observers_get_status_without_a_controller_and_the_count_is_bounded() ->
     # a controller can still connect next to the observer
     net.ok(CTL, m.Connect(0.004, "ctl"))
     assert net.server.state == ServerState.CONNECTED and net.server.observers == (OBS,)
+    # the controller gets telemetry once it described the slaves, the observer already
+    assert [d.peer for d in net.server.stream(m.MotorStatus(2, rec), net.now)] == [OBS]
 
 
 def test_silent_observer_expires_through_poll() -> None:

@@ -40,9 +40,12 @@ class FakeClient:
 
     instances: ClassVar[list[FakeClient]] = []
     refuse_observers: ClassVar[bool] = False
+    #: stream the server status only (a server that sends this client no telemetry)
+    no_telemetry: ClassVar[bool] = False
 
     def __init__(self, host: str, port: int, **kwargs: Any) -> None:
         self.kwargs = kwargs
+        self.latest: dict[Any, Any] = {}
         self.handlers: dict[Any, list[Any]] = defaultdict(list)
         self.sent: list[Any] = []
         self.calls: list[str] = []
@@ -67,6 +70,12 @@ class FakeClient:
     def retrieve_slave_info(self) -> None:
         self.calls.append("retrieve_slave_info")
 
+    def motor_status(self) -> Any:
+        return self.latest.get(MessageType.MOTOR_STATUS)
+
+    def server_status(self) -> Any:
+        return self.latest.get(MessageType.SERVER_STATUS)
+
     def stop_client(self) -> None:
         self.calls.append("stop_client")
         self._stop.set()
@@ -79,6 +88,10 @@ class FakeClient:
             if self._stop.is_set():
                 return
             key = type(s.body).MSG_TYPE
+            if self.no_telemetry and key not in (MessageType.SERVER_STATUS,
+                                                 MessageType.SAFETY_EVENT):
+                continue
+            self.latest[key] = s.body
             if key == MessageType.SERVER_STATUS:
                 ev: Any = StatusReceived(s.body, s.seq, s.timestamp_s)
             elif key == MessageType.SAFETY_EVENT:
@@ -97,6 +110,7 @@ class FakeClient:
 def fake_client(monkeypatch: pytest.MonkeyPatch) -> type[FakeClient]:
     FakeClient.instances = []
     FakeClient.refuse_observers = False
+    FakeClient.no_telemetry = False
     monkeypatch.setattr("marmctl.client.MarmClient", FakeClient)
     return FakeClient
 
@@ -135,6 +149,24 @@ def test_record_as_controller_to_csv_and_refuse_to_overwrite(
     assert r.exit_code == 2 and "--force" in r.output
     r = CliRunner().invoke(record, ["-o", str(tmp_path / "x.json")], obj=CliContext())
     assert r.exit_code == 2 and ".mcap or .csv" in r.output
+
+
+def test_record_says_so_when_no_telemetry_arrives(
+        tmp_path: Path, fake_client: type[FakeClient]) -> None:
+    out = tmp_path / "run.mcap"
+    obj, err = context(json=True)
+    r = CliRunner().invoke(record, ["-o", str(out), "--duration", "1.3"], obj=obj)
+    assert r.exit_code == 0, r.output
+    assert "no telemetry" not in err.getvalue()  # the usual stream: no warning
+    fake_client.no_telemetry = True
+    obj, err = context(json=True)
+    r = CliRunner().invoke(record, ["-o", str(out), "--duration", "1.3", "--force"],
+                           obj=obj)
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["written"]["motor_status"] == 0
+    warning = err.getvalue()
+    assert "record: no telemetry arrived within 1 s" in warning
+    assert "server state" in warning and "marmctl status" in warning
 
 
 def test_an_observer_refused_by_the_server_leaves_no_file(
