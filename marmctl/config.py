@@ -140,6 +140,12 @@ class SafetyConfig:
     #: loses its session after this much silence (instead of the idle 30 s), so that a
     #: killed client does not lock the robot out
     client_silence_after_trip_ms: float = 3000.0
+    #: the flight recorder keeps this many seconds of references, telemetry and bus
+    #: frames and writes them to an MCAP file on every safety trip (0: off)
+    flight_recorder_s: float = 10.0
+    #: where the flight recorder writes (relative: to this file; "": the server's state
+    #: directory, ``$XDG_STATE_HOME/marmctl/flight-recorder``)
+    flight_recorder_dir: str = ""
 
 
 #: The keys of the ``safety`` section and their ranges (inclusive).
@@ -150,7 +156,10 @@ SAFETY_RANGES: Mapping[str, tuple[float, float]] = MappingProxyType({
     "comm_break_controlled_stop_ms": (0.0, 10_000.0),
     "first_ref_max_jump_rad": (0.0, 10.0),
     "client_silence_after_trip_ms": (100.0, 600_000.0),
+    "flight_recorder_s": (0.0, 600.0),
 })
+#: the keys of the ``safety`` section that are not numbers
+SAFETY_PATHS = ("flight_recorder_dir",)
 
 
 @dataclass(frozen=True)
@@ -467,11 +476,14 @@ class _Reader:
     def safety(self, node: _Node) -> SafetyConfig:
         if isinstance(node, yaml.ScalarNode) and node.tag.endswith(":null"):
             return SafetyConfig()  # `safety:` with nothing under it
-        f = self.fields(node, "safety", (), optional=tuple(SAFETY_RANGES))
-        values: dict[str, float | int] = {}
+        f = self.fields(node, "safety", (), optional=(*SAFETY_RANGES, *SAFETY_PATHS))
+        values: dict[str, float | int | str] = {}
         for name, value_node in f.items():
-            low, high = SAFETY_RANGES[name]
             where = f"safety.{name}"
+            if name in SAFETY_PATHS:
+                values[name] = str((self.base / self.string(value_node, where)).resolve())
+                continue
+            low, high = SAFETY_RANGES[name]
             if name in ("rolling_window", "comm_break_hold_periods"):
                 values[name] = self.integer(value_node, where, int(low), int(high))
             else:

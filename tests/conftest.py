@@ -27,3 +27,19 @@ def _long_lived_heap_frozen() -> Iterator[None]:
     gc.collect()
     gc.freeze()
     yield
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _server_state_in_a_temporary_directory(tmp_path_factory: pytest.TempPathFactory
+                                           ) -> Iterator[None]:
+    """Every server a test starts (in process or as ``marmctl server``) writes its
+    flight-recorder dumps under a temporary state directory, not the user's."""
+    import os
+
+    old = os.environ.get("XDG_STATE_HOME")
+    os.environ["XDG_STATE_HOME"] = str(tmp_path_factory.mktemp("state"))
+    yield
+    if old is None:
+        os.environ.pop("XDG_STATE_HOME", None)
+    else:
+        os.environ["XDG_STATE_HOME"] = old

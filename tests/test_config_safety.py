@@ -64,3 +64,19 @@ def test_bad_values_name_the_file_line_and_key(tmp_path: Path, line: str, key: s
 def test_an_unknown_top_level_key_lists_safety_as_known(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"expected one of: .*simulation, safety"):
         _load(tmp_path, BASE + "extras: 1\n")
+
+
+def test_the_flight_recorder_keys(tmp_path: Path) -> None:
+    assert SafetyConfig().flight_recorder_s == 10.0 and SafetyConfig().flight_recorder_dir == ""
+    got = _load(tmp_path, BASE + "safety:\n  flight_recorder_s: 2.5\n"
+                                 "  flight_recorder_dir: dumps/here\n")
+    assert got.flight_recorder_s == 2.5
+    assert got.flight_recorder_dir == str((tmp_path / "dumps" / "here").resolve())
+    assert _load(tmp_path, BASE + "safety:\n  flight_recorder_s: 0\n").flight_recorder_s == 0
+    for line, needle in (("  flight_recorder_s: 601", "outside 0.0..600.0"),
+                         ("  flight_recorder_dir: ''", "expected a non-empty string")):
+        text = BASE + "safety:\n" + line + "\n"
+        with pytest.raises(ConfigError) as info:
+            _load(tmp_path, text)
+        assert f":{_line_of(text, line.strip())}: safety.flight_recorder_" in str(info.value)
+        assert needle in str(info.value)

@@ -83,6 +83,20 @@ def _safety_record(record: Any, asked_at: float) -> dict[str, Any]:
             .isoformat(timespec="milliseconds")}
 
 
+def _flight_recorder_files(recent: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The flight-recorder files the last safety events name (one per file, oldest
+    first): the server writes one on every trip (docs/safety.md)."""
+    from marmctl.server.flight_recorder import flight_recorder_file
+
+    files: dict[str, dict[str, Any]] = {}
+    for ev in recent:
+        name = flight_recorder_file(ev["detail"])
+        if name is not None and name not in files:
+            files[name] = {"file": name, "cause": ev["cause"], "time": ev["time"],
+                           "age_s": ev["age_s"]}
+    return list(files.values())
+
+
 def _status_doc(obj: CliContext, client: Any) -> dict[str, Any]:
     status = client.get_server_status()
     asked_at = time.time()
@@ -108,6 +122,7 @@ def _status_doc(obj: CliContext, client: Any) -> dict[str, Any]:
             "refs_jump_refused": status.refs_jump_refused,
             "last_event": recent[-1] if recent else None,
             "recent_events": recent,
+            "flight_recorder": _flight_recorder_files(recent),
         },
         "counters": {
             "refs_received": status.refs_received,
@@ -146,7 +161,8 @@ def status(obj: CliContext) -> None:
     """Show the server state, its safety figures (reference rate, window, violations,
     comm breaks, gaps absorbed by the comm-break hold, first references refused for a
     jump), its last safety events (cause, time, detail: the server keeps the last 8,
-    whoever was connected) and its counters."""
+    whoever was connected), the flight-recorder files of those trips (written on the
+    server's machine) and its counters."""
     with open_client(obj, describe=False, role="observer") as client:
         doc = _status_doc(obj, client)
 
@@ -176,6 +192,8 @@ def status(obj: CliContext) -> None:
              _event_text(safety["last_event"])),
             *((f"  earlier ({k})", _event_text(ev)) for k, ev in enumerate(
                 reversed(safety["recent_events"][:-1]), 1)),
+            *(("flight recorder", f"{f['file']} ({f['cause']}, {_age(f['age_s'])} ago)")
+              for f in reversed(safety["flight_recorder"])),
             ("references received", str(counters["refs_received"])),
             ("references rejected", str(counters["refs_rejected"])),
             ("cycle overruns", str(counters["overruns"])),

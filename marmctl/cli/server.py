@@ -101,13 +101,23 @@ def _configure_logging(verbosity: int) -> None:
 @click.option("--report-real-bus", "report_real_bus", is_flag=True,
               help="Tell clients this is a real robot even on the simulator (CONNECT "
                    "reply; fault injection refused): to test confirmations and refusals.")
+@click.option("--flight-recorder-s", "flight_recorder_s", type=click.FloatRange(0.0, 600.0),
+              default=None, metavar="S",
+              help="Seconds of references, telemetry and bus frames kept in memory and "
+                   "written to an MCAP file on every safety trip; 0: off [default: "
+                   "safety.flight_recorder_s of the config, 10].")
+@click.option("--flight-recorder-dir", "flight_recorder_dir",
+              type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Where the flight recorder writes [default: safety.flight_recorder_dir "
+                   "of the config, else $XDG_STATE_HOME/marmctl/flight-recorder].")
 @click.pass_obj
 def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
            bus_spec: str | None, rolling_window: int | None, comm_break_ms: float | None,
            comm_break_hold_periods: int | None, comm_break_stop_ms: float | None,
            first_ref_max_jump_rad: float | None, status_period_ms: float,
            client_silence_ms: float, allow_quit: bool, allow_takeover: bool,
-           sim: bool, can_trace: Path | None, report_real_bus: bool) -> None:
+           sim: bool, can_trace: Path | None, report_real_bus: bool,
+           flight_recorder_s: float | None, flight_recorder_dir: Path | None) -> None:
     """Run the MARM server: UDP + msgpack protocol, CANopen master, safety checks.
 
     The cyclic loop (SYNC -> TPDOs -> safety -> RPDOs -> telemetry) runs at the client's
@@ -121,7 +131,9 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
     Ctrl-C or SIGTERM stops the motors safely and exits. With a shared key (the global
     --key-file, MARM_KEY_FILE or MARM_KEY) every datagram is signed and verified.
     --can-trace keeps the bus traffic for the usual CAN tools (python-can's reader,
-    Vector's .blf/.asc, can-utils' .log).
+    Vector's .blf/.asc, can-utils' .log). The flight recorder writes the last 10 s before
+    every safety trip to an MCAP file; the SAFETY_EVENT, the log and `marmctl status`
+    name it.
     """
     from marmctl.server.core import MarmServer, bus_config_from_spec
 
@@ -154,7 +166,8 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
                      client_silence_s=client_silence_ms / 1e3,
                      authenticator=HmacAuthenticator(key) if key is not None else None,
                      switch_interval_s=SERVER_SWITCH_INTERVAL_S, can_trace=can_trace,
-                     report_real_bus=report_real_bus)
+                     report_real_bus=report_real_bus, flight_recorder_s=flight_recorder_s,
+                     flight_recorder_dir=flight_recorder_dir)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:

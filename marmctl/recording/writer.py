@@ -52,6 +52,7 @@ import numpy.typing as npt
 from marmctl.protocol.messages import (
     FT6_DTYPE,
     IMU_DTYPE,
+    MOTOR_REF_DTYPE,
     MOTOR_STATUS_DTYPE,
     POWER_DTYPE,
     Ft6Status,
@@ -61,6 +62,7 @@ from marmctl.protocol.messages import (
     PowerStatus,
     SafetyEvent,
     ServerStatus,
+    SetMotorRefs,
 )
 from marmctl.protocol.session import SafetyEventReceived, StatusReceived, TelemetryReceived
 from marmctl.recording import RecordingError
@@ -69,6 +71,7 @@ __all__ = [
     "CSV_COLUMNS",
     "FORMAT_VERSION",
     "PHASE_TOPIC",
+    "REFS_STREAM",
     "STREAMS",
     "Column",
     "ProcedurePhase",
@@ -77,6 +80,7 @@ __all__ = [
     "ScalarField",
     "StreamSpec",
     "TelemetryRecorder",
+    "encode_json",
     "json_schema",
     "stream_spec",
     "wall_clock_ns",
@@ -391,7 +395,13 @@ class _RecordFormatter:
         return tmpl % tuple(flat)
 
 
-_FORMATTERS = {s.name: _RecordFormatter(s) for s in STREAMS if s.is_records}
+#: The motor references a server applied (the flight recorder's channel
+#: ``/marm/motor_refs``; a client's recording has none). Its bodies carry ``cycle`` (the
+#: server cycle the references arrived in) and ``records`` of ``MOTOR_REF_DTYPE``.
+REFS_STREAM = _record_spec("motor_refs", MessageType.SET_MOTOR_REFS, SetMotorRefs,
+                           "marm.MotorRefs", MOTOR_REF_DTYPE, "motor_id")
+
+_FORMATTERS = {s.name: _RecordFormatter(s) for s in (*STREAMS, REFS_STREAM) if s.is_records}
 
 
 def encode_json(spec: StreamSpec, body: Any, seq: int, server_time_s: float) -> bytes:

@@ -64,7 +64,7 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from importlib import metadata
 from pathlib import Path
 from types import TracebackType
@@ -135,10 +135,16 @@ from marmctl.protocol.session import (
     Rejected,
     ServerSession,
     StateChanged,
+    StreamBody,
     TakeoverRefused,
 )
 from marmctl.protocol.states import ServerEvent, ServerState
 from marmctl.recording.can_trace import CanTraceRecorder, CanTraceStats, check_trace_path
+from marmctl.server.flight_recorder import (
+    FlightRecorder,
+    default_flight_recorder_dir,
+    with_flight_recorder_file,
+)
 from marmctl.server.robot import RobotBridge, StopPlan
 from marmctl.server.safety import (
     CommBreakLadder,
@@ -354,6 +360,11 @@ class MarmServer:
     :param report_real_bus: tell clients the bus is a real robot even when it is the
         simulator (CONNECT ``simulator`` false; INJECT_FAULT refused): for testing what
         clients do against a real robot.
+    :param flight_recorder_s: seconds of references, telemetry and bus frames kept in
+        memory and written to an MCAP file on every safety trip (None: the
+        configuration's ``safety.flight_recorder_s``; 0: no flight recorder).
+    :param flight_recorder_dir: where the dumps go (None: the configuration's
+        ``safety.flight_recorder_dir``, else the server's state directory).
     :raises ValueError: a bad parameter (e.g. a CAN trace that is not .blf/.asc/.log).
     """
 
@@ -372,7 +383,9 @@ class MarmServer:
                  authenticator: Authenticator | None = None,
                  switch_interval_s: float | None = None,
                  can_trace: Path | str | None = None,
-                 report_real_bus: bool = False) -> None:
+                 report_real_bus: bool = False,
+                 flight_recorder_s: float | None = None,
+                 flight_recorder_dir: Path | str | None = None) -> None:
         if can_trace is not None:
             check_trace_path(Path(can_trace))
         if status_period_s <= 0 or not math.isfinite(status_period_s):
@@ -395,6 +408,15 @@ class MarmServer:
         self.policy = CommBreakPolicy(comm_break_threshold_s, comm_break_hold_periods,
                                       comm_break_controlled_stop_s)
         self.first_ref_max_jump_rad = first_ref_max_jump_rad
+        self.flight_recorder_s = (safety.flight_recorder_s if flight_recorder_s is None
+                                  else flight_recorder_s)
+        if not (math.isfinite(self.flight_recorder_s) and self.flight_recorder_s >= 0):
+            raise ValueError("flight_recorder_s must be >= 0")
+        self.flight_recorder_dir = Path(
+            flight_recorder_dir if flight_recorder_dir is not None
+            else safety.flight_recorder_dir or default_flight_recorder_dir())
+        #: the flight recorder while the server runs (None: off, or not started)
+        self.flight_recorder: FlightRecorder | None = None
         self.config = config
         self.bind = bind
         self.port = port
@@ -548,6 +570,7 @@ class MarmServer:
         if self.can_trace_path is not None:
             self.can_trace = CanTraceRecorder(self.can_trace_path)
             self.can_trace.attach(master.network)
+        self._start_flight_recorder(master)
         master.subscribe_heartbeat(self._on_heartbeat)
         master.subscribe_emcy(self._on_emcy)
         report = master.discover()
@@ -587,6 +610,20 @@ class MarmServer:
                                            self.present)
         cyclic.add_hook(self._on_cycle)
         cyclic.start()
+
+    def _start_flight_recorder(self, master: Master) -> None:
+        """The flight recorder's rings, tapping the bus from discovery on (docs/safety.md)."""
+        if self.flight_recorder_s <= 0:
+            return
+        config = self.config
+        self.flight_recorder = recorder = FlightRecorder(
+            self.flight_recorder_s, self.flight_recorder_dir,
+            motors=len(config.drive_ids), ft6=len(config.nodes_of(DeviceClass.FT6)),
+            imu=len(config.nodes_of(DeviceClass.IMU)),
+            power=len(config.nodes_of(DeviceClass.POWER_BOARD)), nodes=len(config.nodes),
+            metadata={"server_version": server_version(), "robot": config.name,
+                      "simulator": str(self.simulator).lower()})
+        recorder.attach(master.network)
 
     def _start_network(self) -> None:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -644,6 +681,8 @@ class MarmServer:
         if cyclic is not None:
             cyclic.stop()
             cyclic.uninstall()
+        if self.flight_recorder is not None:
+            self.flight_recorder.close()  # a dump still queued is written first
         if self._sock is not None:
             self._sock.close()
         if self.master is not None:
@@ -1015,6 +1054,9 @@ class MarmServer:
         problem = bridge.apply_references(refs)
         if problem is not None:
             return problem
+        recorder = self.flight_recorder
+        if recorder is not None:
+            recorder.on_references(refs, now)
         rate = self.rate
         if self.session.state == ServerState.MOTORS_STARTED:  # first reference of a motion
             rate.reset()
@@ -1079,21 +1121,31 @@ class MarmServer:
             limit = self._silence_limit_s(motors_on)
             if limit > 0 and now - self._last_rx > limit:
                 self._client_silent(now, motors_on)
+        recorder = self.flight_recorder
+        bodies = None
+        if recorder is not None:
+            telemetry = self._telemetry
+            assert telemetry is not None
+            bodies = telemetry.build(image, self._cycle)
+            recorder.on_telemetry(bodies, now)
         if controller is not None and state in _TELEMETRY_STATES:
-            self._stream_telemetry(image, now)
+            self._stream_telemetry(image, now, bodies)
         elif now >= self._next_idle_telemetry and session.observers:
             # nobody described the slaves: observers still see the robot, at a lower rate
             self._next_idle_telemetry = now + IDLE_TELEMETRY_PERIOD_S
-            self._stream_telemetry(image, now)
+            self._stream_telemetry(image, now, bodies)
         if now >= self._next_status:
             self._next_status = max(self._next_status + self.status_period_s, now)
             self._send_status(now)
 
-    def _stream_telemetry(self, image: ProcessImage, now: float) -> None:
-        """The four telemetry messages of this cycle to whoever the session streams to."""
-        telemetry = self._telemetry
-        assert telemetry is not None
-        bodies = telemetry.build(image, self._cycle)
+    def _stream_telemetry(self, image: ProcessImage, now: float,
+                          bodies: Sequence[StreamBody] | None = None) -> None:
+        """The four telemetry messages of this cycle (``bodies``: already built) to
+        whoever the session streams to."""
+        if bodies is None:
+            telemetry = self._telemetry
+            assert telemetry is not None
+            bodies = telemetry.build(image, self._cycle)
         session = self.session
         with self._lock:
             for body in bodies:
@@ -1423,16 +1475,33 @@ class MarmServer:
                 action = SafetyAction.RECOVERY
                 self._tripped = True
                 figures = {**figures, "motors_stopped": float(len(started))}
-            event = SafetyEvent(cause, action, session.state, node_id, emcy_code,
-                                detail[:512], dict(itertools.islice(figures.items(), 16)))
+            state = session.state
+            kept = dict(itertools.islice(figures.items(), 16))
+
+            def event_for(dump: Path | None) -> SafetyEvent:
+                text = detail if dump is None else with_flight_recorder_file(detail, dump)
+                return SafetyEvent(cause, action, state, node_id, emcy_code, text[:512],
+                                   kept)
+
+            event, dump = self._flight_dump(cause, event_for, now)
             self._safety_log.append(event)
             out.extend(session.stream(event, now))
             self._dispatch(out, now)
+        where = "" if dump is None else f" (flight recorder: {dump})"
         if action == SafetyAction.RECOVERY:
             LOG.warning("SAFETY %s: %s -> recovery: brakes engaged, drives idle, "
-                        "MOTORS_STOPPED", cause.name, detail)
+                        "MOTORS_STOPPED%s", cause.name, detail, where)
         else:
-            LOG.warning("SAFETY %s: %s", cause.name, detail)
+            LOG.warning("SAFETY %s: %s%s", cause.name, detail, where)
+
+    def _flight_dump(self, cause: SafetyCause, event_for: Callable[[Path | None], SafetyEvent],
+                     now: float) -> tuple[SafetyEvent, Path | None]:
+        """The SAFETY_EVENT of a trip, naming the flight-recorder file queued for it."""
+        recorder = self.flight_recorder
+        if recorder is None:
+            return event_for(None), None
+        path, event = recorder.dump(cause.name, event_for, now)
+        return event, path
 
     def _silence_limit_s(self, motors_on: bool) -> float:
         """How long the controller may stay silent (0: no limit): ``client_silence_s``
