@@ -93,7 +93,7 @@ class MonitorFeed:
         status = self.client.server_status()
         # while nobody described the slaves the server streams to observers at a lower
         # rate: the cycles in between are skipped on purpose, not lost
-        sampled = status is not None and status.state.name in _SAMPLED_STATES
+        sampled = status is None or status.state.name in _SAMPLED_STATES
         with self._lock:
             self._messages += 1
             last = self._last_cycle

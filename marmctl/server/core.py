@@ -1132,7 +1132,9 @@ class MarmServer:
             self._stream_telemetry(image, now, bodies)
         elif now >= self._next_idle_telemetry and session.observers:
             # nobody described the slaves: observers still see the robot, at a lower rate
-            self._next_idle_telemetry = now + IDLE_TELEMETRY_PERIOD_S
+            self._next_idle_telemetry = max(self._next_idle_telemetry
+                                            + IDLE_TELEMETRY_PERIOD_S, now - 0.5 *
+                                            IDLE_TELEMETRY_PERIOD_S)
             self._stream_telemetry(image, now, bodies)
         if now >= self._next_status:
             self._next_status = max(self._next_status + self.status_period_s, now)

@@ -16,7 +16,9 @@ waits for) of three things in preallocated rings in memory:
 Each ring has one counter of the entries written, raised only after an entry is
 complete. On a trip (:meth:`FlightRecorder.dump`, called where the SAFETY_EVENT is made)
 the recorder only names the file and queues a job: nothing is copied or written in the
-caller. Its writer thread waits ``after_trip_s`` (the reaction is in the file too), copies
+caller. Its writer thread (nice 19, at most 20 % of a CPU: a dump competing for the CPU
+made the embedded simulator's heartbeats late) waits ``after_trip_s`` (the reaction is in
+the file too), copies
 the rings oldest first in slices (releasing the GIL between them) while the producers go
 on, drops the entries that were overwritten during the copy (counter before and after),
 and writes the MCAP file with the recording's schemas
@@ -41,7 +43,7 @@ import struct
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -110,7 +112,22 @@ _MIN_PERIOD_S = 0.002
 _FRAMES_PER_NODE_CYCLE = 3
 _SLICE_ENTRIES = 256  #: ring entries copied or encoded per GIL hold of the writer
 _MESSAGES_PER_SLICE = 16  #: MCAP messages encoded per GIL hold of the writer
-_YIELD_S = 0.0002  #: the writer sleeps this long between slices
+_YIELD_S = 0.0002  #: the writer sleeps at least this long between slices
+#: the writer's share of one CPU at most: it sleeps (1 - duty) / duty times the CPU time
+#: of each slice. Unpaced, a dump on a loaded machine made the embedded simulator (and
+#: its heartbeats) fall behind by 1.4 s (every node "lost"); paced, nothing was late
+_WRITER_DUTY = 0.2
+
+
+def _pace(since: float, duty: float = _WRITER_DUTY) -> float:
+    """Sleep so that the calling thread uses at most ``duty`` of a CPU since ``since``
+    (its ``time.thread_time``); the new mark."""
+    used = time.thread_time() - since
+    time.sleep(max(_YIELD_S, used * (1.0 - duty) / duty))
+    return time.thread_time()
+
+
+Pace = Callable[[float], float]
 _MAX_QUEUED = 4  #: dumps waiting at most (more trips in a burst share the last file)
 _HISTORY = 16  #: dumps remembered for :attr:`FlightRecorder.dumps`
 #: how a SAFETY_EVENT's detail names the dump (``flight_recorder_file`` parses it)
@@ -150,16 +167,17 @@ class _Snapshot(NamedTuple):
     records: npt.NDArray[Any]
 
 
-def _copy_ordered(arrays: Sequence[npt.NDArray[Any]], lo: int, hi: int, cap: int
-                  ) -> list[npt.NDArray[Any]]:
+def _copy_ordered(arrays: Sequence[npt.NDArray[Any]], lo: int, hi: int, cap: int,
+                  pace: Pace = _pace) -> list[npt.NDArray[Any]]:
     """Entries ``lo..hi-1`` (sequence numbers) of ring arrays, oldest first, copied in
     slices with a short sleep between them (the GIL goes back to the cyclic loop)."""
     parts: list[list[npt.NDArray[Any]]] = [[] for _ in arrays]
+    mark = time.thread_time()
     for start in range(lo, hi, _SLICE_ENTRIES):
         idx = np.arange(start, min(hi, start + _SLICE_ENTRIES)) % cap
         for part, arr in zip(parts, arrays, strict=True):
             part.append(arr[idx])
-        time.sleep(_YIELD_S)
+        mark = pace(mark)
     return [np.concatenate(p) if p else arr[:0].copy() for p, arr in zip(parts, arrays,
                                                                          strict=True)]
 
@@ -185,13 +203,13 @@ class _RecordRing:
         self.cycle[i] = cycle
         self.written += 1
 
-    def snapshot(self) -> _Snapshot:
+    def snapshot(self, pace: Pace = _pace) -> _Snapshot:
         """The entries still in the ring, oldest first (safe while the producer runs)."""
         cap = self.capacity
         end = self.written
         lo = max(0, end - cap)
         t, c, n, r = _copy_ordered((self.time_s, self.cycle, self.counts, self.records),
-                                   lo, end, cap)
+                                   lo, end, cap, pace)
         # entries overwritten while copying (and the one being written now) are dropped
         drop = max(0, self.written + 1 - cap - lo)
         return _Snapshot(t[drop:], c[drop:], n[drop:], r[drop:])
@@ -223,11 +241,11 @@ class _FrameRing:
     def on_sent(self, msg: can.Message) -> None:
         self.push(msg, 0)
 
-    def snapshot(self) -> npt.NDArray[Any]:
+    def snapshot(self, pace: Pace = _pace) -> npt.NDArray[Any]:
         cap = self.capacity
         end = self.written
         lo = max(0, end - cap)
-        (frames,) = _copy_ordered((self.frames,), lo, end, cap)
+        (frames,) = _copy_ordered((self.frames,), lo, end, cap, pace)
         return frames[max(0, self.written + 1 - cap - lo):]
 
 
@@ -391,7 +409,13 @@ class FlightRecorder:
 
     # -- the writer thread ---------------------------------------------------------------
 
+    def _pace(self, since: float) -> float:
+        # once the server closes, the robot is being stopped: finish the dump sooner
+        return _pace(since, 0.5 if self._closing else _WRITER_DUTY)
+
     def _run(self) -> None:
+        with contextlib.suppress(OSError, AttributeError):  # the lowest CPU priority
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
         while True:
             with self._lock:
                 while not self._jobs and not self._closing:
@@ -430,17 +454,19 @@ class FlightRecorder:
         )
 
         since = job._trip_mono - self.seconds
-        telemetry = [(stream_spec(name), ring.snapshot(), body_type) for name, ring, body_type
+        job.path.parent.mkdir(parents=True, exist_ok=True)  # fail before the work
+        pace = self._pace
+        telemetry = [(stream_spec(name), ring.snapshot(pace), body_type)
+                     for name, ring, body_type
                      in (("motor_status", self.motors, MotorStatus),
                          ("ft6", self.ft6, Ft6Status), ("imu", self.imu, ImuStatus),
                          ("power", self.power, PowerStatus))]
-        refs = self.refs.snapshot()
-        frames = self.frames.snapshot()
+        refs = self.refs.snapshot(pace)
+        frames = self.frames.snapshot(pace)
         frames = frames[frames["time_s"] >= since]
         motor_t = telemetry[0][1].time_s
         kept = motor_t[motor_t >= since]
         job.span_s = float(job._trip_mono - kept[0]) if len(kept) else 0.0
-        job.path.parent.mkdir(parents=True, exist_ok=True)
         offset_ns = self._wall_offset * 1e9
         with open(job.path, "wb") as stream:
             w = Writer(stream, compression=CompressionType.ZSTD)
@@ -453,6 +479,7 @@ class FlightRecorder:
                                           schema_id=sid)
 
             written = 0
+            mark = time.thread_time()
             for spec, snap, body_type in (*telemetry, (REFS_STREAM, refs, None)):
                 ch = channel(spec.topic, spec.schema_name, json_schema(spec))
                 for i in np.flatnonzero(snap.time_s >= since).tolist():
@@ -464,13 +491,13 @@ class FlightRecorder:
                                   data=encode_json(spec, body, 0, t_ns / 1e9))
                     written += 1
                     if written % _MESSAGES_PER_SLICE == 0:
-                        time.sleep(_YIELD_S)  # the GIL goes back to the cyclic loop
+                        mark = pace(mark)  # the GIL and the CPU go back to the robot
             ch = channel(CAN_FRAMES_TOPIC, "marm.CanFrames", _CAN_FRAMES_SCHEMA)
             for batch in _batches(frames, _FRAMES_PER_MESSAGE):
                 t_ns = int(batch["time_s"][0] * 1e9 + offset_ns)
                 w.add_message(ch, log_time=t_ns, publish_time=t_ns,
                               data=_frames_json(batch, offset_ns / 1e9))
-                time.sleep(_YIELD_S)
+                mark = pace(mark)
             spec = stream_spec("safety_events")
             ch = channel(spec.topic, spec.schema_name, json_schema(spec))
             t_ns = int(job.trip_time * 1e9)
