@@ -232,7 +232,12 @@ class MotionLimits:
                 self._vmax[j] = lim.velocity_rad_s
         self._glo = np.full((256, 5), -inf)
         self._ghi = np.full((256, 5), inf)
+        #: by control mode (its low byte): which of the 5 gains must not be negative
+        self._nonneg = np.zeros((256, 5), dtype=bool)
+        for mode, positions in NON_NEGATIVE_GAINS.items():
+            self._nonneg[int(mode) & 0xFF, list(positions)] = True
         self._rows: dict[bytes, tuple[Any, ...]] = {}
+        self._gain_rows: dict[bytes, tuple[Any, ...]] = {}
         for j in range(256):
             table = self._gains.get(j, self._gains.get(None, ()))
             for k, g in enumerate(table[:5]):
@@ -242,12 +247,14 @@ class MotionLimits:
                     self._ghi[j, k] = g.high
 
     @classmethod
-    def from_robot(cls, robot: RobotConfig) -> MotionLimits:
+    def from_robot(cls, robot: RobotConfig, *, urdf: bool = True) -> MotionLimits:
         """The limits of a robot configuration: its URDF and its drives' EDS.
 
+        :param urdf: False: the gains only (the server, whose drives check positions
+            and speeds against their own 0x2010 limits).
         :raises ConfigError: the URDF or an EDS cannot be read.
         """
-        joints = read_joint_limits(robot.urdf_path)
+        joints = read_joint_limits(robot.urdf_path) if urdf else {}
         by_eds: dict[Path, tuple[GainLimit, ...]] = {}
         gains: dict[int | None, Sequence[GainLimit]] = {}
         for node in robot.nodes:
@@ -256,7 +263,7 @@ class MotionLimits:
             if node.eds_path not in by_eds:
                 by_eds[node.eds_path] = read_gain_limits(node.eds_path)
             gains[node.node_id] = by_eds[node.eds_path]
-        return cls(joints, gains, source=str(robot.urdf_path.name))
+        return cls(joints, gains, source=str(robot.urdf_path.name) if urdf else "")
 
     @classmethod
     def default(cls, config_path: Path | str | None = None) -> MotionLimits:
@@ -413,6 +420,30 @@ class MotionLimits:
         if problems:
             raise MotionRefused(what, problems, "nothing was sent")
 
+    def record_gain_problems(self, ids: npt.NDArray[Any], modes: npt.NDArray[Any],
+                             gains: npt.NDArray[Any]) -> list[str]:
+        """The gain problems of reference or start records (motor ids, control modes,
+        an ``(n, 5)`` array of gains), vectorised: empty, in a few µs, when every gain
+        is a finite number within its EDS limits and the mode's meaning
+        (:meth:`gain_problem`)."""
+        key = ids.tobytes() + modes.tobytes()
+        bounds = self._gain_rows.get(key)
+        if bounds is None:  # the same motors and modes message after message: once
+            rows = np.asarray(ids, dtype=np.intp) & 0xFF
+            mode_rows = np.asarray(modes, dtype=np.intp) & 0xFF
+            low = np.where(self._nonneg[mode_rows], np.maximum(self._glo[rows], 0.0),
+                           self._glo[rows])
+            bounds = (low, self._ghi[rows])
+            if len(self._gain_rows) < 64:
+                self._gain_rows[key] = bounds
+        low, high = bounds
+        bad = ~((gains >= low) & (gains <= high)).all(axis=1)  # NaN fails both
+        if not bad.any():
+            return []
+        return [p for k in np.flatnonzero(bad)
+                for p in self.gain_problems(int(ids[k]) & 0xFF, _mode_or_int(int(modes[k])),
+                                            gains[k])]
+
     def check_records(self, records: npt.NDArray[np.void], what: str = "feed_motors"
                       ) -> None:
         """Refuse ``MOTOR_REF_DTYPE`` records with a position past a joint limit, a
@@ -435,12 +466,13 @@ class MotionLimits:
         gains = records["gains"]
         bad_pos = (pos < lo) | (pos > hi)
         bad_vel = np.abs(vel) > vmax
-        bad_gain = ((gains < glo) | (gains > ghi)).any(axis=1)
-        falls = (records["aux_op"] == _BRAKE_RELEASE) & (records["control_mode"] == _IDLE)
+        modes = np.asarray(records["control_mode"])
+        bad_gain = ((gains < glo) | (gains > ghi)
+                    | ((gains < 0) & self._nonneg[modes & 0xFF])).any(axis=1)
+        falls = (records["aux_op"] == _BRAKE_RELEASE) & (modes == _IDLE)
         if not (bad_pos.any() or bad_vel.any() or bad_gain.any() or falls.any()):
             return
         problems: list[str] = []
-        modes = np.asarray(records["control_mode"])
         for k in np.flatnonzero(bad_pos | bad_vel | bad_gain):
             j = int(rows[k])
             if bad_pos[k]:

@@ -30,7 +30,10 @@ over a command in progress.
 References are validated before anything is written (:meth:`apply_references`): known
 started motor, the control mode it was started in, finite numbers, position within the
 joint limits 0x2010:1..2 (the drive's own check, after its encoder offset 0x2011:1),
-``|velocity| <= 0x2010:3``, ``|torque| <= 0x2010:4`` (``0x2010:5`` amperes in CURRENT mode).
+``|velocity| <= 0x2010:3``, ``|torque| <= 0x2010:4`` (``0x2010:5`` amperes in CURRENT mode),
+and gains within the EDS limits of 0x2002 and the mode's meaning (the clients' shared
+check, :class:`~marmctl.motion_limits.MotionLimits`, also in START_MOTORS and SET_GAINS:
+a third-party client's negative gain would latch PARAMS_OUT_OF_RANGE in the drive).
 A message with one bad record is rejected whole: a partial set of references for a
 multi-arm robot is not a safe motion. The limits are read by SDO when the slaves are
 described and, for drives whose cached limits were invalidated by an SDO write, when
@@ -87,6 +90,7 @@ from marmctl.master.cia402 import DriveState, controlword_towards, drive_state
 from marmctl.master.cyclic import CyclicExchange, ProcessImage
 from marmctl.master.discovery import DiscoveryReport, parallel_upload
 from marmctl.master.master import Master
+from marmctl.motion_limits import MotionLimits
 from marmctl.od.tables import SDO_PROTOCOL_TIMED_OUT, abort_text
 from marmctl.od.values import decode
 from marmctl.protocol.messages import (
@@ -277,6 +281,8 @@ class RobotBridge:
         self._seen_lo = np.full(128, np.nan)
         self._seen_hi = np.full(128, np.nan)
         self.limits: dict[int, JointLimits] = {}
+        #: the gains' EDS limits and meaning (the clients' check, without the URDF)
+        self.motion_limits = MotionLimits.from_robot(config, urdf=False)
         self._started: tuple[int, ...] = ()
         self._gen = 0
         self._sdo_lock = threading.Lock()
@@ -515,6 +521,10 @@ class RobotBridge:
             if not all(math.isfinite(g) for g in m.gains):
                 return CommandResult.nack(Status.OUT_OF_RANGE,
                                           f"motor {m.motor_id}: gains must be finite")
+        problems = [p for m in motors for p in self.motion_limits.gain_problems(
+            m.motor_id, m.control_mode, m.gains)]
+        if problems:
+            return CommandResult.nack(Status.OUT_OF_RANGE, "; ".join(problems))
         return None
 
     def start_motors(self, motors: Sequence[MotorStart]) -> CommandResult:
@@ -849,6 +859,10 @@ class RobotBridge:
             if not all(math.isfinite(g) for g in m.gains):
                 return CommandResult.nack(Status.OUT_OF_RANGE,
                                           f"motor {m.motor_id}: gains must be finite")
+        problems = [p for m in motors for p in self.motion_limits.gain_problems(
+            m.motor_id, self.started_mode(m.motor_id), m.gains)]
+        if problems:
+            return CommandResult.nack(Status.OUT_OF_RANGE, "; ".join(problems))
         outputs = self.cyclic.outputs
         rows = outputs.rows()
         with outputs.lock:
@@ -903,6 +917,9 @@ class RobotBridge:
         if not (np.isfinite(pos).all() and np.isfinite(vel).all() and np.isfinite(tor).all()
                 and np.isfinite(gains).all()):
             return "NaN or infinite reference or gain"
+        bad_gains = self.motion_limits.record_gain_problems(ids, modes, gains)
+        if bad_gains:
+            return "; ".join(bad_gains)
         phys = pos - self._offset[ids]
         lo, hi = self._pos_min[ids], self._pos_max[ids]
         bad_pos = ~((phys >= lo) & (phys <= hi))
