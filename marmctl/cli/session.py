@@ -13,7 +13,9 @@ the motors before disconnecting.
 In ``marmctl shell`` the shell owns one connection and puts it in the click context's
 ``meta`` (:data:`SHARED_CLIENT_KEY`); :func:`open_client` then yields that client and
 neither connects nor disconnects, so motors started by one command keep running for the
-next one.
+next one. Against a real robot the shell's first command that moves it or writes to it
+asks (:func:`~marmctl.cli.gating.confirm_real_robot`, ``--yes``), once per connection
+(:data:`SHELL_CONFIRMED_KEY`).
 
 Expected failures are :class:`~marmctl.errors.MarmError` subclasses with one clear line;
 :mod:`marmctl.cli.errors` turns them into exit codes. This module adds three of them:
@@ -53,6 +55,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "SHARED_CLIENT_KEY",
+    "SHELL_CONFIRMED_KEY",
     "NoTelemetry",
     "ServerUnreachable",
     "SessionError",
@@ -79,6 +82,9 @@ __all__ = [
 
 #: The key of the shell's shared :class:`MarmClient` in ``click.Context.meta``.
 SHARED_CLIENT_KEY = "marmctl.shared_client"
+#: The shell's list of connections (their CONNECT reply) whose real robot the user
+#: confirmed, in ``click.Context.meta``: the shell asks once per connection.
+SHELL_CONFIRMED_KEY = "marmctl.shell_confirmed"
 
 
 # --- errors ------------------------------------------------------------------------
@@ -408,6 +414,7 @@ def open_client(obj: CliContext, *, describe: bool = True,
 
     shared = shared_client()
     if shared is not None:
+        _confirm_in_shell(obj, shared)
         try:
             if describe and shared.slaves is None:
                 shared.retrieve_slave_info()
@@ -440,6 +447,24 @@ def open_client(obj: CliContext, *, describe: bool = True,
     finally:
         with defer_sigint():
             client.stop_client()
+
+
+def _confirm_in_shell(obj: CliContext, client: MarmClient) -> None:
+    """Inside the shell: a command that moves a real robot or writes to it asks, the
+    first time on this connection (a reconnect asks again).
+
+    :raises NotConfirmed: declined, or no terminal and no ``--yes`` (nothing is sent).
+    """
+    from marmctl.cli.gating import gated_action
+
+    path = _command_path()
+    info = client.server_info
+    ctx = click.get_current_context(silent=True)
+    confirmed: list[Any] = [] if ctx is None else ctx.meta.get(SHELL_CONFIRMED_KEY, [])
+    if gated_action(path) is None or any(c is info for c in confirmed):
+        return
+    confirm_real_robot(obj, info, path)
+    confirmed.append(info)
 
 
 @contextlib.contextmanager

@@ -24,6 +24,11 @@ then engages the brakes, stops the motors and disconnects. When stdin is not a t
 the shell reads commands line by line without a prompt (a script), and its exit status
 is that of the last command. SIGTERM or SIGHUP (the terminal closed) leave the shell the
 same safe way (exit status 128 + the signal number).
+
+Against a real robot (the server's CONNECT reply says it is not the simulator) the first
+command that moves it or writes to a device asks for confirmation, once per connection
+(``reconnect`` asks again); off a terminal it is refused (exit 1) unless ``--yes`` /
+``MARM_YES=1`` was given (:mod:`marmctl.cli.gating`).
 """
 
 from __future__ import annotations
@@ -40,7 +45,7 @@ from typing import TYPE_CHECKING, Any
 import click
 
 from marmctl.cli.context import CliContext
-from marmctl.cli.session import SHARED_CLIENT_KEY, open_client, safe_stop
+from marmctl.cli.session import SHARED_CLIENT_KEY, SHELL_CONFIRMED_KEY, open_client, safe_stop
 from marmctl.cli.signals import Terminated, terminate_like_ctrl_c
 from marmctl.errors import MarmError
 
@@ -73,6 +78,8 @@ class Shell:
         self._events: collections.deque[str] = collections.deque(maxlen=50)
         self._matches: list[str] = []
         self._readline: Any = None
+        #: connections whose real robot the user confirmed (the first moving command asks)
+        self._confirmed: list[Any] = []
 
     # -- the loop ---------------------------------------------------------------------
 
@@ -94,6 +101,7 @@ class Shell:
                 self._setup_readline()
                 self.obj.progress("marmctl shell: commands without the 'marmctl' prefix; "
                                   "'help' lists them, Tab completes, Ctrl-D leaves")
+            self._warn_real_robot()
             try:
                 while True:
                     self._flush_events()
@@ -127,6 +135,13 @@ class Shell:
                 self._save_history()
         return self.last_code
 
+    def _warn_real_robot(self) -> None:
+        info = self.client.server_info
+        if info is not None and not info.simulator and not self.obj.yes:
+            self.obj.progress(f"marmctl shell: {info.server_version} runs a real robot (not "
+                              "the simulator): the first command that moves it or writes "
+                              "to its devices asks first (--yes / MARM_YES=1: never)")
+
     def _read(self) -> str | None:
         if self.interactive:
             return input(self.prompt())
@@ -158,6 +173,7 @@ class Shell:
         self.obj.json = saved_json or json_line
         ctx = click.Context(self.root, info_name="marmctl", obj=self.obj)
         ctx.meta[SHARED_CLIENT_KEY] = self.client
+        ctx.meta[SHELL_CONFIRMED_KEY] = self._confirmed
         try:
             with ctx:
                 cmd_name, cmd, args = self.root.resolve_command(ctx, tokens)

@@ -29,8 +29,9 @@ def real_port() -> Iterator[int]:
 
 
 def scratch_value(port: int) -> int:
-    """user_data.uint8_value of drive 16 (a scratch object the tests write)."""
-    with MarmClient("127.0.0.1", port) as client:
+    """user_data.uint8_value of drive 16 (a scratch object the tests write), read as an
+    observer (beside a shell that controls the robot)."""
+    with MarmClient("127.0.0.1", port, role="observer") as client:
         client.connect()
         return int(client.read_sdo(16, "user_data.uint8_value"))
 
@@ -136,3 +137,48 @@ def test_a_procedure_is_refused_at_its_own_connection(real_port: int) -> None:
     assert "NotConfirmed: refused:" in first.message
     assert all(s.status is StepStatus.SKIPPED for s in report.steps[1:]
                if not s.stop_procedure)
+
+
+def test_a_scripted_shell_is_gated_per_command(real_port: int) -> None:
+    """Commands typed in the shell are gated like one-shot commands: off a terminal a
+    write or a start is refused without --yes (nothing sent), reads run."""
+    before = scratch_value(real_port)
+    script = (f"sdo read 16 user_data.uint8_value\n"
+              f"sdo write 16 user_data.uint8_value {before ^ 0x33}\n"
+              f"motors start 16 --mode position\n")
+    refused = run_cli(real_port, "shell", "--history-file", os.devnull, input=script)
+    assert refused.code == 1, refused.err  # the last line: not confirmed
+    assert "`marmctl sdo write` will write to a device's object dictionary" in refused.err
+    assert "`marmctl motors start` will start motors" in refused.err
+    assert "motors started" not in refused.out
+    assert scratch_value(real_port) == before  # nothing written
+    allowed = run_cli(real_port, "--yes", "shell", "--history-file", os.devnull,
+                      input=f"sdo write 16 user_data.uint8_value {before ^ 0x33}\n")
+    assert allowed.code == 0, allowed.err
+    assert scratch_value(real_port) == before ^ 0x33
+
+
+def test_an_interactive_shell_asks_once(real_port: int, tmp_path: Path) -> None:
+    before = scratch_value(real_port)
+    child = _spawn(real_port, tmp_path, "shell", "--history-file", os.devnull)
+    child.expect("runs a real robot .*asks first")
+    child.expect(r"marm\[SLAVES_DESCRIBED\]> ")
+    child.sendline(f"sdo write 16 user_data.uint8_value {before ^ 0x0C}")
+    child.expect(r"will write to a device's object dictionary\. Continue\? \[y/N\]")
+    child.sendline("n")
+    child.expect("not confirmed: `marmctl sdo write` did nothing")
+    child.expect(r"marm\[SLAVES_DESCRIBED\]> ")
+    assert scratch_value(real_port) == before  # declined: nothing written
+    child.sendline(f"sdo write 16 user_data.uint8_value {before ^ 0x0C}")
+    child.expect(r"Continue\? \[y/N\]")
+    child.sendline("y")
+    child.expect("node 16: written")
+    child.expect(r"marm\[SLAVES_DESCRIBED\]> ")
+    child.sendline(f"sdo write 16 user_data.uint8_value {before}")  # confirmed: no question
+    assert child.expect([r"Continue\?", "node 16: written"]) == 1
+    child.expect(r"marm\[SLAVES_DESCRIBED\]> ")
+    child.sendeof()
+    child.expect(pexpect.EOF)
+    child.close()
+    assert child.exitstatus == 0
+    assert scratch_value(real_port) == before
