@@ -811,6 +811,14 @@ class RobotBridge:
                                       "stop them first (a fault reset never runs under a "
                                       "controller)")
         gen = self._gen
+        # the edge needs a 0 the drive has seen first: a reset right after another one
+        # (0x80 then 0x00 in the same cycle) would be no edge, and reset nothing
+        self._disable(wanted, gen, CW_DISABLE_VOLTAGE)
+        try:
+            self._wait(lambda image: True, self.stop_timeout_s, gen,
+                       min_cycles=CONFIRM_CYCLES - 1)
+        except _Aborted:
+            return self._aborted("RESET_FAULTS")
         self._disable(wanted, gen, CW_FAULT_RESET)
         clean_images = [0]
 
