@@ -89,12 +89,16 @@ def cli(
     \b
     Exit codes (every command):
       0    ok
-      1    error (configuration, I/O, internal); sdo diff: the files differ
+      1    error (configuration, I/O, internal); sdo diff/drift: something
+           differs; eds check: errors found; procedure run: a step failed
       2    usage: a bad command line, or a bad value refused before anything
            was sent (ids, EDS names and limits, joint limits, NaN)
-      3    timeout: no reply (server absent, node silent, brake not confirmed)
+      3    timeout: no reply from the server (absent, another key), no
+           telemetry
       4    NACK: the server refused the command (state, control, its checks)
-      5    SDO abort from a device
+           or the robot did not follow in time (drive not enabled, brake not
+           confirmed, fault still there)
+      5    SDO abort (0x05040000: the node did not answer the SDO)
       6    safety stop
       130  interrupted (after the safe stop)
       143  SIGTERM, 129 SIGHUP (after the same safe stop)

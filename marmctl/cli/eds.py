@@ -182,8 +182,9 @@ def check(obj: CliContext, file: Path, profile: str | None, json_here: bool) -> 
                 table.add_row(f.severity.value, Text(f"[{f.section}]" if f.section else ""),
                               Text(f.text))
             print_table(obj, table)
-        click.echo(f"{file.name}: {errors} error(s), {warnings} warning(s) "
-                   f"(profile {chosen.value})", err=True)
+        if obj.verbosity >= 0:  # a summary, like progress: -q drops it
+            click.echo(f"{file.name}: {errors} error(s), {warnings} warning(s) "
+                       f"(profile {chosen.value})", err=True)
 
     emit(obj, {"file": str(file), "profile": chosen.value, "errors": errors,
                "warnings": warnings, "findings": [f.as_dict() for f in findings]}, render)

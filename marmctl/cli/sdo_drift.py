@@ -83,9 +83,10 @@ def drift_command(obj: CliContext, node: int, dcf_file: Path | None, dumps_dir: 
             table.add_row(*(Text(c) for c in (r.address, r.name, _cell(r.default, r.data_type),
                                              _cell(r.dcf, r.data_type), live, mark, r.why)))
         print_table(obj, table)
-        click.echo(f"node {node}: {len(counted)} difference(s) that matter, compared with "
-                   f"{'the DCF ' + str(path) if path is not None else 'the EDS defaults'}",
-                   err=True)
+        if obj.verbosity >= 0:  # a summary, like progress: -q drops it
+            click.echo(f"node {node}: {len(counted)} difference(s) that matter, compared "
+                       f"with {'the DCF ' + str(path) if path is not None else 'the EDS defaults'}",
+                       err=True)
 
     emit(obj, document, render)
     if counted:

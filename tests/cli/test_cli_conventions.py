@@ -126,6 +126,12 @@ def test_the_grammar_is_the_same_in_sdo_dump_and_motor_commands(port: int,
     (ValuesRefused("x"), ExitCode.USAGE),
     (CalibrationError("x"), ExitCode.ERROR),
     (errors.CommandRejected(1, 5, "busy"), ExitCode.NACK),
+    # README: the robot not following in time is the server's NACK TIMEOUT (4), a node
+    # that does not answer an SDO is the abort 0x05040000 (5); 3 is the server's silence
+    (errors.CommandRejected(7, 8, "brake release not confirmed"), ExitCode.NACK),
+    (errors.SdoAbortError(0x05040000, "SDO protocol timed out", 16, "0x2011:1"),
+     ExitCode.SDO_ABORT),
+    (errors.CommandTimeout(1, 3, 3.0), ExitCode.TIMEOUT),
 ])
 def test_exit_code_table(exc: BaseException, code: ExitCode) -> None:
     assert exit_code_for(exc) == code

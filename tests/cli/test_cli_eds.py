@@ -63,6 +63,8 @@ def test_check_exit_codes_and_profiles(tmp_path: Path) -> None:
                                 "text": "unsupported DataType 0x0040 (read as DOMAIN)"}]
     marm = run_cli(None, "eds", "check", str(ROOT / "eds" / "marm_drive.eds"))
     assert marm.code == 0 and "0 error(s), 0 warning(s) (profile marm)" in marm.err
+    quiet = run_cli(None, "eds", "check", str(ROOT / "eds" / "marm_drive.eds"), "-q")
+    assert quiet.code == 0 and quiet.err == ""  # -q (after the subcommand too): no summary
     strict = run_cli(None, "eds", "check", "--profile", "marm",
                      str(CORPUS / "vendor_servo.eds"))
     assert strict.code == 1

@@ -206,6 +206,8 @@ def test_drift_since_the_last_dump_after_a_write(port: int, tmp_path: Path) -> N
         assert table.code == 1
         assert "calibration.torque_sensor_gain" in table.out and "live≠dcf" in table.out
         assert "1 difference(s) that matter" in table.err
+        quiet = run_cli(port, "sdo", "drift", DRIFT_NODE, "--dcf", str(dcf), "-q")
+        assert quiet.code == 1 and "difference(s) that matter" not in quiet.err  # -q: data only
     finally:
         assert run_cli(port, "sdo", "write", DRIFT_NODE, "calibration.torque_sensor_gain",
                        "1.0").code == 0
