@@ -1075,8 +1075,9 @@ class MarmClient:
         the robot when the mean reference period leaves 2.0-4.44 ms, and its comm-break
         watchdog when references stop while Motors Controlled.
 
-        :raises SafetyStop: the server stopped the robot (a safety event with recovery)
-            since the motors were started; start them again.
+        :raises SafetyStop: the server stopped the robot (a safety event with recovery,
+            or its status says the motors this client started are stopped) since the
+            motors were started; start them again.
         :raises NotAliveError: the server is not alive.
         :raises IllegalTransition: references are not allowed in the client state
             (allowed in Motors Started and Motors Controlled).
@@ -1105,6 +1106,11 @@ class MarmClient:
                     raise NotAliveError(f"feed_motors: the server is not alive (no status "
                                         f"for {self._session.not_alive_after_s:.1f} s)",
                                         command=cmd)
+                if old == ClientState.MOTORS_STOPPED and self._started:
+                    # stopped by the server, not by us: its SAFETY_EVENT was lost (UDP)
+                    raise SafetyStop("the server stopped the motors (its safety event was "
+                                     "not received; `marmctl status` shows it); start "
+                                     "them again", None, command=cmd)
                 transition(CLIENT_TABLE, old, event)  # raises IllegalTransition
             message = self._refs_message(refs, flag)
             self.motion_limits.check_records(message.records)
