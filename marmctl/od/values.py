@@ -71,16 +71,23 @@ def resolve_value(text: str, node_id: int | None = None) -> int:
         node id was given.
     """
     compact = text.replace(" ", "").replace("\t", "")
-    if not _NODEID.search(compact):
-        return int(compact, 0)
-    if node_id is None:
-        raise ValueError(f"{text.strip()!r} needs a node id ($NODEID)")
-    total = 0
-    for term in compact.split("+"):
-        if not term:
-            continue
-        total += node_id if _NODEID.fullmatch(term) else int(term, 0)
-    return total
+    try:
+        if not _NODEID.search(compact):
+            return int(compact, 0)
+        if node_id is None:
+            raise ValueError(f"{text.strip()!r} needs a node id ($NODEID)")
+        total = 0
+        for term in compact.split("+"):
+            if not term:
+                continue
+            total += node_id if _NODEID.fullmatch(term) else int(term, 0)
+        return total
+    except ValueError as exc:
+        if "invalid literal" not in str(exc):
+            raise
+        # int()'s own text names Python, not the file: say what the value should be
+        raise ValueError(f"{text.strip()!r} is not an integer (decimal, 0x hex or "
+                         "$NODEID arithmetic)") from None
 
 
 def parse_eds_value(data_type: DataType, text: str, node_id: int | None) -> Any:

@@ -122,6 +122,11 @@ def test_nodeid_arithmetic_in_both_orders() -> None:
     assert resolve_value("$nodeid+0x180", 3) == 0x183
     with pytest.raises(ValueError, match="needs a node id"):
         resolve_value("$NODEID+0x180")
+    # a float where an integer belongs (a DCF of another device): the file's terms, not
+    # int()'s "invalid literal for int() with base 0"
+    for text in ("75.5", "$NODEID+0x1.8"):
+        with pytest.raises(ValueError, match=r"is not an integer \(decimal, 0x hex"):
+            resolve_value(text, 3)
 
 
 def test_pdo_mapping_written_0x1_is_mappable() -> None:
