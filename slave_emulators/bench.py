@@ -261,6 +261,7 @@ class Bench:
             "transmit": self._transmit,
             "storage": self.storage,
             "sdo_timeout_s": sdo_timeout_s,
+            "fd": self.topology.fd,
         }
         if spec.device_class == "drive":
             actuator_cfg = self.topology.actuators.get(spec.node_id % 10)

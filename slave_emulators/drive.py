@@ -116,6 +116,31 @@ POSITION_ACTUAL, VELOCITY_ACTUAL, TORQUE_ACTUAL = (0x6064, 0), (0x606C, 0), (0x6
 DIGITAL_OUTPUTS, DIGITAL_MASK = (0x60FE, 1), (0x60FE, 2)
 ABORT_OPTION = (0x6007, 0)
 
+
+
+def _entry(key: tuple[int, int], bits: int) -> int:
+    return key[0] << 16 | key[1] << 8 | bits
+
+
+#: The drive's PDOs on a classical CAN bus (docs/object-dictionary.md): what the master
+#: needs every cycle in 4 x 8 bytes each way, at the CiA 301 COB-IDs of PDOs 1-4. Left
+#: to SDO: the temperatures and reference feedbacks (TPDO), gain 5 and the LED (RPDO).
+CLASSICAL_TPDOS = (
+    [_entry(STATUSWORD, 16), _entry(CONTROL_MODE_ACTUAL, 8), _entry(BRAKE_STATUS, 8),
+     _entry(MEAS[0], 32)],
+    [_entry(MEAS[2], 32), _entry(MEAS[4], 32)],
+    [_entry(MEAS[1], 32), _entry(MEAS[3], 32)],
+    [_entry(MEAS[5], 32), _entry(FAULT_BITS, 16), _entry((0x1001, 0), 8),
+     _entry(MODES_DISPLAY, 8)],
+)
+CLASSICAL_RPDOS = (
+    [_entry(CONTROLWORD, 16), _entry(CONTROL_MODE, 8), _entry(BRAKE_COMMAND, 8),
+     _entry(REF_POSITION, 32)],
+    [_entry(REF_VELOCITY, 32), _entry(REF_TORQUE, 32)],
+    [_entry(GAINS[0], 32), _entry(GAINS[1], 32)],
+    [_entry(GAINS[2], 32), _entry(GAINS[3], 32)],
+)
+
 _MODE_OF_CIA = {
     MODE_CSP: ControlMode.POSITION,
     MODE_CSV: ControlMode.VELOCITY,
@@ -190,6 +215,10 @@ class DriveSlave(Slave):
         self._accepted = [0.0, 0.0, 0.0]  # MARM refs: rad, rad/s, Nm
         self._targets = [0.0, 0.0, 0.0]  # CSP rad, CSV rad/s, CST Nm
         self._sync_seen_enabled = False
+
+    def classical_pdo_layout(self, *, receive: bool) -> list[list[int]] | None:
+        """:data:`CLASSICAL_RPDOS` / :data:`CLASSICAL_TPDOS`."""
+        return [list(e) for e in (CLASSICAL_RPDOS if receive else CLASSICAL_TPDOS)]
 
     # ------------------------------------------------------------------ set-up
     def _commission(self, actuator: ActuatorParams | None) -> None:

@@ -10,7 +10,9 @@ No canopen object is touched on the cyclic path.
 Mapping entries are ``index << 16 | subindex << 8 | bits``; the bit length must equal the
 object's size (whole bytes), dummy entries (indices 0x0002-0x0007) become pad bytes.
 :func:`compile_pdo` raises :class:`SdoAbort` 0x06040041 for an object that cannot be
-mapped and 0x06040042 when the mapping exceeds 64 bytes.
+mapped and 0x06040042 when the mapping exceeds 64 bytes (8 on a classical CAN bus, where
+a PDO is sent unpadded, as long as its mapping). :func:`classical_split` cuts a mapping
+too long for a classical frame into PDOs of at most 8 bytes.
 
 Transmission types: TPDOs 0-240 go out on every n-th SYNC (0 and 1: every SYNC); the
 event-driven types 254/255 (and the event timer) are not produced. RPDOs 0-240 are
@@ -29,6 +31,8 @@ from .od_store import AbortCode, Key, ObjectInfo, ObjectStore, SdoAbort, Value
 #: Valid CAN FD data lengths.
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 MAX_PDO_BYTES = 64
+#: The most a classical CAN frame carries.
+CLASSICAL_PDO_BYTES = 8
 PDO_NOT_VALID = 1 << 31
 
 #: Dummy mapping indices and their byte size (CiA 301 static data types).
@@ -90,8 +94,12 @@ def _getter(keys: tuple[Key, ...]) -> Callable[[dict[Key, Value]], tuple[Value, 
     return operator.itemgetter(*keys)
 
 
-def compile_pdo(store: ObjectStore, number: int, *, receive: bool) -> CompiledPdo:
+def compile_pdo(store: ObjectStore, number: int, *, receive: bool, fd: bool = True
+                ) -> CompiledPdo:
     """Compile PDO ``number`` (1-based) of ``store`` from its current parameters.
+
+    :param fd: a CAN FD bus (up to 64 bytes, padded to a valid FD length); ``False``:
+        classical CAN (up to 8 bytes, not padded).
 
     :raises SdoAbort: 0x06040041 an entry cannot be mapped, 0x06040042 too long.
     :raises KeyError: the PDO does not exist in this node's dictionary.
@@ -131,9 +139,11 @@ def compile_pdo(store: ObjectStore, number: int, *, receive: bool) -> CompiledPd
         keys.append(info.key)
         infos.append(info)
         length += bits // 8
-    if length > MAX_PDO_BYTES:
-        raise SdoAbort(AbortCode.PDO_LENGTH_EXCEEDED, f"{length} bytes > {MAX_PDO_BYTES}")
-    frame_length = fd_length(length)
+    limit = MAX_PDO_BYTES if fd else CLASSICAL_PDO_BYTES
+    if length > limit:
+        raise SdoAbort(AbortCode.PDO_LENGTH_EXCEEDED,
+                       f"{length} bytes > {limit}" + ("" if fd else " (classical CAN bus)"))
+    frame_length = fd_length(length) if fd else length
     if frame_length > length:
         fmt.append(f"{frame_length - length}x")
     key_tuple = tuple(keys)
@@ -152,6 +162,23 @@ def compile_pdo(store: ObjectStore, number: int, *, receive: bool) -> CompiledPd
     )
 
 
+def classical_split(entries: list[int], pdos: int) -> list[list[int]]:
+    """Cut the mapping ``entries`` (in order) into at most ``pdos`` mappings of at most
+    8 bytes each, an entry never split; the entries that do not fit are left out."""
+    out: list[list[int]] = []
+    size = CLASSICAL_PDO_BYTES * 8
+    for entry in entries:
+        bits = entry & 0xFF
+        if size + bits > CLASSICAL_PDO_BYTES * 8:
+            if len(out) == pdos:
+                break
+            out.append([])
+            size = 0
+        out[-1].append(entry)
+        size += bits
+    return out
+
+
 def pdo_numbers(store: ObjectStore, *, receive: bool) -> list[int]:
     """The PDO numbers present in ``store`` (both parameter records exist)."""
     comm, mapping = (RPDO_COMM, RPDO_MAP) if receive else (TPDO_COMM, TPDO_MAP)
@@ -165,8 +192,9 @@ def pdo_numbers(store: ObjectStore, *, receive: bool) -> list[int]:
 class PdoEngine:
     """The compiled PDOs of one node, and the RPDO data waiting for the next SYNC."""
 
-    def __init__(self, store: ObjectStore) -> None:
+    def __init__(self, store: ObjectStore, *, fd: bool = True) -> None:
         self._store = store
+        self.fd = fd
         self._tpdo_numbers = pdo_numbers(store, receive=False)
         self._rpdo_numbers = pdo_numbers(store, receive=True)
         self.tpdos: list[CompiledPdo] = []
@@ -185,7 +213,7 @@ class PdoEngine:
             for receive, numbers in ((False, self._tpdo_numbers), (True, self._rpdo_numbers)):
                 for number in numbers:
                     try:
-                        pdo = compile_pdo(self._store, number, receive=receive)
+                        pdo = compile_pdo(self._store, number, receive=receive, fd=self.fd)
                     except SdoAbort as exc:
                         self.errors[(receive, number)] = exc
                         continue

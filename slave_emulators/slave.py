@@ -16,6 +16,12 @@ communication reloads only 0x1000-0x1FFF; both send the boot-up message and ente
 PRE-OPERATIONAL. The PDO mappings are compiled at NMT start and whenever their
 parameters are rewritten outside OPERATIONAL (where such writes abort with 0x08000022).
 
+On a CAN FD bus (``bus.fd: true``, the default) every PDO is an FD frame, also one that
+would fit 8 bytes (CANopen FD). On a classical bus (``fd=False``) every frame is classical,
+a PDO maps at most 8 bytes, and the node's factory default mapping is its classical one
+(:meth:`Slave.classical_pdo_layout`: by default PDO 1's EDS mapping cut into PDOs 1..n of
+8 bytes; the drive has its own, docs/object-dictionary.md).
+
 Every write goes through one path, whatever carries it: the store validates the value,
 it is stored, and the write hook of the object (if any) makes it take effect. An SDO
 download does it at once; RPDO data is stored on receipt and written at the next SYNC
@@ -56,7 +62,19 @@ from .emcy import EmcyProducer
 from .nmt import IllegalTransition, NmtEvent, NmtState, emcy_allowed, pdo_allowed, sdo_allowed
 from .nmt import transition as nmt_transition
 from .od_store import AbortCode, Key, ObjectInfo, ObjectStore, SdoAbort, Value, WriteSource
-from .pdo import RPDO_MAP, TPDO_MAP, CompiledPdo, PdoEngine, compile_pdo, is_pdo_parameter
+from .pdo import (
+    PDO_NOT_VALID,
+    RPDO_COMM,
+    RPDO_MAP,
+    TPDO_COMM,
+    TPDO_MAP,
+    CompiledPdo,
+    PdoEngine,
+    classical_split,
+    compile_pdo,
+    is_pdo_parameter,
+    pdo_numbers,
+)
 from .persistence import ParameterStorage, StorageError
 from .sdo_server import SdoServer
 from .topology import NodeSpec
@@ -87,6 +105,15 @@ def _fd_frame(cob_id: int, data: bytes) -> can.Message:
     msg = can.Message(
         arbitration_id=cob_id, is_extended_id=False, is_fd=True, bitrate_switch=True, check=False
     )
+    msg.data = data  # type: ignore[assignment]
+    msg.dlc = len(data)
+    return msg
+
+
+def _classical_frame(cob_id: int, data: bytes) -> can.Message:
+    """A classical CAN frame carrying ``data`` (at most 8 bytes) as ``bytes`` (see
+    :func:`_fd_frame`)."""
+    msg = can.Message(arbitration_id=cob_id, is_extended_id=False, check=False)
     msg.data = data  # type: ignore[assignment]
     msg.dlc = len(data)
     return msg
@@ -140,6 +167,8 @@ class Slave:
     :param storage: where stored parameters live.
     :param clock: wall clock (heartbeat, SDO timeout).
     :param sdo_timeout_s: a segmented transfer idle this long is aborted.
+    :param fd: the bus is CAN FD; ``False``: classical CAN only (PDOs of at most 8 bytes,
+        the classical default mapping).
     """
 
     device_class = "generic"
@@ -157,8 +186,11 @@ class Slave:
         storage: ParameterStorage,
         clock: Callable[[], float] = time.monotonic,
         sdo_timeout_s: float = 1.0,
+        fd: bool = True,
     ) -> None:
         self.spec = spec
+        self.fd = fd
+        self._pdo_frame = _fd_frame if fd else _classical_frame
         self.node_id = spec.node_id
         self.name = spec.name
         self.store = ObjectStore.from_eds(spec.eds_path, spec.node_id, lock)
@@ -169,7 +201,7 @@ class Slave:
         #: Dropped from the bus (fault injection): sends nothing, ignores every frame.
         self.silent = False
         self.sdo = SdoServer(self.store, self._commit_sdo, timeout_s=sdo_timeout_s)
-        self.pdo = PdoEngine(self.store)
+        self.pdo = PdoEngine(self.store, fd=fd)
         self.emcy = EmcyProducer(
             self.store, self._send_classic, lambda: emcy_allowed(self.nmt_state)
         )
@@ -190,7 +222,45 @@ class Slave:
         self.bootups_sent = 0
         if (0x1018, 4) in self.store:
             self.store.set_factory_default((0x1018, 4), SERIAL_NUMBER_BASE + self.node_id)
+        if not fd:
+            self._set_classical_pdo_defaults()
         self._install_communication_hooks()
+
+    # ------------------------------------------------------------------ classical CAN
+    def classical_pdo_layout(self, *, receive: bool) -> list[list[int]] | None:
+        """The mapping entries of PDOs 1..n on a classical CAN bus (``None``: keep the
+        EDS defaults). By default: PDO 1's EDS mapping, cut into 8-byte PDOs while the
+        EDS has PDO records for them (what does not fit is left out)."""
+        numbers = pdo_numbers(self.store, receive=receive)
+        if not numbers:
+            return None
+        mapping = RPDO_MAP if receive else TPDO_MAP
+        values = self.store.values
+        entries = [int(values[(mapping, sub)])
+                   for sub in range(1, int(values[(mapping, 0)]) + 1)]
+        if sum(e & 0xFF for e in entries) <= 64:
+            return None
+        return classical_split(entries, len(numbers))
+
+    def _set_classical_pdo_defaults(self) -> None:
+        """Make the classical layout the factory default mapping: PDO n maps layout n
+        and is enabled at its EDS COB-ID; the node's further PDOs are disabled."""
+        store = self.store
+        for receive in (False, True):
+            layout = self.classical_pdo_layout(receive=receive)
+            if layout is None:
+                continue
+            comm, mapping = (RPDO_COMM, RPDO_MAP) if receive else (TPDO_COMM, TPDO_MAP)
+            for number in pdo_numbers(store, receive=receive):
+                entries = layout[number - 1] if number <= len(layout) else []
+                cob = int(store.values[(comm + number - 1, 1)])
+                store.set_factory_default(
+                    (comm + number - 1, 1),
+                    cob & ~PDO_NOT_VALID if entries else cob | PDO_NOT_VALID)
+                store.set_factory_default((mapping + number - 1, 0), 0)
+                for sub, entry in enumerate(entries, start=1):
+                    store.set_factory_default((mapping + number - 1, sub), entry)
+                store.set_factory_default((mapping + number - 1, 0), len(entries))
 
     # ------------------------------------------------------------------ hooks
     def add_hook(self, key: Key, hook: Hook, *, repeatable: bool = False) -> None:
@@ -277,7 +347,8 @@ class Slave:
         if subindex == 0 and is_mapping:
             receive = index < TPDO_MAP
             number = index - (RPDO_MAP if receive else TPDO_MAP) + 1
-            compile_pdo(self.store, number, receive=receive)  # raises SdoAbort: rolled back
+            # raises SdoAbort: rolled back
+            compile_pdo(self.store, number, receive=receive, fd=self.fd)
         self._compile_pdos()
 
     # ------------------------------------------------------------------ writes
@@ -367,7 +438,7 @@ class Slave:
             # (virtual, marmsim) copy or encode a frame before send() returns.
             msg = messages.get(cob)
             if msg is None:
-                msg = messages[cob] = _fd_frame(cob, data)
+                msg = messages[cob] = self._pdo_frame(cob, data)
             else:
                 msg.data = data  # type: ignore[assignment]  # bytes, see _fd_frame
                 msg.dlc = len(data)

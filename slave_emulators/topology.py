@@ -53,6 +53,8 @@ class Topology:
     actuators: Mapping[int, Mapping[str, Any]] = field(default_factory=dict)
     simulation: SimulationSpec = field(default_factory=SimulationSpec)
     sync_cob_id: int = 0x80
+    #: ``bus.fd``: CAN FD PDOs (up to 64 bytes); ``False``: classical CAN only (8 bytes)
+    fd: bool = True
 
     def nodes_of(self, device_class: str) -> list[NodeSpec]:
         """The nodes of one device class, in file order."""
@@ -176,4 +178,11 @@ def load_topology(path: Path) -> Topology:
         actuators=actuators,
         simulation=simulation,
         sync_cob_id=int(bus.get("sync_cob_id", 0x80)),
+        fd=_boolean(bus.get("fd", True), path, "bus.fd"),
     )
+
+
+def _boolean(value: Any, path: Path, name: str) -> bool:
+    if not isinstance(value, bool):
+        raise TopologyError(f"{path}: {name} must be true or false, not {value!r}")
+    return value

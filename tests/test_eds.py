@@ -165,8 +165,9 @@ def test_structure_rules(path: Path) -> None:
     assert info["BaudRate_1000"] == "1"
     assert info["LSS_Supported"] == "0"
     assert info["SimpleBootUpSlave"] == "1"
-    assert int(info["NrOfTXPDO"]) == 1
-    assert int(info["NrOfRXPDO"]) == (1 if path.name == "marm_drive.eds" else 0)
+    # PDO 1 for CAN FD, PDOs 2.. for the classical-CAN layout (docs/object-dictionary.md)
+    assert int(info["NrOfTXPDO"]) == (6 if path.name == "marm_imu.eds" else 4)
+    assert int(info["NrOfRXPDO"]) == (4 if path.name == "marm_drive.eds" else 0)
 
 
 @pytest.mark.parametrize("path", EDS_FILES, ids=ids)
@@ -303,7 +304,7 @@ def _broken(tmp_path: Path, old: str, new: str, name: str = "marm_drive.eds") ->
         ("14=0x2030\n", "14=0x2031\n", "0x2031 listed but has no section"),
         ("SupportedObjects=14", "SupportedObjects=13", "SupportedObjects=13"),
         ("3=0x1018\n", "3=0x1017\n", "0x1017 also listed"),
-        ("NrOfRXPDO=1", "NrOfRXPDO=2", "NrOfRXPDO=2"),
+        ("NrOfRXPDO=4", "NrOfRXPDO=2", "NrOfRXPDO=2"),
         ("DataType=0x0008\nAccessType=rw\nDefaultValue=-3.1",
          "DataType=0x0008\nAccessType=ro\nDefaultValue=-3.1", "non-writable"),
         ("ParameterName=control_mode\nObjectType=0x7\nDataType=0x0005\nAccessType=rw\n"
