@@ -7,9 +7,9 @@ One cycle (:meth:`CyclicExchange._cycle`):
 1. forget the previous cycle's TPDO arrivals, send SYNC (its send time is recorded);
 2. each TPDO goes to a *fast handler* (one dict lookup by CAN id in
    :meth:`~marmctl.master.network.MasterNetwork.dispatch`) that stores the raw bytes in
-   the node's slot and notes when every expected TPDO is in;
+   its frame slot and notes when every expected TPDO is in;
 3. the cycle waits for that until the TPDO deadline (a missing TPDO is counted and the
-   node keeps its previous values), decodes every slot with its precompiled
+   node keeps its previous values), decodes every node with its precompiled
    :class:`struct.Struct` and publishes an immutable :class:`ProcessImage`;
 4. the hooks run (``hook(image, outputs)``: the server's safety and references);
 5. the RPDOs are packed from the :class:`OutputImage` and sent in one batch.
@@ -32,6 +32,12 @@ Two ways to run it:
 
 Consequence for subscribers: heartbeat and EMCY callbacks run in whichever thread
 dispatches the frame — during the realtime loop, the cyclic thread. Keep them short.
+
+A node may have several PDOs per direction (a classical CAN bus: 8 bytes a frame). Its
+codec is then a joined one (:func:`~marmctl.master.pdo.combine_pdos`): one row per node
+as with one PDO; each TPDO frame has its own slot (the node is complete when all of them
+came; a missing one keeps its previous bytes) and the row is decoded from the frames'
+bytes back to back; each RPDO frame is packed from its slice of the row.
 
 The hot path does not log and allocates little: per cycle one list of decoded tuples,
 one :class:`ProcessImage`, and the RPDO payloads are packed into preallocated messages.
@@ -323,15 +329,26 @@ class CyclicExchange:
         self.stats = CycleStats()
         self._history = history
 
-        # --- TPDO slots
+        # --- TPDO slots: a row per node, a frame slot per TPDO frame
         self._node_ids = tuple(self.tpdo_codecs)
         self._slot = {n: i for i, n in enumerate(self._node_ids)}
         self._codecs = tuple(self.tpdo_codecs[n] for n in self._node_ids)
         self._unpack = tuple(c.unpack for c in self._codecs)
         self._sizes = tuple(c.size for c in self._codecs)
-        count = len(self._node_ids)
+        #: per node: its frame slots (one for a single PDO)
+        self._node_frames: tuple[tuple[int, ...], ...] = ()
+        self._frame_codecs: list[PdoCodec] = []
+        node_frames = []
+        for codec in self._codecs:
+            first = len(self._frame_codecs)
+            self._frame_codecs.extend(codec.frames)
+            node_frames.append(tuple(range(first, len(self._frame_codecs))))
+        self._node_frames = tuple(node_frames)
+        count = len(self._frame_codecs)
         self._expected = count
         self._raw: list[bytes | bytearray | None] = [None] * count
+        #: the last bytes of each frame of a node with several (what a missing one keeps)
+        self._last_raw: list[bytes] = [bytes(c.size) for c in self._frame_codecs]
         self._got = [False] * count
         self._n_got = 0
         self._rx_lock = threading.Lock()
@@ -341,15 +358,22 @@ class CyclicExchange:
         self._image: ProcessImage | None = None
         self._image_cond = threading.Condition()
 
-        # --- RPDOs: preallocated messages, packed in place each cycle
-        self._rpdo_items: list[tuple[list[Any], Callable[..., None], bytearray, int]] = []
+        # --- RPDOs: preallocated messages, packed in place each cycle (a node with
+        # several RPDOs: each from its slice of the row)
+        self._rpdo_items: list[tuple[list[Any], Callable[..., None], bytearray, int,
+                                     slice | None]] = []
         self._rpdo_msgs: list[can.Message] = []
         rows = self.outputs.rows()
         for node_id, codec in self.rpdo_codecs.items():
-            msg = network.make_message(codec.cob_id, bytes(codec.frame_length))
-            msg.data = bytearray(msg.data)
-            self._rpdo_msgs.append(msg)
-            self._rpdo_items.append((rows[node_id], codec.frame.pack_into, msg.data, node_id))
+            start = 0
+            for part in codec.frames:
+                msg = network.make_message(part.cob_id, bytes(part.frame_length))
+                msg.data = bytearray(msg.data)
+                self._rpdo_msgs.append(msg)
+                fields = slice(start, start + len(part.entries)) if codec.parts else None
+                start += len(part.entries)
+                self._rpdo_items.append((rows[node_id], part.frame.pack_into, msg.data,
+                                         node_id, fields))
         self._sync_msg = network.make_message(sync_cob_id, b"")
 
         self._hooks: list[CycleHook] = []
@@ -370,13 +394,13 @@ class CyclicExchange:
         """Register the TPDO fast handlers on the network (idempotent)."""
         if self._installed:
             return
-        for node_id, codec in self.tpdo_codecs.items():
-            self.network.fast_handlers[codec.cob_id] = self._make_handler(self._slot[node_id])
+        for frame_slot, codec in enumerate(self._frame_codecs):
+            self.network.fast_handlers[codec.cob_id] = self._make_handler(frame_slot)
         self._installed = True
 
     def uninstall(self) -> None:
         """Remove the TPDO fast handlers."""
-        for codec in self.tpdo_codecs.values():
+        for codec in self._frame_codecs:
             self.network.fast_handlers.pop(codec.cob_id, None)
         self._installed = False
 
@@ -484,19 +508,25 @@ class CyclicExchange:
             raw = list(self._raw)
         values = self._values
         missing: tuple[int, ...] = ()
+        node_frames = self._node_frames
         if self._n_got != self._expected or not all(got):
-            missing = tuple(n for n, g in zip(self._node_ids, got, strict=True) if not g)
+            missing = tuple(n for n, frames in zip(self._node_ids, node_frames, strict=True)
+                            if not all(got[f] for f in frames))
             stats.incomplete_cycles += 1
-            stats.missing_tpdos += len(missing)
+            stats.missing_tpdos += got.count(False)
             stats.missed_at.append(MissedCycles(t_sync, 1, False))
         new_values = list(values)
         unpack = self._unpack
-        for slot, ok in enumerate(got):
-            if ok:
-                try:
-                    new_values[slot] = unpack[slot](raw[slot])
-                except struct.error:
-                    stats.malformed_tpdos += 1
+        for slot, frames in enumerate(node_frames):
+            if len(frames) == 1:
+                frame = frames[0]
+                if got[frame]:
+                    try:
+                        new_values[slot] = unpack[slot](raw[frame])
+                    except struct.error:
+                        stats.malformed_tpdos += 1
+            elif any(got[f] for f in frames):
+                new_values[slot] = self._join_frames(slot, frames, got, raw)
         self._values = new_values
         stats.cycles += 1
         image = ProcessImage(stats.cycles, t_sync, self._node_ids, self._slot, self._codecs,
@@ -513,9 +543,9 @@ class CyclicExchange:
                 stats.last_error = f"hook {getattr(hook, '__name__', hook)!r}: {exc!r}"
         if self._rpdo_msgs:
             with outputs.lock:
-                for row, pack_into, buf, node_id in self._rpdo_items:
+                for row, pack_into, buf, node_id, fields in self._rpdo_items:
                     try:
-                        pack_into(buf, 0, *row)
+                        pack_into(buf, 0, *(row if fields is None else row[fields]))
                     except struct.error as exc:
                         stats.encode_errors += 1
                         stats.last_error = f"RPDO of node {node_id}: {exc}"
@@ -527,6 +557,22 @@ class CyclicExchange:
         t_end = perf()
         self._record(t_sync, t_end - t_sync)
         return image
+
+    def _join_frames(self, slot: int, frames: tuple[int, ...], got: list[bool],
+                     raw: list[bytes | bytearray | None]) -> tuple[Any, ...]:
+        """Decode the row of a node with several TPDOs from its frames' bytes (a frame
+        that did not come this cycle keeps its previous bytes)."""
+        last = self._last_raw
+        codecs = self._frame_codecs
+        for f in frames:
+            data = raw[f]
+            if got[f] and data is not None:
+                size = codecs[f].size
+                if len(data) < size:
+                    self.stats.malformed_tpdos += 1
+                    continue
+                last[f] = bytes(data[:size])
+        return self._codecs[slot].payload.unpack(b"".join(last[f] for f in frames))
 
     def _record(self, t_sync: float, duration: float) -> None:
         stats = self.stats

@@ -19,6 +19,7 @@ side of the bus: the configuration and the EDS files are all it uses.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -27,19 +28,27 @@ from typing import Any
 import can
 
 from marmctl.config import DeviceClass, NodeConfig, RobotConfig
-from marmctl.errors import MasterError, PdoError, UnknownNodeError
+from marmctl.errors import MasterError, PdoError, SdoTimeoutError, UnknownNodeError
 from marmctl.master.cyclic import CyclicExchange
 from marmctl.master.discovery import Discovery, DiscoveryReport
 from marmctl.master.emcy import EmcyConsumer, EmcyEvent
 from marmctl.master.heartbeat import HeartbeatConsumer, HeartbeatEvent, NmtState
 from marmctl.master.network import MasterNetwork, open_bus
 from marmctl.master.nmt import NmtCommand, NmtController
-from marmctl.master.pdo import PdoCodec, PdoDirection, compile_default_pdo, configure_pdo
+from marmctl.master.pdo import (
+    PdoCodec,
+    PdoDirection,
+    compile_default_pdo,
+    configure_pdo,
+    read_pdo_mappings,
+)
 from marmctl.master.sdo import ObjectInfo, SdoService
 from marmctl.od.check import log_eds_findings
 from marmctl.od.dictionary import EdsDictionary, ObjectAddress, load_eds
 
 __all__ = ["Master"]
+
+LOG = logging.getLogger(__name__)
 
 
 class Master:
@@ -241,12 +250,18 @@ class Master:
         self,
         mappings: Mapping[int, Mapping[str, Sequence[ObjectAddress]]] | None = None,
     ) -> tuple[dict[int, PdoCodec], dict[int, PdoCodec]]:
-        """Compile PDO 1 of every configured node: TPDOs and RPDOs (a generic device's
-        only when ``mappings`` names it: its default PDOs are not the robot's).
+        """Compile the PDOs of every configured node: TPDOs and RPDOs (a generic
+        device's only when ``mappings`` names it: its default PDOs are not the robot's).
+
+        On a CAN FD bus: PDO 1 from the EDS default mapping. On a classical bus
+        (``bus.fd: false``) the EDS default is the FD layout, which does not fit 8 bytes:
+        the nodes' enabled PDOs are read over SDO (several per direction, joined into one
+        codec per node; a node that does not answer is left out).
 
         :param mappings: node id -> {"tpdo": [objects], "rpdo": [objects]} to override the
-            EDS default mapping of some nodes.
+            EDS default mapping of some nodes (PDO 1).
         :raises PdoError: a mapping is invalid.
+        :raises SdoError: reading a mapping of a classical-CAN node failed (not a timeout).
         """
         tpdos: dict[int, PdoCodec] = {}
         rpdos: dict[int, PdoCodec] = {}
@@ -257,8 +272,21 @@ class Master:
             if node.device_class is DeviceClass.GENERIC and not custom:
                 continue
             for direction, target in ((PdoDirection.TPDO, tpdos), (PdoDirection.RPDO, rpdos)):
-                codec = compile_default_pdo(od, node.node_id, direction, fd=fd,
-                                            objects=custom.get(direction.value))
+                objects = custom.get(direction.value)
+                if not fd and objects is None:
+                    def read(index: int, sub: int, node_id: int = node.node_id) -> int:
+                        return int.from_bytes(self.sdo.read_raw(node_id, index, sub),
+                                              "little")
+
+                    try:
+                        codec = read_pdo_mappings(read, od, node.node_id, direction, fd=False)
+                    except SdoTimeoutError:
+                        LOG.warning("node %d does not answer: no %s in the cyclic exchange",
+                                    node.node_id, direction.name)
+                        continue
+                else:
+                    codec = compile_default_pdo(od, node.node_id, direction, fd=fd,
+                                                objects=objects)
                 if codec is not None:
                     target[node.node_id] = codec
         return tpdos, rpdos

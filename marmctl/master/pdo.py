@@ -15,6 +15,13 @@ is one ``pack``. Fields keep their EDS names (``Statusword``,
 :func:`configure_pdo` writes a mapping to a node over SDO (CiA 301 procedure: the node in
 PRE-OPERATIONAL, PDO disabled via bit 31 of its COB-ID, mapping count 0, entries, count,
 transmission type, PDO enabled again).
+
+Several PDOs per direction (a classical CAN bus: 8 bytes a frame, so a drive has TPDO1-4
+and RPDO1-4): :func:`combine_pdos` joins a node's PDOs into one codec whose fields are
+those of its parts in PDO order and whose ``parts`` are the frames; the rest of the
+server sees one row per node either way. :func:`read_pdo_mappings` uploads a node's
+enabled PDO mappings over SDO (what the master compiles on a classical bus, where the
+EDS default, an FD layout, does not fit).
 """
 
 from __future__ import annotations
@@ -33,10 +40,12 @@ __all__ = [
     "FD_LENGTHS",
     "PdoCodec",
     "PdoDirection",
+    "combine_pdos",
     "compile_default_pdo",
     "compile_pdo",
     "configure_pdo",
     "fd_length",
+    "read_pdo_mappings",
 ]
 
 #: The data lengths a CAN FD frame can have.
@@ -87,6 +96,15 @@ class PdoCodec:
     payload: struct.Struct  #: the mapped bytes, no frame padding (decoding)
     frame: struct.Struct  #: mapped bytes + zero padding to the frame length (encoding)
     fd: bool
+    number: int = 1  #: PDO number (1 = 0x1800/0x1A00 or 0x1400/0x1600)
+    #: a node's several PDOs joined (:func:`combine_pdos`): the frames, in PDO order;
+    #: empty for a single PDO
+    parts: tuple[PdoCodec, ...] = ()
+
+    @property
+    def frames(self) -> tuple[PdoCodec, ...]:
+        """The PDOs on the wire: the parts, or this PDO alone."""
+        return self.parts or (self,)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -195,9 +213,11 @@ def compile_pdo(
     cob_id: int,
     mapping: Sequence[PdoMapEntry],
     fd: bool = True,
+    number: int = 1,
 ) -> PdoCodec:
     """Compile a mapping into a :class:`PdoCodec`.
 
+    :param number: the PDO number (1-512) whose parameters the mapping belongs to.
     :param fd: pad the encoded frame to a valid CAN FD length and allow up to 64 bytes;
         without it the PDO must fit 8 bytes (classic CAN).
     :raises PdoError: an entry is not byte aligned, has a type struct cannot pack (24/40/
@@ -242,7 +262,73 @@ def compile_pdo(
         payload=payload,
         frame=frame,
         fd=fd,
+        number=number,
     )
+
+
+def combine_pdos(parts: Sequence[PdoCodec]) -> PdoCodec:
+    """One codec for a node's several PDOs of one direction: fields in PDO order,
+    ``payload`` the parts' mapped bytes back to back (``frame`` likewise: pack a row
+    with it, then cut it at the parts' sizes). A single part is returned as it is.
+
+    :raises PdoError: no parts, or parts of different nodes or directions.
+    """
+    if not parts:
+        raise PdoError("combine_pdos(): no PDOs")
+    if len(parts) == 1:
+        return parts[0]
+    first = parts[0]
+    if any(p.node_id != first.node_id or p.direction is not first.direction for p in parts):
+        raise PdoError("combine_pdos(): PDOs of different nodes or directions")
+    fmt = "<" + "".join(p.payload.format.lstrip("<") for p in parts)
+    return PdoCodec(
+        node_id=first.node_id,
+        direction=first.direction,
+        cob_id=first.cob_id,
+        entries=tuple(e for p in parts for e in p.entries),
+        mapping=tuple(m for p in parts for m in p.mapping),
+        payload=struct.Struct(fmt),
+        frame=struct.Struct(fmt),
+        fd=first.fd,
+        number=first.number,
+        parts=tuple(parts),
+    )
+
+
+def read_pdo_mappings(
+    read: Callable[[int, int], int],
+    eds: EdsDictionary,
+    node_id: int,
+    direction: PdoDirection,
+    fd: bool = True,
+) -> PdoCodec | None:
+    """Upload a node's enabled PDOs of one direction over SDO and compile them (joined
+    by :func:`combine_pdos` when there are several).
+
+    :param read: ``read(index, sub)`` -> the unsigned value of an SDO upload.
+    :return: the codec, or ``None`` when no PDO of the EDS is enabled on the node.
+    :raises PdoError: a mapping names an object the EDS lacks, or does not compile.
+    :raises SdoError: an upload failed.
+    """
+    parts: list[PdoCodec] = []
+    for number in range(1, 513):
+        comm = direction.comm_index + number - 1
+        mapping_index = direction.map_index + number - 1
+        if eds.get(comm) is None or eds.get(mapping_index) is None:
+            continue
+        cob_id = read(comm, 1)
+        if cob_id & 0x80000000:
+            continue
+        mapping: list[PdoMapEntry] = []
+        for sub in range(1, read(mapping_index, 0) + 1):
+            try:
+                mapping.append(eds.decode_map_entry(read(mapping_index, sub)))
+            except ValueError as exc:
+                raise PdoError(f"node {node_id} {direction.name}{number}: {exc}") from None
+        if mapping:
+            parts.append(compile_pdo(node_id, direction, cob_id & 0x7FF, mapping, fd=fd,
+                                     number=number))
+    return combine_pdos(parts) if parts else None
 
 
 def compile_default_pdo(
@@ -294,15 +380,20 @@ def configure_pdo(
     codec: PdoCodec,
     transmission_type: int = 1,
 ) -> None:
-    """Write ``codec``'s mapping to the node over SDO (node must be PRE-OPERATIONAL).
+    """Write ``codec``'s mapping to the node over SDO (node must be PRE-OPERATIONAL);
+    a combined codec (:func:`combine_pdos`) writes each of its parts.
 
     :param write: ``write(index, sub, value, size_bytes)`` doing an SDO download (for
         instance :meth:`marmctl.master.sdo.SdoService.write_raw_int`).
     :param transmission_type: 1 = synchronous, every SYNC.
     :raises PdoError: a step failed (the message names it; the SDO error is chained).
     """
-    comm = codec.direction.comm_index
-    mapping_index = codec.direction.map_index
+    if codec.parts:
+        for part in codec.parts:
+            configure_pdo(write, part, transmission_type)
+        return
+    comm = codec.direction.comm_index + codec.number - 1
+    mapping_index = codec.direction.map_index + codec.number - 1
     values = codec.map_values()
     steps: list[tuple[str, int, int, int, int]] = [
         ("disable the PDO", comm, 1, 0x80000000 | codec.cob_id, 4),

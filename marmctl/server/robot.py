@@ -181,8 +181,14 @@ class _Rpdo:
     position: int
     velocity: int
     torque: int
-    gains: tuple[int, int, int, int, int]
+    #: the 5 gains' positions; None: not in the RPDOs (a classical CAN bus), set by SDO
+    gains: tuple[int | None, ...]
     led: int | None
+
+    @property
+    def mapped_gains(self) -> tuple[tuple[int, int], ...]:
+        """(gain index 0-4, row position) of the gains the RPDOs carry."""
+        return tuple((k, pos) for k, pos in enumerate(self.gains) if pos is not None)
 
 
 @dataclass(frozen=True)
@@ -259,6 +265,15 @@ class RobotBridge:
             self._rp[n] = self._rpdo_positions(n)
             self._tp[n] = self._tpdo_positions(n, slots[n])
         self._led_ids = tuple(n for n in self.drive_ids if self._rp[n].led is not None)
+        #: gains no RPDO carries (classical CAN: gain 5), and what SDO last wrote there
+        self._sdo_gain_mask = np.zeros((128, 5), dtype=bool)
+        for n in self.drive_ids:
+            self._sdo_gain_mask[n] = [pos is None for pos in self._rp[n].gains]
+        self._sdo_gains = np.full((128, 5), np.nan)
+        #: the 5 gain positions of the drives whose RPDOs carry all of them
+        self._all_gains: dict[int, tuple[int, ...]] = {
+            n: tuple(g for g in self._rp[n].gains if g is not None) for n in self.drive_ids
+            if None not in self._rp[n].gains}
         # per-motor state, indexed by node id (numpy arrays for the reference hot path)
         self._started_mode = np.zeros(128, dtype=np.int16)  # 0: not started
         self._pos_min = np.full(128, np.nan)
@@ -294,12 +309,13 @@ class RobotBridge:
                 raise MasterError(f"drive {node_id}: its RPDO must map {name}: {exc}"
                                   ) from None
 
-        led = codec.names.index("led") if "led" in codec.names else None
+        def opt(name: str) -> int | None:
+            return codec.names.index(name) if name in codec.names else None
+
         return _Rpdo(pos("Controlword"), pos("control_mode"), pos("brake_command"),
                      pos("references.position_ref_rad"), pos("references.velocity_ref_rad_s"),
                      pos("references.torque_ref_Nm"),
-                     (pos("gains.gain_1"), pos("gains.gain_2"), pos("gains.gain_3"),
-                      pos("gains.gain_4"), pos("gains.gain_5")), led)
+                     tuple(opt(f"gains.gain_{k}") for k in range(1, 6)), opt("led"))
 
     def _tpdo_positions(self, node_id: int, slot: int) -> _Tpdo:
         names = self.cyclic.tpdo_codecs[node_id].names
@@ -539,6 +555,9 @@ class RobotBridge:
             image = self._image()
         except MasterError as exc:
             return CommandResult.nack(Status.INTERNAL, f"no process image: {exc}")
+        refusal = self._write_sdo_gains(motors)
+        if refusal is not None:
+            return refusal
         outputs = self.cyclic.outputs
         rows = outputs.rows()
         with outputs.lock:
@@ -548,8 +567,8 @@ class RobotBridge:
                 rp, tp = self._rp[m.motor_id], self._tp[m.motor_id]
                 row = rows[m.motor_id]
                 row[rp.control_mode] = int(m.control_mode)
-                for pos, gain in zip(rp.gains, m.gains, strict=True):
-                    row[pos] = float(gain)
+                for k, pos in rp.mapped_gains:
+                    row[pos] = float(m.gains[k])
                 row[rp.brake] = BRAKE_ENGAGE
                 measured = 0.0
                 if tp.link_position is not None:
@@ -849,14 +868,37 @@ class RobotBridge:
             if not all(math.isfinite(g) for g in m.gains):
                 return CommandResult.nack(Status.OUT_OF_RANGE,
                                           f"motor {m.motor_id}: gains must be finite")
+        refusal = self._write_sdo_gains(motors)
+        if refusal is not None:
+            return refusal
         outputs = self.cyclic.outputs
         rows = outputs.rows()
         with outputs.lock:
             for m in motors:
                 row = rows[m.motor_id]
-                for pos, gain in zip(self._rp[m.motor_id].gains, m.gains, strict=True):
-                    row[pos] = float(gain)
+                for k, pos in self._rp[m.motor_id].mapped_gains:
+                    row[pos] = float(m.gains[k])
         return CommandResult.ok()
+
+    def _write_sdo_gains(self, motors: Sequence[MotorGains | MotorStart]
+                         ) -> CommandResult | None:
+        """Write the gains no RPDO carries (0x2002:k) over SDO where they change
+        (worker thread). None: done; else the NACK."""
+        for m in motors:
+            n = m.motor_id
+            for k in np.flatnonzero(self._sdo_gain_mask[n]):
+                gain = float(m.gains[k])
+                if self._sdo_gains[n, k] == gain:
+                    continue
+                try:
+                    self.master.sdo_write(n, (0x2002, int(k) + 1), gain)
+                except SdoError as exc:
+                    return CommandResult.nack(
+                        Status.SDO_ABORT if isinstance(exc, SdoAbortError) else Status.TIMEOUT,
+                        f"motor {n}: writing gain {k + 1} (0x2002:{k + 1}, not in the "
+                        f"RPDOs) by SDO: {exc}")
+                self._sdo_gains[n, k] = gain
+        return None
 
     def set_leds(self, node_ids: Sequence[int], on: bool) -> CommandResult:
         """SET_LEDS: the 0x2008 led of drives (empty: every drive)."""
@@ -903,6 +945,16 @@ class RobotBridge:
         if not (np.isfinite(pos).all() and np.isfinite(vel).all() and np.isfinite(tor).all()
                 and np.isfinite(gains).all()):
             return "NaN or infinite reference or gain"
+        sdo_only = self._sdo_gain_mask[ids]
+        if sdo_only.any():
+            # compared as the float32 the drive holds (0x2002 is REAL32)
+            changed = sdo_only & (gains.astype(np.float32)
+                                  != self._sdo_gains[ids].astype(np.float32))
+            if changed.any():
+                i, k = (int(v) for v in np.argwhere(changed)[0])
+                return (f"motor {int(ids[i])}: gain {k + 1} is {float(gains[i, k]):g}, but "
+                        f"the drive has {float(self._sdo_gains[ids[i], k]):g} and no RPDO "
+                        "carries it on this bus (classical CAN): change it with SET_GAINS")
         phys = pos - self._offset[ids]
         lo, hi = self._pos_min[ids], self._pos_max[ids]
         bad_pos = ~((phys >= lo) & (phys <= hi))
@@ -1031,6 +1083,7 @@ class RobotBridge:
         outputs = self.cyclic.outputs
         rows = outputs.rows()
         rp_of = self._rp
+        all_gains = self._all_gains
         any_aux = bool(aux.any())
         with outputs.lock:
             for i, n in enumerate(ids):
@@ -1040,9 +1093,13 @@ class RobotBridge:
                 row[rp.velocity] = vel[i]
                 row[rp.torque] = tor[i]
                 g = gains[i]
-                p = rp.gains
-                row[p[0]], row[p[1]], row[p[2]], row[p[3]], row[p[4]] = g[0], g[1], g[2], \
-                    g[3], g[4]
+                p = all_gains.get(n)
+                if p is not None:
+                    row[p[0]], row[p[1]], row[p[2]], row[p[3]], row[p[4]] = g[0], g[1], \
+                        g[2], g[3], g[4]
+                else:
+                    for k, at in rp.mapped_gains:
+                        row[at] = g[k]
             if any_aux:
                 for i, n in enumerate(ids):
                     op = int(aux[i])

@@ -45,7 +45,7 @@ def pdo_frames(bus: can.BusABC, timeout_s: float = 1.0) -> list[can.Message]:
 def test_topology_reads_bus_fd(tmp_path: Path) -> None:
     assert load_topology(CONFIG).fd is True
     assert load_topology(classical_config(tmp_path)).fd is False
-    with pytest.raises(TopologyError, match="bus.fd must be true or false"):
+    with pytest.raises(TopologyError, match=r"bus\.fd must be true or false"):
         load_topology(classical_config(tmp_path, fd="'no'"))
 
 
