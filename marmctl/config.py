@@ -73,6 +73,10 @@ class BusConfig:
     fd: bool
     sync_cob_id: int
     heartbeat_period_ms: int
+    #: nominal (arbitration) bit rate, bit/s: what the bus-load estimate compares with
+    bitrate: int = 1_000_000
+    #: CAN FD data-phase bit rate, bit/s (bit rate switch)
+    data_bitrate: int = 5_000_000
 
 
 @dataclass(frozen=True)
@@ -386,7 +390,8 @@ class _Reader:
 
     def bus(self, node: _Node) -> BusConfig:
         f = self.fields(node, "bus",
-                        ("interface", "channel", "fd", "sync_cob_id", "heartbeat_period_ms"))
+                        ("interface", "channel", "fd", "sync_cob_id", "heartbeat_period_ms"),
+                        ("bitrate", "data_bitrate"))
         return BusConfig(
             interface=self.string(f["interface"], "bus.interface"),
             channel=str(self.scalar(f["channel"], "bus.channel")),
@@ -394,6 +399,10 @@ class _Reader:
             sync_cob_id=self.integer(f["sync_cob_id"], "bus.sync_cob_id", 1, 0x7FF),
             heartbeat_period_ms=self.integer(f["heartbeat_period_ms"],
                                              "bus.heartbeat_period_ms", 0, 0xFFFF),
+            bitrate=(self.integer(f["bitrate"], "bus.bitrate", 10_000, 1_000_000)
+                     if "bitrate" in f else 1_000_000),
+            data_bitrate=(self.integer(f["data_bitrate"], "bus.data_bitrate", 10_000,
+                                       20_000_000) if "data_bitrate" in f else 5_000_000),
         )
 
     def nodes(self, node: _Node) -> list[tuple[NodeConfig, _Node]]:

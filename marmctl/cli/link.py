@@ -122,8 +122,33 @@ def _status_doc(obj: CliContext, client: Any) -> dict[str, Any]:
             "rtt_ms": round(client.rtt_s * 1e3, 4) if client.rtt_s is not None else None,
             "send_errors": client.send_errors,
         },
+        "bus": _bus_load(obj, status.period_s),
     }
     return doc
+
+
+def _bus_load(obj: CliContext, period_s: float) -> dict[str, Any] | None:
+    """The bus load the topology (``--config``) needs at the server's period; None when
+    the topology cannot be read here."""
+    from marmctl.cli.session import load_dictionaries, robot_config
+    from marmctl.errors import MarmError
+    from marmctl.master.bus_load import estimate_bus_load
+
+    try:
+        return estimate_bus_load(robot_config(obj), load_dictionaries(obj),
+                                 period_s).as_dict()
+    except (MarmError, ValueError, OSError):
+        return None
+
+
+def _bus_text(bus: dict[str, Any] | None) -> str:
+    if bus is None:
+        return "unknown (the topology cannot be read here)"
+    kind = (f"CAN FD {bus['bitrate'] / 1e6:g}/{bus['data_bitrate'] / 1e6:g} Mbit/s"
+            if bus["fd"] else f"classical CAN {bus['bitrate'] / 1e6:g} Mbit/s")
+    text = (f"{bus['frames_per_s']:.0f} frames/s, {bus['bits_per_s'] / 1e6:.2f} Mbit/s "
+            f"(worst-case stuffing) on {kind}: {bus['load_percent']:.0f} %")
+    return text + ("" if bus["fits"] else " — does NOT fit")
 
 
 def _event_text(event: dict[str, Any]) -> str:
@@ -146,7 +171,9 @@ def status(obj: CliContext) -> None:
     """Show the server state, its safety figures (reference rate, window, violations,
     comm breaks, gaps absorbed by the comm-break hold, first references refused for a
     jump), its last safety events (cause, time, detail: the server keeps the last 8,
-    whoever was connected) and its counters."""
+    whoever was connected), its counters, and the bus load the topology (--config) needs
+    at the server's period: frames and bits per second (worst-case bit stuffing) against
+    the configured bit rate (bus.bitrate, bus.data_bitrate)."""
     with open_client(obj, describe=False, role="observer") as client:
         doc = _status_doc(obj, client)
 
@@ -181,6 +208,7 @@ def status(obj: CliContext) -> None:
             ("cycle overruns", str(counters["overruns"])),
             ("cycle jitter p99", f"{counters['cycle_jitter_p99_ms']:.3f} ms"),
             ("decode errors", str(counters["decode_errors"])),
+            ("bus load (topology)", _bus_text(doc["bus"])),
         ]
         for k, v in rows:
             table.add_row(k, v)

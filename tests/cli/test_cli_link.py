@@ -73,6 +73,13 @@ def test_status_table_and_json(port: int) -> None:
     assert {"refs_received", "refs_rejected", "overruns", "decode_errors"} <= \
         set(doc["counters"])
     assert doc["uptime_s"] > 0 and doc["cycle"] > 0
+    # the bus load the topology needs at the server's 4 ms: 42 FD frames a cycle
+    bus = doc["bus"]
+    assert bus["fd"] is True and bus["frames_per_cycle"] == 42
+    assert bus["frames_per_s"] == pytest.approx(42 * 250 + 23 * 10)
+    assert bus["bitrate"] == 1_000_000 and bus["fits"] is False
+    row = next(ln for ln in run_cli(port, "status").out.splitlines() if "bus load" in ln)
+    assert "10730 frames/s" in row and "does NOT fit" in row
 
 
 def test_slaves_table(port: int) -> None:
