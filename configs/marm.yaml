@@ -11,7 +11,8 @@ bus:
   # socketcan/pcan/... = real drives.
   interface: virtual
   channel: marm
-  fd: true                # false: classical CAN only (8-byte PDOs, 4 per drive each way)
+  # CAN FD; set to false for classical CAN only (8-byte PDOs, 4 per drive each way)
+  fd: true
   bitrate: 1000000        # nominal bit/s; `marmctl status` compares the bus load with it
   data_bitrate: 5000000   # CAN FD data phase (bit rate switch)
   sync_cob_id: 0x80
