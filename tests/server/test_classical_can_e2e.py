@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from serverkit import CONFIG_PATH, IMPEDANCE_GAINS, ROOT, min_jerk, realtime, server_process
 
-from marmctl.protocol.messages import ControlMode, RefFlag
+from marmctl.protocol.messages import ControlMode, MotorRef, RefFlag
 
 
 def classical_config(directory: Path) -> Path:
@@ -50,10 +50,27 @@ def test_server_moves_a_joint_of_a_classical_can_marm(tmp_path: Path) -> None:
             client.feed_motors(target(t))
             rate.sleep()
         client.feed_motors(target(0.7), RefFlag.LAST_REF)
+        time.sleep(0.5)  # impedance mode: let the joint settle on its last reference
         q = client.read_sdo(11, "measurements.link_position_rad")
-        assert q - q0[11] == pytest.approx(0.1, abs=0.03)
+        # the compliant impedance spring ends 0.02-0.03 rad past it, as on the FD bus
+        assert q - q0[11] == pytest.approx(0.1, abs=0.04)
         assert client.read_sdo(11, "references.position_ref_rad") == pytest.approx(
             q0[11] + 0.1, abs=1e-5)
+        # SET_GAINS changes gain 5 by SDO; a reference that would change it is refused
+        new_gains = (*IMPEDANCE_GAINS[:4], 0.01)
+        client.set_gains({11: new_gains})
+        assert client.read_sdo(11, "gains.gain_5") == pytest.approx(0.01)
+        hold = client.read_sdo(11, "references.position_ref_rad")
+        client.feed_motors([MotorRef(11, ControlMode.IMPEDANCE, hold + 0.05,
+                                     gains=(*IMPEDANCE_GAINS[:4], 0.02))])
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline and (
+                client.last_safety_event is None
+                or "SET_GAINS" not in client.last_safety_event.detail):
+            time.sleep(0.01)
+        event = client.last_safety_event
+        assert event is not None and "gain 5 is 0.02" in event.detail, event
+        assert client.read_sdo(11, "references.position_ref_rad") == pytest.approx(hold)
         client.engage_brakes([11])
         client.stop_motors()
         client.stop_client()
