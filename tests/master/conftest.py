@@ -5,13 +5,11 @@ from __future__ import annotations
 import uuid
 from collections.abc import Iterator
 
-import can
 import pytest
-from master_helpers import CONFIG_PATH, Rig, Sniffer
+from master_helpers import CONFIG_PATH, Rig, Sniffer, running_rig
 from master_helpers import realtime_bench as start_realtime_bench
 
 from marmctl.config import RobotConfig, load_robot_config
-from marmctl.master import Master
 from marmctl.sim_process import SimProcess
 
 
@@ -28,20 +26,8 @@ def channel() -> str:
 @pytest.fixture
 def rig(config: RobotConfig, channel: str) -> Iterator[Rig]:
     """The lockstep bench and a master on a fresh virtual channel."""
-    from slave_emulators.bench import Bench
-
-    bench_bus = can.Bus(interface="virtual", channel=channel, fd=True)
-    master_bus = can.Bus(interface="virtual", channel=channel, fd=True)
-    bench = Bench(CONFIG_PATH, bench_bus, mode="lockstep")
-    bench.start()
-    master = Master(config, master_bus, sdo_timeout_s=0.3)
-    try:
-        yield Rig(bench, master, channel)
-    finally:
-        master.close()
-        bench.stop()
-        master_bus.shutdown()
-        bench_bus.shutdown()
+    with running_rig(CONFIG_PATH, channel) as rig:
+        yield rig
 
 
 @pytest.fixture

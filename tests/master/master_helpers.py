@@ -3,8 +3,10 @@ a sniffer bus, a raw SDO responder for an unknown node, the bench in its own pro
 
 from __future__ import annotations
 
+import contextlib
 import struct
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +24,27 @@ class Rig:
     bench: object
     master: Master
     channel: str
+
+
+@contextlib.contextmanager
+def running_rig(config_path: Path, channel: str, interface: str = "virtual",
+                fd: bool = True) -> Iterator[Rig]:
+    """The lockstep bench of ``config_path`` and a master on ``channel``."""
+    from marmctl.config import load_robot_config
+    from slave_emulators.bench import Bench
+
+    bench_bus = can.Bus(interface=interface, channel=channel, fd=fd)
+    master_bus = can.Bus(interface=interface, channel=channel, fd=fd)
+    bench = Bench(config_path, bench_bus, mode="lockstep")
+    bench.start()
+    master = Master(load_robot_config(config_path), master_bus, sdo_timeout_s=0.3)
+    try:
+        yield Rig(bench, master, channel)
+    finally:
+        master.close()
+        bench.stop()
+        master_bus.shutdown()
+        bench_bus.shutdown()
 
 
 class Sniffer:

@@ -7,38 +7,22 @@ import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
-import can
 import pytest
-from master_helpers import CONFIG_PATH, ROOT, Rig
-
-from marmctl.config import load_robot_config
-from marmctl.master import Master
+from master_helpers import CONFIG_PATH, ROOT, Rig, running_rig
 
 
 @pytest.fixture
 def classical_rig(tmp_path: Path) -> Iterator[Rig]:
     """The lockstep bench and a master on a classical-CAN topology: neither bus accepts
     a CAN FD frame (marmlocal refuses to send one on a bus opened without fd)."""
-    from slave_emulators.bench import Bench
-
     text = CONFIG_PATH.read_text().replace("fd: true", "fd: false")
     text = text.replace("../eds/", f"{ROOT / 'eds'}/").replace(
         "urdf: urdf/", f"urdf: {CONFIG_PATH.parent / 'urdf'}/")
     path = tmp_path / "marm_classic.yaml"
     path.write_text(text)
-    channel = f"classic-{uuid.uuid4().hex[:10]}"
-    bench_bus = can.Bus(interface="marmlocal", channel=channel, fd=False)
-    master_bus = can.Bus(interface="marmlocal", channel=channel, fd=False)
-    bench = Bench(path, bench_bus, mode="lockstep")
-    bench.start()
-    master = Master(load_robot_config(path), master_bus, sdo_timeout_s=0.3)
-    try:
-        yield Rig(bench, master, channel)
-    finally:
-        master.close()
-        bench.stop()
-        master_bus.shutdown()
-        bench_bus.shutdown()
+    with running_rig(path, f"classic-{uuid.uuid4().hex[:10]}", "marmlocal",
+                     fd=False) as rig:
+        yield rig
 
 
 def test_cyclic_exchange_with_four_pdos_per_drive(classical_rig: Rig) -> None:
