@@ -969,10 +969,10 @@ class MarmServer:
         if isinstance(body, ResetFaults):
             return self._later(request, lambda: self._reset_faults(body))
         if isinstance(body, SetGains):
-            motors = body.motors
+            gains = body.motors
             if bridge.gains_by_sdo:  # classical CAN: SDO writes wait for the bus (worker)
-                return self._later(request, lambda: bridge.set_gains(motors))
-            return bridge.set_gains(motors)
+                return self._later(request, lambda: bridge.set_gains(gains))
+            return bridge.set_gains(gains)
         if isinstance(body, SetLeds):
             return bridge.set_leds(body.node_ids, body.on)
         if isinstance(body, SdoRead):
