@@ -70,3 +70,5 @@ safety:
   comm_break_controlled_stop_ms: 0  # then come to rest at the measured position (0: none)
   first_ref_max_jump_rad: 0.1       # first reference after START_MOTORS vs measured (0: off)
   client_silence_after_trip_ms: 3000  # a silent controller after a safety stop: dropped
+  scope: robot                      # robot | arm: a node lost / EMCY / drive fault stops
+                                    # every arm, or only the node's arm (docs/safety.md)

@@ -37,6 +37,7 @@ __all__ = [
     "NodeConfig",
     "RobotConfig",
     "SafetyConfig",
+    "SafetyScope",
     "SimulationConfig",
     "YamlReader",
     "load_robot_config",
@@ -116,6 +117,13 @@ class SimulationConfig:
     ambient_temperature_degC: float
 
 
+class SafetyScope(Enum):
+    """What a node lost, an EMCY or a drive fault stops (``safety.scope``)."""
+
+    ROBOT = "robot"  #: every arm (the paper's behaviour)
+    ARM = "arm"  #: the arm the node belongs to; the other arms keep their controller
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
     """The server's safety settings: the ``safety`` section (optional, as is every key in
@@ -140,6 +148,9 @@ class SafetyConfig:
     #: loses its session after this much silence (instead of the idle 30 s), so that a
     #: killed client does not lock the robot out
     client_silence_after_trip_ms: float = 3000.0
+    #: what a node lost, an EMCY or a drive fault stops: the whole robot, or only the arm
+    #: of the node (the base nodes, rate and comm-break trips always stop the robot)
+    scope: SafetyScope = SafetyScope.ROBOT
 
 
 #: The keys of the ``safety`` section and their ranges (inclusive).
@@ -193,6 +204,17 @@ class RobotConfig:
     def arm_of(node_id: int) -> int:
         """The arm of a node: the tens digit of its id (11..17 -> 1, 40 -> 4 = base)."""
         return node_id // 10
+
+    def arm_stopped_by(self, node_id: int) -> int:
+        """The arm a fault of this node stops under ``safety.scope: arm``: the arm of its
+        drives for a drive or that arm's wrist sensor; 0 (the whole robot) for a node of
+        the base (IMU, power board) or of no arm with drives."""
+        arm = self.arm_of(node_id)
+        return arm if any(self.arm_of(d) == arm for d in self.drive_ids) else 0
+
+    def arm_drive_ids(self, arm: int) -> tuple[int, ...]:
+        """The drives of an arm, in configuration order."""
+        return tuple(d for d in self.drive_ids if self.arm_of(d) == arm)
 
     def actuator_of(self, node_id: int) -> ActuatorConfig:
         """The actuator parameters of a drive: its joint index is the units digit.
@@ -467,9 +489,12 @@ class _Reader:
     def safety(self, node: _Node) -> SafetyConfig:
         if isinstance(node, yaml.ScalarNode) and node.tag.endswith(":null"):
             return SafetyConfig()  # `safety:` with nothing under it
-        f = self.fields(node, "safety", (), optional=tuple(SAFETY_RANGES))
-        values: dict[str, float | int] = {}
+        f = self.fields(node, "safety", (), optional=(*SAFETY_RANGES, "scope"))
+        values: dict[str, float | int | SafetyScope] = {}
         for name, value_node in f.items():
+            if name == "scope":
+                values[name] = self.safety_scope(value_node)
+                continue
             low, high = SAFETY_RANGES[name]
             where = f"safety.{name}"
             if name in ("rolling_window", "comm_break_hold_periods"):
@@ -477,6 +502,14 @@ class _Reader:
             else:
                 values[name] = self.number(value_node, where, low, high)
         return SafetyConfig(**values)  # type: ignore[arg-type]
+
+    def safety_scope(self, node: _Node) -> SafetyScope:
+        text = self.string(node, "safety.scope")
+        try:
+            return SafetyScope(text)
+        except ValueError:
+            raise self.error(node, "safety.scope", f"{text!r} is not a safety scope "
+                             "(expected robot or arm)") from None
 
 
 class YamlReader(_Reader):

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from marmctl.config import SafetyConfig, load_robot_config
+from marmctl.config import SafetyConfig, SafetyScope, load_robot_config
 from marmctl.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -41,6 +41,15 @@ def test_the_section_and_each_key_are_optional(tmp_path: Path) -> None:
     assert got == SafetyConfig(comm_break_hold_periods=5, comm_break_controlled_stop_ms=40.0)
 
 
+def test_scope_robot_is_the_default_and_arm_is_read(tmp_path: Path) -> None:
+    assert SafetyConfig().scope is SafetyScope.ROBOT
+    assert _load(tmp_path, BASE + "safety:\n  scope: arm\n").scope is SafetyScope.ARM
+    config = load_robot_config()
+    assert [config.arm_stopped_by(n) for n in (11, 17, 23, 27, 36, 40, 41)] == [
+        1, 1, 2, 2, 3, 0, 0]
+    assert config.arm_drive_ids(2) == (21, 22, 23, 24, 25, 26)
+
+
 @pytest.mark.parametrize(("line", "key", "needle"), [
     ("  rolling_window: 1", "safety.rolling_window", "outside 2..100000"),
     ("  rolling_window: 10.5", "safety.rolling_window", "expected an integer"),
@@ -50,6 +59,8 @@ def test_the_section_and_each_key_are_optional(tmp_path: Path) -> None:
      "expected a number"),
     ("  first_ref_max_jump_rad: -0.1", "safety.first_ref_max_jump_rad", "outside 0.0..10.0"),
     ("  hold_ms: 3", "safety.hold_ms", "unknown key"),
+    ("  scope: joint", "safety.scope", "'joint' is not a safety scope (expected robot or arm)"),
+    ("  scope: 1", "safety.scope", "expected a non-empty string"),
 ])
 def test_bad_values_name_the_file_line_and_key(tmp_path: Path, line: str, key: str,
                                                needle: str) -> None:

@@ -390,6 +390,8 @@ class MarmClient:
         self._control_lost: SafetyEvent | None = None
         self._slaves: SlavesDescription | None = None
         self._started: dict[int, MotorStart] = {}
+        #: motors a per-arm safety stop (ARM_STOPPED) took out since the last start
+        self._arm_stopped: dict[int, SafetyEvent] = {}
         #: motors whose brakes a RELEASE_BRAKES was sent for since the server last
         #: acknowledged them engaged (see :attr:`brakes_maybe_released`)
         self._maybe_released: set[int] = set()
@@ -457,6 +459,14 @@ class MarmClient:
         """The motors started (and how), as acknowledged by the server (a copy)."""
         with self._lock:
             return dict(self._started)
+
+    @property
+    def arm_stops(self) -> Mapping[int, SafetyEvent]:
+        """Arm -> the ARM_STOPPED safety event of each arm a per-arm safety stop
+        (``safety.scope: arm``) stopped since the motors were started (a copy). Its motors
+        left :attr:`started_motors`; the other arms run on (state MOTORS_CONTROLLED)."""
+        with self._lock:
+            return {ev.arm: ev for ev in self._arm_stopped.values()}
 
     @property
     def brakes_maybe_released(self) -> frozenset[int]:
@@ -1076,7 +1086,8 @@ class MarmClient:
         watchdog when references stop while Motors Controlled.
 
         :raises SafetyStop: the server stopped the robot (a safety event with recovery)
-            since the motors were started; start them again.
+            since the motors were started, or ``refs`` name a motor of an arm a per-arm
+            safety stop stopped (:attr:`arm_stops`); start them again.
         :raises NotAliveError: the server is not alive.
         :raises IllegalTransition: references are not allowed in the client state
             (allowed in Motors Started and Motors Controlled).
@@ -1097,6 +1108,8 @@ class MarmClient:
             if stopped is not None:
                 raise SafetyStop(stopped.detail or stopped.cause.name, stopped.cause,
                                  command=cmd)
+            if self._arm_stopped:
+                self._refuse_arm_stopped(refs, cmd)
             old = self._session.state
             event = ClientEvent.REFS_MULTI if flag == RefFlag.MULTI_REF else \
                 ClientEvent.REFS_LAST
@@ -1118,6 +1131,23 @@ class MarmClient:
                 self._send(data)
         if new != old:
             self._dispatch([StateChanged(old, new, event)], time.monotonic())
+
+    def _refuse_arm_stopped(self, refs: Mapping[int, float] | Sequence[MotorRef] | Records,
+                            cmd: MessageType) -> None:
+        """SafetyStop if ``refs`` name a motor of an arm a per-arm safety stop stopped."""
+        if isinstance(refs, np.ndarray):
+            ids: Iterable[Any] = refs["motor_id"].tolist() if refs.dtype.names and \
+                "motor_id" in refs.dtype.names else ()
+        elif isinstance(refs, Mapping):
+            ids = refs.keys()
+        else:
+            ids = (getattr(r, "motor_id", None) for r in refs)
+        for i in ids:
+            ev = self._arm_stopped.get(i) if isinstance(i, int) else None
+            if ev is not None:
+                raise SafetyStop(f"motor {i}: arm {ev.arm} was stopped by a safety stop "
+                                 f"({ev.detail or ev.cause.name}); stop the motors and "
+                                 "start them again to use it", ev.cause, command=cmd)
 
     def _refs_message(self, refs: Mapping[int, float] | Sequence[MotorRef] | Records,
                       flag: RefFlag) -> SetMotorRefs:
@@ -1261,9 +1291,11 @@ class MarmClient:
             self._control_lost = None
             self._maybe_released.clear()
             self._started.clear()
+            self._arm_stopped.clear()
             self._rebuild_ref_template()
         elif isinstance(body, StartMotors):  # the started set is exactly these motors
             self._safety_stopped = None
+            self._arm_stopped.clear()
             self._started = {m.motor_id: m for m in body.motors}
             self._rebuild_ref_template()
         elif isinstance(body, StopMotors):
@@ -1467,10 +1499,22 @@ class MarmClient:
                     ev.event.action == SafetyAction.RECOVERY:
                 self._safety_stopped = ev.event
                 self._maybe_released.clear()  # the recovery engaged every brake
+            elif isinstance(ev, SafetyEventReceived) and \
+                    ev.event.action == SafetyAction.ARM_STOPPED:
+                self._on_arm_stopped(ev.event)
             elif isinstance(ev, ControlLost):
                 self._control_lost = ev.event
                 self._started.clear()
                 self._rebuild_ref_template()
+
+    def _on_arm_stopped(self, event: SafetyEvent) -> None:
+        """One arm's motors stopped (brakes engaged): out of the started set and of the
+        shorthand's template; the state stays (the other arms run on)."""
+        for i in event.motor_ids:
+            self._started.pop(i, None)
+            self._maybe_released.discard(i)
+            self._arm_stopped[i] = event
+        self._rebuild_ref_template()
 
     def _dispatch(self, events: list[Event], now: float) -> None:
         """Update the stores and call the handlers (without the session lock)."""

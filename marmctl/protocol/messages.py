@@ -274,6 +274,9 @@ class SafetyAction(IntEnum):
     NONE = 0  #: reported only
     RECOVERY = 1  #: brakes engaged, actuators idle, state MOTORS_STOPPED
     REFERENCE_DROPPED = 2  #: the offending reference message was not applied
+    #: ``safety.scope: arm``: one arm's drives stopped (brakes engaged, actuators idle);
+    #: the other arms keep their controller, the state is unchanged
+    ARM_STOPPED = 3
 
 
 class FaultKind(IntEnum):
@@ -1222,6 +1225,11 @@ class SafetyEvent:
     detail: Text  #: one human-readable line
     #: the numbers behind it, SI units in the keys
     figures: Annotated[dict[str, float], FloatMapS(16)]
+    #: ``safety.scope: arm``: the arm of the node whose fault it was (ARM_STOPPED: the
+    #: arm stopped, the others run on); 0: robot-wide (scope robot, base node, rate, ...)
+    arm: Annotated[int, IntS(0, 12)] = 0
+    #: the motors the action stopped (RECOVERY, ARM_STOPPED); empty: none
+    motor_ids: Annotated[tuple[int, ...], SeqS(IntS(1, 127), MAX_MOTORS)] = ()
 
 
 #: how many safety events a server keeps for GET_SERVER_STATUS

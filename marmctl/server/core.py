@@ -71,7 +71,7 @@ from typing import Any
 import can
 import numpy as np
 
-from marmctl.config import BusConfig, DeviceClass, RobotConfig, SafetyConfig
+from marmctl.config import BusConfig, DeviceClass, RobotConfig, SafetyConfig, SafetyScope
 from marmctl.errors import MarmError, ServerError
 from marmctl.master.cyclic import (
     CyclicExchange,
@@ -1394,31 +1394,62 @@ class MarmServer:
     def _recover(self, cause: SafetyCause, detail: str, figures: dict[str, float],
                  now: float, *, node_id: int = 0, emcy_code: int = 0,
                  stop: bool = True) -> None:
-        """The recovery (motors on and ``stop``) or a report, as a SAFETY_EVENT."""
+        """The recovery (motors on and ``stop``) or a report, as a SAFETY_EVENT. Under
+        ``safety.scope: arm`` a node's fault stops its arm only (:meth:`_arm_in_scope`),
+        the whole robot once no arm is left running."""
         bridge = self.bridge
         assert bridge is not None
+        arm = self._arm_in_scope(cause, node_id)
         with self._lock:
             session = self.session
             action = SafetyAction.NONE
             out: list[Datagram | Event] = []
+            stopped: list[int] = []
             if stop and session.state in _MOTORS_ON:
-                started = bridge.safe_stop()
-                self._disarm()
-                self.rate.reset()
-                out.extend(session.fire(ServerEvent.SAFETY_STOP, now, detail))
-                action = SafetyAction.RECOVERY
-                self._tripped = True
-                figures = {**figures, "motors_stopped": float(len(started))}
+                if arm:
+                    stopped = self._stop_arm(arm, cause, detail)
+                    if stopped:
+                        action = SafetyAction.ARM_STOPPED
+                if not arm or not bridge.started:  # robot-wide, or no arm left running
+                    stopped = sorted({*stopped, *bridge.safe_stop()})
+                    self._disarm()
+                    self.rate.reset()
+                    out.extend(session.fire(ServerEvent.SAFETY_STOP, now, detail))
+                    action = SafetyAction.RECOVERY
+                    self._tripped = True
+                figures = {**figures, "motors_stopped": float(len(stopped))}
             event = SafetyEvent(cause, action, session.state, node_id, emcy_code,
-                                detail[:512], dict(itertools.islice(figures.items(), 16)))
+                                detail[:512], dict(itertools.islice(figures.items(), 16)),
+                                arm=arm, motor_ids=tuple(stopped))
             self._safety_log.append(event)
             out.extend(session.stream(event, now))
             self._dispatch(out, now)
         if action == SafetyAction.RECOVERY:
             LOG.warning("SAFETY %s: %s -> recovery: brakes engaged, drives idle, "
                         "MOTORS_STOPPED", cause.name, detail)
+        elif action == SafetyAction.ARM_STOPPED:
+            LOG.warning("SAFETY %s: %s -> arm %d stopped: motors %s brakes engaged, drives "
+                        "idle; motors %s run on", cause.name, detail, arm,
+                        ", ".join(map(str, stopped)), ", ".join(map(str, bridge.started)))
         else:
             LOG.warning("SAFETY %s: %s", cause.name, detail)
+
+    def _arm_in_scope(self, cause: SafetyCause, node_id: int) -> int:
+        """The arm a safety event stops under ``safety.scope: arm`` (a node lost, an EMCY
+        or a drive fault of a node of that arm), 0: the whole robot (``scope: robot``, a
+        base node, rate and comm-break trips)."""
+        if self.config.safety.scope is not SafetyScope.ARM or not node_id or \
+                cause not in (SafetyCause.NODE_LOST, SafetyCause.EMCY):
+            return 0
+        return self.config.arm_stopped_by(node_id)
+
+    def _stop_arm(self, arm: int, cause: SafetyCause, detail: str) -> list[int]:
+        """Brakes engaged and drives idle on one arm (next RPDOs); the other arms keep
+        their references (lock held). :return: the arm's motors that were started."""
+        bridge = self.bridge
+        assert bridge is not None
+        why = f"the safety stop of arm {arm} ({cause.name}: {detail})"
+        return bridge.safe_stop_drives(self.config.arm_drive_ids(arm), why[:200])
 
     def _silence_limit_s(self, motors_on: bool) -> float:
         """How long the controller may stay silent (0: no limit): ``client_silence_s``

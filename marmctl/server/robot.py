@@ -25,7 +25,11 @@ Two kinds of calls:
 Every write to the output image happens under its lock. :meth:`safe_stop` (the safety
 recovery) bumps a *generation* counter under that lock; a waiting command that sees the
 generation change stops writing and returns NACK SAFETY_STOP, so a recovery always wins
-over a command in progress.
+over a command in progress. :meth:`safe_stop_drives` is the same for one arm's drives
+(``safety.scope: arm``): they leave the started set, the other drives keep their outputs.
+
+All references of one SET_MOTOR_REFS are written under the output lock, which the cyclic
+loop also holds while it packs the RPDOs: they go out on the RPDOs of the same cycle.
 
 References are validated before anything is written (:meth:`apply_references`): known
 started motor, the control mode it was started in, finite numbers, position within the
@@ -278,6 +282,8 @@ class RobotBridge:
         self._seen_hi = np.full(128, np.nan)
         self.limits: dict[int, JointLimits] = {}
         self._started: tuple[int, ...] = ()
+        #: motors a per-arm safety stop took out of the started set, and why
+        self._stopped_why: dict[int, str] = {}
         self._gen = 0
         self._sdo_lock = threading.Lock()
 
@@ -398,6 +404,11 @@ class RobotBridge:
             return [], CommandResult.nack(Status.UNKNOWN_MOTOR,
                                           f"motor {self._not_on_bus_reason(unknown)}")
         not_started = [i for i in wanted if i not in self._started]
+        stopped = [i for i in not_started if i in self._stopped_why]
+        if stopped:
+            text = (f"motor(s) {_names(stopped)} stopped by {self._stopped_why[stopped[0]]}"
+                    ": stop the motors and start them again to use them")
+            return [], CommandResult.nack(Status.SAFETY_STOP, text[:512])
         if not_started:
             return [], CommandResult.nack(
                 Status.UNKNOWN_MOTOR, f"motor(s) {_names(not_started)} not started "
@@ -585,6 +596,7 @@ class RobotBridge:
             self._tor_limit[:] = np.where(self._started_mode == int(ControlMode.CURRENT),
                                           self._cur_max, self._tor_max)
             self._started = tuple(ids)
+            self._stopped_why.clear()
         return CommandResult.ok()
 
     def _walk(self, ids: Sequence[int], target: DriveState, timeout_s: float,
@@ -728,6 +740,35 @@ class RobotBridge:
                 row[rp.brake] = BRAKE_ENGAGE
                 row[rp.controlword] = (CW_DISABLE_OPERATION if n in started
                                        else CW_DISABLE_VOLTAGE)
+        return sorted(started)
+
+    def safe_stop_drives(self, drive_ids: Iterable[int], why: str) -> list[int]:
+        """The safety recovery of some drives only (``safety.scope: arm``), for the NEXT
+        RPDOs: as :meth:`safe_stop` for these drives, the others keep their outputs. They
+        leave the started set: a reference or command naming one is refused, saying
+        ``why``, until motors are started again. Interrupts any waiting command (it may
+        wait for one of them). Any thread, non-blocking.
+
+        :return: the drives among them that were started.
+        """
+        outputs = self.cyclic.outputs
+        rows = outputs.rows()
+        ids = [n for n in drive_ids if n in self._rp]
+        with outputs.lock:
+            self._gen += 1
+            started = [n for n in self._started if n in ids]
+            for n in ids:
+                rp = self._rp[n]
+                row = rows[n]
+                row[rp.control_mode] = int(ControlMode.IDLE)
+                row[rp.brake] = BRAKE_ENGAGE
+                row[rp.controlword] = (CW_DISABLE_OPERATION if n in started
+                                       else CW_DISABLE_VOLTAGE)
+                self._started_mode[n] = 0
+                self._jump_armed[n] = False
+            for n in started:
+                self._stopped_why[n] = why
+            self._started = tuple(n for n in self._started if n not in started)
         return sorted(started)
 
     def all_idle(self) -> None:
@@ -893,6 +934,10 @@ class RobotBridge:
         if not (modes == started).all():
             i = int(np.flatnonzero(modes != started)[0])
             if started[i] == 0:
+                why = self._stopped_why.get(int(ids[i]))
+                if why is not None:
+                    return (f"motor {int(ids[i])} was stopped by {why}: stop the motors "
+                            "and start them again to use it")[:512]
                 return f"motor {int(ids[i])} is not started"
             return (f"motor {int(ids[i])}: reference for control mode "
                     f"{_mode_name(int(modes[i]))}, started in {_mode_name(int(started[i]))}")

@@ -365,7 +365,8 @@ class SimServerProcess:
 
         return [SafetyEvent(SafetyCause(e["cause"]), SafetyAction(e["action"]),
                             ServerState(e["state"]), e["node_id"], e["emcy_code"],
-                            e["detail"], dict(e["figures"]))
+                            e["detail"], dict(e["figures"]), arm=e.get("arm", 0),
+                            motor_ids=tuple(e.get("motor_ids", ())))
                 for e in self.call("safety_events")]
 
     def close(self, timeout_s: float = 10.0) -> None:
@@ -453,7 +454,8 @@ def _child_main() -> None:
                     value = [{"cause": int(e.cause), "action": int(e.action),
                               "state": int(e.state), "node_id": e.node_id,
                               "emcy_code": e.emcy_code, "detail": e.detail,
-                              "figures": dict(e.figures)} for e in server.safety_events]
+                              "figures": dict(e.figures), "arm": e.arm,
+                              "motor_ids": list(e.motor_ids)} for e in server.safety_events]
                 elif op == "ping":
                     value = "pong"
                 else:
