@@ -321,6 +321,8 @@ class _EventAcc:
             elif sf.kind == "map":
                 v = json.loads(v) if isinstance(v, str) else dict(v)
                 v = {str(k): (math.nan if x is None else float(x)) for k, x in v.items()}
+            elif sf.kind == "ids":
+                v = tuple(int(x) for x in (v.split() if isinstance(v, str) else v))
             else:
                 v = str(v)
             kwargs[sf.name] = v

@@ -122,7 +122,7 @@ class ScalarField:
     """One field of a non-record stream (ServerStatus, SafetyEvent)."""
 
     name: str
-    kind: Literal["int", "float", "str", "enum", "map", "bool"]
+    kind: Literal["int", "float", "str", "enum", "map", "bool", "ids"]
     enum: type[IntEnum] | None = None
 
 
@@ -185,6 +185,8 @@ def _scalars(cls: type) -> tuple[ScalarField, ...]:
             out.append(ScalarField(f_.name, "str"))
         elif origin is dict:
             out.append(ScalarField(f_.name, "map"))
+        elif origin is tuple and typing.get_args(hint) == (int, Ellipsis):
+            out.append(ScalarField(f_.name, "ids"))  # SafetyEvent.motor_ids
         elif origin is tuple and f_.name == "recent_safety_events":
             # only a GET_SERVER_STATUS reply carries the history (the periodic status the
             # recorder hears leaves it empty); every event is on /marm/safety_events
@@ -321,6 +323,8 @@ def _scalar_schema(sf: ScalarField) -> dict[str, Any]:
         return {"type": "object", "properties": {},
                 "additionalProperties": {"type": "number"},
                 "description": "the figures behind the event, SI units in the keys"}
+    if sf.kind == "ids":
+        return {"type": "array", "items": {"type": "integer"}}
     return {"type": {"int": "integer", "float": "number", "str": "string",
                      "bool": "boolean"}[sf.kind]}
 
@@ -411,6 +415,8 @@ def encode_json(spec: StreamSpec, body: Any, seq: int, server_time_s: float) -> 
             v = float(v) if math.isfinite(v) else None
         elif sf.kind == "map":
             v = {str(k): (float(x) if math.isfinite(x) else None) for k, x in v.items()}
+        elif sf.kind == "ids":
+            v = [int(i) for i in v]
         doc[sf.name] = v
     doc["seq"] = int(seq)
     doc["server_time_s"] = float(server_time_s) if math.isfinite(server_time_s) else None
@@ -491,6 +497,8 @@ class _CsvEncoder:
             elif sf.kind == "map":
                 row[place] = json.dumps({str(k): float(x) for k, x in v.items()},
                                         separators=(",", ":"))
+            elif sf.kind == "ids":
+                row[place] = " ".join(str(int(i)) for i in v)
             else:
                 row[place] = str(v)
         self._buf.seek(0)

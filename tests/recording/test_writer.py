@@ -136,7 +136,8 @@ def test_ten_seconds_at_500_hz_read_back_with_the_mcap_library(
             for (_, _, doc), s in zip(rows, sent[name], strict=True):
                 for sf in spec.scalars:
                     v = getattr(s.body, sf.name)
-                    assert doc[sf.name] == (int(v) if sf.kind == "enum" else v), sf.name
+                    want = int(v) if sf.kind == "enum" else list(v) if sf.kind == "ids" else v
+                    assert doc[sf.name] == want, sf.name
 
     # the motor without a deflection encoder is NaN -> JSON null
     first_motor = got["motor_status"][0][2]
@@ -231,7 +232,8 @@ def test_a_csv_cut_mid_row_reads_up_to_the_last_complete_row(tmp_path: Path) -> 
     record_all(path, samples)
     data = path.read_bytes()
     cut = tmp_path / "cut.csv"
-    cut.write_bytes(data[: len(data) * 2 // 3 + 7])
+    # 7 bytes into the row that follows two thirds of the file: always mid-row
+    cut.write_bytes(data[: data.index(b"\n", len(data) * 2 // 3) + 8])
     recording = load_recording(cut)
     assert not recording.complete and recording.problem
     ms = recording.motor_status
