@@ -78,6 +78,7 @@ def _safety_record(record: Any, asked_at: float) -> dict[str, Any]:
     """One of the server's last safety events as ``status`` shows it."""
     ev = record.event
     return {"cause": ev.cause.name, "action": ev.action.name, "node_id": ev.node_id,
+            "arm": ev.arm, "motor_ids": list(ev.motor_ids),
             "detail": ev.detail, "age_s": round(record.age_s, 3),
             "time": datetime.datetime.fromtimestamp(asked_at - record.age_s).astimezone()
             .isoformat(timespec="milliseconds")}

@@ -15,7 +15,7 @@ from types import FrameType
 import click
 
 from marmctl.cli.context import CliContext
-from marmctl.config import load_robot_config
+from marmctl.config import SafetyScope, load_robot_config
 from marmctl.protocol.messages import DEFAULT_PORT
 
 #: The log format of the paper's figure 8: ``10:30:43.467 [server] [info] ...``.
@@ -79,6 +79,10 @@ def _configure_logging(verbosity: int) -> None:
               help="After START_MOTORS, refuse a first position reference farther than "
                    "this from the measured position [default: "
                    "safety.first_ref_max_jump_rad, 0.1; 0 = no check].")
+@click.option("--safety-scope", type=click.Choice(["robot", "arm"]),
+              help="What a node lost, an EMCY or a drive fault stops: every arm, or only "
+                   "the node's arm (the others keep their controller; base nodes, rate "
+                   "and comm-break trips stop the robot) [default: safety.scope, robot].")
 @click.option("--status-period-ms", type=click.FloatRange(10.0, 1000.0), default=100.0,
               show_default=True, help="Server status (heartbeat) period.")
 @click.option("--client-silence-ms", type=click.FloatRange(0.0, 600000.0), default=1000.0,
@@ -105,7 +109,8 @@ def _configure_logging(verbosity: int) -> None:
 def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
            bus_spec: str | None, rolling_window: int | None, comm_break_ms: float | None,
            comm_break_hold_periods: int | None, comm_break_stop_ms: float | None,
-           first_ref_max_jump_rad: float | None, status_period_ms: float,
+           first_ref_max_jump_rad: float | None, safety_scope: str | None,
+           status_period_ms: float,
            client_silence_ms: float, allow_quit: bool, allow_takeover: bool,
            sim: bool, can_trace: Path | None, report_real_bus: bool) -> None:
     """Run the MARM server: UDP + msgpack protocol, CANopen master, safety checks.
@@ -139,6 +144,9 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
             raise click.BadParameter(str(exc), param_hint="--can-trace") from None
     if bus_spec is not None:
         config = dataclasses.replace(config, bus=bus_config_from_spec(bus_spec, config.bus))
+    if safety_scope is not None:
+        config = dataclasses.replace(config, safety=dataclasses.replace(
+            config.safety, scope=SafetyScope(safety_scope)))
     from marmctl.protocol.auth import HmacAuthenticator, load_key
 
     key = load_key(obj.key_file if obj is not None else None)  # --key-file / MARM_KEY

@@ -224,6 +224,8 @@ class GuiModel:
         level = "error" if ev.action == SafetyAction.RECOVERY else \
             "info" if ev.cause.name == "RATE_RECOVERED" else "warning"
         what = {SafetyAction.RECOVERY: "robot stopped (brakes engaged, actuators idle)",
+                SafetyAction.ARM_STOPPED: f"arm {ev.arm} stopped (brakes engaged, actuators "
+                                          "idle); the other arms run on",
                 SafetyAction.REFERENCE_DROPPED: "reference dropped"}.get(ev.action,
                                                                        "reported")
         detail = ev.detail or "—"

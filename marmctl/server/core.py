@@ -33,7 +33,11 @@ trip, a comm break, a lost node (heartbeat), a node leaving OPERATIONAL, an EMCY
 drive or a drive reporting FAULT while motors are started or controlled: brakes engaged,
 control mode idle and disable operation in the output image (so the very next RPDOs carry
 them), ``SAFETY_STOP`` fired (state MOTORS_STOPPED), a SAFETY_EVENT with the cause and the
-figures, a log line. Nothing resumes by itself: motors must be started again. A client
+figures, a log line. Nothing resumes by itself: motors must be started again. Under
+``safety.scope: arm`` a node lost, an EMCY or a drive fault of one arm's node stops that
+arm only (:meth:`MarmServer._stop_arm`, SAFETY_EVENT ARM_STOPPED naming the arm and its
+motors; the state and the other arms' references stay), the whole robot once no arm
+runs; the base nodes, rate and comm-break trips always stop the robot. A client
 that stays silent longer than ``client_silence_s`` while motors run (no command of its
 own in progress) gets the same recovery and loses its session; an idle client (motors
 off) loses it after ``idle_timeout_s`` (``client_silence_after_trip_s`` once a safety stop

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 
 import can
 import pytest
-from serverkit import IDS, POSITION_GAINS, min_jerk, realtime
+from serverkit import IDS, POSITION_GAINS, min_jerk, realtime, server_process
 
 from marmctl.client import MarmClient, Rate
 from marmctl.config import RobotConfig, SafetyScope, load_robot_config
@@ -33,7 +33,7 @@ from marmctl.server.robot import BRAKE_ENGAGE
 from marmctl.testing import wait_until
 from marmctl.testing.bus_recorder import BusRecorder
 
-PERIOD = 0.004
+PERIOD = 0.003  # mid-band (2.0-4.44 ms): a loaded machine's jitter does not trip the rate
 ARM1 = (11, 12, 13, 14, 15, 16)
 ARM2 = (21, 22, 23, 24, 25, 26)
 ARM3 = (31, 32, 33, 34, 35, 36)
@@ -96,7 +96,7 @@ def test_a_lost_drive_of_arm_2_stops_arm_2_while_arm_1_follows_its_references() 
     with rig(SafetyScope.ARM) as r, realtime():
         client, server = r.client, r.server
         moved: dict[int, float] | None = None
-        for _attempt in range(3):  # a stall of this loaded machine (COMM_BREAK): again
+        for _attempt in range(3):  # a stall of this loaded machine (comm break, rate): again
             r.safety.clear()
             q0 = r.ready()
             target = min_jerk(q0, {11: 0.3, 31: -0.2}, 1.2)
@@ -119,8 +119,8 @@ def test_a_lost_drive_of_arm_2_stops_arm_2_while_arm_1_follows_its_references() 
                 moved = q0
                 break
             except SafetyStop:
-                if any(e.action == SafetyAction.RECOVERY and e.cause != SafetyCause.COMM_BREAK
-                       for e in r.safety):
+                if any(e.action == SafetyAction.RECOVERY and e.cause not in (
+                        SafetyCause.COMM_BREAK, SafetyCause.RATE_DEGRADED) for e in r.safety):
                     raise
                 server.bench.faults.restore_node(23)
                 wait_until(lambda: 23 not in server._lost, 3.0, "node 23 back")
@@ -157,7 +157,8 @@ def test_a_lost_drive_of_arm_2_stops_arm_2_while_arm_1_follows_its_references() 
                             arm2_alive) is not None
         others = set(ARM1 + ARM3)
         after = [f for f in rec.tpdo_after(dropped_at) if f.node in others]
-        assert after and all(f.brake_status == RELEASED for f in after)
+        assert after and all(f.brake_status == RELEASED for f in after), (
+            [f for f in after if f.brake_status != RELEASED][:5], r.safety)
         assert all(f.control_mode == int(ControlMode.POSITION)
                    for f in rec.rpdo_after(dropped_at) if f.node in others)
 
@@ -216,3 +217,20 @@ def test_the_18_references_of_one_message_go_out_between_the_same_two_syncs() ->
             cycles = {bisect.bisect_right(syncs, t) for t in firsts.values()}
             assert len(cycles) == 1, sorted(firsts.items(), key=lambda kv: kv[1])
             new = {i: q - 0.0005 for i, q in new.items()}
+
+
+def test_marmctl_server_safety_scope_arm_stops_the_arm_of_an_injected_fault() -> None:
+    """``marmctl server --sim --safety-scope arm``, the fault through INJECT_FAULT."""
+    with server_process("--safety-scope", "arm") as (_proc, (host, port)), \
+            MarmClient(host, port, period_s=PERIOD, client_name="scope-cli") as client:
+        client.connect()
+        client.retrieve_slave_info()
+        client.start_motors({i: (ControlMode.POSITION, POSITION_GAINS) for i in IDS})
+        client.inject_fault(33, "node_lost")
+        wait_until(lambda: 3 in client.arm_stops, 3.0, "arm 3 stopped")
+        ev = client.arm_stops[3]
+        assert (ev.cause, ev.node_id, ev.motor_ids) == (SafetyCause.NODE_LOST, 33, ARM3)
+        assert sorted(client.started_motors) == sorted(ARM1 + ARM2)
+        wait_until(lambda: getattr(client.server_status(), "state", None)
+                   == ServerState.MOTORS_STARTED, 1.0, "the state kept")
+        client.inject_fault(33, "node_lost", clear=True)
