@@ -1086,8 +1086,9 @@ class MarmClient:
         watchdog when references stop while Motors Controlled.
 
         :raises SafetyStop: the server stopped the robot (a safety event with recovery)
-            since the motors were started, or ``refs`` name a motor of an arm a per-arm
-            safety stop stopped (:attr:`arm_stops`); start them again.
+            since the motors were started, or ``refs`` name only motors of arms a per-arm
+            safety stop stopped (:attr:`arm_stops`; those are left out of a message that
+            names others too); start them again.
         :raises NotAliveError: the server is not alive.
         :raises IllegalTransition: references are not allowed in the client state
             (allowed in Motors Started and Motors Controlled).
@@ -1109,7 +1110,7 @@ class MarmClient:
                 raise SafetyStop(stopped.detail or stopped.cause.name, stopped.cause,
                                  command=cmd)
             if self._arm_stopped:
-                self._refuse_arm_stopped(refs, cmd)
+                refs = self._without_arm_stopped(refs, cmd)
             old = self._session.state
             event = ClientEvent.REFS_MULTI if flag == RefFlag.MULTI_REF else \
                 ClientEvent.REFS_LAST
@@ -1132,22 +1133,31 @@ class MarmClient:
         if new != old:
             self._dispatch([StateChanged(old, new, event)], time.monotonic())
 
-    def _refuse_arm_stopped(self, refs: Mapping[int, float] | Sequence[MotorRef] | Records,
-                            cmd: MessageType) -> None:
-        """SafetyStop if ``refs`` name a motor of an arm a per-arm safety stop stopped."""
+    def _without_arm_stopped(self, refs: Mapping[int, float] | Sequence[MotorRef] | Records,
+                             cmd: MessageType
+                             ) -> Mapping[int, float] | Sequence[MotorRef] | Records:
+        """``refs`` without the motors of the arms a per-arm safety stop stopped (the
+        server leaves them out too); SafetyStop when nothing else is left."""
+        stopped = self._arm_stopped
         if isinstance(refs, np.ndarray):
-            ids: Iterable[Any] = refs["motor_id"].tolist() if refs.dtype.names and \
-                "motor_id" in refs.dtype.names else ()
+            if not (refs.dtype.names and "motor_id" in refs.dtype.names):
+                return refs  # the layout check refuses it
+            kept_rec = refs[~np.isin(refs["motor_id"], list(stopped))]
+            kept: Mapping[int, float] | Sequence[MotorRef] | Records = kept_rec
+            first = None if len(kept_rec) or not len(refs) else int(refs["motor_id"][0])
         elif isinstance(refs, Mapping):
-            ids = refs.keys()
+            kept = {i: q for i, q in refs.items() if i not in stopped}
+            first = next(iter(refs)) if refs and not kept else None
         else:
-            ids = (getattr(r, "motor_id", None) for r in refs)
-        for i in ids:
-            ev = self._arm_stopped.get(i) if isinstance(i, int) else None
-            if ev is not None:
-                raise SafetyStop(f"motor {i}: arm {ev.arm} was stopped by a safety stop "
-                                 f"({ev.detail or ev.cause.name}); stop the motors and "
-                                 "start them again to use it", ev.cause, command=cmd)
+            items = list(refs)
+            kept = [r for r in items if getattr(r, "motor_id", None) not in stopped]
+            first = items[0].motor_id if items and not kept else None
+        if first is not None:
+            ev = stopped[first]
+            raise SafetyStop(f"motor {first}: arm {ev.arm} was stopped by a safety stop "
+                             f"({ev.detail or ev.cause.name}); stop the motors and start "
+                             "them again to use it", ev.cause, command=cmd)
+        return kept
 
     def _refs_message(self, refs: Mapping[int, float] | Sequence[MotorRef] | Records,
                       flag: RefFlag) -> SetMotorRefs:

@@ -26,7 +26,8 @@ Every write to the output image happens under its lock. :meth:`safe_stop` (the s
 recovery) bumps a *generation* counter under that lock; a waiting command that sees the
 generation change stops writing and returns NACK SAFETY_STOP, so a recovery always wins
 over a command in progress. :meth:`safe_stop_drives` is the same for one arm's drives
-(``safety.scope: arm``): they leave the started set, the other drives keep their outputs.
+(``safety.scope: arm``): they leave the started set, the other drives keep their outputs,
+and references for them are left out of the messages that still name them.
 
 All references of one SET_MOTOR_REFS are written under the output lock, which the cyclic
 loop also holds while it packs the RPDOs: they go out on the RPDOs of the same cycle.
@@ -729,18 +730,23 @@ class RobotBridge:
         :return: the drives that were started.
         """
         outputs = self.cyclic.outputs
-        rows = outputs.rows()
         started = set(self._started)
         with outputs.lock:
             self._gen += 1
-            for n in self.drive_ids:
-                rp = self._rp[n]
-                row = rows[n]
-                row[rp.control_mode] = int(ControlMode.IDLE)
-                row[rp.brake] = BRAKE_ENGAGE
-                row[rp.controlword] = (CW_DISABLE_OPERATION if n in started
-                                       else CW_DISABLE_VOLTAGE)
+            self._write_safe_outputs(self.drive_ids, started)
         return sorted(started)
+
+    def _write_safe_outputs(self, ids: Iterable[int], started: set[int]) -> None:
+        """Idle control mode, brake engaged, disable operation for the ``started`` drives
+        and disable voltage for the others, in the output rows (output lock held)."""
+        rows = self.cyclic.outputs.rows()
+        for n in ids:
+            rp = self._rp[n]
+            row = rows[n]
+            row[rp.control_mode] = int(ControlMode.IDLE)
+            row[rp.brake] = BRAKE_ENGAGE
+            row[rp.controlword] = (CW_DISABLE_OPERATION if n in started
+                                   else CW_DISABLE_VOLTAGE)
 
     def safe_stop_drives(self, drive_ids: Iterable[int], why: str) -> list[int]:
         """The safety recovery of some drives only (``safety.scope: arm``), for the NEXT
@@ -752,18 +758,12 @@ class RobotBridge:
         :return: the drives among them that were started.
         """
         outputs = self.cyclic.outputs
-        rows = outputs.rows()
         ids = [n for n in drive_ids if n in self._rp]
         with outputs.lock:
             self._gen += 1
             started = [n for n in self._started if n in ids]
+            self._write_safe_outputs(ids, set(started))
             for n in ids:
-                rp = self._rp[n]
-                row = rows[n]
-                row[rp.control_mode] = int(ControlMode.IDLE)
-                row[rp.brake] = BRAKE_ENGAGE
-                row[rp.controlword] = (CW_DISABLE_OPERATION if n in started
-                                       else CW_DISABLE_VOLTAGE)
                 self._started_mode[n] = 0
                 self._jump_armed[n] = False
             for n in started:
@@ -921,10 +921,22 @@ class RobotBridge:
     def apply_references(self, refs: SetMotorRefs) -> str | None:
         """Validate a reference message and store it for the next RPDOs.
 
+        Records of motors a per-arm safety stop stopped (:meth:`safe_stop_drives`) are
+        left out, the others applied: a message sent before the client heard of the stop
+        still drives the arms that run on.
+
         :return: None when applied, else why the whole message was rejected (nothing of
             it is applied).
         """
         rec = refs.records
+        if self._stopped_why:
+            keep = ~np.isin(rec["motor_id"], list(self._stopped_why))
+            if not keep.all():
+                if not keep.any():
+                    first = int(rec["motor_id"][0])
+                    return (f"motor {first} was stopped by {self._stopped_why[first]}: stop "
+                            "the motors and start them again to use it")[:512]
+                rec = rec[keep]
         ids = rec["motor_id"].astype(np.intp)
         if not self._known[ids].all():
             bad = [int(i) for i in ids if not self._known[i]]
@@ -934,10 +946,6 @@ class RobotBridge:
         if not (modes == started).all():
             i = int(np.flatnonzero(modes != started)[0])
             if started[i] == 0:
-                why = self._stopped_why.get(int(ids[i]))
-                if why is not None:
-                    return (f"motor {int(ids[i])} was stopped by {why}: stop the motors "
-                            "and start them again to use it")[:512]
                 return f"motor {int(ids[i])} is not started"
             return (f"motor {int(ids[i])}: reference for control mode "
                     f"{_mode_name(int(modes[i]))}, started in {_mode_name(int(started[i]))}")

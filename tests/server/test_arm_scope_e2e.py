@@ -20,12 +20,15 @@ from marmctl.client import MarmClient, Rate
 from marmctl.config import RobotConfig, SafetyScope, load_robot_config
 from marmctl.errors import SafetyStop
 from marmctl.protocol.messages import (
+    MOTOR_REF_DTYPE,
     ControlMode,
     MessageType,
     RefFlag,
     SafetyAction,
     SafetyCause,
     SafetyEvent,
+    SetMotorRefs,
+    make_records,
 )
 from marmctl.protocol.states import ClientState, ServerState
 from marmctl.server.core import MarmServer
@@ -64,7 +67,10 @@ class Rig:
 
 @contextlib.contextmanager
 def rig(scope: SafetyScope) -> Iterator[Rig]:
-    server = MarmServer(_config(scope), sim=True, port=0, switch_interval_s=0.0005).start()
+    # a generous comm-break threshold: this shared machine stalls a Python client for tens
+    # of ms at times, and the comm break is not what these tests are about
+    server = MarmServer(_config(scope), sim=True, port=0, switch_interval_s=0.0005,
+                        comm_break_threshold_s=0.1).start()
     try:
         assert server.sim_channel is not None
         recorder = BusRecorder(can.Bus(interface="marmlocal", channel=server.sim_channel,
@@ -96,7 +102,7 @@ def test_a_lost_drive_of_arm_2_stops_arm_2_while_arm_1_follows_its_references() 
     with rig(SafetyScope.ARM) as r, realtime():
         client, server = r.client, r.server
         moved: dict[int, float] | None = None
-        for _attempt in range(3):  # a stall of this loaded machine (comm break, rate): again
+        for _attempt in range(5):  # a stall of this loaded machine (comm break, rate): again
             r.safety.clear()
             q0 = r.ready()
             target = min_jerk(q0, {11: 0.3, 31: -0.2}, 1.2)
@@ -109,13 +115,13 @@ def test_a_lost_drive_of_arm_2_stops_arm_2_while_arm_1_follows_its_references() 
                     if t >= 0.3 and dropped_at is None:
                         dropped_at = time.time()
                         _drop_soon(server, 23)
-                    q = target(t)
-                    client.feed_motors({i: q[i] for i in client.started_motors})
+                    q = target(t)  # every arm: the client leaves out the stopped one
+                    client.feed_motors(q)
                     if client.arm_stops and state_after_stop is None:
                         state_after_stop = client.state
                     rate.sleep()
                 q = target(1.6)
-                client.feed_motors({i: q[i] for i in client.started_motors}, RefFlag.LAST_REF)
+                client.feed_motors(q, RefFlag.LAST_REF)
                 moved = q0
                 break
             except SafetyStop:
@@ -124,7 +130,7 @@ def test_a_lost_drive_of_arm_2_stops_arm_2_while_arm_1_follows_its_references() 
                     raise
                 server.bench.faults.restore_node(23)
                 wait_until(lambda: 23 not in server._lost, 3.0, "node 23 back")
-        assert moved is not None, "this process stalled on every attempt"
+        assert moved is not None, f"this process stalled on every attempt: {r.safety}"
         assert dropped_at is not None
 
         # the client was told which arm stopped, and went on controlling the others
@@ -165,6 +171,20 @@ def test_a_lost_drive_of_arm_2_stops_arm_2_while_arm_1_follows_its_references() 
         # the stopped arm's motors refuse references until the motors start again
         with pytest.raises(SafetyStop, match="arm 2"):
             client.feed_motors({21: moved[21]})
+        # the server too (a client of its own): records of arm 2 are left out of a message
+        # naming other arms (sent before the client heard of the stop), refused alone
+        bridge = server.bridge
+        assert bridge is not None
+
+        def refs(ids: list[int]) -> SetMotorRefs:
+            return SetMotorRefs(RefFlag.LAST_REF, make_records(
+                MOTOR_REF_DTYPE, len(ids), motor_id=ids,
+                control_mode=[int(ControlMode.POSITION)] * len(ids),
+                position_ref_rad=[q[i] for i in ids]))
+
+        refused = bridge.apply_references(refs([21]))
+        assert refused is not None and "stopped by the safety stop of arm 2 (NODE_LOST" in refused
+        assert bridge.apply_references(refs([11, 21])) is None
         server.bench.faults.restore_node(23)
         wait_until(lambda: 23 not in server._lost, 3.0, "node 23 back")
         client.stop_motors()
