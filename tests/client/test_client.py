@@ -859,6 +859,40 @@ def test_safety_stop_makes_feed_motors_raise_until_restarted(server: UdpServer,
     assert client.state == ClientState.MOTORS_CONTROLLED
 
 
+def test_an_arm_stop_leaves_the_arm_out_and_keeps_the_state(server: UdpServer,
+                                                            client: MarmClient) -> None:
+    started(client)
+    client.feed_motors(dict.fromkeys(IDS, 0.0))
+    wait_until(lambda: server.session.state == ServerState.MOTORS_CONTROLLED)
+    arm2 = (21, 22, 23, 24, 25, 26)
+    server.stream(m.SafetyEvent(m.SafetyCause.NODE_LOST, m.SafetyAction.ARM_STOPPED,
+                                ServerState.MOTORS_CONTROLLED, 23, 0, "node 23 lost", {},
+                                arm=2, motor_ids=arm2))
+    wait_until(lambda: 2 in client.arm_stops)
+    assert client.state == ClientState.MOTORS_CONTROLLED
+    assert sorted(client.started_motors) == [i for i in IDS if i not in arm2]
+    n = len(server.handler.refs)
+    client.feed_motors(dict.fromkeys(IDS, 0.0))  # every form: arm 2 left out
+    client.feed_motors([MotorRef(i, ControlMode.POSITION, 0.0) for i in (16, 21)])
+    rec = m.make_records(m.MOTOR_REF_DTYPE, 2, motor_id=[22, 31],
+                         control_mode=int(ControlMode.POSITION))
+    client.feed_motors(rec)
+    wait_until(lambda: len(server.handler.refs) >= n + 3)
+    sent = [sorted(int(i) for i in r.records["motor_id"]) for r in server.handler.refs[n:]]
+    assert sent == [[i for i in IDS if i not in arm2], [16], [31]]
+    with pytest.raises(SafetyStop, match="arm 2 was stopped"):
+        client.feed_motors({21: 0.0, 22: 0.0})
+    assert len(server.handler.refs) == n + 3  # nothing sent
+    client.feed_motors(dict.fromkeys(IDS, 0.0), RefFlag.LAST_REF)
+    wait_until(lambda: server.session.state == ServerState.MOTORS_STARTED)
+    client.stop_motors()
+    client.start_motors({i: ControlMode.POSITION for i in IDS})
+    assert client.arm_stops == {}
+    client.feed_motors(dict.fromkeys(IDS, 0.0))
+    wait_until(lambda: len(server.handler.refs) > n + 4)
+    assert len(server.handler.refs[-1].records) == len(IDS)
+
+
 # --- lifecycle ------------------------------------------------------------------------
 
 
