@@ -41,7 +41,11 @@ trip, a comm break, a lost node (heartbeat), a node leaving OPERATIONAL, an EMCY
 drive or a drive reporting FAULT while motors are started or controlled: brakes engaged,
 control mode idle and disable operation in the output image (so the very next RPDOs carry
 them), ``SAFETY_STOP`` fired (state MOTORS_STOPPED), a SAFETY_EVENT with the cause and the
-figures, a log line. Nothing resumes by itself: motors must be started again. A client
+figures, a log line. Nothing resumes by itself: motors must be started again. Under
+``safety.scope: arm`` a node lost, an EMCY or a drive fault of one arm's node stops that
+arm only (:meth:`MarmServer._stop_arm`, SAFETY_EVENT ARM_STOPPED naming the arm and its
+motors; the state and the other arms' references stay), the whole robot once no arm
+runs; the base nodes, rate and comm-break trips always stop the robot. A client
 that stays silent longer than ``client_silence_s`` while motors run (no command of its
 own in progress) gets the same recovery and loses its session; an idle client (motors
 off) loses it after ``idle_timeout_s`` (``client_silence_after_trip_s`` once a safety stop
@@ -79,7 +83,7 @@ from typing import Any
 import can
 import numpy as np
 
-from marmctl.config import BusConfig, DeviceClass, RobotConfig, SafetyConfig
+from marmctl.config import BusConfig, DeviceClass, RobotConfig, SafetyConfig, SafetyScope
 from marmctl.errors import MarmError, ServerError
 from marmctl.master.cyclic import (
     CyclicExchange,
@@ -1531,28 +1535,37 @@ class MarmServer:
     def _recover(self, cause: SafetyCause, detail: str, figures: dict[str, float],
                  now: float, *, node_id: int = 0, emcy_code: int = 0,
                  stop: bool = True) -> None:
-        """The recovery (motors on and ``stop``) or a report, as a SAFETY_EVENT."""
+        """The recovery (motors on and ``stop``) or a report, as a SAFETY_EVENT. Under
+        ``safety.scope: arm`` a node's fault stops its arm only (:meth:`_arm_in_scope`),
+        the whole robot once no arm is left running."""
         bridge = self.bridge
         assert bridge is not None
+        arm = self._arm_in_scope(cause, node_id)
         with self._lock:
             session = self.session
             action = SafetyAction.NONE
             out: list[Datagram | Event] = []
+            stopped: list[int] = []
             if stop and session.state in _MOTORS_ON:
-                started = bridge.safe_stop()
-                self._disarm()
-                self.rate.reset()
-                out.extend(session.fire(ServerEvent.SAFETY_STOP, now, detail))
-                action = SafetyAction.RECOVERY
-                self._tripped = True
-                figures = {**figures, "motors_stopped": float(len(started))}
+                if arm:
+                    stopped = self._stop_arm(arm, cause, detail)
+                    if stopped:
+                        action = SafetyAction.ARM_STOPPED
+                if not arm or not bridge.started:  # robot-wide, or no arm left running
+                    stopped = sorted({*stopped, *bridge.safe_stop()})
+                    self._disarm()
+                    self.rate.reset()
+                    out.extend(session.fire(ServerEvent.SAFETY_STOP, now, detail))
+                    action = SafetyAction.RECOVERY
+                    self._tripped = True
+                figures = {**figures, "motors_stopped": float(len(stopped))}
             state = session.state
             kept = dict(itertools.islice(figures.items(), 16))
 
             def event_for(dump: Path | None) -> SafetyEvent:
                 text = detail if dump is None else with_flight_recorder_file(detail, dump)
                 return SafetyEvent(cause, action, state, node_id, emcy_code, text[:512],
-                                   kept)
+                                   kept, arm=arm, motor_ids=tuple(stopped))
 
             event, dump = self._flight_dump(cause, event_for, now)
             self._safety_log.append(event)
@@ -1562,6 +1575,11 @@ class MarmServer:
         if action == SafetyAction.RECOVERY:
             LOG.warning("SAFETY %s: %s -> recovery: brakes engaged, drives idle, "
                         "MOTORS_STOPPED%s", cause.name, detail, where)
+        elif action == SafetyAction.ARM_STOPPED:
+            LOG.warning("SAFETY %s: %s -> arm %d stopped: motors %s brakes engaged, drives "
+                        "idle; motors %s run on%s", cause.name, detail, arm,
+                        ", ".join(map(str, stopped)), ", ".join(map(str, bridge.started)),
+                        where)
         else:
             LOG.warning("SAFETY %s: %s%s", cause.name, detail, where)
 
@@ -1573,6 +1591,23 @@ class MarmServer:
             return event_for(None), None
         path, event = recorder.dump(cause.name, event_for, now)
         return event, path
+
+    def _arm_in_scope(self, cause: SafetyCause, node_id: int) -> int:
+        """The arm a safety event stops under ``safety.scope: arm`` (a node lost, an EMCY
+        or a drive fault of a node of that arm), 0: the whole robot (``scope: robot``, a
+        base node, rate and comm-break trips)."""
+        if self.config.safety.scope is not SafetyScope.ARM or not node_id or \
+                cause not in (SafetyCause.NODE_LOST, SafetyCause.EMCY):
+            return 0
+        return self.config.arm_stopped_by(node_id)
+
+    def _stop_arm(self, arm: int, cause: SafetyCause, detail: str) -> list[int]:
+        """Brakes engaged and drives idle on one arm (next RPDOs); the other arms keep
+        their references (lock held). :return: the arm's motors that were started."""
+        bridge = self.bridge
+        assert bridge is not None
+        why = f"the safety stop of arm {arm} ({cause.name}: {detail})"
+        return bridge.safe_stop_drives(self.config.arm_drive_ids(arm), why[:200])
 
     def _silence_limit_s(self, motors_on: bool) -> float:
         """How long the controller may stay silent (0: no limit): ``client_silence_s``

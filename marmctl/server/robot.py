@@ -25,7 +25,12 @@ Two kinds of calls:
 Every write to the output image happens under its lock. :meth:`safe_stop` (the safety
 recovery) bumps a *generation* counter under that lock; a waiting command that sees the
 generation change stops writing and returns NACK SAFETY_STOP, so a recovery always wins
-over a command in progress.
+over a command in progress. :meth:`safe_stop_drives` is the same for one arm's drives
+(``safety.scope: arm``): they leave the started set, the other drives keep their outputs,
+and references for them are left out of the messages that still name them.
+
+All references of one SET_MOTOR_REFS are written under the output lock, which the cyclic
+loop also holds while it packs the RPDOs: they go out on the RPDOs of the same cycle.
 
 References are validated before anything is written (:meth:`apply_references`): known
 started motor, the control mode it was started in, finite numbers, position within the
@@ -299,6 +304,8 @@ class RobotBridge:
         #: the gains' EDS limits and meaning (the clients' check, without the URDF)
         self.motion_limits = MotionLimits.from_robot(config, urdf=False)
         self._started: tuple[int, ...] = ()
+        #: motors a per-arm safety stop took out of the started set, and why
+        self._stopped_why: dict[int, str] = {}
         self._gen = 0
         self._sdo_lock = threading.Lock()
 
@@ -420,6 +427,11 @@ class RobotBridge:
             return [], CommandResult.nack(Status.UNKNOWN_MOTOR,
                                           f"motor {self._not_on_bus_reason(unknown)}")
         not_started = [i for i in wanted if i not in self._started]
+        stopped = [i for i in not_started if i in self._stopped_why]
+        if stopped:
+            text = (f"motor(s) {_names(stopped)} stopped by {self._stopped_why[stopped[0]]}"
+                    ": stop the motors and start them again to use them")
+            return [], CommandResult.nack(Status.SAFETY_STOP, text[:512])
         if not_started:
             return [], CommandResult.nack(
                 Status.UNKNOWN_MOTOR, f"motor(s) {_names(not_started)} not started "
@@ -614,6 +626,7 @@ class RobotBridge:
             self._tor_limit[:] = np.where(self._started_mode == int(ControlMode.CURRENT),
                                           self._cur_max, self._tor_max)
             self._started = tuple(ids)
+            self._stopped_why.clear()
         return CommandResult.ok()
 
     def _walk(self, ids: Sequence[int], target: DriveState, timeout_s: float,
@@ -746,17 +759,45 @@ class RobotBridge:
         :return: the drives that were started.
         """
         outputs = self.cyclic.outputs
-        rows = outputs.rows()
         started = set(self._started)
         with outputs.lock:
             self._gen += 1
-            for n in self.drive_ids:
-                rp = self._rp[n]
-                row = rows[n]
-                row[rp.control_mode] = int(ControlMode.IDLE)
-                row[rp.brake] = BRAKE_ENGAGE
-                row[rp.controlword] = (CW_DISABLE_OPERATION if n in started
-                                       else CW_DISABLE_VOLTAGE)
+            self._write_safe_outputs(self.drive_ids, started)
+        return sorted(started)
+
+    def _write_safe_outputs(self, ids: Iterable[int], started: set[int]) -> None:
+        """Idle control mode, brake engaged, disable operation for the ``started`` drives
+        and disable voltage for the others, in the output rows (output lock held)."""
+        rows = self.cyclic.outputs.rows()
+        for n in ids:
+            rp = self._rp[n]
+            row = rows[n]
+            row[rp.control_mode] = int(ControlMode.IDLE)
+            row[rp.brake] = BRAKE_ENGAGE
+            row[rp.controlword] = (CW_DISABLE_OPERATION if n in started
+                                   else CW_DISABLE_VOLTAGE)
+
+    def safe_stop_drives(self, drive_ids: Iterable[int], why: str) -> list[int]:
+        """The safety recovery of some drives only (``safety.scope: arm``), for the NEXT
+        RPDOs: as :meth:`safe_stop` for these drives, the others keep their outputs. They
+        leave the started set: a reference or command naming one is refused, saying
+        ``why``, until motors are started again. Interrupts any waiting command (it may
+        wait for one of them). Any thread, non-blocking.
+
+        :return: the drives among them that were started.
+        """
+        outputs = self.cyclic.outputs
+        ids = [n for n in drive_ids if n in self._rp]
+        with outputs.lock:
+            self._gen += 1
+            started = [n for n in self._started if n in ids]
+            self._write_safe_outputs(ids, set(started))
+            for n in ids:
+                self._started_mode[n] = 0
+                self._jump_armed[n] = False
+            for n in started:
+                self._stopped_why[n] = why
+            self._started = tuple(n for n in self._started if n not in started)
         return sorted(started)
 
     def all_idle(self) -> None:
@@ -951,10 +992,22 @@ class RobotBridge:
     def apply_references(self, refs: SetMotorRefs) -> str | None:
         """Validate a reference message and store it for the next RPDOs.
 
+        Records of motors a per-arm safety stop stopped (:meth:`safe_stop_drives`) are
+        left out, the others applied: a message sent before the client heard of the stop
+        still drives the arms that run on.
+
         :return: None when applied, else why the whole message was rejected (nothing of
             it is applied).
         """
         rec = refs.records
+        if self._stopped_why:
+            keep = ~np.isin(rec["motor_id"], list(self._stopped_why))
+            if not keep.all():
+                if not keep.any():
+                    first = int(rec["motor_id"][0])
+                    return (f"motor {first} was stopped by {self._stopped_why[first]}: stop "
+                            "the motors and start them again to use it")[:512]
+                rec = rec[keep]
         ids = rec["motor_id"].astype(np.intp)
         if not self._known[ids].all():
             bad = [int(i) for i in ids if not self._known[i]]
