@@ -438,8 +438,16 @@ class DriveBank:
             send = self._enabled
         self.fast_phases += slow.count(False)
         refs = self._references()
-        send = send & (refs != sent).any(axis=1)  # only what changed
-        if True not in send.tolist():  # (faster than .any() on 18 elements)
+        # only what changed (np.logical_or.reduce: faster than .any(axis=1) here)
+        send = send & np.logical_or.reduce(refs != sent, axis=1)
+        sending = send.tolist()
+        if True not in sending:  # (faster than .any() on 18 elements)
+            return
+        if self._all_joints and False not in sending:  # the usual cycle: every joint
+            self.physics.set_references(self.physics.all_joint_indices,
+                                        refs[:, 0], refs[:, 1], refs[:, 2])
+            sent[:] = refs
+            self._bank_sent[:] = True
             return
         new = refs[send]
         self.physics.set_references(self._joints[send], new[:, 0], new[:, 1], new[:, 2])

@@ -470,6 +470,7 @@ class RobotPhysics:
         self._enabled = np.zeros(n, dtype=bool)
         self._mode = [ControlMode.IDLE] * n
         self._h = -1.0  # substep of the cached implicit coefficients
+        self._all_indices = np.arange(n, dtype=np.intp)
         self._c_motor = np.zeros(n)
         self._bias = np.zeros(n)
         self._kdh = np.zeros(n)
@@ -666,6 +667,12 @@ class RobotPhysics:
         """
         return np.array([self._joint_index(j) for j in joint_ids], dtype=np.intp)
 
+    @property
+    def all_joint_indices(self) -> IntArray:
+        """Every joint, in the per-joint arrays' order (:meth:`set_references` takes its
+        fast path for this very array; do not modify it)."""
+        return self._all_indices
+
     def set_references(
         self,
         indices: IntArray,
@@ -681,17 +688,25 @@ class RobotPhysics:
         :param indices: from :meth:`joint_indices`.
         :raises ValueError: for a non-finite reference (nothing changes).
         """
-        if not (np.isfinite(position_rad).all() and np.isfinite(velocity_rad_s).all()
-                and np.isfinite(torque_Nm).all()):
+        # (list membership, not .all(): numpy's reductions cost 2-4 µs each on 18 joints)
+        finite = np.isfinite(position_rad) & np.isfinite(velocity_rad_s) & np.isfinite(torque_Nm)
+        if False in finite.tolist():
             raise ValueError("references must be finite")
-        self._qr[indices] = position_rad
-        self._vr[indices] = velocity_rad_s
-        per_ref = self._ff_per_torque_ref[indices]
-        self._ff[indices] = np.where(per_ref == 0.0, 0.0, per_ref * torque_Nm)
+        # no gather / scatter for all joints (np.array_equal would cost more than it saves)
+        idx: Any = slice(None) if indices is self._all_indices else indices
+        self._qr[idx] = position_rad
+        self._vr[idx] = velocity_rad_s
+        per_ref = self._ff_per_torque_ref[idx]
+        ff = per_ref * torque_Nm
+        np.copyto(ff, 0.0, where=per_ref == 0.0)  # 0, not -0.0, where it does not apply
+        self._ff[idx] = ff
         keys = self._command_keys
         for i in indices.tolist():
             keys[i] = None  # the next set_command applies whatever it brings
-        self._h = -1.0
+        if self._h > 0.0:
+            # only the bias of the implicit law depends on the references: the same
+            # products as _implicit_coefficients, for these joints (not a whole rebuild)
+            self._bias[idx] = self._kp[idx] * self._qr[idx] + self._kd[idx] * self._vr[idx] + ff
 
     # ------------------------------------------------------------------ faults
     def set_brake_fault(
@@ -853,12 +868,17 @@ class RobotPhysics:
         inv_eps = 1.0 / COULOMB_SMOOTHING_RAD_S
         sq_sum = np.zeros(self._n)
         tau_motor = tau_f = c_f = c_lock = a = self._a
-        slipping = self._slipping
-        any_slip = False
+        # Whether any brake holds or slips: counted when the brakes change (a transition;
+        # a breakaway or re-stick below sets them), not per substep. A flag left True
+        # for an array gone all zero changes no result (it multiplies or adds zeros).
+        any_stuck = bool(np.count_nonzero(self._stuck))
+        any_slip = bool(np.count_nonzero(self._slipping))
         for k in range(n_sub):
             t_sub = self.time_s + k * h
             if t_sub >= self._next_deadline - 1e-12:
                 self._brake_transitions(t_sub)
+                any_stuck = bool(np.count_nonzero(self._stuck))
+                any_slip = bool(np.count_nonzero(self._slipping))
             stuck, slipping = self._stuck, self._slipping
             if self._any_blind:
                 qm = np.where(self._blind, self._q_stuck, q)
@@ -877,16 +897,14 @@ class RobotPhysics:
             c_other = armature_base + c_f
             # Joint-limit stops: spring-damper while the predicted position penetrates.
             q_pred = q + h * v
-            pen = np.maximum(q_pred - upper, 0.0) + np.minimum(q_pred - lower, 0.0)
-            if np.count_nonzero(pen):
+            if np.count_nonzero((q_pred > upper) | (q_pred < lower)):
+                pen = np.maximum(q_pred - upper, 0.0) + np.minimum(q_pred - lower, 0.0)
                 inside = pen != 0.0
                 tau_other = tau_other - (LIMIT_STOP_STIFFNESS_NM_PER_RAD * pen
                                          + LIMIT_STOP_DAMPING_NMS_PER_RAD * v * inside)
                 c_other = c_other + c_stop * inside
             # Brakes: locked joints get a huge armature and no velocity; slipping ones
             # feel kinetic friction against their direction of motion.
-            any_stuck = bool(np.count_nonzero(stuck))
-            any_slip = bool(np.count_nonzero(slipping))
             if any_slip:
                 tau_other = tau_other - self._kinetic * self._slip_dir * slipping
             if any_stuck:
@@ -897,9 +915,11 @@ class RobotPhysics:
                 c_lock = self._zeros
             cm = c_motor
             tm = tau_m
+            applied = None  # tm - cm * a of the last solve, once computed
             for solve in range(_MAX_SOLVES):
                 model.armature = c_other + cm
                 a = pin.aba(model, data, q, v, tm + tau_other)
+                applied = None
                 if solve == _MAX_SOLVES - 1:
                     break
                 applied = tm - cm * a
@@ -929,7 +949,7 @@ class RobotPhysics:
                         redo = True
                 if not redo:
                     break
-            tau_motor = tm - cm * a
+            tau_motor = tm - cm * a if applied is None else applied
             v += h * a
             if any_slip:
                 # A slipping brake sticks again when the joint's velocity reverses.

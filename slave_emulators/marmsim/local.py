@@ -100,7 +100,10 @@ class LocalBus(can.BusABC):
     def attach_receiver(self, handler: Callable[[can.Message], None] | None) -> None:
         """Deliver this bus's frames by calling ``handler(msg)`` in the sender's thread
         (after the filters) instead of queueing them for :meth:`recv`; ``None`` goes back
-        to the queue. The handler must not block: the sender waits for it."""
+        to the queue. The handler must not block: the sender waits for it. It gets the
+        sender's own frame, not a copy (the copies were a third of the lockstep bus's
+        cost): it must neither keep nor modify it, and its timestamp, channel and
+        ``is_rx`` are the sender's."""
         self._check_open()
         self._handler = handler
 
@@ -150,6 +153,9 @@ class LocalBus(can.BusABC):
         stamp = None if self._preserve_timestamps else time.time()
         for peer in tuple(self._peers):
             if peer is self and not self._receive_own:
+                continue
+            if peer._handler is not None:  # handled before this returns: no copy needed
+                peer._deliver(list(msgs))
                 continue
             is_rx = peer is not self
             peer._deliver([_copy(msg, stamp, self.channel_id, is_rx) for msg in msgs])

@@ -125,3 +125,29 @@ def test_shutdown_leaves_the_channel_and_refuses_use(channel: str) -> None:
     with pytest.raises(can.CanOperationError, match="shut down"):
         b.recv(0.0)
     a.shutdown()
+
+
+def test_an_attached_handler_gets_the_frames_in_the_senders_thread_uncopied(
+        channel: str) -> None:
+    """A receiver handling frames in the sender's thread reads them before send returns:
+    it is handed the sender's frames (no copy), queued receivers still get copies."""
+    a = can.Bus(interface="marmlocal", channel=channel, fd=True)
+    b = can.Bus(interface="marmlocal", channel=channel, fd=True)
+    c = can.Bus(interface="marmlocal", channel=channel, fd=True)
+    try:
+        handled: list[tuple[can.Message, str | None]] = []
+        b.attach_receiver(  # type: ignore[attr-defined]
+            lambda m: handled.append((m, threading.current_thread().name)))
+        frames = [can.Message(arbitration_id=0x200 + i, data=bytearray([i] * 8),
+                              is_extended_id=False) for i in range(3)]
+        a.send_batch(frames)  # type: ignore[attr-defined]
+        assert [m for m, _ in handled] == frames
+        assert all(m is f for (m, _), f in zip(handled, frames, strict=True))
+        assert {name for _, name in handled} == {threading.current_thread().name}
+        queued = c.recv(1.0)
+        assert queued is not None and queued is not frames[0]
+        assert bytes(queued.data) == bytes(frames[0].data)
+        assert b.recv(0.0) is None  # handled, not queued as well
+    finally:
+        for bus in (a, b, c):
+            bus.shutdown()
