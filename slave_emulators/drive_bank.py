@@ -181,6 +181,8 @@ class DriveBank:
         self._all_joints = n == len(physics.joint_ids) and bool(
             (self._joints == np.arange(n)).all())
         self._no_position_window = np.ones(n, dtype=bool)
+        #: _references() of the current inputs (None: compute anew)
+        self._refs: np.ndarray | None = None
         self._no_velocity_window = np.ones(n, dtype=bool)
         # measurement outputs, one row per object; ints 4-5 come from the snapshot
         self._floats = np.zeros((len(_FLOAT_KEYS), n))
@@ -309,6 +311,7 @@ class DriveBank:
         self._generation[i] = node._rpdo_generation
         self._stale[i] = False
         self._control_per_node[i] = True
+        self._refs = None
 
     def _default_rpdo(self, node: DriveSlave) -> bool:
         """The node's RPDO at 0x200 + id is the default one, and its references take the
@@ -331,20 +334,23 @@ class DriveBank:
         valid = self._valid()
         fast: list[int] = []
         datas: list[bytes] = []
+        operational = NmtState.OPERATIONAL
+        cobs, last_data, rpdo_ok = self._cob, self._last_data, self._rpdo_ok
+        data_generation = self._data_generation
         for i, node in enumerate(self.drives):
-            if node.nmt_state is not NmtState.OPERATIONAL:
+            if node.nmt_state is not operational:
                 continue
-            pending = node.pdo._pending
+            pdo = node.pdo
+            pending = pdo._pending
             if not pending:
                 continue
-            cob = self._cob[i]
-            last = self._last_data[i]
-            if (valid[i] and self._rpdo_ok[i] and last is not None and len(pending) == 1
-                    and self._data_generation[i] == node._rpdo_generation):
-                data = pending.get(cob)
+            last = last_data[i]
+            if (valid[i] and rpdo_ok[i] and last is not None and len(pending) == 1
+                    and data_generation[i] == node._rpdo_generation):
+                data = pending.get(cobs[i])
                 if (data is not None and len(data) == 48 and data[_HEAD] == last[_HEAD]
                         and data[_TAIL] == last[_TAIL]):
-                    node.pdo._pending = {}
+                    pdo._pending = {}
                     fast.append(i)
                     datas.append(data)
                     continue
@@ -372,6 +378,7 @@ class DriveBank:
         """The drives ``fast`` got an RPDO that differs from their last one only in the
         references: drive._on_marm_reference for the three, on arrays."""
         self.fast_phases += len(fast)
+        self._refs = None
         frames = np.frombuffer(b"".join(datas), dtype=_RPDO_DTYPE)
         refs = frames["references"].astype(np.float64)
         every = len(fast) == self._n  # the usual case: no gather / scatter
@@ -405,10 +412,17 @@ class DriveBank:
 
     # ------------------------------------------------------------------ control
     def _references(self) -> np.ndarray:
+        """What each drive makes of its references (read only: shared by the control and
+        the measurement of a cycle until a snapshot or an RPDO changes its inputs)."""
+        refs = self._refs
+        if refs is not None:
+            return refs
         marm = self._marm
         refs = np.where(marm[:, None], self._accepted, self._fixed_refs)
         # only where it applies: x + 0.0 would turn a -0.0 feedback into 0.0
         refs[:, 2] = np.where(marm, self._accepted[:, 2] + self._torque_offset, refs[:, 2])
+        refs.flags.writeable = False
+        self._refs = refs
         return refs
 
     def control(self) -> None:
@@ -488,7 +502,9 @@ class DriveBank:
         scaled[2] *= 1000.0
         # drive._clamp_int: rounded half to even like round(), clamped, 0 if not finite
         clamped = np.minimum(np.maximum(scaled, self._int_low), self._int_high)
-        ints[0:3] = np.where(np.isfinite(scaled), np.rint(clamped), 0.0)
+        np.rint(clamped, out=clamped)
+        np.copyto(clamped, 0.0, where=~np.isfinite(scaled))  # (cheaper than np.where)
+        ints[0:3] = clamped
         ints[3] = brake
         # fault bits (drive.measure and drive._check_brake)
         old = self._fault_bits

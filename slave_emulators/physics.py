@@ -493,6 +493,7 @@ class RobotPhysics:
         self._brake_error = [False] * n
         self._next_deadline = math.inf
         self._brake_status = [BrakeStatus.ENGAGED] * n
+        self._brake_status_floats: FloatArray | None = None  # cached, None: rebuild
 
         # --- sensors, faults, thermal ----------------------------------------------------
         self._ambient = float(ambient_temperature_degC)
@@ -800,6 +801,7 @@ class RobotPhysics:
             status = BrakeStatus.RELEASED
         if status != self._brake_status[i]:
             self._brake_status[i] = status
+            self._brake_status_floats = None
             self._state_cache = None
 
     def _brake_transitions(self, now: float) -> None:
@@ -865,9 +867,12 @@ class RobotPhysics:
         lower, upper, effort, holding = self._lower, self._upper, self._effort, self._holding
         armature_base = self._armature
         integrating = bool(np.count_nonzero(ki))
+        # rotor + friction at zero velocity: the friction's implicit part is this less
+        # h * coulomb_gain * tanh**2 (one operation per substep fewer)
+        armature_c_f0 = armature_base + c_f0
         inv_eps = 1.0 / COULOMB_SMOOTHING_RAD_S
         sq_sum = np.zeros(self._n)
-        tau_motor = tau_f = c_f = c_lock = a = self._a
+        tau_motor = tau_f = c_f_tanh = c_lock = a = self._a
         # Whether any brake holds or slips: counted when the brakes change (a transition;
         # a breakaway or re-stick below sets them), not per substep. A flag left True
         # for an array gone all zero changes no result (it multiplies or adds zeros).
@@ -892,9 +897,9 @@ class RobotPhysics:
             # Friction: viscous + smooth Coulomb, linearised around v.
             th = np.tanh(v * inv_eps)
             tau_f = neg_coulomb * th - viscous * v
-            c_f = c_f0 - h_cg * (th * th)
+            c_f_tanh = h_cg * (th * th)
             tau_other = tau_f
-            c_other = armature_base + c_f
+            c_other = armature_c_f0 - c_f_tanh
             # Joint-limit stops: spring-damper while the predicted position penetrates.
             q_pred = q + h * v
             if np.count_nonzero((q_pred > upper) | (q_pred < lower)):
@@ -968,6 +973,7 @@ class RobotPhysics:
         # Joint torque sensor (last substep): what the gearbox passes on to the link --
         # motor, friction and brake torque minus the rotor's inertial torque (the limit
         # stop acts on the link directly).
+        c_f = c_f0 - c_f_tanh
         tau_sensor = tau_motor + tau_f - (c_f + armature_base + c_lock) * a
         if any_slip:
             tau_sensor -= self._kinetic * self._slip_dir * slipping
@@ -1023,7 +1029,9 @@ class RobotPhysics:
         # Power board: the drives draw their mechanical power plus losses from the DC bus
         # (regeneration goes into braking resistors, so the bus power is floored at 0).
         b = self._battery
-        p_drives = float(np.dot(self._tau_motor, self._v)) + float(copper.sum() + board.sum())
+        # (sum of lists: numpy's .sum() costs ~2 µs on 18 joints here)
+        p_drives = float(np.dot(self._tau_motor, self._v)) + (
+            sum(copper.tolist()) + sum(board.tolist()))
         # Constant-power load on a source with resistance r: r*i**2 - v_oc*i + p = 0. Past
         # the maximum power point (v_oc**2 / 4r) the bus browns out at v_oc / 2.
         v_oc = self._open_circuit_voltage()
@@ -1067,8 +1075,15 @@ class RobotPhysics:
             self._tau_motor / self._kt,
             self._t_motor + self._temp_offset,
             self._t_board,
-            np.array(self._brake_status, dtype=float),
+            self._brake_status_array(),
         )
+
+    def _brake_status_array(self) -> FloatArray:
+        floats = self._brake_status_floats
+        if floats is None:
+            floats = self._brake_status_floats = np.array(self._brake_status, dtype=float)
+            floats.flags.writeable = False  # shared by every measurement until it changes
+        return floats
 
     def _build_states(self) -> list[JointState]:
         columns = [a.tolist() for a in self.measurement_arrays()[:8]]

@@ -28,6 +28,7 @@ lose a frame. With ``rx_queue_size`` the oldest frames are dropped (and counted 
 from __future__ import annotations
 
 import collections
+import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -39,6 +40,8 @@ from can.bus import CanProtocol
 __all__ = ["LocalBus"]
 
 _channels: dict[str, list[LocalBus]] = {}
+#: python-can's bus logger (BusABC.recv logs every received frame there)
+_BUS_LOG = logging.getLogger("can.bus")
 _channels_lock = threading.Lock()
 
 
@@ -77,6 +80,22 @@ class LocalBus(can.BusABC):
             self._peers.append(self)
 
     # --- receiving ----------------------------------------------------------------------
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """As :meth:`can.BusABC.recv`; a frame already queued on a bus without filters
+        is returned at once (the lockstep master takes a cycle's 23 TPDOs so: python-
+        can's loop, clock reads and the condition's lock were half of each one's cost)."""
+        queue = self._queue
+        if queue and self._filters is None and self._open:
+            try:
+                msg = queue.popleft()  # the one consumer; senders only append
+            except IndexError:
+                pass
+            else:
+                if _BUS_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
+                    _BUS_LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+                return msg
+        return super().recv(timeout)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         self._check_open()
