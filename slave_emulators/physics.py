@@ -845,6 +845,10 @@ class RobotPhysics:
         self._c_friction0 = h * self._viscous + h * self._coulomb_gain
         self._h_coulomb_gain = h * self._coulomb_gain
         self._c_stop = h * LIMIT_STOP_DAMPING_NMS_PER_RAD + h * h * LIMIT_STOP_STIFFNESS_NM_PER_RAD
+        # the substep and the Coulomb smoothing as arrays: numpy 2 multiplies an array by
+        # an array ~2x faster than by a Python float (the same products)
+        self._h_per_joint = np.full(self._n, h)
+        self._inv_eps_per_joint = np.full(self._n, 1.0 / COULOMB_SMOOTHING_RAD_S)
         self._h = h
 
     def step(self, dt_s: float) -> None:
@@ -870,7 +874,7 @@ class RobotPhysics:
         # rotor + friction at zero velocity: the friction's implicit part is this less
         # h * coulomb_gain * tanh**2 (one operation per substep fewer)
         armature_c_f0 = armature_base + c_f0
-        inv_eps = 1.0 / COULOMB_SMOOTHING_RAD_S
+        inv_eps, h_vec = self._inv_eps_per_joint, self._h_per_joint
         sq_sum = np.zeros(self._n)
         tau_motor = tau_f = c_f_tanh = c_lock = a = self._a
         # Whether any brake holds or slips: counted when the brakes change (a transition;
@@ -901,7 +905,7 @@ class RobotPhysics:
             tau_other = tau_f
             c_other = armature_c_f0 - c_f_tanh
             # Joint-limit stops: spring-damper while the predicted position penetrates.
-            q_pred = q + h * v
+            q_pred = q + h_vec * v
             if np.count_nonzero((q_pred > upper) | (q_pred < lower)):
                 pen = np.maximum(q_pred - upper, 0.0) + np.minimum(q_pred - lower, 0.0)
                 inside = pen != 0.0
@@ -955,7 +959,7 @@ class RobotPhysics:
                 if not redo:
                     break
             tau_motor = tm - cm * a if applied is None else applied
-            v += h * a
+            v += h_vec * a
             if any_slip:
                 # A slipping brake sticks again when the joint's velocity reverses.
                 restick = (slipping > 0.0) & (v * self._slip_dir <= 0.0)
@@ -965,7 +969,7 @@ class RobotPhysics:
                     any_stuck = True
             if any_stuck:
                 v *= 1.0 - stuck
-            q += h * v
+            q += h_vec * v
             if integrating:
                 err = self._sel_pos * (self._qr - qm) + self._sel_vel * (self._vr - vm)
                 self._integral += h * err * (np.abs(tau_motor) < effort)
