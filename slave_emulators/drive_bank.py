@@ -184,6 +184,26 @@ class DriveBank:
         #: _references() of the current inputs (None: compute anew)
         self._refs: np.ndarray | None = None
         self._no_velocity_window = np.ones(n, dtype=bool)
+        # the measurement's constants, one per drive: numpy 2 computes array op array
+        # ~2x faster than array op Python scalar (the same results)
+        def per_drive(value: float, dtype: type = np.int64) -> np.ndarray:
+            return np.full(n, value, dtype=dtype)
+
+        self._c_micro = per_drive(1e6, np.float64)
+        self._c_permille = per_drive(1000.0, np.float64)
+        self._c_released = per_drive(_RELEASED, np.float64)
+        self._c_position_window = per_drive(TARGET_POSITION_WINDOW_RAD, np.float64)
+        self._c_velocity_window = per_drive(TARGET_VELOCITY_WINDOW_RAD_S, np.float64)
+        self._c_keep = per_drive(_MEASURED_KEEP)
+        self._c_out_of_limits = per_drive(FB_OUT_OF_LIMITS)
+        self._c_temperature_warning = per_drive(FB_TEMPERATURE_WARNING)
+        self._c_hardware = per_drive(FB_HARDWARE)
+        self._c_not_ref_bits = per_drive(~_REF_BITS)
+        self._c_warning_shift = per_drive(_WARNING_SHIFT)
+        self._c_target_reached = per_drive(SW_TARGET_REACHED)
+        self._c_limit_bits = per_drive(_LIMIT_BITS)
+        self._c_internal_limit = per_drive(SW_INTERNAL_LIMIT)
+        self._c_zero = per_drive(0)
         # measurement outputs, one row per object; ints 4-5 come from the snapshot
         self._floats = np.zeros((len(_FLOAT_KEYS), n))
         self._ints = np.zeros((len(_INT_KEYS), n), dtype=np.int64)
@@ -496,10 +516,10 @@ class DriveBank:
         np.add(refs[:, 0], offset, out=floats[8])
         floats[9] = refs[:, 1]
         floats[10] = refs[:, 2]
-        np.multiply(position, 1e6, out=scaled[0])
-        np.multiply(link_v, 1e6, out=scaled[1])
+        np.multiply(position, self._c_micro, out=scaled[0])
+        np.multiply(link_v, self._c_micro, out=scaled[1])
         np.divide(torque, self._rated_Nm, out=scaled[2])
-        scaled[2] *= 1000.0
+        scaled[2] *= self._c_permille
         # drive._clamp_int: rounded half to even like round(), clamped, 0 if not finite
         clamped = np.minimum(np.maximum(scaled, self._int_low), self._int_high)
         np.rint(clamped, out=clamped)
@@ -510,7 +530,7 @@ class DriveBank:
         old = self._fault_bits
         out_of_limits = ~((limits[:, 0] <= link_q) & (link_q <= limits[:, 1]))
         warm = motor_temperature > limits[:, 5]
-        pending = self._brake_release & (brake != _RELEASED)  # a release not there yet
+        pending = self._brake_release & (brake != self._c_released)  # a release not there yet
         late = None
         if True in pending.tolist():
             # NaN start (none): never overdue
@@ -519,8 +539,8 @@ class DriveBank:
             hardware = pending & (late | ((old & FB_HARDWARE) != 0))
         else:
             hardware = pending
-        bits = ((old & _MEASURED_KEEP) | out_of_limits * FB_OUT_OF_LIMITS
-                | warm * FB_TEMPERATURE_WARNING | hardware * FB_HARDWARE)
+        bits = ((old & self._c_keep) | out_of_limits * self._c_out_of_limits
+                | warm * self._c_temperature_warning | hardware * self._c_hardware)
         faulted = self._faulted
         event = None
         if True in encoder_fault.tolist():
@@ -532,17 +552,18 @@ class DriveBank:
         if late is not None and True in late.tolist():
             unreported = late & ~self._failure_reported
             event = unreported if event is None else event | unreported
-        published = (bits & ~_REF_BITS) | np.where(self._marm, self._rejected[:, 0],
+        published = (bits & self._c_not_ref_bits) | np.where(self._marm, self._rejected[:, 0],
                                                    self._rejected[:, 1])
         # drive._target_reached, on the measured (offset in, offset out) position
-        position_ok = np.abs(refs[:, 0] - (position - offset)) < TARGET_POSITION_WINDOW_RAD
-        velocity_ok = np.abs(refs[:, 1] - link_v) < TARGET_VELOCITY_WINDOW_RAD_S
+        position_ok = np.abs(refs[:, 0] - (position - offset)) < self._c_position_window
+        velocity_ok = np.abs(refs[:, 1] - link_v) < self._c_velocity_window
         reached = self._enabled & (self._no_position_window | position_ok) & (
             self._no_velocity_window | velocity_ok)
         ints[6] = published
-        ints[7] = (self._state_bits | ((published & FB_TEMPERATURE_WARNING) >> _WARNING_SHIFT)
-                   | reached * SW_TARGET_REACHED
-                   | ((published & _LIMIT_BITS) != 0) * SW_INTERNAL_LIMIT)
+        ints[7] = (self._state_bits
+                   | ((published & self._c_temperature_warning) >> self._c_warning_shift)
+                   | reached * self._c_target_reached
+                   | ((published & self._c_limit_bits) != self._c_zero) * self._c_internal_limit)
         self._fault_bits = bits
         previous = self._unwritten_measurements
         self._unwritten_measurements = [True] * self._n
