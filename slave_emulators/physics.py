@@ -470,6 +470,7 @@ class RobotPhysics:
         self._enabled = np.zeros(n, dtype=bool)
         self._mode = [ControlMode.IDLE] * n
         self._h = -1.0  # substep of the cached implicit coefficients
+        self._all_indices = np.arange(n, dtype=np.intp)
         self._c_motor = np.zeros(n)
         self._bias = np.zeros(n)
         self._kdh = np.zeros(n)
@@ -492,6 +493,7 @@ class RobotPhysics:
         self._brake_error = [False] * n
         self._next_deadline = math.inf
         self._brake_status = [BrakeStatus.ENGAGED] * n
+        self._brake_status_floats: FloatArray | None = None  # cached, None: rebuild
 
         # --- sensors, faults, thermal ----------------------------------------------------
         self._ambient = float(ambient_temperature_degC)
@@ -666,6 +668,12 @@ class RobotPhysics:
         """
         return np.array([self._joint_index(j) for j in joint_ids], dtype=np.intp)
 
+    @property
+    def all_joint_indices(self) -> IntArray:
+        """Every joint, in the per-joint arrays' order (:meth:`set_references` takes its
+        fast path for this very array; do not modify it)."""
+        return self._all_indices
+
     def set_references(
         self,
         indices: IntArray,
@@ -681,17 +689,25 @@ class RobotPhysics:
         :param indices: from :meth:`joint_indices`.
         :raises ValueError: for a non-finite reference (nothing changes).
         """
-        if not (np.isfinite(position_rad).all() and np.isfinite(velocity_rad_s).all()
-                and np.isfinite(torque_Nm).all()):
+        # (list membership, not .all(): numpy's reductions cost 2-4 µs each on 18 joints)
+        finite = np.isfinite(position_rad) & np.isfinite(velocity_rad_s) & np.isfinite(torque_Nm)
+        if False in finite.tolist():
             raise ValueError("references must be finite")
-        self._qr[indices] = position_rad
-        self._vr[indices] = velocity_rad_s
-        per_ref = self._ff_per_torque_ref[indices]
-        self._ff[indices] = np.where(per_ref == 0.0, 0.0, per_ref * torque_Nm)
+        # no gather / scatter for all joints (np.array_equal would cost more than it saves)
+        idx: Any = slice(None) if indices is self._all_indices else indices
+        self._qr[idx] = position_rad
+        self._vr[idx] = velocity_rad_s
+        per_ref = self._ff_per_torque_ref[idx]
+        ff = per_ref * torque_Nm
+        np.copyto(ff, 0.0, where=per_ref == 0.0)  # 0, not -0.0, where it does not apply
+        self._ff[idx] = ff
         keys = self._command_keys
         for i in indices.tolist():
             keys[i] = None  # the next set_command applies whatever it brings
-        self._h = -1.0
+        if self._h > 0.0:
+            # only the bias of the implicit law depends on the references: the same
+            # products as _implicit_coefficients, for these joints (not a whole rebuild)
+            self._bias[idx] = self._kp[idx] * self._qr[idx] + self._kd[idx] * self._vr[idx] + ff
 
     # ------------------------------------------------------------------ faults
     def set_brake_fault(
@@ -785,6 +801,7 @@ class RobotPhysics:
             status = BrakeStatus.RELEASED
         if status != self._brake_status[i]:
             self._brake_status[i] = status
+            self._brake_status_floats = None
             self._state_cache = None
 
     def _brake_transitions(self, now: float) -> None:
@@ -828,6 +845,10 @@ class RobotPhysics:
         self._c_friction0 = h * self._viscous + h * self._coulomb_gain
         self._h_coulomb_gain = h * self._coulomb_gain
         self._c_stop = h * LIMIT_STOP_DAMPING_NMS_PER_RAD + h * h * LIMIT_STOP_STIFFNESS_NM_PER_RAD
+        # the substep and the Coulomb smoothing as arrays: numpy 2 multiplies an array by
+        # an array ~2x faster than by a Python float (the same products)
+        self._h_per_joint = np.full(self._n, h)
+        self._inv_eps_per_joint = np.full(self._n, 1.0 / COULOMB_SMOOTHING_RAD_S)
         self._h = h
 
     def step(self, dt_s: float) -> None:
@@ -850,15 +871,23 @@ class RobotPhysics:
         lower, upper, effort, holding = self._lower, self._upper, self._effort, self._holding
         armature_base = self._armature
         integrating = bool(np.count_nonzero(ki))
-        inv_eps = 1.0 / COULOMB_SMOOTHING_RAD_S
+        # rotor + friction at zero velocity: the friction's implicit part is this less
+        # h * coulomb_gain * tanh**2 (one operation per substep fewer)
+        armature_c_f0 = armature_base + c_f0
+        inv_eps, h_vec = self._inv_eps_per_joint, self._h_per_joint
         sq_sum = np.zeros(self._n)
-        tau_motor = tau_f = c_f = c_lock = a = self._a
-        slipping = self._slipping
-        any_slip = False
+        tau_motor = tau_f = c_f_tanh = c_lock = a = self._a
+        # Whether any brake holds or slips: counted when the brakes change (a transition;
+        # a breakaway or re-stick below sets them), not per substep. A flag left True
+        # for an array gone all zero changes no result (it multiplies or adds zeros).
+        any_stuck = bool(np.count_nonzero(self._stuck))
+        any_slip = bool(np.count_nonzero(self._slipping))
         for k in range(n_sub):
             t_sub = self.time_s + k * h
             if t_sub >= self._next_deadline - 1e-12:
                 self._brake_transitions(t_sub)
+                any_stuck = bool(np.count_nonzero(self._stuck))
+                any_slip = bool(np.count_nonzero(self._slipping))
             stuck, slipping = self._stuck, self._slipping
             if self._any_blind:
                 qm = np.where(self._blind, self._q_stuck, q)
@@ -872,21 +901,19 @@ class RobotPhysics:
             # Friction: viscous + smooth Coulomb, linearised around v.
             th = np.tanh(v * inv_eps)
             tau_f = neg_coulomb * th - viscous * v
-            c_f = c_f0 - h_cg * (th * th)
+            c_f_tanh = h_cg * (th * th)
             tau_other = tau_f
-            c_other = armature_base + c_f
+            c_other = armature_c_f0 - c_f_tanh
             # Joint-limit stops: spring-damper while the predicted position penetrates.
-            q_pred = q + h * v
-            pen = np.maximum(q_pred - upper, 0.0) + np.minimum(q_pred - lower, 0.0)
-            if np.count_nonzero(pen):
+            q_pred = q + h_vec * v
+            if np.count_nonzero((q_pred > upper) | (q_pred < lower)):
+                pen = np.maximum(q_pred - upper, 0.0) + np.minimum(q_pred - lower, 0.0)
                 inside = pen != 0.0
                 tau_other = tau_other - (LIMIT_STOP_STIFFNESS_NM_PER_RAD * pen
                                          + LIMIT_STOP_DAMPING_NMS_PER_RAD * v * inside)
                 c_other = c_other + c_stop * inside
             # Brakes: locked joints get a huge armature and no velocity; slipping ones
             # feel kinetic friction against their direction of motion.
-            any_stuck = bool(np.count_nonzero(stuck))
-            any_slip = bool(np.count_nonzero(slipping))
             if any_slip:
                 tau_other = tau_other - self._kinetic * self._slip_dir * slipping
             if any_stuck:
@@ -897,9 +924,11 @@ class RobotPhysics:
                 c_lock = self._zeros
             cm = c_motor
             tm = tau_m
+            applied = None  # tm - cm * a of the last solve, once computed
             for solve in range(_MAX_SOLVES):
                 model.armature = c_other + cm
                 a = pin.aba(model, data, q, v, tm + tau_other)
+                applied = None
                 if solve == _MAX_SOLVES - 1:
                     break
                 applied = tm - cm * a
@@ -929,8 +958,8 @@ class RobotPhysics:
                         redo = True
                 if not redo:
                     break
-            tau_motor = tm - cm * a
-            v += h * a
+            tau_motor = tm - cm * a if applied is None else applied
+            v += h_vec * a
             if any_slip:
                 # A slipping brake sticks again when the joint's velocity reverses.
                 restick = (slipping > 0.0) & (v * self._slip_dir <= 0.0)
@@ -940,7 +969,7 @@ class RobotPhysics:
                     any_stuck = True
             if any_stuck:
                 v *= 1.0 - stuck
-            q += h * v
+            q += h_vec * v
             if integrating:
                 err = self._sel_pos * (self._qr - qm) + self._sel_vel * (self._vr - vm)
                 self._integral += h * err * (np.abs(tau_motor) < effort)
@@ -948,6 +977,7 @@ class RobotPhysics:
         # Joint torque sensor (last substep): what the gearbox passes on to the link --
         # motor, friction and brake torque minus the rotor's inertial torque (the limit
         # stop acts on the link directly).
+        c_f = c_f0 - c_f_tanh
         tau_sensor = tau_motor + tau_f - (c_f + armature_base + c_lock) * a
         if any_slip:
             tau_sensor -= self._kinetic * self._slip_dir * slipping
@@ -1003,7 +1033,9 @@ class RobotPhysics:
         # Power board: the drives draw their mechanical power plus losses from the DC bus
         # (regeneration goes into braking resistors, so the bus power is floored at 0).
         b = self._battery
-        p_drives = float(np.dot(self._tau_motor, self._v)) + float(copper.sum() + board.sum())
+        # (sum of lists: numpy's .sum() costs ~2 µs on 18 joints here)
+        p_drives = float(np.dot(self._tau_motor, self._v)) + (
+            sum(copper.tolist()) + sum(board.tolist()))
         # Constant-power load on a source with resistance r: r*i**2 - v_oc*i + p = 0. Past
         # the maximum power point (v_oc**2 / 4r) the bus browns out at v_oc / 2.
         v_oc = self._open_circuit_voltage()
@@ -1047,8 +1079,15 @@ class RobotPhysics:
             self._tau_motor / self._kt,
             self._t_motor + self._temp_offset,
             self._t_board,
-            np.array(self._brake_status, dtype=float),
+            self._brake_status_array(),
         )
+
+    def _brake_status_array(self) -> FloatArray:
+        floats = self._brake_status_floats
+        if floats is None:
+            floats = self._brake_status_floats = np.array(self._brake_status, dtype=float)
+            floats.flags.writeable = False  # shared by every measurement until it changes
+        return floats
 
     def _build_states(self) -> list[JointState]:
         columns = [a.tolist() for a in self.measurement_arrays()[:8]]

@@ -28,6 +28,7 @@ lose a frame. With ``rx_queue_size`` the oldest frames are dropped (and counted 
 from __future__ import annotations
 
 import collections
+import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -39,6 +40,8 @@ from can.bus import CanProtocol
 __all__ = ["LocalBus"]
 
 _channels: dict[str, list[LocalBus]] = {}
+#: python-can's bus logger (BusABC.recv logs every received frame there)
+_BUS_LOG = logging.getLogger("can.bus")
 _channels_lock = threading.Lock()
 
 
@@ -78,6 +81,22 @@ class LocalBus(can.BusABC):
 
     # --- receiving ----------------------------------------------------------------------
 
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """As :meth:`can.BusABC.recv`; a frame already queued on a bus without filters
+        is returned at once (the lockstep master takes a cycle's 23 TPDOs so: python-
+        can's loop, clock reads and the condition's lock were half of each one's cost)."""
+        queue = self._queue
+        if queue and self._filters is None and self._open:
+            try:
+                msg = queue.popleft()  # the one consumer; senders only append
+            except IndexError:
+                pass
+            else:
+                if _BUS_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
+                    _BUS_LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+                return msg
+        return super().recv(timeout)
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         self._check_open()
         queue = self._queue
@@ -100,7 +119,10 @@ class LocalBus(can.BusABC):
     def attach_receiver(self, handler: Callable[[can.Message], None] | None) -> None:
         """Deliver this bus's frames by calling ``handler(msg)`` in the sender's thread
         (after the filters) instead of queueing them for :meth:`recv`; ``None`` goes back
-        to the queue. The handler must not block: the sender waits for it."""
+        to the queue. The handler must not block: the sender waits for it. It gets the
+        sender's own frame, not a copy (the copies were a third of the lockstep bus's
+        cost): it must neither keep nor modify it, and its timestamp, channel and
+        ``is_rx`` are the sender's."""
         self._check_open()
         self._handler = handler
 
@@ -150,6 +172,9 @@ class LocalBus(can.BusABC):
         stamp = None if self._preserve_timestamps else time.time()
         for peer in tuple(self._peers):
             if peer is self and not self._receive_own:
+                continue
+            if peer._handler is not None:  # handled before this returns: no copy needed
+                peer._deliver(list(msgs))
                 continue
             is_rx = peer is not self
             peer._deliver([_copy(msg, stamp, self.channel_id, is_rx) for msg in msgs])
