@@ -612,8 +612,10 @@ def test_not_alive_after_1_5_s_without_status_and_recovery(server: UdpServer,
     server.status_on = True
     wait_until(lambda: client.state == ClientState.MOTORS_CONTROLLED, 2.0)
     assert client.alive
-    assert isinstance(seen[-1], Alive) and seen[-1].server_state == \
-        ServerState.MOTORS_CONTROLLED
+    # the receive thread calls the handlers after it has changed the state (without the
+    # lock): the Alive event may reach `seen` a moment after the state shows
+    wait_until(lambda: isinstance(seen[-1], Alive), 1.0)
+    assert seen[-1].server_state == ServerState.MOTORS_CONTROLLED
     client.feed_motors({16: 0.0}, RefFlag.LAST_REF)
 
 
