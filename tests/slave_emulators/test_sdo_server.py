@@ -6,6 +6,7 @@ where canopen cannot produce the bad request (toggle error, block transfer, time
 
 from __future__ import annotations
 
+import gc
 import struct
 import time
 from collections.abc import Iterator
@@ -158,7 +159,15 @@ def test_segmented_download_of_a_string(
 def _abort(call: object, *args: object) -> int:
     with pytest.raises(canopen.SdoAbortedError) as info:
         call(*args)  # type: ignore[operator]
-    return int(info.value.code)
+    code = int(info.value.code)
+    # canopen leaves the stream of an aborted download open (the traceback holds it); its
+    # finalizer sends SDO traffic from inside whatever runs when the garbage collector
+    # does. Inside canopen's next send_message that waits for the network's send lock it
+    # already holds, 2 s per stream (seen: 60 s for this test). Finalize it here, where no
+    # lock is held.
+    del info
+    gc.collect()
+    return code
 
 
 def test_abort_codes(bench_and_node: tuple[Bench, canopen.RemoteNode, RawMaster]) -> None:
