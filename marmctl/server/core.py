@@ -647,7 +647,8 @@ class MarmServer:
             imu=len(config.nodes_of(DeviceClass.IMU)),
             power=len(config.nodes_of(DeviceClass.POWER_BOARD)), nodes=len(config.nodes),
             metadata={"server_version": server_version(), "robot": config.name,
-                      "simulator": str(self.simulator).lower()})
+                      "simulator": str(self.simulator).lower()},
+            moving=lambda: self.session.state == ServerState.MOTORS_CONTROLLED)
         recorder.attach(master.network)
 
     def _start_network(self) -> None:

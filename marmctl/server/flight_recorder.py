@@ -117,6 +117,7 @@ _YIELD_S = 0.0002  #: the writer sleeps at least this long between slices
 #: of each slice. Unpaced, a dump on a loaded machine made the embedded simulator (and
 #: its heartbeats) fall behind by 1.4 s (every node "lost"); paced, nothing was late
 _WRITER_DUTY = 0.2
+_MOVING_POLL_S = 0.05  #: how often a paused writer looks whether the motion has ended
 
 
 def _pace(since: float, duty: float = _WRITER_DUTY) -> float:
@@ -289,7 +290,8 @@ class FlightRecorder:
 
     def __init__(self, seconds: float, directory: Path | str, *, motors: int, ft6: int,
                  imu: int, power: int, nodes: int, after_trip_s: float = 0.5,
-                 metadata: dict[str, str] | None = None) -> None:
+                 metadata: dict[str, str] | None = None,
+                 moving: Callable[[], bool] | None = None) -> None:
         if not (math.isfinite(seconds) and seconds > 0):
             raise ValueError(f"the flight recorder keeps > 0 s, got {seconds!r}")
         if not (math.isfinite(after_trip_s) and after_trip_s >= 0):
@@ -298,6 +300,10 @@ class FlightRecorder:
         self.directory = Path(directory)
         self.after_trip_s = after_trip_s
         self.metadata = dict(metadata or {})
+        #: while this says the robot moves, the writer does not encode: its Python work
+        #: would share the interpreter lock with the cyclic loop and delay the next
+        #: safety reaction (measured: a comm break 0.7-3.6 ms late while a dump was written)
+        self._moving = moving
         cycles = math.ceil((seconds + after_trip_s) / _MIN_PERIOD_S) + 16
         self.motors = _RecordRing(MOTOR_STATUS_DTYPE, cycles, max(1, motors))
         self.ft6 = _RecordRing(FT6_DTYPE, cycles, max(1, ft6))
@@ -413,6 +419,13 @@ class FlightRecorder:
         # once the server closes, the robot is being stopped: finish the dump sooner
         return _pace(since, 0.5 if self._closing else _WRITER_DUTY)
 
+    def _encode_pace(self, since: float) -> float:
+        """:meth:`_pace`, after waiting while the robot moves (the rings' copy is taken
+        before, so what it holds no longer changes)."""
+        while self._moving is not None and not self._closing and self._moving():
+            time.sleep(_MOVING_POLL_S)
+        return self._pace(since)
+
     def _run(self) -> None:
         with contextlib.suppress(OSError, AttributeError):  # the lowest CPU priority
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
@@ -455,7 +468,7 @@ class FlightRecorder:
 
         since = job._trip_mono - self.seconds
         job.path.parent.mkdir(parents=True, exist_ok=True)  # fail before the work
-        pace = self._pace
+        pace, encode_pace = self._pace, self._encode_pace
         telemetry = [(stream_spec(name), ring.snapshot(pace), body_type)
                      for name, ring, body_type
                      in (("motor_status", self.motors, MotorStatus),
@@ -491,13 +504,13 @@ class FlightRecorder:
                                   data=encode_json(spec, body, 0, t_ns / 1e9))
                     written += 1
                     if written % _MESSAGES_PER_SLICE == 0:
-                        mark = pace(mark)  # the GIL and the CPU go back to the robot
+                        mark = encode_pace(mark)  # the GIL and the CPU go back to the robot
             ch = channel(CAN_FRAMES_TOPIC, "marm.CanFrames", _CAN_FRAMES_SCHEMA)
             for batch in _batches(frames, _FRAMES_PER_MESSAGE):
                 t_ns = int(batch["time_s"][0] * 1e9 + offset_ns)
                 w.add_message(ch, log_time=t_ns, publish_time=t_ns,
                               data=_frames_json(batch, offset_ns / 1e9))
-                mark = pace(mark)
+                mark = encode_pace(mark)
             spec = stream_spec("safety_events")
             ch = channel(spec.topic, spec.schema_name, json_schema(spec))
             t_ns = int(job.trip_time * 1e9)
