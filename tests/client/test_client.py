@@ -603,6 +603,8 @@ def test_not_alive_after_1_5_s_without_status_and_recovery(server: UdpServer,
     silent = time.monotonic() - t0
     assert 1.45 <= silent < 2.5
     assert not client.alive
+    # the watchdog calls the handlers after it has changed the state: wait for the event
+    wait_until(lambda: bool(seen), 1.0)
     assert isinstance(seen[0], NotAlive) and seen[0].silent_s >= 1.5
     with pytest.raises(NotAliveError):
         client.feed_motors({16: 0.0})

@@ -13,9 +13,10 @@ emulator in its own process, ``marmctl server`` in another, a recorder on the bu
 The proxy runs in its own process (``chaoskit.py``) and reports when it forwarded each
 datagram upstream, so a run is judged against the link the server really saw. A run
 disturbed by a stall of this shared machine (the client's own send gaps, the master's
-SYNC gaps, the proxy's forwarding gaps) is done again, at most ``ATTEMPTS`` times
-(the no-trip run: ``LOSSY_ATTEMPTS`` shorter runs, and no verdict — a skip that gives the
-figures — if the machine stalled in every one); the safety bounds are never loosened.
+SYNC gaps, the proxy's forwarding gaps) is done again, at most ``ATTEMPTS`` times (the
+no-trip run: ``LOSSY_ATTEMPTS`` shorter runs); if the machine stalled in every one there is
+no verdict, a skip that gives the figures. The safety bounds are never loosened, and a trip
+the link does not explain fails at once.
 """
 
 from __future__ import annotations
@@ -170,10 +171,10 @@ def test_500_hz_through_5_percent_loss_and_1_ms_jitter_without_a_trip(
 
 def test_a_50_ms_outage_mid_trajectory_engages_the_brakes_in_time(rig: ServerRig) -> None:
     rec = rig.recorder
-    early: list[Any] = []
+    voided: list[Any] = []
     with through(rig, "clean", **LOSSY_CLIENT) as (proxy, d):
         q0 = ready_holding(d, PERIOD)
-        for attempt in range(ATTEMPTS):
+        for _attempt in range(ATTEMPTS):
             d.got.safety.clear()
             cut: list[tuple[float, float]] = []
 
@@ -182,12 +183,14 @@ def test_a_50_ms_outage_mid_trajectory_engages_the_brakes_in_time(rig: ServerRig
                     cut.append(proxy.outage(0.050))
 
             times = d.stream(PERIOD, 1.0, swing(q0, tick), MODES, GAINS)
-            if not cut:  # stopped before the outage: a stall of this machine?
-                gap, _ = proxy.up_gap(times[0], time.time())
-                early.append((round(1e3 * send_gap(times), 1), round(1e3 * gap, 1),
-                              [e.detail for _, e in d.got.safety]))
-                assert attempt < ATTEMPTS - 1, ("stopped before the outage every time",
-                                                early, rig.log_tail())
+            if not cut:  # stopped before the outage: only a silence the server saw may
+                gap, _ = proxy.up_gap(times[0], time.time())  # explain it
+                events = [e.detail for _, e in d.got.safety]
+                assert gap > PERIOD + THRESHOLD - 0.001, (
+                    "a trip before the outage with no silence on the link", events,
+                    round(1e3 * gap, 1), rig.log_tail())
+                voided.append(("before the outage", round(1e3 * send_gap(times), 1),
+                               round(1e3 * gap, 1)))
                 q0 = restart(d)
                 continue
             start_s, last_up = cut[0]
@@ -195,15 +198,18 @@ def test_a_50_ms_outage_mid_trajectory_engages_the_brakes_in_time(rig: ServerRig
             t_engaged = rec.wait_all("tpdo", lambda f: f.brake_status == 2, t_cmd, 2.0)
             before = [t for t in times if t <= start_s]
             gap_before, _ = proxy.up_gap(before[0], start_s)
-            stalled = send_gap(before) > STALL_S or gap_before > STALL_S or \
-                rec.max_sync_gap(start_s - 0.1, t_engaged) > STALL_S or \
-                start_s - last_up > STALL_S
-            if not stalled or attempt == ATTEMPTS - 1:
+            sync_gap = rec.max_sync_gap(start_s - 0.1, t_engaged)
+            if send_gap(before) <= STALL_S and gap_before <= STALL_S and \
+                    sync_gap <= STALL_S and start_s - last_up <= STALL_S:
                 break
+            voided.append(("stalled", round(1e3 * send_gap(before), 1),
+                           round(1e3 * gap_before, 1), round(1e3 * sync_gap, 1)))
             q0 = restart(d)
-        assert not stalled, ("stalled on every attempt", rig.log_tail())
-        if early:
-            print(f"50 ms outage: runs stopped before the outage {early}")
+        else:  # no verdict either way: every run was disturbed by this machine
+            pytest.skip(f"this machine stalled in every one of {ATTEMPTS} runs "
+                        f"(why, client gap, forwarded gap[, SYNC gap] ms): {voided}")
+        if voided:
+            print(f"50 ms outage: runs voided by a stall of this machine {voided}")
         # the client is told by the next SERVER_STATUS (the SAFETY_EVENT itself went out
         # during the outage: streams are not retransmitted) and the server logged it
         d.wait_for(lambda: d.session.state == ClientState.MOTORS_STOPPED, 3.0,
