@@ -21,8 +21,9 @@ demo: $(STAMP)
 test: $(STAMP) lint
 	$(PY) -m pytest -q
 
+# The tests that start no process and bring up no robot (see tests/conftest.py).
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -x
+	MARM_TEST_TIER=fast $(PY) -m pytest -q -m "not e2e and not gui and not realtime"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check marmctl slave_emulators tests bench

@@ -43,3 +43,158 @@ def _server_state_in_a_temporary_directory(tmp_path_factory: pytest.TempPathFact
         os.environ.pop("XDG_STATE_HOME", None)
     else:
         os.environ["XDG_STATE_HOME"] = old
+
+
+# --- test tiers ---------------------------------------------------------------------------
+# ``e2e``: the test brings up the robot end to end (a marmctl server with the simulated
+# MARM, in this process or in its own) or starts any child process; ``gui``: it drives the
+# textual GUI; ``realtime``: its verdict rests on timing at the robot's rates (500 Hz
+# streams, safety reaction times, jitter), so a loaded machine can void it. `make
+# test-fast` runs what is none of these, with a guard that fails a test starting a
+# process there: the tables below stay honest.
+
+#: fixtures (``module.function`` where they are defined) that bring up the robot or a process
+E2E_FIXTURES = frozenset({
+    "conftest.realtime_bench",
+    "marmctl.testing.plugin.marm_server",
+    "test_bench_realtime.bench_process",
+    "test_calibration_cli.robot",
+    "test_calibration_session.robot",
+    "test_cli_conventions.sim_server",
+    "test_cli_gating.real_port",
+    "test_cli_generic.server",
+    "test_cli_link.sim_server",
+    "test_cli_monitor.sim_server",
+    "test_cli_motion.sim_server",
+    "test_cli_sdo.sim_server",
+    "test_cli_sdo_raw.server",
+    "test_cli_shell.sim_server",
+    "test_cli_shell_pty.server_port",
+    "test_cli_signals.sim_server",
+    "test_client_e2e.server",
+    "test_client_lost_safety_event.relay",
+    "test_flight_recorder.server",
+    "test_partial_hil_e2e.two_simulators",
+    "test_recording_cli.server",
+    "test_server_after_trip.server",
+    "test_server_chaos_e2e.rig",
+    "test_server_e2e.rig",
+    "test_server_gains_check.served",
+    "test_server_ladder_e2e.rig",
+    "test_server_rejoin.sim_and_server",
+    "test_server_takeover_e2e.server",
+})
+#: tests (node-id prefixes) that start a server or a process in their own body
+E2E_TESTS = (
+    "tests/apps/test_runner_gravity.py::test_without_the_gravity_torque_the_arm_falls",
+    "tests/calibration/test_calibration_session.py",
+    "tests/cli/test_cli_ids.py::test_bash_completion_through_the_console_script",
+    "tests/cli/test_cli_subprocess.py",
+    "tests/procedures/test_procedures_faults.py",
+    "tests/recording/test_can_trace.py::test_bad_arguments_and_a_writer_that_cannot_start",
+    "tests/recording/test_can_trace.py::test_server_can_trace_option",
+    "tests/recording/test_can_trace.py::test_server_refuses_a_can_trace",
+    "tests/recording/test_can_trace.py::test_sync_and_pdo_traffic_reads_back_with_python_can",
+    "tests/recording/test_can_trace.py::test_the_real_servers_bus_traffic",
+    "tests/recording/test_can_trace.py::test_the_trace_is_closed_properly",
+    "tests/recording/test_writer.py::test_kill_9_while_recording",
+    "tests/server/test_arm_scope_e2e.py",
+    "tests/server/test_classical_can_e2e.py",
+    "tests/server/test_server_e2e.py",
+    "tests/server/test_server_flood_e2e.py",
+    "tests/server/test_server_kill_e2e.py",
+    "tests/slave_emulators/test_marmsim.py::test_can_logger_joins_and_records",
+    "tests/slave_emulators/test_marmsim.py::test_cross_process",
+    "tests/slave_emulators/test_persistence.py::test_kill_9_during_store",
+    "tests/test_demo.py",
+    "tests/test_sim_process.py",
+    "tests/testing/test_plugin.py",
+)
+#: tests (node-id prefixes) whose verdict rests on timing at the robot's rates
+REALTIME_TESTS = (
+    "tests/master/test_master_realtime.py",
+    "tests/server/test_arm_scope_e2e.py",
+    "tests/server/test_server_chaos_e2e.py",
+    "tests/server/test_server_e2e.py",
+    "tests/server/test_server_flood_e2e.py",
+    "tests/server/test_server_kill_e2e.py",
+    "tests/server/test_server_ladder_e2e.py",
+    "tests/slave_emulators/test_bench_realtime.py",
+    "tests/slave_emulators/test_marmsim.py::test_cross_process",
+    "tests/test_demo.py",
+)
+
+
+def _fixture_functions(item: pytest.Item) -> Iterator[str]:
+    info = getattr(item, "_fixtureinfo", None)
+    for defs in (info.name2fixturedefs.values() if info is not None else ()):
+        func = defs[-1].func
+        yield f"{func.__module__}.{func.__name__}"
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark each test with its tiers (see the tables above)."""
+    for item in items:
+        node = item.nodeid
+        if node.startswith("tests/gui/"):
+            item.add_marker(pytest.mark.gui)
+        if node.startswith(E2E_TESTS) or node.startswith("tests/gui/") or \
+                any(f in E2E_FIXTURES for f in _fixture_functions(item)):
+            item.add_marker(pytest.mark.e2e)
+        if node.startswith(REALTIME_TESTS):
+            item.add_marker(pytest.mark.realtime)
+
+
+_PROCESS_EVENTS = frozenset({"subprocess.Popen", "os.fork", "os.forkpty", "os.posix_spawn",
+                             "os.spawn"})
+_running_fast_test: list[str] = []
+_processes_started: list[str] = []
+
+
+def _on_audit_event(event: str, args: tuple[object, ...]) -> None:
+    if event in _PROCESS_EVENTS and _running_fast_test:
+        _processes_started.append(event)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """In the fast tier (``MARM_TEST_TIER=fast``, set by ``make test-fast``) listen for
+    processes being started, and for multiprocessing's, which raise no audit event."""
+    import os
+    import sys
+
+    if os.environ.get("MARM_TEST_TIER") != "fast":
+        return
+    import multiprocessing.process
+
+    sys.addaudithook(_on_audit_event)
+    start = multiprocessing.process.BaseProcess.start
+
+    def start_noted(self: multiprocessing.process.BaseProcess) -> None:
+        _on_audit_event("os.fork", ())
+        start(self)
+
+    multiprocessing.process.BaseProcess.start = start_noted  # type: ignore[method-assign]
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
+    """Note the processes started by a test, its fixtures' set-up included."""
+    _processes_started.clear()
+    _running_fast_test.append(item.nodeid)
+    try:
+        return (yield)
+    finally:
+        _running_fast_test.clear()
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]
+                              ) -> Iterator[pytest.TestReport]:
+    """In the fast tier, a test that started a process fails and says what to do."""
+    report: pytest.TestReport = yield
+    if report.when == "teardown" and _processes_started and report.passed:
+        report.outcome = "failed"
+        report.longrepr = (f"{item.nodeid} started a process ({_processes_started[0]}) but "
+                           "is not marked e2e: add it (or its fixture) to E2E_TESTS or "
+                           "E2E_FIXTURES in tests/conftest.py")
+    return report
