@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import re
 import time
 from collections.abc import Iterator
 
@@ -96,8 +97,11 @@ def test_a_restarted_simulator_is_configured_again(
         again.stop()
     logged = caplog.text
     assert f"node {NODE} rebooted (" in logged and "re-joining it (PDO mapping" in logged
-    # once per node: re-joining one node never knocks the others back (no NMT broadcast)
-    assert logged.count(f"node {NODE} rebooted (") == 1, logged
+    # re-joined once: re-joining one node never knocks the others back (no NMT broadcast).
+    # (The safety event of the reboot says "node 16 rebooted (" too, when the boot-up comes
+    # after the trip of the lost hub has been reported: count the re-join lines only.)
+    assert len(re.findall(rf"node {NODE} rebooted \([^)]*\): it lost its configuration; "
+                          "re-joining", logged)) == 1, logged
     assert "re-joined after a reboot: PDO mapping, 0x1006" in logged
 
 
