@@ -6,6 +6,8 @@ exit codes in one place::
 
     MarmError                  base of everything marmctl raises on purpose
     ├── ConfigError            a configuration file is missing, malformed or inconsistent
+    ├── MissingExtraError      a feature needs an optional part that is not installed
+                               (.extra: pip install 'marmctl[EXTRA]')
     ├── MotionRefused          a target, velocity profile or gains past a limit (URDF,
     │                          EDS 0x2002), refused before anything was sent (.problems)
     ├── EdsError               an EDS or DCF file cannot be read (file, section, key named)
@@ -52,6 +54,7 @@ __all__ = [
     "MarmError",
     "MasterError",
     "MessageError",
+    "MissingExtraError",
     "MotionRefused",
     "NodeLostError",
     "NotAliveError",
@@ -77,6 +80,17 @@ class ConfigError(MarmError):
 
     The message names the file, the key and the line (``marm.yaml:12: nodes[3].id: ...``).
     """
+
+
+class MissingExtraError(MarmError):
+    """A feature needs an optional part of marmctl that is not installed.
+
+    :ivar extra: the extra that installs it (``pip install 'marmctl[sim]'``).
+    """
+
+    def __init__(self, message: str, extra: str) -> None:
+        super().__init__(message)
+        self.extra = extra
 
 
 class MotionRefused(MarmError):

@@ -8,7 +8,8 @@ its joints by drive id: URDF joint ``arm{a}_joint{j}`` is the drive with id ``10
 :func:`read_joint_limits` (from :mod:`marmctl.motion_limits`, re-exported) reads the
 position/velocity/effort limits straight from the URDF's XML (no pinocchio);
 :class:`RobotModel` gives the gravity torques at measured joint positions
-(``computeGeneralizedGravity``) and the same limits as pinocchio parsed them.
+(``computeGeneralizedGravity``) and the same limits as pinocchio parsed them; pinocchio
+comes with the ``[sim]`` extra and is imported only when a model is built.
 ``mass_scale`` scales every link's mass and inertia, to test a controller against a
 wrong model (5 % too light makes the arm fall under gravity compensation).
 """
@@ -22,9 +23,9 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import pinocchio as pin
 
 from marmctl.errors import ConfigError
+from marmctl.extras import require
 from marmctl.motion_limits import JointLimits, joint_id_of, read_joint_limits
 
 __all__ = [
@@ -56,6 +57,7 @@ class RobotModel:
         """
         self._model = model
         self._data = model.createData()
+        self._gravity = require("pinocchio", "the robot model").computeGeneralizedGravity
         self.urdf_path = urdf_path
         self.mass_scale = float(mass_scale)
         by_id: dict[int, int] = {}
@@ -109,6 +111,7 @@ class RobotModel:
         path = Path(urdf_path)
         if not path.is_file():
             raise ConfigError(f"{path}: URDF file not found")
+        pin = require("pinocchio", "the robot model (gravity compensation, GMV)")
         try:
             model = pin.buildModelFromUrdf(str(path))
         except (RuntimeError, ValueError) as exc:
@@ -196,7 +199,7 @@ class RobotModel:
         """
         q = self._q
         q[self._perm] = self.vector(positions)
-        g = pin.computeGeneralizedGravity(self._model, self._data, q)
+        g = self._gravity(self._model, self._data, q)
         return np.asarray(g, dtype=float)[self._perm]
 
     def gravity_torques_by_id(

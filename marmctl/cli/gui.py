@@ -21,6 +21,7 @@ import click
 from marmctl.cli.context import CliContext
 from marmctl.cli.signals import TERMINATING_SIGNALS, Terminated
 from marmctl.errors import MarmError
+from marmctl.extras import require
 
 
 @contextlib.contextmanager
@@ -77,10 +78,7 @@ def gui(obj: CliContext, period_ms: float, observer: bool, refresh_ms: float) ->
     Errors (NACK, timeout, SDO abort, safety event) appear in the message area at the
     bottom. The global --host/--port/--key-file/--timeout/--config apply.
     """
-    try:
-        import textual  # noqa: F401
-    except ImportError:  # pragma: no cover - textual is a dependency
-        raise MarmError("marmctl gui needs textual: pip install 'textual>=8.2.8'") from None
+    require("textual", "marmctl gui")
     from marmctl.cli.session import open_client, robot_config
     from marmctl.gui.app import MarmGui
     from marmctl.gui.model import GuiModel

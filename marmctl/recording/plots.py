@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from marmctl.extras import require
 from marmctl.protocol.messages import PERIOD_MAX_S, PERIOD_MIN_S
 from marmctl.recording import RecordingError
 from marmctl.recording.reader import Recording
@@ -67,7 +68,7 @@ def interactive_available() -> bool:
         return False
     try:
         import matplotlib.pyplot as plt
-    except ImportError:  # pragma: no cover - matplotlib is a dependency
+    except ImportError:  # the [plot] extra: plot_recording says which one
         return False
     return plt.get_backend().lower() not in _NON_INTERACTIVE
 
@@ -99,12 +100,14 @@ def plot_recording(recording: Recording, joints: Sequence[int] | None = None,
     :returns: the PNG written, or None (shown only).
     :raises RecordingError: no motor status to plot, a joint that is not recorded, or
         ``show`` without a display.
+    :raises MissingExtraError: matplotlib is not installed (the ``[plot]`` extra).
     :raises OSError: the PNG cannot be written.
     """
     ms = recording.motor_status
     if len(ms) == 0:
         raise RecordingError(f"{recording.path}: no motor status recorded: nothing to plot")
     chosen = _choose_joints(ms.device_ids(), joints)
+    require("matplotlib", "plotting a recording")
     if show and not interactive_available():
         raise RecordingError("no interactive display is available (write a PNG with -o)")
     if out is None and not show:
