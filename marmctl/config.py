@@ -10,9 +10,10 @@ the file, the line and the key, e.g.::
 
     configs/marm.yaml:24: nodes[6].id: duplicate node id 16 (first at line 23)
 
-The YAML is composed into nodes (not loaded into plain dicts) so that every value keeps
-its line; duplicate keys inside one mapping are an error too (plain YAML loading keeps
-the last one silently).
+The file's layout is a set of pydantic models in :mod:`marmctl.config_schema` (imported
+only when a file is read); :mod:`marmctl.yaml_models` keeps the line of every YAML node
+and maps a validation error back to it. Duplicate keys inside one mapping are an error
+too (plain YAML loading keeps the last one silently).
 """
 
 from __future__ import annotations
@@ -22,11 +23,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
-from types import MappingProxyType
-
-import yaml
-
-from marmctl.errors import ConfigError
 
 __all__ = [
     "DEFAULT_CONFIG_PATH",
@@ -39,7 +35,6 @@ __all__ = [
     "SafetyConfig",
     "SafetyScope",
     "SimulationConfig",
-    "YamlReader",
     "load_robot_config",
 ]
 
@@ -163,20 +158,6 @@ class SafetyConfig:
     scope: SafetyScope = SafetyScope.ROBOT
 
 
-#: The keys of the ``safety`` section and their ranges (inclusive).
-SAFETY_RANGES: Mapping[str, tuple[float, float]] = MappingProxyType({
-    "rolling_window": (2, 100_000),
-    "comm_break_threshold_ms": (0.1, 10_000.0),
-    "comm_break_hold_periods": (0, 100_000),
-    "comm_break_controlled_stop_ms": (0.0, 10_000.0),
-    "first_ref_max_jump_rad": (0.0, 10.0),
-    "client_silence_after_trip_ms": (100.0, 600_000.0),
-    "flight_recorder_s": (0.0, 600.0),
-})
-#: the keys of the ``safety`` section that are not numbers
-SAFETY_PATHS = ("flight_recorder_dir",)
-
-
 @dataclass(frozen=True)
 class RobotConfig:
     """The whole robot topology, as read from the YAML file.
@@ -250,295 +231,6 @@ def load_robot_config(path: Path | str | None = None) -> RobotConfig:
     """
     if path is None:
         path = os.environ.get(ENV_CONFIG) or DEFAULT_CONFIG_PATH
-    return _Reader(Path(path)).read()
+    from marmctl.config_schema import read_robot_config  # pydantic: only when a file is read
 
-
-# --------------------------------------------------------------------------- reader
-
-_Node = yaml.Node
-
-
-class _Reader:
-    """Walks the composed YAML node tree, converting and checking as it goes."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.base = path.resolve().parent
-        self._constructor = yaml.SafeLoader("")
-
-    # -- errors
-    def error(self, node: _Node | None, where: str, text: str) -> ConfigError:
-        line = f":{node.start_mark.line + 1}" if node is not None else ""
-        prefix = f"{where}: " if where else ""
-        return ConfigError(f"{self.path}{line}: {prefix}{text}")
-
-    @staticmethod
-    def line(node: _Node) -> int:
-        return int(node.start_mark.line) + 1
-
-    # -- generic shapes
-    def mapping(self, node: _Node, where: str) -> list[tuple[object, _Node, _Node]]:
-        """(key, key node, value node) of a mapping, refusing duplicate keys."""
-        if not isinstance(node, yaml.MappingNode):
-            raise self.error(node, where, f"expected a mapping, got {self.kind(node)}")
-        seen: dict[object, _Node] = {}
-        items = []
-        for key_node, value_node in node.value:
-            key = self.scalar(key_node, where)
-            if key in seen:
-                raise self.error(key_node, self.join(where, key),
-                                 f"duplicate key (first at line {self.line(seen[key])})")
-            seen[key] = key_node
-            items.append((key, key_node, value_node))
-        return items
-
-    def fields(self, node: _Node, where: str, names: tuple[str, ...],
-               optional: tuple[str, ...] = ()) -> dict[str, _Node]:
-        """The values of a mapping with exactly these string keys (and, if present, some
-        of the ``optional`` ones)."""
-        values: dict[str, _Node] = {}
-        known = names + optional
-        for key, key_node, value_node in self.mapping(node, where):
-            if key not in known:
-                raise self.error(key_node, self.join(where, key),
-                                 f"unknown key (expected one of: {', '.join(known)})")
-            values[str(key)] = value_node
-        missing = [n for n in names if n not in values]
-        if missing:
-            raise self.error(node, self.join(where, missing[0]),
-                             f"missing key {missing[0]!r}" + (f" (also missing: "
-                             f"{', '.join(missing[1:])})" if missing[1:] else ""))
-        return values
-
-    def scalar(self, node: _Node, where: str) -> object:
-        if not isinstance(node, yaml.ScalarNode):
-            raise self.error(node, where, f"expected a single value, got {self.kind(node)}")
-        return self._constructor.construct_object(node)
-
-    @staticmethod
-    def kind(node: _Node) -> str:
-        if isinstance(node, yaml.MappingNode):
-            return "a mapping"
-        if isinstance(node, yaml.SequenceNode):
-            return "a list"
-        return f"{node.value!r}"
-
-    @staticmethod
-    def join(where: str, key: object) -> str:
-        if isinstance(key, int):
-            return f"{where}[{key}]" if where else f"[{key}]"
-        return f"{where}.{key}" if where else str(key)
-
-    def string(self, node: _Node, where: str) -> str:
-        value = self.scalar(node, where)
-        if not isinstance(value, str) or not value:
-            raise self.error(node, where, f"expected a non-empty string, got {value!r}")
-        return value
-
-    def integer(self, node: _Node, where: str, low: int | None = None,
-                high: int | None = None) -> int:
-        value = self.scalar(node, where)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.error(node, where, f"expected an integer, got {value!r}")
-        self.check_range(node, where, value, low, high)
-        return value
-
-    def number(self, node: _Node, where: str, low: float | None = None,
-               high: float | None = None) -> float:
-        value = self.scalar(node, where)
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.error(node, where, f"expected a number, got {value!r}")
-        self.check_range(node, where, value, low, high)
-        return float(value)
-
-    def boolean(self, node: _Node, where: str) -> bool:
-        value = self.scalar(node, where)
-        if not isinstance(value, bool):
-            raise self.error(node, where, f"expected true or false, got {value!r}")
-        return value
-
-    def check_range(self, node: _Node, where: str, value: float,
-                    low: float | None, high: float | None) -> None:
-        if (low is not None and value < low) or (high is not None and value > high):
-            bounds = f"{low if low is not None else '-inf'}..{high if high is not None else 'inf'}"
-            raise self.error(node, where, f"{value!r} is outside {bounds}")
-
-    def file(self, node: _Node, where: str, must_exist: bool) -> Path:
-        path = (self.base / self.string(node, where)).resolve()
-        if must_exist and not path.is_file():
-            raise self.error(node, where, f"file not found: {path}")
-        return path
-
-    # -- the document
-    def compose(self) -> _Node:
-        """Read the file and compose it into a node tree (every node keeps its line).
-
-        :raises ConfigError: the file cannot be read, is not valid YAML or is empty.
-        """
-        try:
-            text = self.path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError(f"{self.path}: cannot read: {exc.strerror or exc}") from exc
-        try:
-            root = yaml.compose(text, Loader=yaml.SafeLoader)
-        except yaml.MarkedYAMLError as exc:
-            mark = exc.problem_mark or exc.context_mark
-            line = f":{mark.line + 1}" if mark is not None else ""
-            raise ConfigError(f"{self.path}{line}: invalid YAML: {exc.problem}") from exc
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{self.path}: invalid YAML: {exc}") from exc
-        if root is None:
-            raise ConfigError(f"{self.path}: the file is empty")
-        return root
-
-    def read(self) -> RobotConfig:
-        root = self.compose()
-        # `safety` is optional (the paper's behaviour without it); the others are required
-        top = self.fields(root, "", ("robot", "bus", "nodes", "actuators", "simulation"),
-                          optional=("safety",))
-        safety_node = top.get("safety")
-
-        robot = self.fields(top["robot"], "robot", ("name", "urdf"))
-        nodes = self.nodes(top["nodes"])
-        actuators = self.actuators(top["actuators"])
-        for i, (node_cfg, node) in enumerate(nodes):
-            if node_cfg.device_class is DeviceClass.DRIVE and (
-                node_cfg.node_id % 10 not in actuators
-            ):
-                raise self.error(node, f"nodes[{i}].id",
-                                 f"drive {node_cfg.node_id} has joint index "
-                                 f"{node_cfg.node_id % 10}, which has no entry in actuators")
-        return RobotConfig(
-            name=self.string(robot["name"], "robot.name"),
-            urdf_path=self.file(robot["urdf"], "robot.urdf", must_exist=False),
-            bus=self.bus(top["bus"]),
-            nodes=tuple(n for n, _ in nodes),
-            actuators=MappingProxyType(actuators),
-            simulation=self.simulation(top["simulation"]),
-            source_path=self.path,
-            safety=self.safety(safety_node) if safety_node is not None else SafetyConfig(),
-        )
-
-    def bus(self, node: _Node) -> BusConfig:
-        f = self.fields(node, "bus",
-                        ("interface", "channel", "fd", "sync_cob_id", "heartbeat_period_ms"),
-                        ("bitrate", "data_bitrate"))
-        return BusConfig(
-            interface=self.string(f["interface"], "bus.interface"),
-            channel=str(self.scalar(f["channel"], "bus.channel")),
-            fd=self.boolean(f["fd"], "bus.fd"),
-            sync_cob_id=self.integer(f["sync_cob_id"], "bus.sync_cob_id", 1, 0x7FF),
-            heartbeat_period_ms=self.integer(f["heartbeat_period_ms"],
-                                             "bus.heartbeat_period_ms", 0, 0xFFFF),
-            bitrate=(self.integer(f["bitrate"], "bus.bitrate", 10_000, 1_000_000)
-                     if "bitrate" in f else 1_000_000),
-            data_bitrate=(self.integer(f["data_bitrate"], "bus.data_bitrate", 10_000,
-                                       20_000_000) if "data_bitrate" in f else 5_000_000),
-        )
-
-    def nodes(self, node: _Node) -> list[tuple[NodeConfig, _Node]]:
-        if not isinstance(node, yaml.SequenceNode):
-            raise self.error(node, "nodes", f"expected a list, got {self.kind(node)}")
-        if not node.value:
-            raise self.error(node, "nodes", "the list is empty")
-        result: list[tuple[NodeConfig, _Node]] = []
-        ids: dict[int, _Node] = {}
-        names: dict[str, _Node] = {}
-        classes = ", ".join(c.value for c in DeviceClass)
-        for i, item in enumerate(node.value):
-            where = f"nodes[{i}]"
-            f = self.fields(item, where, ("id", "class", "name", "eds"),
-                            optional=("check_identity",))
-            node_id = self.integer(f["id"], f"{where}.id", MIN_NODE_ID, MAX_NODE_ID)
-            if node_id in ids:
-                raise self.error(f["id"], f"{where}.id", f"duplicate node id {node_id} "
-                                 f"(first at line {self.line(ids[node_id])})")
-            ids[node_id] = f["id"]
-            class_text = self.string(f["class"], f"{where}.class")
-            try:
-                device_class = DeviceClass(class_text)
-            except ValueError:
-                raise self.error(f["class"], f"{where}.class", f"unknown device class "
-                                 f"{class_text!r} (expected one of: {classes})") from None
-            name = self.string(f["name"], f"{where}.name")
-            if name in names:
-                raise self.error(f["name"], f"{where}.name", f"duplicate node name {name!r} "
-                                 f"(first at line {self.line(names[name])})")
-            names[name] = f["name"]
-            eds = self.file(f["eds"], f"{where}.eds", must_exist=True)
-            check = (self.boolean(f["check_identity"], f"{where}.check_identity")
-                     if "check_identity" in f else True)
-            result.append((NodeConfig(node_id, device_class, name, eds, check), item))
-        return result
-
-    def actuators(self, node: _Node) -> dict[int, ActuatorConfig]:
-        names = ("armature_kgm2", "viscous_Nms_per_rad", "coulomb_Nm", "brake_holding_Nm",
-                 "torque_constant_Nm_per_A", "gear_ratio_motor_rad_per_link_rad")
-        result: dict[int, ActuatorConfig] = {}
-        for key, key_node, value_node in self.mapping(node, "actuators"):
-            index = self.integer(key_node, f"actuators[{key!r}]", 1, JOINTS_PER_ARM)
-            where = f"actuators[{index}]"
-            f = self.fields(value_node, where, names)
-            strictly_positive = {"torque_constant_Nm_per_A",
-                                 "gear_ratio_motor_rad_per_link_rad"}
-            values = {n: self.number(f[n], f"{where}.{n}", 0.0) for n in names}
-            for n in strictly_positive:
-                if values[n] <= 0:
-                    raise self.error(f[n], f"{where}.{n}", f"{values[n]!r} must be > 0")
-            result[index] = ActuatorConfig(joint_index=index, **values)
-        return result
-
-    def simulation(self, node: _Node) -> SimulationConfig:
-        f = self.fields(node, "simulation", ("substeps_per_cycle", "brake_release_time_ms",
-                                             "brake_engage_time_ms", "ambient_temperature_degC"))
-        return SimulationConfig(
-            substeps_per_cycle=self.integer(f["substeps_per_cycle"],
-                                            "simulation.substeps_per_cycle", 1, 1000),
-            brake_release_time_ms=self.number(f["brake_release_time_ms"],
-                                              "simulation.brake_release_time_ms", 0.0),
-            brake_engage_time_ms=self.number(f["brake_engage_time_ms"],
-                                             "simulation.brake_engage_time_ms", 0.0),
-            ambient_temperature_degC=self.number(f["ambient_temperature_degC"],
-                                                 "simulation.ambient_temperature_degC",
-                                                 -50.0, 150.0),
-        )
-
-
-    def safety(self, node: _Node) -> SafetyConfig:
-        if isinstance(node, yaml.ScalarNode) and node.tag.endswith(":null"):
-            return SafetyConfig()  # `safety:` with nothing under it
-        f = self.fields(node, "safety", (), optional=(*SAFETY_RANGES, *SAFETY_PATHS, "scope"))
-        values: dict[str, float | int | str | SafetyScope] = {}
-        for name, value_node in f.items():
-            if name == "scope":
-                values[name] = self.safety_scope(value_node)
-                continue
-            where = f"safety.{name}"
-            if name in SAFETY_PATHS:
-                values[name] = str((self.base / self.string(value_node, where)).resolve())
-                continue
-            low, high = SAFETY_RANGES[name]
-            if name in ("rolling_window", "comm_break_hold_periods"):
-                values[name] = self.integer(value_node, where, int(low), int(high))
-            else:
-                values[name] = self.number(value_node, where, low, high)
-        return SafetyConfig(**values)  # type: ignore[arg-type]
-
-    def safety_scope(self, node: _Node) -> SafetyScope:
-        text = self.string(node, "safety.scope")
-        try:
-            return SafetyScope(text)
-        except ValueError:
-            raise self.error(node, "safety.scope", f"{text!r} is not a safety scope "
-                             "(expected robot or arm)") from None
-
-
-class YamlReader(_Reader):
-    """The line-aware YAML reader of this module, for other configuration loaders.
-
-    ``YamlReader(path).compose()`` gives the node tree; ``fields``, ``mapping``,
-    ``scalar``, ``string``, ``integer``, ``number``, ``boolean`` and ``file`` convert
-    nodes and raise :class:`~marmctl.errors.ConfigError` naming the file, the line and
-    the key (``where``), exactly as :func:`load_robot_config` does. Relative paths are
-    resolved against the file's directory (``base``).
-    """
+    return read_robot_config(Path(path))
