@@ -163,8 +163,9 @@ class Document:
 
     def problems(self, model: type[BaseModel], exc: ValidationError,
                  loc: Loc = ()) -> list[tuple[int, ConfigError]]:
-        """pydantic's errors as ``(line, ConfigError)``, in file order (the missing keys
-        of one mapping are one error)."""
+        """pydantic's errors as ``(line, ConfigError)``, in file order, then the missing
+        keys (those of one mapping are one error, at the mapping's first line: an unknown
+        key is often the missing one misspelt, and comes first)."""
         out: list[tuple[int, ConfigError]] = []
         missing: dict[Loc, list[str]] = {}
         for err in exc.errors():
@@ -178,13 +179,14 @@ class Document:
             full = (*loc, *rel)
             error = self.error(full, text, at_key=at_key, key=_where(model, loc, rel))
             out.append((self.line(full, at_key), error))
+        out.sort(key=lambda p: p[0])
         for parent, names in missing.items():
             text = f"missing key {names[0]!r}" + (
                 f" (also missing: {', '.join(names[1:])})" if names[1:] else "")
             full = (*loc, *parent)
             error = self.error(full, text, key=_where(model, loc, (*parent, names[0])))
             out.append((self.line(full), error))
-        return sorted(out, key=lambda p: p[0])
+        return out
 
 
 def where(loc: Iterable[Any]) -> str:

@@ -17,7 +17,9 @@ whose configs say ``${PWD}/urdf/...``), any other ``${NAME}`` is the environment
 variable ``NAME`` (an unset one is an error); ``~`` is the home directory. A relative
 path is relative to the configuration file's directory.
 
-Everything is checked before anything moves; every problem raises
+The files' layout is a set of pydantic models in :mod:`marmctl.apps.usecase_schema`
+(imported only when a file is read). Everything is checked before anything moves;
+every problem raises
 :class:`~marmctl.errors.ConfigError` naming the file, the line and the key::
 
     configs/trajectory.yaml:31: trajectory[12]: -2.5 rad is outside the limits of
@@ -35,19 +37,15 @@ the EDS limits of 0x2002 or the mode's meaning (the shared check of
 
 from __future__ import annotations
 
-import math
 import os
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 
-import yaml
-
-from marmctl.apps.model import JointLimits, read_joint_limits
-from marmctl.config import RobotConfig, YamlReader, load_robot_config
-from marmctl.errors import ConfigError
+from marmctl.apps.model import JointLimits
+from marmctl.config import RobotConfig, load_robot_config
 from marmctl.protocol.messages import PERIOD_MAX_S, PERIOD_MIN_S, ControlMode
 
 __all__ = [
@@ -202,8 +200,10 @@ def load_trajectory_config(path: Path | str | None = None,
         or parsed, or any check of the module docstring fails; the message names the
         file, the line and the key.
     """
-    reader = _UseCaseReader(Path(path or DEFAULT_TRAJECTORY_CONFIG_PATH), robot)
-    return reader.trajectory()
+    from marmctl.apps.usecase_schema import read_trajectory_config  # pydantic: on reading
+
+    return read_trajectory_config(Path(path or DEFAULT_TRAJECTORY_CONFIG_PATH),
+                                  robot or load_robot_config())
 
 
 def load_gravity_config(path: Path | str | None = None,
@@ -217,8 +217,10 @@ def load_gravity_config(path: Path | str | None = None,
         or parsed, or any check of the module docstring fails; the message names the
         file, the line and the key.
     """
-    reader = _UseCaseReader(Path(path or DEFAULT_GRAVITY_CONFIG_PATH), robot)
-    return reader.gravity()
+    from marmctl.apps.usecase_schema import read_gravity_config  # pydantic: on reading
+
+    return read_gravity_config(Path(path or DEFAULT_GRAVITY_CONFIG_PATH),
+                               robot or load_robot_config())
 
 
 def expand_path_variables(text: str, config_dir: Path,
@@ -246,303 +248,3 @@ def expand_path_variables(text: str, config_dir: Path,
     if "${" in _VARIABLE.sub("", text):
         raise ValueError("unclosed '${' in path")
     return expanded
-
-
-# --------------------------------------------------------------------------- reader
-_Node = yaml.Node
-
-
-class _UseCaseReader(YamlReader):
-    """The use-case checks on top of the topology loader's line-aware reader."""
-
-    def __init__(self, path: Path, robot: RobotConfig | None) -> None:
-        super().__init__(path)
-        self._robot = robot
-
-    @property
-    def robot(self) -> RobotConfig:
-        if self._robot is None:
-            self._robot = load_robot_config()
-        return self._robot
-
-    # -- shapes
-    def section(self, node: _Node, where: str, required: tuple[str, ...],
-                optional: tuple[str, ...] = ()) -> dict[str, _Node]:
-        """The values of a mapping with these required and optional string keys."""
-        names = required + optional
-        values: dict[str, _Node] = {}
-        for key, key_node, value_node in self.mapping(node, where):
-            if key not in names:
-                raise self.error(key_node, self.join(where, key),
-                                 f"unknown key (expected one of: {', '.join(names)})")
-            values[str(key)] = value_node
-        missing = [n for n in required if n not in values]
-        if missing:
-            raise self.error(node, self.join(where, missing[0]),
-                             f"missing key {missing[0]!r}" + (f" (also missing: "
-                             f"{', '.join(missing[1:])})" if missing[1:] else ""))
-        return values
-
-    def sequence(self, node: _Node, where: str) -> list[_Node]:
-        if not isinstance(node, yaml.SequenceNode):
-            raise self.error(node, where, f"expected a list, got {self.kind(node)}")
-        return list(node.value)
-
-    def is_null(self, node: _Node) -> bool:
-        return isinstance(node, yaml.ScalarNode) and node.tag == "tag:yaml.org,2002:null"
-
-    # -- common sections
-    def network(self, node: _Node) -> NetworkConfig:
-        f = self.section(node, "network", ("hostname", "port", "timeout"))
-        return NetworkConfig(
-            hostname=self.string(f["hostname"], "network.hostname"),
-            port=self.integer(f["port"], "network.port", 1, 65535),
-            timeout_ms=self.positive(f["timeout"], "network.timeout", "ms"),
-        )
-
-    def positive(self, node: _Node, where: str, unit: str) -> float:
-        value = self.number(node, where)
-        if not math.isfinite(value) or value <= 0:
-            raise self.error(node, where, f"{value!r} {unit} must be a finite number > 0")
-        return value
-
-    def period(self, node: _Node) -> float:
-        where = "UDP_period_ms"
-        value = self.number(node, where)
-        # a little tolerance so that 4.44 (the rounded 1/225 s) stays inside
-        if not (_PERIOD_MIN_MS - 1e-9 <= value <= _PERIOD_MAX_MS + 1e-9):
-            raise self.error(node, where, f"{value!r} ms is outside the allowed "
-                             f"{_PERIOD_MIN_MS:.2f}..{_PERIOD_MAX_MS:.2f} ms "
-                             "(225..500 Hz)")
-        return value
-
-    def duration(self, node: _Node, where: str, period_ms: float) -> float:
-        value = self.positive(node, where, "s")
-        shortest = MIN_PERIODS_PER_MOVE * period_ms / 1000.0
-        if value < shortest - 1e-12:
-            raise self.error(node, where, f"{value!r} s is shorter than "
-                             f"{MIN_PERIODS_PER_MOVE} periods ({MIN_PERIODS_PER_MOVE} x "
-                             f"{period_ms:g} ms = {shortest:g} s)")
-        return value
-
-    def gains(self, node: _Node, where: str = "gains") -> Gains:
-        items = self.sequence(node, where)
-        if len(items) != 5:
-            raise self.error(node, where, f"expected 5 gains, got {len(items)}")
-        values = []
-        for i, item in enumerate(items):
-            value = self.number(item, f"{where}[{i}]")
-            if not math.isfinite(value):
-                raise self.error(item, f"{where}[{i}]", f"{value!r} must be a finite number")
-            values.append(value)
-        return (values[0], values[1], values[2], values[3], values[4])
-
-    def check_gains(self, node: _Node, mode: ControlMode, gains: Gains,
-                    joints: Sequence[int], where: str = "gains") -> None:
-        """The shared gain check (:mod:`marmctl.motion_limits`: the EDS limits of 0x2002
-        and the mode's meaning), at the first gain that fails."""
-        from marmctl.motion_limits import MotionLimits
-
-        limits = MotionLimits.default(self.robot.source_path)
-        for k, item in enumerate(self.sequence(node, where)):
-            problems = dict.fromkeys(p.split(": ", 1)[1] for j in joints
-                                     if (p := limits.gain_problem(j, mode, k, gains[k])))
-            if problems:
-                raise self.error(item, f"{where}[{k}]", "; ".join(problems))
-
-    def drive_id(self, node: _Node, where: str) -> int:
-        """A joint id that must be a drive of the robot."""
-        value = self.scalar(node, where)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.error(node, where, f"expected a joint id (integer), got {value!r}")
-        drives = self.robot.drive_ids
-        if value not in drives:
-            try:
-                kind = f"node {value} is a {self.robot.node(value).device_class.value}, "
-                kind += "not a drive"
-            except KeyError:
-                kind = f"{value} is not a joint of the robot"
-            raise self.error(node, where, f"{kind} ({self.robot.source_path}; drives: "
-                             f"{_ranges(drives)})")
-        return value
-
-    def model(self, node: _Node, allow_feedforward: bool) -> tuple[ModelConfig, _Node]:
-        optional = ("gravity_feedforward",) if allow_feedforward else ()
-        f = self.section(node, "model", ("urdf_path",), optional)
-        urdf = self.path_value(f["urdf_path"], "model.urdf_path")
-        feedforward = False
-        if "gravity_feedforward" in f:
-            feedforward = self.boolean(f["gravity_feedforward"], "model.gravity_feedforward")
-        return ModelConfig(urdf, feedforward), f["urdf_path"]
-
-    def path_value(self, node: _Node, where: str) -> Path:
-        text = self.string(node, where)
-        try:
-            expanded = expand_path_variables(text, self.base)
-        except (KeyError, ValueError) as exc:
-            raise self.error(node, where, f"{exc.args[0]} (in {text!r})") from None
-        path = (self.base / Path(expanded).expanduser()).resolve()
-        if not path.is_file():
-            raise self.error(node, where, f"file not found: {path}")
-        return path
-
-    def limits(self, urdf_node: _Node, urdf: Path) -> dict[int, JointLimits]:
-        try:
-            return read_joint_limits(urdf)
-        except ConfigError as exc:
-            raise self.error(urdf_node, "model.urdf_path", str(exc)) from None
-
-    def urdf_joints_on_robot(self, urdf_node: _Node,
-                             limits: Mapping[int, JointLimits]) -> None:
-        """Every moving joint of the URDF must be a drive (the model needs them all)."""
-        foreign = sorted(set(limits) - set(self.robot.drive_ids))
-        if foreign:
-            raise self.error(urdf_node, "model.urdf_path",
-                             f"the URDF's joint(s) {foreign} are not drives of the robot "
-                             f"({self.robot.source_path})")
-
-    def positions(self, node: _Node, where: str,
-                  limits: Mapping[int, JointLimits], urdf: Path) -> dict[int, float]:
-        items = self.mapping(node, where)
-        if not items:
-            raise self.error(node, where, "no joints given")
-        result: dict[int, float] = {}
-        for key, key_node, value_node in items:
-            # a mapping keyed by ids: homing_position[11], or homing_position['11']
-            at = f"{where}[{key!r}]"
-            joint_id = self.drive_id(key_node, at)
-            if joint_id not in limits:
-                raise self.error(key_node, at, f"joint {joint_id} is not in the URDF {urdf}")
-            value = self.number(value_node, at)
-            lim = limits[joint_id]
-            if not math.isfinite(value) or not lim.contains(value):
-                raise self.error(value_node, at, f"{value!r} rad is outside the limits of "
-                                 f"{lim.name} [{lim.lower_rad:g}, {lim.upper_rad:g}] rad "
-                                 f"({urdf})")
-            result[joint_id] = value
-        return result
-
-    def led_ids(self, node: _Node) -> tuple[int, ...]:
-        where = "slave_id_led"
-        ids: dict[int, int] = {}
-        for i, item in enumerate(self.sequence(node, where)):
-            joint_id = self.drive_id(item, f"{where}[{i}]")
-            if joint_id in ids:
-                raise self.error(item, f"{where}[{i}]", f"duplicate id {joint_id} "
-                                 f"(also {where}[{ids[joint_id]}])")
-            ids[joint_id] = i
-        return tuple(ids)
-
-    def joints(self, node: _Node) -> tuple[int, ...]:
-        where = "joints"
-        if isinstance(node, yaml.ScalarNode) and self.scalar(node, where) == "all":
-            return self.robot.drive_ids
-        items = self.sequence(node, where)
-        if not items:
-            raise self.error(node, where, "no joints given (use 'all' for every drive)")
-        ids: dict[int, int] = {}
-        for i, item in enumerate(items):
-            joint_id = self.drive_id(item, f"{where}[{i}]")
-            if joint_id in ids:
-                raise self.error(item, f"{where}[{i}]", f"duplicate id {joint_id} "
-                                 f"(also {where}[{ids[joint_id]}])")
-            ids[joint_id] = i
-        return tuple(ids)
-
-    # -- documents
-    def trajectory(self) -> TrajectoryConfig:
-        root = self.compose()
-        f = self.section(root, "", (
-            "network", "control_mode", "gains", "UDP_period_ms", "homing_position",
-            "homing_time_sec", "trajectory", "trajectory_time_sec", "repeat_trj",
-            "slave_id_led", "model"))
-        network = self.network(f["network"])
-        mode_value = self.scalar(f["control_mode"], "control_mode")
-        mode = (TRAJECTORY_CONTROL_MODES.get(mode_value.lower())
-                if isinstance(mode_value, str) else None)
-        if mode is None:
-            raise self.error(f["control_mode"], "control_mode",
-                             f"unknown control mode {mode_value!r} (expected one of: "
-                             f"{', '.join(TRAJECTORY_CONTROL_MODES)})")
-        gains = self.gains(f["gains"])
-        period_ms = self.period(f["UDP_period_ms"])
-        model, urdf_node = self.model(f["model"], allow_feedforward=True)
-        limits = self.limits(urdf_node, model.urdf_path)
-        if model.gravity_feedforward:
-            self.urdf_joints_on_robot(urdf_node, limits)
-        homing = self.positions(f["homing_position"], "homing_position", limits,
-                                model.urdf_path)
-        trajectory = self.positions(f["trajectory"], "trajectory", limits,
-                                    model.urdf_path)
-        self.check_gains(f["gains"], mode, gains, tuple(homing))
-        missing = [j for j in homing if j not in trajectory]
-        extra = [j for j in trajectory if j not in homing]
-        if missing or extra:
-            text = "must name the same joints as homing_position"
-            text += f"; missing: {missing}" if missing else ""
-            text += f"; not in homing_position: {extra}" if extra else ""
-            raise self.error(f["trajectory"], "trajectory", text)
-        return TrajectoryConfig(
-            network=network,
-            control_mode=mode,
-            gains=gains,
-            period_ms=period_ms,
-            homing_position=MappingProxyType(homing),
-            homing_time_s=self.duration(f["homing_time_sec"], "homing_time_sec", period_ms),
-            trajectory=MappingProxyType({j: trajectory[j] for j in homing}),
-            trajectory_time_s=self.duration(f["trajectory_time_sec"], "trajectory_time_sec",
-                                            period_ms),
-            repeat_trj=self.integer(f["repeat_trj"], "repeat_trj", 0),
-            led_ids=self.led_ids(f["slave_id_led"]),
-            model=model,
-            joint_limits=MappingProxyType({j: limits[j] for j in homing}),
-            source_path=self.path,
-        )
-
-    def gravity(self) -> GravityConfig:
-        root = self.compose()
-        f = self.section(root, "", ("network", "UDP_period_ms", "gains", "ramp_time_sec",
-                                    "duration_sec", "model"), ("joints",))
-        network = self.network(f["network"])
-        period_ms = self.period(f["UDP_period_ms"])
-        gains = self.gains(f["gains"])
-        model, urdf_node = self.model(f["model"], allow_feedforward=False)
-        limits = self.limits(urdf_node, model.urdf_path)
-        self.urdf_joints_on_robot(urdf_node, limits)
-        joints = self.joints(f["joints"]) if "joints" in f else self.robot.drive_ids
-        for i, joint_id in enumerate(joints):
-            if joint_id not in limits:
-                if "joints" in f and isinstance(f["joints"], yaml.SequenceNode):
-                    node, where = f["joints"].value[i], f"joints[{i}]"
-                else:
-                    node, where = urdf_node, "model.urdf_path"
-                raise self.error(node, where,
-                                 f"joint {joint_id} is not in the URDF {model.urdf_path}")
-        self.check_gains(f["gains"], ControlMode.IMPEDANCE, gains, joints)
-        duration_node = f["duration_sec"]
-        duration = (None if self.is_null(duration_node)
-                    else self.duration(duration_node, "duration_sec", period_ms))
-        return GravityConfig(
-            network=network,
-            period_ms=period_ms,
-            gains=gains,
-            ramp_time_s=self.duration(f["ramp_time_sec"], "ramp_time_sec", period_ms),
-            duration_s=duration,
-            joints=joints,
-            model=model,
-            source_path=self.path,
-        )
-
-
-def _ranges(ids: tuple[int, ...]) -> str:
-    """``11..16, 21..26`` for consecutive runs of ids."""
-    parts: list[str] = []
-    run: list[int] = []
-    for i in sorted(ids):
-        if run and i != run[-1] + 1:
-            parts.append(f"{run[0]}..{run[-1]}" if len(run) > 1 else str(run[0]))
-            run = []
-        run.append(i)
-    if run:
-        parts.append(f"{run[0]}..{run[-1]}" if len(run) > 1 else str(run[0]))
-    return ", ".join(parts)
