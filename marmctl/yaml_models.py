@@ -25,9 +25,14 @@ import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, WrapValidator
 
 from marmctl.errors import ConfigError
+from marmctl.protocol.messages import PERIOD_MAX_S, PERIOD_MIN_S
 
-__all__ = ["Document", "FileModel", "NonEmpty", "Scalar", "check", "finite_positive", "kind",
-           "where"]
+__all__ = ["UNSET", "Document", "FileModel", "NonEmpty", "PeriodMs", "Scalar", "check",
+           "finite_positive", "kind", "where"]
+
+#: the default of an optional key whose absence the loader tells apart (``model_dump(
+#: exclude_unset=True)`` leaves it out; a ``null`` in the file is still a type error)
+UNSET: Any = None
 
 Loc = tuple[Any, ...]
 M = TypeVar("M", bound=BaseModel)
@@ -44,12 +49,15 @@ class FileModel(BaseModel):
 NonEmpty = Annotated[str, at.MinLen(1)]
 
 
-def check(function: Callable[[Any, Any], Any]) -> WrapValidator:
+def check(function: Callable[[Any, Any], Any], after: bool = False) -> WrapValidator:
     """A field check ``function(value, context)`` that returns the value or raises
     ValueError with the message (``context``: what the loader passed, e.g. the robot).
-    It runs on the input value as it is (after the YAML), before pydantic's own."""
+    It runs on the input value as it is (after the YAML), before pydantic's own
+    (``after``: on the value pydantic validated)."""
 
     def validate(value: Any, handler: Any, info: ValidationInfo) -> Any:
+        if after:
+            return function(handler(value), info.context)
         return handler(function(value, info.context))
 
     return WrapValidator(validate)
@@ -278,6 +286,17 @@ def _bounds(tp: Any) -> dict[str, Any]:
     return out
 
 
+def _lengths(tp: Any) -> tuple[int | None, int | None]:
+    """The (min, max) length an ``Annotated`` type allows."""
+    low = high = None
+    while typing.get_origin(tp) is Annotated:
+        tp, *meta = typing.get_args(tp)
+        for m in meta:
+            low = getattr(m, "min_length", low)
+            high = getattr(m, "max_length", high)
+    return low, high
+
+
 def _message(model: type[BaseModel], rel: Loc, err: Any) -> str:
     """What was expected, in the words of the project's messages."""
     kind_ = err["type"]
@@ -297,13 +316,13 @@ def _message(model: type[BaseModel], rel: Loc, err: Any) -> str:
         return f"expected a mapping, got {kind(value)}"
     if kind_ in ("list_type", "tuple_type"):
         return f"expected a list, got {kind(value)}"
-    if isinstance(value, dict | list):
-        return f"expected a single value, got {kind(value)}"
     expected = {"int_type": "an integer", "int_from_float": "an integer",
                 "int_parsing": "an integer", "float_type": "a number",
                 "float_parsing": "a number", "bool_type": "true or false",
                 "bool_parsing": "true or false", "string_type": "a non-empty string",
                 "string_too_short": "a non-empty string"}.get(kind_)
+    if expected is not None and isinstance(value, dict | list):
+        return f"expected a single value, got {kind(value)}"
     if expected is not None:
         return f"expected {expected}, got {value!r}"
     if kind_ == "finite_number":
@@ -316,7 +335,7 @@ def _message(model: type[BaseModel], rel: Loc, err: Any) -> str:
         high = b.get("le", b.get("lt", "inf"))
         return f"{value!r} is outside {low}..{high}"
     if kind_ in ("too_short", "too_long"):
-        n, m = ctx.get("min_length"), ctx.get("max_length")
+        n, m = _lengths(_type_at(model, rel, False))
         got = ctx.get("actual_length")
         if kind_ == "too_short" and n == 1:
             return "the list is empty"
@@ -332,6 +351,23 @@ def _message(model: type[BaseModel], rel: Loc, err: Any) -> str:
         return f"{value!r} is not one of: {', '.join(options)}"
     text = str(err["msg"])
     return text[:1].lower() + text[1:]
+
+
+_PERIOD_MIN_MS = PERIOD_MIN_S * 1000.0
+_PERIOD_MAX_MS = PERIOD_MAX_S * 1000.0
+
+
+def _period(value: Any, context: Any) -> Any:
+    # a little tolerance so that 4.44 (the rounded 1/225 s) stays inside
+    if isinstance(value, int | float) and not isinstance(value, bool) and not (
+            _PERIOD_MIN_MS - 1e-9 <= value <= _PERIOD_MAX_MS + 1e-9):
+        raise ValueError(f"{value!r} ms is outside {_PERIOD_MIN_MS:.2f}..{_PERIOD_MAX_MS:.2f} "
+                         "ms (225..500 Hz)")
+    return value
+
+
+#: a client period in ms: the server's safety band, 2.0-4.44 ms (225-500 Hz)
+PeriodMs = Annotated[float, check(_period)]
 
 
 def finite_positive(unit: str = "", allow_zero: bool = False) -> WrapValidator:

@@ -46,7 +46,7 @@ from types import MappingProxyType
 
 from marmctl.apps.model import JointLimits
 from marmctl.config import RobotConfig, load_robot_config
-from marmctl.protocol.messages import PERIOD_MAX_S, PERIOD_MIN_S, ControlMode
+from marmctl.protocol.messages import ControlMode
 
 __all__ = [
     "DEFAULT_GRAVITY_CONFIG_PATH",
@@ -83,8 +83,6 @@ TRAJECTORY_CONTROL_MODES: Mapping[str, ControlMode] = MappingProxyType({
 #: stiffness, damping, tau_p, tau_f, tau_d).
 Gains = tuple[float, float, float, float, float]
 
-_PERIOD_MIN_MS = PERIOD_MIN_S * 1000.0
-_PERIOD_MAX_MS = PERIOD_MAX_S * 1000.0
 _VARIABLE = re.compile(r"\$\{([^}]*)\}")
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 

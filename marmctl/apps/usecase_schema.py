@@ -20,8 +20,6 @@ from annotated_types import Ge, Interval, Len
 
 from marmctl.apps.model import JointLimits, read_joint_limits
 from marmctl.apps.usecase_config import (
-    _PERIOD_MAX_MS,
-    _PERIOD_MIN_MS,
     MIN_PERIODS_PER_MOVE,
     TRAJECTORY_CONTROL_MODES,
     Gains,
@@ -34,7 +32,14 @@ from marmctl.apps.usecase_config import (
 from marmctl.config import RobotConfig
 from marmctl.errors import ConfigError
 from marmctl.protocol.messages import ControlMode
-from marmctl.yaml_models import Document, FileModel, NonEmpty, check, finite_positive
+from marmctl.yaml_models import (
+    Document,
+    FileModel,
+    NonEmpty,
+    PeriodMs,
+    check,
+    finite_positive,
+)
 
 __all__ = ["GravityFile", "TrajectoryFile", "read_gravity_config", "read_trajectory_config"]
 
@@ -53,15 +58,6 @@ def _drive_id(value: Any, robot: RobotConfig) -> Any:
     return value
 
 
-def _period(value: Any, context: Any) -> Any:
-    # a little tolerance so that 4.44 (the rounded 1/225 s) stays inside
-    if isinstance(value, int | float) and not isinstance(value, bool) and not (
-            _PERIOD_MIN_MS - 1e-9 <= value <= _PERIOD_MAX_MS + 1e-9):
-        raise ValueError(f"{value!r} ms is outside the allowed {_PERIOD_MIN_MS:.2f}.."
-                         f"{_PERIOD_MAX_MS:.2f} ms (225..500 Hz)")
-    return value
-
-
 def _control_mode(value: Any, context: Any) -> Any:
     if not isinstance(value, str) or value.lower() not in TRAJECTORY_CONTROL_MODES:
         raise ValueError(f"unknown control mode {value!r} (expected one of: "
@@ -74,7 +70,6 @@ def _all_drives(value: Any, robot: RobotConfig) -> Any:
 
 
 DriveId = Annotated[int, check(_drive_id)]
-Period = Annotated[float, check(_period)]
 Seconds = Annotated[float, finite_positive("s")]
 GainList = Annotated[list[float], Len(5, 5)]
 
@@ -98,7 +93,7 @@ class TrajectoryFile(FileModel):
     network: _Network
     control_mode: Annotated[str, check(_control_mode)]
     gains: GainList
-    UDP_period_ms: Period
+    UDP_period_ms: PeriodMs
     homing_position: dict[DriveId, float]
     homing_time_sec: Seconds
     trajectory: dict[DriveId, float]
@@ -110,7 +105,7 @@ class TrajectoryFile(FileModel):
 
 class GravityFile(FileModel):
     network: _Network
-    UDP_period_ms: Period
+    UDP_period_ms: PeriodMs
     gains: GainList
     ramp_time_sec: Seconds
     #: null: until interrupted
