@@ -29,7 +29,7 @@ from marmctl.config import (
     SafetyScope,
     SimulationConfig,
 )
-from marmctl.yaml_models import Document, FileModel, NonEmpty, Scalar
+from marmctl.yaml_models import UNSET, Document, FileModel, NonEmpty, Scalar
 
 __all__ = ["RobotFile", "read_robot_config"]
 
@@ -64,8 +64,9 @@ class _Actuator(FileModel):
     viscous_Nms_per_rad: Annotated[float, Ge(0.0)]
     coulomb_Nm: Annotated[float, Ge(0.0)]
     brake_holding_Nm: Annotated[float, Ge(0.0)]
-    torque_constant_Nm_per_A: Annotated[float, Gt(0)]
-    gear_ratio_motor_rad_per_link_rad: Annotated[float, Gt(0)]
+    #: >= 0 like the others (the same message), and then > 0
+    torque_constant_Nm_per_A: Annotated[float, Ge(0.0), Gt(0)]
+    gear_ratio_motor_rad_per_link_rad: Annotated[float, Ge(0.0), Gt(0)]
 
 
 class _Simulation(FileModel):
@@ -91,7 +92,7 @@ class _Safety(FileModel):
         _S.client_silence_after_trip_ms
     flight_recorder_s: Annotated[float, Interval(ge=0.0, le=600.0)] = _S.flight_recorder_s
     #: relative to the file; absent: the server's state directory
-    flight_recorder_dir: NonEmpty | None = None
+    flight_recorder_dir: NonEmpty = UNSET
     scope: NonEmpty = _S.scope.value
 
 

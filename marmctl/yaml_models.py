@@ -155,6 +155,21 @@ class Document:
         prefix = f"{name}: " if name else ""
         return ConfigError(f"{self.path}:{self.line(loc, at_key)}: {prefix}{text}")
 
+    def _written(self, loc: Loc, rel: Loc) -> int:
+        """How much of ``rel`` (under ``loc``) the file spells: a shorthand (``wait: 1``
+        validated as ``{seconds: 1}``) is named as written."""
+        data = self.data
+        for c in loc:
+            data = data[c] if isinstance(data, dict | list) else None
+        for n, c in enumerate(rel):
+            if not isinstance(data, dict | list):
+                return n
+            try:
+                data = data[c]
+            except (KeyError, IndexError, TypeError):
+                return len(rel)
+        return len(rel)
+
     # -- validation
     def validate(self, model: type[M], data: Any = None, loc: Loc = (),
                  context: Any = None) -> M:
@@ -183,6 +198,7 @@ class Document:
                 continue
             at_key = err["type"] == "extra_forbidden" or (bool(rel) and rel[-1] == "[key]")
             rel = tuple(c for c in rel if c != "[key]")
+            rel = rel[:self._written(loc, rel)]
             text = _message(model, rel, err)
             full = (*loc, *rel)
             error = self.error(full, text, at_key=at_key, key=_where(model, loc, rel))
@@ -361,8 +377,8 @@ def _period(value: Any, context: Any) -> Any:
     # a little tolerance so that 4.44 (the rounded 1/225 s) stays inside
     if isinstance(value, int | float) and not isinstance(value, bool) and not (
             _PERIOD_MIN_MS - 1e-9 <= value <= _PERIOD_MAX_MS + 1e-9):
-        raise ValueError(f"{value!r} ms is outside {_PERIOD_MIN_MS:.2f}..{_PERIOD_MAX_MS:.2f} "
-                         "ms (225..500 Hz)")
+        raise ValueError(f"{float(value)!r} ms is outside {_PERIOD_MIN_MS:.2f}.."
+                         f"{_PERIOD_MAX_MS:.2f} ms (225..500 Hz)")
     return value
 
 
@@ -378,7 +394,7 @@ def finite_positive(unit: str = "", allow_zero: bool = False) -> WrapValidator:
     def test(value: Any, context: Any) -> Any:
         if isinstance(value, int | float) and not isinstance(value, bool) and (
                 not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero)):
-            raise ValueError(f"{value!r}{suffix} must be a finite number {need}")
+            raise ValueError(f"{float(value)!r}{suffix} must be a finite number {need}")
         return value
 
     return check(test)

@@ -33,6 +33,7 @@ from marmctl.config import RobotConfig
 from marmctl.errors import ConfigError
 from marmctl.protocol.messages import ControlMode
 from marmctl.yaml_models import (
+    UNSET,
     Document,
     FileModel,
     NonEmpty,
@@ -112,7 +113,7 @@ class GravityFile(FileModel):
     duration_sec: Seconds | None
     model: _GravityModel
     #: ``all`` (or omitted): every drive
-    joints: Annotated[list[DriveId], check(_all_drives)] | None = None
+    joints: Annotated[list[DriveId], check(_all_drives)] = UNSET
 
 
 # --------------------------------------------------------------------------- loaders
