@@ -25,10 +25,9 @@ import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, WrapValidator
 
 from marmctl.errors import ConfigError
-from marmctl.protocol.messages import PERIOD_MAX_S, PERIOD_MIN_S
 
-__all__ = ["UNSET", "Document", "FileModel", "NonEmpty", "PeriodMs", "Scalar", "check",
-           "finite_positive", "kind", "where"]
+__all__ = ["UNSET", "Document", "FileModel", "NonEmpty", "Scalar", "check",
+           "finite_positive", "kind", "period_band", "where"]
 
 #: the default of an optional key whose absence the loader tells apart (``model_dump(
 #: exclude_unset=True)`` leaves it out; a ``null`` in the file is still a type error)
@@ -369,21 +368,18 @@ def _message(model: type[BaseModel], rel: Loc, err: Any) -> str:
     return text[:1].lower() + text[1:]
 
 
-_PERIOD_MIN_MS = PERIOD_MIN_S * 1000.0
-_PERIOD_MAX_MS = PERIOD_MAX_S * 1000.0
+def period_band(low_ms: float, high_ms: float) -> WrapValidator:
+    """A client period in ms within ``low_ms..high_ms`` (the server's safety band)."""
 
+    def test(value: Any, context: Any) -> Any:
+        # a little tolerance so that 4.44 (the rounded 1/225 s) stays inside
+        if isinstance(value, int | float) and not isinstance(value, bool) and not (
+                low_ms - 1e-9 <= value <= high_ms + 1e-9):
+            raise ValueError(f"{float(value)!r} ms is outside {low_ms:.2f}..{high_ms:.2f} ms "
+                             f"({1000 / high_ms:.0f}..{1000 / low_ms:.0f} Hz)")
+        return value
 
-def _period(value: Any, context: Any) -> Any:
-    # a little tolerance so that 4.44 (the rounded 1/225 s) stays inside
-    if isinstance(value, int | float) and not isinstance(value, bool) and not (
-            _PERIOD_MIN_MS - 1e-9 <= value <= _PERIOD_MAX_MS + 1e-9):
-        raise ValueError(f"{float(value)!r} ms is outside {_PERIOD_MIN_MS:.2f}.."
-                         f"{_PERIOD_MAX_MS:.2f} ms (225..500 Hz)")
-    return value
-
-
-#: a client period in ms: the server's safety band, 2.0-4.44 ms (225-500 Hz)
-PeriodMs = Annotated[float, check(_period)]
+    return check(test)
 
 
 def finite_positive(unit: str = "", allow_zero: bool = False) -> WrapValidator:

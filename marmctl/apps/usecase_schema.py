@@ -31,18 +31,21 @@ from marmctl.apps.usecase_config import (
 )
 from marmctl.config import RobotConfig
 from marmctl.errors import ConfigError
-from marmctl.protocol.messages import ControlMode
+from marmctl.protocol.messages import PERIOD_MAX_S, PERIOD_MIN_S, ControlMode
 from marmctl.yaml_models import (
     UNSET,
     Document,
     FileModel,
     NonEmpty,
-    PeriodMs,
     check,
     finite_positive,
+    period_band,
 )
 
 __all__ = ["GravityFile", "TrajectoryFile", "read_gravity_config", "read_trajectory_config"]
+
+#: a client period in ms, inside the server's safety band (2.0-4.44 ms)
+PeriodMs = Annotated[float, period_band(PERIOD_MIN_S * 1000.0, PERIOD_MAX_S * 1000.0)]
 
 
 def _drive_id(value: Any, robot: RobotConfig) -> Any:

@@ -25,20 +25,23 @@ from marmctl.config import RobotConfig
 from marmctl.errors import ConfigError
 from marmctl.motion_limits import QUINTIC_PEAK_VELOCITY_FACTOR, MotionLimits
 from marmctl.procedures import schema as s
-from marmctl.protocol.messages import ControlMode, FaultKind
+from marmctl.protocol.messages import PERIOD_MAX_S, PERIOD_MIN_S, ControlMode, FaultKind
 from marmctl.yaml_models import (
     UNSET,
     Document,
     FileModel,
     NonEmpty,
-    PeriodMs,
     Scalar,
     check,
     finite_positive,
+    period_band,
     where,
 )
 
 __all__ = ["PARAMETERS", "ProcedureFile", "read_procedure"]
+
+#: a client period in ms, inside the server's safety band (2.0-4.44 ms)
+PeriodMs = Annotated[float, period_band(PERIOD_MIN_S * 1000.0, PERIOD_MAX_S * 1000.0)]
 
 
 # --------------------------------------------------------------------------- field types
