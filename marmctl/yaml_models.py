@@ -7,7 +7,7 @@ validates data with a :class:`FileModel` and turns pydantic's errors into
 :class:`~marmctl.errors.ConfigError` lines ``file:line: key: what was expected``: the
 error's ``loc`` is the same path, so it maps back to a line.
 
-This module imports pydantic (~45 ms): the loaders import it when they read a file, so
+This module imports pydantic (~55 ms): the loaders import it when they read a file, so
 that ``marmctl --help`` and the modules of the configuration types do not pay for it.
 """
 

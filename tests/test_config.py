@@ -302,3 +302,38 @@ def test_drive_without_actuator(tmp_path: Path) -> None:
     text = _text().replace("{id: 16,", "{id: 18,")
     message = _error(tmp_path, text)
     assert f":{_line_of(text, 'id: 18')}: nodes[5].id: drive 18 has joint index 8" in message
+
+
+def test_every_schema_error_at_once_in_file_order(tmp_path: Path) -> None:
+    """The file's models report every type, range and key error, one line each, in file
+    order; the missing keys last (an unknown key is often the missing one misspelt)."""
+    text = (_text().replace("  fd: true", "  fd: 1")
+            .replace("  heartbeat_period_ms: 100", "  heartbeat_period_msec: 100")
+            .replace("  substeps_per_cycle: 4", "  substeps_per_cycle: 0"))
+    lines = _error(tmp_path, text).splitlines()
+    assert [line.split(": ", 2)[1] for line in lines] == [
+        "bus.fd", "bus.heartbeat_period_msec", "simulation.substeps_per_cycle",
+        "bus.heartbeat_period_ms"]
+    assert [int(line.split(":")[1]) for line in lines[:3]] == [
+        _line_of(text, "fd: 1"), _line_of(text, "heartbeat_period_msec"),
+        _line_of(text, "substeps_per_cycle: 0")]
+    assert lines[3].endswith("missing key 'heartbeat_period_ms'")
+
+
+def test_infinite_values_are_refused(tmp_path: Path) -> None:
+    text = _text().replace("  3: {armature_kgm2: 0.15,", "  3: {armature_kgm2: .inf,")
+    assert "actuators[3].armature_kgm2: inf must be a finite number" in _error(tmp_path, text)
+
+
+def test_reading_a_config_does_not_slow_the_start_up() -> None:
+    """pydantic is imported when a file is read, not by the modules ``marmctl --help``
+    imports (the configuration types included)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, marmctl.cli, marmctl.config, marmctl.apps.usecase_config, "
+            "marmctl.procedures.schema; print('pydantic' in sys.modules); "
+            "marmctl.config.load_robot_config(); print('pydantic' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == ["False", "True"]

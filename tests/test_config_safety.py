@@ -91,3 +91,10 @@ def test_the_flight_recorder_keys(tmp_path: Path) -> None:
             _load(tmp_path, text)
         assert f":{_line_of(text, line.strip())}: safety.flight_recorder_" in str(info.value)
         assert needle in str(info.value)
+
+
+def test_a_null_flight_recorder_dir_is_refused(tmp_path: Path) -> None:
+    text = BASE + "safety:\n  flight_recorder_dir: null\n"
+    with pytest.raises(ConfigError, match=r"safety\.flight_recorder_dir: expected a non-empty "
+                                          r"string, got None"):
+        _load(tmp_path, text)

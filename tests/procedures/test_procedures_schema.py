@@ -279,3 +279,30 @@ def test_an_expected_safety_stop_ends_the_started_motors(tmp_path: Path) -> None
                    "  - expect: {state: motors_stopped, within_s: 0.1}\n"
                    "  - start_motors: {joints: [11]}\n")
     assert load_procedure(write(tmp_path, text)).steps[-1].kind == "start_motors"
+
+
+@pytest.mark.parametrize(("body", "message"), [
+    ("  - wait: soon\n", "steps[2].wait: expected a number, got 'soon'"),
+    ("  - expect: {brakes: sometimes}\n",
+     "steps[2].expect.brakes: 'sometimes' is not one of: released, engaged"),
+    ("  - expect: {temperature: hot}\n",
+     "steps[2].expect.temperature: expected a number, got 'hot'"),
+])
+def test_a_shorthand_is_named_as_written(tmp_path: Path, body: str, message: str) -> None:
+    """``wait: 0.25`` is ``wait: {seconds: 0.25}``; its error names the key in the file."""
+    path = write(tmp_path, HEAD + body)
+    with pytest.raises(ConfigError) as info:
+        load_procedure(path)
+    assert str(info.value) == f"{path}:5: {message}"
+
+
+def test_every_error_of_one_step_is_reported(tmp_path: Path) -> None:
+    path = write(tmp_path, HEAD + "  - start_motors: {joints: [11]}\n"
+                 "  - torque_trajectory: {duration_s: 1, offsets: {11: {amplitude_Nm: x}}}\n")
+    with pytest.raises(ConfigError) as info:
+        load_procedure(path)
+    assert str(info.value).splitlines() == [
+        f"{path}:6: steps[3].torque_trajectory.offsets[11].amplitude_Nm: expected a number, "
+        "got 'x'",
+        f"{path}:6: steps[3].torque_trajectory.offsets[11].frequency_hz: missing key "
+        "'frequency_hz'"]
