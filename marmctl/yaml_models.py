@@ -323,7 +323,7 @@ def _message(model: type[BaseModel], rel: Loc, err: Any) -> str:
             names = [i.alias or n for n, i in parent.model_fields.items()]
             if names:
                 return f"unknown key (expected one of: {', '.join(names)})"
-            return "unknown key (this takes no parameters)"
+            return "unknown key (expected no parameters)"
         return "unknown key"
     if kind_ == "value_error":
         return str(ctx.get("error", err["msg"]))

@@ -306,3 +306,11 @@ def test_every_error_of_one_step_is_reported(tmp_path: Path) -> None:
         "got 'x'",
         f"{path}:6: steps[3].torque_trajectory.offsets[11].frequency_hz: missing key "
         "'frequency_hz'"]
+
+
+def test_a_step_without_parameters_refuses_any(tmp_path: Path) -> None:
+    path = write(tmp_path, HEAD + "  - stop_motors: {now: true}\n")
+    with pytest.raises(ConfigError) as info:
+        load_procedure(path)
+    assert str(info.value) == (f"{path}:5: steps[2].stop_motors.now: unknown key "
+                               "(expected no parameters)")
