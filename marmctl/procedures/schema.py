@@ -21,8 +21,8 @@ Every step is a one-key mapping ``{kind: parameters}`` (plus an optional ``name`
 just ``kind`` when it takes no parameter. :func:`load_procedure` checks everything
 before anything moves and raises :class:`~marmctl.errors.ConfigError` with every error
 found, one per line, each naming the file, the line and the key (``smoke.yaml:12:
-steps[4].move_to.positions[17]: node 17 is a ft6, not a drive``): unknown / missing /
-duplicate keys, types, units and ranges, ids against the robot topology, literal
+steps[4].move_to.positions[17]: node 17 is the ft6 arm1_wrist_ft, not a drive``):
+unknown / missing / duplicate keys, types, units and ranges, ids against the robot topology, literal
 targets against the URDF joint limits and literal moves' peak speed against the
 velocity limits, gains against the EDS limits of 0x2002 and the mode's meaning (the
 shared check of :mod:`marmctl.motion_limits`), and the *sequence* against the client's
@@ -35,6 +35,10 @@ Fault steps (simulator only): ``inject: {node: 23, fault: node_lost}`` (``clear:
 undoes it), then ``expect: {safety_event: {cause: node_lost, node: 23}, brakes: engaged,
 state: motors_stopped, within_s: 0.5}`` times the reaction from the injection; an
 expected ``state: motors_stopped`` ends the started motors for the sequence check.
+
+This module holds the step types and the sequence check; the file's layout (one pydantic
+model per step kind) is :mod:`marmctl.procedures.step_models`, imported when a file is
+read.
 """
 
 from __future__ import annotations
