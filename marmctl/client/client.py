@@ -1,5 +1,7 @@
 """``MarmClient``: the blocking Python API a high-level application calls (paper §2, fig. 5-6).
 
+(Long because it is the whole API: one short method per command, each with its docstring.)
+
 Theory of operation
 -------------------
 The protocol logic lives in the sans-IO :class:`~marmctl.protocol.session.ClientSession`
@@ -21,6 +23,9 @@ NACK -> typed exception). This module only adds the I/O around it:
 * :meth:`~MarmClient.feed_motors`, which encodes and sends a reference message at once
   and never waits for the network.
 
+The socket is :class:`~marmctl.client.transport.UdpTransport`'s, the latest messages and
+the handlers :class:`~marmctl.client.streams.StreamStore`'s.
+
 One lock (``_lock``) guards the session and the waiters; handlers are called without it,
 so a handler may read accessors, but it must not call a blocking command (the receive
 thread would wait for a reply only it can process: that raises ``RuntimeError``).
@@ -28,21 +33,20 @@ thread would wait for a reply only it can process: that raises ``RuntimeError``)
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
-import selectors
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, NamedTuple, TypeAlias, overload
+from typing import TypeAlias, overload
 
 import numpy as np
 import numpy.typing as npt
 
+from marmctl.client.streams import Handler, HandlerKey, StreamStore, Telemetry
+from marmctl.client.transport import UdpTransport
 from marmctl.errors import (
     CommandError,
     CommandRejected,
@@ -110,12 +114,9 @@ from marmctl.protocol.session import (
     CommandFailed,
     ControlLost,
     Event,
-    Rejected,
     ReplyReceived,
     SafetyEventReceived,
     StateChanged,
-    StatusReceived,
-    TelemetryReceived,
 )
 from marmctl.protocol.states import CLIENT_TABLE, ClientEvent, ClientState, transition
 
@@ -131,13 +132,6 @@ __all__ = [
 log = logging.getLogger("marmctl.client")
 
 Records: TypeAlias = npt.NDArray[np.void]
-#: A handler gets the session event: :class:`~marmctl.protocol.session.TelemetryReceived`
-#: (MOTOR/FT6/IMU/POWER_STATUS), :class:`~marmctl.protocol.session.StatusReceived`
-#: (SERVER_STATUS), :class:`~marmctl.protocol.session.SafetyEventReceived` (SAFETY_EVENT),
-#: or the event of the class it was registered for (``StateChanged``, ``NotAlive``, ...).
-Handler: TypeAlias = Callable[[Any], object]
-#: What a handler is registered for: a stream :class:`MessageType` or an event class.
-HandlerKey: TypeAlias = MessageType | type[Event]
 #: An SDO object: an EDS name (``"gains.gain_1"``), ``"0x2011:2"``, an index (``0x6041``)
 #: or ``(index, sub)``.
 SdoObject: TypeAlias = str | int | tuple[int, int]
@@ -153,9 +147,6 @@ DEFAULT_GAINS: Mapping[ControlMode, tuple[float, float, float, float, float]] = 
 }
 _ZERO_GAINS = (0.0, 0.0, 0.0, 0.0, 0.0)
 
-_STREAMS = frozenset({MessageType.SERVER_STATUS, MessageType.MOTOR_STATUS,
-                      MessageType.FT6_STATUS, MessageType.IMU_STATUS,
-                      MessageType.POWER_STATUS, MessageType.SAFETY_EVENT})
 #: what an observer may send (TAKEOVER: to become the controller, :meth:`take_control`;
 #: the reads go through the server's command queue and never move its state)
 _OBSERVER_COMMANDS = frozenset({MessageType.CONNECT, MessageType.DISCONNECT,
@@ -164,21 +155,6 @@ _OBSERVER_COMMANDS = frozenset({MessageType.CONNECT, MessageType.DISCONNECT,
                                 MessageType.SDO_READ, MessageType.SDO_INFO})
 _SESSION_OPENERS = frozenset({MessageType.CONNECT, MessageType.TAKEOVER})
 _MAX_WAIT_S = 0.1  #: the receive thread re-checks its stop flag at least this often
-_RECV_BATCH = 64  #: datagrams read per wake-up before the timers run
-_RECV_SIZE = 65536
-
-
-class Telemetry(NamedTuple):
-    """The latest message of one telemetry stream, as the client received it.
-
-    ``records`` is read-only and shared by every reader (never copied again).
-    """
-
-    records: Records  #: MOTOR_STATUS_DTYPE / FT6_DTYPE / IMU_DTYPE / POWER_DTYPE rows
-    cycle: int  #: the server's cycle counter
-    seq: int  #: the server's sequence number of the message
-    server_time_s: float  #: the envelope timestamp (server's monotonic clock)
-    received_at_s: float  #: ``time.monotonic()`` when the client received it
 
 
 @dataclass
@@ -371,21 +347,13 @@ class MarmClient:
         self._lock = threading.RLock()  # the session, the waiters, the socket
         self._close_lock = threading.Lock()  # serialises stop_client
         self._waiters: dict[int, _Waiter] = {}
-        self._sock: socket.socket | None = None
-        self._wake_r: socket.socket | None = None
-        self._wake_w: socket.socket | None = None
+        self._link = UdpTransport(host, port)
         self._thread: threading.Thread | None = None
         self._loop_ident: int | None = None
         self._stopping = threading.Event()
         self._loop_done = threading.Event()
         self._loop_done.set()
-        self._handlers: dict[HandlerKey, tuple[Handler, ...]] = {}
-        self._handlers_lock = threading.Lock()
-        self._data_lock = threading.Lock()
-        self._telemetry: dict[MessageType, Telemetry] = {}
-        self._server_status: ServerStatus | None = None
-        self._server_status_at: float | None = None
-        self._safety_event: SafetyEvent | None = None
+        self._streams = StreamStore()
         self._safety_stopped: SafetyEvent | None = None
         self._control_lost: SafetyEvent | None = None
         self._slaves: SlavesDescription | None = None
@@ -397,12 +365,7 @@ class MarmClient:
         self._maybe_released: set[int] = set()
         self._ref_template: Records = np.zeros(0, dtype=MOTOR_REF_DTYPE)
         self._ref_rows: dict[int, int] = {}
-        #: datagrams that could not be sent (full buffer, ICMP refused); retried by the
-        #: session for commands, lost for references
-        self.send_errors = 0
-        self.handler_errors = 0  #: handler calls that raised (logged)
         self.loop_error: BaseException | None = None  #: why the receive thread died
-        self._last_tx = -math.inf
         self._keepalive_seq: int | None = None
         self._rtt_s: float | None = None
 
@@ -503,8 +466,18 @@ class MarmClient:
     @property
     def last_safety_event(self) -> SafetyEvent | None:
         """The last SAFETY_EVENT received (None: none yet)."""
-        with self._data_lock:
-            return self._safety_event
+        return self._streams.safety_event
+
+    @property
+    def send_errors(self) -> int:
+        """Datagrams that could not be sent (full buffer, ICMP refused); the session
+        retries commands, a reference stays lost."""
+        return self._link.send_errors
+
+    @property
+    def handler_errors(self) -> int:
+        """Handler calls that raised (logged)."""
+        return self._streams.handler_errors
 
     # -- accessors (thread-safe) -----------------------------------------------------
 
@@ -536,12 +509,10 @@ class MarmClient:
 
     def server_status(self) -> ServerStatus | None:
         """The latest periodic SERVER_STATUS, or None (see also :meth:`get_server_status`)."""
-        with self._data_lock:
-            return self._server_status
+        return self._streams.server_status
 
     def _latest(self, msg_type: MessageType) -> Telemetry | None:
-        with self._data_lock:
-            return self._telemetry.get(msg_type)
+        return self._streams.latest(msg_type)
 
     # -- handlers --------------------------------------------------------------------
 
@@ -564,31 +535,11 @@ class MarmClient:
 
         :raises ValueError: ``message_type`` is not a stream type or an event class.
         """
-        if isinstance(message_type, MessageType):
-            if message_type not in _STREAMS:
-                raise ValueError(f"{message_type.name} is not a stream; handlers are for "
-                                 f"{', '.join(sorted(t.name for t in _STREAMS))} or an "
-                                 "event class")
-        elif not (isinstance(message_type, type) and issubclass(message_type, Event)):
-            raise ValueError(f"not a stream type or an event class: {message_type!r}")
-        if not callable(callback):
-            raise ValueError(f"callback is not callable: {callback!r}")
-        with self._handlers_lock:
-            self._handlers[message_type] = (*self._handlers.get(message_type, ()), callback)
+        self._streams.register(message_type, callback)
 
     def unregister_handler(self, message_type: HandlerKey, callback: Handler) -> bool:
         """Remove a callback registered for ``message_type``; False if it was not."""
-        with self._handlers_lock:
-            cbs = self._handlers.get(message_type, ())
-            if callback not in cbs:
-                return False
-            i = cbs.index(callback)
-            rest = cbs[:i] + cbs[i + 1:]
-            if rest:
-                self._handlers[message_type] = rest
-            else:
-                del self._handlers[message_type]
-            return True
+        return self._streams.unregister(message_type, callback)
 
     # -- lifecycle -------------------------------------------------------------------
 
@@ -631,7 +582,7 @@ class MarmClient:
         with self._lock:
             if self.running:
                 return
-            self._open()
+            self._link.open()
             self._stopping.clear()
             self._loop_done.clear()
             if block:
@@ -753,8 +704,8 @@ class MarmClient:
                 if self._session.state != ClientState.IDLE or self._session.pending:
                     events = list(self._session.reset())
                 self._complete(events)
-                self._close_sockets()
-            self._dispatch(events, time.monotonic())
+                self._link.close()
+            self._streams.dispatch(events, time.monotonic())
             self._fail_waiters("the client was stopped")
 
     def __enter__(self) -> MarmClient:
@@ -1135,9 +1086,9 @@ class MarmClient:
                 self._maybe_released.update(int(i) for i in released)
             new = self._session.state
             for _ in range(self.last_ref_copies if flag == RefFlag.LAST_REF else 1):
-                self._send(data)
+                self._link.send(data)
         if new != old:
-            self._dispatch([StateChanged(old, new, event)], time.monotonic())
+            self._streams.dispatch([StateChanged(old, new, event)], time.monotonic())
 
     def _without_arm_stopped(self, refs: Mapping[int, float] | Sequence[MotorRef] | Records,
                              cmd: MessageType
@@ -1236,8 +1187,8 @@ class MarmClient:
             if isinstance(body, ReleaseBrakes):  # released once sent, whatever the reply
                 self._maybe_released.update(body.motor_ids or self._started)
             self._waiters[sent.seq] = waiter
-            self._send(sent.data)
-        self._wake()
+            self._link.send(sent.data)
+        self._link.wake()
         log.debug("%s seq %d sent", cmd.name, sent.seq)
         per_attempt = timeout_s if timeout_s is not None else self._session.reply_timeout_s
         if timeout_s is None and isinstance(body, StartMotors):
@@ -1333,53 +1284,10 @@ class MarmClient:
 
     # -- internals: I/O --------------------------------------------------------------
 
-    def _open(self) -> None:
-        """Create the socket and the wake-up pair (under the lock)."""
-        if self._sock is not None:
-            return
-        infos = socket.getaddrinfo(self.host, self.port, type=socket.SOCK_DGRAM)
-        family, kind, proto, _, addr = infos[0]
-        sock = socket.socket(family, kind, proto)
-        try:
-            sock.connect(addr)
-            sock.setblocking(False)
-        except OSError:
-            sock.close()
-            raise
-        self._wake_r, self._wake_w = socket.socketpair()
-        self._wake_r.setblocking(False)
-        self._wake_w.setblocking(False)
-        self._sock = sock
-
-    def _close_sockets(self) -> None:
-        for s in (self._sock, self._wake_r, self._wake_w):
-            if s is not None:
-                s.close()
-        self._sock = self._wake_r = self._wake_w = None
-
-    def _send(self, data: bytes) -> None:
-        sock = self._sock
-        if sock is None:
-            self.send_errors += 1
-            return
-        self._last_tx = time.monotonic()
-        try:
-            sock.send(data)
-        except OSError as exc:  # full buffer, ICMP port unreachable, ...
-            self.send_errors += 1
-            log.debug("send failed: %s", exc)
-
-    def _wake(self) -> None:
-        w = self._wake_w
-        if w is None:
-            return
-        with contextlib.suppress(OSError):  # full (already awake) or closed
-            w.send(b"\0")
-
     def _stop_loop(self) -> None:
         t = self._thread
         self._stopping.set()
-        self._wake()
+        self._link.wake()
         if t is not None and self._loop_ident != threading.get_ident():
             if not self._loop_done.wait(5.0):
                 log.error("the receive thread did not stop")
@@ -1398,13 +1306,8 @@ class MarmClient:
 
     def _loop(self) -> None:
         """The receive loop: datagrams -> session -> events; timers at their deadline."""
-        with self._lock:
-            sock, wake_r = self._sock, self._wake_r
-        assert sock is not None and wake_r is not None
+        link = self._link
         self._loop_ident = threading.get_ident()
-        sel = selectors.DefaultSelector()
-        sel.register(sock, selectors.EVENT_READ)
-        sel.register(wake_r, selectors.EVENT_READ)
         try:
             while not self._stopping.is_set():
                 with self._lock:
@@ -1416,22 +1319,7 @@ class MarmClient:
                 wait = _MAX_WAIT_S
                 if deadline is not None:
                     wait = min(wait, max(0.0, deadline - time.monotonic()))
-                datagrams: list[bytes] = []
-                for key, _ in sel.select(wait):
-                    if key.fileobj is wake_r:
-                        try:
-                            while wake_r.recv(256):
-                                pass
-                        except OSError:
-                            pass
-                        continue
-                    for _ in range(_RECV_BATCH):
-                        try:
-                            datagrams.append(sock.recv(_RECV_SIZE))
-                        except (BlockingIOError, InterruptedError):
-                            break
-                        except ConnectionRefusedError:  # ICMP: nobody at the server port
-                            continue
+                datagrams = link.receive(wait)
                 if self._stopping.is_set():
                     break
                 events: list[Event] = []
@@ -1452,20 +1340,19 @@ class MarmClient:
                     polled: list[Event] = []
                     for item in self._session.poll(now):
                         if isinstance(item, bytes):
-                            self._send(item)  # a retransmission
+                            link.send(item)  # a retransmission
                         else:
                             polled.append(item)
                     self._keepalive(now)
                     self._complete(polled)
                 events.extend(polled)
-                self._dispatch(events, now)
+                self._streams.dispatch(events, now)
         except BaseException as exc:  # a bug: fail every command rather than hang them
             self.loop_error = exc
             log.exception("the receive thread died")
             self._fail_waiters(f"the receive thread died: {exc!r}")
             raise
         finally:
-            sel.close()
             self._loop_ident = None
             self._loop_done.set()
 
@@ -1476,7 +1363,7 @@ class MarmClient:
         if self._keepalive_seq is not None and \
                 self._keepalive_seq in self._session.pending:
             return None  # the last one is still out: one at a time
-        return self._last_tx + self.keepalive_s
+        return self._link.last_tx + self.keepalive_s
 
     def _keepalive(self, now: float) -> None:
         """Send a PING when nothing was sent for ``keepalive_s`` (under the lock).
@@ -1493,7 +1380,7 @@ class MarmClient:
         except (ProtocolError, CommandError):  # not allowed in this state
             return
         self._keepalive_seq = sent.seq
-        self._send(sent.data)
+        self._link.send(sent.data)
 
     def _complete(self, events: list[Event]) -> None:
         """Hand command outcomes to their waiters (under the lock)."""
@@ -1531,52 +1418,3 @@ class MarmClient:
             self._maybe_released.discard(i)
             self._arm_stopped[i] = event
         self._rebuild_ref_template()
-
-    def _dispatch(self, events: list[Event], now: float) -> None:
-        """Update the stores and call the handlers (without the session lock)."""
-        if not events:
-            return
-        handlers = self._handlers
-        for ev in events:
-            key: MessageType | None = None
-            if isinstance(ev, TelemetryReceived):
-                body = ev.body
-                key = body.MSG_TYPE
-                rec = body.records
-                if rec.flags.writeable:
-                    rec = rec.copy()
-                    rec.flags.writeable = False
-                snap = Telemetry(rec, body.cycle, ev.seq, ev.timestamp_s, now)
-                with self._data_lock:
-                    self._telemetry[key] = snap
-            elif isinstance(ev, StatusReceived):
-                key = MessageType.SERVER_STATUS
-                with self._data_lock:
-                    self._server_status, self._server_status_at = ev.status, now
-            elif isinstance(ev, SafetyEventReceived):
-                key = MessageType.SAFETY_EVENT
-                with self._data_lock:
-                    self._safety_event = ev.event
-                log.warning("safety event %s (%s): %s", ev.event.cause.name,
-                            ev.event.action.name, ev.event.detail)
-            elif isinstance(ev, Rejected):
-                log.debug("datagram from the server rejected: %s: %s", ev.category,
-                          ev.detail)
-            elif isinstance(ev, StateChanged):
-                log.info("client state %s -> %s (%s)", ev.old.name, ev.new.name,
-                         ev.event.name)
-            elif isinstance(ev, ControlLost):
-                log.warning("control lost: %s", ev.detail)
-            if key is not None:
-                for cb in handlers.get(key, ()):
-                    self._call(cb, ev)
-            for cb in handlers.get(type(ev), ()):
-                self._call(cb, ev)
-
-    def _call(self, cb: Handler, ev: Event) -> None:
-        try:
-            cb(ev)
-        except Exception:
-            self.handler_errors += 1
-            log.exception("handler %r failed on %s", cb, type(ev).__name__)
-

@@ -905,7 +905,7 @@ def test_context_manager_disconnects_and_closes(server: UdpServer) -> None:
         started(client)
         assert client.running
     assert not client.running and client.state == ClientState.IDLE
-    assert client._sock is None
+    assert not client._link.is_open  # the socket is closed
     wait_until(lambda: server.session.state == ServerState.IDLE)
     assert server.seqs_of(MessageType.DISCONNECT)
 
