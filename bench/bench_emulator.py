@@ -22,14 +22,21 @@ nothing from ``marmctl``), so that the figures are the emulator's:
   off by default. Figures: ``emulator.diagnostic_missed_cycles``,
   ``emulator.diagnostic_missed_in_machine_stalls``, ``emulator.diagnostic_machine_stalls``,
   ``emulator.diagnostic_machine_stall_max_ms``.
-* **lockstep**, in process on a ``virtual`` bus: the same cycle back to back for
-  ``MARM_BENCH_EMULATOR_CYCLES`` (default 2000) cycles of 0x1006 = 2 ms: wall time per
-  cycle, realtime factor (2 ms / wall per cycle) and the CPU time of the bench's
-  receive thread per cycle (it does all of the bench's lockstep work).
+* **lockstep**, in process on a ``marmlocal`` bus, as ``marmctl server --sim`` runs the
+  emulator: the same cycle back to back for ``MARM_BENCH_EMULATOR_CYCLES`` (default 2000)
+  cycles of 0x1006 = 2 ms. ``marmlocal`` hands the lockstep emulator its frames in the
+  sender's thread (no receive thread), so the emulator's work per cycle is the CPU time
+  of this thread inside its two sends (the SYNC, which returns with the 23 TPDOs queued
+  and the physics stepped, and the 18 RPDOs): ``lockstep_bench_cpu_us``. Also wall time
+  per cycle (lean master included) and realtime factor (2 ms / wall per cycle).
+* **lockstep on ``virtual``**, the same on python-can's ``virtual`` bus (the emulator
+  then has a receive thread: its CPU time per cycle is the figure), for comparison with
+  any python-can in-process set-up: ``lockstep_virtual_*``.
 
 Results: ``emulator.sync_to_last_tpdo_{p50,p99,max}_us``, ``emulator.realtime_*``,
 ``emulator.lockstep_cycle_us``, ``emulator.lockstep_realtime_factor``,
-``emulator.lockstep_bench_cpu_us``, and the load average around the runs.
+``emulator.lockstep_bench_cpu_us``, ``emulator.lockstep_virtual_*``, and the load average
+around the runs.
 
 Run: ``python -m bench.bench_emulator [--realtime-only | --lockstep-only]`` (or
 ``python -m bench emulator``). Benchmarks measure, they never assert.
@@ -111,8 +118,20 @@ class LeanMaster:
             for n in DRIVE_IDS
         ]
         self.phase = {n: 0.37 * i for i, n in enumerate(DRIVE_IDS)}
+        #: count this thread's CPU time in :meth:`send` into :attr:`send_cpu_s` (on a
+        #: bus that delivers in the sender's thread: the receivers' work on our frames)
+        self.count_send_cpu = False
+        self.send_cpu_s = 0.0
 
     def send(self, msgs: list[can.Message]) -> None:
+        if self.count_send_cpu:
+            started = time.thread_time()
+            self._send(msgs)
+            self.send_cpu_s += time.thread_time() - started
+        else:
+            self._send(msgs)
+
+    def _send(self, msgs: list[can.Message]) -> None:
         if self._send_batch is not None:
             self._send_batch(msgs)
         else:
@@ -313,22 +332,33 @@ def realtime(seconds: float = SECONDS, *, watch_machine: bool = False) -> dict[s
     }
 
 
-def lockstep(cycles: int = LOCKSTEP_CYCLES) -> dict[str, float]:
-    """The lockstep bench in process on a virtual bus, cycles back to back."""
+def lockstep(cycles: int = LOCKSTEP_CYCLES, interface: str = "marmlocal") -> dict[str, float]:
+    """The lockstep bench in process, cycles back to back, on ``interface``: ``marmlocal``
+    (the emulator works in the sender's thread: its CPU is ours inside the sends) or
+    ``virtual`` (the emulator's receive thread does it all: its CPU time)."""
     from slave_emulators.bench import Bench
 
     channel = f"bench-emulator-{uuid.uuid4().hex[:8]}"
-    bench_bus = can.Bus(interface="virtual", channel=channel, fd=True)
-    master_bus = can.Bus(interface="virtual", channel=channel, fd=True)
+    bench_bus = can.Bus(interface=interface, channel=channel, fd=True)
+    master_bus = can.Bus(interface=interface, channel=channel, fd=True)
     try:
         with Bench(CONFIG, bench_bus, mode="lockstep") as bench:
             master = LeanMaster(master_bus)
             master.wait_boot()
             master.nmt(0x01)
             master.reset_records()
-            rx = next(t for t in bench._threads if t.name == "bench-rx")
-            assert rx.ident is not None
-            clock = time.pthread_getcpuclockid(rx.ident)
+            rx = next((t for t in bench._threads if t.name == "bench-rx"), None)
+            if rx is not None:
+                assert rx.ident is not None
+                clock = time.pthread_getcpuclockid(rx.ident)
+
+                def bench_cpu() -> float:
+                    return time.clock_gettime(clock)
+            else:  # delivered in our thread: the emulator's work is inside our sends
+                master.count_send_cpu = True
+
+                def bench_cpu() -> float:
+                    return master.send_cpu_s
             sim_t = 0.0
 
             def run(n: int, first: int) -> int:
@@ -345,11 +375,11 @@ def lockstep(cycles: int = LOCKSTEP_CYCLES) -> dict[str, float]:
 
             run(100, 0)
             master.reset_records()
-            cpu0 = time.clock_gettime(clock)
+            cpu0 = bench_cpu()
             t0 = time.perf_counter()
             incomplete = run(cycles, 100)
             wall = time.perf_counter() - t0
-            cpu = time.clock_gettime(clock) - cpu0
+            cpu = bench_cpu() - cpu0
     finally:
         master_bus.shutdown()
         bench_bus.shutdown()
@@ -400,11 +430,18 @@ def run(results: dict[str, Any], *, do_realtime: bool = True, do_lockstep: bool 
     if do_lockstep:
         lk = lockstep()
         figures.update(lk)
-        print(f"   lockstep, in process (virtual bus), {LOCKSTEP_CYCLES} cycles: "
-              f"{lk['lockstep_cycle_us']:.0f} µs wall per 2 ms cycle "
-              f"({lk['lockstep_realtime_factor']:.2f}× real time), bench receive thread "
-              f"{lk['lockstep_bench_cpu_us']:.0f} µs CPU per cycle; "
+        print(f"   lockstep, in process on marmlocal (as marmctl server --sim), "
+              f"{LOCKSTEP_CYCLES} cycles: {lk['lockstep_cycle_us']:.0f} µs wall per 2 ms "
+              f"cycle with the lean master ({lk['lockstep_realtime_factor']:.2f}× real time), "
+              f"emulator {lk['lockstep_bench_cpu_us']:.0f} µs CPU per cycle; "
               f"{lk['lockstep_incomplete_cycles']:.0f} incomplete", flush=True)
+        lv = lockstep(interface="virtual")
+        figures.update({k.replace("lockstep_", "lockstep_virtual_"): v for k, v in lv.items()})
+        print(f"   lockstep, in process on python-can's virtual bus, {LOCKSTEP_CYCLES} cycles: "
+              f"{lv['lockstep_cycle_us']:.0f} µs wall per cycle "
+              f"({lv['lockstep_realtime_factor']:.2f}× real time), emulator receive thread "
+              f"{lv['lockstep_bench_cpu_us']:.0f} µs CPU per cycle; "
+              f"{lv['lockstep_incomplete_cycles']:.0f} incomplete", flush=True)
     load_after = os.getloadavg()
     figures["load_avg_1min_before"] = load_before[0]
     figures["load_avg_1min_after"] = load_after[0]
