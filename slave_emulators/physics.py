@@ -529,6 +529,7 @@ class RobotPhysics:
             self._ft_frames[int(m.group(1))] = (fid, parent.inertia.copy())
         self._wrench_cache: dict[int, tuple[float, float, float, float, float, float]] = {}
         self._gravity = np.array(model.gravity.linear, dtype=float)
+        self._minus_gravity = pin.Motion(-self._gravity, np.zeros(3))
         self._imu_orientation: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
         self._imu_specific_force: tuple[float, float, float] = (0.0, 0.0, -self._gravity[2])
         if model.existFrame("imu_link"):
@@ -1140,12 +1141,14 @@ class RobotPhysics:
             self._kin_valid = True
         placement = pin.updateFramePlacement(model, data, fid)
         vel = pin.getFrameVelocity(model, data, fid, pin.LOCAL)
-        acc = pin.getFrameAcceleration(model, data, fid, pin.LOCAL)
-        g_local = placement.rotation.T @ self._gravity
-        acc_minus_g = pin.Motion(acc.linear - g_local, acc.angular)
+        # minus gravity in the sensor frame: the world's (-g, 0) moved into it (a pure
+        # linear motion: R^T (-g), what rotation.T @ -g gives, in pinocchio's C++; the
+        # same bits at half the cost of the numpy spelling)
+        acc_minus_g = (pin.getFrameAcceleration(model, data, fid, pin.LOCAL)
+                       + placement.actInv(self._minus_gravity))
         needed = inertia * acc_minus_g + vel.cross(inertia * vel)
-        f, t = -needed.linear, -needed.angular
-        result = (float(f[0]), float(f[1]), float(f[2]), float(t[0]), float(t[1]), float(t[2]))
+        f = (-needed.vector).tolist()  # force x, y, z, torque x, y, z
+        result = (f[0], f[1], f[2], f[3], f[4], f[5])
         self._wrench_cache[arm] = result
         return result
 
