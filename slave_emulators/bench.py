@@ -235,6 +235,10 @@ class Bench:
         self._others: tuple[Slave, ...] = tuple(
             n for n in self._slaves if not isinstance(n, DriveSlave)
         )
+        #: the nodes with per-SYNC bookkeeping (the others' on_sync is Slave's no-op)
+        self._sync_counting: tuple[Slave, ...] = tuple(
+            n for n in self._slaves if type(n).on_sync is not Slave.on_sync
+        )
         self._drive_bank = DriveBank(self._drives, self.physics)
         self._vectorised_drives = True
         self._rpdo_routes: dict[int, Slave] = {}
@@ -445,7 +449,7 @@ class Bench:
             else:
                 for node in self._slaves:
                     node.apply_rpdos()
-            for node in self._slaves:
+            for node in self._sync_counting:
                 node.on_sync()
             if self.mode == "lockstep":
                 with self.physics_lock:

@@ -144,11 +144,17 @@ class DriveBank:
         #: The last RPDO data applied and the node generation right after it (None:
         #: the next application writes every field, per node).
         self._last_data: list[bytes | None] = [None] * n
+        #: Its head and tail (all but the references) when it is a 48-byte frame, else
+        #: None: what the next RPDO must repeat to take the fast path (the fast path
+        #: changes only the references, so it keeps them).
+        self._last_key: list[tuple[bytes, bytes] | None] = [None] * n
         self._data_generation = [-1] * n
         #: The node's own RPDO plan was told it remembers a frame older than ours.
         self._plan_invalidated = [False] * n
         self._rpdo_ok = [False] * n
         self._cob = [0x200 + d.node_id for d in self.drives]
+        self._all_valid = [True] * n  # what _valid() returns when every snapshot holds
+        self._all_fast = [False] * n  # the control's "per node" list when none is
         zeros = np.zeros(n)
         # snapshot
         self._enabled = np.zeros(n, dtype=bool)
@@ -224,6 +230,10 @@ class DriveBank:
         self._tpdo_count = [0] * n  # tpdos_sent, the PDO engine's SYNC count
         self._tpdo_ok = [False] * n
         self._tpdo = np.zeros(n, dtype=_TPDO_DTYPE)
+        # views of its fields (a field lookup per cycle less for each)
+        self._tpdo_fields = tuple(self._tpdo[name] for name in (
+            "statusword", "modes_display", "control_mode_actual", "measurements",
+            "fault_bits", "brake_status", "feedback", "error_register"))
         self._tpdo_messages = [_fd_frame(0x180 + d.node_id, bytes(64)) for d in self.drives]
         self._position = {d.node_id: i for i, d in enumerate(self.drives)}
         for i, node in enumerate(self.drives):
@@ -279,9 +289,13 @@ class DriveBank:
         """Forget every snapshot (the drives ran without the bank meanwhile)."""
         self._stale = [True] * self._n
         self._last_data = [None] * self._n
+        self._last_key = [None] * self._n
 
     def _valid(self) -> list[bool]:
         stale, gens = self._stale, self._generation
+        # the usual cycle: no snapshot stale, no generation moved (one list, one compare)
+        if True not in stale and [d._rpdo_generation for d in self.drives] == gens:
+            return self._all_valid
         return [not stale[i] and d._rpdo_generation == gens[i]
                 for i, d in enumerate(self.drives)]
 
@@ -355,7 +369,7 @@ class DriveBank:
         fast: list[int] = []
         datas: list[bytes] = []
         operational = NmtState.OPERATIONAL
-        cobs, last_data, rpdo_ok = self._cob, self._last_data, self._rpdo_ok
+        cobs, last_key, rpdo_ok = self._cob, self._last_key, self._rpdo_ok
         data_generation = self._data_generation
         for i, node in enumerate(self.drives):
             if node.nmt_state is not operational:
@@ -364,12 +378,13 @@ class DriveBank:
             pending = pdo._pending
             if not pending:
                 continue
-            last = last_data[i]
-            if (valid[i] and rpdo_ok[i] and last is not None and len(pending) == 1
+            key = last_key[i]
+            if (valid[i] and rpdo_ok[i] and key is not None and len(pending) == 1
                     and data_generation[i] == node._rpdo_generation):
                 data = pending.get(cobs[i])
-                if (data is not None and len(data) == 48 and data[_HEAD] == last[_HEAD]
-                        and data[_TAIL] == last[_TAIL]):
+                # the same as the last one but for the references (bytes 4-15)
+                if (data is not None and len(data) == 48 and data.startswith(key[0])
+                        and data.endswith(key[1])):
                     pdo._pending = {}
                     fast.append(i)
                     datas.append(data)
@@ -390,6 +405,8 @@ class DriveBank:
                 moved = node._rpdo_generation != generation
                 applied = None if moved else bytes(data)
         self._last_data[i] = applied
+        self._last_key[i] = (applied[_HEAD], applied[_TAIL]) \
+            if applied is not None and len(applied) == 48 else None
         self._data_generation[i] = node._rpdo_generation
         self._plan_invalidated[i] = False
         self._stale[i] = True
@@ -449,7 +466,10 @@ class DriveBank:
         """Every drive hands its demand to the physics (before a physics step)."""
         valid = self._valid()
         per_node = self._control_per_node
-        slow = [not ok or again for ok, again in zip(valid, per_node, strict=True)]
+        if valid is self._all_valid and True not in per_node:
+            slow = self._all_fast
+        else:
+            slow = [not ok or again for ok, again in zip(valid, per_node, strict=True)]
         sent = self._sent_refs
         if True in slow:
             for i, node in enumerate(self.drives):
@@ -567,6 +587,9 @@ class DriveBank:
         self._fault_bits = bits
         previous = self._unwritten_measurements
         self._unwritten_measurements = [True] * self._n
+        if valid is self._all_valid and event is None and True not in self._stale:
+            self.fast_phases += self._n  # the usual cycle: nothing per node, no snapshot
+            return
         slow = [not ok for ok in valid]
         if event is not None:
             slow = [a or b for a, b in zip(slow, event.tolist(), strict=True)]
@@ -603,17 +626,19 @@ class DriveBank:
                 out[node.node_id] = node.sample_tpdos()
         if not fast:
             return out
-        tpdo, floats, ints = self._tpdo, self._floats, self._ints
-        tpdo["statusword"] = ints[7]
-        tpdo["modes_display"] = ints[5]
-        tpdo["control_mode_actual"] = ints[4]
-        tpdo["measurements"] = floats[0:8].T
-        tpdo["fault_bits"] = ints[6]
-        tpdo["brake_status"] = ints[3]
-        tpdo["feedback"] = floats[8:11].T
+        floats, ints = self._floats, self._ints
+        statusword, modes_display, control_mode_actual, measurements, fault_bits, \
+            brake_status, feedback, error_register = self._tpdo_fields
+        statusword[...] = ints[7]
+        modes_display[...] = ints[5]
+        control_mode_actual[...] = ints[4]
+        measurements[...] = floats[0:8].T
+        fault_bits[...] = ints[6]
+        brake_status[...] = ints[3]
+        feedback[...] = floats[8:11].T
         drives = self.drives
-        tpdo["error_register"] = [d.store.values[ERROR_REGISTER] for d in drives]
-        frames = tpdo.tobytes()
+        error_register[...] = [d.store.values[ERROR_REGISTER] for d in drives]
+        frames = self._tpdo.tobytes()
         messages, counts = self._tpdo_messages, self._tpdo_count
         for i in fast:
             msg = messages[i]

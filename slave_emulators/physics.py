@@ -458,6 +458,7 @@ class RobotPhysics:
         # --- controller coefficients (rebuilt by set_command) --------------------------
         # tau_motor = kp*(qr - qm - h*vm) + kd*(vr - vm) + ki*integral + ff
         self._command_keys: list[tuple[Any, ...] | None] = [None] * n
+        self._no_command_keys: list[tuple[Any, ...] | None] = [None] * n
         self._kp = np.zeros(n)
         self._kd = np.zeros(n)
         self._ki = np.zeros(n)
@@ -702,9 +703,12 @@ class RobotPhysics:
         ff = per_ref * torque_Nm
         np.copyto(ff, 0.0, where=per_ref == 0.0)  # 0, not -0.0, where it does not apply
         self._ff[idx] = ff
-        keys = self._command_keys
-        for i in indices.tolist():
-            keys[i] = None  # the next set_command applies whatever it brings
+        keys = self._command_keys  # the next set_command applies whatever it brings
+        if indices is self._all_indices:
+            keys[:] = self._no_command_keys
+        else:
+            for i in indices.tolist():
+                keys[i] = None
         if self._h > 0.0:
             # only the bias of the implicit law depends on the references: the same
             # products as _implicit_coefficients, for these joints (not a whole rebuild)
@@ -850,6 +854,13 @@ class RobotPhysics:
         # an array ~2x faster than by a Python float (the same products)
         self._h_per_joint = np.full(self._n, h)
         self._inv_eps_per_joint = np.full(self._n, 1.0 / COULOMB_SMOOTHING_RAD_S)
+        # what every step used to recompute from them (the same operations, once)
+        self._integrating = bool(np.count_nonzero(self._ki))
+        self._neg_coulomb = -self._coulomb
+        # rotor + friction at zero velocity: the friction's implicit part is this less
+        # h * coulomb_gain * tanh**2 (one operation per substep fewer)
+        self._armature_c_f0 = self._armature + self._c_friction0
+        self._sq_mean_denominator = self._substeps * self._kt * self._kt
         self._h = h
 
     def step(self, dt_s: float) -> None:
@@ -868,13 +879,11 @@ class RobotPhysics:
         kp, kdh, ki, bias = self._kp, self._kdh, self._ki, self._bias
         c_motor, c_stop = self._c_motor, self._c_stop
         c_f0, h_cg = self._c_friction0, self._h_coulomb_gain
-        neg_coulomb, viscous = -self._coulomb, self._viscous
+        neg_coulomb, viscous = self._neg_coulomb, self._viscous
         lower, upper, effort, holding = self._lower, self._upper, self._effort, self._holding
         armature_base = self._armature
-        integrating = bool(np.count_nonzero(ki))
-        # rotor + friction at zero velocity: the friction's implicit part is this less
-        # h * coulomb_gain * tanh**2 (one operation per substep fewer)
-        armature_c_f0 = armature_base + c_f0
+        integrating = self._integrating
+        armature_c_f0 = self._armature_c_f0
         inv_eps, h_vec = self._inv_eps_per_joint, self._h_per_joint
         sq_sum = np.zeros(self._n)
         tau_motor = tau_f = c_f_tanh = c_lock = a = self._a
@@ -988,7 +997,7 @@ class RobotPhysics:
         self.time_s += dt_s
         if self.time_s >= self._next_deadline - 1e-12:
             self._brake_transitions(self.time_s)
-        self._current_sq_mean = sq_sum / (n_sub * self._kt * self._kt)
+        self._current_sq_mean = sq_sum / self._sq_mean_denominator  # n_sub * kt * kt
         self._update_measurements(dt_s)
 
     # ------------------------------------------------------------------ sensors

@@ -59,7 +59,7 @@ from canopen.objectdictionary.datatypes import NUMBER_TYPES
 
 from . import emcy as emcy_codes
 from .emcy import EmcyProducer
-from .nmt import IllegalTransition, NmtEvent, NmtState, emcy_allowed, pdo_allowed, sdo_allowed
+from .nmt import IllegalTransition, NmtEvent, NmtState, emcy_allowed, sdo_allowed
 from .nmt import transition as nmt_transition
 from .od_store import AbortCode, Key, ObjectInfo, ObjectStore, SdoAbort, Value, WriteSource
 from .pdo import (
@@ -419,7 +419,7 @@ class Slave:
 
     def on_rpdo(self, cob_id: int, data: bytes) -> None:
         """An RPDO frame routed to this node."""
-        if self.silent or not pdo_allowed(self.nmt_state):
+        if self.silent or self.nmt_state is not NmtState.OPERATIONAL:  # pdo_allowed
             return
         pdo = self.pdo.receive(cob_id, data)
         if pdo is not None:

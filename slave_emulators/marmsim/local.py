@@ -129,6 +129,10 @@ class LocalBus(can.BusABC):
     def _deliver(self, frames: list[can.Message]) -> None:
         handler = self._handler
         if handler is not None:
+            if self._filters is None:  # (what _matches_filters would say: one call less)
+                for frame in frames:
+                    handler(frame)
+                return
             for frame in frames:
                 if self._matches_filters(frame):
                     handler(frame)
