@@ -498,6 +498,7 @@ class RobotPhysics:
 
         # --- sensors, faults, thermal ----------------------------------------------------
         self._ambient = float(ambient_temperature_degC)
+        self._ambient_per_joint = np.full(n, self._ambient)  # (array op array: faster)
         self._t_motor = np.full(n, self._ambient)
         self._t_board = np.full(n, self._ambient)
         self._temp_offset = np.zeros(n)
@@ -1037,9 +1038,9 @@ class RobotPhysics:
         a_m, a_b, a_pcb, a_hs, a_bat = self._alphas(dt)
         i_sq = self._current_sq_mean
         copper = self._r_winding * i_sq
-        self._t_motor += (self._ambient + self._r_th * copper - self._t_motor) * a_m
+        self._t_motor += (self._ambient_per_joint + self._r_th * copper - self._t_motor) * a_m
         board = self._r_board * i_sq
-        self._t_board += (self._ambient + self._r_th_board * board - self._t_board) * a_b
+        self._t_board += (self._ambient_per_joint + self._r_th_board * board - self._t_board) * a_b
         # Power board: the drives draw their mechanical power plus losses from the DC bus
         # (regeneration goes into braking resistors, so the bus power is floored at 0).
         b = self._battery
