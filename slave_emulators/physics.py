@@ -458,6 +458,7 @@ class RobotPhysics:
         # --- controller coefficients (rebuilt by set_command) --------------------------
         # tau_motor = kp*(qr - qm - h*vm) + kd*(vr - vm) + ki*integral + ff
         self._command_keys: list[tuple[Any, ...] | None] = [None] * n
+        self._no_command_keys: list[tuple[Any, ...] | None] = [None] * n
         self._kp = np.zeros(n)
         self._kd = np.zeros(n)
         self._ki = np.zeros(n)
@@ -497,6 +498,7 @@ class RobotPhysics:
 
         # --- sensors, faults, thermal ----------------------------------------------------
         self._ambient = float(ambient_temperature_degC)
+        self._ambient_per_joint = np.full(n, self._ambient)  # (array op array: faster)
         self._t_motor = np.full(n, self._ambient)
         self._t_board = np.full(n, self._ambient)
         self._temp_offset = np.zeros(n)
@@ -529,6 +531,7 @@ class RobotPhysics:
             self._ft_frames[int(m.group(1))] = (fid, parent.inertia.copy())
         self._wrench_cache: dict[int, tuple[float, float, float, float, float, float]] = {}
         self._gravity = np.array(model.gravity.linear, dtype=float)
+        self._minus_gravity = pin.Motion(-self._gravity, np.zeros(3))
         self._imu_orientation: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
         self._imu_specific_force: tuple[float, float, float] = (0.0, 0.0, -self._gravity[2])
         if model.existFrame("imu_link"):
@@ -701,9 +704,12 @@ class RobotPhysics:
         ff = per_ref * torque_Nm
         np.copyto(ff, 0.0, where=per_ref == 0.0)  # 0, not -0.0, where it does not apply
         self._ff[idx] = ff
-        keys = self._command_keys
-        for i in indices.tolist():
-            keys[i] = None  # the next set_command applies whatever it brings
+        keys = self._command_keys  # the next set_command applies whatever it brings
+        if indices is self._all_indices:
+            keys[:] = self._no_command_keys
+        else:
+            for i in indices.tolist():
+                keys[i] = None
         if self._h > 0.0:
             # only the bias of the implicit law depends on the references: the same
             # products as _implicit_coefficients, for these joints (not a whole rebuild)
@@ -849,6 +855,13 @@ class RobotPhysics:
         # an array ~2x faster than by a Python float (the same products)
         self._h_per_joint = np.full(self._n, h)
         self._inv_eps_per_joint = np.full(self._n, 1.0 / COULOMB_SMOOTHING_RAD_S)
+        # what every step used to recompute from them (the same operations, once)
+        self._integrating = bool(np.count_nonzero(self._ki))
+        self._neg_coulomb = -self._coulomb
+        # rotor + friction at zero velocity: the friction's implicit part is this less
+        # h * coulomb_gain * tanh**2 (one operation per substep fewer)
+        self._armature_c_f0 = self._armature + self._c_friction0
+        self._sq_mean_denominator = self._substeps * self._kt * self._kt
         self._h = h
 
     def step(self, dt_s: float) -> None:
@@ -867,13 +880,11 @@ class RobotPhysics:
         kp, kdh, ki, bias = self._kp, self._kdh, self._ki, self._bias
         c_motor, c_stop = self._c_motor, self._c_stop
         c_f0, h_cg = self._c_friction0, self._h_coulomb_gain
-        neg_coulomb, viscous = -self._coulomb, self._viscous
+        neg_coulomb, viscous = self._neg_coulomb, self._viscous
         lower, upper, effort, holding = self._lower, self._upper, self._effort, self._holding
         armature_base = self._armature
-        integrating = bool(np.count_nonzero(ki))
-        # rotor + friction at zero velocity: the friction's implicit part is this less
-        # h * coulomb_gain * tanh**2 (one operation per substep fewer)
-        armature_c_f0 = armature_base + c_f0
+        integrating = self._integrating
+        armature_c_f0 = self._armature_c_f0
         inv_eps, h_vec = self._inv_eps_per_joint, self._h_per_joint
         sq_sum = np.zeros(self._n)
         tau_motor = tau_f = c_f_tanh = c_lock = a = self._a
@@ -987,7 +998,7 @@ class RobotPhysics:
         self.time_s += dt_s
         if self.time_s >= self._next_deadline - 1e-12:
             self._brake_transitions(self.time_s)
-        self._current_sq_mean = sq_sum / (n_sub * self._kt * self._kt)
+        self._current_sq_mean = sq_sum / self._sq_mean_denominator  # n_sub * kt * kt
         self._update_measurements(dt_s)
 
     # ------------------------------------------------------------------ sensors
@@ -1027,9 +1038,9 @@ class RobotPhysics:
         a_m, a_b, a_pcb, a_hs, a_bat = self._alphas(dt)
         i_sq = self._current_sq_mean
         copper = self._r_winding * i_sq
-        self._t_motor += (self._ambient + self._r_th * copper - self._t_motor) * a_m
+        self._t_motor += (self._ambient_per_joint + self._r_th * copper - self._t_motor) * a_m
         board = self._r_board * i_sq
-        self._t_board += (self._ambient + self._r_th_board * board - self._t_board) * a_b
+        self._t_board += (self._ambient_per_joint + self._r_th_board * board - self._t_board) * a_b
         # Power board: the drives draw their mechanical power plus losses from the DC bus
         # (regeneration goes into braking resistors, so the bus power is floored at 0).
         b = self._battery
@@ -1140,12 +1151,14 @@ class RobotPhysics:
             self._kin_valid = True
         placement = pin.updateFramePlacement(model, data, fid)
         vel = pin.getFrameVelocity(model, data, fid, pin.LOCAL)
-        acc = pin.getFrameAcceleration(model, data, fid, pin.LOCAL)
-        g_local = placement.rotation.T @ self._gravity
-        acc_minus_g = pin.Motion(acc.linear - g_local, acc.angular)
+        # minus gravity in the sensor frame: the world's (-g, 0) moved into it (a pure
+        # linear motion: R^T (-g), what rotation.T @ -g gives, in pinocchio's C++; the
+        # same bits at half the cost of the numpy spelling)
+        acc_minus_g = (pin.getFrameAcceleration(model, data, fid, pin.LOCAL)
+                       + placement.actInv(self._minus_gravity))
         needed = inertia * acc_minus_g + vel.cross(inertia * vel)
-        f, t = -needed.linear, -needed.angular
-        result = (float(f[0]), float(f[1]), float(f[2]), float(t[0]), float(t[1]), float(t[2]))
+        f = (-needed.vector).tolist()  # force x, y, z, torque x, y, z
+        result = (f[0], f[1], f[2], f[3], f[4], f[5])
         self._wrench_cache[arm] = result
         return result
 
