@@ -161,10 +161,11 @@ def main(argv: list[str] | None = None) -> int:
     """Run the demo; returns the exit status (0: both the GMV procedure and the
     trajectory passed)."""
     from marmctl.apps.gmv import GmvConfig, run_gmv
-    from marmctl.apps.runner import connect_realtime, run_trajectory
+    from marmctl.apps.trajectory_job import run_trajectory
     from marmctl.cli.context import CliContext
     from marmctl.cli.run import JobProgressDisplay
     from marmctl.client import MarmClient
+    from marmctl.control.jobs import connect_realtime
     from marmctl.testing import scheduling_stall
 
     err = Console(stderr=True)

@@ -41,20 +41,12 @@ from pathlib import Path
 from types import MappingProxyType
 
 from marmctl.apps.model import RobotModel
-from marmctl.apps.runner import (
-    ProgressCallback,
-    Records,
-    RefBuilder,
-    ReferenceStream,
-    _SafetyLog,
-    prepare_client,
-    release_brakes_unconfirmed,
-    stop_procedure,
-    torque_trajectory,
-)
+from marmctl.apps.torque import release_brakes_unconfirmed, torque_trajectory
 from marmctl.apps.usecase_config import DEFAULT_GRAVITY_CONFIG_PATH, GravityConfig
 from marmctl.client import MarmClient
-from marmctl.errors import MarmError
+from marmctl.control.jobs import Job
+from marmctl.control.progress import ProgressCallback
+from marmctl.control.refs import RefBuilder
 from marmctl.procedures.report import ProcedureReport, StepFailed, StepLog, StepStatus
 from marmctl.protocol.messages import ControlMode
 
@@ -142,7 +134,7 @@ def run_gmv(client: MarmClient, cfg: GmvConfig | None = None, *,
     :param client: a client, connected or not (it is connected at ``cfg.period_s`` and
         the slaves are retrieved when needed). It stays connected.
     :param cfg: the parameters (default :class:`GmvConfig`).
-    :param progress: called with a :class:`~marmctl.apps.runner.JobProgress` about 10
+    :param progress: called with a :class:`~marmctl.control.progress.JobProgress` about 10
         times a second while streaming.
     :param stop_event: set it (Ctrl-C) to end the torque trajectory early (the gains
         ramp back first).
@@ -154,82 +146,79 @@ def run_gmv(client: MarmClient, cfg: GmvConfig | None = None, *,
     cfg = cfg or GmvConfig()
     t_start = time.monotonic()
     report = ProcedureReport(name="gmv", source="marmctl.apps.gmv (paper figure 11)")
-    log = StepLog()
-    report.steps = log.steps
     model = model or RobotModel.from_urdf(cfg.urdf_path)
     ids = cfg.joints
+    job = Job(client, ids, server_counters=False)
+    log = job.log
+    report.steps = log.steps
     limits = {j: model.joint_limits(j) for j in ids}
     builder = RefBuilder(ids, ControlMode.IMPEDANCE, cfg.gains, limits)
-    last: Records | None = None
-    stream: ReferenceStream | None = None
-    with _SafetyLog(client) as safety:
-        try:
-            with log.step(f"connect and retrieve the slave info "
-                          f"({cfg.period_s * 1e3:g} ms)", "prepare"):
-                snap = prepare_client(client, cfg.period_s, model.joint_ids)
-            with log.step("start motors in impedance mode", "start_motors") as st:
-                client.start_motors({j: (ControlMode.IMPEDANCE, cfg.gains) for j in ids})
-                st.message = f"{len(ids)} motors, gains {list(cfg.gains)}"
-            stream = ReferenceStream(client)
-            with stream:
-                with log.step("send brake release (no wait for the brake status)",
-                              "release_brakes") as st:
-                    st.message = "aux op BRAKE_RELEASE carried by the references"
-                with log.step("send torque references that compensate gravity",
-                              "gravity_torque") as st:
-                    out = release_brakes_unconfirmed(client, stream, builder, model,
-                                                     snap.positions, cfg.brake_timeout_s)
-                    last = out.last
-                    report.details["brake_wait_s"] = out.waited_s
-                    st.message = (f"{out.references} references with the gravity torque in "
-                                  f"{out.waited_s:.3f} s")
-                with log.step("brake status RELEASED?", "decision") as st:
-                    if not out.released:
-                        raise StepFailed(f"no -> stop procedure: {out.problem}")
-                    st.message = (f"yes: every brake RELEASED after "
-                                  f"{out.waited_s * 1e3:.0f} ms -> torque trajectory")
-                if out.released:
-                    report.branch = BRANCH_TORQUE
-                    with log.step("torque trajectory: stiffness and damping to zero",
-                                  "torque_trajectory") as st:
-                        torque = torque_trajectory(
-                            client, stream, builder, model, cfg.gains, cfg.ramp_time_s,
-                            cfg.torque_duration_s, offsets=cfg.torque_offsets,
-                            stop_event=stop_event, progress=progress, job="gmv")
-                        last = torque.last
-                        drift = torque.max_drift_rad
-                        report.details["max_drift_rad"] = drift
-                        report.details["drift_rad"] = {str(j): v for j, v in
-                                                       torque.drift_rad.items()}
-                        st.message = (f"{torque.compensating_s:.2f} s at zero gains, max "
-                                      f"drift {drift:.4f} rad")
-                        limit = cfg.drift_limit_rad
-                        if limit is not None and drift > limit:
-                            raise StepFailed(f"a joint drifted {drift:.4f} rad > "
-                                             f"{limit:g} rad at zero gains",
-                                             {"drift_rad": torque.drift_rad})
-            if report.branch == BRANCH_TORQUE and log.ok:
-                with log.step("engage brakes", "engage_brakes"):
-                    client.engage_brakes(ids)
-                with log.step("stop motors", "stop_motors"):
-                    client.stop_motors()
-            else:
-                report.branch = report.branch or BRANCH_STOP
-                report.stop_reason = _reason(log)
-                stop_procedure(client, log, ids, last)
-        except MarmError:
+
+    def body() -> None:
+        snap = job.prepare(cfg.period_s, model.joint_ids)
+        if snap is None:
+            report.branch = BRANCH_STOP
+            report.stop_reason = _reason(log)
+            return
+        job.start_motors({j: (ControlMode.IMPEDANCE, cfg.gains) for j in ids},
+                         "start motors in impedance mode").message = (
+            f"{len(ids)} motors, gains {list(cfg.gains)}")
+        with job.streaming() as stream:
+            with job.step("send brake release (no wait for the brake status)",
+                          "release_brakes") as st:
+                st.message = "aux op BRAKE_RELEASE carried by the references"
+            with job.step("send torque references that compensate gravity",
+                          "gravity_torque") as st:
+                out = release_brakes_unconfirmed(client, stream, builder, model,
+                                                 snap.positions, cfg.brake_timeout_s)
+                report.details["brake_wait_s"] = out.waited_s
+                st.message = (f"{out.references} references with the gravity torque in "
+                              f"{out.waited_s:.3f} s")
+            with job.step("brake status RELEASED?", "decision") as st:
+                if not out.released:
+                    raise StepFailed(f"no -> stop procedure: {out.problem}")
+                st.message = (f"yes: every brake RELEASED after "
+                              f"{out.waited_s * 1e3:.0f} ms -> torque trajectory")
+            if out.released:
+                report.branch = BRANCH_TORQUE
+                with job.step("torque trajectory: stiffness and damping to zero",
+                              "torque_trajectory") as st:
+                    torque = torque_trajectory(
+                        client, stream, builder, model, cfg.gains, cfg.ramp_time_s,
+                        cfg.torque_duration_s, offsets=cfg.torque_offsets,
+                        stop_event=stop_event, progress=progress, job="gmv")
+                    drift = torque.max_drift_rad
+                    report.details["max_drift_rad"] = drift
+                    report.details["drift_rad"] = {str(j): v for j, v in
+                                                   torque.drift_rad.items()}
+                    st.message = (f"{torque.compensating_s:.2f} s at zero gains, max "
+                                  f"drift {drift:.4f} rad")
+                    limit = cfg.drift_limit_rad
+                    if limit is not None and drift > limit:
+                        raise StepFailed(f"a joint drifted {drift:.4f} rad > "
+                                         f"{limit:g} rad at zero gains",
+                                         {"drift_rad": torque.drift_rad})
+        if report.branch == BRANCH_TORQUE and log.ok:
+            job.finish()
+        else:
+            report.branch = report.branch or BRANCH_STOP
+            report.stop_reason = _reason(log)
+            job.stop_procedure()
+
+    def on_failure(exc: BaseException) -> None:
+        if isinstance(exc, KeyboardInterrupt):
+            report.stop_reason = "interrupted (Ctrl-C)"
+        else:
             report.branch = BRANCH_STOP if report.branch is None else report.branch
             report.stop_reason = _reason(log)
-            stop_procedure(client, log, ids, last)
-        except KeyboardInterrupt:
-            report.stop_reason = "interrupted (Ctrl-C)"
-            stop_procedure(client, log, ids, last)
-            raise
-        finally:
-            if stream is not None:
-                report.details["stream"] = stream.stats().to_dict()
-            report.details["safety_events"] = safety.lines()
-            report.duration_s = time.monotonic() - t_start
+
+    try:
+        job.run(body, on_failure=on_failure)
+    finally:
+        if job.stream_stats is not None:
+            report.details["stream"] = job.stream_stats.to_dict()
+        report.details["safety_events"] = job.safety_events
+        report.duration_s = time.monotonic() - t_start
     return report
 
 

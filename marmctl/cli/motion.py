@@ -353,32 +353,15 @@ def leds_off(obj: CliContext, ids: tuple[int, ...]) -> None:
 # --- move ------------------------------------------------------------------------------
 
 
-_MAX_CATCH_UP_S = 0.1  #: never catch up on more than this (a longer stall is a break)
-
-
-def max_lag_periods_for(period_s: float, window: int) -> float:
-    """How far the reference loop may fall behind and still catch up (in periods).
-
-    The server checks the rolling mean of the reference period over ``window`` samples
-    against 2.0-4.44 ms. Catching up after a hiccup keeps the long-run mean at the
-    period, but a catch-up burst of N references inside one window lowers that window's
-    mean to ``(window - N) * period / window``: keep N at 80 % of what would reach the
-    2.0 ms floor. Longer stalls are skipped instead (the comm-break watchdog guards them).
-    """
-    from marmctl.protocol.messages import PERIOD_MIN_S
-
-    budget = window * (1.0 - PERIOD_MIN_S / period_s) * 0.8
-    return float(max(1, min(math.floor(budget), math.floor(_MAX_CATCH_UP_S / period_s))))
-
-
 def _check_move(client: MarmClient, ids: Sequence[int], start: Sequence[float],
                 target: Sequence[float], duration_s: float, hint: str) -> None:
     """The shared check of a move (:mod:`marmctl.motion_limits`) as a usage error."""
+    from marmctl.control.stream import check_move
     from marmctl.errors import MotionRefused
 
     try:
-        client.motion_limits.check_move(dict(zip(ids, start, strict=True)),
-                                        dict(zip(ids, target, strict=True)), duration_s)
+        check_move(client, dict(zip(ids, start, strict=True)),
+                   dict(zip(ids, target, strict=True)), duration_s)
     except MotionRefused as exc:
         speed = any("would peak at" in p for p in exc.problems)
         raise click.BadParameter(
@@ -461,8 +444,8 @@ def move(obj: CliContext, ids: tuple[int, ...], to: str | None, by: str | None,
     import numpy as np
 
     from marmctl.apps.trajectory import quintic
-    from marmctl.client import Rate
-    from marmctl.protocol.messages import ControlMode, RefFlag
+    from marmctl.control.stream import Reference, ReferenceStream
+    from marmctl.protocol.messages import ControlMode
 
     if (to is None) == (by is None):
         raise click.UsageError("give the target: --to RAD or --by RAD (one of them)")
@@ -499,42 +482,40 @@ def move(obj: CliContext, ids: tuple[int, ...], to: str | None, by: str | None,
             q0 = np.array([now_status[i].link_position_rad for i in ids], dtype=float)
             q1 = np.array(target, dtype=float)
             max_err = np.zeros(len(ids))
-            # catch up after a hiccup rather than skip ticks (the server's rate check is
-            # a rolling mean); the comm-break watchdog still guards real stalls
+            # the control layer's stream: absolute deadlines, its catch-up policy (the
+            # server's rate check is a rolling mean over its window), LAST_REF at the end
             server = client.server_status()
             window = server.ref_window if server is not None and server.ref_window else 100
-            rate = Rate(period_ms / 1e3,
-                        max_lag_periods=max_lag_periods_for(period_ms / 1e3, window))
-            refs_sent = 0
+            stream = ReferenceStream(client, window=window)
             settled_at: float | None = None
             path = ", ".join(f"{i} {a:+.4f} -> {b:+.4f} rad" for i, a, b in
                              zip(ids, q0, q1, strict=True)) if len(ids) <= 3 else \
                 format_ids(ids)
             obj.progress(f"moving {path} in {duration_s:g} s (Ctrl-C stops safely)")
             measured = _Positions(client, ids)
-            t0 = time.monotonic()
-            with make_progress(obj) as progress:
+            with make_progress(obj) as progress, stream:
                 task = progress.add_task(f"move {format_ids(ids)}", total=duration_s)
-                while True:
-                    t = time.monotonic() - t0
+
+                def next_reference(t: float) -> Reference:
+                    """The quintic at ``t``; at the end the target as LAST_REF, once the
+                    joints settled (or the settle time is over)."""
+                    nonlocal last_ref, max_err, settled_at
                     q, _, _ = quintic(q0, q1, duration_s, t)
-                    last_ref = dict(zip(ids, q.tolist(), strict=True))
-                    client.feed_motors(last_ref)
-                    refs_sent += 1
                     pos = measured.now()
                     max_err = np.fmax(max_err, np.abs(q - pos))
-                    if refs_sent % 25 == 0:
+                    if stream.sent % 25 == 0:
                         progress.update(task, completed=min(t, duration_s))
+                    done = False
                     if t >= duration_s:
                         if bool(np.all(np.abs(pos - q1) <= tolerance_rad)):
                             settled_at = t
-                            break
-                        if t >= duration_s + settle_s:
-                            break
-                    rate.sleep()
-            last_ref = {i: float(v) for i, v in zip(ids, q1, strict=True)}
-            client.feed_motors(last_ref, RefFlag.LAST_REF)
-            refs_sent += 1
+                            done = True
+                        done = done or t >= duration_s + settle_s
+                    last_ref = dict(zip(ids, (q1 if done else q).tolist(), strict=True))
+                    return Reference(last_ref, last=done)
+
+                stream.control(next_reference)
+            refs_sent = stream.sent
             client.engage_brakes(ids)
             if to_start:
                 client.stop_motors()
@@ -557,7 +538,7 @@ def move(obj: CliContext, ids: tuple[int, ...], to: str | None, by: str | None,
            "settled": settled_at is not None,
            "settle_time_s": None if settled_at is None else round(settled_at - duration_s,
                                                                    4),
-           "refs_sent": refs_sent, "late_ticks": rate.late, "overruns": rate.overruns,
+           "refs_sent": refs_sent, "late_ticks": stream.late, "overruns": stream.overruns,
            "motors_stopped": bool(to_start), "joints": joints}
 
     def render() -> None:

@@ -154,10 +154,10 @@ def run_cmd(obj: CliContext, name: str, junit_path: Path | None, json_flag: bool
     nodes' 0x1018 identities, EDS/DCF SHA-256, marmctl's version); every check is a
     named measurement (value, unit, limits). Exit code 0 only if every step passed.
     """
-    from marmctl.apps.runner import interrupt_event
     from marmctl.cli.exit_codes import ExitCode
     from marmctl.cli.run import JobProgressDisplay
     from marmctl.cli.session import emit, print_table, robot_config
+    from marmctl.control.jobs import interrupt_event
 
     what = resolve(name)
     if record_path is not None:

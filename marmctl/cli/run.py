@@ -69,7 +69,7 @@ class JobProgressDisplay:
             self._progress = None
 
     def __call__(self, p: Any) -> None:
-        """One :class:`~marmctl.apps.runner.JobProgress`."""
+        """One :class:`~marmctl.control.progress.JobProgress`."""
         if not self.enabled:
             return
         info = "  ".join(_figure(k, v) for k, v in p.values.items())
@@ -127,8 +127,8 @@ def network_context(obj: CliContext, network: Any) -> CliContext:
 def job_session(obj: CliContext) -> Iterator[Any]:
     """``open_client`` (the shared CLI session: keys, shell, safe stop on the way out)
     with the receive thread realtime, without describing the bus (the job does)."""
-    from marmctl.apps.runner import realtime_scope
     from marmctl.cli.session import open_client
+    from marmctl.control.realtime import realtime_scope
 
     with realtime_scope(), open_client(obj, describe=False) as client:
         yield client
@@ -172,9 +172,10 @@ def trajectory(obj: CliContext, config_path: Path | None, repeat: int | None,
     moving, the motors are stopped at the end. Ctrl-C ends the motion where it is
     (LAST_REF), then stops safely.
     """
-    from marmctl.apps.runner import interrupt_event, run_trajectory
+    from marmctl.apps.trajectory_job import run_trajectory
     from marmctl.apps.usecase_config import load_trajectory_config
     from marmctl.cli.session import emit, print_table, robot_config
+    from marmctl.control.jobs import interrupt_event
 
     cfg = load_trajectory_config(config_path, robot_config(obj))
     if repeat is not None:
@@ -218,9 +219,10 @@ def gravity_comp(obj: CliContext, config_path: Path | None, duration_s: float | 
     holds the position, the brakes engage and the motors stop. Reports each joint's
     drift at zero gains.
     """
-    from marmctl.apps.runner import interrupt_event, run_gravity_comp
+    from marmctl.apps.gravity_job import run_gravity_comp
     from marmctl.apps.usecase_config import load_gravity_config
     from marmctl.cli.session import emit, print_table, robot_config
+    from marmctl.control.jobs import interrupt_event
 
     cfg = load_gravity_config(config_path, robot_config(obj))
     target = network_context(obj, cfg.network)

@@ -13,27 +13,25 @@ that it arrives without overshoot. Position and velocity of the reference are
 continuous whatever the targets do; a joint at rest with its target at ``q`` sends
 ``q`` (no jump from where it is).
 
-:class:`ReferenceStreamer` is the one thread that sends references: at every tick of a
-:class:`~marmctl.client.rate.Rate` at the client's period it steps every tracker by one
-period and sends all of them in one :meth:`~marmctl.client.MarmClient.feed_motors`
-(MULTI_REF). It starts every tracker at the joint's *measured* position, and while a
-joint's brake is not released its tracker follows the measured position (a braked joint
-cannot move; releasing it later starts from where it is). :meth:`ReferenceStreamer.stop`
-ends the stream with LAST_REF at the current references (the joints hold there). A
-failed send (the server's safety stopped the robot, the server is not alive, the state
-no longer allows references) ends the thread; :attr:`ReferenceStreamer.error` says why
-and ``on_error`` is called once from the thread.
+:class:`ReferenceStreamer` is the one thread that sends references: it runs the control
+layer's :class:`~marmctl.control.stream.ReferenceStream` (its timing, catch-up policy and
+realtime tuning, with no full garbage collection of the GUI's large heap while it
+streams); at every tick it steps every tracker by one period and sends all of them in
+one :meth:`~marmctl.client.MarmClient.feed_motors` (MULTI_REF). It starts every tracker
+at the joint's *measured* position, and while a joint's brake is not released its
+tracker follows the measured position (a braked joint cannot move; releasing it later
+starts from where it is). :meth:`ReferenceStreamer.stop` ends the stream with LAST_REF
+at the current references (the joints hold there). A failed send (the server's safety
+stopped the robot, the server is not alive, the state no longer allows references) ends
+the thread; :attr:`ReferenceStreamer.error` says why and ``on_error`` is called once
+from the thread.
 """
 
 from __future__ import annotations
 
-import contextlib
-import gc
 import math
-import sys
 import threading
-import time
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -41,14 +39,13 @@ from marmctl.errors import MarmError
 
 if TYPE_CHECKING:
     from marmctl.client import MarmClient
+    from marmctl.control.stream import ReferenceStream
 
 __all__ = ["DEFAULT_ACCEL_RAD_S2", "DEFAULT_SPEED_RAD_S", "JointTracker", "ReferenceStreamer"]
 
 DEFAULT_SPEED_RAD_S = 0.5  #: default speed limit of a GUI move
 DEFAULT_ACCEL_RAD_S2 = 2.0  #: default acceleration limit of a GUI move
 _ARRIVED_RAD = 1e-9
-_SWITCH_INTERVAL_S = 0.0005  #: the interpreter switches threads at least this often
-_NO_FULL_COLLECTION = 1_000_000  #: gen-2 threshold while streaming (never reached)
 
 
 @dataclass
@@ -149,7 +146,6 @@ class ReferenceStreamer:
         self.on_error = on_error
         self.period_s = client.period_s
         self.error: MarmError | None = None
-        self.sent = 0  #: MULTI_REF messages sent
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._measured = _Measured(client)
@@ -160,8 +156,23 @@ class ReferenceStreamer:
                             "their position is unknown, nothing was sent")
         self.trackers = {i: JointTracker(found[i][0]) for i in self.ids}
         self._thread: threading.Thread | None = None
-        self.late_ticks = 0
-        self.max_gap_s = 0.0  #: the longest time between two sends (a stall shows here)
+        self._stream: ReferenceStream | None = None
+
+    @property
+    def sent(self) -> int:
+        """References sent so far (the LAST_REF of :meth:`stop` included)."""
+        return 0 if self._stream is None else self._stream.sent
+
+    @property
+    def late_ticks(self) -> int:
+        """Ticks that found their deadline passed (the stream then caught up)."""
+        return 0 if self._stream is None else self._stream.late
+
+    @property
+    def max_gap_s(self) -> float:
+        """The longest time between two sends (a stall shows here; the last interval
+        ends with a try the client refused)."""
+        return 0.0 if self._stream is None else self._stream.stats().max_gap_s
 
     # -- control (any thread) ---------------------------------------------------------
 
@@ -227,78 +238,44 @@ class ReferenceStreamer:
 
         if self.client.state != ClientState.MOTORS_CONTROLLED:
             return
-        self.client.feed_motors(self.references(), RefFlag.LAST_REF)
+        if self._stream is not None:
+            self._stream.send(self.references(), RefFlag.LAST_REF)
+        else:
+            self.client.feed_motors(self.references(), RefFlag.LAST_REF)
 
     # -- the thread -------------------------------------------------------------------
 
     def _run(self) -> None:
-        with _realtime():
-            self._stream()
-
-    def _stream(self) -> None:
-        from marmctl.cli.motion import max_lag_periods_for
-        from marmctl.client import Rate
+        from marmctl.control.stream import Reference, ReferenceStream
         from marmctl.protocol.messages import BrakeStatus
 
         period = self.period_s
         status = self.client.server_status()
         window = status.ref_window if status is not None and status.ref_window else 100
-        rate = Rate(period, max_lag_periods=max_lag_periods_for(period, window))
+        # the GUI's heap is large: no full garbage collection while streaming
+        stream = ReferenceStream(self.client, window=window, full_collections=False)
+        self._stream = stream
         released = int(BrakeStatus.RELEASED)
-        last = time.monotonic()
+
+        def next_reference(t: float) -> Reference | None:
+            if self._stop.is_set():
+                return None  # stop() holds the pose with its LAST_REF
+            measured = self._measured.read(self.ids)
+            with self._lock:
+                refs: dict[int, float] = {}
+                for i, tr in self.trackers.items():
+                    m = measured.get(i)
+                    if m is not None and m[1] != released:
+                        tr.hold(m[0])  # braked: follow where it is
+                        refs[i] = tr.q
+                    else:
+                        refs[i] = tr.step(period)
+            return Reference(refs)
+
         try:
-            while not self._stop.is_set():
-                measured = self._measured.read(self.ids)
-                with self._lock:
-                    refs: dict[int, float] = {}
-                    for i, tr in self.trackers.items():
-                        m = measured.get(i)
-                        if m is not None and m[1] != released:
-                            tr.hold(m[0])  # braked: follow where it is
-                            refs[i] = tr.q
-                        else:
-                            refs[i] = tr.step(period)
-                self.client.feed_motors(refs)
-                now = time.monotonic()
-                self.max_gap_s = max(self.max_gap_s, now - last)
-                last = now
-                self.sent += 1
-                rate.sleep()
+            with stream:
+                stream.control(next_reference)
         except MarmError as exc:
-            # a hold-up right after the last reference, that made the server stop
-            self.max_gap_s = max(self.max_gap_s, time.monotonic() - last)
             self.error = exc
             if self.on_error is not None:
                 self.on_error(exc)
-        finally:
-            self.late_ticks = rate.late
-
-
-
-@contextlib.contextmanager
-def _realtime() -> Iterator[None]:
-    """While the stream runs: SCHED_FIFO for its thread (when allowed), a short switch
-    interval, and no full garbage collection.
-
-    The GUI shares this process: a full collection of textual's heap (hundreds of
-    thousands of objects: cached segments and strips) holds the interpreter lock for
-    200-500 ms on a loaded machine, longer than the server's comm-break threshold. The
-    heap is frozen (``gc.freeze``) and the oldest generation's threshold raised, so
-    only the cheap young collections run; garbage cycles that reach the old generation
-    meanwhile are collected after the stream ends. (``marmctl.apps.runner``'s
-    ``ReferenceStream`` freezes the heap for the same reason.)
-    """
-    from marmctl.apps.runner import realtime_scope
-
-    with realtime_scope():
-        old_switch = sys.getswitchinterval()
-        old_threshold = gc.get_threshold()
-        sys.setswitchinterval(min(old_switch, _SWITCH_INTERVAL_S))
-        gc.freeze()
-        gc.set_threshold(old_threshold[0], old_threshold[1], _NO_FULL_COLLECTION)
-        try:
-            yield
-        finally:
-            gc.set_threshold(*old_threshold)
-            gc.unfreeze()
-            sys.setswitchinterval(old_switch)

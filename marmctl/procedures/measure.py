@@ -78,7 +78,7 @@ def link_quality(stats: Any, intervals_p99_s: float, before: ServerStatus | None
                  ) -> tuple[dict[str, Any], list[Measurement]]:
     """The figures of one motion step's reference stream, and their measurements.
 
-    :param stats: the stream's :class:`~marmctl.apps.runner.StreamStats`.
+    :param stats: the stream's :class:`~marmctl.control.stream.StreamStats`.
     :param before: the server status just before the step (its reference counters).
     :param after: ... and just after it.
     :param comm_break_threshold_s: the comm break trips once a gap exceeds the period

@@ -3,8 +3,9 @@
 A :class:`ProcedureReport` is a list of :class:`StepResult` -- the procedure's own steps
 in order, then the steps of the stop procedure when it ran (marked ``stop_procedure``).
 The GMV test procedure (:func:`marmctl.apps.gmv.run_gmv`), the scripted procedures
-(:func:`marmctl.procedures.runner.run_procedure`) and the jobs of :mod:`marmctl.apps.runner`
-all log their steps this way.
+(:func:`marmctl.procedures.runner.run_procedure`) and the jobs of
+:mod:`marmctl.apps.trajectory_job` and :mod:`marmctl.apps.gravity_job` all log their
+steps this way.
 
 Outcomes (:class:`StepStatus`): ``passed``; ``failed`` (an expectation was not met: the
 robot answered, but not as required); ``error`` (the step could not be carried out: a

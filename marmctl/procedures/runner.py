@@ -11,17 +11,17 @@ slaves) and *errors* when it cannot be carried out (a NACK, a timeout, a safety 
 the server). The first step that does not pass ends the run: the remaining steps are
 reported as skipped, then the **stop procedure** runs (LAST_REF holding the pose if
 references were streaming, brakes engaged, motors stopped, both checked in the
-telemetry: :func:`marmctl.apps.runner.stop_procedure`), and the report is returned.
+telemetry: :func:`marmctl.control.stop_procedure.stop_procedure`), and the report is returned.
 When every step passed but motors are still on at the end, the same stop procedure
 runs as a final tidy-up (and must pass too). The robot is never left with released
 brakes by this runner.
 
 Motion steps stream references at the client's period with
-:class:`~marmctl.apps.runner.ReferenceStream` and end with LAST_REF, so between steps
+:class:`~marmctl.control.stream.ReferenceStream` and end with LAST_REF, so between steps
 the server is in Motors Started (no comm-break watchdog) and the drives hold the last
 reference. ``move_to`` / ``hold`` send the gravity torque of the reference pose as
 feed-forward (the controller's pinocchio model from the robot's URDF) unless told not
-to; ``torque_trajectory`` / ``gravity_comp`` are :func:`marmctl.apps.runner.torque_trajectory`.
+to; ``torque_trajectory`` / ``gravity_comp`` are :func:`marmctl.apps.torque.torque_trajectory`.
 
 The runner never raises for an expected failure; :class:`KeyboardInterrupt` (a second
 Ctrl-C) runs the stop procedure, then propagates. A ``stop_event`` set during the run
@@ -42,23 +42,16 @@ from typing import Any
 import numpy as np
 
 from marmctl.apps.model import RobotModel
-from marmctl.apps.runner import (
-    MotorSnapshot,
-    ProgressCallback,
-    Records,
-    RefBuilder,
-    ReferenceStream,
-    _Throttle,
-    connect_realtime,
-    release_brakes_unconfirmed,
-    snapshot,
-    stop_procedure,
-    torque_trajectory,
-    wait_for,
-)
+from marmctl.apps.torque import release_brakes_unconfirmed, torque_trajectory
 from marmctl.apps.trajectory import quintic
 from marmctl.client import MarmClient, SdoObject
 from marmctl.config import RobotConfig, load_robot_config
+from marmctl.control.jobs import connect_realtime
+from marmctl.control.motor_state import MotorSnapshot, snapshot, wait_for
+from marmctl.control.progress import ProgressCallback, ProgressThrottle
+from marmctl.control.refs import Records, RefBuilder
+from marmctl.control.stop_procedure import stop_procedure
+from marmctl.control.stream import ReferenceStream, check_move
 from marmctl.errors import CommandRejected, ConfigError, MarmError, SafetyStop
 from marmctl.procedures.measure import link_quality, robot_identity
 from marmctl.procedures.report import (
@@ -189,7 +182,7 @@ class _Runner:
         self.last_refs: dict[int, float] = {}  # position reference per joint
         self.hold: Records | None = None
         self.recorders: list[tuple[Any, float | None]] = []  # (recorder, stop at)
-        self.throttle = _Throttle(progress)
+        self.throttle = ProgressThrottle(progress)
         #: when the latest fault was injected (monotonic; None: no reaction is timed)
         self.injected_at: float | None = None
         #: safety events are checked from here on (the latest injection, or the start)
@@ -533,9 +526,9 @@ class _Runner:
             target = q0 + target
         # the shared check of the whole move before its first reference: a target past
         # a limit would otherwise be clamped at the limit after the joint got there
-        self.client.motion_limits.check_move(dict(zip(joints, q0.tolist(), strict=True)),
-                                             dict(zip(joints, target.tolist(), strict=True)),
-                                             step.duration_s, "move_to")
+        check_move(self.client, dict(zip(joints, q0.tolist(), strict=True)),
+                   dict(zip(joints, target.tolist(), strict=True)), step.duration_s,
+                   "move_to")
         groups, _ = self.builders(joints)
         duration = step.duration_s
         stream = ReferenceStream(self.client)

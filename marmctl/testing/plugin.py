@@ -23,7 +23,7 @@ Fixtures
     (function) a :class:`~marmctl.client.MarmClient` connected to ``marm_server`` at
     ``--marm-period-ms`` (default 4 ms) with the slaves retrieved (Slaves Mapped,
     telemetry flowing). The test itself and the client's receive thread run with
-    SCHED_FIFO when the system allows it (:func:`marmctl.apps.runner.realtime_scope`):
+    SCHED_FIFO when the system allows it (:func:`marmctl.control.realtime.realtime_scope`):
     a test that streams references keeps its period on a busy machine
     (``--marm-no-realtime`` turns that off). On teardown: LAST_REF (if still Motors
     Controlled), brakes engaged, motors stopped, then ``stop_client``.
@@ -131,8 +131,8 @@ def marm_bench(marm_server: Any) -> Any:
 @pytest.fixture
 def marm_client(marm_server: Any, pytestconfig: pytest.Config) -> Iterator[Any]:
     """A MarmClient connected to ``marm_server`` with the slaves retrieved."""
-    from marmctl.apps.runner import realtime_scope
     from marmctl.client import MarmClient
+    from marmctl.control.realtime import realtime_scope
 
     period_s = float(pytestconfig.getoption("--marm-period-ms")) / 1000.0
     realtime = not pytestconfig.getoption("--marm-no-realtime")

@@ -17,7 +17,7 @@ import pytest
 
 from marmctl import MarmClient
 from marmctl.apps.gmv import BRANCH_STOP, BRANCH_TORQUE, GmvConfig, run_gmv
-from marmctl.apps.runner import MotorSnapshot, wait_for
+from marmctl.control.motor_state import MotorSnapshot, wait_for
 from marmctl.procedures.report import ProcedureReport, StepStatus
 from marmctl.protocol.messages import BrakeStatus, Cia402State
 from marmctl.testing import retry_on_stall

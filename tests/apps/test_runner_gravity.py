@@ -18,7 +18,8 @@ import pytest
 
 from marmctl import MarmClient
 from marmctl.apps import load_gravity_config
-from marmctl.apps.runner import GravityReport, run_gravity_comp, snapshot
+from marmctl.apps.gravity_job import GravityReport, run_gravity_comp
+from marmctl.control.motor_state import snapshot
 from marmctl.protocol.messages import BrakeStatus, Cia402State
 from marmctl.testing import SimServerProcess, retry_on_stall, wait_until_described
 

@@ -31,15 +31,11 @@ import pytest
 from marmctl import MarmClient
 from marmctl.apps import load_trajectory_config
 from marmctl.apps.model import JointLimits
-from marmctl.apps.runner import (
-    RATE_MAX_HZ,
-    RATE_MIN_HZ,
-    JobProgress,
-    RefBuilder,
-    ReferenceStream,
-    run_trajectory,
-    snapshot,
-)
+from marmctl.apps.trajectory_job import run_trajectory
+from marmctl.control.motor_state import snapshot
+from marmctl.control.progress import JobProgress
+from marmctl.control.refs import RefBuilder
+from marmctl.control.stream import RATE_MAX_HZ, RATE_MIN_HZ, ReferenceStream
 from marmctl.errors import SafetyStop
 from marmctl.protocol.messages import (
     AuxOp,

@@ -253,7 +253,7 @@ def test_the_plan_goes_through_the_shared_motion_check() -> None:
     """run_trajectory checks every segment with the client's limits (the check every
     motion path shares) and names every problem before anything moves."""
     from marmctl import MarmClient
-    from marmctl.apps.runner import check_plan
+    from marmctl.apps.trajectory_job import check_plan
     from marmctl.errors import MotionRefused
 
     start = dict.fromkeys(IDS, 0.0)

@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 from cli_fixtures import COMM_BREAK_S, in_process_server, ready_port, run_cli, wait_idle
 
-import marmctl.client
+import marmctl.control.stream
 from marmctl.protocol.messages import BrakeStatus, Cia402State
 from marmctl.protocol.states import ServerState
 
@@ -192,18 +192,18 @@ def test_negative_gains_are_refused_before_anything_is_sent(sim_server: Any,
     assert after["position_rad"] == pytest.approx(before["position_rad"], abs=1e-3)
 
 
-class _InterruptingRate(marmctl.client.Rate):
-    """A Rate whose 30th sleep raises KeyboardInterrupt (Ctrl-C in the middle of a move)."""
+class _InterruptingStream(marmctl.control.stream.ReferenceStream):
+    """A stream whose 31st wait raises KeyboardInterrupt (Ctrl-C in the middle of a move)."""
 
-    def sleep(self) -> float:
+    def wait(self) -> None:
         if self.ticks == 30:
             raise KeyboardInterrupt
-        return super().sleep()
+        super().wait()
 
 
 def test_ctrl_c_during_a_one_shot_move_stops_safely(sim_server: Any, port: int,
                                                     monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(marmctl.client, "Rate", _InterruptingRate)
+    monkeypatch.setattr(marmctl.control.stream, "ReferenceStream", _InterruptingStream)
     r = run_cli(port, "move", "26", "--by", "0.3", "--time", "5")
     assert r.code == 130
     assert "move interrupted: references stopped, brakes engaged (26), motors stopped" \
@@ -215,18 +215,18 @@ def test_ctrl_c_during_a_one_shot_move_stops_safely(sim_server: Any, port: int,
     assert after["brake"] == "ENGAGED" and not after["started"]
 
 
-class _StallingRate(marmctl.client.Rate):
-    """A Rate that stalls at its 20th sleep for longer than the comm-break threshold."""
+class _StallingStream(marmctl.control.stream.ReferenceStream):
+    """A stream that stalls at its 21st wait for longer than the comm-break threshold."""
 
-    def sleep(self) -> float:
+    def wait(self) -> None:
         if self.ticks == 20:
             time.sleep(COMM_BREAK_S + 0.5)
-        return super().sleep()
+        super().wait()
 
 
 def test_a_safety_stop_during_a_move_exits_6(sim_server: Any, port: int,
                                              monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(marmctl.client, "Rate", _StallingRate)
+    monkeypatch.setattr(marmctl.control.stream, "ReferenceStream", _StallingStream)
     r = run_cli(port, "move", "36", "--by", "0.3", "--time", "3")
     assert r.code == 6, r.err
     assert "safety stop" in r.err and "Traceback" not in r.err

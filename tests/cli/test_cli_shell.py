@@ -17,7 +17,7 @@ from cli_fixtures import (
     wait_idle,
 )
 
-import marmctl.client
+import marmctl.control.stream
 from marmctl.cli.app import cli
 from marmctl.cli.context import CliContext
 from marmctl.cli.shell import Shell
@@ -110,16 +110,16 @@ def test_leaving_the_shell_stops_the_motors(sim_server: Any, port: int) -> None:
     assert status["brake"] == "ENGAGED" and not status["started"]
 
 
-class _InterruptingRate(marmctl.client.Rate):
-    def sleep(self) -> float:
+class _InterruptingStream(marmctl.control.stream.ReferenceStream):
+    def wait(self) -> None:
         if self.ticks == 25:
             raise KeyboardInterrupt
-        return super().sleep()
+        super().wait()
 
 
 def test_ctrl_c_in_a_scripted_shell_keeps_the_shell(sim_server: Any, port: int,
                                                     monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(marmctl.client, "Rate", _InterruptingRate)
+    monkeypatch.setattr(marmctl.control.stream, "ReferenceStream", _InterruptingStream)
     r = run_cli(port, "shell", "--history-file", os.devnull, input=(
         "motors start 36 --mode position\nmove 36 --by 0.3 --time 5\n"
         "--json motors status 36\nmotors stop\n"))

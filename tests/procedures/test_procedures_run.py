@@ -16,8 +16,8 @@ from typing import Any
 import pytest
 
 from marmctl import MarmClient
-from marmctl.apps.runner import snapshot, wait_for
 from marmctl.cli import main
+from marmctl.control.motor_state import snapshot, wait_for
 from marmctl.procedures.report import StepStatus
 from marmctl.procedures.runner import run_procedure
 from marmctl.procedures.schema import load_procedure
