@@ -20,13 +20,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import os
-import queue
 import re
 import signal
-import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -34,6 +30,7 @@ from typing import Any
 from rich.console import Console
 from rich.rule import Rule
 
+from marmctl.control.supervisor import ChildFailed, ChildProcess
 from marmctl.errors import MarmError
 from marmctl.sim_process import SimProcess, SimulatorError
 
@@ -50,7 +47,8 @@ _LISTENING = re.compile(r"listening on udp://([^:\s]+):(\d+)")
 
 
 class ServerProcess:
-    """``marmctl server`` as a child process; :attr:`address` once it listens.
+    """``marmctl server`` as a child process
+    (:class:`~marmctl.control.supervisor.ChildProcess`); :attr:`address` once it listens.
 
     :param args: the server's options (``--bus ...``).
     :param startup_timeout_s: how long to wait for its "listening" line.
@@ -60,63 +58,42 @@ class ServerProcess:
         self.args = args
         self.startup_timeout_s = startup_timeout_s
         self.address: tuple[str, int] | None = None
-        self._proc: subprocess.Popen[str] | None = None
-        self._lines: queue.Queue[str] = queue.Queue()
-        self.log: list[str] = []
+        cmd = [sys.executable, "-c", "import sys; from marmctl.cli import main; "
+               "sys.exit(main())", "server", *self.args]
+        # SIGINT: the server's safe stop
+        self._child = ChildProcess(cmd, stderr="stdout", stop_signal=signal.SIGINT)
+
+    @property
+    def log(self) -> list[str]:
+        """Everything the server printed so far (stdout and stderr)."""
+        return list(self._child.log)
 
     def start(self) -> ServerProcess:
         """Start it and wait until it listens.
 
-        :raises MarmError: it exited or stayed silent.
+        :raises MarmError: it exited or stayed silent (it is stopped then).
         """
-        cmd = [sys.executable, "-c", "import sys; from marmctl.cli import main; "
-               "sys.exit(main())", "server", *self.args]
-        self._proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                      stderr=subprocess.STDOUT, text=True, bufsize=1,
-                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        threading.Thread(target=self._read, daemon=True).start()
-        deadline = time.monotonic() + self.startup_timeout_s
-        while True:
-            try:
-                line = self._lines.get(timeout=max(0.0, deadline - time.monotonic()))
-            except queue.Empty:
-                raise MarmError(f"the server did not start within "
-                                f"{self.startup_timeout_s:g} s") from None
-            if line == "" and self._proc.poll() is not None:
-                raise MarmError("the server exited: " + " | ".join(self.log[-5:]))
-            match = _LISTENING.search(line)
-            if match:
-                self.address = (match.group(1), int(match.group(2)))
-                return self
-
-    def _read(self) -> None:
-        assert self._proc is not None and self._proc.stdout is not None
-        for line in self._proc.stdout:
-            line = line.rstrip("\n")
-            self.log.append(line)
-            self._lines.put(line)
-        self._lines.put("")
+        self._child.start()
+        try:
+            match = self._child.wait_for_line(_LISTENING, self.startup_timeout_s,
+                                              "the server")
+        except ChildFailed as exc:
+            if exc.exited:
+                raise MarmError("the server exited: " + " | ".join(self.log[-5:])) \
+                    from None
+            raise MarmError(f"the server did not start within "
+                            f"{self.startup_timeout_s:g} s") from None
+        self.address = (match.group(1), int(match.group(2)))
+        return self
 
     @property
     def pid(self) -> int | None:
         """The child's process id."""
-        return None if self._proc is None else self._proc.pid
+        return self._child.pid
 
     def stop(self, timeout_s: float = 10.0) -> None:
-        """SIGINT (the server's safe stop), then SIGKILL if needed; reap it."""
-        proc, self._proc = self._proc, None
-        if proc is None:
-            return
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=timeout_s)
-        if proc.stdout is not None:
-            with contextlib.suppress(Exception):
-                proc.stdout.close()
+        """SIGINT (the server's safe stop), then SIGTERM / SIGKILL if needed; reap it."""
+        self._child.stop(timeout_s)
 
 
 def demo_trajectory_config(homing_s: float = 3.0, trajectory_s: float = 2.5,

@@ -1,24 +1,18 @@
 """The realtime simulator in its own process, as a context manager.
 
 ``SimProcess`` runs ``python -m slave_emulators`` (the emulated MARM on a marmsim bus
-hub, or some of its nodes on a bus given with ``bus``) as a child process, waits for its
-ready line and stops it on exit, leaving no process behind. It talks to the emulator only
+hub, or some of its nodes on a bus given with ``bus``) as a child process
+(:class:`~marmctl.control.supervisor.ChildProcess`), waits for its ready line and stops
+it on exit, leaving no process behind. It talks to the emulator only
 through the process boundary — the bus and the fault-injection lines on stdin — so
 marmctl never imports the emulator here.
 """
 
 from __future__ import annotations
 
-import collections
-import contextlib
 import math
-import os
-import queue
 import re
-import signal
-import subprocess
 import sys
-import threading
 from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
@@ -26,6 +20,8 @@ from typing import Any
 
 import can
 
+from marmctl.control.realtime import fifo_preexec
+from marmctl.control.supervisor import ChildFailed, ChildProcess
 from marmctl.errors import MarmError
 
 _READY = re.compile(r"(?:marmsim|sim) ready: interface=(\S+) channel=(\S+) fd=(\w+)")
@@ -75,13 +71,7 @@ class SimProcess:
         self.nodes = None if nodes is None else tuple(nodes)
         self.channel = ""
         self.interface = "marmsim"
-        self._proc: subprocess.Popen[str] | None = None
-        self._lines: queue.Queue[str] = queue.Queue()
-        self._reader: threading.Thread | None = None
-        # the child's stderr is drained all the time (a full pipe would stall it); the
-        # tail is kept for the error messages
-        self._stderr: collections.deque[str] = collections.deque(maxlen=100)
-        self._stderr_reader: threading.Thread | None = None
+        self._child: ChildProcess | None = None
 
     def start(self) -> SimProcess:
         """Start the child and wait until every emulated node has booted.
@@ -98,77 +88,29 @@ class SimProcess:
             cmd += ["--state-dir", str(self.state_dir)]
         cmd += self.extra_args
         priority = self.fifo_priority
-
-        def realtime() -> None:  # in the child, before exec
-            with contextlib.suppress(AttributeError, OSError):
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority or 1))
-
-        self._proc = subprocess.Popen(
-            cmd,
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            bufsize=1,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            preexec_fn=realtime if priority is not None else None,
-        )
-        self._reader = threading.Thread(target=self._read_stdout, daemon=True)
-        self._reader.start()
-        self._stderr_reader = threading.Thread(target=self._read_stderr, daemon=True)
-        self._stderr_reader.start()
-        while True:
-            try:
-                line = self._lines.get(timeout=self.startup_timeout_s)
-            except queue.Empty:
-                self.stop()
-                raise SimulatorError(
-                    f"the simulator printed no ready line within {self.startup_timeout_s:.0f} s"
-                ) from None
-            if line == "":  # EOF: the child died
-                err = self._stderr_tail()
-                self.stop()
-                raise SimulatorError(f"the simulator exited during start-up: {err}")
-            match = _READY.search(line)
-            if match:
-                self.interface, self.channel = match.group(1), match.group(2)
-                return self
-
-    def _read_stdout(self) -> None:
-        assert self._proc is not None and self._proc.stdout is not None
-        for line in self._proc.stdout:
-            self._lines.put(line.rstrip("\n"))
-        self._lines.put("")
-
-    def _read_stderr(self) -> None:
-        assert self._proc is not None and self._proc.stderr is not None
-        with contextlib.suppress(ValueError, OSError):  # closed by stop()
-            for line in self._proc.stderr:
-                self._stderr.append(line.rstrip("\n"))
-
-    def _stderr_tail(self) -> str:
-        if self._proc is not None:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self._proc.wait(timeout=2)
-        if self._stderr_reader is not None:
-            self._stderr_reader.join(2.0)
-        return "\n".join(self._stderr).strip()[-2000:] or "no output"
+        # the child's stderr is drained all the time (a full pipe would stall it); the
+        # tail is kept for the error messages
+        child = ChildProcess(cmd, stdin=True, stderr="tail", log_lines=100,
+                             preexec_fn=None if priority is None
+                             else fifo_preexec(priority or 1))
+        self._child = child
+        child.start()
+        try:
+            match = child.wait_for_line(_READY, self.startup_timeout_s, "the simulator")
+        except ChildFailed as exc:
+            self._child = None
+            raise SimulatorError(str(exc)) from None
+        self.interface, self.channel = match.group(1), match.group(2)
+        return self
 
     @property
     def pid(self) -> int | None:
         """The child's process id (None when not running)."""
-        return None if self._proc is None else self._proc.pid
+        return None if self._child is None else self._child.pid
 
     def cpu_s(self) -> float:
         """CPU time the child has used so far, user + system (Linux; NaN elsewhere)."""
-        if self._proc is None:
-            return math.nan
-        try:
-            stat = Path(f"/proc/{self._proc.pid}/stat").read_text()
-        except OSError:
-            return math.nan
-        fields = stat.rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        return math.nan if self._child is None else self._child.cpu_s()
 
     def join(self, **kwargs: Any) -> can.BusABC:
         """A new python-can bus joined to the simulator's hub (``kwargs`` override
@@ -190,35 +132,25 @@ class SimProcess:
 
         :raises SimulatorError: not running, no reply, or the emulator refused it.
         """
-        proc = self._proc
-        if proc is None or proc.stdin is None or proc.poll() is not None:
+        child = self._child
+        if child is None or not child.running:
             raise SimulatorError("the simulator is not running")
-        proc.stdin.write(command.strip() + "\n")
-        proc.stdin.flush()
         try:
-            reply = self._lines.get(timeout=timeout_s)
-        except queue.Empty:
-            raise SimulatorError(f"no reply to {command!r} within {timeout_s} s") from None
+            child.write_line(command.strip())
+        except ChildFailed:
+            raise SimulatorError("the simulator is not running") from None
+        reply = child.read_line(timeout_s)
+        if reply is None:
+            raise SimulatorError(f"no reply to {command!r} within {timeout_s} s")
         if reply.startswith("error"):
             raise SimulatorError(f"the simulator refused {command!r}: {reply}")
         return reply
 
     def stop(self, timeout_s: float = 10.0) -> None:
         """Stop the child (SIGTERM, then SIGKILL) and reap it."""
-        proc, self._proc = self._proc, None
-        if proc is None:
-            return
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=timeout_s)
-        for stream in (proc.stdin, proc.stdout, proc.stderr):
-            with contextlib.suppress(Exception):
-                if stream is not None:
-                    stream.close()
+        child, self._child = self._child, None
+        if child is not None:
+            child.stop(timeout_s)
 
     def __enter__(self) -> SimProcess:
         return self.start()

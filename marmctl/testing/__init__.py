@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
-import select
 import subprocess
 import sys
 import threading
@@ -37,6 +35,9 @@ from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Any, TypeVar
 from urllib.parse import urlparse
+
+from marmctl.control.realtime import freeze_heap, try_fifo
+from marmctl.control.supervisor import ChildFailed, ChildProcess
 
 if TYPE_CHECKING:
     from marmctl.protocol.messages import SafetyEvent
@@ -60,7 +61,6 @@ __all__ = [
 #: thread up for more than 10 ms: 50 ms keeps the safety check meaningful without
 #: stopping the robot on a scheduling hiccup. (The server's own tests use the default.)
 DEFAULT_TEST_COMM_BREAK_S = 0.05
-_FIFO_PRIORITY = 20
 _R = TypeVar("_R")
 
 
@@ -130,9 +130,8 @@ def start_sim_server(config_path: Path | str | None = None, *,
     outcome: list[BaseException] = []
 
     def start() -> None:
-        if realtime:
-            with contextlib.suppress(AttributeError, OSError, ValueError):
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(_FIFO_PRIORITY))
+        if realtime:  # this helper thread ends: nothing to undo
+            try_fifo([])
         try:
             server.start()
         except BaseException as exc:  # re-raised in the caller's thread
@@ -273,7 +272,7 @@ class SimServerProcess:
         self.kwargs = kwargs
         self.sim = True
         self._address: tuple[str, int] | None = None
-        self._proc: subprocess.Popen[str] | None = None
+        self._child: ChildProcess | None = None
         self._lock = threading.Lock()
         self.bench = _BenchProxy(self)
 
@@ -290,7 +289,7 @@ class SimServerProcess:
     @property
     def pid(self) -> int | None:
         """The child's process id (None before start)."""
-        return None if self._proc is None else self._proc.pid
+        return None if self._child is None else self._child.pid
 
     def start(self) -> SimServerProcess:
         """Start the child and wait until its server listens.
@@ -298,11 +297,11 @@ class SimServerProcess:
         :raises RuntimeError: the child failed or stayed silent (its error message).
         """
         spec = json.dumps({"config": self.config_path, "kwargs": self.kwargs})
-        self._proc = subprocess.Popen(
-            [sys.executable, "-c",
-             "from marmctl.testing import _child_main; _child_main()", spec],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        # stderr is the server's log: left to the parent's
+        self._child = ChildProcess(
+            [sys.executable, "-c", "from marmctl.testing import _child_main; _child_main()",
+             spec], stdin=True, stderr="inherit")
+        self._child.start()
         reply = self._read(self.startup_timeout_s)
         if reply is None:
             self.close()
@@ -316,13 +315,8 @@ class SimServerProcess:
         return self
 
     def _read(self, timeout_s: float) -> dict[str, Any] | None:
-        proc = self._proc
-        if proc is None or proc.stdout is None:
-            return None
-        ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
-        if not ready:
-            return None
-        line = proc.stdout.readline()
+        child = self._child
+        line = None if child is None else child.read_line(timeout_s)
         if not line:
             return None
         reply: dict[str, Any] = json.loads(line)
@@ -334,13 +328,12 @@ class SimServerProcess:
         :raises RuntimeError: the child is gone, or the call raised there (its message).
         """
         with self._lock:
-            proc = self._proc
-            if proc is None or proc.stdin is None:
+            child = self._child
+            if child is None:
                 raise RuntimeError("the simulated server is not running")
             try:
-                proc.stdin.write(json.dumps({"op": op, **fields}) + "\n")
-                proc.stdin.flush()
-            except (BrokenPipeError, OSError) as exc:
+                child.write_line(json.dumps({"op": op, **fields}))
+            except ChildFailed as exc:
                 raise RuntimeError(f"the simulated server process is gone ({exc})") \
                     from None
             reply = self._read(30.0)
@@ -371,24 +364,18 @@ class SimServerProcess:
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Stop the server (safe stop) and the child; kill it if it does not exit."""
-        proc, self._proc = self._proc, None
-        if proc is None:
+        child, self._child = self._child, None
+        if child is None:
             return
-        with contextlib.suppress(Exception), self._lock:
-            if proc.stdin is not None:
-                proc.stdin.write(json.dumps({"op": "quit"}) + "\n")
-                proc.stdin.close()
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.terminate()
-            try:
-                proc.wait(3.0)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(3.0)
-        if proc.stdout is not None:
-            proc.stdout.close()
+
+        def quit_(proc: subprocess.Popen[str]) -> None:
+            # the quit request, then EOF: the child safe-stops the robot and exits
+            with contextlib.suppress(Exception), self._lock:
+                if proc.stdin is not None:
+                    proc.stdin.write(json.dumps({"op": "quit"}) + "\n")
+                    proc.stdin.close()
+
+        child.stop(timeout_s, ask=quit_)
 
     def __enter__(self) -> SimServerProcess:
         return self.start()
@@ -424,8 +411,6 @@ class _BenchProxy:
 
 def _child_main() -> None:
     """The child of :class:`SimServerProcess` (argv[1]: ``{"config", "kwargs"}`` JSON)."""
-    import gc
-
     spec = json.loads(sys.argv[1])
     out = sys.stdout
 
@@ -438,7 +423,7 @@ def _child_main() -> None:
     except BaseException as exc:  # reported to the parent
         reply(error=f"{type(exc).__name__}: {exc}")
         return
-    gc.freeze()  # the long-lived heap (models, dictionaries) leaves the GC's scans
+    freeze_heap()  # the long-lived heap (models, dictionaries) leaves the GC's scans
     try:
         reply(ready=list(server.address))
         for line in sys.stdin:

@@ -30,8 +30,8 @@ from typing import Any, Literal, NamedTuple
 import can
 
 from marmctl.config import RobotConfig
+from marmctl.control.realtime import try_fifo
 from marmctl.errors import MarmError
-from marmctl.master import try_realtime_scheduling
 from marmctl.master.pdo import PdoCodec, PdoDirection, compile_default_pdo
 from marmctl.od.dictionary import load_eds
 
@@ -154,7 +154,7 @@ class BusRecorder:
         self._thread.start()
 
     def _run(self) -> None:
-        try_realtime_scheduling(self._fifo_priority)
+        try_fifo([], self._fifo_priority)  # this thread's own: nothing to undo
         rpdo_of, tpdo_of = self._rpdo_decoders, self._tpdo_decoders
         rpdo, tpdo = self._rpdo.append, self._tpdo.append
         sdo, sync = self._sdo.append, self.syncs.append
