@@ -1,6 +1,6 @@
-"""Use cases built on the client API: trajectory generator and gravity compensation.
+"""Use cases built on the client API: trajectory generator, gravity compensation, GMV.
 
-The modules here are pure (no sockets, threads or clocks; callers pass the time):
+The pure parts (no sockets, threads or clocks; callers pass the time), imported here:
 
 * :mod:`marmctl.apps.usecase_config` -- the configuration files of the paper's figure
   10 (``configs/trajectory.yaml``, ``configs/gravity_comp.yaml``), validated;
@@ -10,6 +10,12 @@ The modules here are pure (no sockets, threads or clocks; callers pass the time)
   trajectory plan sampled at the period, tracking-error statistics;
 * :mod:`marmctl.apps.gravity` -- the smooth gain ramp and the per-period
   gravity-compensation references.
+
+The jobs, one module each, on the control layer's job template and reference stream
+(:mod:`marmctl.control.jobs`, :mod:`marmctl.control.stream`):
+:mod:`marmctl.apps.trajectory_job`, :mod:`marmctl.apps.gravity_job`,
+:mod:`marmctl.apps.gmv` (figure 11), and their torque-control building blocks
+:mod:`marmctl.apps.torque`.
 
 They never import ``slave_emulators``: the controller model is built from the URDF.
 """
