@@ -96,7 +96,8 @@ def realtime_scope(priority: int = FIFO_PRIORITY) -> Iterator[bool]:
 def streaming_tuning(*, full_collections: bool = True) -> Iterator[bool]:
     """While a reference stream runs: SCHED_FIFO for its thread (when allowed), a short
     switch interval (:data:`STREAM_SWITCH_INTERVAL_S`) and the heap frozen out of the
-    garbage collector; all undone at the end.
+    garbage collector; all undone at the end (but a heap the process had frozen before
+    stays frozen: ``gc.unfreeze`` cannot thaw only what the stream froze).
 
     :param full_collections: False also raises the oldest generation's threshold so
         that no full collection runs while streaming (garbage cycles that reach the old
@@ -108,8 +109,12 @@ def streaming_tuning(*, full_collections: bool = True) -> Iterator[bool]:
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(min(old_switch, STREAM_SWITCH_INTERVAL_S))
     restore.append(lambda: sys.setswitchinterval(old_switch))
+    frozen_before = gc.get_freeze_count() > 0
     gc.freeze()
-    restore.append(gc.unfreeze)
+    if not frozen_before:
+        # gc.unfreeze() thaws everything: a heap the process froze itself (a server
+        # after start, the test suite per module) stays frozen
+        restore.append(gc.unfreeze)
     if not full_collections:
         old_threshold = gc.get_threshold()
         gc.set_threshold(old_threshold[0], old_threshold[1], _NO_FULL_COLLECTION)

@@ -15,6 +15,7 @@ def _policy() -> int | None:
 
 
 def test_streaming_tuning_is_undone() -> None:
+    gc.unfreeze()  # (the suite's conftest freezes the heap before each module)
     switch, threshold, policy = sys.getswitchinterval(), gc.get_threshold(), _policy()
     with streaming_tuning(full_collections=False) as fifo:
         assert sys.getswitchinterval() <= 0.0005
@@ -34,3 +35,12 @@ def test_full_collections_stay_by_default_and_the_policy_comes_back() -> None:
     with realtime_scope():
         pass
     assert _policy() == policy
+
+
+def test_a_heap_frozen_before_the_stream_stays_frozen() -> None:
+    gc.freeze()  # the process's own choice (a server after start, this suite)
+    before = gc.get_freeze_count()
+    assert before > 0
+    with streaming_tuning():
+        pass
+    assert gc.get_freeze_count() >= before
