@@ -51,7 +51,7 @@ from marmctl.control.motor_state import MotorSnapshot, snapshot, wait_for
 from marmctl.control.progress import ProgressCallback, ProgressThrottle
 from marmctl.control.refs import Records, RefBuilder
 from marmctl.control.stop_procedure import stop_procedure
-from marmctl.control.stream import ReferenceStream, check_move
+from marmctl.control.stream import Reference, ReferenceStream, check_move
 from marmctl.errors import CommandRejected, ConfigError, MarmError, SafetyStop
 from marmctl.procedures.measure import link_quality, robot_identity
 from marmctl.procedures.report import (
@@ -531,24 +531,21 @@ class _Runner:
                    "move_to")
         groups, _ = self.builders(joints)
         duration = step.duration_s
-        stream = ReferenceStream(self.client)
-        with self.link_into(result, stream), stream:
-            while True:
-                self.check_stop()
-                t = min(stream.ticks * stream.period_s, duration)
-                q, qd, _ = quintic(q0, target, duration, t)
-                qm = dict(zip(joints, q.tolist(), strict=True))
-                vm = dict(zip(joints, qd.tolist(), strict=True))
-                snap = snapshot(self.client) or snap
-                rec = self.records(groups, qm, vm,
-                                   self.feedforward(step.gravity_feedforward, snap, qm))
-                last = t >= duration
-                stream.send(rec, RefFlag.LAST_REF if last else RefFlag.MULTI_REF)
-                self.hold = rec
-                self.throttle("move_to", step.name, t, duration, dict)
-                if last:
-                    break
-                stream.wait()
+
+        def next_reference(t: float) -> Reference:
+            nonlocal snap
+            self.check_stop()
+            t = min(t, duration)
+            q, qd, _ = quintic(q0, target, duration, t)
+            qm = dict(zip(joints, q.tolist(), strict=True))
+            vm = dict(zip(joints, qd.tolist(), strict=True))
+            snap = snapshot(self.client) or snap
+            rec = self.records(groups, qm, vm,
+                               self.feedforward(step.gravity_feedforward, snap, qm))
+            self.throttle("move_to", step.name, t, duration, dict)
+            return Reference(rec, last=t >= duration)
+
+        self.stream_references(result, next_reference)
         self.last_refs.update(dict(zip(joints, target.tolist(), strict=True)))
         result.details["target_rad"] = dict(zip(joints, target.tolist(), strict=True))
         if step.tolerance_rad is None:
@@ -579,21 +576,17 @@ class _Runner:
         q = {j: self.last_refs.get(j, snap.positions[j]) for j in joints}
         groups, _ = self.builders(joints)
         zero = dict.fromkeys(joints, 0.0)
-        stream = ReferenceStream(self.client)
-        with self.link_into(result, stream), stream:
-            while True:
-                self.check_stop()
-                t = stream.ticks * stream.period_s
-                snap = snapshot(self.client) or snap
-                rec = self.records(groups, q, zero,
-                                   self.feedforward(step.gravity_feedforward, snap, q))
-                last = t >= step.duration_s
-                stream.send(rec, RefFlag.LAST_REF if last else RefFlag.MULTI_REF)
-                self.hold = rec
-                self.throttle("hold", step.name, t, step.duration_s, dict)
-                if last:
-                    break
-                stream.wait()
+
+        def next_reference(t: float) -> Reference:
+            nonlocal snap
+            self.check_stop()
+            snap = snapshot(self.client) or snap
+            rec = self.records(groups, q, zero,
+                               self.feedforward(step.gravity_feedforward, snap, q))
+            self.throttle("hold", step.name, t, step.duration_s, dict)
+            return Reference(rec, last=t >= step.duration_s)
+
+        self.stream_references(result, next_reference)
         self.last_refs.update(q)
         result.message = f"held {len(joints)} joint(s) for {step.duration_s:g} s"
 
@@ -844,6 +837,18 @@ class _Runner:
                 return status
             time.sleep(0.005)
         return None
+
+    def stream_references(self, result: StepResult,
+                          next_reference: Callable[[float], Reference | None]) -> None:
+        """A motion step's references on the control layer's stream (its link figures go
+        into ``result``; the last references sent are what the stop procedure holds)."""
+        stream = ReferenceStream(self.client)
+        with self.link_into(result, stream), stream:
+            try:
+                stream.control(next_reference)
+            finally:
+                if stream.last_refs is not None:
+                    self.hold = stream.last_refs
 
     @contextlib.contextmanager
     def link_into(self, result: StepResult, stream: ReferenceStream) -> Iterator[None]:
