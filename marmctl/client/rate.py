@@ -1,5 +1,10 @@
 """A fixed-rate loop helper for applications that stream references at the period.
 
+(marmctl's own loops -- the jobs, the procedures, ``marmctl move``, the GUI -- use the
+control layer's :class:`marmctl.control.stream.ReferenceStream`, which owns the timing
+and catches up *gradually*; :class:`Rate` is the client-level helper for applications
+that keep their own loop.)
+
 The house rule for cyclic loops: sleep to *absolute* deadlines (``deadline += period``),
 never ``sleep(period)`` after the work (that drifts by the work's duration every cycle),
 and never busy-spin. :class:`Rate` does exactly that::
