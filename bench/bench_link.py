@@ -41,10 +41,10 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -54,6 +54,7 @@ import msgpack
 import numpy as np
 
 from marmctl.config import load_robot_config
+from marmctl.control.supervisor import ChildProcess
 from marmctl.master import try_realtime_scheduling
 from marmctl.protocol.messages import BrakeStatus
 from marmctl.server.robot import BRAKE_ENGAGE
@@ -91,49 +92,27 @@ def _pct(values: list[float], p: float) -> float:
     return ordered[min(len(ordered) - 1, round(p * (len(ordered) - 1)))] if ordered else 0.0
 
 
-def _cpu_s(pid: int) -> float:
-    """utime + stime of a process (s)."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def normal_scheduling() -> None:
     """The calling thread back to SCHED_OTHER (after ``try_realtime_scheduling``)."""
     with contextlib.suppress(AttributeError, OSError):
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
+_LISTENING = re.compile(r"listening on udp://([^:\s]+):(\d+)")
+
+
 @contextlib.contextmanager
-def server_process(*args: str) -> Iterator[tuple[subprocess.Popen[str], tuple[str, int]]]:
+def server_process(*args: str) -> Iterator[tuple[ChildProcess, tuple[str, int]]]:
     """``marmctl server --port 0 ARGS`` in its own process: (process, address)."""
     cmd = [sys.executable, "-c", "import sys; from marmctl.cli import main; sys.exit(main())",
            "server", "--port", "0", *args]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
+    child = ChildProcess(cmd, stderr="stdout", log_lines=200, cwd=ROOT)
+    child.start()
     try:
-        assert proc.stderr is not None
-        address = None
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            line = proc.stderr.readline()
-            if not line:
-                break
-            if "listening on udp://" in line:
-                host, port = line.split("udp://", 1)[1].split()[0].rsplit(":", 1)
-                address = (host, int(port))
-                break
-        if address is None:
-            raise RuntimeError("marmctl server did not start")
-        threading.Thread(target=proc.stderr.read, daemon=True).start()
-        yield proc, address
+        match = child.wait_for_line(_LISTENING, 60.0, "marmctl server")
+        yield child, (match.group(1), int(match.group(2)))
     finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        child.stop(10.0)
 
 
 # --- ping ------------------------------------------------------------------------------
@@ -362,9 +341,9 @@ def run_rig(results: dict[str, Any]) -> None:
                 for c in counts.values():
                     c.clear()
                 first = client.server_status()
-                cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
+                cpu0, wall0 = proc.cpu_s(), time.monotonic()
                 _feed(client, LOOP_PERIOD_S, seconds, home["q"], restart)
-                cpu1, wall1 = _cpu_s(proc.pid), time.monotonic()
+                cpu1, wall1 = proc.cpu_s(), time.monotonic()
                 client.feed_motors(home["q"], RefFlag.LAST_REF)  # no comm break while we look
                 time.sleep(0.15)  # the status of the last cycles
                 last_status = client.server_status()

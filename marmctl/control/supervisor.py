@@ -54,13 +54,14 @@ class ChildProcess:
         :func:`marmctl.control.realtime.fifo_preexec`).
     :param stop_signal: the signal :meth:`stop` asks with (None: :meth:`stop`'s ``ask``).
     :param log_lines: keep this many stdout lines in :attr:`log` (all: None).
+    :param cwd: the child's working directory (default: this process's).
     :raises ValueError: an unknown ``stderr`` mode.
     """
 
     def __init__(self, cmd: Sequence[str], *, stdin: bool = False, stderr: str = "tail",
                  preexec_fn: Callable[[], None] | None = None,
                  stop_signal: int | None = signal.SIGTERM,
-                 log_lines: int | None = None) -> None:
+                 log_lines: int | None = None, cwd: Path | str | None = None) -> None:
         if stderr not in STDERR_MODES:
             raise ValueError(f"stderr must be one of {STDERR_MODES}, got {stderr!r}")
         self.cmd = list(cmd)
@@ -68,6 +69,7 @@ class ChildProcess:
         self.stderr = stderr
         self.preexec_fn = preexec_fn
         self.stop_signal = stop_signal
+        self.cwd = cwd
         self.log: collections.deque[str] = collections.deque(maxlen=log_lines)
         self._proc: subprocess.Popen[str] | None = None
         self._lines: queue.Queue[str | None] = queue.Queue()
@@ -85,7 +87,8 @@ class ChildProcess:
         self._proc = subprocess.Popen(
             self.cmd, stdin=subprocess.PIPE if self.stdin else subprocess.DEVNULL,
             stdout=subprocess.PIPE, stderr=err, text=True, bufsize=1,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=self.preexec_fn)
+            env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=self.preexec_fn,
+            cwd=self.cwd)
         self._readers = [threading.Thread(target=self._read_stdout, daemon=True)]
         if self.stderr == "tail":
             self._readers.append(threading.Thread(target=self._read_stderr, daemon=True))

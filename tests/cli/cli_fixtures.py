@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -22,6 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from click.testing import CliRunner
+
+from marmctl.control.supervisor import ChildFailed, ChildProcess
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "configs" / "marm.yaml"
@@ -113,41 +116,27 @@ def ready_port(srv: Any) -> int:
     return int(srv.address[1])
 
 
+_LISTENING = re.compile(r"listening on udp://\S*:(\d+)")
+
+
 @contextlib.contextmanager
 def server_process(*args: str, ready_timeout_s: float = 60.0
-                   ) -> Iterator[tuple[subprocess.Popen[str], int]]:
-    """``marmctl server --sim --port 0 ARGS`` in its own process; yields (process, port)
+                   ) -> Iterator[tuple[ChildProcess, int]]:
+    """``marmctl server --sim --port 0 ARGS`` (the real console script) in a subprocess,
     once its ready line is on stderr; terminated (SIGTERM) at the end."""
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([str(MARMCTL), "server", "--sim", "--port", "0", *args],
-                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True, env=env)
+    child = ChildProcess([str(MARMCTL), "server", "--sim", "--port", "0", *args],
+                         stderr="stdout", log_lines=200, cwd=ROOT)
+    child.start()
     try:
-        assert proc.stderr is not None
-        deadline = time.monotonic() + ready_timeout_s
-        port: int | None = None
-        while time.monotonic() < deadline:
-            line = proc.stderr.readline()
-            if not line:
-                break
-            if "listening on udp://" in line:
-                port = int(line.split("udp://", 1)[1].split()[0].rsplit(":", 1)[1])
-                break
-        if port is None:
-            proc.kill()
-            _, err = proc.communicate(timeout=5)
-            raise AssertionError(f"the server did not start: {err}")
-        threading.Thread(target=proc.stderr.read, daemon=True).start()  # keep it drained
+        try:
+            match = child.wait_for_line(_LISTENING, ready_timeout_s, "the server")
+        except ChildFailed as exc:
+            raise AssertionError(f"the server did not start: {exc}") from None
+        port = int(match.group(1))
         warm_up(port)
-        yield proc, port
+        yield child, port
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
+        child.stop(10.0)
 
 
 _shared: dict[str, Any] = {}
