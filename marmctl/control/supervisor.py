@@ -76,11 +76,13 @@ class ChildProcess:
         self._tail: collections.deque[str] = collections.deque(maxlen=100)
         self._readers: list[threading.Thread] = []
         self._write_lock = threading.Lock()
+        self._eof = threading.Event()  #: the child's stdout closed
 
     # -- life cycle
     def start(self) -> None:
         """Start the child (do not wait for anything: :meth:`wait_for_line`)."""
         self._lines = queue.Queue()
+        self._eof.clear()
         self._tail.clear()
         err: int | None = {"stdout": subprocess.STDOUT, "tail": subprocess.PIPE,
                            "inherit": None}[self.stderr]
@@ -107,7 +109,7 @@ class ChildProcess:
         while True:
             line = self.read_line(max(0.0, deadline - time.monotonic()))
             if line is None:
-                exited = not self.running
+                exited = self._eof.is_set() or not self.running  # its stdout closed: it ends
                 tail = self.stderr_tail() if exited else ""
                 self.stop()
                 if exited:
@@ -218,6 +220,7 @@ class ChildProcess:
                 line = line.rstrip("\n")
                 self.log.append(line)
                 self._lines.put(line)
+        self._eof.set()
         self._lines.put(None)
 
     def _read_stderr(self) -> None:

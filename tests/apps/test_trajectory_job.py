@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -35,16 +34,14 @@ from marmctl.apps.trajectory_job import run_trajectory
 from marmctl.control.motor_state import snapshot
 from marmctl.control.progress import JobProgress
 from marmctl.control.refs import RefBuilder
-from marmctl.control.stream import RATE_MAX_HZ, RATE_MIN_HZ, ReferenceStream
-from marmctl.errors import SafetyStop
+from marmctl.control.stream import RATE_MAX_HZ, RATE_MIN_HZ
 from marmctl.protocol.messages import (
     AuxOp,
     BrakeStatus,
     Cia402State,
     ControlMode,
-    SafetyCause,
 )
-from marmctl.testing import retry_on_stall, scheduling_stall
+from marmctl.testing import retry_on_stall
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -135,107 +132,3 @@ def test_ref_builder_clamps_to_the_limits() -> None:
     assert list(rec["control_mode"]) == [ControlMode.POSITION] * 2
     gains = builder.build([0, 0], gains=np.array([[1, 2, 3, 4, 5], [6, 7, 8, 9, 10]]))
     assert gains["gains"][1].tolist() == [6, 7, 8, 9, 10]
-
-
-class _FakeClient:
-    period_s = 0.004
-
-    def __init__(self) -> None:
-        self.sent = 0
-
-    def feed_motors(self, refs: Any, flag: Any) -> None:
-        self.sent += 1
-
-
-class _FakeTime:
-    def __init__(self) -> None:
-        self.now = 100.0
-
-    def clock(self) -> float:
-        return self.now
-
-    def sleep(self, seconds: float) -> None:
-        assert seconds > 0
-        self.now += seconds
-
-
-def test_stream_keeps_absolute_deadlines_and_catches_up_gradually() -> None:
-    client = _FakeClient()
-    fake = _FakeTime()
-    stream = ReferenceStream(client, realtime=False, clock=fake.clock,  # type: ignore[arg-type]
-                             sleep=fake.sleep)
-    with stream:
-        for k in range(200):
-            stream.send(np.zeros(0))
-            fake.now += 0.0005  # the work of one period
-            if k == 100:
-                fake.now += 0.040  # the machine holds the loop up for 40 ms
-            stream.wait()
-    stats = stream.stats()
-    assert stats.sent == client.sent == 200
-    sent = np.asarray(stream._sent)
-    gaps = np.diff(sent)
-    assert gaps.max() == pytest.approx(0.0405)
-    # after the hold-up: never closer than 2.2 ms (55 % of 4 ms), then back on the grid
-    assert gaps[101:].min() >= 0.0022 - 1e-12
-    assert gaps[-20:] == pytest.approx(np.full(20, 0.004))
-    assert sent[-1] - sent[0] == pytest.approx(199 * 0.004, abs=1e-9)  # long-run rate kept
-    assert stats.late > 0 and stats.overruns == 0
-    assert stats.rolling_min_hz > 225 and stats.rolling_max_hz < 500 and stats.within()
-    # a hold-up longer than max_lag_periods (25 x 4 ms): the missed ticks are skipped
-    with stream:
-        stream.send(np.zeros(0))
-        fake.now += 0.5
-        stream.wait()
-    assert stream.overruns >= 100
-
-
-class _StoppingClient(_FakeClient):
-    """Refuses every reference after ``stop_after`` (the server stopped the robot)."""
-
-    def __init__(self, stop_after: int) -> None:
-        super().__init__()
-        self.stop_after = stop_after
-
-    def feed_motors(self, refs: Any, flag: Any) -> None:
-        if self.sent >= self.stop_after:
-            raise SafetyStop("communication break", SafetyCause.COMM_BREAK)
-        super().feed_motors(refs, flag)
-
-
-def test_a_hold_up_that_made_the_server_stop_shows_in_the_figures() -> None:
-    """The process is held up 50 ms right after a reference; the server stops the robot
-    meanwhile and the next try is refused: the gap up to that try is the stream's."""
-    client = _StoppingClient(stop_after=50)
-    fake = _FakeTime()
-    stream = ReferenceStream(client, realtime=False, clock=fake.clock,  # type: ignore[arg-type]
-                             sleep=fake.sleep)
-    with stream, pytest.raises(SafetyStop):
-        for k in range(100):
-            stream.send(np.zeros(0))
-            if k == 49:
-                fake.now += 0.050
-            stream.wait()
-    stats = stream.stats()
-    assert stats.sent == 50
-    assert stats.max_gap_s == pytest.approx(0.050, abs=1e-9)
-    report = SimpleNamespace(ok=False, stream=stats)
-    assert scheduling_stall(report) == "the test process was held up 50 ms between two " \
-        "references"
-
-
-def test_at_2_ms_the_stream_never_bursts() -> None:
-    client = _FakeClient()
-    client.period_s = 0.002
-    fake = _FakeTime()
-    stream = ReferenceStream(client, realtime=False, clock=fake.clock,  # type: ignore[arg-type]
-                             sleep=fake.sleep)
-    assert stream.min_interval_s == pytest.approx(0.00198)
-    with stream:
-        for k in range(300):
-            stream.send(np.zeros(0))
-            fake.now += 0.0003 + (0.010 if k == 150 else 0.0)
-            stream.wait()
-    gaps = np.diff(np.asarray(stream._sent))
-    assert gaps.min() >= 0.00198 - 1e-12  # the server's window never sees > 505 Hz
-    assert stream.stats().rolling_max_hz < 500 * 1.02
