@@ -86,10 +86,11 @@ E2E_FIXTURES = frozenset({
 })
 #: tests (node-id prefixes) that start a server or a process in their own body
 E2E_TESTS = (
-    "tests/apps/test_runner_gravity.py::test_without_the_gravity_torque_the_arm_falls",
+    "tests/apps/test_gravity_job.py::test_without_the_gravity_torque_the_arm_falls",
     "tests/calibration/test_calibration_session.py",
     "tests/cli/test_cli_ids.py::test_bash_completion_through_the_console_script",
     "tests/cli/test_cli_subprocess.py",
+    "tests/control/test_supervisor.py",
     "tests/procedures/test_procedures_faults.py",
     "tests/recording/test_can_trace.py::test_bad_arguments_and_a_writer_that_cannot_start",
     "tests/recording/test_can_trace.py::test_server_can_trace_option",
