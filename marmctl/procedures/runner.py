@@ -11,17 +11,17 @@ slaves) and *errors* when it cannot be carried out (a NACK, a timeout, a safety 
 the server). The first step that does not pass ends the run: the remaining steps are
 reported as skipped, then the **stop procedure** runs (LAST_REF holding the pose if
 references were streaming, brakes engaged, motors stopped, both checked in the
-telemetry: :func:`marmctl.apps.runner.stop_procedure`), and the report is returned.
+telemetry: :func:`marmctl.control.stop_procedure.stop_procedure`), and the report is returned.
 When every step passed but motors are still on at the end, the same stop procedure
 runs as a final tidy-up (and must pass too). The robot is never left with released
 brakes by this runner.
 
 Motion steps stream references at the client's period with
-:class:`~marmctl.apps.runner.ReferenceStream` and end with LAST_REF, so between steps
+:class:`~marmctl.control.stream.ReferenceStream` and end with LAST_REF, so between steps
 the server is in Motors Started (no comm-break watchdog) and the drives hold the last
 reference. ``move_to`` / ``hold`` send the gravity torque of the reference pose as
 feed-forward (the controller's pinocchio model from the robot's URDF) unless told not
-to; ``torque_trajectory`` / ``gravity_comp`` are :func:`marmctl.apps.runner.torque_trajectory`.
+to; ``torque_trajectory`` / ``gravity_comp`` are :func:`marmctl.apps.torque.torque_trajectory`.
 
 The runner never raises for an expected failure; :class:`KeyboardInterrupt` (a second
 Ctrl-C) runs the stop procedure, then propagates. A ``stop_event`` set during the run
@@ -42,23 +42,16 @@ from typing import Any
 import numpy as np
 
 from marmctl.apps.model import RobotModel
-from marmctl.apps.runner import (
-    MotorSnapshot,
-    ProgressCallback,
-    Records,
-    RefBuilder,
-    ReferenceStream,
-    _Throttle,
-    connect_realtime,
-    release_brakes_unconfirmed,
-    snapshot,
-    stop_procedure,
-    torque_trajectory,
-    wait_for,
-)
+from marmctl.apps.torque import release_brakes_unconfirmed, torque_trajectory
 from marmctl.apps.trajectory import quintic
 from marmctl.client import MarmClient, SdoObject
 from marmctl.config import RobotConfig, load_robot_config
+from marmctl.control.jobs import connect_realtime
+from marmctl.control.motor_state import MotorSnapshot, snapshot, wait_for
+from marmctl.control.progress import ProgressCallback, ProgressThrottle
+from marmctl.control.refs import Records, RefBuilder
+from marmctl.control.stop_procedure import stop_procedure
+from marmctl.control.stream import Reference, ReferenceStream, check_move
 from marmctl.errors import CommandRejected, ConfigError, MarmError, SafetyStop
 from marmctl.procedures.measure import link_quality, robot_identity
 from marmctl.procedures.report import (
@@ -189,7 +182,7 @@ class _Runner:
         self.last_refs: dict[int, float] = {}  # position reference per joint
         self.hold: Records | None = None
         self.recorders: list[tuple[Any, float | None]] = []  # (recorder, stop at)
-        self.throttle = _Throttle(progress)
+        self.throttle = ProgressThrottle(progress)
         #: when the latest fault was injected (monotonic; None: no reaction is timed)
         self.injected_at: float | None = None
         #: safety events are checked from here on (the latest injection, or the start)
@@ -533,29 +526,26 @@ class _Runner:
             target = q0 + target
         # the shared check of the whole move before its first reference: a target past
         # a limit would otherwise be clamped at the limit after the joint got there
-        self.client.motion_limits.check_move(dict(zip(joints, q0.tolist(), strict=True)),
-                                             dict(zip(joints, target.tolist(), strict=True)),
-                                             step.duration_s, "move_to")
+        check_move(self.client, dict(zip(joints, q0.tolist(), strict=True)),
+                   dict(zip(joints, target.tolist(), strict=True)), step.duration_s,
+                   "move_to")
         groups, _ = self.builders(joints)
         duration = step.duration_s
-        stream = ReferenceStream(self.client)
-        with self.link_into(result, stream), stream:
-            while True:
-                self.check_stop()
-                t = min(stream.ticks * stream.period_s, duration)
-                q, qd, _ = quintic(q0, target, duration, t)
-                qm = dict(zip(joints, q.tolist(), strict=True))
-                vm = dict(zip(joints, qd.tolist(), strict=True))
-                snap = snapshot(self.client) or snap
-                rec = self.records(groups, qm, vm,
-                                   self.feedforward(step.gravity_feedforward, snap, qm))
-                last = t >= duration
-                stream.send(rec, RefFlag.LAST_REF if last else RefFlag.MULTI_REF)
-                self.hold = rec
-                self.throttle("move_to", step.name, t, duration, dict)
-                if last:
-                    break
-                stream.wait()
+
+        def next_reference(t: float) -> Reference:
+            nonlocal snap
+            self.check_stop()
+            t = min(t, duration)
+            q, qd, _ = quintic(q0, target, duration, t)
+            qm = dict(zip(joints, q.tolist(), strict=True))
+            vm = dict(zip(joints, qd.tolist(), strict=True))
+            snap = snapshot(self.client) or snap
+            rec = self.records(groups, qm, vm,
+                               self.feedforward(step.gravity_feedforward, snap, qm))
+            self.throttle("move_to", step.name, t, duration, dict)
+            return Reference(rec, last=t >= duration)
+
+        self.stream_references(result, next_reference)
         self.last_refs.update(dict(zip(joints, target.tolist(), strict=True)))
         result.details["target_rad"] = dict(zip(joints, target.tolist(), strict=True))
         if step.tolerance_rad is None:
@@ -586,21 +576,17 @@ class _Runner:
         q = {j: self.last_refs.get(j, snap.positions[j]) for j in joints}
         groups, _ = self.builders(joints)
         zero = dict.fromkeys(joints, 0.0)
-        stream = ReferenceStream(self.client)
-        with self.link_into(result, stream), stream:
-            while True:
-                self.check_stop()
-                t = stream.ticks * stream.period_s
-                snap = snapshot(self.client) or snap
-                rec = self.records(groups, q, zero,
-                                   self.feedforward(step.gravity_feedforward, snap, q))
-                last = t >= step.duration_s
-                stream.send(rec, RefFlag.LAST_REF if last else RefFlag.MULTI_REF)
-                self.hold = rec
-                self.throttle("hold", step.name, t, step.duration_s, dict)
-                if last:
-                    break
-                stream.wait()
+
+        def next_reference(t: float) -> Reference:
+            nonlocal snap
+            self.check_stop()
+            snap = snapshot(self.client) or snap
+            rec = self.records(groups, q, zero,
+                               self.feedforward(step.gravity_feedforward, snap, q))
+            self.throttle("hold", step.name, t, step.duration_s, dict)
+            return Reference(rec, last=t >= step.duration_s)
+
+        self.stream_references(result, next_reference)
         self.last_refs.update(q)
         result.message = f"held {len(joints)} joint(s) for {step.duration_s:g} s"
 
@@ -851,6 +837,18 @@ class _Runner:
                 return status
             time.sleep(0.005)
         return None
+
+    def stream_references(self, result: StepResult,
+                          next_reference: Callable[[float], Reference | None]) -> None:
+        """A motion step's references on the control layer's stream (its link figures go
+        into ``result``; the last references sent are what the stop procedure holds)."""
+        stream = ReferenceStream(self.client)
+        with self.link_into(result, stream), stream:
+            try:
+                stream.control(next_reference)
+            finally:
+                if stream.last_refs is not None:
+                    self.hold = stream.last_refs
 
     @contextlib.contextmanager
     def link_into(self, result: StepResult, stream: ReferenceStream) -> Iterator[None]:
