@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from marmctl.calibration.session import _dictionary, _read_entries, _Sdo
+from marmctl.calibration.session import SdoCalls, dictionary_of, read_entries
 from marmctl.client import MarmClient
 from marmctl.od.dcf import Dcf, check_identity, read_dcf
 from marmctl.od.dictionary import EdsDictionary, ObjectEntry
@@ -87,13 +87,13 @@ def drift(client: MarmClient, node: int, dictionaries: Mapping[int, EdsDictionar
     :raises DcfError: the DCF cannot be read or is for another device class.
     :raises CommandTimeout: the server does not answer.
     """
-    dictionary = _dictionary(dictionaries, node)
+    dictionary = dictionary_of(dictionaries, node)
     dcf = None
     if dcf_path is not None:
         dcf = read_dcf(dcf_path, dictionary, node_id=node)
         check_identity(dcf, dictionary, node)
     entries = [e for e in dictionary if e.readable]
-    live, errors = _read_entries(_Sdo(client, reply_timeout_s), node, entries)
+    live, errors = read_entries(SdoCalls(client, reply_timeout_s), node, entries)
     rows: list[DriftRow] = []
     for entry in entries:
         key = (entry.index, entry.sub)

@@ -36,7 +36,7 @@ Everything goes through the server's SDO commands (several objects per request):
 SDO writes are allowed only while the motors are off (client states CONNECTED,
 SLAVES_DESCRIBED, MOTORS_STOPPED); load and rollback check that before writing anything.
 
-On a busy bus (:class:`_Sdo`): a request's reply timeout grows with its number of
+On a busy bus (:class:`SdoCalls`): a request's reply timeout grows with its number of
 objects; an SDO timeout is retried after a growing pause (a late response left behind
 by a timed-out transfer must not be taken for the next answer), a read after any abort.
 """
@@ -44,17 +44,18 @@ by a timed-out transfer must not be taken for the next answer), a read after any
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
-import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 from marmctl.calibration.errors import CalibrationError, JournalError, ValuesRefused, VerifyError
 from marmctl.calibration.journal import JournalWriter, journal_name, read_journal, utc_now
 from marmctl.client import MarmClient
 from marmctl.config import RobotConfig, load_robot_config
+from marmctl.control.sdo import NO_RETRY, PATIENT_READ, PATIENT_WRITE, read_each, with_retry
 from marmctl.errors import (
     CommandRejected,
     IllegalTransition,
@@ -69,7 +70,6 @@ from marmctl.od.dcf import (
     values_equal,
 )
 from marmctl.od.dictionary import EdsDictionary, ObjectEntry, load_eds
-from marmctl.od.tables import SDO_PROTOCOL_TIMED_OUT
 from marmctl.od.values import to_python
 from marmctl.protocol.messages import SdoKey, SdoResult, SdoValue
 from marmctl.protocol.states import CLIENT_TABLE, ClientEvent, allowed_states, is_allowed
@@ -104,13 +104,8 @@ READ_CHUNK = 8
 #: attempts of a store (0x1010:1) that timed out: a device answers a store only once its
 #: non-volatile memory is written, which can take longer than the master's SDO timeout
 _STORE_ATTEMPTS = 5
-#: first pause between attempts of an SDO call that timed out (abort 0x05040000); it
-#: triples at each attempt
-_RETRY_PAUSE_S = 0.1
-_SDO_TIMEOUT = SDO_PROTOCOL_TIMED_OUT
 #: reply time allowed per object of a request, on top of the client's reply timeout
 _PER_OBJECT_S = 0.6
-_T = TypeVar("_T")
 
 ProgressNode = Callable[[int, int, int], None]
 
@@ -127,7 +122,7 @@ def dictionaries_for(config: RobotConfig | None = None) -> dict[int, EdsDictiona
     return {n.node_id: load_eds(n.eds_path) for n in cfg.nodes}
 
 
-def _dictionary(dictionaries: Mapping[int, EdsDictionary], node: int) -> EdsDictionary:
+def dictionary_of(dictionaries: Mapping[int, EdsDictionary], node: int) -> EdsDictionary:
     try:
         return dictionaries[node]
     except KeyError:
@@ -147,31 +142,11 @@ def _check_can_write(client: MarmClient) -> None:
 # --- reading values -----------------------------------------------------------------
 
 
-def _retry(call: Callable[[], _T], attempts: int = 4, *, reading: bool = False) -> _T:
-    """Run an SDO call; retry after a pause when it timed out (abort 0x05040000) or,
-    for a read (``reading``), when it aborted at all.
-
-    A timed-out SDO can leave a late response behind that the master then takes for the
-    answer to its next request, and an interrupted segmented transfer can make the
-    device abort the next one; the pause lets both go by. A read has no side effect, so
-    retrying it is always safe; a write is retried only after a timeout (writing the
-    same value again is harmless and its intent is already in the journal) — any other
-    abort is the device's answer and is raised at once.
-    """
-    for attempt in range(attempts):
-        try:
-            return call()
-        except SdoAbortError as exc:
-            if attempt == attempts - 1 or (exc.code != _SDO_TIMEOUT and not reading):
-                raise
-            time.sleep(_RETRY_PAUSE_S * 3 ** attempt)  # 0.1, 0.3, 0.9 s: outlast a stall
-    raise AssertionError("unreachable")  # pragma: no cover
-
-
-class _Sdo:
+class SdoCalls:
     """The SDO calls of a session: per-request reply timeouts scaled by the number of
     objects (the server answers a request once every object is done, and each object
-    can take up to the master's SDO timeout), and the retries of :func:`_retry`."""
+    can take up to the master's SDO timeout), and the retry policy of
+    :mod:`marmctl.control.sdo`."""
 
     def __init__(self, client: MarmClient, reply_timeout_s: float) -> None:
         self.client = client
@@ -188,39 +163,36 @@ class _Sdo:
                                          timeout_s=self.timeout(len(entries)))
 
     def read(self, node: int, address: str) -> SdoValue:
-        """Read one object (retried)."""
-        return _retry(lambda: self.client.read_sdo(node, address,
-                                                   timeout_s=self.timeout(1)),
-                      reading=True)
+        """Read one object (retried: :data:`~marmctl.control.sdo.PATIENT_READ`)."""
+        return with_retry(lambda: self.client.read_sdo(node, address,
+                                                       timeout_s=self.timeout(1)),
+                          PATIENT_READ)
 
-    def write(self, node: int, address: str, value: SdoValue, attempts: int = 4) -> None:
-        """Write one object (retried after a timeout only)."""
-        _retry(lambda: self.client.write_sdo(node, {address: value},
-                                             timeout_s=self.timeout(1)), attempts)
+    def write(self, node: int, address: str, value: SdoValue,
+              attempts: int = PATIENT_WRITE.attempts) -> None:
+        """Write one object (retried after a timeout only:
+        :data:`~marmctl.control.sdo.PATIENT_WRITE`)."""
+        with_retry(lambda: self.client.write_sdo(node, {address: value},
+                                                 timeout_s=self.timeout(1)),
+                   dataclasses.replace(PATIENT_WRITE, attempts=attempts))
 
 
-def _read_entries(sdo: _Sdo, node: int, entries: Sequence[ObjectEntry]
+def read_entries(sdo: SdoCalls, node: int, entries: Sequence[ObjectEntry]
                   ) -> tuple[dict[Key, SdoValue], dict[Key, str]]:
-    """Read entries in chunks; a chunk that fails is read again object by object."""
+    """Read entries in requests of :data:`READ_CHUNK`; a request that fails is read
+    again object by object (:func:`marmctl.control.sdo.read_each`)."""
     values: dict[Key, SdoValue] = {}
     errors: dict[Key, str] = {}
-    for start in range(0, len(entries), READ_CHUNK):
-        chunk = entries[start:start + READ_CHUNK]
-        try:
-            results = sdo.read_many(node, chunk)
-        except (SdoAbortError, CommandRejected):
-            time.sleep(_RETRY_PAUSE_S)
-            for entry in chunk:
-                try:
-                    values[(entry.index, entry.sub)] = sdo.read(node, entry.address)
-                except (SdoAbortError, CommandRejected) as exc:
-                    errors[(entry.index, entry.sub)] = str(exc)
-            continue
-        for entry, result in zip(chunk, results, strict=False):
-            if result.value is None:
-                errors[(entry.index, entry.sub)] = result.error or "no value"
-            else:
-                values[(entry.index, entry.sub)] = result.value
+    results = read_each(sdo.client, [SdoKey(node, e.address) for e in entries],
+                        chunk=READ_CHUNK, chunk_policy=NO_RETRY, policy=PATIENT_READ,
+                        pause_s=PATIENT_READ.pause_s, timeout_s=sdo.timeout)
+    for entry, result in zip(entries, results, strict=True):
+        if isinstance(result, Exception):
+            errors[(entry.index, entry.sub)] = str(result)
+        elif result.value is None:
+            errors[(entry.index, entry.sub)] = result.error or "no value"
+        else:
+            values[(entry.index, entry.sub)] = result.value
     return values, errors
 
 
@@ -260,8 +232,8 @@ def dump(
     """
     ids = list(dict.fromkeys(nodes))
     for node in ids:
-        _dictionary(dictionaries, node)
-    sdo = _Sdo(client, reply_timeout_s)
+        dictionary_of(dictionaries, node)
+    sdo = SdoCalls(client, reply_timeout_s)
     out: dict[int, NodeDump] = {}
     for done, node in enumerate(ids, start=1):
         entries = [e for e in dictionaries[node] if e.readable]
@@ -272,7 +244,7 @@ def dump(
         except (SdoAbortError, CommandRejected) as exc:
             out[node] = NodeDump(node, {}, {}, failed=str(exc))
         else:
-            values, errors = _read_entries(sdo, node, entries)
+            values, errors = read_entries(sdo, node, entries)
             out[node] = NodeDump(node, values, errors)
         if on_node is not None:
             on_node(node, done, len(ids))
@@ -366,7 +338,7 @@ def diff(
     :raises NotAliveError: the server is not alive.
     """
     dicts = dictionaries if dictionaries is not None else dictionaries_for()
-    dictionary = _dictionary(dicts, node)
+    dictionary = dictionary_of(dicts, node)
     parsed = _as_dcf(dcf, dictionary, node)
     check_identity(parsed, dictionary, node)
     out: list[Difference] = [
@@ -381,7 +353,7 @@ def diff(
         if not include_readonly and not entry.writable:
             continue
         entries.append(entry)
-    live, errors = _read_entries(_Sdo(client, reply_timeout_s), node, entries)
+    live, errors = read_entries(SdoCalls(client, reply_timeout_s), node, entries)
     for entry in entries:
         key = (entry.index, entry.sub)
         reason = load_action(entry, include_volatile)
@@ -473,7 +445,7 @@ def _expand(paths: str | Path | Sequence[str | Path]) -> list[Path]:
     return out
 
 
-def _plan_file(sdo: _Sdo, path: Path, node: int | None,
+def _plan_file(sdo: SdoCalls, path: Path, node: int | None,
                dictionaries: Mapping[int, EdsDictionary], include_volatile: bool,
                report: LoadReport) -> list[Change]:
     # the node the caller names resolves $NODEID from the first read on (CiA 306 lets a
@@ -483,7 +455,7 @@ def _plan_file(sdo: _Sdo, path: Path, node: int | None,
     if target is None:
         raise CalibrationError(f"{path.name} has no [DeviceComissioning] NodeID: give "
                                "--node")
-    dictionary = _dictionary(dictionaries, target)
+    dictionary = dictionary_of(dictionaries, target)
     dcf = read_dcf(path, dictionary, node_id=target)
     if dcf.sha256 != first.sha256:
         raise CalibrationError(f"{path} changed while it was being read")
@@ -511,7 +483,7 @@ def _plan_file(sdo: _Sdo, path: Path, node: int | None,
         raise ValuesRefused(f"{path.name}: {len(problems)} value(s) refused, nothing "
                             "was written:\n  " + "\n  ".join(problems))
     report.files.append(LoadedFile(path, dcf.sha256, target, len(dcf.values), skipped))
-    live, errors = _read_entries(sdo, target, [e for e, _ in wanted])
+    live, errors = read_entries(sdo, target, [e for e, _ in wanted])
     if errors:
         listed = "; ".join(f"0x{i:04X}:{s}: {why}" for (i, s), why in sorted(errors.items()))
         raise CalibrationError(f"node {target}: cannot read the current value of "
@@ -573,7 +545,7 @@ def load(
     if not dry_run:
         _check_can_write(client)
     report = LoadReport(dry_run=dry_run)
-    sdo = _Sdo(client, reply_timeout_s)
+    sdo = SdoCalls(client, reply_timeout_s)
     changes: list[Change] = []
     for path in paths:
         changes.extend(_plan_file(sdo, path, node, dicts, include_volatile, report))
@@ -614,7 +586,7 @@ def load(
     return report
 
 
-def _apply(sdo: _Sdo, journal: JournalWriter, dictionary: EdsDictionary,
+def _apply(sdo: SdoCalls, journal: JournalWriter, dictionary: EdsDictionary,
            change: Change) -> None:
     entry = dictionary.get(change.index, change.sub)
     assert entry is not None
@@ -637,7 +609,7 @@ def _apply(sdo: _Sdo, journal: JournalWriter, dictionary: EdsDictionary,
     journal.result(seq, "verified", read_back=read_back)
 
 
-def _store(sdo: _Sdo, journal: JournalWriter, node: int,
+def _store(sdo: SdoCalls, journal: JournalWriter, node: int,
            dictionary: EdsDictionary, report: LoadReport) -> None:
     if dictionary.get(0x1010, 1) is None:
         report.warnings.append(f"node {node}: {dictionary.file_name} has no 0x1010:1; "
@@ -740,7 +712,7 @@ def rollback(
     dicts = dictionaries if dictionaries is not None else dictionaries_for()
     if not dry_run:
         _check_can_write(client)
-    sdo = _Sdo(client, reply_timeout_s)
+    sdo = SdoCalls(client, reply_timeout_s)
     touched = list(dict.fromkeys(i.node for i in journal.intents))
     if store is None:
         store_nodes = [n for n in dict.fromkeys(journal.stores) if n in touched]
@@ -786,7 +758,7 @@ def rollback(
     return report
 
 
-def _restore(sdo: _Sdo, dicts: Mapping[int, EdsDictionary], item: Restore,
+def _restore(sdo: SdoCalls, dicts: Mapping[int, EdsDictionary], item: Restore,
              dry_run: bool) -> None:
     dictionary = dicts.get(item.node)
     entry = dictionary.get(item.index, item.sub) if dictionary is not None else None
