@@ -19,7 +19,8 @@ import click
 
 from marmctl.cli.context import CliContext
 from marmctl.cli.exit_codes import ExitCode
-from marmctl.cli.session import emit, format_value, print_table
+from marmctl.cli.output import emit, print_table
+from marmctl.control.sdo import format_value
 from marmctl.errors import EdsError
 
 if TYPE_CHECKING:

@@ -5,7 +5,7 @@ The server says in its CONNECT reply whether its bus is the simulator
 :data:`GATED_COMMANDS` ask for confirmation on a terminal and, off a terminal (scripts,
 CI), need ``--yes`` (or ``MARM_YES=1``); otherwise they stop before they send anything
 that moves or writes. Read-only commands never ask. Every gated path goes through
-:func:`confirm_real_robot`: :func:`marmctl.cli.session.open_client` calls it for each
+:func:`confirm_real_robot`: :func:`marmctl.cli.connection.open_client` calls it for each
 command, ``procedure run`` before its run.
 """
 

@@ -4,7 +4,7 @@ The GUI is one session, like ``marmctl shell``: it connects as the controlling c
 (``--observer``: watch only), retrieves the slaves, sets the reference period and runs
 :class:`~marmctl.gui.app.MarmGui` until Ctrl+Q. On the way out — also after an error —
 the references are stopped (LAST_REF), the brakes engaged and the controllers stopped
-(:func:`~marmctl.cli.session.open_client`) before it disconnects.
+(:func:`~marmctl.cli.connection.open_client`) before it disconnects.
 """
 
 from __future__ import annotations
@@ -18,7 +18,9 @@ from typing import Any
 
 import click
 
+from marmctl.cli.connection import open_client
 from marmctl.cli.context import CliContext
+from marmctl.cli.robot_config import robot_config
 from marmctl.cli.signals import TERMINATING_SIGNALS, Terminated
 from marmctl.errors import MarmError
 from marmctl.extras import require
@@ -79,7 +81,6 @@ def gui(obj: CliContext, period_ms: float, observer: bool, refresh_ms: float) ->
     bottom. The global --host/--port/--key-file/--timeout/--config apply.
     """
     require("textual", "marmctl gui")
-    from marmctl.cli.session import open_client, robot_config
     from marmctl.gui.app import MarmGui
     from marmctl.gui.model import GuiModel
     from marmctl.protocol.states import ClientState

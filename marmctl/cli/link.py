@@ -11,8 +11,10 @@ from typing import Any
 
 import click
 
+from marmctl.cli.connection import open_client
 from marmctl.cli.context import CliContext
-from marmctl.cli.session import emit, open_client, print_table
+from marmctl.cli.output import emit, print_table
+from marmctl.cli.robot_config import load_dictionaries, robot_config
 from marmctl.errors import CommandTimeout
 
 
@@ -146,7 +148,6 @@ def _status_doc(obj: CliContext, client: Any) -> dict[str, Any]:
 def _bus_load(obj: CliContext, period_s: float) -> dict[str, Any] | None:
     """The bus load the topology (``--config``) needs at the server's period; None when
     the topology cannot be read here."""
-    from marmctl.cli.session import load_dictionaries, robot_config
     from marmctl.errors import MarmError
     from marmctl.master.bus_load import estimate_bus_load
 

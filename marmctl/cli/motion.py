@@ -24,20 +24,14 @@ from typing import TYPE_CHECKING, Any
 
 import click
 
+from marmctl.cli.connection import WrongState, in_shell, open_client, safe_stop
 from marmctl.cli.context import CliContext
-from marmctl.cli.ids import DRIVE_IDS, format_ids
-from marmctl.cli.session import (
-    emit,
-    in_shell,
-    make_progress,
-    open_client,
-    print_table,
-    robot_config,
-    safe_stop,
-    stale_after_s,
-    telemetry_age_s,
-    wait_for_motors,
-)
+from marmctl.cli.ids import DRIVE_IDS
+from marmctl.cli.output import emit, make_progress, print_table
+from marmctl.cli.robot_config import robot_config
+from marmctl.cli.telemetry import wait_for_motors
+from marmctl.control.ids import format_ids
+from marmctl.control.telemetry import stale_after_s, telemetry_age_s
 from marmctl.errors import MarmError
 
 if TYPE_CHECKING:
@@ -193,8 +187,6 @@ def motors_stop(obj: CliContext, ids: tuple[int, ...] | None) -> None:
             return
         not_started = [i for i in wanted if i not in started]
         if not_started:
-            from marmctl.cli.session import WrongState
-
             raise WrongState(f"motors stop: motor(s) {format_ids(not_started)} not started "
                              f"(started: {format_ids(started)})", 0x09, client.state,
                              ())
@@ -481,8 +473,6 @@ def move(obj: CliContext, ids: tuple[int, ...], to: str | None, by: str | None,
         wrong = [i for i in ids if i in started and started[i].control_mode
                  not in (ControlMode.POSITION, ControlMode.IMPEDANCE)]
         if wrong:
-            from marmctl.cli.session import WrongState
-
             raise WrongState(
                 f"move: motor(s) {format_ids(wrong)} run in "
                 f"{started[wrong[0]].control_mode.name} mode; a move needs position or "

@@ -20,7 +20,10 @@ from typing import Any
 
 import click
 
+from marmctl.cli.connection import connect
 from marmctl.cli.context import CliContext
+from marmctl.cli.output import emit, print_table
+from marmctl.cli.robot_config import robot_config
 
 __all__ = ["BUILTIN", "PROCEDURES_DIR", "procedure", "resolve"]
 
@@ -104,13 +107,12 @@ def _confirm(obj: CliContext) -> Callable[[Any], None]:
     simulator. Returns the check the run's own connection repeats (without asking): it
     refuses when the server could not be asked here or answers otherwise there."""
     from marmctl.cli.gating import confirm_real_robot
-    from marmctl.cli.session import _connect
     from marmctl.errors import MarmError
 
     asked: Any = None
     if not obj.yes:
         try:
-            probe = _connect(obj, "observer", "marmctl procedure (probe)")
+            probe = connect(obj, "observer", "marmctl procedure (probe)")
         except MarmError:
             probe = None  # unreachable: the run's connect step reports it
         if probe is not None:
@@ -157,7 +159,6 @@ def run_cmd(obj: CliContext, name: str, junit_path: Path | None, json_flag: bool
     from marmctl.apps.runner import interrupt_event
     from marmctl.cli.exit_codes import ExitCode
     from marmctl.cli.run import JobProgressDisplay
-    from marmctl.cli.session import emit, print_table, robot_config
 
     what = resolve(name)
     if record_path is not None:
@@ -217,7 +218,6 @@ def list_cmd(obj: CliContext) -> None:
     """The procedures `procedure run NAME` knows (built-in and configs/procedures/)."""
     from rich.table import Table
 
-    from marmctl.cli.session import emit, print_table, robot_config
     from marmctl.errors import ConfigError
     from marmctl.procedures.schema import load_procedure
 
@@ -264,7 +264,6 @@ def check_cmd(obj: CliContext, name: str) -> None:
     """Validate a procedure file without a robot: every key, type, id, literal targets
     and gains against the URDF and EDS limits, and the order of the steps. Every error
     is reported, one line each with the file and the line. Exit 0 when valid."""
-    from marmctl.cli.session import emit, robot_config
     from marmctl.procedures.schema import load_procedure
 
     what = resolve(name)

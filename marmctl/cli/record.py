@@ -14,6 +14,8 @@ import click
 from marmctl.cli.context import CliContext
 from marmctl.cli.exit_codes import ExitCode
 from marmctl.cli.output import dump_json
+from marmctl.cli.telemetry import warn_if_no_telemetry
+from marmctl.control.telemetry import FIRST_TELEMETRY_WAIT_S
 
 
 @click.command()
@@ -47,7 +49,6 @@ def record(obj: CliContext, output: Path, duration_s: float | None, role: str,
     given and Ctrl-C cut the recording short (the file is still complete).
     """
     from marmctl import client as client_module
-    from marmctl.cli.session import FIRST_TELEMETRY_WAIT_S, warn_if_no_telemetry
     from marmctl.errors import CommandRejected
     from marmctl.protocol.messages import Status
     from marmctl.recording.writer import STREAMS, TelemetryRecorder

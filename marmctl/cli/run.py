@@ -24,7 +24,10 @@ from typing import Any
 
 import click
 
+from marmctl.cli.connection import open_client
 from marmctl.cli.context import CliContext
+from marmctl.cli.output import emit, print_table
+from marmctl.cli.robot_config import robot_config
 
 __all__ = ["JobProgressDisplay", "run"]
 
@@ -128,7 +131,6 @@ def job_session(obj: CliContext) -> Iterator[Any]:
     """``open_client`` (the shared CLI session: keys, shell, safe stop on the way out)
     with the receive thread realtime, without describing the bus (the job does)."""
     from marmctl.apps.runner import realtime_scope
-    from marmctl.cli.session import open_client
 
     with realtime_scope(), open_client(obj, describe=False) as client:
         yield client
@@ -174,8 +176,6 @@ def trajectory(obj: CliContext, config_path: Path | None, repeat: int | None,
     """
     from marmctl.apps.runner import interrupt_event, run_trajectory
     from marmctl.apps.usecase_config import load_trajectory_config
-    from marmctl.cli.session import emit, print_table, robot_config
-
     cfg = load_trajectory_config(config_path, robot_config(obj))
     if repeat is not None:
         cfg = dataclasses.replace(cfg, repeat_trj=repeat)
@@ -220,8 +220,6 @@ def gravity_comp(obj: CliContext, config_path: Path | None, duration_s: float | 
     """
     from marmctl.apps.runner import interrupt_event, run_gravity_comp
     from marmctl.apps.usecase_config import load_gravity_config
-    from marmctl.cli.session import emit, print_table, robot_config
-
     cfg = load_gravity_config(config_path, robot_config(obj))
     target = network_context(obj, cfg.network)
     duration = cfg.duration_s if duration_s is None else duration_s

@@ -13,24 +13,21 @@ marm_drive.eds; got '3'``). A device's abort prints its code and CiA text (exit 
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import TYPE_CHECKING, Any
 
 import click
 
+from marmctl.cli.connection import open_client
 from marmctl.cli.context import CliContext
 from marmctl.cli.ids import NODE, complete_object_names, complete_sdo_pairs
-from marmctl.cli.session import (
-    dictionary_for,
-    emit,
-    format_value,
-    make_progress,
-    open_client,
-    print_table,
-    sdo_read,
-)
+from marmctl.cli.output import emit, make_progress, print_table
+from marmctl.cli.robot_config import dictionary_for
+from marmctl.control.sdo import format_value, read_each, sdo_read
 from marmctl.errors import SdoAbortError, SdoValidationError
 from marmctl.od.dictionary import parse_address
+from marmctl.od.values import limits_text
 
 if TYPE_CHECKING:
     from marmctl.od.dictionary import EdsDictionary, ObjectEntry
@@ -232,21 +229,16 @@ def info(obj: CliContext, node: int, text: str | None, values: bool) -> None:
             readable = [o for o in objects if o.access != "wo"]
             with make_progress(obj) as progress:
                 task = progress.add_task(f"reading node {node}", total=len(readable))
-                for start in range(0, len(readable), _CHUNK):
-                    chunk = readable[start:start + _CHUNK]
-                    keys = [SdoKey(node, f"0x{o.index:04X}:{o.sub}") for o in chunk]
-                    try:
-                        results = sdo_read(client, keys)
-                        for o, r in zip(chunk, results, strict=True):
-                            current[(o.index, o.sub)] = r.value
-                    except SdoAbortError:  # one by one, to keep what can be read
-                        for o, k in zip(chunk, keys, strict=True):
-                            try:
-                                (r,) = sdo_read(client, [k])
-                                current[(o.index, o.sub)] = r.value
-                            except SdoAbortError as exc:
-                                current[(o.index, o.sub)] = _AbortMark(exc.code, exc.text)
-                    progress.advance(task, len(chunk))
+                keys = [SdoKey(node, f"0x{o.index:04X}:{o.sub}") for o in readable]
+                # a request that aborts is read one by one, to keep what can be read
+                results = read_each(client, keys, chunk=_CHUNK, fallback=(SdoAbortError,),
+                                    on_chunk=lambda n: progress.advance(task, n))
+                for o, r in zip(readable, results, strict=True):
+                    if isinstance(r, Exception):
+                        assert isinstance(r, SdoAbortError)  # the only fallback
+                        current[(o.index, o.sub)] = _AbortMark(r.code, r.text)
+                    else:
+                        current[(o.index, o.sub)] = r.value
     docs: list[dict[str, Any]] = []
     for o in objects:
         d: dict[str, Any] = {
@@ -275,10 +267,7 @@ def info(obj: CliContext, node: int, text: str | None, values: bool) -> None:
             table.add_column(col, justify="right" if col == "sub" else "left")
         for d in docs:
             lo, hi = d["low"], d["high"]
-            limits = (f"{format_value(lo, d['type'])}..{format_value(hi, d['type'])}"
-                      if lo is not None and hi is not None else
-                      f">= {format_value(lo, d['type'])}" if lo is not None else
-                      f"<= {format_value(hi, d['type'])}" if hi is not None else "")
+            limits = limits_text(lo, hi, functools.partial(format_value, data_type=d["type"]))
             row = [f"0x{d['index']:04X}", str(d["sub"]), d["name"], d["type"], d["access"],
                    limits, format_value(d["default"], d["type"])]
             if values:

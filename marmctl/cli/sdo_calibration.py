@@ -33,16 +33,11 @@ from marmctl.calibration.session import diff as diff_session
 from marmctl.calibration.session import dump as dump_session
 from marmctl.calibration.session import load as load_session
 from marmctl.calibration.session import rollback as rollback_session
+from marmctl.cli.connection import open_client
 from marmctl.cli.context import CliContext
 from marmctl.cli.ids import IDS, NODE
-from marmctl.cli.output import dump_json
-from marmctl.cli.session import (
-    load_dictionaries,
-    make_progress,
-    open_client,
-    print_table,
-    robot_config,
-)
+from marmctl.cli.output import dump_json, make_progress, print_table
+from marmctl.cli.robot_config import load_dictionaries, robot_config
 from marmctl.od.dictionary import EdsDictionary
 
 __all__ = ["CALIBRATION_COMMANDS"]
@@ -75,7 +70,7 @@ def _show(value: Any, data_type: str = "") -> str:
     return str(value)
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
     if isinstance(value, bytes):
         return value.hex()
     if isinstance(value, float) and not math.isfinite(value):
@@ -91,7 +86,7 @@ def _dump_to_stdout(obj: CliContext, dictionary: EdsDictionary, node: int, name:
     if obj.json:
         click.echo(dump_json({
             "node": node, "name": name,
-            "values": {f"0x{i:04X}:{s}": _jsonable(v)
+            "values": {f"0x{i:04X}:{s}": jsonable(v)
                        for (i, s), v in sorted(result.values.items())},
             "unread": {f"0x{i:04X}:{s}": why for (i, s), why in sorted(result.errors.items())}}))
         return
@@ -186,8 +181,8 @@ def dump_command(obj: CliContext, nodes: tuple[int, ...], output: Path | None,
 
 def _difference_json(d: Difference) -> dict[str, Any]:
     return {"node": d.node, "object": d.address, "name": d.name, "data_type": d.data_type,
-            "access": d.access, "file": _jsonable(d.file_value),
-            "live": _jsonable(d.live_value), "action": d.action, "error": d.error}
+            "access": d.access, "file": jsonable(d.file_value),
+            "live": jsonable(d.live_value), "action": d.action, "error": d.error}
 
 
 @click.command("diff")
@@ -242,8 +237,8 @@ def diff_command(ctx: click.Context, node: int, dcf_file: Path, include_readonly
 
 def _change_json(c: Change) -> dict[str, Any]:
     return {"node": c.node, "object": c.address, "name": c.name, "data_type": c.data_type,
-            "old": _jsonable(c.old), "new": _jsonable(c.new), "status": c.status,
-            "read_back": _jsonable(c.read_back), "error": c.error, "file": c.file}
+            "old": jsonable(c.old), "new": jsonable(c.new), "status": c.status,
+            "read_back": jsonable(c.read_back), "error": c.error, "file": c.file}
 
 
 def _load_json(report: LoadReport) -> dict[str, Any]:
@@ -339,8 +334,8 @@ def _print_load(obj: CliContext, report: LoadReport) -> None:
 
 def _restore_json(r: Restore) -> dict[str, Any]:
     return {"node": r.node, "object": r.address, "name": r.name,
-            "restore_to": _jsonable(r.target), "before": _jsonable(r.before),
-            "status": r.status, "read_back": _jsonable(r.read_back), "error": r.error}
+            "restore_to": jsonable(r.target), "before": jsonable(r.before),
+            "status": r.status, "read_back": jsonable(r.read_back), "error": r.error}
 
 
 def _rollback_json(report: RollbackReport) -> dict[str, Any]:

@@ -13,11 +13,14 @@ from typing import Any
 
 import click
 
+from marmctl.cli.connection import open_client
 from marmctl.cli.context import CliContext
 from marmctl.cli.exit_codes import ExitCode
 from marmctl.cli.ids import NODE
-from marmctl.cli.sdo_calibration import _jsonable
-from marmctl.cli.session import emit, format_value, load_dictionaries, open_client, print_table
+from marmctl.cli.output import emit, print_table
+from marmctl.cli.robot_config import load_dictionaries
+from marmctl.cli.sdo_calibration import jsonable
+from marmctl.control.sdo import format_value
 
 __all__ = ["DRIFT_COMMANDS"]
 
@@ -63,8 +66,8 @@ def drift_command(obj: CliContext, node: int, dcf_file: Path | None, dumps_dir: 
         "differs": len(counted),
         "objects": [{"index": r.index, "subindex": r.sub, "address": r.address,
                      "name": r.name, "data_type": r.data_type, "access": r.access,
-                     "default": _jsonable(r.default), "dcf": _jsonable(r.dcf),
-                     "live": _jsonable(r.live), "differs": list(r.differs), "why": r.why,
+                     "default": jsonable(r.default), "dcf": jsonable(r.dcf),
+                     "live": jsonable(r.live), "differs": list(r.differs), "why": r.why,
                      "counted": r.counted, "error": r.error} for r in shown]}
 
     def render() -> None:

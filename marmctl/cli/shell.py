@@ -2,7 +2,7 @@
 
 Each line is split like a POSIX shell (:mod:`shlex`) and dispatched to the same click
 commands as ``marmctl`` — without the ``marmctl`` prefix — sharing the shell's connected
-:class:`~marmctl.client.MarmClient` (:data:`~marmctl.cli.session.SHARED_CLIENT_KEY`), so
+:class:`~marmctl.client.MarmClient` (:data:`~marmctl.cli.connection.SHARED_CLIENT_KEY`), so
 ``motors start 16 --mode position`` followed by ``brakes release 16`` and ``move 16 --by
 0.2 --time 2`` works: the motors keep running between commands. A line may start with
 ``--json`` for JSON output of that command.
@@ -44,8 +44,8 @@ from typing import TYPE_CHECKING, Any
 
 import click
 
+from marmctl.cli.connection import SHARED_CLIENT_KEY, SHELL_CONFIRMED_KEY, open_client, safe_stop
 from marmctl.cli.context import CliContext
-from marmctl.cli.session import SHARED_CLIENT_KEY, SHELL_CONFIRMED_KEY, open_client, safe_stop
 from marmctl.cli.signals import Terminated, terminate_like_ctrl_c
 from marmctl.errors import MarmError
 

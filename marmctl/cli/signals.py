@@ -18,13 +18,11 @@ import threading
 from collections.abc import Iterator
 from typing import Any
 
+from marmctl.control.signals import TERMINATING_SIGNALS
+
 __all__ = ["TERMINATING_SIGNALS", "Terminated", "interruption_message", "restore_sigint",
            "terminate_like_ctrl_c"]
 
-#: the signals that stop a command like Ctrl-C (those this platform has)
-TERMINATING_SIGNALS: tuple[signal.Signals, ...] = tuple(
-    s for s in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None))
-    if s is not None)
 
 
 class Terminated(KeyboardInterrupt):

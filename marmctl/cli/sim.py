@@ -8,7 +8,8 @@ from pathlib import Path
 import click
 
 from marmctl.cli.context import CliContext
-from marmctl.cli.ids import format_ids, parse_ids
+from marmctl.cli.robot_config import robot_config_at
+from marmctl.control.ids import format_ids, parse_ids
 
 
 @click.command()
@@ -51,8 +52,6 @@ def sim(obj: CliContext, bus_port: int, bus_spec: str | None, node_ids: str | No
     else:
         argv = ["--port", str(bus_port)]
     if node_ids is not None:
-        from marmctl.cli.session import robot_config_at
-
         try:
             ids = parse_ids(node_ids, robot_config_at(obj.config_path), kind="node")
         except ValueError as exc:

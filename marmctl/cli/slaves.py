@@ -21,64 +21,16 @@ from typing import Any
 
 import click
 
+from marmctl.cli.connection import open_client
 from marmctl.cli.context import CliContext
-from marmctl.cli.session import (
-    emit,
-    make_progress,
-    open_client,
-    print_table,
-    require_alive,
-    robot_config,
-    sdo_read,
-)
+from marmctl.cli.output import emit, make_progress, print_table
+from marmctl.cli.robot_config import robot_config
+from marmctl.cli.telemetry import require_alive
+from marmctl.control.sdo import sdo_read
+from marmctl.control.telemetry import FRESH_S, bit_names, node_faults, telemetry_rows
 from marmctl.errors import CommandRejected, CommandTimeout, SdoAbortError
 from marmctl.od.tables import ERROR_REGISTER_BITS
-from marmctl.protocol.messages import NmtState
-
-_FT_STATUS_BITS = {0: "saturated", 1: "sensor fault"}
-_POWER_STATUS_BITS = {0: "undervoltage", 1: "overcurrent", 2: "overtemperature"}
-FRESH_S = 0.5  #: telemetry younger than this: the node's PDOs flow (OPERATIONAL)
-
-
-def _bits(value: int, names: dict[int, str], what: str) -> list[str]:
-    return [f"{what}: {names.get(b, f'bit {b}')}" for b in range(16) if value >> b & 1]
-
-
-def telemetry_rows(client: Any) -> dict[int, tuple[str, Any, float]]:
-    """{node id: (stream, record, received_at_s)} from the latest telemetry."""
-    out: dict[int, tuple[str, Any, float]] = {}
-    for stream, getter, key in (("motor", client.motor_status, "motor_id"),
-                                ("ft6", client.ft6, "node_id"),
-                                ("imu", client.imu, "node_id"),
-                                ("power", client.power, "node_id")):
-        t = getter()
-        if t is None:
-            continue
-        for rec in t.records:
-            out[int(rec[key])] = (stream, rec, t.received_at_s)
-    return out
-
-
-def node_faults(stream: str, rec: Any) -> list[str]:
-    """The faults one telemetry record shows (drive fault bits and CiA 402 fault state,
-    FT6 and power-board status bits), as short texts; ``[]`` when there are none."""
-    from marmctl.protocol.messages import Cia402State, FaultBits
-
-    out: list[str] = []
-    if stream == "motor":
-        bits = int(rec["fault_bits"])
-        out += [f"fault: {f.name}" for f in FaultBits if bits & int(f)]
-        try:
-            state = Cia402State(int(rec["cia402_state"]))
-        except ValueError:
-            state = Cia402State.UNKNOWN
-        if state in (Cia402State.FAULT, Cia402State.FAULT_REACTION_ACTIVE):
-            out.append(f"CiA 402 {state.name}")
-    elif stream == "ft6":
-        out += _bits(int(rec["ft_status"]), _FT_STATUS_BITS, "ft")
-    elif stream == "power":
-        out += _bits(int(rec["power_status"]), _POWER_STATUS_BITS, "power")
-    return out
+from marmctl.protocol.messages import NmtState, SdoKey
 
 
 @click.command()
@@ -90,8 +42,6 @@ def slaves(obj: CliContext, no_sdo: bool) -> None:
     faults). Configured nodes that did not answer are shown as ABSENT; a node that
     rebooted under the server shows whether it is re-joining (the server configures it
     again: PDO mapping, 0x1006, heartbeat, NMT start), re-joined, or why that failed."""
-    from marmctl.protocol.messages import SdoKey
-
     config = robot_config(obj)
     with open_client(obj, describe=True, role="observer") as client:
         require_alive(client)  # in the shell: the last description is history
@@ -155,7 +105,7 @@ def slaves(obj: CliContext, no_sdo: bool) -> None:
             faults += node_faults(tel[0], tel[1])
         reg = error_registers.get(node.node_id)
         if isinstance(reg, int):
-            faults += _bits(reg, ERROR_REGISTER_BITS, "error register")
+            faults += bit_names(reg, ERROR_REGISTER_BITS, "error register")
         elif isinstance(reg, str):
             faults.append(f"0x1001 unreadable: {reg}")
         row["error_register"] = reg if s is not None and not no_sdo else None

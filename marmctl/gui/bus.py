@@ -23,11 +23,12 @@ from textual.containers import Horizontal
 from textual.widget import Widget
 from textual.widgets import Button, DataTable, Input, Label, Select, Static
 
-from marmctl.cli.session import format_value
-from marmctl.cli.slaves import FRESH_S, node_faults, telemetry_rows
+from marmctl.control.sdo import format_value
+from marmctl.control.telemetry import FRESH_S, node_faults, telemetry_rows
+from marmctl.od.values import limits_text
 
 if TYPE_CHECKING:
-    from marmctl.cli.monitor import Snapshot
+    from marmctl.control.telemetry import Snapshot
     from marmctl.gui.app import MarmGui
     from marmctl.protocol.messages import SdoInfoReply, SdoObjectInfo, SdoResult
 
@@ -45,15 +46,7 @@ def _address(info: SdoObjectInfo) -> str:
 
 
 def _limits(info: SdoObjectInfo) -> str:
-    lo = format_value(info.low, info.data_type) if info.low is not None else None
-    hi = format_value(info.high, info.data_type) if info.high is not None else None
-    if lo is not None and hi is not None:
-        return f"{lo}..{hi}"
-    if lo is not None:
-        return f">= {lo}"
-    if hi is not None:
-        return f"<= {hi}"
-    return ""
+    return limits_text(info.low, info.high, lambda v: format_value(v, info.data_type))
 
 
 class BusPage(Widget):

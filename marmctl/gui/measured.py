@@ -2,7 +2,7 @@
 
 Top: the monitor's link line (server state, reference rate and its rolling mean,
 telemetry gaps, RTT). Then one table row per joint with the monitor's cells
-(:func:`marmctl.cli.monitor.motor_cells`: CiA 402 state, mode, position, velocity,
+(:func:`marmctl.control.telemetry.motor_fields`: CiA 402 state, mode, position, velocity,
 torque, temperature, brake, fault bits on red). Enter (or a click) on a row toggles the
 joint's plots: position, velocity and torque over the last ~20 s. Until a row is
 toggled, the started joints are plotted. At the bottom, the monitor's FT6, IMU and
@@ -14,17 +14,25 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any, cast
 
 from rich.console import Group
+from rich.table import Column, Table
 from rich.text import Text
 from textual.app import ComposeResult
 from textual.containers import Horizontal, Vertical, VerticalScroll
 from textual.widget import Widget
 from textual.widgets import DataTable, Label, Static
 
-from marmctl.cli.monitor import MOTOR_COLUMNS, link_summary, motor_cells, sensor_tables
+from marmctl.control.telemetry import (
+    MOTOR_COLUMNS,
+    TONE_STYLES,
+    Cell,
+    link_segments,
+    motor_fields,
+    sensor_views,
+)
 from marmctl.gui.widgets import Trace
 
 if TYPE_CHECKING:
-    from marmctl.cli.monitor import Snapshot
+    from marmctl.control.telemetry import Snapshot
     from marmctl.gui.app import MarmGui
 
 __all__ = ["JointPlots", "MeasuredPage"]
@@ -34,6 +42,22 @@ _AUTO_PLOTS = 4
 _FIELDS = (("link_position_rad", "pos", "rad", "{:+.4f}"),
            ("link_velocity_rad_s", "vel", "rad/s", "{:+.3f}"),
            ("torque_Nm", "torque", "Nm", "{:+.2f}"))
+
+
+def _cell(cell: Cell) -> Text | str:
+    """A view's cell as the tables show it (plain text when untoned)."""
+    return Text(cell.text, style=TONE_STYLES[cell.tone]) if cell.tone else cell.text
+
+
+def _sensors(snap: Snapshot) -> list[Table]:
+    """The FT6, IMU and power-board tables (those with data)."""
+    tables = []
+    for view in sensor_views(snap):
+        tables.append(Table(*(Column(c, justify="right") for c in view.columns),
+                            title=view.title, title_justify="left"))
+        for row in view.rows:
+            tables[-1].add_row(*map(_cell, row))
+    return tables
 
 
 class JointPlots(Horizontal):
@@ -127,7 +151,8 @@ class MeasuredPage(Widget):
     def refresh_from(self, snap: Snapshot) -> None:
         """Redraw from a snapshot (and the model's history for the plots)."""
         model = cast("MarmGui", self.app).model
-        self.query_one("#link", Static).update(link_summary(snap))
+        self.query_one("#link", Static).update(Text.assemble(
+            *((c.text, TONE_STYLES[c.tone]) for c in link_segments(snap))))
         self._update_table(snap, model.names)
         if self.auto_plots:
             self._set_plots(sorted(model.client.started_motors)[:_AUTO_PLOTS])
@@ -137,7 +162,7 @@ class MeasuredPage(Widget):
                                                [f for f, *_ in _FIELDS])
             for plots in shown:
                 plots.update_from(series)
-        sensors = sensor_tables(snap)
+        sensors = _sensors(snap)
         self.query_one("#sensors", Static).update(Group(*sensors) if sensors else "")
 
     def _update_table(self, snap: Snapshot, names: dict[int, str]) -> None:
@@ -150,7 +175,7 @@ class MeasuredPage(Widget):
             joint = int(r["motor_id"])
             key = str(joint)
             mark = Text("●", style="bold cyan") if joint in self.plotted else ""
-            cells = motor_cells(r)
+            cells = tuple(map(_cell, motor_fields(r)))
             if key not in keys:
                 table.add_row(mark, str(joint), names.get(joint, ""), *cells, key=key)
                 continue

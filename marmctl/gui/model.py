@@ -3,10 +3,11 @@
 :class:`GuiModel` holds one connected client and offers the actions of the three pages
 as blocking methods (the app runs them in a worker thread, one at a time). Each returns
 a one-line message for the UI or raises :class:`~marmctl.errors.MarmError` with one;
-the app shows either, never a traceback. The telemetry data model is the monitor's
-(:class:`~marmctl.cli.monitor.MonitorFeed` and its :class:`~marmctl.cli.monitor.Snapshot`);
-:class:`TelemetryHistory` adds the short history the live plots draw. Safety events and
-a failed reference stream are queued as notices (:meth:`GuiModel.drain_notices`).
+the app shows either, never a traceback. The telemetry data model is the control
+layer's (:class:`~marmctl.control.telemetry.MonitorFeed` and its
+:class:`~marmctl.control.telemetry.Snapshot`); :class:`TelemetryHistory` adds the
+short history the live plots draw. Safety events and a failed reference stream are
+queued as notices (:meth:`GuiModel.drain_notices`).
 
 Safety stays the server's: the model never retries a refused command, never keeps
 streaming after a failed send, and stops the references (LAST_REF) before it stops
@@ -23,7 +24,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from marmctl.cli.monitor import MonitorFeed, Snapshot
+from marmctl.control.ids import format_ids
+from marmctl.control.sdo import sdo_read
+from marmctl.control.telemetry import MonitorFeed, Snapshot
 from marmctl.errors import MarmError, SdoAbortError, SdoValidationError
 from marmctl.gui.streamer import DEFAULT_SPEED_RAD_S, ReferenceStreamer
 from marmctl.protocol.messages import (
@@ -63,8 +66,6 @@ def gain_labels(mode: ControlMode) -> tuple[str, str, str, str, str]:
 
 
 def _ids_text(ids: Sequence[int]) -> str:
-    from marmctl.cli.ids import format_ids
-
     return format_ids(ids) if ids else "none"
 
 
@@ -423,12 +424,10 @@ class GuiModel:
 
     def read_sdo(self, node: int, obj: str) -> SdoResult:
         """SDO_READ of one object by EDS name or address (retried once on an SDO
-        timeout, as the CLI does).
+        timeout: :data:`marmctl.control.sdo.COMMAND_READ`).
 
         :raises MarmError: the device's abort (code and CiA text), the server's refusal.
         """
-        from marmctl.cli.session import sdo_read
-
         obj = obj.strip()
         if not obj:
             raise MarmError("read: name an object (an EDS name or 0xINDEX[:SUB])")

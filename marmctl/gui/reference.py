@@ -37,7 +37,7 @@ from marmctl.gui.widgets import Slider
 from marmctl.protocol.messages import BrakeStatus, ControlMode
 
 if TYPE_CHECKING:
-    from marmctl.cli.monitor import Snapshot
+    from marmctl.control.telemetry import Snapshot
     from marmctl.gui.app import MarmGui
 
 __all__ = ["JointRow", "ReferencePage"]

@@ -22,8 +22,8 @@ from marmctl.cli.app import cli
 from marmctl.cli.context import CliContext
 from marmctl.cli.errors import exit_code_for
 from marmctl.cli.exit_codes import ExitCode
-from marmctl.cli.ids import parse_ids
-from marmctl.cli.session import robot_config_at
+from marmctl.cli.robot_config import robot_config_at
+from marmctl.control.ids import parse_ids
 
 pytestmark = pytest.mark.timeout(90)
 

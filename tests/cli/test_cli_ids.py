@@ -13,9 +13,11 @@ from click.shell_completion import ShellComplete
 
 from marmctl.cli.app import cli
 from marmctl.cli.context import CliContext
-from marmctl.cli.ids import DRIVE_IDS, IDS, NODE, format_ids, parse_ids
-from marmctl.cli.session import format_value, robot_config_at
+from marmctl.cli.ids import DRIVE_IDS, IDS, NODE
+from marmctl.cli.robot_config import robot_config_at
 from marmctl.config import RobotConfig
+from marmctl.control.ids import format_ids, parse_ids
+from marmctl.control.sdo import format_value
 
 pytestmark = pytest.mark.timeout(30)
 

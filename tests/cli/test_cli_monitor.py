@@ -18,7 +18,8 @@ from cli_fixtures import in_process_server, ready_port, run_cli
 from rich.console import Console
 
 from marmctl import BrakeStatus, ClientState, ControlMode, MarmClient, Rate, RefFlag
-from marmctl.cli.monitor import MonitorFeed, Snapshot, render_frame
+from marmctl.cli.monitor import render_frame
+from marmctl.control.telemetry import MonitorFeed, Snapshot
 from marmctl.protocol.messages import FaultBits, Role
 from marmctl.protocol.states import ServerState
 

@@ -223,8 +223,8 @@ def test_the_safe_stop_decides_from_acknowledged_brake_state(
     safe stop must engage it all the same (the server acknowledged the release)."""
     import dataclasses
 
-    from marmctl.cli.session import safe_stop
     from marmctl.client import MarmClient
+    from marmctl.control.safe_stop import safe_stop
     from marmctl.protocol.messages import (
         MOTOR_REF_DTYPE,
         AuxOp,
@@ -244,7 +244,7 @@ def test_the_safe_stop_decides_from_acknowledged_brake_state(
         fresh = client.motor
         monkeypatch.setattr(client, "motor", lambda i: None if (m := fresh(i)) is None
                             else dataclasses.replace(m, brake_status=BrakeStatus.ENGAGED))
-        done = safe_stop(client, CliContext(config_path=CONFIG), stop_motors=False)
+        done = safe_stop(client, stop_motors=False)
         assert done == ["brakes engaged (26)"]
         assert client.brakes_maybe_released == frozenset()  # the ENGAGE was acknowledged
         # a brake released by a reference's aux op counts too (references get no ACK)
@@ -255,11 +255,45 @@ def test_the_safe_stop_decides_from_acknowledged_brake_state(
             position_ref_rad=[here.link_position_rad], gains=[(200, 0, 10, 0, 0)],
             aux_op=int(AuxOp.BRAKE_RELEASE)), RefFlag.LAST_REF)
         assert client.brakes_maybe_released == {26}
-        assert safe_stop(client, CliContext(config_path=CONFIG), stop_motors=False) == [
+        assert safe_stop(client, stop_motors=False) == [
             "brakes engaged (26)"]
         assert client.brakes_maybe_released == frozenset()
-        assert safe_stop(client, CliContext(config_path=CONFIG), stop_motors=True) == [
+        assert safe_stop(client, stop_motors=True) == [
             "motors stopped"]  # nothing to engage: acknowledged engaged
     wait_idle(sim_server)
     node = sim_server.bench.physics.joint_state(26)
     assert BrakeStatus(int(node.brake_status)) == BrakeStatus.ENGAGED
+
+
+def test_the_job_stop_procedure_is_the_same_safe_stop(sim_server: Any, port: int) -> None:
+    """A job's stop (steps in its log, then the check in the telemetry) engages the
+    brakes when a release was sent, and only then: the same decision as the shell's."""
+    from marmctl.client import MarmClient
+    from marmctl.control.safe_stop import stop_procedure
+    from marmctl.procedures.report import StepLog, StepStatus
+    from marmctl.protocol.messages import ControlMode
+
+    with MarmClient("127.0.0.1", port, client_name="job-stop") as client:
+        client.connect()
+        client.retrieve_slave_info()
+        client.start_motors({26: ControlMode.POSITION})
+        client.release_brakes([26])
+        log = StepLog()
+        assert stop_procedure(client, log, [26])
+        assert [(s.kind, s.status, s.message) for s in log.steps] == [
+            ("engage_brakes", StepStatus.PASSED, "ENGAGE_BRAKES acknowledged"),
+            ("stop_motors", StepStatus.PASSED, "STOP_MOTORS acknowledged"),
+            ("verify", StepStatus.PASSED, "1 brakes ENGAGED, no drive enabled")]
+        assert all(s.stop_procedure for s in log.steps)
+        client.start_motors({26: ControlMode.POSITION})  # no release this time
+        log = StepLog()
+        assert stop_procedure(client, log, [26])
+        assert [(s.kind, s.message) for s in log.steps][:2] == [
+            ("engage_brakes", "not needed: the server acknowledged every brake engaged"),
+            ("stop_motors", "STOP_MOTORS acknowledged")]
+        log = StepLog()
+        assert stop_procedure(client, log, [26])  # stopped already: nothing to send
+        assert [(s.kind, s.message) for s in log.steps][:2] == [
+            ("engage_brakes", "not needed: the server acknowledged every brake engaged"),
+            ("stop_motors", "already stopped")]
+    wait_idle(sim_server)
