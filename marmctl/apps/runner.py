@@ -69,8 +69,9 @@ from marmctl.apps.gravity import GravityCompensation, Phase
 from marmctl.apps.model import JointLimits, RobotModel
 from marmctl.apps.trajectory import TrackingStats, TrajectoryPlan
 from marmctl.client import MarmClient
-from marmctl.errors import CommandRejected, MarmError, MotionRefused, SafetyStop
-from marmctl.procedures.report import StepFailed, StepLog, StepResult, StepStatus, render_steps
+from marmctl.control.safe_stop import stop_procedure
+from marmctl.errors import MarmError, MotionRefused, SafetyStop
+from marmctl.procedures.report import StepFailed, StepLog, StepResult, render_steps
 from marmctl.protocol.messages import (
     MOTOR_REF_DTYPE,
     PERIOD_MAX_S,
@@ -82,11 +83,10 @@ from marmctl.protocol.messages import (
     FaultBits,
     MessageType,
     RefFlag,
-    SafetyAction,
     SafetyEvent,
     make_records,
 )
-from marmctl.protocol.states import ClientState, ServerState
+from marmctl.protocol.states import ClientState
 
 if TYPE_CHECKING:
     from rich.console import RenderableType
@@ -135,7 +135,6 @@ CATCH_UP_MIN_FRACTION = 0.55
 PROGRESS_INTERVAL_S = 0.1
 _FIFO_PRIORITY = 20
 _SWITCH_INTERVAL_S = 0.0005
-_MOTORS_ON = (ClientState.MOTORS_STARTED, ClientState.MOTORS_CONTROLLED)
 
 
 # --------------------------------------------------------------------------- progress
@@ -577,108 +576,6 @@ class _SafetyLog:
     def lines(self) -> list[str]:
         with self._lock:
             return [f"{e.cause.name} ({e.action.name}): {e.detail}" for e in self.events]
-
-
-def stop_procedure(client: MarmClient, log: StepLog, joints: Sequence[int] | None = None,
-                   hold: Records | None = None, *, verify_timeout_s: float = 1.5) -> bool:
-    """The stop procedure (figure 6's end, figure 11's "otherwise"): hold, brakes
-    engaged, motors stopped; then check both in the telemetry. Never raises for an
-    expected failure: each part is a step in ``log`` (marked ``stop_procedure``).
-
-    1. While Motors Controlled: ``hold`` (the last references) once more as LAST_REF,
-       so the controllers hold the pose and the comm-break watchdog is disarmed.
-    2. ENGAGE_BRAKES (Motors Started / Controlled / Stopped; after a safety stop the
-       server has engaged them already: then the telemetry decides).
-    3. STOP_MOTORS (unless the server already stopped them).
-    4. Verify in the telemetry: every brake ENGAGED, no drive OPERATION ENABLED.
-
-    :param joints: the joints to check (default: every drive in the telemetry).
-    :returns: the robot ended stopped with the brakes engaged.
-    :raises KeyboardInterrupt: propagated (after the step is logged).
-    """
-    state = client.state
-    if state in (ClientState.IDLE, ClientState.CONNECTED, ClientState.SLAVES_DESCRIBED):
-        log.add("stop procedure", "stop", StepStatus.PASSED,
-                f"nothing to stop (client {state.name})", stop_procedure=True)
-        return True
-    safety = client.last_safety_event
-    if state == ClientState.MOTORS_CONTROLLED and hold is not None:
-        try:
-            with log.step("hold the pose (LAST_REF)", "last_ref", stop_procedure=True) as st:
-                client.feed_motors(hold, RefFlag.LAST_REF)
-                st.message = "last references sent again as LAST_REF"
-        except SafetyStop as exc:
-            log.steps[-1].status = StepStatus.PASSED
-            log.steps[-1].message = f"not needed: the server stopped the robot ({exc.reason})"
-        except MarmError:
-            pass
-    try:
-        with log.step("engage brakes", "engage_brakes", stop_procedure=True) as st:
-            if client.state in (*_MOTORS_ON, ClientState.MOTORS_STOPPED):
-                try:
-                    client.engage_brakes()
-                    st.message = "ENGAGE_BRAKES acknowledged"
-                except MarmError as exc:
-                    snap = wait_for(client, lambda s: _all_engaged(s, joints), 0.5)
-                    if snap is None or not _all_engaged(snap, joints):
-                        raise
-                    st.message = (f"brakes read ENGAGED (the command answered: "
-                                  f"{type(exc).__name__}: {exc})")
-            else:
-                st.message = f"skipped in {client.state.name}"
-    except MarmError:
-        pass
-    try:
-        with log.step("stop motors", "stop_motors", stop_procedure=True) as st:
-            if client.state in _MOTORS_ON:
-                try:
-                    client.stop_motors()
-                    st.message = "STOP_MOTORS acknowledged"
-                except CommandRejected as exc:
-                    # the client had not heard yet that the server stopped the robot
-                    if exc.server_state != ServerState.MOTORS_STOPPED:
-                        raise
-                    st.message = "already stopped by the server (its safety recovery)"
-            elif client.state == ClientState.MOTORS_STOPPED:
-                cause = safety if safety is not None and safety.action == \
-                    SafetyAction.RECOVERY else client.last_safety_event
-                recovered = cause is not None and cause.action == SafetyAction.RECOVERY
-                st.message = "already stopped" + (
-                    f" by the server's safety recovery ({cause.cause.name})"
-                    if cause is not None and recovered else "")
-            else:
-                st.message = f"nothing to stop ({client.state.name})"
-    except MarmError:
-        pass
-    ok = True
-    with log.step("verify: brakes engaged, motors stopped", "verify",
-                  stop_procedure=True) as st:
-        snap = wait_for(client, lambda s: _all_engaged(s, joints) and _none_enabled(s, joints),
-                        verify_timeout_s)
-        if snap is None:
-            ok = False
-            raise StepFailed("no telemetry to check the brakes and drives")
-        ids = list(joints) if joints is not None else sorted(snap.brakes)
-        not_engaged = {j: snap.brakes[j].name for j in ids
-                       if j in snap.brakes and snap.brakes[j] != BrakeStatus.ENGAGED}
-        enabled = [j for j in ids if snap.states.get(j) == Cia402State.OPERATION_ENABLED]
-        if not_engaged or enabled:
-            ok = False
-            raise StepFailed(f"brakes not engaged: {not_engaged or 'none'}; drives still "
-                             f"enabled: {enabled or 'none'}",
-                             {"brakes": not_engaged, "enabled": enabled})
-        st.message = f"{len(ids)} brakes ENGAGED, no drive enabled"
-    return ok
-
-
-def _all_engaged(snap: MotorSnapshot, joints: Sequence[int] | None) -> bool:
-    ids = joints if joints is not None else list(snap.brakes)
-    return all(snap.brakes.get(j) == BrakeStatus.ENGAGED for j in ids)
-
-
-def _none_enabled(snap: MotorSnapshot, joints: Sequence[int] | None) -> bool:
-    ids = joints if joints is not None else list(snap.states)
-    return all(snap.states.get(j) != Cia402State.OPERATION_ENABLED for j in ids)
 
 
 def _server_figures(client: MarmClient) -> dict[str, float]:
