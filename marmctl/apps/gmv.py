@@ -53,7 +53,7 @@ from marmctl.apps.runner import (
 )
 from marmctl.apps.usecase_config import DEFAULT_GRAVITY_CONFIG_PATH, GravityConfig
 from marmctl.client import MarmClient
-from marmctl.control.safe_stop import stop_procedure
+from marmctl.control.stop_procedure import stop_procedure
 from marmctl.errors import MarmError
 from marmctl.procedures.report import ProcedureReport, StepFailed, StepLog, StepStatus
 from marmctl.protocol.messages import ControlMode

@@ -69,7 +69,7 @@ from marmctl.apps.gravity import GravityCompensation, Phase
 from marmctl.apps.model import JointLimits, RobotModel
 from marmctl.apps.trajectory import TrackingStats, TrajectoryPlan
 from marmctl.client import MarmClient
-from marmctl.control.safe_stop import stop_procedure
+from marmctl.control.stop_procedure import stop_procedure
 from marmctl.errors import MarmError, MotionRefused, SafetyStop
 from marmctl.procedures.report import StepFailed, StepLog, StepResult, render_steps
 from marmctl.protocol.messages import (

@@ -1,15 +1,14 @@
 """The one safe stop of every front-end: end the references, engage the brakes, stop the
 motors — deciding from acknowledged state, never from possibly stale telemetry.
 
-One sequence (:func:`_stop_sequence`) serves two reports:
+One sequence (:func:`stop_sequence`) serves two reports:
 
 * :func:`safe_stop` — a command's or the GUI's way out: a short list of what was done
   (``["references stopped", "brakes engaged (16)", "motors stopped"]``); failures go to
   ``warn``, nothing is raised;
-* :func:`stop_procedure` — a job's or a procedure's end (figure 6's end, figure 11's
-  "otherwise"): each part a step of the job's :class:`~marmctl.procedures.report.StepLog`
-  (marked ``stop_procedure``), then a check in the telemetry that every brake reads
-  ENGAGED and no drive is enabled.
+* :func:`marmctl.control.stop_procedure.stop_procedure` — a job's or a procedure's end:
+  each part a step of the job's :class:`~marmctl.procedures.report.StepLog`, then a
+  check in the telemetry that every brake reads ENGAGED and no drive is enabled.
 
 The decisions, the same for both:
 
@@ -25,8 +24,7 @@ The decisions, the same for both:
 from __future__ import annotations
 
 import contextlib
-import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -35,21 +33,20 @@ import numpy.typing as npt
 from marmctl.control.ids import format_ids
 from marmctl.control.signals import defer_sigint
 from marmctl.errors import CommandRejected, MarmError, SafetyStop
-from marmctl.protocol.messages import BrakeStatus, Cia402State, RefFlag, SafetyAction
+from marmctl.protocol.messages import RefFlag, SafetyAction
 from marmctl.protocol.states import ClientState, ServerState
 
 if TYPE_CHECKING:
     from marmctl.client import MarmClient
     from marmctl.procedures.report import StepLog
 
-__all__ = ["brakes_to_engage", "hold_positions", "safe_stop", "stop_procedure"]
+__all__ = ["brakes_to_engage", "hold_positions", "safe_stop", "stop_sequence"]
 
 Records = npt.NDArray[np.void]
 Warn = Callable[[str], None]
 
 _MOTORS_ON = (ClientState.MOTORS_STARTED, ClientState.MOTORS_CONTROLLED)
 _BRAKES_STATES = (*_MOTORS_ON, ClientState.MOTORS_STOPPED)
-_NOTHING_TO_STOP = (ClientState.IDLE, ClientState.CONNECTED, ClientState.SLAVES_DESCRIBED)
 
 
 def hold_positions(client: MarmClient, hold: Mapping[int, float] | None = None
@@ -106,10 +103,17 @@ class _Parts:
             yield step
 
 
-def _stop_sequence(client: MarmClient, parts: _Parts,
-                   hold: Mapping[int, float] | Records | None, stop_motors: bool,
-                   ) -> list[str]:
-    """The decisions of the module docstring; what was done, in a command's words."""
+def stop_sequence(client: MarmClient, *, hold: Mapping[int, float] | Records | None,
+                  stop_motors: bool, log: StepLog | None = None, warn: Warn | None = None
+                  ) -> list[str]:
+    """The decisions of the module docstring, each part a step of ``log`` (marked
+    ``stop_procedure``) when one is given, else its failure told to ``warn``. A
+    :class:`MarmError` never escapes; a :class:`KeyboardInterrupt` does.
+
+    :param hold: the references to send again as LAST_REF (None or empty: none).
+    :returns: what was done, in a command's words (``["references stopped", ...]``).
+    """
+    parts = _Parts(log, warn)
     done: list[str] = []
     safety = client.last_safety_event
     if client.state == ClientState.MOTORS_CONTROLLED and hold is not None and len(hold):
@@ -172,85 +176,5 @@ def safe_stop(client: MarmClient, *, stop_motors: bool,
     if not client.started_motors or not client.running:
         return []
     with defer_sigint():
-        return _stop_sequence(client, _Parts(None, warn), hold_positions(client, hold),
-                              stop_motors)
-
-
-def stop_procedure(client: MarmClient, log: StepLog, joints: Sequence[int] | None = None,
-                   hold: Records | None = None, *, verify_timeout_s: float = 1.5) -> bool:
-    """A job's stop (the module docstring): hold, brakes, motors, each a step in ``log``
-    (marked ``stop_procedure``); then verify in the telemetry that every brake reads
-    ENGAGED and no drive is OPERATION ENABLED. Never raises for an expected failure.
-
-    :param joints: the joints to check (default: every drive in the telemetry).
-    :param hold: the last references, sent again as LAST_REF (None: no LAST_REF).
-    :returns: the robot ended stopped with the brakes engaged.
-    :raises KeyboardInterrupt: propagated (after the step is logged).
-    """
-    from marmctl.procedures.report import StepFailed, StepStatus
-
-    state = client.state
-    if state in _NOTHING_TO_STOP:
-        log.add("stop procedure", "stop", StepStatus.PASSED,
-                f"nothing to stop (client {state.name})", stop_procedure=True)
-        return True
-    _stop_sequence(client, _Parts(log, None), hold, stop_motors=True)
-    ok = True
-    with log.step("verify: brakes engaged, motors stopped", "verify",
-                  stop_procedure=True) as st:
-        seen = _wait_stopped(client, joints, verify_timeout_s)
-        if seen is None:
-            ok = False
-            raise StepFailed("no telemetry to check the brakes and drives")
-        brakes, states = seen
-        ids = list(joints) if joints is not None else sorted(brakes)
-        not_engaged = {j: brakes[j].name for j in ids
-                       if j in brakes and brakes[j] != BrakeStatus.ENGAGED}
-        enabled = [j for j in ids if states.get(j) == Cia402State.OPERATION_ENABLED]
-        if not_engaged or enabled:
-            ok = False
-            raise StepFailed(f"brakes not engaged: {not_engaged or 'none'}; drives still "
-                             f"enabled: {enabled or 'none'}",
-                             {"brakes": not_engaged, "enabled": enabled})
-        st.message = f"{len(ids)} brakes ENGAGED, no drive enabled"
-    return ok
-
-
-_Seen = tuple[dict[int, BrakeStatus], dict[int, Cia402State]]
-
-
-def _brakes_and_states(client: MarmClient) -> _Seen | None:
-    """The latest telemetry's brake status and CiA 402 state per drive (None: none)."""
-    t = client.motor_status()
-    if t is None:
-        return None
-    r = t.records
-    ids = r["motor_id"].tolist()
-    brakes = {i: BrakeStatus(v) for i, v in zip(ids, r["brake_status"].tolist(), strict=True)}
-    states = {i: _cia402(v) for i, v in zip(ids, r["cia402_state"].tolist(), strict=True)}
-    return brakes, states
-
-
-def _cia402(value: int) -> Cia402State:
-    try:
-        return Cia402State(value)
-    except ValueError:
-        return Cia402State.UNKNOWN
-
-
-def _wait_stopped(client: MarmClient, joints: Sequence[int] | None, timeout_s: float
-                  ) -> _Seen | None:
-    """Poll the telemetry until every brake of ``joints`` reads ENGAGED and none is
-    enabled; the last reading (check it again) or None when no telemetry came."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        seen = _brakes_and_states(client)
-        if seen is not None:
-            brakes, states = seen
-            ids = list(joints) if joints is not None else list(brakes)
-            if all(brakes.get(j) == BrakeStatus.ENGAGED for j in ids) and all(
-                    states.get(j) != Cia402State.OPERATION_ENABLED for j in ids):
-                return seen
-        if time.monotonic() >= deadline:
-            return seen
-        time.sleep(min(client.period_s, 0.005))
+        return stop_sequence(client, hold=hold_positions(client, hold),
+                             stop_motors=stop_motors, warn=warn)

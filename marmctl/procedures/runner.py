@@ -11,7 +11,7 @@ slaves) and *errors* when it cannot be carried out (a NACK, a timeout, a safety 
 the server). The first step that does not pass ends the run: the remaining steps are
 reported as skipped, then the **stop procedure** runs (LAST_REF holding the pose if
 references were streaming, brakes engaged, motors stopped, both checked in the
-telemetry: :func:`marmctl.control.safe_stop.stop_procedure`), and the report is returned.
+telemetry: :func:`marmctl.control.stop_procedure.stop_procedure`), and the report is returned.
 When every step passed but motors are still on at the end, the same stop procedure
 runs as a final tidy-up (and must pass too). The robot is never left with released
 brakes by this runner.
@@ -58,7 +58,7 @@ from marmctl.apps.runner import (
 from marmctl.apps.trajectory import quintic
 from marmctl.client import MarmClient, SdoObject
 from marmctl.config import RobotConfig, load_robot_config
-from marmctl.control.safe_stop import stop_procedure
+from marmctl.control.stop_procedure import stop_procedure
 from marmctl.errors import CommandRejected, ConfigError, MarmError, SafetyStop
 from marmctl.procedures.measure import link_quality, robot_identity
 from marmctl.procedures.report import (

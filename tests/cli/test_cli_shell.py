@@ -269,7 +269,7 @@ def test_the_job_stop_procedure_is_the_same_safe_stop(sim_server: Any, port: int
     """A job's stop (steps in its log, then the check in the telemetry) engages the
     brakes when a release was sent, and only then: the same decision as the shell's."""
     from marmctl.client import MarmClient
-    from marmctl.control.safe_stop import stop_procedure
+    from marmctl.control.stop_procedure import stop_procedure
     from marmctl.procedures.report import StepLog, StepStatus
     from marmctl.protocol.messages import ControlMode
 
