@@ -69,6 +69,7 @@ from marmctl.apps.gravity import GravityCompensation, Phase
 from marmctl.apps.model import JointLimits, RobotModel
 from marmctl.apps.trajectory import TrackingStats, TrajectoryPlan
 from marmctl.client import MarmClient
+from marmctl.control.motor_state import MotorSnapshot, snapshot, wait_for
 from marmctl.control.stop_procedure import stop_procedure
 from marmctl.errors import MarmError, MotionRefused, SafetyStop
 from marmctl.procedures.report import StepFailed, StepLog, StepResult, render_steps
@@ -78,7 +79,6 @@ from marmctl.protocol.messages import (
     PERIOD_MIN_S,
     AuxOp,
     BrakeStatus,
-    Cia402State,
     ControlMode,
     FaultBits,
     MessageType,
@@ -472,65 +472,6 @@ class RefBuilder:
 
 
 # --------------------------------------------------------------------------- telemetry
-@dataclass(frozen=True)
-class MotorSnapshot:
-    """The latest MOTOR_STATUS as per-motor mappings (by drive id)."""
-
-    cycle: int
-    positions: dict[int, float]
-    ref_feedback: dict[int, float]
-    brakes: dict[int, BrakeStatus]
-    faults: dict[int, int]
-    states: dict[int, Cia402State]
-    torques: dict[int, float]
-
-    def vector(self, values: Mapping[int, float], ids: Sequence[int]) -> FloatArray:
-        """``values`` as a vector in ``ids`` order.
-
-        :raises KeyError: a joint is not in the telemetry.
-        """
-        return np.array([values[j] for j in ids], dtype=float)
-
-
-def snapshot(client: MarmClient) -> MotorSnapshot | None:
-    """The latest motor status of the client (None before any telemetry)."""
-    t = client.motor_status()
-    if t is None:
-        return None
-    r = t.records
-    ids = r["motor_id"].tolist()
-    return MotorSnapshot(
-        cycle=int(t.cycle),
-        positions=dict(zip(ids, r["link_position_rad"].tolist(), strict=True)),
-        ref_feedback=dict(zip(ids, r["position_ref_fb_rad"].tolist(), strict=True)),
-        brakes={i: BrakeStatus(v) for i, v in zip(ids, r["brake_status"].tolist(),
-                                                    strict=True)},
-        faults=dict(zip(ids, r["fault_bits"].tolist(), strict=True)),
-        states={i: Cia402State(v) if v in Cia402State._value2member_map_
-                else Cia402State.UNKNOWN
-                for i, v in zip(ids, r["cia402_state"].tolist(), strict=True)},
-        torques=dict(zip(ids, r["torque_Nm"].tolist(), strict=True)),
-    )
-
-
-def wait_for(client: MarmClient, condition: Callable[[MotorSnapshot], bool],
-             timeout_s: float) -> MotorSnapshot | None:
-    """Poll the telemetry until ``condition(snapshot)`` holds; the last snapshot or None.
-
-    :returns: the snapshot that satisfied it, else the last one seen (check it again) or
-        None when no telemetry arrived at all.
-    """
-    deadline = time.monotonic() + timeout_s
-    snap = snapshot(client)
-    while True:
-        if snap is not None and condition(snap):
-            return snap
-        if time.monotonic() >= deadline:
-            return snap
-        time.sleep(min(client.period_s, 0.005))
-        snap = snapshot(client)
-
-
 def prepare_client(client: MarmClient, period_s: float, joints: Sequence[int],
                    timeout_s: float = 3.0) -> MotorSnapshot:
     """Figure 6 up to Slaves Mapped: connect (if needed) at ``period_s``, set the period

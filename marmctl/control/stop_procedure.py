@@ -6,10 +6,10 @@ in the telemetry that every brake reads ENGAGED and no drive is OPERATION ENABLE
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
+from marmctl.control.motor_state import all_engaged, none_enabled, wait_for
 from marmctl.control.safe_stop import Records, stop_sequence
 from marmctl.procedures.report import StepFailed, StepLog, StepStatus
 from marmctl.protocol.messages import BrakeStatus, Cia402State
@@ -43,15 +43,15 @@ def stop_procedure(client: MarmClient, log: StepLog, joints: Sequence[int] | Non
     ok = True
     with log.step("verify: brakes engaged, motors stopped", "verify",
                   stop_procedure=True) as st:
-        seen = _wait_stopped(client, joints, verify_timeout_s)
-        if seen is None:
+        snap = wait_for(client, lambda s: all_engaged(s, joints) and none_enabled(s, joints),
+                        verify_timeout_s)
+        if snap is None:
             ok = False
             raise StepFailed("no telemetry to check the brakes and drives")
-        brakes, states = seen
-        ids = list(joints) if joints is not None else sorted(brakes)
-        not_engaged = {j: brakes[j].name for j in ids
-                       if j in brakes and brakes[j] != BrakeStatus.ENGAGED}
-        enabled = [j for j in ids if states.get(j) == Cia402State.OPERATION_ENABLED]
+        ids = list(joints) if joints is not None else sorted(snap.brakes)
+        not_engaged = {j: snap.brakes[j].name for j in ids
+                       if j in snap.brakes and snap.brakes[j] != BrakeStatus.ENGAGED}
+        enabled = [j for j in ids if snap.states.get(j) == Cia402State.OPERATION_ENABLED]
         if not_engaged or enabled:
             ok = False
             raise StepFailed(f"brakes not engaged: {not_engaged or 'none'}; drives still "
@@ -59,43 +59,3 @@ def stop_procedure(client: MarmClient, log: StepLog, joints: Sequence[int] | Non
                              {"brakes": not_engaged, "enabled": enabled})
         st.message = f"{len(ids)} brakes ENGAGED, no drive enabled"
     return ok
-
-
-_Seen = tuple[dict[int, BrakeStatus], dict[int, Cia402State]]
-
-
-def _brakes_and_states(client: MarmClient) -> _Seen | None:
-    """The latest telemetry's brake status and CiA 402 state per drive (None: none)."""
-    t = client.motor_status()
-    if t is None:
-        return None
-    r = t.records
-    ids = r["motor_id"].tolist()
-    brakes = {i: BrakeStatus(v) for i, v in zip(ids, r["brake_status"].tolist(), strict=True)}
-    states = {i: _cia402(v) for i, v in zip(ids, r["cia402_state"].tolist(), strict=True)}
-    return brakes, states
-
-
-def _cia402(value: int) -> Cia402State:
-    try:
-        return Cia402State(value)
-    except ValueError:
-        return Cia402State.UNKNOWN
-
-
-def _wait_stopped(client: MarmClient, joints: Sequence[int] | None, timeout_s: float
-                  ) -> _Seen | None:
-    """Poll the telemetry until every brake of ``joints`` reads ENGAGED and none is
-    enabled; the last reading (check it again) or None when no telemetry came."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        seen = _brakes_and_states(client)
-        if seen is not None:
-            brakes, states = seen
-            ids = list(joints) if joints is not None else list(brakes)
-            if all(brakes.get(j) == BrakeStatus.ENGAGED for j in ids) and all(
-                    states.get(j) != Cia402State.OPERATION_ENABLED for j in ids):
-                return seen
-        if time.monotonic() >= deadline:
-            return seen
-        time.sleep(min(client.period_s, 0.005))
