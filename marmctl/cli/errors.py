@@ -20,6 +20,7 @@ import click
 
 from marmctl import errors
 from marmctl.cli.exit_codes import ExitCode
+from marmctl.cli.signals import interruption_message
 
 # Most specific first: the first matching class decides the exit code.
 _EXIT_CODES: tuple[tuple[type[BaseException], ExitCode], ...] = (
@@ -55,8 +56,6 @@ def exit_code_for(exc: BaseException) -> ExitCode:
 
 def _interrupted(exc: BaseException) -> int:
     """Ctrl-C (130) or SIGTERM/SIGHUP (128 + the signal), after the command's safe stop."""
-    from marmctl.cli.signals import interruption_message
-
     signalled = interruption_message(exc)
     message, code = signalled or ("interrupted", int(ExitCode.INTERRUPTED))
     click.echo(f"marmctl: {message}", err=True)

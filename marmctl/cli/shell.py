@@ -46,6 +46,8 @@ import click
 
 from marmctl.cli.connection import SHARED_CLIENT_KEY, SHELL_CONFIRMED_KEY, open_client, safe_stop
 from marmctl.cli.context import CliContext
+from marmctl.cli.errors import exit_code_for
+from marmctl.cli.exit_codes import ExitCode
 from marmctl.cli.signals import Terminated, terminate_like_ctrl_c
 from marmctl.errors import MarmError
 
@@ -152,9 +154,6 @@ class Shell:
 
     def execute(self, tokens: list[str]) -> int:
         """Run one command line (already split); returns its exit status."""
-        from marmctl.cli.errors import exit_code_for
-        from marmctl.cli.exit_codes import ExitCode
-
         json_line = False
         while tokens and tokens[0] == "--json":
             json_line = True
@@ -242,8 +241,6 @@ class Shell:
         return 0
 
     def _reconnect(self) -> int:
-        from marmctl.cli.errors import exit_code_for
-
         client = self.client
         try:
             safe_stop(client, self.obj, stop_motors=True, why="reconnect")
