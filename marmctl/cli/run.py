@@ -24,7 +24,10 @@ from typing import Any
 
 import click
 
+from marmctl.cli.connection import open_client
 from marmctl.cli.context import CliContext
+from marmctl.cli.output import emit, print_table
+from marmctl.cli.robot_config import robot_config
 
 __all__ = ["JobProgressDisplay", "run"]
 
@@ -127,7 +130,6 @@ def network_context(obj: CliContext, network: Any) -> CliContext:
 def job_session(obj: CliContext) -> Iterator[Any]:
     """``open_client`` (the shared CLI session: keys, shell, safe stop on the way out)
     with the receive thread realtime, without describing the bus (the job does)."""
-    from marmctl.cli.session import open_client
     from marmctl.control.realtime import realtime_scope
 
     with realtime_scope(), open_client(obj, describe=False) as client:
@@ -174,7 +176,6 @@ def trajectory(obj: CliContext, config_path: Path | None, repeat: int | None,
     """
     from marmctl.apps.trajectory_job import run_trajectory
     from marmctl.apps.usecase_config import load_trajectory_config
-    from marmctl.cli.session import emit, print_table, robot_config
     from marmctl.control.jobs import interrupt_event
 
     cfg = load_trajectory_config(config_path, robot_config(obj))
@@ -221,7 +222,6 @@ def gravity_comp(obj: CliContext, config_path: Path | None, duration_s: float | 
     """
     from marmctl.apps.gravity_job import run_gravity_comp
     from marmctl.apps.usecase_config import load_gravity_config
-    from marmctl.cli.session import emit, print_table, robot_config
     from marmctl.control.jobs import interrupt_event
 
     cfg = load_gravity_config(config_path, robot_config(obj))

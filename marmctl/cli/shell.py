@@ -2,7 +2,7 @@
 
 Each line is split like a POSIX shell (:mod:`shlex`) and dispatched to the same click
 commands as ``marmctl`` — without the ``marmctl`` prefix — sharing the shell's connected
-:class:`~marmctl.client.MarmClient` (:data:`~marmctl.cli.session.SHARED_CLIENT_KEY`), so
+:class:`~marmctl.client.MarmClient` (:data:`~marmctl.cli.connection.SHARED_CLIENT_KEY`), so
 ``motors start 16 --mode position`` followed by ``brakes release 16`` and ``move 16 --by
 0.2 --time 2`` works: the motors keep running between commands. A line may start with
 ``--json`` for JSON output of that command.
@@ -44,8 +44,10 @@ from typing import TYPE_CHECKING, Any
 
 import click
 
+from marmctl.cli.connection import SHARED_CLIENT_KEY, SHELL_CONFIRMED_KEY, open_client, safe_stop
 from marmctl.cli.context import CliContext
-from marmctl.cli.session import SHARED_CLIENT_KEY, SHELL_CONFIRMED_KEY, open_client, safe_stop
+from marmctl.cli.errors import exit_code_for
+from marmctl.cli.exit_codes import ExitCode
 from marmctl.cli.signals import Terminated, terminate_like_ctrl_c
 from marmctl.errors import MarmError
 
@@ -152,9 +154,6 @@ class Shell:
 
     def execute(self, tokens: list[str]) -> int:
         """Run one command line (already split); returns its exit status."""
-        from marmctl.cli.errors import exit_code_for
-        from marmctl.cli.exit_codes import ExitCode
-
         json_line = False
         while tokens and tokens[0] == "--json":
             json_line = True
@@ -242,8 +241,6 @@ class Shell:
         return 0
 
     def _reconnect(self) -> int:
-        from marmctl.cli.errors import exit_code_for
-
         client = self.client
         try:
             safe_stop(client, self.obj, stop_motors=True, why="reconnect")
