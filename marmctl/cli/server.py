@@ -38,8 +38,15 @@ class _LowerLevel(logging.Formatter):
 def _configure_logging(verbosity: int) -> None:
     level = (logging.ERROR if verbosity < 0 else logging.WARNING if verbosity == 0
              else logging.INFO if verbosity == 1 else logging.DEBUG)
+    configure_server_logging(level)
+
+
+def configure_server_logging(level: int, process: str = "") -> None:
+    """The server's log lines on stderr at ``level`` (``process``: a name the lines
+    carry, the realtime process's)."""
     handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(_LowerLevel(LOG_FORMAT, LOG_DATEFMT))
+    fmt = LOG_FORMAT if not process else LOG_FORMAT.replace("[server]", f"[{process}]")
+    handler.setFormatter(_LowerLevel(fmt, LOG_DATEFMT))
     logger = logging.getLogger("marmctl.server")
     logger.handlers[:] = [handler]
     logger.setLevel(level)
@@ -175,7 +182,7 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
                      authenticator=HmacAuthenticator(key) if key is not None else None,
                      switch_interval_s=SERVER_SWITCH_INTERVAL_S, can_trace=can_trace,
                      report_real_bus=report_real_bus, flight_recorder_s=flight_recorder_s,
-                     flight_recorder_dir=flight_recorder_dir)
+                     flight_recorder_dir=flight_recorder_dir, realtime="process")
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -190,7 +197,8 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
         host, bound = srv.address
         what = f"sim: {len(srv.present)} nodes" if sim else (
             f"bus {config.bus.interface}:{config.bus.channel}: {len(srv.present)} nodes")
-        click.echo(f"marmctl server listening on udp://{host}:{bound} ({what})", err=True)
+        click.echo(f"marmctl server listening on udp://{host}:{bound} ({what}; realtime "
+                   f"process {srv.realtime_pid})", err=True)
         if not srv.policy.is_paper:
             click.echo(f"comm-break ladder: {srv.policy.describe(0.002)} (at 500 Hz)",
                        err=True)
@@ -205,3 +213,7 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
             click.echo(f"CAN trace {can_trace}: {trace.written} frames ({trace.received} "
                        f"received, {trace.sent} sent, {trace.dropped} dropped){problem}",
                        err=True)
+    if srv.failure is not None:
+        click.echo(f"marmctl server: {srv.failure}: the drives stop by their heartbeat "
+                   "consumers; exiting", err=True)
+        sys.exit(1)

@@ -266,6 +266,9 @@ class SafetyCause(IntEnum):
     REF_REJECTED = 5  #: a reference message was dropped (state, schema, limits)
     RATE_RECOVERED = 6  #: the reference rate is back in band
     CONTROL_TAKEN_OVER = 7  #: another client took control (TAKEOVER): this session ended
+    #: the server's realtime process is gone: the drives stop by their heartbeat
+    #: consumers (0x1016/0x6007); the server exits
+    REALTIME_LOST = 8
 
 
 class SafetyAction(IntEnum):

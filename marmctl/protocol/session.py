@@ -1464,6 +1464,12 @@ class ServerSession:
         ps, entry = found
         return self._finish(ps, entry, result, now)
 
+    def reference_refused(self, detail: str, now: float) -> list[Datagram | Event]:
+        """A reference the session accepted and the robot side refused later (the
+        server's realtime process validates them): counted and reported like the
+        session's own refusals (a REF_REJECTED safety event, rate-limited)."""
+        return self._ref_rejected(detail, now)
+
     def _ref_rejected(self, detail: str, now: float) -> list[Datagram | Event]:
         self.refs_rejected += 1
         if now - self._last_ref_report < self.ref_reject_report_interval_s:

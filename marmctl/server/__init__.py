@@ -1,6 +1,8 @@
 """The MARM server: UDP + msgpack protocol, the CANopen master's cyclic loop, safety.
 
-* :class:`~marmctl.server.core.MarmServer` — the server (``marmctl server``);
+* :class:`~marmctl.server.core.MarmServer` — the server (``marmctl server``): the link
+  half (:mod:`~marmctl.server.link`) and the realtime half
+  (:mod:`~marmctl.server.realtime`), in two processes;
 * :class:`~marmctl.server.robot.RobotBridge` — the robot side of every command;
 * :class:`~marmctl.server.telemetry.TelemetryEncoder` — process image -> telemetry;
 * :mod:`~marmctl.server.safety` — the rolling-mean rate monitor and the comm-break

@@ -205,7 +205,8 @@ def test_figure6_sequence_with_the_robot_in_one_process() -> None:
         assert client.state == ClientState.IDLE
         # quiet by default: the ready line only
         assert re.fullmatch(r"marmctl server listening on udp://127\.0\.0\.1:\d+ "
-                            r"\(sim: 23 nodes\)", proc.lines[0]), proc.lines
+                            r"\(sim: 23 nodes; realtime process \d+\)", proc.lines[0]), \
+            proc.lines
         assert not [line for line in proc.lines if "[info]" in line]
     assert safety == []
 

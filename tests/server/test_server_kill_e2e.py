@@ -1,24 +1,33 @@
-"""Killing the server while the motors run: the emulated drives stop by themselves.
+"""Killing either of the server's two processes while the motors run.
 
 The realtime emulator runs in its own process, ``marmctl server`` on its marmsim bus in
-another, a :class:`~marmctl.testing.bus_recorder.BusRecorder` here. The server makes
-every drive consume its heartbeat (0x1016:1 = master 0x7F, 2.5 heartbeat periods). The
-server process is killed (SIGKILL) while the drives are enabled, brakes released and
-references streaming; this test sends SYNC itself (from just before the kill on), so
-that the drives' SYNC watchdog stays quiet and their only clue is the master's missing
-heartbeat: each drive must leave OPERATION ENABLED by its 0x6007 reaction (quick stop,
-the default) and engage its brake, within the consumer time plus the brake's engage
-time, as seen in the TPDOs on the bus. The server process is the realtime side here
-(one process: the master, the cyclic loop, the UDP link).
+two more (the link process, and the realtime process it started), a
+:class:`~marmctl.testing.bus_recorder.BusRecorder` here.
 
-Without the consumer (or without the master's heartbeat) the drives would stay enabled
-with their brakes released for as long as somebody sends SYNC."""
+* **The realtime process** is killed (SIGKILL) while the drives are enabled, brakes
+  released and references streaming. The server makes every drive consume its heartbeat
+  (0x1016:1 = master 0x7F, 2.5 heartbeat periods); this test sends SYNC itself (from just
+  before the kill on), so that the drives' SYNC watchdog stays quiet and their only clue
+  is the master's missing heartbeat: each drive must leave OPERATION ENABLED by its
+  0x6007 reaction (quick stop, the default) and engage its brake, within the consumer
+  time plus the brake's engage time, as seen in the TPDOs on the bus. The link process
+  reports the loss and ``marmctl server`` exits non-zero. Without the consumer (or
+  without the master's heartbeat) the drives would stay enabled with their brakes
+  released for as long as somebody sends SYNC.
+* **The link process** is killed (SIGKILL) the same way: the realtime process sees no
+  more references and makes the comm-break recovery: the RPDOs carry brake engage for
+  every drive within period + threshold + 2 periods of the last reference, the brakes
+  read ENGAGED, and the realtime process exits (nobody is left to serve)."""
 
 from __future__ import annotations
 
 import contextlib
+import os
+import re
+import signal
 import threading
 import time
+from collections.abc import Callable
 
 import can
 import pytest
@@ -26,7 +35,7 @@ from serverkit import (
     IDS,
     POSITION_GAINS,
     Driver,
-    hold,
+    ServerRig,
     ready_holding,
     server_rig,
     start_holding,
@@ -36,6 +45,7 @@ from marmctl.master.master import CONSUMER_TIME_PERIODS, MASTER_NODE_ID
 from marmctl.protocol import messages as m
 from marmctl.protocol.messages import BrakeStatus, ControlMode
 from marmctl.protocol.states import ClientState
+from marmctl.server.robot import BRAKE_ENGAGE
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -46,36 +56,117 @@ BRAKE_ENGAGE_S = 0.040  # configs/marm.yaml simulation.brake_engage_time_ms
 #: the heartbeat may have come up to one period before the kill; the drives check in
 #: their physics step (a period) and the TPDO of the next SYNC shows it
 MARGIN_S = HEARTBEAT_S + 0.050
+THRESHOLD_S = 0.010  # configs/marm.yaml safety.comm_break_threshold_ms
 
 
-def test_killing_the_server_stops_the_drives_by_their_heartbeat_consumers() -> None:
+def _realtime_pid(rig: ServerRig) -> int:
+    """The realtime process of the rig's server (its ready line names it)."""
+    for line in rig.proc.lines:
+        found = re.search(r"^marmctl server listening on .*realtime process (\d+)", line)
+        if found is not None:
+            return int(found.group(1))
+    raise AssertionError(rig.log_tail())
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie (its parent, killed, has not reaped it) is gone too
+    with contextlib.suppress(OSError), open(f"/proc/{pid}/stat") as stat:
+        return stat.read().rsplit(")", 1)[1].split()[0] != "Z"
+    return False
+
+
+def _moving(rig: ServerRig, d: Driver, sent: list[float],
+            before: Callable[[], None] = lambda: None) -> threading.Event:
+    """Motors started and held (then ``before()``), controlled, references streaming
+    (their send times into ``sent``); the returned event stops the stream."""
+    q0 = ready_holding(d, PERIOD)
+    before()
+    for _attempt in range(3):  # a stall of this machine may stop the motion
+        stop = threading.Event()
+
+        def target(t: float, q: dict[int, float] = q0) -> dict[int, float]:
+            sent.append(time.time())
+            return q
+
+        def stream(stop: threading.Event = stop) -> None:
+            with contextlib.suppress(OSError):  # the server is gone: sends fail
+                d.stream(PERIOD, 3.0, target, dict.fromkeys(IDS, ControlMode.POSITION),
+                         dict.fromkeys(IDS, POSITION_GAINS), stop=stop.is_set)
+
+        streaming = threading.Thread(target=stream, daemon=True)
+        streaming.start()
+        time.sleep(0.5)
+        if d.session.state == ClientState.MOTORS_CONTROLLED:
+            return stop
+        stop.set()
+        streaming.join(5)
+        d.wait_for(lambda: d.session.state == ClientState.MOTORS_STOPPED, 2.0,
+                   "the client in MOTORS_STOPPED")
+        q0 = start_holding(d)
+    raise AssertionError(f"the motion did not start: {rig.log_tail()}")
+
+
+def test_killing_the_link_process_makes_the_realtime_process_brake() -> None:
     with server_rig() as rig:
         d = Driver(rig.address)
         try:
-            q0 = ready_holding(d, PERIOD)
-            reply = d.call(m.SdoRead(tuple(m.SdoKey(i, "0x1016:1") for i in IDS)))
-            expected = (MASTER_NODE_ID << 16) | round(CONSUMER_S * 1e3)
-            assert {r.node_id: r.value for r in reply.data.results} == dict.fromkeys(
-                IDS, expected)
-            for _attempt in range(3):  # a stall of this machine may stop the motion
-                stop = threading.Event()
+            rt = _realtime_pid(rig)
+            sent: list[float] = []
+            stop = _moving(rig, d, sent)
+            assert _alive(rt)
+            time.sleep(0.1)
+            t_kill = time.time()
+            rig.proc.kill()  # the link process: `marmctl server` itself
+            rig.proc.wait(5)
+            time.sleep(0.5)
+            stop.set()
+            last = max(t for t in sent if t < t_kill)
+            rec = rig.recorder
+            t_brakes = rec.first_all(rec.rpdo_after(last), lambda f: f.brake == BRAKE_ENGAGE,
+                                     last)
+            assert t_brakes is not None, rec.rpdo_after(last)[-5:]
+            # (the last references sent may have died unread with the link: ``last`` is
+            # the latest the realtime process can have had)
+            assert t_brakes - last <= PERIOD + THRESHOLD_S + 2 * PERIOD, (t_brakes - last,
+                                                                       rig.log_tail(8))
+            engaged = rec.first_all(rec.tpdo_after(t_brakes),
+                                    lambda f: f.brake_status == int(BrakeStatus.ENGAGED),
+                                    t_brakes)
+            # (how long the emulated brakes take is the emulator process's business: on
+            # this shared machine its TPDOs lag now and then; the command is the server's)
+            assert engaged is not None
+            # the realtime process stopped the drives itself, long before their
+            # heartbeat consumers (CONSUMER_S) would have
+            disabled = rec.first_all(rec.tpdo_after(last),
+                                     lambda f: f.statusword & 0x6F != 0x27, last)
+            assert disabled is not None and disabled - last < CONSUMER_S / 2
+            deadline = time.monotonic() + 10.0
+            while _alive(rt) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert not _alive(rt), f"the realtime process outlived its link: {rig.log_tail()}"
+        finally:
+            d.close()
 
-                def stream(q: dict[int, float] = q0, stop: threading.Event = stop) -> None:
-                    with contextlib.suppress(OSError):  # the server is gone: sends fail
-                        d.stream(PERIOD, 3.0, hold(q), dict.fromkeys(IDS, ControlMode.POSITION),
-                                 dict.fromkeys(IDS, POSITION_GAINS), stop=stop.is_set)
 
-                streaming = threading.Thread(target=stream, daemon=True)
-                streaming.start()
-                time.sleep(0.5)
-                if d.session.state == ClientState.MOTORS_CONTROLLED:
-                    break
-                stop.set()
-                streaming.join(5)
-                d.wait_for(lambda: d.session.state == ClientState.MOTORS_STOPPED, 2.0,
-                           "the client in MOTORS_STOPPED")
-                q0 = start_holding(d)
-            assert d.session.state == ClientState.MOTORS_CONTROLLED, rig.log_tail()
+def test_killing_the_realtime_process_stops_the_drives_by_their_heartbeat_consumers(
+        ) -> None:
+    with server_rig() as rig:
+        d = Driver(rig.address)
+        try:
+            rt = _realtime_pid(rig)
+
+            def consumers() -> None:
+                reply = d.call(m.SdoRead(tuple(m.SdoKey(i, "0x1016:1") for i in IDS)))
+                expected = (MASTER_NODE_ID << 16) | round(CONSUMER_S * 1e3)
+                assert {r.node_id: r.value for r in reply.data.results} == dict.fromkeys(
+                    IDS, expected)
+
+            sent: list[float] = []
+            _moving(rig, d, sent, consumers)
             enabled = rig.recorder.tpdo_after(time.time() - 0.1)
             assert {f.node for f in enabled if f.statusword & 0x6F == 0x27} == set(IDS)
             # SYNC from this test too, from before the kill on (doubled for a moment:
@@ -95,9 +186,14 @@ def test_killing_the_server_stops_the_drives_by_their_heartbeat_consumers() -> N
             syncing.start()
             time.sleep(0.05)
             t_kill = time.time()
-            rig.proc.kill()
-            rig.proc.wait(5)
-            time.sleep(CONSUMER_S + 0.6)
+            os.kill(rt, signal.SIGKILL)  # the realtime process: the fieldbus master
+            # the link process reports the loss and `marmctl server` exits non-zero
+            code = rig.proc.wait(10)
+            assert code != 0, rig.log_tail()
+            time.sleep(0.2)  # the last lines of its stderr
+            assert any("realtime process lost" in line for line in rig.proc.lines), \
+                rig.log_tail()
+            time.sleep(max(0.0, t_kill + CONSUMER_S + 0.6 - time.time()))
             stop_sync.set()
             syncing.join(1.0)
             stopped = rig.recorder.first_all(rig.recorder.tpdo_after(t_kill),

@@ -112,8 +112,9 @@ def test_start_motors_names_the_node_still_re_joining(
     try:
         d.connect(0.004)
         d.call(m.GetSlavesDescription())
-        with srv._lock:
-            srv._rejoin[NODE] = _Rejoin("boot-up message", time.monotonic())
+        assert srv.core is not None  # the realtime half in this process
+        with srv.core._lock:
+            srv.core._rejoin[NODE] = _Rejoin("boot-up message", time.monotonic())
         with pytest.raises(CommandRejected) as refused:
             _start_and_stop(d)
         assert refused.value.status == Status.IN_PROGRESS
@@ -121,14 +122,14 @@ def test_start_motors_names_the_node_still_re_joining(
             refused.value)
         # a failed re-join: the refusal says why, and the START asks for another pass,
         # which configures the node (PRE-OPERATIONAL, mappings, 0x1006, NMT START) for real
-        with srv._lock:
-            srv._rejoin[NODE].stage = "re-join failed"
-            srv._rejoin[NODE].problem = "NMT start: no heartbeat"
+        with srv.core._lock:
+            srv.core._rejoin[NODE].stage = "re-join failed"
+            srv.core._rejoin[NODE].problem = "NMT start: no heartbeat"
         with pytest.raises(CommandRejected) as refused:
             _start_and_stop(d)
         assert "re-join failed (boot-up message): NMT start: no heartbeat" in str(
             refused.value) and "(trying again now)" in str(refused.value)
-        wait_until(lambda: srv._rejoin[NODE].stage == "re-joined", 10.0, "the new pass")
+        wait_until(lambda: srv.core._rejoin[NODE].stage == "re-joined", 10.0, "the new pass")
         _start_and_stop(d)
         d.call(m.Disconnect())
     finally:

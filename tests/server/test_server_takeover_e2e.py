@@ -83,7 +83,8 @@ def test_takeover_on_the_real_server(server: MarmServer,
             time.sleep(0.02)
         # and stays there once the worker is done (the old session's end queued the idle
         # period after the TAKEOVER's own, which set the cyclic loop to 100 Hz)
-        while server._jobs_running:
+        assert server.core is not None  # the realtime half in this process
+        while server.core._jobs_running:
             assert time.monotonic() < deadline, "the worker is still busy"
             time.sleep(0.01)
         assert server.cyclic is not None and server.cyclic.period_s == 0.003
