@@ -17,7 +17,8 @@
   trials (default 5); the key is the worst.
 * **500 Hz end-to-end loop** on the same rig for ``MARM_BENCH_LINK_SECONDS`` (default 30)
   s: a MarmClient feeds the 18 motors at 500 Hz and receives all four telemetry streams;
-  server CPU % of one core (``/proc/PID/stat`` of the server process), cycle jitter p99
+  server CPU % of one core (``/proc/PID/stat`` of the server process and its children:
+  the link and the realtime process, also apart), cycle jitter p99
   (the server status figure ``cycle_jitter_p99_s``, last 8192 cycles), telemetry gaps %
   (MOTOR_STATUS messages missing against one per period of the run).
 * **the band's edge**: a MarmClient at 2.0 ms with the default Rate against ``marmctl
@@ -91,11 +92,41 @@ def _pct(values: list[float], p: float) -> float:
     return ordered[min(len(ordered) - 1, round(p * (len(ordered) - 1)))] if ordered else 0.0
 
 
-def _cpu_s(pid: int) -> float:
-    """utime + stime of a process (s)."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
+def _own_cpu_s(pid: int) -> float:
+    """utime + stime of one process (s; 0 once it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _children(pid: int) -> list[int]:
+    """The live children of a process (``marmctl server``: its realtime process)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                    found.append(int(entry))
+        except (OSError, ValueError, IndexError):
+            continue
+    return found
+
+
+def _cpu_split_s(pid: int) -> tuple[float, float]:
+    """(the process's own CPU s, its children's): ``marmctl server`` is the link process
+    and its realtime child."""
+    return _own_cpu_s(pid), sum(_own_cpu_s(c) for c in _children(pid))
+
+
+def _cpu_s(pid: int) -> float:
+    """utime + stime of a process and its children (s): both server processes."""
+    own, children = _cpu_split_s(pid)
+    return own + children
 
 
 def normal_scheduling() -> None:
@@ -362,9 +393,10 @@ def run_rig(results: dict[str, Any]) -> None:
                 for c in counts.values():
                     c.clear()
                 first = client.server_status()
-                cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
+                (link0, rt0), wall0 = _cpu_split_s(proc.pid), time.monotonic()
                 _feed(client, LOOP_PERIOD_S, seconds, home["q"], restart)
-                cpu1, wall1 = _cpu_s(proc.pid), time.monotonic()
+                (link1, rt1), wall1 = _cpu_split_s(proc.pid), time.monotonic()
+                cpu0, cpu1 = link0 + rt0, link1 + rt1
                 client.feed_motors(home["q"], RefFlag.LAST_REF)  # no comm break while we look
                 time.sleep(0.15)  # the status of the last cycles
                 last_status = client.server_status()
@@ -375,6 +407,8 @@ def run_rig(results: dict[str, Any]) -> None:
                 return {
                     "elapsed_s": elapsed,
                     "cpu_pct": 100.0 * (cpu1 - cpu0) / elapsed,
+                    "link_cpu_pct": 100.0 * (link1 - link0) / elapsed,
+                    "realtime_cpu_pct": 100.0 * (rt1 - rt0) / elapsed,
                     "jitter_p99_us": (last_status.cycle_jitter_p99_s * 1e6 if last_status
                                       else float("nan")),
                     "gap_pct": 100.0 * max(0.0, 1.0 - len(motor) / expected),
@@ -390,6 +424,8 @@ def run_rig(results: dict[str, Any]) -> None:
             loop = segment(SECONDS)
             results.update({
                 "link.server_cpu_pct": loop["cpu_pct"],
+                "link.server_cpu_link_pct": loop["link_cpu_pct"],
+                "link.server_cpu_realtime_pct": loop["realtime_cpu_pct"],
                 "link.cycle_jitter_p99_us": loop["jitter_p99_us"],
                 "link.telemetry_gap_pct": loop["gap_pct"],
                 "link.telemetry_lost_pct": loop["lost_pct"],
@@ -399,7 +435,9 @@ def run_rig(results: dict[str, Any]) -> None:
             })
             per_stream = ", ".join(f"{t.name} {loop['rate_' + t.name]:.1f}/s" for t in counts)
             print(f"   500 Hz loop, 18 motors, {loop['elapsed_s']:.0f} s (client SCHED_FIFO: "
-                  f"{fifo}): server CPU {loop['cpu_pct']:.1f} % of a core (target <= 50 %), "
+                  f"{fifo}): server CPU {loop['cpu_pct']:.1f} % of a core (target <= 50 %; "
+                  f"link process {loop['link_cpu_pct']:.1f} %, realtime process "
+                  f"{loop['realtime_cpu_pct']:.1f} %), "
                   f"cycle jitter p99 {loop['jitter_p99_us']:.0f} us, skipped slots "
                   f"{loop['overruns']:.0f}")
             print(f"   telemetry: {per_stream}; MOTOR_STATUS gaps {loop['gap_pct']:.3f} % of "

@@ -182,7 +182,7 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
                      authenticator=HmacAuthenticator(key) if key is not None else None,
                      switch_interval_s=SERVER_SWITCH_INTERVAL_S, can_trace=can_trace,
                      report_real_bus=report_real_bus, flight_recorder_s=flight_recorder_s,
-                     flight_recorder_dir=flight_recorder_dir, realtime="process")
+                     flight_recorder_dir=flight_recorder_dir, realtime_half="process")
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:

@@ -11,7 +11,7 @@ The server is two halves (docs/protocol.md, "The server's two processes"):
   telemetry in shared memory, seqlocked numpy records) and :mod:`marmctl.server.ipc`
   (commands, results and safety events through a pipe).
 
-``MarmServer(..., realtime="process")`` (``marmctl server``) runs the realtime half in
+``MarmServer(..., realtime_half="process")`` (``marmctl server``) runs the realtime half in
 a process of its own; the default ``"thread"`` keeps it in a thread of the caller's
 process behind the same interfaces (tests with python-can's in-process virtual bus).
 This module keeps the names that callers import from ``marmctl.server.core``.

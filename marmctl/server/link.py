@@ -5,8 +5,8 @@ Theory of operation
 :class:`MarmServer` wires the sans-IO :class:`~marmctl.protocol.session.ServerSession` to
 the world and to the realtime half (:class:`~marmctl.server.realtime.RealtimeCore`: the
 fieldbus and every safety reaction). The realtime half runs in a process of its own
-(``realtime="process"``: ``marmctl server``) or in a thread of this process behind the
-same interfaces (``realtime="thread"``, the default of the in-process API: tests with a
+(``realtime_half="process"``: ``marmctl server``) or in a thread of this process behind
+the same interfaces (``realtime_half="thread"``, the default of the in-process API: tests with a
 virtual bus, which python-can keeps in one process). What crosses between them
 (:mod:`marmctl.server.ipc`, :mod:`marmctl.server.shared_image`): accepted references
 with their arrival times and this link's state through shared memory, each cycle's
@@ -274,7 +274,7 @@ class MarmServer:
         configuration's ``safety.flight_recorder_s``; 0: no flight recorder).
     :param flight_recorder_dir: where the dumps go (None: the configuration's
         ``safety.flight_recorder_dir``, else the server's state directory).
-    :param realtime: ``"thread"`` (default): the realtime half in a thread of this
+    :param realtime_half: ``"thread"`` (default): the realtime half in a thread of this
         process; ``"process"``: in a process of its own (``marmctl server``; needs
         ``bus=None``).
     :raises ValueError: a bad parameter (e.g. a CAN trace that is not .blf/.asc/.log).
@@ -298,15 +298,15 @@ class MarmServer:
                  report_real_bus: bool = False,
                  flight_recorder_s: float | None = None,
                  flight_recorder_dir: Path | str | None = None,
-                 realtime: str = "thread") -> None:
+                 realtime_half: str = "thread") -> None:
         if can_trace is not None:
             check_trace_path(Path(can_trace))
         if status_period_s <= 0 or not math.isfinite(status_period_s):
             raise ValueError("status_period_s must be > 0")
-        if realtime not in ("thread", "process"):
-            raise ValueError("realtime must be 'thread' or 'process'")
-        if realtime == "process" and bus is not None:
-            raise ValueError("a given bus lives in this process: realtime='thread'")
+        if realtime_half not in ("thread", "process"):
+            raise ValueError("realtime_half must be 'thread' or 'process'")
+        if realtime_half == "process" and bus is not None:
+            raise ValueError("a given bus lives in this process: realtime_half='thread'")
         safety: SafetyConfig = config.safety
         if rolling_window is None:
             rolling_window = safety.rolling_window
@@ -338,7 +338,8 @@ class MarmServer:
         self.bind = bind
         self.port = port
         self.sim = sim
-        self.realtime = realtime
+        #: where the realtime half runs: "thread" (this process) or "process"
+        self.realtime_half = realtime_half
         self.status_period_s = status_period_s
         self.client_silence_s = client_silence_s
         self.idle_timeout_s = idle_timeout_s
@@ -362,7 +363,7 @@ class MarmServer:
         self._given_bus = bus
         #: the realtime half when it runs in a thread of this process
         self.core: RealtimeCore | None = None
-        self._process: Any = None  #: the realtime process (``realtime="process"``)
+        self._process: Any = None  #: the realtime process (``realtime_half="process"``)
         self._ready: ReadyInfo | None = None
         self._bench_proxy: _BenchProxy | None = None
         #: why the server stopped on its own (the realtime process died); None: it did not
@@ -518,7 +519,7 @@ class MarmServer:
             flight_recorder_s=self.flight_recorder_s,
             flight_recorder_dir=self.flight_recorder_dir, server_version=server_version(),
             switch_interval_s=self.switch_interval_s,
-            log_level=LOG.getEffectiveLevel() if self.realtime == "process" else None)
+            log_level=LOG.getEffectiveLevel() if self.realtime_half == "process" else None)
 
     def _start_realtime(self) -> None:
         self._refs = SeqlockRing(REF_DTYPE, REF_SLOTS)
@@ -531,7 +532,7 @@ class MarmServer:
         endpoints = Endpoints(self._rt_conn, self._rt_tick, self._refs.name, self._link.name,
                               self._telemetry_ring.name)
         options = self._options()
-        if self.realtime == "thread":
+        if self.realtime_half == "thread":
             self.core = RealtimeCore(self.config, self._given_bus, options, endpoints)
             self.core.start()
         else:
@@ -539,7 +540,7 @@ class MarmServer:
             # takes the bus and safety sections as given (the CLI's overrides)
             config = self.config
             if config.source_path is None:
-                raise ServerError("realtime='process' needs a configuration loaded from "
+                raise ServerError("realtime_half='process' needs a configuration loaded from "
                                   "a file")
             spec = (str(config.source_path), config.bus, config.safety)
             self._process = ctx.Process(target=realtime_main, name="marm-realtime",
@@ -588,7 +589,7 @@ class MarmServer:
             thread.start()
             self._threads.append(thread)
         LOG.info("listening on udp://%s:%d (realtime %s, pid %d)", *self.address,
-                 self.realtime, self.realtime_pid)
+                 self.realtime_half, self.realtime_pid)
 
     def serve_forever(self, stop: threading.Event | None = None) -> None:
         """Block until a QUIT_SERVER was accepted, the realtime half died or ``stop`` is

@@ -8,8 +8,9 @@ entry point, so installing marmctl is enough: every pytest run gets the fixtures
 
 Outside pytest, :class:`SimServerProcess` starts the same simulated robot as the
 ``marm_server`` fixture: a lockstep emulated MARM with its server (``MarmServer(sim=True)``)
-on a free UDP port, in a child process of its own; :func:`start_sim_server` starts one
-in the calling process.
+on a free UDP port, in a child process of its own (the link; its realtime half and the
+emulator in a process of their own below it, as ``marmctl server`` runs them);
+:func:`start_sim_server` starts one in the calling process.
 
 Why a child process: the server, its cyclic loop and the physics are Python threads;
 in the test's process they would share one interpreter lock with the test's own
@@ -433,8 +434,11 @@ def _child_main() -> None:
         out.write(json.dumps(fields) + "\n")
         out.flush()
 
+    kwargs = spec.get("kwargs", {})
+    # the realtime half in a process of its own, as `marmctl server` runs it
+    kwargs.setdefault("realtime_half", "process")
     try:
-        server = start_sim_server(spec.get("config"), **spec.get("kwargs", {}))
+        server = start_sim_server(spec.get("config"), **kwargs)
     except BaseException as exc:  # reported to the parent
         reply(error=f"{type(exc).__name__}: {exc}")
         return
