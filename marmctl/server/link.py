@@ -403,6 +403,8 @@ class MarmServer:
         self._debug = LOG.isEnabledFor(logging.DEBUG)
         self._safety_log: list[SafetyEvent] = []
         self._calls: dict[int, tuple[threading.Event, list[Any]]] = {}
+        #: the commands the realtime half is working on, by token (for the log)
+        self._commands: dict[int, MessageType] = {}
         self._call_seq = 0
         self._closed = threading.Event()
 
@@ -583,6 +585,7 @@ class MarmServer:
         # non-blocking: the receive thread waits in select and drains with MSG_DONTWAIT
         sock.setblocking(False)
         self._sock = sock
+        self._send(("bound", self.address[1]))
         for target, name in ((self._rx_loop, "marm-server-rx"),
                              (self._realtime_loop, "marm-server-realtime-reader")):
             thread = threading.Thread(target=target, name=name, daemon=True)
@@ -865,6 +868,9 @@ class MarmServer:
             return CommandResult.ok()
         if cmd == MessageType.QUIT_SERVER:
             return CommandResult.ok()
+        self._commands[request.token] = cmd
+        if len(self._commands) > 4096:  # timed-out commands' tokens
+            self._commands.pop(next(iter(self._commands)))
         if not self._send(("cmd", request.token, cmd, request.body, request.state,
                            request.observer)):
             return CommandResult.nack(Status.INTERNAL, "the realtime process is gone")
@@ -934,7 +940,13 @@ class MarmServer:
         if kind == "result":
             _, token, result = message
             with self._lock:
-                self._dispatch(session.complete(token, result, now), now)
+                replied = session.complete(token, result, now)
+                self._dispatch(replied, now)
+            cmd = self._commands.pop(token, None)
+            if self._info and replied and cmd is not None:
+                # the reply the link just sent (figure 8's log line)
+                LOG.info("send request reply %s %s%s", cmd.name, result.status.name,
+                         f": {result.reason}" if result.reason else "")
         elif kind == "safety":
             _, event, recovery = message
             with self._lock:

@@ -302,6 +302,7 @@ class RealtimeCore:
         self._session_id = 0  #: the controller's session this core last saw
         self._lost_session = 0  #: the controller session this core declared lost
         self._link_gone = False
+        self._link_port = 0  #: the link's UDP port (the comm-break check peeks its queue)
         self._old_switch: float | None = None
         self._refs_ring: SeqlockRing | None = None
         self._link_ring: SeqlockRing | None = None
@@ -521,6 +522,8 @@ class RealtimeCore:
             if kind == "cmd":
                 _, token, cmd, body, state, observer = message
                 self._command(token, cmd, body, state, observer)
+            elif kind == "bound":
+                self._link_port = int(message[1])
             elif kind == "left":
                 self._controller_left(bool(message[1]))
             elif kind == "call":
@@ -687,9 +690,6 @@ class RealtimeCore:
             if not observer:
                 with self._jobs_ready:
                     self._jobs_running -= 1
-            if self._info and token:
-                LOG.info("send request reply %s %s%s", cmd.name, result.status.name,
-                         f": {result.reason}" if result.reason else "")
 
     # --- fieldbus helpers -------------------------------------------------------------
 
@@ -1011,10 +1011,17 @@ class RealtimeCore:
         acts = ladder.next_stage() in (LadderStage.CONTROLLED_STOP, LadderStage.BRAKES)
         link = self._link
         if acts and deadline is not None and not self._link_gone and \
-                int(link["rx_busy"]) and now - float(link["rx_busy_since"]) < ladder.period_s:
+                now < deadline + ladder.threshold_s:
             # the link's receive thread holds datagrams it has not handled yet (for less
             # than a period): it is late, not the client; one more cycle
-            return
+            if int(link["rx_busy"]) and now - float(link["rx_busy_since"]) < ladder.period_s:
+                return
+            # a datagram waits in the link's socket (the kernel's queue of its port) and
+            # the link, alive (its pipe is open) but starved, has not emptied it since the
+            # deadline passed: wait for it, at most one more threshold (once it has, the
+            # silence is the client's: a flood's junk must not defer the reaction)
+            if float(link["rx_drained_at"]) < deadline and _udp_queued(self._link_port):
+                return
         with self._lock:
             if self._state != ServerState.MOTORS_CONTROLLED:
                 self._disarm()
@@ -1362,6 +1369,23 @@ class RealtimeCore:
             sid = int(self._link["session_id"])
             self._lost_session = sid
             self._send(("lost", reason, sid))
+
+
+def _udp_queued(port: int) -> bool:
+    """Bytes wait in the receive queue of the IPv4 UDP socket bound to ``port``
+    (``/proc/net/udp``; read only when a comm-break stage is due)."""
+    if not port:
+        return False
+    suffix = f":{port:04X}"
+    try:
+        with open("/proc/net/udp") as table:
+            for line in table:
+                fields = line.split()
+                if len(fields) > 4 and fields[1].endswith(suffix):
+                    return int(fields[4].split(":")[1], 16) > 0
+    except (OSError, ValueError, IndexError):
+        pass
+    return False
 
 
 def realtime_main(spec: tuple[str, Any, Any], options: RealtimeOptions,

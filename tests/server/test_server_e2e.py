@@ -422,8 +422,9 @@ def test_rates_outside_the_band_trip_the_rate_check_once_the_window_is_full(
     assert ev.figures["ref_period_fitted_s"] == pytest.approx(period_s, rel=0.05)
     assert ev.figures["window"] == 100
     # the 101st reference completes the window of 100 intervals: not one before (the
-    # client hears of the trip within ~10 ms)
-    assert 101 <= len(times) <= 101 + math.ceil(0.010 / period_s), len(times)
+    # client hears of the trip within ~10 ms, plus one cycle of the realtime process:
+    # it reads the references from shared memory once per cycle)
+    assert 101 <= len(times) <= 101 + math.ceil((0.010 + PERIOD) / period_s), len(times)
     # (references sent before the client saw the event are refused: REF_REJECTED)
     assert [e.cause for _, e in d.got.safety
             if e.cause != SafetyCause.REF_REJECTED] == [SafetyCause.RATE_DEGRADED]
