@@ -126,6 +126,9 @@ _RCVBUF_BYTES = 4 << 20
 #: how often the receive thread re-reads the wall-clock/monotonic offset (NTP slews it)
 _CLOCK_OFFSET_REFRESH_S = 0.5
 _RX_FIFO_PRIORITY = 40
+#: the realtime reader (telemetry streams) above the receive thread, as the cyclic thread
+#: that streamed them was before the split
+_READER_FIFO_PRIORITY = 45
 #: how long the realtime half may take to discover the bus and start
 _START_TIMEOUT_S = 120.0
 #: how long close() waits for the realtime half's safe stop
@@ -898,6 +901,10 @@ class MarmServer:
     # --- the realtime reader ----------------------------------------------------------
 
     def _realtime_loop(self) -> None:
+        # SCHED_FIFO as the receive thread (when permitted): this thread holds the
+        # interpreter lock while it streams; preempted by other processes meanwhile, it
+        # would keep the receive thread (and the references) waiting for the lock
+        try_realtime_scheduling(_READER_FIFO_PRIORITY)
         conn, tick = self._conn, self._tick
         assert conn is not None and tick is not None
         wait = select.select
