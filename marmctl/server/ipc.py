@@ -18,10 +18,11 @@ processes"):
   names the message.
 
 Link → realtime: ``("cmd", token, cmd, body, state, observer)`` a command for the
-worker; ``("bound", port)`` the link's UDP port (the realtime
-process peeks at its kernel receive queue, ``/proc/net/udp``, before a comm-break stage
-acts: a datagram that arrived while the link was starved is the link's lateness, not the
-client's); ``("left", controller_remains)`` the controller's session ended;
+worker; ``("bound", port, pid)`` the link's UDP port and process
+(the realtime process peeks at the port's kernel receive queue, ``/proc/net/udp``,
+before a comm-break stage acts: a datagram that arrived while the link was starved is
+the link's lateness, not the client's — unless the link is being killed);
+``("left", controller_remains)`` the controller's session ended;
 ``("call", token, name, args, kwargs)`` a call on the embedded emulator's fault
 injector (tests); ``("close",)`` safe stop, then exit.
 

@@ -588,7 +588,7 @@ class MarmServer:
         # non-blocking: the receive thread waits in select and drains with MSG_DONTWAIT
         sock.setblocking(False)
         self._sock = sock
-        self._send(("bound", self.address[1]))
+        self._send(("bound", self.address[1], os.getpid()))
         for target, name in ((self._rx_loop, "marm-server-rx"),
                              (self._realtime_loop, "marm-server-realtime-reader")):
             thread = threading.Thread(target=target, name=name, daemon=True)

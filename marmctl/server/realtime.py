@@ -79,6 +79,7 @@ from marmctl.master.master import Master
 from marmctl.master.network import open_bus
 from marmctl.master.nmt import NmtCommand
 from marmctl.protocol.messages import (
+    BrakeStatus,
     Connect,
     EngageBrakes,
     FaultKind,
@@ -130,6 +131,9 @@ LOG = logging.getLogger("marmctl.server")
 
 _MOTORS_ON = frozenset({ServerState.MOTORS_STARTED, ServerState.MOTORS_CONTROLLED})
 _SIM_FIFO_PRIORITY = 30
+#: the pipe reader and the command worker, below the cyclic thread (50)
+_PIPE_FIFO_PRIORITY = 40
+_WORKER_FIFO_PRIORITY = 35
 #: cycle-period deviations kept for the jitter figure (16 s at 500 Hz)
 _JITTER_HISTORY = 8192
 #: how often the jitter p99 figure is recomputed (a partition of 8192 values)
@@ -303,6 +307,8 @@ class RealtimeCore:
         self._lost_session = 0  #: the controller session this core declared lost
         self._link_gone = False
         self._link_port = 0  #: the link's UDP port (the comm-break check peeks its queue)
+        self._link_pid = 0  #: the link's process (0: unknown)
+        self._link_stopped_at = 0.0  #: the link gone, the robot stopped: since when
         self._old_switch: float | None = None
         self._refs_ring: SeqlockRing | None = None
         self._link_ring: SeqlockRing | None = None
@@ -510,6 +516,11 @@ class RealtimeCore:
                     Status.INTERNAL, f"the result could not be sent: {exc!r}"[:512])))
 
     def _pipe_loop(self) -> None:
+        # SCHED_FIFO below the cyclic thread (when permitted), as the worker: a thread of
+        # this process preempted by other processes while it holds the interpreter lock
+        # would hold up the cyclic loop (measured: a comm-break recovery 10 ms late, right
+        # after this thread woke on the dead link's end of pipe at load 10)
+        try_realtime_scheduling(_PIPE_FIFO_PRIORITY)
         conn = self._conn
         while not self._closing.is_set():
             try:
@@ -523,7 +534,7 @@ class RealtimeCore:
                 _, token, cmd, body, state, observer = message
                 self._command(token, cmd, body, state, observer)
             elif kind == "bound":
-                self._link_port = int(message[1])
+                self._link_port, self._link_pid = int(message[1]), int(message[2])
             elif kind == "left":
                 self._controller_left(bool(message[1]))
             elif kind == "call":
@@ -671,6 +682,7 @@ class RealtimeCore:
             self._jobs_ready.notify()
 
     def _worker_loop(self) -> None:
+        try_realtime_scheduling(_WORKER_FIFO_PRIORITY)  # see _pipe_loop
         while not self._closing.is_set():
             with self._jobs_ready:
                 while not self._jobs and not self._closing.is_set():
@@ -905,7 +917,7 @@ class RealtimeCore:
             if limit > 0 and now - heard > limit:
                 self._client_silent(now, motors_on, now - heard)
         if self._link_gone:
-            self._without_link(now)
+            self._without_link(now, image)
         self._publish(image, now)
 
     def _publish(self, image: ProcessImage, now: float) -> None:
@@ -966,15 +978,24 @@ class RealtimeCore:
         k = min(n - 1, math.ceil(0.99 * (n - 1)))
         return float(np.partition(dev, k)[k])
 
-    def _without_link(self, now: float) -> None:
+    def _without_link(self, now: float, image: ProcessImage) -> None:
         """The link is gone: a robot that moves is left to the comm-break ladder (its
-        references have stopped); one that does not is stopped now; then this core
-        closes (from another thread: not the cyclic one it joins)."""
+        references have stopped); one that does not is stopped now; once every brake
+        reads ENGAGED (the cycles go on until then, 2 s at most), this core closes (from
+        another thread: not the cyclic one it joins)."""
         if self.ladder.armed and self._state == ServerState.MOTORS_CONTROLLED:
             return
         if self._state in _MOTORS_ON:  # started, not moving: nothing will come
             self._recover(SafetyCause.COMM_BREAK, "the link process is gone while motors "
                           "were started", {}, now)
+            return
+        if not self._link_stopped_at:
+            self._link_stopped_at = now
+        bridge = self.bridge
+        assert bridge is not None
+        engaged = all(bridge.brake_status(image, n) == BrakeStatus.ENGAGED
+                      for n in bridge.drive_ids)
+        if not engaged and now - self._link_stopped_at < 2.0:
             return
         if self.options.exit_without_link and not self._closing.is_set() and \
                 not getattr(self, "_closer", None):
@@ -1020,7 +1041,8 @@ class RealtimeCore:
             # the link, alive (its pipe is open) but starved, has not emptied it since the
             # deadline passed: wait for it, at most one more threshold (once it has, the
             # silence is the client's: a flood's junk must not defer the reaction)
-            if float(link["rx_drained_at"]) < deadline and _udp_queued(self._link_port):
+            if float(link["rx_drained_at"]) < deadline and _udp_queued(self._link_port) \
+                    and not _dying(self._link_pid):
                 return
         with self._lock:
             if self._state != ServerState.MOTORS_CONTROLLED:
@@ -1385,6 +1407,25 @@ def _udp_queued(port: int) -> bool:
                     return int(fields[4].split(":")[1], 16) > 0
     except (OSError, ValueError, IndexError):
         pass
+    return False
+
+
+def _dying(pid: int) -> bool:
+    """The process is gone, a zombie, or has a SIGKILL pending (it is being killed: its
+    socket and pipe outlive the signal by the time its exit takes, milliseconds under
+    load); 0: this process (never)."""
+    if not pid or pid == os.getpid():
+        return False
+    try:
+        with open(f"/proc/{pid}/status") as status:
+            for line in status:
+                key, _, value = line.partition(":")
+                if key == "State" and value.split()[0] in ("Z", "X"):
+                    return True
+                if key in ("ShdPnd", "SigPnd") and int(value, 16) & (1 << (9 - 1)):
+                    return True
+    except (OSError, ValueError, IndexError):
+        return True
     return False
 
 

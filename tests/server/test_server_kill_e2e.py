@@ -22,6 +22,7 @@ two more (the link process, and the realtime process it started), a
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import re
 import signal
@@ -57,6 +58,7 @@ BRAKE_ENGAGE_S = 0.040  # configs/marm.yaml simulation.brake_engage_time_ms
 #: their physics step (a period) and the TPDO of the next SYNC shows it
 MARGIN_S = HEARTBEAT_S + 0.050
 THRESHOLD_S = 0.010  # configs/marm.yaml safety.comm_break_threshold_ms
+SYNC_WATCHDOG_S = 0.100  # the emulated drives' SYNC watchdog
 
 
 def _realtime_pid(rig: ServerRig) -> int:
@@ -89,8 +91,10 @@ def _moving(rig: ServerRig, d: Driver, sent: list[float],
         stop = threading.Event()
 
         def target(t: float, q: dict[int, float] = q0) -> dict[int, float]:
+            # each reference a little further (2e-5 rad): the RPDOs show which one the
+            # realtime process applied last
             sent.append(time.time())
-            return q
+            return {i: v + 2e-5 * len(sent) for i, v in q.items()}
 
         def stream(stop: threading.Event = stop) -> None:
             with contextlib.suppress(OSError):  # the server is gone: sends fail
@@ -124,15 +128,22 @@ def test_killing_the_link_process_makes_the_realtime_process_brake() -> None:
             rig.proc.wait(5)
             time.sleep(0.5)
             stop.set()
-            last = max(t for t in sent if t < t_kill)
             rec = rig.recorder
-            t_brakes = rec.first_all(rec.rpdo_after(last), lambda f: f.brake == BRAKE_ENGAGE,
-                                     last)
-            assert t_brakes is not None, rec.rpdo_after(last)[-5:]
-            # (the last references sent may have died unread with the link: ``last`` is
-            # the latest the realtime process can have had)
-            assert t_brakes - last <= PERIOD + THRESHOLD_S + 2 * PERIOD, (t_brakes - last,
-                                                                       rig.log_tail(8))
+            since = t_kill - 0.2  # references streamed (brakes released) from 0.6 s before
+            t_brakes = rec.first_all(rec.rpdo_after(since), lambda f: f.brake == BRAKE_ENGAGE,
+                                     since)
+            assert t_brakes is not None, rec.rpdo_after(t_kill)[-5:]
+            # the last reference the realtime process applied: the RPDO that first carried
+            # it (the last references sent may have died unread with the link, or waited
+            # in its socket while this machine held the link up)
+            frames = rec.rpdos(IDS[0], since, t_brakes)
+            changes = [b.t for a, b in itertools.pairwise(frames)
+                       if b.position_ref != a.position_ref]
+            assert changes, frames[-5:]
+            last = changes[-1]
+            assert t_brakes - last <= PERIOD + THRESHOLD_S + 2 * PERIOD, (
+                t_brakes - last, t_kill - last,
+                [line for line in rig.proc.lines if "[realtime]" in line][-6:])
             engaged = rec.first_all(rec.tpdo_after(t_brakes),
                                     lambda f: f.brake_status == int(BrakeStatus.ENGAGED),
                                     t_brakes)
@@ -205,8 +216,10 @@ def test_killing_the_realtime_process_stops_the_drives_by_their_heartbeat_consum
             quick_stop = rig.recorder.first_all(rig.recorder.tpdo_after(t_kill),
                                                 lambda f: f.statusword & 0x6F == 0x07, t_kill)
             assert quick_stop is not None  # every drive went through QUICK STOP ACTIVE
-            # not the SYNC watchdog (100 ms): the consumer's time had to pass first
-            assert stopped - t_kill > CONSUMER_S - HEARTBEAT_S, stopped - t_kill
+            # not the SYNC watchdog (100 ms; this test sends SYNC anyway): the consumer's
+            # time had to pass first (its last heartbeat was up to a period before the
+            # kill, later when the machine held the producer up)
+            assert stopped - t_kill > SYNC_WATCHDOG_S, stopped - t_kill
             assert stopped - t_kill <= CONSUMER_S + MARGIN_S, stopped - t_kill
             assert braked - t_kill <= CONSUMER_S + BRAKE_ENGAGE_S + MARGIN_S, braked - t_kill
         finally:
