@@ -132,6 +132,12 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
            flight_recorder_s: float | None, flight_recorder_dir: Path | None) -> None:
     """Run the MARM server: UDP + msgpack protocol, CANopen master, safety checks.
 
+    Two processes, as the paper's server: this one (the UDP link, the session, the
+    command queue, the telemetry) and the realtime process it starts (the CANopen master,
+    the cyclic loop, every safety check; its pid is on the ready line). If the realtime
+    process dies, the drives stop by their heartbeat consumers and this command exits 1;
+    if this one dies, the realtime process stops the robot as for a comm break and exits.
+
     The cyclic loop (SYNC -> TPDOs -> safety -> RPDOs -> telemetry) runs at the client's
     period. Safety: a rolling mean of the reference period outside 2.0-4.44 ms (once the
     window is full), a comm break, a lost node or a drive fault engage the brakes, idle
