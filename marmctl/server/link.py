@@ -442,6 +442,12 @@ class MarmServer:
         return self.core.flight_recorder if self.core is not None else None
 
     @property
+    def can_trace(self) -> Any:
+        """The CAN trace recorder while the server runs (realtime thread only, else
+        None; the figures: :attr:`can_trace_stats` once closed)."""
+        return self.core.can_trace if self.core is not None else None
+
+    @property
     def rate(self) -> Any:
         """The reference-rate monitor (realtime thread only, else None)."""
         return self.core.rate if self.core is not None else None
