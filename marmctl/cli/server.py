@@ -38,8 +38,15 @@ class _LowerLevel(logging.Formatter):
 def _configure_logging(verbosity: int) -> None:
     level = (logging.ERROR if verbosity < 0 else logging.WARNING if verbosity == 0
              else logging.INFO if verbosity == 1 else logging.DEBUG)
+    configure_server_logging(level)
+
+
+def configure_server_logging(level: int, process: str = "") -> None:
+    """The server's log lines on stderr at ``level`` (``process``: a name the lines
+    carry, the realtime process's)."""
     handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(_LowerLevel(LOG_FORMAT, LOG_DATEFMT))
+    fmt = LOG_FORMAT if not process else LOG_FORMAT.replace("[server]", f"[{process}]")
+    handler.setFormatter(_LowerLevel(fmt, LOG_DATEFMT))
     logger = logging.getLogger("marmctl.server")
     logger.handlers[:] = [handler]
     logger.setLevel(level)
@@ -125,6 +132,12 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
            flight_recorder_s: float | None, flight_recorder_dir: Path | None) -> None:
     """Run the MARM server: UDP + msgpack protocol, CANopen master, safety checks.
 
+    Two processes, as the paper's server: this one (the UDP link, the session, the
+    command queue, the telemetry) and the realtime process it starts (the CANopen master,
+    the cyclic loop, every safety check; its pid is on the ready line). If the realtime
+    process dies, the drives stop by their heartbeat consumers and this command exits 1;
+    if this one dies, the realtime process stops the robot as for a comm break and exits.
+
     The cyclic loop (SYNC -> TPDOs -> safety -> RPDOs -> telemetry) runs at the client's
     period. Safety: a rolling mean of the reference period outside 2.0-4.44 ms (once the
     window is full), a comm break, a lost node or a drive fault engage the brakes, idle
@@ -175,7 +188,7 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
                      authenticator=HmacAuthenticator(key) if key is not None else None,
                      switch_interval_s=SERVER_SWITCH_INTERVAL_S, can_trace=can_trace,
                      report_real_bus=report_real_bus, flight_recorder_s=flight_recorder_s,
-                     flight_recorder_dir=flight_recorder_dir)
+                     flight_recorder_dir=flight_recorder_dir, realtime_half="process")
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -190,7 +203,8 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
         host, bound = srv.address
         what = f"sim: {len(srv.present)} nodes" if sim else (
             f"bus {config.bus.interface}:{config.bus.channel}: {len(srv.present)} nodes")
-        click.echo(f"marmctl server listening on udp://{host}:{bound} ({what})", err=True)
+        click.echo(f"marmctl server listening on udp://{host}:{bound} ({what}; realtime "
+                   f"process {srv.realtime_pid})", err=True)
         if not srv.policy.is_paper:
             click.echo(f"comm-break ladder: {srv.policy.describe(0.002)} (at 500 Hz)",
                        err=True)
@@ -205,3 +219,7 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
             click.echo(f"CAN trace {can_trace}: {trace.written} frames ({trace.received} "
                        f"received, {trace.sent} sent, {trace.dropped} dropped){problem}",
                        err=True)
+    if srv.failure is not None:
+        click.echo(f"marmctl server: {srv.failure}: the drives stop by their heartbeat "
+                   "consumers; exiting", err=True)
+        sys.exit(1)

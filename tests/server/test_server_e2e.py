@@ -205,7 +205,8 @@ def test_figure6_sequence_with_the_robot_in_one_process() -> None:
         assert client.state == ClientState.IDLE
         # quiet by default: the ready line only
         assert re.fullmatch(r"marmctl server listening on udp://127\.0\.0\.1:\d+ "
-                            r"\(sim: 23 nodes\)", proc.lines[0]), proc.lines
+                            r"\(sim: 23 nodes; realtime process \d+\)", proc.lines[0]), \
+            proc.lines
         assert not [line for line in proc.lines if "[info]" in line]
     assert safety == []
 
@@ -421,8 +422,9 @@ def test_rates_outside_the_band_trip_the_rate_check_once_the_window_is_full(
     assert ev.figures["ref_period_fitted_s"] == pytest.approx(period_s, rel=0.05)
     assert ev.figures["window"] == 100
     # the 101st reference completes the window of 100 intervals: not one before (the
-    # client hears of the trip within ~10 ms)
-    assert 101 <= len(times) <= 101 + math.ceil(0.010 / period_s), len(times)
+    # client hears of the trip within ~10 ms, plus one cycle of the realtime process:
+    # it reads the references from shared memory once per cycle)
+    assert 101 <= len(times) <= 101 + math.ceil((0.010 + PERIOD) / period_s), len(times)
     # (references sent before the client saw the event are refused: REF_REJECTED)
     assert [e.cause for _, e in d.got.safety
             if e.cause != SafetyCause.REF_REJECTED] == [SafetyCause.RATE_DEGRADED]
