@@ -28,9 +28,9 @@ from marmctl.control.jobs import fault_names
 from marmctl.control.motor_state import MotorSnapshot, snapshot
 from marmctl.control.progress import ProgressCallback, ProgressThrottle
 from marmctl.control.refs import Records, RefBuilder
+from marmctl.control.steps import StepFailed
 from marmctl.control.stream import Reference, ReferenceStream
 from marmctl.errors import SafetyStop
-from marmctl.procedures.report import StepFailed
 from marmctl.protocol.messages import AuxOp, BrakeStatus
 
 __all__ = ["ReleaseOutcome", "TorqueOutcome", "gravity_vector",

@@ -17,10 +17,7 @@ import click
 from marmctl.cli.context import CliContext
 from marmctl.config import SafetyScope, load_robot_config
 from marmctl.protocol.messages import DEFAULT_PORT
-
-#: The log format of the paper's figure 8: ``10:30:43.467 [server] [info] ...``.
-LOG_FORMAT = "%(asctime)s.%(msecs)03d [server] [%(levelname)s] %(message)s"
-LOG_DATEFMT = "%H:%M:%S"
+from marmctl.server.log_format import configure_server_logging
 
 #: ``sys.setswitchinterval`` of ``marmctl server``: a datagram that arrives while the
 #: cyclic thread holds the interpreter lock waits at most about this long. Measured with
@@ -29,32 +26,10 @@ LOG_DATEFMT = "%H:%M:%S"
 SERVER_SWITCH_INTERVAL_S = 0.0001
 
 
-class _LowerLevel(logging.Formatter):
-    def format(self, record: logging.LogRecord) -> str:
-        record.levelname = record.levelname.lower()
-        return super().format(record)
-
-
 def _configure_logging(verbosity: int) -> None:
     level = (logging.ERROR if verbosity < 0 else logging.WARNING if verbosity == 0
              else logging.INFO if verbosity == 1 else logging.DEBUG)
     configure_server_logging(level)
-
-
-def configure_server_logging(level: int, process: str = "") -> None:
-    """The server's log lines on stderr at ``level`` (``process``: a name the lines
-    carry, the realtime process's)."""
-    handler = logging.StreamHandler(sys.stderr)
-    fmt = LOG_FORMAT if not process else LOG_FORMAT.replace("[server]", f"[{process}]")
-    handler.setFormatter(_LowerLevel(fmt, LOG_DATEFMT))
-    logger = logging.getLogger("marmctl.server")
-    logger.handlers[:] = [handler]
-    logger.setLevel(level)
-    logger.propagate = False
-    fieldbus = logging.getLogger("marmctl.master")
-    fieldbus.handlers[:] = [handler]
-    fieldbus.setLevel(max(level, logging.WARNING))
-    fieldbus.propagate = False
 
 
 @click.command()

@@ -30,10 +30,10 @@ from typing import TYPE_CHECKING, Any
 from marmctl.control.motor_state import MotorSnapshot, wait_for
 from marmctl.control.progress import ProgressCallback, ProgressThrottle
 from marmctl.control.realtime import realtime_scope
+from marmctl.control.steps import StepFailed, StepLog, StepResult, render_steps
 from marmctl.control.stop_procedure import stop_procedure
 from marmctl.control.stream import RATE_MAX_HZ, RATE_MIN_HZ, ReferenceStream, StreamStats
 from marmctl.errors import MarmError
-from marmctl.procedures.report import StepFailed, StepLog, StepResult, render_steps
 from marmctl.protocol.messages import FaultBits, MessageType, RefFlag, SafetyEvent
 from marmctl.protocol.states import ClientState
 

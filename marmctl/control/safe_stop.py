@@ -38,7 +38,7 @@ from marmctl.protocol.states import ClientState, ServerState
 
 if TYPE_CHECKING:
     from marmctl.client import MarmClient
-    from marmctl.procedures.report import StepLog
+    from marmctl.control.steps import StepLog
 
 __all__ = ["brakes_to_engage", "hold_positions", "safe_stop", "stop_sequence"]
 

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 from marmctl.control.motor_state import all_engaged, none_enabled, wait_for
 from marmctl.control.safe_stop import Records, stop_sequence
-from marmctl.procedures.report import StepFailed, StepLog, StepStatus
+from marmctl.control.steps import StepFailed, StepLog, StepStatus
 from marmctl.protocol.messages import BrakeStatus, Cia402State
 from marmctl.protocol.states import ClientState
 

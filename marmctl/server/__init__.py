@@ -12,15 +12,26 @@
 Behaviour and timings: ``docs/protocol.md``, section 14.
 """
 
-from marmctl.server.core import MarmServer, bus_config_from_spec, server_version
-from marmctl.server.robot import JointLimits, RobotBridge
-from marmctl.server.safety import (
-    CommBreakLadder,
-    CommBreakPolicy,
-    CommBreakWatchdog,
-    ReferenceRateMonitor,
-)
-from marmctl.server.telemetry import TelemetryEncoder
+from importlib import import_module
+from typing import Any
+
+#: the public names and their modules: imported on first use, so that a module of the
+#: package (the log format ``marmctl --help`` needs) does not bring the whole server in
+_WHERE = {
+    "CommBreakLadder": "safety", "CommBreakPolicy": "safety", "CommBreakWatchdog": "safety",
+    "JointLimits": "robot", "MarmServer": "core", "ReferenceRateMonitor": "safety",
+    "RobotBridge": "robot", "TelemetryEncoder": "telemetry",
+    "bus_config_from_spec": "core", "server_version": "core",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module 'marmctl.server' has no attribute {name!r}")
+    value = getattr(import_module(f"marmctl.server.{_WHERE[name]}"), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "CommBreakLadder",

@@ -1442,7 +1442,7 @@ def realtime_main(spec: tuple[str, Any, Any], options: RealtimeOptions,
     path, bus, safety = spec
     config = dataclasses.replace(load_robot_config(Path(path)), bus=bus, safety=safety)
     if options.log_level is not None:
-        from marmctl.cli.server import configure_server_logging
+        from marmctl.server.log_format import configure_server_logging
 
         configure_server_logging(options.log_level, process="realtime")
     if options.switch_interval_s is not None:
