@@ -31,7 +31,8 @@ from rich.console import Console
 from rich.rule import Rule
 
 from marmctl.control.supervisor import ChildFailed, ChildProcess
-from marmctl.errors import MarmError
+from marmctl.errors import MarmError, MissingExtraError
+from marmctl.extras import require_simulator
 from marmctl.sim_process import SimProcess, SimulatorError
 
 __all__ = ["DEMO_COMM_BREAK_MS", "DEMO_PERIOD_S", "ServerProcess", "demo_trajectory_config",
@@ -147,6 +148,11 @@ def main(argv: list[str] | None = None) -> int:
 
     err = Console(stderr=True)
     out = Console()
+    try:
+        require_simulator("the demo")
+    except MissingExtraError as exc:
+        err.print(f"demo: {exc}")
+        return 1
     started = time.monotonic()
     obj = CliContext(out=out, err=err)
     ok = False

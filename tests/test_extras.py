@@ -96,3 +96,20 @@ def test_a_broken_package_is_not_reported_as_a_missing_extra(
     with pytest.raises(ModuleNotFoundError) as exc:
         require("textual", "marmctl gui")
     assert exc.value.name == "a_dependency_not_there"
+
+
+@pytest.mark.parametrize("argv", [["server", "--sim", "--port", "0"], ["sim", "--port", "0"]],
+                         ids=["server --sim", "sim"])
+def test_the_simulator_without_pinocchio_says_so_in_one_line(
+        monkeypatch: pytest.MonkeyPatch, argv: list[str]) -> None:
+    from marmctl.cli import main
+
+    monkeypatch.setitem(sys.modules, "pinocchio", None)
+    runner = CliRunner()
+    with runner.isolation() as (_out, err, _):
+        code = main(argv)
+    lines = err.getvalue().decode().strip().splitlines()
+    assert code == 1
+    assert len(lines) == 1 and lines[0].endswith(
+        "needs pinocchio, which is not installed: pip install 'marmctl[sim]'"), lines
+    assert f"marmctl {argv[0]}" in lines[0]

@@ -16,6 +16,7 @@ import click
 
 from marmctl.cli.context import CliContext
 from marmctl.config import SafetyScope, load_robot_config
+from marmctl.extras import require_simulator
 from marmctl.protocol.messages import DEFAULT_PORT
 from marmctl.server.log_format import configure_server_logging
 
@@ -135,6 +136,8 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
     config = load_robot_config(path)
     if sim and bus_spec is not None:
         raise click.UsageError("--sim embeds its own bus; do not combine it with --bus")
+    if sim:
+        require_simulator("marmctl server --sim")
     if can_trace is not None:
         from marmctl.recording.can_trace import check_trace_path
 

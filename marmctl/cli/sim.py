@@ -10,6 +10,7 @@ import click
 from marmctl.cli.context import CliContext
 from marmctl.cli.robot_config import robot_config_at
 from marmctl.control.ids import format_ids, parse_ids
+from marmctl.extras import require_simulator
 
 
 @click.command()
@@ -41,6 +42,7 @@ def sim(obj: CliContext, bus_port: int, bus_spec: str | None, node_ids: str | No
     The physics still simulates the whole robot: the joints of the drives not emulated
     here stay where their engaged brakes hold them (a sensor emulated here sees those).
     """
+    require_simulator("marmctl sim")
     from slave_emulators.__main__ import main as run_bench
 
     ctx = click.get_current_context()

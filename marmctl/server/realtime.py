@@ -60,6 +60,7 @@ import numpy.typing as npt
 
 from marmctl.config import DeviceClass, RobotConfig, SafetyScope
 from marmctl.errors import MarmError
+from marmctl.extras import require_simulator
 from marmctl.master.cyclic import (
     CyclicExchange,
     OutputImage,
@@ -354,6 +355,7 @@ class RealtimeCore:
         options = self.options
         bus = self._given_bus
         if options.sim:
+            require_simulator("the server's embedded simulator (sim=True)")
             from slave_emulators.bench import Bench  # --sim only: embed the emulator
 
             self.sim_channel = f"marmctl-sim-{uuid.uuid4().hex[:12]}"

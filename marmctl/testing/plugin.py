@@ -44,6 +44,7 @@ from typing import Any
 
 import pytest
 
+from marmctl.extras import require_simulator
 from marmctl.testing import MarmTarget, SimServerProcess, parse_target
 
 __all__ = ["RemoteServer"]
@@ -111,6 +112,7 @@ def marm_server(marm_target: MarmTarget | None,
     if marm_target is not None:
         yield RemoteServer(marm_target)
         return
+    require_simulator("the marm_server fixture's simulated MARM (or give --marm-target)")
     config = pytestconfig.getoption("--marm-config")
     server = SimServerProcess(Path(config) if config else None).start()
     try:
