@@ -33,16 +33,23 @@ def _long_lived_heap_frozen() -> Iterator[None]:
 def _server_state_in_a_temporary_directory(tmp_path_factory: pytest.TempPathFactory
                                            ) -> Iterator[None]:
     """Every server a test starts (in process or as ``marmctl server``) writes its
-    flight-recorder dumps under a temporary state directory, not the user's."""
+    flight-recorder dumps under a temporary state directory, not the user's, and keeps
+    1 s of flight recorder."""
     import os
 
-    old = os.environ.get("XDG_STATE_HOME")
+    saved = {name: os.environ.get(name)
+             for name in ("XDG_STATE_HOME", "MARM_FLIGHT_RECORDER_S")}
     os.environ["XDG_STATE_HOME"] = str(tmp_path_factory.mktemp("state"))
+    # 1 s of flight recorder, not 10: the suite trips the robot on purpose hundreds of
+    # times, and each 10 s dump costs 1.3-2.3 s of CPU (tests/server/test_flight_recorder
+    # gives its servers their own length)
+    os.environ.setdefault("MARM_FLIGHT_RECORDER_S", "1")
     yield
-    if old is None:
-        os.environ.pop("XDG_STATE_HOME", None)
-    else:
-        os.environ["XDG_STATE_HOME"] = old
+    for name, old in saved.items():
+        if old is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = old
 
 
 # --- test tiers ---------------------------------------------------------------------------

@@ -98,3 +98,22 @@ def test_a_null_flight_recorder_dir_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"safety\.flight_recorder_dir: expected a non-empty "
                                           r"string, got None"):
         _load(tmp_path, text)
+
+
+def test_marm_flight_recorder_s_overrides_the_configuration_unless_the_caller_says(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from marmctl.config import load_robot_config
+    from marmctl.errors import ServerError
+    from marmctl.server import MarmServer
+
+    config = load_robot_config(ROOT / "configs" / "marm.yaml")
+    assert config.safety.flight_recorder_s == 10.0
+    monkeypatch.setenv("MARM_FLIGHT_RECORDER_S", "2.5")
+    assert MarmServer(config, port=0, sim=True).flight_recorder_s == 2.5
+    assert MarmServer(config, port=0, sim=True, flight_recorder_s=4.0).flight_recorder_s == 4.0
+    monkeypatch.setenv("MARM_FLIGHT_RECORDER_S", "")
+    assert MarmServer(config, port=0, sim=True).flight_recorder_s == 10.0
+    for bad in ("ten", "-1", "601", "nan"):
+        monkeypatch.setenv("MARM_FLIGHT_RECORDER_S", bad)
+        with pytest.raises(ServerError, match=r"MARM_FLIGHT_RECORDER_S=.*0\.\.600"):
+            MarmServer(config, port=0, sim=True)

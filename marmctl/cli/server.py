@@ -92,7 +92,8 @@ def _configure_logging(verbosity: int) -> None:
               default=None, metavar="S",
               help="Seconds of references, telemetry and bus frames kept in memory and "
                    "written to an MCAP file on every safety trip; 0: off [default: "
-                   "safety.flight_recorder_s of the config, 10].")
+                   "$MARM_FLIGHT_RECORDER_S, else safety.flight_recorder_s of the "
+                   "config, 10].")
 @click.option("--flight-recorder-dir", "flight_recorder_dir",
               type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Where the flight recorder writes [default: safety.flight_recorder_dir "

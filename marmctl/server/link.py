@@ -228,6 +228,30 @@ class _BenchProxy:
         self.nodes = dict.fromkeys(nodes)
 
 
+
+#: overrides the configuration's ``safety.flight_recorder_s`` when the caller gives none:
+#: a test rig or CI that trips the robot on purpose many times keeps shorter dumps
+FLIGHT_RECORDER_S_ENV = "MARM_FLIGHT_RECORDER_S"
+
+
+def _flight_recorder_s_from_env(default: float) -> float:
+    """``$MARM_FLIGHT_RECORDER_S`` if set, else ``default``.
+
+    :raises ServerError: the variable is not a number of seconds in 0..600.
+    """
+    text = os.environ.get(FLIGHT_RECORDER_S_ENV, "").strip()
+    if not text:
+        return default
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and 0.0 <= value <= 600.0):
+        raise ServerError(f"{FLIGHT_RECORDER_S_ENV}={text!r}: expected the seconds the "
+                          "flight recorder keeps, 0..600 (0: none)")
+    return value
+
+
 class MarmServer:
     """The MARM server: the UDP link here, the fieldbus and safety in the realtime half.
 
@@ -330,8 +354,8 @@ class MarmServer:
         self.policy = CommBreakPolicy(comm_break_threshold_s, comm_break_hold_periods,
                                       comm_break_controlled_stop_s)
         self.first_ref_max_jump_rad = first_ref_max_jump_rad
-        self.flight_recorder_s = (safety.flight_recorder_s if flight_recorder_s is None
-                                  else flight_recorder_s)
+        self.flight_recorder_s = (_flight_recorder_s_from_env(safety.flight_recorder_s)
+                                  if flight_recorder_s is None else flight_recorder_s)
         if not (math.isfinite(self.flight_recorder_s) and self.flight_recorder_s >= 0):
             raise ValueError("flight_recorder_s must be >= 0")
         self.flight_recorder_dir = Path(
