@@ -46,8 +46,9 @@ __all__ = ["REF_SLOTS", "TELEMETRY_SLOTS", "Endpoints", "ReadyInfo", "tick_pair"
 
 #: reference ring slots (>= 1 s at 500 Hz: the realtime process reads it every cycle)
 REF_SLOTS = 1024
-#: telemetry ring slots (the link reads the newest one)
-TELEMETRY_SLOTS = 8
+#: telemetry ring slots (128 ms at 500 Hz: the link streams every cycle since its last
+#: tick to a controller, the newest one to observers)
+TELEMETRY_SLOTS = 64
 
 
 @dataclasses.dataclass

@@ -1049,7 +1049,30 @@ class MarmServer:
 
     def _on_tick(self) -> None:
         ring = self._telemetry_ring
-        if ring is None or ring.latest(self._tm) is None:
+        if ring is None:
+            return
+        session = self.session
+        if session.controller is not None and session.state in _TELEMETRY_STATES:
+            # every cycle's telemetry, in order: a tick the link was late for (its
+            # thread not scheduled, the interpreter lock held) streams the cycles since
+            # the last one, as the cyclic thread did before the split
+            records = ring.read_new()
+            if not records:
+                return
+            now = time.monotonic()
+            for tm in records:
+                cycle = int(tm["cycle"])
+                if cycle != self._last_stream_cycle:
+                    self._last_stream_cycle = cycle
+                    self._stream_telemetry(tm, cycle, now)
+            self._tm[...] = records[-1]
+            self._tm_valid = True
+            if now >= self._next_status:
+                self._next_status = max(self._next_status + self.status_period_s, now)
+                self._send_status(now)
+            return
+        ring.read_index = ring.head  # nobody takes every cycle: no backlog to stream later
+        if ring.latest(self._tm) is None:
             return
         self._tm_valid = True
         tm = self._tm
@@ -1058,10 +1081,7 @@ class MarmServer:
             return
         self._last_stream_cycle = cycle
         now = time.monotonic()
-        session = self.session
-        if session.controller is not None and session.state in _TELEMETRY_STATES:
-            self._stream_telemetry(tm, cycle, now)
-        elif now >= self._next_idle_telemetry and session.observers:
+        if now >= self._next_idle_telemetry and session.observers:
             # nobody described the slaves: observers still see the robot, at a lower rate
             self._next_idle_telemetry = max(self._next_idle_telemetry
                                             + IDLE_TELEMETRY_PERIOD_S, now - 0.5 *

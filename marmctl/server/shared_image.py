@@ -12,7 +12,8 @@ memory (:mod:`multiprocessing.shared_memory`) as numpy structured records, never
   and when it was last heard (client silence), whether the receive thread is handling a
   datagram, a heartbeat of the link process;
 * the **telemetry ring** (realtime → link): each cycle's MOTOR/FT6/IMU/POWER records and
-  the server-status figures; the link reads the newest slot.
+  the server-status figures; the link streams every record to a controller (the cycles
+  since its last tick, oldest first) and the newest one to observers.
 
 Each is a :class:`SeqlockRing`: one writer, any number of readers, ``slots`` records. A
 slot carries a sequence lock (odd while the writer fills it) and the index of the record
