@@ -259,11 +259,16 @@ def test_after_a_trip_motion_resumes_only_from_the_measured_position(
     assert "MOTORS_STOPPED" in d.wait_safety(SafetyCause.REF_REJECTED).detail
 
     d.call(m.StartMotors(tuple(m.MotorStart(i, MODES[i], GAINS[i]) for i in IDS)))
-    # the drives' targets are their measured positions (brakes still engaged)
-    refs = {r.node_id: r.value for r in d.call(m.SdoRead(tuple(
-        m.SdoKey(i, "reference_feedback.position_ref_rad") for i in IDS))).data.results}
-    meas = {r.node_id: r.value for r in d.call(m.SdoRead(tuple(
-        m.SdoKey(i, "measurements.link_position_rad") for i in IDS))).data.results}
+    # the drives' targets are their measured positions (brakes still engaged). Each
+    # drive's two objects are read one right after the other: a loaded joint held by its
+    # brake may still settle by a few 1e-4 rad, and two requests apart (18 SDO reads
+    # between them) a clean clone's run saw joint 12 3.3e-4 rad further
+    results = d.call(m.SdoRead(tuple(
+        m.SdoKey(i, name) for i in IDS for name in (
+            "reference_feedback.position_ref_rad", "measurements.link_position_rad")))
+    ).data.results
+    refs = {r.node_id: r.value for r in results[0::2]}
+    meas = {r.node_id: r.value for r in results[1::2]}
     for i in IDS:
         assert refs[i] == pytest.approx(meas[i], abs=1e-4), (i, refs[i], meas[i])
     before = d.call(m.GetServerStatus()).data
