@@ -145,7 +145,8 @@ _shared_lock = threading.Lock()
 
 def shared_server_process() -> int:
     """The port of ONE ``marmctl server --sim`` subprocess shared by the test modules
-    that need a real server process (started on first use, terminated at exit).
+    that need a real server process (started on first use, stopped after the CLI
+    tests).
 
     A loaded test machine may pause a client process for more than the real 10 ms (or
     a second), or slow its reference loop: this server runs with a 250 ms comm-break
@@ -161,8 +162,20 @@ def shared_server_process() -> int:
                                 "--client-silence-ms", "5000")
             _proc, port = cm.__enter__()
             _shared["port"] = port
-            atexit.register(cm.__exit__, None, None, None)
+            _shared["cm"] = cm
+            atexit.register(stop_shared_server_process)
         return int(_shared["port"])
+
+
+def stop_shared_server_process() -> None:
+    """Stop the shared server if it was started (``tests/cli/conftest.py`` calls this once
+    the CLI tests are done: its simulated robot costs a quarter of a core, which the
+    later timing tests of the suite must not share)."""
+    with _shared_lock:
+        cm = _shared.pop("cm", None)
+        _shared.pop("port", None)
+    if cm is not None:
+        cm.__exit__(None, None, None)
 
 
 def run_marmctl(args: Sequence[str], *, env: dict[str, str] | None = None,
