@@ -820,7 +820,9 @@ class RealtimeCore:
         if recorder is not None:
             recorder.on_references(refs, now)
         rate = self.rate
-        if state == ServerState.MOTORS_STARTED:  # first reference of a motion
+        # the first reference this core accepts in a motion arms the watchdog; not the
+        # session's MOTORS_STARTED: a refused first reference moved the session on already
+        if not ladder.armed:
             rate.reset()
             ladder.arm(now)
         self._refs_accepted += 1

@@ -654,6 +654,38 @@ def test_bad_references_are_rejected_counted_and_never_applied(make_server: Any)
     assert srv.session.refs_rejected == len(cases)
 
 
+def test_a_refused_first_reference_leaves_the_comm_break_watchdog_armed(
+        make_server: Any) -> None:
+    """The first reference of a motion is refused (outside the joint limits): the
+    session is in MOTORS_CONTROLLED all the same (the link accepts before the realtime
+    process validates), so the watchdog must arm on the first reference it accepts, not
+    on the session state the references arrived in. Silence after good references is
+    then a comm break, as after any motion."""
+    srv, d = make_server(comm_break_threshold_s=0.05)
+    arm1 = {i: ControlMode.POSITION for i in IDS[:6]}
+    q0 = ready(d, PERIOD, arm1, dict.fromkeys(IDS[:6], POSITION_GAINS))
+    sid = d.session.session_id
+    seq = iter(range(3000, 4000))
+
+    def send(position: float) -> None:
+        rec = m.make_records(m.MOTOR_REF_DTYPE, 1, motor_id=[11], control_mode=0x3B,
+                             position_ref_rad=[position], gains=[POSITION_GAINS])
+        d.sock.sendto(raw_request(d._codec, m.SetMotorRefs(RefFlag.MULTI_REF, rec),
+                                  next(seq), sid), d.address)
+
+    send(3.5)  # outside the joint limits: refused
+    ev = d.wait_safety(SafetyCause.REF_REJECTED, 2.0)
+    assert "outside the joint limits" in ev.detail
+    wait_until(lambda: srv.session.state == ServerState.MOTORS_CONTROLLED, 1.0,
+               "MOTORS_CONTROLLED")
+    for _ in range(20):  # good references, then silence
+        send(q0[11])
+        time.sleep(PERIOD)
+    ev = d.wait_safety(SafetyCause.COMM_BREAK, 2.0)
+    assert ev.action == m.SafetyAction.RECOVERY and "no reference" in ev.detail
+    wait_until(lambda: bench_brakes(srv)[11] == BrakeStatus.ENGAGED, 2.0, "brake engaged")
+
+
 def test_command_refusals_name_the_problem(make_server: Any) -> None:
     srv, d = make_server()
     d.connect(PERIOD)
