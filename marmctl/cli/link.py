@@ -139,6 +139,7 @@ def _status_doc(obj: CliContext, client: Any) -> dict[str, Any]:
         "client": {
             "rtt_ms": round(client.rtt_s * 1e3, 4) if client.rtt_s is not None else None,
             "send_errors": client.send_errors,
+            "receive_drops": client.receive_drops,
         },
         "bus": _bus_load(obj, status.period_s),
     }

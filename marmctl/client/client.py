@@ -475,6 +475,12 @@ class MarmClient:
         return self._link.send_errors
 
     @property
+    def receive_drops(self) -> int | None:
+        """Datagrams the kernel dropped for this client's socket because the receive
+        thread did not read them in time (Linux; None elsewhere or when not connected)."""
+        return self._link.kernel_drops()
+
+    @property
     def handler_errors(self) -> int:
         """Handler calls that raised (logged)."""
         return self._streams.handler_errors

@@ -4,6 +4,11 @@ Sends never wait (a full buffer or an ICMP error is counted, the session retries
 commands; a lost reference stays lost). :meth:`UdpTransport.receive` waits until a
 datagram comes, :meth:`UdpTransport.wake` is called (a command changed the session's next
 deadline) or the time is up, then reads what the socket holds, up to a batch.
+
+The receive buffer is asked for :data:`RCVBUF_BYTES`: at 500 Hz the server sends four
+telemetry datagrams a cycle, and the kernel's default buffer (208 KiB) holds only about
+25 ms of them, so a client thread paused that long by its own machine (another process,
+the interpreter lock) lost telemetry the kernel had already received.
 """
 
 from __future__ import annotations
@@ -11,9 +16,11 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import os
 import selectors
 import socket
 import time
+from pathlib import Path
 
 __all__ = ["UdpTransport"]
 
@@ -21,6 +28,9 @@ log = logging.getLogger("marmctl.client")
 
 _RECV_BATCH = 64  #: datagrams read per wake-up before the timers run
 _RECV_SIZE = 65536
+#: receive buffer asked for (the kernel caps it at net.core.rmem_max): about a second of
+#: the full MARM's 500 Hz telemetry
+RCVBUF_BYTES = 4 << 20
 
 
 class UdpTransport:
@@ -53,6 +63,8 @@ class UdpTransport:
         family, kind, proto, _, addr = infos[0]
         sock = socket.socket(family, kind, proto)
         try:
+            with contextlib.suppress(OSError):  # the kernel's default, then
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
             sock.connect(addr)
             sock.setblocking(False)
         except OSError:
@@ -72,6 +84,33 @@ class UdpTransport:
             if s is not None:
                 s.close()
         self._sock = self._wake_r = self._wake_w = None
+
+    @property
+    def receive_buffer_bytes(self) -> int | None:
+        """The receive buffer the kernel granted (it doubles what was asked for, up to
+        twice net.core.rmem_max); None when closed."""
+        sock = self._sock
+        if sock is None:
+            return None
+        return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+
+    def kernel_drops(self) -> int | None:
+        """Datagrams the kernel dropped for this socket because its receive buffer was
+        full (the ``drops`` column of /proc/net/udp, Linux); None when it cannot say."""
+        sock = self._sock
+        if sock is None:
+            return None
+        inode = str(os.fstat(sock.fileno()).st_ino)
+        for table in ("/proc/net/udp", "/proc/net/udp6"):
+            try:
+                lines = Path(table).read_text().splitlines()[1:]
+            except OSError:
+                continue
+            for line in lines:
+                fields = line.split()
+                if len(fields) >= 13 and fields[9] == inode:
+                    return int(fields[-1])
+        return None
 
     def send(self, data: bytes) -> None:
         """Send one datagram now; a failure is counted (:attr:`send_errors`)."""

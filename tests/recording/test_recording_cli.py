@@ -237,7 +237,10 @@ def test_recording_the_real_server_matches_what_the_client_saw(tmp_path: Path,
         time.sleep(2.0)
         rec.detach(client)
         stats = rec.close()
+        kernel_drops = client.receive_drops
     assert stats.total_dropped == 0
+    # the client's socket lost nothing (its buffer holds about a second of telemetry)
+    assert kernel_drops in (0, None), f"{kernel_drops} datagrams dropped by the kernel"
     recording = load_recording(path)
     ms = recording.motor_status
     # exactly what the client received, in order (the handler that fills ``seen`` was
