@@ -168,6 +168,34 @@ def run_ours(master: Any, rate_hz: float, seconds: float, warmup_s: float = 0.5,
     return figures
 
 
+def bench_sdo_while_cyclic(master: Any, seconds: float) -> dict[str, float]:
+    """Expedited SDO reads back to back while the cyclic exchange runs at 500 Hz (as
+    ``marmctl sdo dump`` does): the time per read, and the SYNC jitter meanwhile. The
+    realtime loop dispatches SDO answers as they come while one is awaited, so a read is
+    not bound to one per cycle."""
+    cyclic = master.setup_cyclic(period_s=PERIOD_S, prime_outputs=False)
+    nodes = list(master.config.drive_ids)
+    cyclic.start()
+    try:
+        time.sleep(0.3)
+        cyclic.reset_stats()
+        reads = 0
+        t0 = time.monotonic()
+        end = t0 + seconds
+        while time.monotonic() < end:
+            master.sdo_read(nodes[reads % len(nodes)], "Statusword")
+            reads += 1
+        elapsed = time.monotonic() - t0
+        jitter = cyclic.sync_jitter_us()
+        skipped = cyclic.stats.missed_cycles
+    finally:
+        cyclic.stop()
+    return {"master.sdo_read_ms": elapsed / max(reads, 1) * 1e3,
+            "master.sdo_reads_per_cycle": reads / (seconds / PERIOD_S),
+            "master.sdo_sync_jitter_p99_us": jitter["p99"],
+            "master.sdo_skipped_slots": float(skipped)}
+
+
 def bench_response(master: Any, seconds: float) -> dict[str, float]:
     """Diagnostic run at 500 Hz: when did the nodes send their TPDOs after our SYNC, and
     which missed cycles fell in a stall of the machine?
@@ -623,6 +651,15 @@ def run(results: dict[str, Any]) -> None:
                       f"skipped {resp['diagnostic.missed_master_late']:.0f} slots and the "
                       f"nodes' TPDOs were late in {resp['diagnostic.missed_nodes_late']:.0f} "
                       "cycles", flush=True)
+
+                sdo = bench_sdo_while_cyclic(master, 10.0)
+                results.update(sdo)
+                print(f"   SDO reads back to back while cycling at 500 Hz, 10 s: "
+                      f"{sdo['master.sdo_read_ms']:.2f} ms per read "
+                      f"({sdo['master.sdo_reads_per_cycle']:.1f} per cycle; one per cycle "
+                      f"before 2026-12-24), SYNC jitter p99 "
+                      f"{sdo['master.sdo_sync_jitter_p99_us']:.0f} µs, skipped slots "
+                      f"{sdo['master.sdo_skipped_slots']:.0f}", flush=True)
 
                 print("   ours, maximum sustained rate:", flush=True)
                 ours = max_rate(lambda r: run_ours(master, r, RATE_SECONDS), OUR_RATES)

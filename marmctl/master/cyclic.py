@@ -24,7 +24,9 @@ Two ways to run it:
   dispatches what queued up since the last cycle (heartbeats, SDO answers, a TPDO that
   came after its deadline), then receives until the TPDOs are in. Measured on the
   ``marmsim`` bus under load, that saves a thread hop worth ~0.3–1 ms per cycle; and
-  waiting in ``recv`` between cycles instead of sleeping made the SYNC ~0.5 ms late;
+  waiting in ``recv`` between cycles instead of sleeping made the SYNC ~0.5 ms late, so
+  it sleeps, except while an SDO transfer waits for its answer: then it receives until a
+  half period before the SYNC (one SDO round trip per cycle otherwise);
 * **lockstep** (:meth:`CyclicExchange.step` / :meth:`CyclicExchange.run_lockstep`): one
   cycle per call, as fast as the nodes answer (the emulated bench advances its physics
   per SYNC, so simulated time is cycles × period). ``step`` waits for the receiver
@@ -76,6 +78,10 @@ __all__ = [
 ]
 
 LOG = logging.getLogger(__name__)
+
+#: while an SDO answer is awaited, the realtime loop dispatches frames between cycles up
+#: to this share of a period before the next SYNC, and sleeps the rest
+_SYNC_GUARD_PERIODS = 0.5
 
 
 def try_realtime_scheduling(priority: int = 10) -> bool:
@@ -672,9 +678,11 @@ class CyclicExchange:
         # since the last cycle: heartbeats, SDO answers), one thread hop less per TPDO.
         # Between cycles it only sleeps: measured on the marmsim bus, waiting in recv()
         # there instead made the wake-up, hence the SYNC, ~0.5 ms late under load.
-        owner = self.network.pause_rx()
-        bus = self.network.bus
+        network = self.network
+        owner = network.pause_rx()
+        bus = network.bus
         receive = bus.recv if owner and bus is not None else None
+        guard = _SYNC_GUARD_PERIODS * period
         cpu0 = time.thread_time()
         wall0 = monotonic()
         deadline = wall0 + period
@@ -685,6 +693,12 @@ class CyclicExchange:
                     cpu0, wall0 = time.thread_time(), monotonic()
                 stats = self.stats
                 delay = deadline - monotonic()
+                if delay > 0 and receive is not None and network.awaiting_replies:
+                    # an SDO transfer waits: its answers are dispatched as they come (one
+                    # transfer per cycle otherwise); the last part of the wait stays a
+                    # sleep, so the SYNC wakes as punctually as without
+                    self._receive_until(receive, deadline - guard)
+                    delay = deadline - monotonic()
                 if delay > 0:
                     sleep(delay)
                 # wait for the TPDOs until the TPDO deadline of this slot

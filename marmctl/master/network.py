@@ -24,10 +24,11 @@ describes; nothing here knows which kind of bus it is.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import can
@@ -99,6 +100,8 @@ class MasterNetwork(canopen.Network):
         self.handler_errors = 0
         #: Frames received by the receiver thread.
         self.frames_received = 0
+        self._awaiting = 0
+        self._awaiting_lock = threading.Lock()
 
     # --- receiving ------------------------------------------------------------------
 
@@ -150,6 +153,23 @@ class MasterNetwork(canopen.Network):
                     self.handler_errors += 1
                     if self.handler_errors == 1:
                         LOG.exception("send tap failed on 0x%X", msg.arbitration_id)
+
+    @property
+    def awaiting_replies(self) -> bool:
+        """Some thread waits for a confirmed service's answer (an SDO transfer): whoever
+        owns ``bus.recv`` should dispatch frames as they come, not once per cycle."""
+        return self._awaiting > 0
+
+    @contextlib.contextmanager
+    def awaiting_reply(self) -> Iterator[None]:
+        """Mark the calling thread as waiting for an answer while in the block."""
+        with self._awaiting_lock:
+            self._awaiting += 1
+        try:
+            yield
+        finally:
+            with self._awaiting_lock:
+                self._awaiting -= 1
 
     def pause_rx(self, timeout_s: float = 1.0) -> bool:
         """Park the receiver thread so that the caller can own ``bus.recv`` (the realtime

@@ -240,7 +240,7 @@ class SdoService:
     ) -> bytes:
         node = self.remote_node(node_id)
         lock = self._locks[node_id]
-        with lock:
+        with lock, self.network.awaiting_reply():
             try:
                 try:
                     return self._transfer_once(node, index, sub, data)
