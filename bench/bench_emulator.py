@@ -1,19 +1,19 @@
-"""Benchmark of the emulated bench itself (``slave_emulators``), driven by a lean master.
+"""Benchmark of the emulated robot itself (``slave_emulators``), driven by a lean master.
 
 The master here is deliberately lean (raw python-can, precompiled structs, no canopen,
 nothing from ``marmctl``), so that the figures are the emulator's:
 
-* **realtime**, the bench in its own process (``python -m slave_emulators --port 0``,
+* **realtime**, the emulator in its own process (``python -m slave_emulators --port 0``,
   exactly as ``bench_master`` starts it) on its marmsim hub; this process joins over
   TCP and runs the 500 Hz cycle for ``MARM_BENCH_EMULATOR_SECONDS`` (default 10) s:
   SYNC, wait for the 23 TPDOs (until 0.8 × period after the SYNC, as the master does),
   then the 18 drive RPDOs. The 18 drives are enabled in POSITION mode with their brakes
   released, each following its own slow sine (the references change every cycle, so
-  nothing in the bench can skip them). Figures: the time from our SYNC to the bench's
+  nothing in the emulator can skip them). Figures: the time from our SYNC to the emulator's
   *send* time of the last of the 23 TPDOs (marmsim frames carry the sender's
   ``time.time()``; same machine, same clock) p50/p99/max, the cycles in which a TPDO
   was missing or sent after the 0.8 × period deadline, the round trip seen here, and
-  the bench's own counters (``stats`` on its stdin).
+  the emulator's own counters (``stats`` on its stdin).
 * **diagnostic** (only with ``MARM_BENCH_EMULATOR_DIAGNOSTIC_SECONDS`` > 0), the same run
   again for that long with a canary per CPU (:class:`bench.bench_machine.StallWatch`,
   SCHED_FIFO above every thread of ours): a missed cycle within two periods of one of
@@ -36,7 +36,8 @@ nothing from ``marmctl``), so that the figures are the emulator's:
 Results: ``emulator.sync_to_last_tpdo_{p50,p99,max}_us``, ``emulator.realtime_*``,
 ``emulator.lockstep_cycle_us``, ``emulator.lockstep_realtime_factor``,
 ``emulator.lockstep_bench_cpu_us``, ``emulator.lockstep_virtual_*``, and the load average
-around the runs.
+around the runs. A ``bench`` inside a key (``realtime_bench_*``, ``lockstep_bench_cpu_us``)
+is the emulator's former name, kept so that the figures stay comparable across runs.
 
 Run: ``python -m bench.bench_emulator [--realtime-only | --lockstep-only]`` (or
 ``python -m bench emulator``). Benchmarks measure, they never assert.
@@ -227,11 +228,11 @@ def _response_figures(master: LeanMaster, all_stamps: list[float]) -> dict[str, 
 
 
 def realtime(seconds: float = SECONDS, *, watch_machine: bool = False) -> dict[str, Any]:
-    """The bench in its own process, 500 Hz for ``seconds`` (``watch_machine``: with the
+    """The emulator in its own process, 500 Hz for ``seconds`` (``watch_machine``: with the
     stall canaries, and which missed cycles fell in the machine's stalls)."""
-    bench = SimProcess(CONFIG).start()
+    emulator = SimProcess(CONFIG).start()
     try:
-        bus = bench.join(reconnect=False)
+        bus = emulator.join(reconnect=False)
         try:
             result: dict[str, Any] = {}
 
@@ -260,7 +261,7 @@ def realtime(seconds: float = SECONDS, *, watch_machine: bool = False) -> dict[s
                         skipped_at.clear()
                         cpu0 = time.thread_time()
                         wall0 = time.monotonic()
-                        bench_cpu0 = bench.cpu_s()
+                        emulator_cpu0 = emulator.cpu_s()
                     delay = deadline - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
@@ -287,19 +288,19 @@ def realtime(seconds: float = SECONDS, *, watch_machine: bool = False) -> dict[s
                 result["skipped_at"] = skipped_at
                 wall = time.monotonic() - wall0
                 result["master_cpu_pct"] = 100.0 * (time.thread_time() - cpu0) / wall
-                result["bench_cpu_pct"] = 100.0 * (bench.cpu_s() - bench_cpu0) / wall
+                result["emulator_cpu_pct"] = 100.0 * (emulator.cpu_s() - emulator_cpu0) / wall
 
             watch = StallWatch()
             with watch if watch_machine else contextlib.nullcontext():
                 thread = threading.Thread(target=loop, name="lean-master")
                 thread.start()
                 thread.join()
-            reply = bench.inject("stats")
+            reply = emulator.inject("stats")
             stats = dict(json.loads(reply.split(" ", 1)[1])) if reply.startswith("stats ") else {}
         finally:
             bus.shutdown()
     finally:
-        bench.stop()
+        emulator.stop()
     resp = result["resp"]
     # which missed cycles fell in a stall of the machine (perf_counter is the canaries'
     # clock; the SYNC times are wall-clock)
@@ -325,7 +326,7 @@ def realtime(seconds: float = SECONDS, *, watch_machine: bool = False) -> dict[s
         "realtime_round_trip_p99_us": result["rtt"]["p99"],
         "realtime_round_trip_max_us": result["rtt"]["max"],
         "realtime_master_fifo": result["fifo"],
-        "realtime_bench_cpu_pct": result["bench_cpu_pct"],
+        "realtime_bench_cpu_pct": result["emulator_cpu_pct"],
         "realtime_bench_sync_response": stats.get("sync_response", {}),
         "realtime_bench_late_steps": stats.get("late_steps"),
         "realtime_bench_send_errors": stats.get("send_errors"),
@@ -333,31 +334,31 @@ def realtime(seconds: float = SECONDS, *, watch_machine: bool = False) -> dict[s
 
 
 def lockstep(cycles: int = LOCKSTEP_CYCLES, interface: str = "marmlocal") -> dict[str, float]:
-    """The lockstep bench in process, cycles back to back, on ``interface``: ``marmlocal``
+    """The lockstep emulator in process, cycles back to back, on ``interface``: ``marmlocal``
     (the emulator works in the sender's thread: its CPU is ours inside the sends) or
     ``virtual`` (the emulator's receive thread does it all: its CPU time)."""
-    from slave_emulators.bench import Bench
+    from slave_emulators.emulated_robot import EmulatedRobot
 
     channel = f"bench-emulator-{uuid.uuid4().hex[:8]}"
-    bench_bus = can.Bus(interface=interface, channel=channel, fd=True)
+    emulator_bus = can.Bus(interface=interface, channel=channel, fd=True)
     master_bus = can.Bus(interface=interface, channel=channel, fd=True)
     try:
-        with Bench(CONFIG, bench_bus, mode="lockstep") as bench:
+        with EmulatedRobot(CONFIG, emulator_bus, mode="lockstep") as emulator:
             master = LeanMaster(master_bus)
             master.wait_boot()
             master.nmt(0x01)
             master.reset_records()
-            rx = next((t for t in bench._threads if t.name == "bench-rx"), None)
+            rx = next((t for t in emulator._threads if t.name == "emulator-rx"), None)
             if rx is not None:
                 assert rx.ident is not None
                 clock = time.pthread_getcpuclockid(rx.ident)
 
-                def bench_cpu() -> float:
+                def emulator_cpu() -> float:
                     return time.clock_gettime(clock)
             else:  # delivered in our thread: the emulator's work is inside our sends
                 master.count_send_cpu = True
 
-                def bench_cpu() -> float:
+                def emulator_cpu() -> float:
                     return master.send_cpu_s
             sim_t = 0.0
 
@@ -375,14 +376,14 @@ def lockstep(cycles: int = LOCKSTEP_CYCLES, interface: str = "marmlocal") -> dic
 
             run(100, 0)
             master.reset_records()
-            cpu0 = bench_cpu()
+            cpu0 = emulator_cpu()
             t0 = time.perf_counter()
             incomplete = run(cycles, 100)
             wall = time.perf_counter() - t0
-            cpu = bench_cpu() - cpu0
+            cpu = emulator_cpu() - cpu0
     finally:
         master_bus.shutdown()
-        bench_bus.shutdown()
+        emulator_bus.shutdown()
     return {
         "lockstep_cycle_us": wall / cycles * 1e6,
         "lockstep_realtime_factor": cycles * PERIOD_S / wall,
@@ -399,8 +400,8 @@ def run(results: dict[str, Any], *, do_realtime: bool = True, do_lockstep: bool 
     if do_realtime:
         rt = realtime()
         figures.update({k: v for k, v in rt.items() if "machine" not in k})
-        bench_resp = rt["realtime_bench_sync_response"]
-        print(f"   realtime, bench in its own process, {SECONDS:g} s at "
+        emulator_resp = rt["realtime_bench_sync_response"]
+        print(f"   realtime, emulator in its own process, {SECONDS:g} s at "
               f"{1 / PERIOD_S:.0f} Hz, 18 drives enabled on sines: SYNC -> last of 23 TPDOs "
               f"sent p50 {rt['sync_to_last_tpdo_p50_us']:.0f} µs, p99 "
               f"{rt['sync_to_last_tpdo_p99_us']:.0f} µs, max "
@@ -410,10 +411,11 @@ def run(results: dict[str, Any], *, do_realtime: bool = True, do_lockstep: bool 
               f"{rt['realtime_late_cycles']:.0f} late, "
               f"{rt['realtime_master_skipped_slots']:.0f} slots skipped here); round trip "
               f"here p50 {rt['realtime_round_trip_p50_us']:.0f} µs p99 "
-              f"{rt['realtime_round_trip_p99_us']:.0f} µs; bench pick-up -> sent "
-              f"p50 {bench_resp.get('p50_us', 0):.0f} µs p99 {bench_resp.get('p99_us', 0):.0f}"
-              f" µs; bench late physics steps {rt['realtime_bench_late_steps']}; bench process "
-              f"CPU {rt['realtime_bench_cpu_pct']:.0f}% of one core", flush=True)
+              f"{rt['realtime_round_trip_p99_us']:.0f} µs; emulator pick-up -> sent "
+              f"p50 {emulator_resp.get('p50_us', 0):.0f} µs p99 "
+              f"{emulator_resp.get('p99_us', 0):.0f} µs; emulator late physics steps "
+              f"{rt['realtime_bench_late_steps']}; emulator process CPU "
+              f"{rt['realtime_bench_cpu_pct']:.0f}% of one core", flush=True)
         if DIAGNOSTIC_SECONDS > 0:
             diag = realtime(DIAGNOSTIC_SECONDS, watch_machine=True)
             figures["diagnostic_cycles"] = diag["realtime_cycles"]

@@ -279,9 +279,9 @@ def run_rig(results: dict[str, Any]) -> None:
     from marmctl.protocol.messages import ControlMode, MessageType, RefFlag
     from marmctl.protocol.states import ClientState
 
-    with SimProcess(CONFIG_PATH) as bench, server_process(
-            "--bus", bench.bus_spec) as (proc, (host, port)):
-        recorder = BusRecorder(bench.join(reconnect=False), load_robot_config(CONFIG_PATH))
+    with SimProcess(CONFIG_PATH) as emulator, server_process(
+            "--bus", emulator.bus_spec) as (proc, (host, port)):
+        recorder = BusRecorder(emulator.join(reconnect=False), load_robot_config(CONFIG_PATH))
         fifo = try_realtime_scheduling(30)  # the client threads inherit it
         try:
             # the same pings against a server whose emulator runs in another process

@@ -52,7 +52,7 @@ from typing import Any
 import can
 
 from slave_emulators.__main__ import SWITCH_INTERVAL_S
-from slave_emulators.bench import RECEIVE_PRIORITY, try_realtime_priority
+from slave_emulators.emulated_robot import RECEIVE_PRIORITY, try_realtime_priority
 from slave_emulators.marmsim import Hub
 
 REPO = Path(__file__).resolve().parents[1]

@@ -1,6 +1,6 @@
 """Benchmark of the CANopen master's cyclic path (prints figures, never asserts).
 
-Realtime, with the emulated bench in its own process
+Realtime, with the emulated robot in its own process
 (``python -m slave_emulators --config configs/marm.yaml --port P``) joined over the
 ``marmsim`` bus:
 
@@ -17,8 +17,8 @@ Realtime, with the emulated bench in its own process
   (``node.tpdo[1][name].raw`` for every mapped variable, ``node.rpdo[1][name].raw = v``
   and ``transmit()``), on its own canopen Network with canopen's Notifier.
 
-* a diagnostic 10 s run that reads the bench's own send timestamps of its TPDOs, so that
-  TPDOs late because of the bench are told from TPDOs late because of the master, and
+* a diagnostic 10 s run that reads the emulator's own send timestamps of its TPDOs, so that
+  TPDOs late because of the emulator are told from TPDOs late because of the master, and
   splits its missed cycles: in a stall of the machine itself
   (:class:`bench.bench_machine.StallWatch`, a canary per CPU above all our threads), else
   the master's (slots skipped) or the nodes' (TPDOs late) (``diagnostic.missed_*``,
@@ -31,11 +31,12 @@ Lockstep, in process on a ``marmlocal`` bus (python-can virtual's semantics, che
 frames): the realtime factor (simulated time = cycles × 0x1006 over wall time).
 
 The master process tries SCHED_FIFO before opening its bus (its threads inherit it, the
-cyclic thread runs above them), as a deployed master would; the bench process is started
+cyclic thread runs above them), as a deployed master would; the emulator process is started
 as is. The bare loop runs in a thread scheduled like the cyclic thread.
 
 Figures go into ``results`` (``master.*``, ``bare.*``, ``baseline.*``, ``ours.*``,
-``lockstep.*``, ``discovery.*``).
+``lockstep.*``, ``discovery.*``, and ``bench.tpdo_*``: the emulator's send times, under
+the emulator's former name, kept so that the figures stay comparable across runs).
 """
 
 from __future__ import annotations
@@ -168,7 +169,7 @@ def run_ours(master: Any, rate_hz: float, seconds: float, warmup_s: float = 0.5,
     return figures
 
 
-def bench_response(master: Any, seconds: float) -> dict[str, float]:
+def emulator_response(master: Any, seconds: float) -> dict[str, float]:
     """Diagnostic run at 500 Hz: when did the nodes send their TPDOs after our SYNC, and
     which missed cycles fell in a stall of the machine?
 
@@ -512,15 +513,16 @@ def responder_main() -> None:
 
 
 def lockstep_factor(config: Any, cycles: int) -> dict[str, float]:
-    """Realtime factor of the in-process lockstep bench + master on a marmlocal bus."""
+    """Realtime factor of the in-process lockstep emulator + master on a marmlocal bus."""
     from marmctl.master import Master
-    from slave_emulators.bench import Bench
+    from slave_emulators.emulated_robot import EmulatedRobot
 
     channel = f"bench-lockstep-{uuid.uuid4().hex[:8]}"
-    bench_bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
+    emulator_bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
     master_bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
     try:
-        with Bench(CONFIG, bench_bus, mode="lockstep"), Master(config, master_bus) as master:
+        with EmulatedRobot(CONFIG, emulator_bus, mode="lockstep"), \
+                Master(config, master_bus) as master:
             master.discover(scan_unconfigured=False)
             cyclic = master.setup_cyclic(period_s=PERIOD_S)
             master.start_operational()
@@ -538,7 +540,7 @@ def lockstep_factor(config: Any, cycles: int) -> dict[str, float]:
             }
     finally:
         master_bus.shutdown()
-        bench_bus.shutdown()
+        emulator_bus.shutdown()
 
 
 # --- main ----------------------------------------------------------------------------
@@ -552,14 +554,14 @@ def run(results: dict[str, Any]) -> None:
     config = load_robot_config(CONFIG)
     # The master process as it would be deployed: SCHED_FIFO (if permitted) before the bus
     # is opened, so that the bus's and the master's threads inherit it; the cyclic thread
-    # runs above them. The bench process is started as is.
+    # runs above them. The emulator process is started as is.
     results["master.process_fifo"] = try_realtime_scheduling(10)
-    with SimProcess(CONFIG) as bench:
+    with SimProcess(CONFIG) as emulator:
         rt_config = dataclasses.replace(
             config, bus=dataclasses.replace(config.bus, interface="marmsim",
-                                            channel=bench.channel))
-        print(f"   realtime: bench in its own process, marmsim {bench.channel}", flush=True)
-        bus = bench.join(reconnect=False)
+                                            channel=emulator.channel))
+        print(f"   realtime: emulator in its own process, marmsim {emulator.channel}", flush=True)
+        bus = emulator.join(reconnect=False)
         try:
             with Master(rt_config, bus) as master:
                 time.sleep(0.3)
@@ -605,9 +607,9 @@ def run(results: dict[str, Any]) -> None:
                       f"{figures['sync_jitter_max_us']:.0f} µs ({ratio:.2f}× bare p99), "
                       f"cycle p99 {figures['cycle_time_p99_us']:.0f} µs", flush=True)
 
-                resp = bench_response(master, 10.0)
+                resp = emulator_response(master, 10.0)
                 results.update(resp)
-                print(f"   diagnostic, 10 s at 500 Hz: the bench sends its last TPDO "
+                print(f"   diagnostic, 10 s at 500 Hz: the emulator sends its last TPDO "
                       f"p50 {resp['bench.tpdo_response_p50_us']:.0f} µs, p99 "
                       f"{resp['bench.tpdo_response_p99_us']:.0f} µs, max "
                       f"{resp['bench.tpdo_response_max_us']:.0f} µs after our SYNC (its own "
@@ -631,7 +633,7 @@ def run(results: dict[str, Any]) -> None:
             bus.shutdown()
 
         print("   baseline (canopen PDO variable API), maximum sustained rate:", flush=True)
-        baseline = baseline_max_rate(config, lambda: bench.join(reconnect=False))
+        baseline = baseline_max_rate(config, lambda: emulator.join(reconnect=False))
         record_comparison(results, "", "emulated MARM", ours, baseline)
 
     print("   the same two searches against a lean responder (23 canned TPDOs per SYNC, "
@@ -650,7 +652,7 @@ def run(results: dict[str, Any]) -> None:
     record_comparison(results, "_inprocess", "in-process lean responder", local_ours,
                       local_base)
 
-    # lockstep in this process: back to normal scheduling (the in-process bench's threads
+    # lockstep in this process: back to normal scheduling (the in-process emulator's threads
     # would inherit FIFO, which only adds scheduling overhead to a run-as-fast-as-possible)
     with contextlib.suppress(AttributeError, OSError, PermissionError):
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))

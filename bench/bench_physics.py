@@ -4,7 +4,7 @@ Figures (median over batches, µs per 2 ms cycle):
 
 * ``physics.step_us``: ``step(0.002)`` (4 substeps) with all brakes released, every
   joint in POSITION mode (Kp 3000 / Kd 60) holding the arms against gravity with a
-  feed-forward, a joint moving on a sine -- the bench in operation;
+  feed-forward, a joint moving on a sine -- the emulator in operation;
 * ``physics.realtime_factor``: 2000 µs / ``physics.step_us``;
 * ``physics.step_braked_us``: the same step with all brakes engaged (at rest);
 * ``physics.cycle_us``: step plus what the emulated devices read per SYNC

@@ -1,5 +1,5 @@
 # MARM topology: the nodes on the fieldbus, their device descriptions and the robot model.
-# Paths are relative to this file. Read by the server (marmctl) and by the emulated bench
+# Paths are relative to this file. Read by the server (marmctl) and by the emulated robot
 # (slave_emulators); the bus and the EDS files are the only contract between them.
 robot:
   name: MARM

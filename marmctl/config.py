@@ -108,7 +108,7 @@ class ActuatorConfig:
 
 @dataclass(frozen=True)
 class SimulationConfig:
-    """Settings of the emulated bench."""
+    """Settings of the emulated robot."""
 
     substeps_per_cycle: int
     brake_release_time_ms: float

@@ -1,14 +1,14 @@
-"""Run the emulated MARM bench in its own process, on a marmsim hub.
+"""Run the emulated MARM robot in its own process, on a marmsim hub.
 
 ``python -m slave_emulators --config configs/marm.yaml --port N [--state-dir D]`` starts a
 marmsim :class:`~slave_emulators.marmsim.Hub` on 127.0.0.1:N (N = 0 picks a free port),
-runs a realtime :class:`~slave_emulators.bench.Bench` on the hub's in-process bus and
-prints ONE line on stdout, once every node has booted::
+runs a realtime :class:`~slave_emulators.emulated_robot.EmulatedRobot` on the hub's in-process
+bus and prints ONE line on stdout, once every node has booted::
 
     marmsim ready: interface=marmsim channel=127.0.0.1:N fd=True
 
 Other processes join with ``can.Bus(interface="marmsim", channel="127.0.0.1:N", fd=True)``.
-Ctrl-C or SIGTERM stops the bench and the hub cleanly (exit status 0).
+Ctrl-C or SIGTERM stops the emulator and the hub cleanly (exit status 0).
 
 Partial hardware in the loop: ``--nodes 21-27,31-37,40,41`` emulates only those nodes of
 the topology (the others are real drives, or another emulator process's), and
@@ -24,13 +24,13 @@ each is answered on stdout by ``ok <command>`` or ``error: <why>``::
     drop_node ID | restore_node ID | encoder_fault ID [0|1] | over_temperature ID DELTA
     brake_fails ID [0|1] | sdo_timeout ID INDEX [SUB] | emcy ID CODE | clear_all | stop
 
-``stats`` answers ``stats {json}`` with the bench counters (SYNC answer time percentiles
+``stats`` answers ``stats {json}`` with the emulator counters (SYNC answer time percentiles
 in microseconds included).
 
 Scheduling: the process tries SCHED_FIFO before it creates any thread, so that every
 thread inherits it -- the hub's relay thread is on the SYNC path, and a thread the OS
-preempts while it holds the GIL (or the bench lock) stalls the SYNC path whatever its
-priority. The hub relays at :data:`~slave_emulators.bench.RECEIVE_PRIORITY`, the bench
+preempts while it holds the GIL (or the emulator lock) stalls the SYNC path whatever its
+priority. The hub relays at :data:`~slave_emulators.emulated_robot.RECEIVE_PRIORITY`, the emulator
 sets its own threads' priorities, the main and stdin threads end up lowest. The GIL
 switch interval is shortened (:data:`SWITCH_INTERVAL_S`) so that a thread woken by a
 frame takes the GIL from the physics thread within that time (the default 5 ms is more
@@ -51,12 +51,12 @@ from types import FrameType
 
 import can
 
-from .bench import RECEIVE_PRIORITY, Bench, try_realtime_priority
+from .emulated_robot import RECEIVE_PRIORITY, EmulatedRobot, try_realtime_priority
 from .marmsim import Hub
 from .topology import parse_node_ids
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "marm.yaml"
-#: GIL switch interval of the bench process (Python's default is 5 ms).
+#: GIL switch interval of the emulator process (Python's default is 5 ms).
 SWITCH_INTERVAL_S = 0.0002
 #: FIFO priority the main and stdin threads drop to once the others are running.
 MAIN_PRIORITY = 1
@@ -65,7 +65,7 @@ MAIN_PRIORITY = 1
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m slave_emulators",
-        description="Emulated MARM bench (realtime) on a marmsim CAN FD hub.",
+        description="Emulated MARM robot (realtime) on a marmsim CAN FD hub.",
         epilog="Fault injection on stdin, one command per line: drop_node ID, restore_node ID, "
         "encoder_fault ID [0|1], over_temperature ID DELTA, brake_fails ID [0|1], "
         "sdo_timeout ID INDEX [SUB], emcy ID CODE, clear_all, stats, stop.",
@@ -90,15 +90,15 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def execute(bench: Bench, line: str) -> str:
+def execute(emulator: EmulatedRobot, line: str) -> str:
     """Run one fault-injection command line; return the reply line."""
     words = line.split()
     if not words:
         return ""
     name, args = words[0], words[1:]
-    faults = bench.faults
+    faults = emulator.faults
     if name == "stats":
-        return "stats " + json.dumps(bench.stats())
+        return "stats " + json.dumps(emulator.stats())
     try:
         numbers = [float(a) if "." in a else int(a, 0) for a in args]
         if name == "clear_all" and not numbers:
@@ -122,12 +122,12 @@ def execute(bench: Bench, line: str) -> str:
     return f"ok {line.strip()}"
 
 
-def _read_commands(bench: Bench, stop: threading.Event) -> None:
+def _read_commands(emulator: EmulatedRobot, stop: threading.Event) -> None:
     for line in sys.stdin:
         if line.strip() == "stop":
             stop.set()
             return
-        reply = execute(bench, line)
+        reply = execute(emulator, line)
         if reply:
             print(reply, flush=True)
 
@@ -175,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: cannot start {where}: {exc}", file=sys.stderr)
         return 1
     try:
-        bench = Bench(
+        emulator = EmulatedRobot(
             args.config,
             bus,
             mode="realtime",
@@ -191,17 +191,17 @@ def main(argv: list[str] | None = None) -> int:
             hub.stop()
         return 1
     try:
-        bench.start()
+        emulator.start()
         if fifo:
             try_realtime_priority(MAIN_PRIORITY)  # and the stdin thread started below
         gc.freeze()  # the long-lived heap (model, dictionaries) leaves the GC's scans
         prefix = "marmsim" if hub is not None else "sim"
         print(f"{prefix} ready: interface={interface} channel={channel} fd=True", flush=True)
-        threading.Thread(target=_read_commands, args=(bench, stop), daemon=True).start()
+        threading.Thread(target=_read_commands, args=(emulator, stop), daemon=True).start()
         while not stop.wait(0.5):
             pass
     finally:
-        bench.stop()
+        emulator.stop()
         bus.shutdown()
         if hub is not None:
             hub.stop()

@@ -34,7 +34,7 @@ The drive maps its object dictionary onto one joint of :class:`RobotPhysics`:
   statusword. Faults: link encoder (bit 8, FAULT, EMCY 0x7305), over-temperature
   (warning bit 10 above 0x2010:6, statusword bit 7; error bit 11 + FAULT + EMCY 0x4310
   above 0x2010:7), joint outside its limits (bit 7, statusword bit 11).
-* **Master loss** (realtime bench only): when the SYNC stops for more than 100 ms while
+* **Master loss** (realtime emulator only): when the SYNC stops for more than 100 ms while
   operation is enabled (and a SYNC was seen since it was enabled), or when the heartbeat
   consumer 0x1016:1 (producer node id in bits 16-23, time in ms in bits 0-15) has seen
   the producer's heartbeat and then none for longer than its time while operation is
@@ -78,7 +78,7 @@ MODE_CST = 10
 SUPPORTED_MODES = frozenset({MODE_MARM, MODE_CSP, MODE_CSV, MODE_CST})
 VALID_CONTROL_MODES = frozenset(int(m) for m in ControlMode)
 
-#: Master considered lost after this long without SYNC (realtime bench).
+#: Master considered lost after this long without SYNC (realtime emulator).
 MASTER_LOSS_TIMEOUT_S = 0.1
 #: Extra time before a brake that did not release is reported.
 BRAKE_FAILURE_MARGIN_S = 0.05
@@ -174,7 +174,7 @@ def _clamp_int(value: float, bounds: tuple[int, int]) -> int:
 class DriveSlave(Slave):
     """One joint drive (node id = joint id).
 
-    :param physics: the bench's shared physics.
+    :param physics: the emulator's shared physics.
     :param actuator: the joint's actuator parameters (drive info 0x2012); optional.
     :param brake_release_time_s: nominal release time (for the brake failure check).
     :param kwargs: passed to :class:`~slave_emulators.slave.Slave`.
@@ -671,7 +671,7 @@ class DriveSlave(Slave):
         return (value >> 16) & 0xFF, (value & 0xFFFF) / 1000.0
 
     def on_heartbeat(self, producer: int, now: float) -> None:
-        """Another node's heartbeat on the bus (the bench routes them all here)."""
+        """Another node's heartbeat on the bus (the emulator routes them all here)."""
         if producer == self._consumer()[0]:
             self._producer_heartbeat_at = now
 

@@ -28,7 +28,7 @@ the statusword, the fault bits, the references and what the drive made of them) 
 arrays, and the default TPDO1 of a drive is packed from them, all drives in one go. They
 are written into the node (its object dictionary, the attributes its own code reads)
 whenever anything else is about to look: before an SDO request or an NMT command to it
-(the bench calls :meth:`DriveBank.write_back`), before any of its per-node paths, before
+(the emulator calls :meth:`DriveBank.write_back`), before any of its per-node paths, before
 ``store.get`` / an SDO upload (``ObjectStore.before_read``), and before a TPDO that is
 not the default one.
 """
@@ -125,7 +125,7 @@ _TARGET_RULE = {ControlMode.POSITION: _POSITION_LIKE, ControlMode.IMPEDANCE: _PO
 class DriveBank:
     """The per-cycle work of ``drives`` on arrays (see the module notes).
 
-    :param drives: the bench's drives, in node id order.
+    :param drives: the emulator's drives, in node id order.
     :param physics: their shared physics.
     """
 
@@ -245,14 +245,14 @@ class DriveBank:
 
         def before_read() -> None:
             if self._unwritten_references[i] or self._unwritten_measurements[i]:
-                with lock:  # the bench holds it during a cycle's phases
+                with lock:  # the emulator holds it during a cycle's phases
                     self._write_back(i)
 
         return before_read
 
     def write_back(self, node_id: int | None = None) -> None:
         """Write what the arrays hold into drive ``node_id`` (every drive if ``None``;
-        nothing for a node that is not a drive); the caller holds the bench lock."""
+        nothing for a node that is not a drive); the caller holds the emulator lock."""
         if node_id is None:
             for i in range(self._n):
                 self._write_back(i)

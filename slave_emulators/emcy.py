@@ -26,7 +26,7 @@ TEMPERATURE = 0x08
 COMMUNICATION = 0x10
 MANUFACTURER = 0x80
 
-#: Error codes used by the bench.
+#: Error codes used by the emulator.
 NO_ERROR = 0x0000
 TEMPERATURE_DRIVE = 0x4310
 BRAKE = 0x7121
@@ -56,7 +56,7 @@ class EmcyProducer:
         history = store.entries.get(0x1003)
         self._history_size = max((s for s in history.members), default=0) if history else 0
         self._has_error_code = (0x603F, 0) in store
-        #: Frames sent (bench counter).
+        #: Frames sent (emulator counter).
         self.sent = 0
 
     def error_register(self) -> int:

@@ -1,6 +1,6 @@
-"""Fault injection on a running bench (used by tests and the CLI).
+"""Fault injection on a running emulator (used by tests and the CLI).
 
-Every call takes the bench lock (and the physics lock), so it lands between two cycles.
+Every call takes the emulator lock (and the physics lock), so it lands between two cycles.
 What each fault does on the bus:
 
 * :meth:`FaultInjector.drop_node`: the node goes silent (no heartbeat, no PDO, no SDO
@@ -24,15 +24,15 @@ from typing import TYPE_CHECKING
 from . import emcy as codes
 
 if TYPE_CHECKING:
-    from .bench import Bench
+    from .emulated_robot import EmulatedRobot
     from .slave import Slave
 
 
 class FaultInjector:
-    """The faults of one bench; ``bench.faults``."""
+    """The faults of one emulator; ``emulator.faults``."""
 
-    def __init__(self, bench: Bench) -> None:
-        self._bench = bench
+    def __init__(self, emulator: EmulatedRobot) -> None:
+        self._emulator = emulator
         self._encoder: set[int] = set()
         self._temperature: dict[int, float] = {}
         self._brakes: set[int] = set()
@@ -41,9 +41,9 @@ class FaultInjector:
 
     def _node(self, node_id: int) -> Slave:
         try:
-            return self._bench.nodes[node_id]
+            return self._emulator.nodes[node_id]
         except KeyError:
-            raise KeyError(f"no node {node_id} on the bench") from None
+            raise KeyError(f"no node {node_id} on the emulator") from None
 
     def _joint(self, node_id: int) -> int:
         node = self._node(node_id)
@@ -53,26 +53,26 @@ class FaultInjector:
 
     def drop_node(self, node_id: int) -> None:
         """Silence ``node_id`` completely (as if unplugged)."""
-        with self._bench.lock:
+        with self._emulator.lock:
             self._node(node_id).silent = True
             self._dropped.add(node_id)
 
     def restore_node(self, node_id: int) -> None:
         """Bring a dropped node back (its heartbeat resumes at once)."""
-        with self._bench.lock:
+        with self._emulator.lock:
             self._node(node_id).resume()
             self._dropped.discard(node_id)
 
     def encoder_fault(self, node_id: int, active: bool = True) -> None:
         """Freeze (or repair) the link encoder of drive ``node_id``."""
-        with self._bench.lock, self._bench.physics_lock:
-            self._bench.physics.set_encoder_fault(self._joint(node_id), active)
+        with self._emulator.lock, self._emulator.physics_lock:
+            self._emulator.physics.set_encoder_fault(self._joint(node_id), active)
             (self._encoder.add if active else self._encoder.discard)(node_id)
 
     def over_temperature(self, node_id: int, delta_degC: float) -> None:
         """Add ``delta_degC`` to the motor temperature of drive ``node_id`` (0 clears)."""
-        with self._bench.lock, self._bench.physics_lock:
-            self._bench.physics.set_temperature_offset(self._joint(node_id), delta_degC)
+        with self._emulator.lock, self._emulator.physics_lock:
+            self._emulator.physics.set_temperature_offset(self._joint(node_id), delta_degC)
             if delta_degC:
                 self._temperature[node_id] = delta_degC
             else:
@@ -80,13 +80,13 @@ class FaultInjector:
 
     def brake_fails(self, node_id: int, active: bool = True) -> None:
         """Make the brake of drive ``node_id`` fail to release (or work again)."""
-        with self._bench.lock, self._bench.physics_lock:
-            self._bench.physics.set_brake_fault(self._joint(node_id), active)
+        with self._emulator.lock, self._emulator.physics_lock:
+            self._emulator.physics.set_brake_fault(self._joint(node_id), active)
             (self._brakes.add if active else self._brakes.discard)(node_id)
 
     def sdo_timeout(self, node_id: int, index: int, sub: int | None = None) -> None:
         """Never answer SDO requests for ``index`` (``sub`` ``None``: all subindices)."""
-        with self._bench.lock:
+        with self._emulator.lock:
             self._node(node_id).sdo.mute(index, sub)
             self._sdo.add((node_id, index, sub))
 
@@ -94,23 +94,23 @@ class FaultInjector:
         self, node_id: int, code: int, register: int = codes.GENERIC, manufacturer: bytes = b""
     ) -> None:
         """Make ``node_id`` report error ``code`` (EMCY frame, 0x1001, 0x1003)."""
-        with self._bench.lock:
+        with self._emulator.lock:
             self._node(node_id).emcy.report(code, register, manufacturer)
 
     def clear_emcy(self, node_id: int) -> None:
         """Forget the node's active errors and send the EMCY "error reset" (0x0000)."""
-        with self._bench.lock:
+        with self._emulator.lock:
             self._node(node_id).emcy.reset()
 
     def clear_sdo(self, node_id: int) -> None:
         """Answer every SDO request of ``node_id`` again."""
-        with self._bench.lock:
+        with self._emulator.lock:
             self._node(node_id).sdo.unmute_all()
             self._sdo = {t for t in self._sdo if t[0] != node_id}
 
     def clear_all(self) -> None:
         """Undo every injected fault (latched drive faults still need a fault reset)."""
-        with self._bench.lock:
+        with self._emulator.lock:
             for node_id in list(self._dropped):
                 self.restore_node(node_id)
             for node_id in list(self._encoder):

@@ -15,7 +15,7 @@ objects (``int``, ``float``, ``bool``, ``str``, ``bytes``) in a dict keyed by
 writes directly with precompiled structs.
 
 Thread safety: every store carries a lock (``store.lock``, an ``RLock``, possibly shared
-by all the nodes of a bench). Public methods that read or write take it; the hot PDO path
+by all the nodes of an emulator). Public methods that read or write take it; the hot PDO path
 takes it once per batch.
 """
 
@@ -378,7 +378,7 @@ class ObjectStore:
 
     :param template: the parsed EDS.
     :param node_id: resolves ``$NODEID`` defaults.
-    :param lock: the lock guarding the values (shared by a bench's nodes if given).
+    :param lock: the lock guarding the values (shared by an emulator's nodes if given).
     """
 
     def __init__(

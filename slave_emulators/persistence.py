@@ -7,7 +7,7 @@ one. Restore defaults deletes the file (and fsyncs the directory); the defaults 
 when the node next loads its parameters, i.e. at its next NMT reset node (CiA behaviour).
 
 Without a state directory the parameters are kept in memory: they survive an NMT reset
-node but not a restart of the bench.
+node but not a restart of the emulator.
 
 File format (version 1)::
 
@@ -68,7 +68,7 @@ def _fsync_dir(directory: Path) -> None:
 
 
 class ParameterStorage:
-    """Where the nodes of a bench keep their stored parameters.
+    """Where the nodes of an emulator keep their stored parameters.
 
     :param state_dir: directory of the ``node_<id>.json`` files (created if missing);
         ``None`` keeps them in memory.

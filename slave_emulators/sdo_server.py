@@ -2,7 +2,7 @@
 
 Theory of operation
 -------------------
-The bench hands every request frame addressed to 0x600 + node id to :meth:`SdoServer.handle`
+The emulator hands every request frame addressed to 0x600 + node id to :meth:`SdoServer.handle`
 together with the current time; the method returns the 8-byte response to send on
 0x580 + node id, or ``None`` (no answer: an abort from the client, or a request the fault
 injector silences). A transfer is in one of three states, kept in ``_transfer``:
@@ -81,7 +81,7 @@ class SdoServer:
         self.timeout_s = timeout_s
         self._transfer: _Download | _Upload | None = None
         self._muted: set[tuple[int, int | None]] = set()
-        #: Requests handled / aborts sent (bench counters).
+        #: Requests handled / aborts sent (emulator counters).
         self.requests = 0
         self.aborts = 0
 

@@ -2,12 +2,12 @@
 
 Theory of operation
 -------------------
-A :class:`Slave` owns no thread and no bus. The bench's receive thread hands it the
+A :class:`Slave` owns no thread and no bus. The emulator's receive thread hands it the
 frames addressed to it (:meth:`Slave.on_nmt`, :meth:`Slave.on_sdo`, :meth:`Slave.on_rpdo`)
 and calls it at every SYNC (:meth:`Slave.sample_tpdos`, then :meth:`Slave.apply_rpdos`);
-the bench's timer thread calls :meth:`Slave.poll` for the heartbeat and the SDO timeout
-(it returns the frames, which the bench sends as one batch).
-Outgoing frames go through the ``transmit`` callable the bench provides. The bench holds
+the emulator's timer thread calls :meth:`Slave.poll` for the heartbeat and the SDO timeout
+(it returns the frames, which the emulator sends as one batch).
+Outgoing frames go through the ``transmit`` callable the emulator provides. The emulator holds
 the shared object lock around every call that reads or writes objects.
 
 NMT follows :mod:`slave_emulators.nmt`. A reset node reloads every object (EDS defaults,
@@ -162,8 +162,8 @@ class Slave:
     """A generic CANopen slave built from an EDS.
 
     :param spec: node id, class, name and EDS of the node.
-    :param lock: the object lock (shared by the bench's nodes).
-    :param transmit: sends frames on the bench bus.
+    :param lock: the object lock (shared by the emulator's nodes).
+    :param transmit: sends frames on the emulator bus.
     :param storage: where stored parameters live.
     :param clock: wall clock (heartbeat, SDO timeout).
     :param sdo_timeout_s: a segmented transfer idle this long is aborted.
@@ -211,7 +211,7 @@ class Slave:
         self._rpdo_plans: dict[int, _RpdoPlan] = {}
         self._rpdo_generation = 0
         self._tpdo_messages: dict[int, can.Message] = {}
-        #: Called when the RPDO COB-IDs may have changed (the bench re-routes).
+        #: Called when the RPDO COB-IDs may have changed (the emulator re-routes).
         self.on_pdo_config_changed: Callable[[Slave], None] | None = None
         #: Counters.
         self.tpdos_sent = 0
@@ -434,7 +434,7 @@ class Slave:
         messages = self._tpdo_messages
         out = []
         for cob, data in frames:
-            # One frame object per TPDO, refilled at every SYNC: the bench's buses
+            # One frame object per TPDO, refilled at every SYNC: the emulator's buses
             # (virtual, marmsim) copy or encode a frame before send() returns.
             msg = messages.get(cob)
             if msg is None:

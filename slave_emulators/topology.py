@@ -1,6 +1,6 @@
-"""Minimal loader of the robot topology (``configs/marm.yaml``) for the emulated bench.
+"""Minimal loader of the robot topology (``configs/marm.yaml``) for the emulated robot.
 
-Only what the bench needs: the nodes (id, device class, name, EDS path resolved relative
+Only what the emulator needs: the nodes (id, device class, name, EDS path resolved relative
 to the YAML file), the URDF path, the raw actuator table and the simulation settings.
 The marmctl side has its own, fuller loader; the two only share the file.
 """
@@ -19,7 +19,7 @@ DEVICE_CLASSES = ("drive", "ft6", "imu", "power_board", "generic")
 
 
 class TopologyError(ValueError):
-    """The topology file is missing something the bench needs."""
+    """The topology file is missing something the emulator needs."""
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,7 @@ class SimulationSpec:
 
 @dataclass(frozen=True)
 class Topology:
-    """What the bench reads from the robot config."""
+    """What the emulator reads from the robot config."""
 
     path: Path
     robot_name: str

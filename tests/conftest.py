@@ -62,9 +62,8 @@ def _server_state_in_a_temporary_directory(tmp_path_factory: pytest.TempPathFact
 
 #: fixtures (``module.function`` where they are defined) that bring up the robot or a process
 E2E_FIXTURES = frozenset({
-    "conftest.realtime_bench",
+    "conftest.realtime_emulator",
     "marmctl.testing.plugin.marm_server",
-    "test_bench_realtime.bench_process",
     "test_calibration_cli.robot",
     "test_calibration_session.robot",
     "test_cli_conventions.sim_server",
@@ -80,6 +79,7 @@ E2E_FIXTURES = frozenset({
     "test_cli_signals.sim_server",
     "test_client_e2e.server",
     "test_client_lost_safety_event.relay",
+    "test_emulated_robot_realtime.emulator_process",
     "test_flight_recorder.server",
     "test_partial_hil_e2e.two_simulators",
     "test_recording_cli.server",
@@ -127,7 +127,7 @@ REALTIME_TESTS = (
     "tests/server/test_server_flood_e2e.py",
     "tests/server/test_server_kill_e2e.py",
     "tests/server/test_server_ladder_e2e.py",
-    "tests/slave_emulators/test_bench_realtime.py",
+    "tests/slave_emulators/test_emulated_robot_realtime.py",
     "tests/slave_emulators/test_marmsim.py::test_cross_process",
     "tests/test_demo.py",
 )

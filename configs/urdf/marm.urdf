@@ -1,6 +1,6 @@
 <?xml version="1.0"?>
 <!--
-  MARM: three 6-DOF arms on a common fixed base (a central column), for the emulated bench.
+  MARM: three 6-DOF arms on a common fixed base (a central column), for the emulated robot.
 
   * Arms are mounted on top of the column (z = 1.0 m), 0.15 m off its axis, 120 degrees
     apart (arm 1 at 0 deg, arm 2 at 120 deg, arm 3 at 240 deg around z).

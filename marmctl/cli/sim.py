@@ -43,7 +43,7 @@ def sim(obj: CliContext, bus_port: int, bus_spec: str | None, node_ids: str | No
     here stay where their engaged brakes hold them (a sensor emulated here sees those).
     """
     require_simulator("marmctl sim")
-    from slave_emulators.__main__ import main as run_bench
+    from slave_emulators.__main__ import main as run_emulator
 
     ctx = click.get_current_context()
     if bus_spec is not None:
@@ -63,4 +63,4 @@ def sim(obj: CliContext, bus_port: int, bus_spec: str | None, node_ids: str | No
         argv += ["--config", str(obj.config_path)]
     if state_dir is not None:
         argv += ["--state-dir", str(state_dir)]
-    raise SystemExit(run_bench(argv))
+    raise SystemExit(run_emulator(argv))

@@ -26,7 +26,7 @@ Two ways to run it:
   ``marmsim`` bus under load, that saves a thread hop worth ~0.3–1 ms per cycle; and
   waiting in ``recv`` between cycles instead of sleeping made the SYNC ~0.5 ms late;
 * **lockstep** (:meth:`CyclicExchange.step` / :meth:`CyclicExchange.run_lockstep`): one
-  cycle per call, as fast as the nodes answer (the emulated bench advances its physics
+  cycle per call, as fast as the nodes answer (the emulated robot advances its physics
   per SYNC, so simulated time is cycles × period). ``step`` waits for the receiver
   thread; ``run_lockstep`` owns ``bus.recv`` for its whole run, like the realtime loop.
 

@@ -69,7 +69,7 @@ class ReadyInfo:
     present: tuple[int, ...]  #: the nodes that answered
     sim_channel: str | None  #: the embedded emulator's marmlocal channel (``sim``)
     pid: int  #: the realtime process's id
-    bench_nodes: tuple[int, ...] = ()  #: the embedded emulator's nodes (``sim``)
+    emulator_nodes: tuple[int, ...] = ()  #: the embedded emulator's nodes (``sim``)
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 

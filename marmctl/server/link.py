@@ -204,7 +204,7 @@ def bus_config_from_spec(spec: str, base: BusConfig) -> BusConfig:
 
 
 class _FaultsProxy:
-    """``bench.faults`` of an emulator in the realtime process: calls are forwarded."""
+    """``emulator.faults`` of an emulator in the realtime process: calls are forwarded."""
 
     def __init__(self, server: MarmServer) -> None:
         self._server = server
@@ -220,7 +220,7 @@ class _FaultsProxy:
         return forward
 
 
-class _BenchProxy:
+class _EmulatorProxy:
     """The realtime process's embedded emulator (fault injection only)."""
 
     def __init__(self, server: MarmServer, nodes: tuple[int, ...]) -> None:
@@ -392,7 +392,7 @@ class MarmServer:
         self.core: RealtimeCore | None = None
         self._process: Any = None  #: the realtime process (``realtime_half="process"``)
         self._ready: ReadyInfo | None = None
-        self._bench_proxy: _BenchProxy | None = None
+        self._emulator_proxy: _EmulatorProxy | None = None
         #: why the server stopped on its own (the realtime process died); None: it did not
         self.failure: str | None = None
         self._sock: socket.socket | None = None
@@ -438,12 +438,12 @@ class MarmServer:
     # --- the realtime half, as tests reach it in this process -----------------------
 
     @property
-    def bench(self) -> Any:
+    def emulator(self) -> Any:
         """The embedded emulator (``sim``): the object itself with a realtime thread, a
         proxy forwarding ``faults`` calls with a realtime process; else None."""
         if self.core is not None:
-            return self.core.bench
-        return self._bench_proxy
+            return self.core.emulator
+        return self._emulator_proxy
 
     @property
     def bridge(self) -> Any:
@@ -591,7 +591,7 @@ class MarmServer:
                 if message[0] == "ready":
                     self._ready = info = message[1]
                     if self.core is None and info.sim_channel is not None:
-                        self._bench_proxy = _BenchProxy(self, info.bench_nodes)
+                        self._emulator_proxy = _EmulatorProxy(self, info.emulator_nodes)
                     break
                 if message[0] == "failed":
                     raise ServerError(f"the realtime process failed to start: {message[1]}")

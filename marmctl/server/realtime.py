@@ -163,7 +163,7 @@ def _inherited_fifo(priority: int) -> Iterator[None]:
 def apply_fault(faults: Any, body: InjectFault) -> None:
     """Carry out an INJECT_FAULT on an emulator's ``FaultInjector``.
 
-    :raises KeyError: no such node on the bench.
+    :raises KeyError: no such node on the emulator.
     :raises ValueError: the fault does not fit the node (not a drive).
     """
     node, on = body.node_id, not body.clear
@@ -253,7 +253,7 @@ class RealtimeCore:
         self._send_lock = threading.Lock()
         self._tick = endpoints.tick
         self._endpoints = endpoints
-        self.bench: Any = None  #: the embedded emulator (``sim``), else None
+        self.emulator: Any = None  #: the embedded emulator (``sim``), else None
         self.sim_channel: str | None = None
         self.master: Master | None = None
         self.cyclic: CyclicExchange | None = None
@@ -348,7 +348,7 @@ class RealtimeCore:
             self._threads.append(thread)
         self._send(("ready", ReadyInfo(
             self.present, self.sim_channel, os.getpid(),
-            tuple(self.bench.nodes) if self.bench is not None else ())))
+            tuple(self.emulator.nodes) if self.emulator is not None else ())))
 
     def _start_fieldbus(self) -> None:
         config = self.config
@@ -356,19 +356,19 @@ class RealtimeCore:
         bus = self._given_bus
         if options.sim:
             require_simulator("the server's embedded simulator (sim=True)")
-            from slave_emulators.bench import Bench  # --sim only: embed the emulator
+            from slave_emulators.emulated_robot import EmulatedRobot  # --sim only: embedded
 
             self.sim_channel = f"marmctl-sim-{uuid.uuid4().hex[:12]}"
             # marmlocal: python-can virtual's semantics at a lower cost per frame
-            bench_bus = can.Bus(interface="marmlocal", channel=self.sim_channel,
+            emulator_bus = can.Bus(interface="marmlocal", channel=self.sim_channel,
                                 fd=config.bus.fd)
-            self._owned_buses.append(bench_bus)
-            self.bench = Bench(config.source_path, bench_bus, mode="lockstep")
+            self._owned_buses.append(emulator_bus)
+            self.emulator = EmulatedRobot(config.source_path, emulator_bus, mode="lockstep")
             # The emulator's threads inherit SCHED_FIFO (below the cyclic thread) when
             # permitted: starved by other processes, a lockstep emulator falls behind
             # the SYNCs for good (its queue only grows) and the robot looks lost.
             with _inherited_fifo(_SIM_FIFO_PRIORITY):
-                self.bench.start()
+                self.emulator.start()
             if bus is None:
                 bus = can.Bus(interface="marmlocal", channel=self.sim_channel,
                               fd=config.bus.fd)
@@ -487,8 +487,8 @@ class RealtimeCore:
             LOG.info("CAN trace %s: %d frames written (%d received, %d sent, %d dropped)",
                      self.options.can_trace, stats.written, stats.received, stats.sent,
                      stats.dropped)
-        if self.bench is not None:
-            self.bench.stop()
+        if self.emulator is not None:
+            self.emulator.stop()
         for bus in self._owned_buses:
             with contextlib.suppress(Exception):
                 bus.shutdown()
@@ -553,9 +553,9 @@ class RealtimeCore:
     def _call(self, token: int, name: str, args: Any, kwargs: Any) -> None:
         """A call on the embedded emulator's fault injector (tests)."""
         try:
-            if self.bench is None:
+            if self.emulator is None:
                 raise RuntimeError("no embedded emulator")
-            value: Any = getattr(self.bench.faults, name)(*args, **kwargs)
+            value: Any = getattr(self.emulator.faults, name)(*args, **kwargs)
         except Exception as exc:
             value = exc
         self._send(("called", token, value))
@@ -649,18 +649,18 @@ class RealtimeCore:
     def _inject_fault(self, token: int, cmd: MessageType, body: InjectFault,
                       observer: bool) -> CommandResult | None:
         """INJECT_FAULT: the embedded emulator's fault injector, simulator only."""
-        if not self.options.simulator or self.bench is None:
+        if not self.options.simulator or self.emulator is None:
             why = ("this server reports a real bus" if not self.options.simulator
                    else "the emulator runs in another process (marmctl sim): inject its "
                         "faults there")
             return CommandResult.nack(Status.NOT_ALLOWED, f"fault injection needs the "
                                       f"embedded simulator (marmctl server --sim): {why}")
-        if body.fault is not FaultKind.ALL and body.node_id not in self.bench.nodes:
+        if body.fault is not FaultKind.ALL and body.node_id not in self.emulator.nodes:
             return CommandResult.nack(Status.UNKNOWN_MOTOR,
                                       f"no node {body.node_id} on the emulated bus")
         if body.fault is FaultKind.ALL and not body.clear:
             return CommandResult.nack(Status.BAD_REQUEST, "fault 'all' only with clear")
-        faults = self.bench.faults
+        faults = self.emulator.faults
         LOG.warning("fault injection: %s %s on node %d", "clear" if body.clear else "inject",
                     body.fault.name.lower(), body.node_id)
 

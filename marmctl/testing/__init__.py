@@ -2,7 +2,7 @@
 
 The pytest plugin (:mod:`marmctl.testing.plugin`) is registered through the ``pytest11``
 entry point, so installing marmctl is enough: every pytest run gets the fixtures
-``marm_server``, ``marm_client``, ``marm_target`` and ``marm_bench`` and the option
+``marm_server``, ``marm_client``, ``marm_target`` and ``marm_emulator`` and the option
 ``--marm-target udp://HOST:PORT`` (run the same tests against a real server). See
 ``docs/testing.md`` and ``examples/test_marm_example.py``.
 
@@ -17,8 +17,8 @@ in the test's process they would share one interpreter lock with the test's own
 reference stream. On a loaded two-core machine that sharing alone makes the stream miss
 its period (we measured rolling means of 4.5 ms at a 4 ms period, and the server rightly
 stopped the robot). In its own process, like a real server, the server keeps its
-period and the test keeps its own. Fault injection still works: ``server.bench.faults``
-forwards the calls to the child (``server.bench.faults.brake_fails(12)``).
+period and the test keeps its own. Fault injection still works: ``server.emulator.faults``
+forwards the calls to the child (``server.emulator.faults.brake_fails(12)``).
 """
 
 from __future__ import annotations
@@ -253,7 +253,7 @@ class SimServerProcess:
     ::
 
         with SimServerProcess() as server:
-            server.bench.faults.brake_fails(12)     # runs in the child
+            server.emulator.faults.brake_fails(12)     # runs in the child
             client = MarmClient(*server.address)
 
     The child is ``python -c "from marmctl.testing import _child_main; _child_main()"``:
@@ -275,7 +275,7 @@ class SimServerProcess:
         self._address: tuple[str, int] | None = None
         self._child: ChildProcess | None = None
         self._lock = threading.Lock()
-        self.bench = _BenchProxy(self)
+        self.emulator = _EmulatorProxy(self)
 
     @property
     def address(self) -> tuple[str, int]:
@@ -387,7 +387,7 @@ class SimServerProcess:
 
 
 class _FaultsProxy:
-    """``bench.faults`` of the child: every method call is forwarded."""
+    """``emulator.faults`` of the child: every method call is forwarded."""
 
     def __init__(self, owner: SimServerProcess) -> None:
         self._owner = owner
@@ -403,8 +403,8 @@ class _FaultsProxy:
         return forward
 
 
-class _BenchProxy:
-    """The child's ``server.bench`` (fault injection only)."""
+class _EmulatorProxy:
+    """The child's ``server.emulator`` (fault injection only)."""
 
     def __init__(self, owner: SimServerProcess) -> None:
         self.faults = _FaultsProxy(owner)
@@ -437,7 +437,7 @@ def _child_main() -> None:
                 if op == "quit":
                     break
                 if op == "fault":
-                    value = getattr(server.bench.faults, request["name"])(
+                    value = getattr(server.emulator.faults, request["name"])(
                         *request.get("args", []), **request.get("kwargs", {}))
                 elif op == "safety_events":
                     value = [{"cause": int(e.cause), "action": int(e.action),

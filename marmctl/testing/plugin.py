@@ -14,11 +14,11 @@ Fixtures
     (``MarmServer(sim=True)``) on a free UDP port of 127.0.0.1, in a child process of
     its own (:class:`~marmctl.testing.SimServerProcess`: the server does not share the
     test's interpreter lock), a fresh robot for every test, closed after it. With
-    ``--marm-target``: the real server (an object with ``address`` and ``bench =
+    ``--marm-target``: the real server (an object with ``address`` and ``emulator =
     None``; nothing is started).
-``marm_bench``
-    (function) the emulated bench of ``marm_server`` for fault injection
-    (``marm_bench.faults.brake_fails(12)``); the test is skipped against a real target.
+``marm_emulator``
+    (function) the emulated robot of ``marm_server`` for fault injection
+    (``marm_emulator.faults.brake_fails(12)``); the test is skipped against a real target.
 ``marm_client``
     (function) a :class:`~marmctl.client.MarmClient` connected to ``marm_server`` at
     ``--marm-period-ms`` (default 4 ms) with the slaves retrieved (Slaves Mapped,
@@ -55,7 +55,7 @@ class RemoteServer:
     """``marm_server`` against ``--marm-target``: a server this plugin did not start."""
 
     target: MarmTarget
-    bench: Any = None  #: no emulator to inject faults into
+    emulator: Any = None  #: no emulator to inject faults into
     sim: bool = False
 
     @property
@@ -122,12 +122,12 @@ def marm_server(marm_target: MarmTarget | None,
 
 
 @pytest.fixture
-def marm_bench(marm_server: Any) -> Any:
-    """The emulated bench of the simulated MARM (fault injection); skips on a target."""
-    bench = getattr(marm_server, "bench", None)
-    if bench is None:
+def marm_emulator(marm_server: Any) -> Any:
+    """The emulated robot of the simulated MARM (fault injection); skips on a target."""
+    emulator = getattr(marm_server, "emulator", None)
+    if emulator is None:
         pytest.skip("fault injection needs the simulated MARM (not with --marm-target)")
-    return bench
+    return emulator
 
 
 @pytest.fixture

@@ -2,7 +2,7 @@
 
 Usage::
 
-    bench_bus = can.Bus(interface="marmlocal", channel="lockstep-1", fd=True)
+    emulator_bus = can.Bus(interface="marmlocal", channel="lockstep-1", fd=True)
     master_bus = can.Bus(interface="marmlocal", channel="lockstep-1", fd=True)
 
 It has the semantics of python-can's ``virtual`` interface (every bus on a channel

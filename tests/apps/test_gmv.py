@@ -61,7 +61,7 @@ def test_gmv_passes_on_the_emulator(marm_server: Any) -> None:
 
 
 def test_a_brake_that_fails_to_release_takes_the_stop_branch(marm_server: Any) -> None:
-    marm_server.bench.faults.brake_fails(12)
+    marm_server.emulator.faults.brake_fails(12)
     report, end = run(marm_server)
     assert not report.ok
     assert report.branch == BRANCH_STOP
@@ -81,7 +81,7 @@ def test_a_brake_that_fails_to_release_takes_the_stop_branch(marm_server: Any) -
 
 
 def test_cli_exits_non_zero_on_the_stop_branch(marm_server: Any, tmp_path: Path) -> None:
-    marm_server.bench.faults.brake_fails(26)
+    marm_server.emulator.faults.brake_fails(26)
     host, port = marm_server.address
     junit = tmp_path / "gmv.xml"
     done = subprocess.run(

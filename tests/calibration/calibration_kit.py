@@ -1,10 +1,10 @@
 """Helpers for the calibration tests: an in-process emulated MARM whose stored
 parameters live in a state directory, so that "restart the emulator" is real.
 
-``MarmServer(sim=True)`` builds its bench without a state directory (parameters stored
+``MarmServer(sim=True)`` builds its emulator without a state directory (parameters stored
 by 0x1010 live in memory and die with the server), so this kit does what ``sim=True``
-does — one ``slave_emulators.bench.Bench`` in lockstep mode on a private virtual channel
-— with ``state_dir`` set, and hands the server the other end of that channel.
+does — one ``slave_emulators.emulated_robot.EmulatedRobot`` in lockstep mode on a private
+virtual channel — with ``state_dir`` set, and hands the server the other end of that channel.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import can
 from marmctl.client import MarmClient
 from marmctl.config import RobotConfig, load_robot_config
 from marmctl.server.core import MarmServer
-from slave_emulators.bench import Bench
+from slave_emulators.emulated_robot import EmulatedRobot
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG_PATH = ROOT / "configs" / "marm.yaml"
@@ -34,26 +34,26 @@ def robot_config() -> RobotConfig:
 
 @contextlib.contextmanager
 def emulated_robot(state_dir: Path, config: RobotConfig | None = None,
-                   idle_timeout_s: float = 120.0) -> Iterator[tuple[MarmServer, Bench]]:
+                   idle_timeout_s: float = 120.0) -> Iterator[tuple[MarmServer, EmulatedRobot]]:
     """A started server on an emulated MARM that keeps its stored parameters in
     ``state_dir``; everything is stopped at the end (a restart = a new block)."""
     cfg = config or robot_config()
     channel = f"marmctl-cal-{uuid.uuid4().hex[:12]}"
-    bench_bus = can.Bus(interface="virtual", channel=channel, fd=cfg.bus.fd)
+    emulator_bus = can.Bus(interface="virtual", channel=channel, fd=cfg.bus.fd)
     server_bus = can.Bus(interface="virtual", channel=channel, fd=cfg.bus.fd)
-    bench = Bench(cfg.source_path, bench_bus, mode="lockstep", state_dir=state_dir)
+    emulator = EmulatedRobot(cfg.source_path, emulator_bus, mode="lockstep", state_dir=state_dir)
     server: MarmServer | None = None
     try:
-        bench.start()
+        emulator.start()
         server = MarmServer(cfg, server_bus, port=0, switch_interval_s=0.0005,
                             comm_break_threshold_s=0.05, idle_timeout_s=idle_timeout_s)
         server.start()
-        yield server, bench
+        yield server, emulator
     finally:
         if server is not None:
             server.close()
-        bench.stop()
-        for bus in (server_bus, bench_bus):
+        emulator.stop()
+        for bus in (server_bus, emulator_bus):
             with contextlib.suppress(Exception):
                 bus.shutdown()
 

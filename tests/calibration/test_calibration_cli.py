@@ -27,8 +27,8 @@ def marmctl(port: int, *argv: str) -> list[str]:
 
 @pytest.fixture
 def robot(tmp_path: Path) -> Iterator[Any]:
-    with emulated_robot(tmp_path / "state") as (server, bench):
-        yield server, bench
+    with emulated_robot(tmp_path / "state") as (server, emulator):
+        yield server, emulator
 
 
 def run(port: int, capsys: pytest.CaptureFixture[str], *argv: str
@@ -112,7 +112,7 @@ def test_cli_dump_all_to_a_directory_and_load_it_back(robot: Any, tmp_path: Path
 def test_cli_errors_have_exit_codes_and_no_traceback(robot: Any, tmp_path: Path,
                                                      capsys: pytest.CaptureFixture[str]
                                                      ) -> None:
-    server, bench = robot
+    server, emulator = robot
     port = server.address[1]
     dcf = tmp_path / "node_11.dcf"
     assert run(port, capsys, "sdo", "dump", "11", "-o", str(dcf))[0] == ExitCode.OK
@@ -128,12 +128,12 @@ def test_cli_errors_have_exit_codes_and_no_traceback(robot: Any, tmp_path: Path,
     assert code == ExitCode.USAGE and "nothing was written" in err  # refused before sending
 
     set_parameter_value(dcf, "2011sub2", "1.0")
-    bench.faults.sdo_timeout(11, 0x2011, 3)  # the current value cannot be read
+    emulator.faults.sdo_timeout(11, 0x2011, 3)  # the current value cannot be read
     code, _, err = run(port, capsys, "sdo", "load", str(dcf), "--journal-dir",
                        str(tmp_path / "j"))
     assert code == ExitCode.ERROR and "nothing was written" in err, err
     assert not (tmp_path / "j").exists()
-    bench.faults.clear_all()
+    emulator.faults.clear_all()
 
     # the drive refuses the second write (its own check: position_max below position_min)
     set_parameter_value(dcf, "2010sub1", "-1.0")

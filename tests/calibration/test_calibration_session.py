@@ -1,7 +1,7 @@
 """Calibration sessions against the real server on the emulated MARM over UDP.
 
 The emulator keeps its stored parameters in a state directory (see calibration_kit), so
-"restart the emulator" stops the server and the bench and starts new ones on the same
+"restart the emulator" stops the server and the emulator and starts new ones on the same
 directory: only what 0x1010 stored survives.
 """
 
@@ -149,7 +149,7 @@ def test_calibration_round_trip_with_restart_and_rollback(tmp_path: Path) -> Non
 
 def test_interrupted_load_by_an_sdo_timeout_is_rolled_back_completely(
         robot: tuple[Any, Any], tmp_path: Path) -> None:
-    server, bench = robot
+    server, emulator = robot
     dcf = tmp_path / "node_11.dcf"
     with connected(server) as client:
         dump_node(client, dcf)
@@ -160,7 +160,7 @@ def test_interrupted_load_by_an_sdo_timeout_is_rolled_back_completely(
         def on_change(change: Change) -> None:
             seen.append(change)
             if len(seen) == 2:  # the node stops answering for the third object
-                bench.faults.sdo_timeout(NODE, 0x2011, 3)
+                emulator.faults.sdo_timeout(NODE, 0x2011, 3)
 
         with pytest.raises(SdoAbortError) as failure:
             load(client, dcf, journal_dir=tmp_path / "j", dictionaries=DICTS,
@@ -174,7 +174,7 @@ def test_interrupted_load_by_an_sdo_timeout_is_rolled_back_completely(
             "verified", "verified", "failed"]
         assert read(client, NODE, "0x2011:2") == 1.25  # half the load is in
 
-        bench.faults.clear_all()
+        emulator.faults.clear_all()
         undo = rollback(client, journal.path, dictionaries=DICTS)
         assert undo.ok
         assert [(r.address, r.status) for r in undo.restores] == [
@@ -399,10 +399,10 @@ def test_dump_several_nodes_of_every_class(robot: tuple[Any, Any], tmp_path: Pat
 
 
 def test_a_node_that_does_not_answer_is_reported(robot: tuple[Any, Any]) -> None:
-    server, bench = robot
-    bench.faults.drop_node(12)
+    server, emulator = robot
+    emulator.faults.drop_node(12)
     with contextlib.ExitStack() as stack:
-        stack.callback(bench.faults.restore_node, 12)
+        stack.callback(emulator.faults.restore_node, 12)
         client = stack.enter_context(connected(server))
         dumps = dump(client, [12, 13], DICTS)
     assert not dumps[12].ok and "12" in dumps[12].failed
@@ -442,7 +442,7 @@ def test_server_lost_in_the_middle_of_a_load(tmp_path: Path) -> None:
     from marmctl.server.core import MarmServer
 
     dcf = tmp_path / "node_11.dcf"
-    with emulated_robot(tmp_path / "state") as (server, bench):
+    with emulated_robot(tmp_path / "state") as (server, emulator):
         with connected(server, timeout_s=0.5) as client:
             dump_node(client, dcf)
             before = read_edited(client)
@@ -462,7 +462,7 @@ def test_server_lost_in_the_middle_of_a_load(tmp_path: Path) -> None:
         assert journal.end is not None and journal.end["status"] == "failed"
         assert len(journal.intents) == 3  # the third write never got an answer
 
-        bus = can.Bus(interface="virtual", channel=bench.bus.channel_id, fd=True)
+        bus = can.Bus(interface="virtual", channel=emulator.bus.channel_id, fd=True)
         try:
             with MarmServer(CONFIG, bus, port=0) as again, connected(again) as client:
                 assert read_edited(client) != before

@@ -55,7 +55,7 @@ def test_the_generic_node_is_on_the_bus_but_out_of_the_cyclic_image(server: Any)
     assert int(NODE) in server.present
     assert int(NODE) not in server.cyclic.node_ids
     assert int(NODE) not in server.bridge.drive_ids
-    assert type(server.bench.nodes[int(NODE)]).__name__ == "GenericSlave"
+    assert type(server.emulator.nodes[int(NODE)]).__name__ == "GenericSlave"
 
 
 def test_slaves_shows_nmt_state_and_heartbeat(server: Any) -> None:

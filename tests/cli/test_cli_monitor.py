@@ -152,13 +152,13 @@ def test_monitor_follows_a_moving_joint_and_highlights_a_fault(sim_server: Any) 
         mover.thread.join(5)
         assert mover.error is None
 
-        sim_server.bench.faults.encoder_fault(FAULTY)
+        sim_server.emulator.faults.encoder_fault(FAULTY)
         try:
             wait_for(lambda: int(row(feed.snapshot(), FAULTY)["fault_bits"])
                      & FaultBits.LINK_ENCODER != 0)
             faulty = text_of(feed.snapshot())
         finally:
-            sim_server.bench.faults.encoder_fault(FAULTY, active=False)
+            sim_server.emulator.faults.encoder_fault(FAULTY, active=False)
         line = next(ln for ln in faulty.splitlines() if "LINK_ENCODER" in ln)
         # highlighted: a red background right before the fault text
         assert re.search(r"\x1b\[[0-9;]*41m0x[0-9A-F]{4} [A-Z_|]*LINK_ENCODER", line), line

@@ -239,7 +239,7 @@ def test_motors_reset_clears_a_latched_encoder_fault(sim_server: Any, port: int)
     """Issue 14.3: a latched drive fault used to need a server restart. `motors reset`
     is a CiA 402 fault reset: refused (exit 4, the drive named) while the cause is
     there, done once the fault bits and the FAULT state are gone."""
-    faults = sim_server.bench.faults
+    faults = sim_server.emulator.faults
     faults.encoder_fault(16)
     try:
         wait_until(lambda: _motor_status(port, "16")[0]["cia402_state"] == "FAULT", 2.0)

@@ -1,7 +1,7 @@
 """Raw SDO (``sdo read/write --type``): objects outside the EDS reach the device, which
 answers (a value, or its abort code with the CiA text and exit 5).
 
-The device here knows more than its EDS says, as real ones do: the emulated bench runs
+The device here knows more than its EDS says, as real ones do: the emulated robot runs
 the project's topology, while the server reads node 11 through an EDS without the
 ``user_data`` record (0x2030).
 """
@@ -32,7 +32,7 @@ def _without_user_data(text: str) -> str:
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
     from marmctl.config import load_robot_config
     from marmctl.server.core import MarmServer
-    from slave_emulators.bench import Bench
+    from slave_emulators.emulated_robot import EmulatedRobot
 
     folder = tmp_path_factory.mktemp("forgetful")
     eds = folder / "drive_without_user_data.eds"
@@ -47,10 +47,10 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
     config = load_robot_config(config_path)
     assert config.node(11).eds_path == eds
     channel = f"raw-sdo-{uuid.uuid4().hex[:8]}"
-    bench_bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
+    emulator_bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
     master_bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
-    bench = Bench(CONFIG, bench_bus, mode="lockstep")  # the device: 0x2030 included
-    bench.start()
+    emulator = EmulatedRobot(CONFIG, emulator_bus, mode="lockstep")  # the device: 0x2030 included
+    emulator.start()
     srv = MarmServer(config, master_bus, port=0, switch_interval_s=0.0005,
                      comm_break_threshold_s=0.25, rolling_window=10_000)
     try:
@@ -60,8 +60,8 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
             srv.test_config_path = config_path
             yield srv
     finally:
-        bench.stop()
-        bench_bus.shutdown()
+        emulator.stop()
+        emulator_bus.shutdown()
         master_bus.shutdown()
 
 

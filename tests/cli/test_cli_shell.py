@@ -261,7 +261,7 @@ def test_the_safe_stop_decides_from_acknowledged_brake_state(
         assert safe_stop(client, stop_motors=True) == [
             "motors stopped"]  # nothing to engage: acknowledged engaged
     wait_idle(sim_server)
-    node = sim_server.bench.physics.joint_state(26)
+    node = sim_server.emulator.physics.joint_state(26)
     assert BrakeStatus(int(node.brake_status)) == BrakeStatus.ENGAGED
 
 

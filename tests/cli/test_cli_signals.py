@@ -29,7 +29,7 @@ def sim_server() -> Iterator[Any]:
 
 
 def _brake(srv: Any, node: int) -> BrakeStatus:
-    return BrakeStatus(int(srv.bench.physics.joint_state(node).brake_status))
+    return BrakeStatus(int(srv.emulator.physics.joint_state(node).brake_status))
 
 
 def _ignore_sigint() -> None:

@@ -241,7 +241,7 @@ def test_the_client_refuses_motion_past_a_limit_before_sending(server: Any) -> N
     motion limits (URDF, EDS 0x2002): nothing past a limit reaches the server."""
     from marmctl.errors import MotionRefused
 
-    feedback = server.bench.nodes[JOINT].store
+    feedback = server.emulator.nodes[JOINT].store
     with MarmClient(*server.address, client_name="pytest-limits",
                     timeout_s=TIMEOUT_S) as client:
         client.connect(PERIOD_S)

@@ -40,7 +40,7 @@ def _styled(cell: Any) -> str:
 
 def test_gui_shows_errors_as_messages_and_highlights_faults(sim: Any) -> None:
     client = controller(int(sim.address[1]))
-    faults = sim.bench.faults
+    faults = sim.emulator.faults
 
     async def scenario() -> None:
         app = MarmGui(GuiModel(client), refresh_s=0.2)

@@ -7,7 +7,7 @@ from collections.abc import Iterator
 
 import pytest
 from master_helpers import CONFIG_PATH, Rig, Sniffer, running_rig
-from master_helpers import realtime_bench as start_realtime_bench
+from master_helpers import realtime_emulator as start_realtime_emulator
 
 from marmctl.config import RobotConfig, load_robot_config
 from marmctl.sim_process import SimProcess
@@ -25,7 +25,7 @@ def channel() -> str:
 
 @pytest.fixture
 def rig(config: RobotConfig, channel: str) -> Iterator[Rig]:
-    """The lockstep bench and a master on a fresh virtual channel."""
+    """The lockstep emulator and a master on a fresh virtual channel."""
     with running_rig(CONFIG_PATH, channel) as rig:
         yield rig
 
@@ -40,9 +40,9 @@ def sniffer(channel: str) -> Iterator[Sniffer]:
 
 
 @pytest.fixture
-def realtime_bench() -> Iterator[SimProcess]:
-    bench = start_realtime_bench()
+def realtime_emulator() -> Iterator[SimProcess]:
+    emulator = start_realtime_emulator()
     try:
-        yield bench
+        yield emulator
     finally:
-        bench.stop()
+        emulator.stop()

@@ -1,5 +1,5 @@
-"""Helpers of the master tests: the rig (lockstep bench + master on one virtual channel),
-a sniffer bus, a raw SDO responder for an unknown node, the bench in its own process."""
+"""Helpers of the master tests: the rig (lockstep emulator + master on one virtual channel),
+a sniffer bus, a raw SDO responder for an unknown node, the emulator in its own process."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ CONFIG_PATH = ROOT / "configs" / "marm.yaml"
 
 @dataclass
 class Rig:
-    bench: object
+    emulator: object
     master: Master
     channel: str
 
@@ -29,22 +29,22 @@ class Rig:
 @contextlib.contextmanager
 def running_rig(config_path: Path, channel: str, interface: str = "virtual",
                 fd: bool = True) -> Iterator[Rig]:
-    """The lockstep bench of ``config_path`` and a master on ``channel``."""
+    """The lockstep emulator of ``config_path`` and a master on ``channel``."""
     from marmctl.config import load_robot_config
-    from slave_emulators.bench import Bench
+    from slave_emulators.emulated_robot import EmulatedRobot
 
-    bench_bus = can.Bus(interface=interface, channel=channel, fd=fd)
+    emulator_bus = can.Bus(interface=interface, channel=channel, fd=fd)
     master_bus = can.Bus(interface=interface, channel=channel, fd=fd)
-    bench = Bench(config_path, bench_bus, mode="lockstep")
-    bench.start()
+    emulator = EmulatedRobot(config_path, emulator_bus, mode="lockstep")
+    emulator.start()
     master = Master(load_robot_config(config_path), master_bus, sdo_timeout_s=0.3)
     try:
-        yield Rig(bench, master, channel)
+        yield Rig(emulator, master, channel)
     finally:
         master.close()
-        bench.stop()
+        emulator.stop()
         master_bus.shutdown()
-        bench_bus.shutdown()
+        emulator_bus.shutdown()
 
 
 class Sniffer:
@@ -98,8 +98,8 @@ class RawResponder:
         self.bus.shutdown()
 
 
-def realtime_bench() -> SimProcess:
-    """The emulated bench in its own process (``python -m slave_emulators``) on a marmsim
+def realtime_emulator() -> SimProcess:
+    """The emulated robot in its own process (``python -m slave_emulators``) on a marmsim
     hub, started; :meth:`SimProcess.inject` injects faults through its stdin."""
     return SimProcess(CONFIG_PATH).start()
 

@@ -13,7 +13,7 @@ from master_helpers import CONFIG_PATH, ROOT, Rig, running_rig
 
 @pytest.fixture
 def classical_rig(tmp_path: Path) -> Iterator[Rig]:
-    """The lockstep bench and a master on a classical-CAN topology: neither bus accepts
+    """The lockstep emulator and a master on a classical-CAN topology: neither bus accepts
     a CAN FD frame (marmlocal refuses to send one on a bus opened without fd)."""
     text = CONFIG_PATH.read_text().replace("fd: true", "fd: false")
     text = text.replace("../eds/", f"{ROOT / 'eds'}/").replace(
@@ -47,7 +47,7 @@ def test_cyclic_exchange_with_four_pdos_per_drive(classical_rig: Rig) -> None:
     assert master.sdo_read(12, "gains.gain_4") == 7.5
     # a node that falls silent is missing and keeps its values (all of its frames)
     before = image.row(41)
-    classical_rig.bench.faults.drop_node(41)  # type: ignore[attr-defined]
+    classical_rig.emulator.faults.drop_node(41)  # type: ignore[attr-defined]
     image = cyclic.step(timeout_s=0.05)
     assert image.missing == (41,)
     assert cyclic.stats.missing_tpdos == 4  # its 4 frames

@@ -1,4 +1,4 @@
-"""The cyclic path against the lockstep bench: CiA 402 walk into a control mode and back,
+"""The cyclic path against the lockstep emulator: CiA 402 walk into a control mode and back,
 TPDO values equal SDO reads, PDO mapping written to a node, realtime loop on virtual."""
 
 from __future__ import annotations
@@ -115,7 +115,7 @@ def test_missing_tpdo_is_counted(rig: Rig) -> None:
     cyclic = master.setup_cyclic()
     master.start_operational()
     cyclic.run_lockstep(2)
-    rig.bench.faults.drop_node(41)
+    rig.emulator.faults.drop_node(41)
     image = cyclic.step(timeout_s=0.05)
     assert image.missing == (41,)
     assert cyclic.stats.missing_tpdos == 1 and cyclic.stats.incomplete_cycles == 1
@@ -196,7 +196,7 @@ def test_skipped_slots_are_recorded_with_when(rig: Rig) -> None:
 
 
 def test_tpdos_queued_in_time_count_even_when_the_master_looks_late(config) -> None:
-    """On marmlocal the lockstep bench answers a SYNC before the send returns: with a TPDO
+    """On marmlocal the lockstep emulator answers a SYNC before the send returns: with a TPDO
     timeout of 0 the master looks only after its deadline, and must still take the TPDOs
     already queued instead of counting every node as missing. (The same holds for a
     master thread preempted past the TPDO deadline.) Also: the marmlocal lockstep rig
@@ -207,13 +207,13 @@ def test_tpdos_queued_in_time_count_even_when_the_master_looks_late(config) -> N
     from master_helpers import CONFIG_PATH
 
     from marmctl.master import Master
-    from slave_emulators.bench import Bench
+    from slave_emulators.emulated_robot import EmulatedRobot
 
     channel = f"master-local-{uuid.uuid4().hex[:8]}"
-    bench_bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
+    emulator_bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
     master_bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
     try:
-        with Bench(CONFIG_PATH, bench_bus, mode="lockstep"), \
+        with EmulatedRobot(CONFIG_PATH, emulator_bus, mode="lockstep"), \
                 Master(config, master_bus, sdo_timeout_s=0.3) as master:
             assert len(master.discover(scan_unconfigured=False).found) == 23
             cyclic = master.setup_cyclic()
@@ -225,4 +225,4 @@ def test_tpdos_queued_in_time_count_even_when_the_master_looks_late(config) -> N
             assert cyclic.stats.cycles == 20 and cyclic.stats.incomplete_cycles == 0
     finally:
         master_bus.shutdown()
-        bench_bus.shutdown()
+        emulator_bus.shutdown()

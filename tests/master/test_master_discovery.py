@@ -1,4 +1,4 @@
-"""Discovery against the emulated lockstep bench: all nodes, removed, unknown, mismatched."""
+"""Discovery against the emulated lockstep emulator: all nodes, removed, unknown, mismatched."""
 
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ def test_discovers_all_23_nodes_under_one_second(rig: Rig) -> None:
 
 
 def test_removed_node_is_reported_missing(rig: Rig) -> None:
-    rig.bench.faults.drop_node(22)
+    rig.emulator.faults.drop_node(22)
     report = rig.master.discover()
     assert not report.ok
     assert [m.node_id for m in report.missing] == [22]
@@ -85,7 +85,7 @@ def test_unknown_node_seen_only_by_heartbeat(rig: Rig) -> None:
 
 
 def _node_11_as(tmp_path: Path, rest: str) -> RobotConfig:
-    """The default topology with node 11 (a drive on the bench) configured as
+    """The default topology with node 11 (a drive on the emulator) configured as
     ``{id: 11, class: REST}``."""
     text = CONFIG_PATH.read_text().replace("../eds/", f"{ROOT / 'eds'}/").replace(
         "{id: 11, class: drive, name: arm1_joint1, eds: " + f"{ROOT / 'eds'}/marm_drive.eds}}",
@@ -97,7 +97,7 @@ def _node_11_as(tmp_path: Path, rest: str) -> RobotConfig:
 
 
 def test_mismatched_identity_is_reported(rig: Rig, tmp_path: Path) -> None:
-    # configure node 11 (a drive on the bench) as an FT6 sensor
+    # configure node 11 (a drive on the emulator) as an FT6 sensor
     config = _node_11_as(tmp_path, f"ft6, name: arm1_joint1, eds: {ROOT / 'eds'}/marm_ft6.eds")
     assert config.node(11).device_class is DeviceClass.FT6
     bus = can.Bus(interface="virtual", channel=rig.channel, fd=True)
@@ -120,7 +120,7 @@ def test_mismatched_identity_is_reported(rig: Rig, tmp_path: Path) -> None:
 @pytest.mark.parametrize("check", [True, False])
 def test_a_generic_node_without_identity_check(rig: Rig, tmp_path: Path, check: bool,
                                                caplog: pytest.LogCaptureFixture) -> None:
-    # node 11 (a MARM drive on the bench) configured as a generic device with another
+    # node 11 (a MARM drive on the emulator) configured as a generic device with another
     # vendor's EDS: refused as mismatched, unless the topology says check_identity: false
     servo = tmp_path / "vendor_servo.eds"  # a file of its own: checked once per file
     servo.write_bytes((ROOT / "tests" / "od" / "corpus" / "vendor_servo.eds").read_bytes())

@@ -1,4 +1,4 @@
-"""The master over the marmsim bus with the bench in its own process (realtime mode)."""
+"""The master over the marmsim bus with the emulator in its own process (realtime mode)."""
 
 from __future__ import annotations
 
@@ -21,9 +21,9 @@ from marmctl.sim_process import SimProcess
 
 
 def test_realtime_discovery_heartbeat_and_cyclic(config: RobotConfig,
-                                                 realtime_bench: SimProcess) -> None:
+                                                 realtime_emulator: SimProcess) -> None:
     rt_config = dataclasses.replace(config, bus=dataclasses.replace(
-        config.bus, interface="marmsim", channel=realtime_bench.channel))
+        config.bus, interface="marmsim", channel=realtime_emulator.channel))
     bus = open_bus(rt_config.bus)  # the master opens whatever the config names
     assert isinstance(bus, can.BusABC)
     try:
@@ -50,11 +50,11 @@ def test_realtime_discovery_heartbeat_and_cyclic(config: RobotConfig,
             master.subscribe_heartbeat(on_event)
             time.sleep(0.15)
             dropped_at = time.monotonic()
-            assert realtime_bench.inject("drop_node 25") == "ok drop_node 25"
+            assert realtime_emulator.inject("drop_node 25") == "ok drop_node 25"
             assert lost.wait(1.0)
             assert events[0].node_id == 25
             assert events[0].detected_at - dropped_at <= 3 * master.heartbeat_period_s(25)
-            assert realtime_bench.inject("restore_node 25") == "ok restore_node 25"
+            assert realtime_emulator.inject("restore_node 25") == "ok restore_node 25"
 
             # the realtime cyclic exchange enables the drives of arm 1 over the RPDOs
             cyclic = master.setup_cyclic(period_s=0.002)

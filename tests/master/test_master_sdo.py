@@ -1,4 +1,4 @@
-"""SDO by name and by index against the emulated bench: round trips of every data type,
+"""SDO by name and by index against the emulated robot: round trips of every data type,
 refusal before sending, device aborts, timeouts."""
 
 from __future__ import annotations
@@ -126,7 +126,7 @@ def test_device_abort_carries_code_and_text(rig: Rig) -> None:
 
 
 def test_timeout_is_a_typed_error(rig: Rig) -> None:
-    rig.bench.faults.sdo_timeout(12, 0x2011, 2)
+    rig.emulator.faults.sdo_timeout(12, 0x2011, 2)
     started = time.monotonic()
     with pytest.raises(SdoTimeoutError, match=r"node 12: calibration.torque_sensor_gain "
                                               r"\(0x2011:2, REAL32, rw\): no valid SDO "

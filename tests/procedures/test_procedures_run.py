@@ -212,7 +212,7 @@ steps:
 
 
 def test_a_reset_faults_step_clears_a_latched_encoder_fault(marm_server: Any,
-                                                            marm_bench: Any,
+                                                            marm_emulator: Any,
                                                             tmp_path: Path) -> None:
     """Issue 14.3: a procedure can clear a latched drive fault (it used to fail on it
     until the server restarted)."""
@@ -222,11 +222,11 @@ def test_a_reset_faults_step_clears_a_latched_encoder_fault(marm_server: Any,
     with MarmClient(*marm_server.address) as client:
         client.connect(0.004)
         client.retrieve_slave_info()
-        marm_bench.faults.encoder_fault(16)
+        marm_emulator.faults.encoder_fault(16)
         try:
             snap = wait_for(client, lambda s: s.states.get(16) == Cia402State.FAULT, 2.0)
         finally:
-            marm_bench.faults.encoder_fault(16, False)  # repaired, the fault stays latched
+            marm_emulator.faults.encoder_fault(16, False)  # repaired, the fault stays latched
         assert snap is not None and snap.states[16] == Cia402State.FAULT
         latched = snapshot(client)
         assert latched is not None and latched.faults[16] & FaultBits.LINK_ENCODER

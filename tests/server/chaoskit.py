@@ -1,5 +1,5 @@
 """The chaos proxy (:class:`marmctl.chaos.ChaosProxy`) in its own process, controlled over
-stdin, for the lossy-link end-to-end tests and the chaos bench.
+stdin, for the lossy-link end-to-end tests and the chaos benchmark.
 
 In its own process the proxy's two threads do not compete for the GIL with the test's
 client, its CAN recorder and its reference stream. ``python chaoskit.py --upstream H:P

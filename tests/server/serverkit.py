@@ -426,8 +426,8 @@ def ready_holding(d: Driver, period_s: float) -> dict[int, float]:
     return start_holding(d)
 
 
-class BenchProcess(SimProcess):
-    """The realtime emulated bench in its own process (``python -m slave_emulators``) on a
+class EmulatorProcess(SimProcess):
+    """The realtime emulated robot in its own process (``python -m slave_emulators``) on a
     marmsim hub, started: the project's :class:`~marmctl.sim_process.SimProcess` with the
     names these tests use (:meth:`command` injects a fault, :meth:`close` stops it)."""
 
@@ -436,7 +436,7 @@ class BenchProcess(SimProcess):
         self.start()
 
     def command(self, line: str) -> str:
-        """One fault-injection command; the bench's reply line."""
+        """One fault-injection command; the emulator's reply line."""
         return self.inject(line)
 
     def close(self) -> None:
@@ -508,15 +508,15 @@ class ServerRig:
     ARGS`` in another, and a :class:`BusRecorder` here on the same bus."""
 
     def __init__(self, *server_args: str) -> None:
-        self.bench = BenchProcess()
+        self.emulator = EmulatorProcess()
         try:
-            self._server = server_process("--bus", f"marmsim:{self.bench.channel}",
+            self._server = server_process("--bus", f"marmsim:{self.emulator.channel}",
                                           *server_args, sim=False, global_args=["-v"])
             self.proc, self.address = self._server.__enter__()
         except BaseException:
-            self.bench.close()
+            self.emulator.close()
             raise
-        self.recorder = BusRecorder(self.bench.join(), load_robot_config(CONFIG_PATH))
+        self.recorder = BusRecorder(self.emulator.join(), load_robot_config(CONFIG_PATH))
 
     def log_tail(self, n: int = 40) -> str:
         return "\n".join(self.proc.lines[-n:])
@@ -524,7 +524,7 @@ class ServerRig:
     def close(self) -> None:
         self.recorder.close()
         self._server.__exit__(None, None, None)
-        self.bench.close()
+        self.emulator.close()
 
 
 @contextlib.contextmanager

@@ -92,8 +92,8 @@ def rig(scope: SafetyScope) -> Iterator[Rig]:
 
 
 def _drop_soon(server: MarmServer, node: int) -> threading.Thread:
-    """Drop a node from another thread (the streaming loop must not wait for the bench)."""
-    thread = threading.Thread(target=server.bench.faults.drop_node, args=(node,), daemon=True)
+    """Drop a node from another thread (the streaming loop must not wait for the emulator)."""
+    thread = threading.Thread(target=server.emulator.faults.drop_node, args=(node,), daemon=True)
     thread.start()
     return thread
 
@@ -128,7 +128,7 @@ def test_a_lost_drive_of_arm_2_stops_arm_2_while_arm_1_follows_its_references() 
                 if any(e.action == SafetyAction.RECOVERY and e.cause not in (
                         SafetyCause.COMM_BREAK, SafetyCause.RATE_DEGRADED) for e in r.safety):
                     raise
-                server.bench.faults.restore_node(23)
+                server.emulator.faults.restore_node(23)
                 wait_until(lambda: 23 not in server._lost, 3.0, "node 23 back")
         assert moved is not None, f"this process stalled on every attempt: {r.safety}"
         assert dropped_at is not None
@@ -185,7 +185,7 @@ def test_a_lost_drive_of_arm_2_stops_arm_2_while_arm_1_follows_its_references() 
         refused = bridge.apply_references(refs([21]))
         assert refused is not None and "stopped by the safety stop of arm 2 (NODE_LOST" in refused
         assert bridge.apply_references(refs([11, 21])) is None
-        server.bench.faults.restore_node(23)
+        server.emulator.faults.restore_node(23)
         wait_until(lambda: 23 not in server._lost, 3.0, "node 23 back")
         client.stop_motors()
         r.ready()
@@ -198,7 +198,7 @@ def test_robot_scope_or_a_base_node_stops_every_arm(scope: SafetyScope, node: in
     with rig(scope) as r:
         r.ready()
         dropped_at = time.time()
-        r.server.bench.faults.drop_node(node)
+        r.server.emulator.faults.drop_node(node)
         wait_until(lambda: any(e.cause == SafetyCause.NODE_LOST for e in r.safety), 3.0,
                    "NODE_LOST")
         ev = next(e for e in r.safety if e.cause == SafetyCause.NODE_LOST)
@@ -210,7 +210,7 @@ def test_robot_scope_or_a_base_node_stops_every_arm(scope: SafetyScope, node: in
                                    2.0, alive) is not None
         with pytest.raises(SafetyStop):
             r.client.feed_motors({11: 0.0})
-        r.server.bench.faults.restore_node(node)
+        r.server.emulator.faults.restore_node(node)
 
 
 def test_the_18_references_of_one_message_go_out_between_the_same_two_syncs() -> None:

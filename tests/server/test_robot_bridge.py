@@ -1,4 +1,4 @@
-"""RobotBridge and TelemetryEncoder against the emulated bench (lockstep, on a virtual
+"""RobotBridge and TelemetryEncoder against the emulated robot (lockstep, on a virtual
 bus) with the master's realtime cyclic loop at 4 ms: references validated before they
 reach a drive, the CiA 402 walk, brakes acknowledged only when the status confirms, the
 safe stop, SDO, describe; telemetry records equal to the process image."""
@@ -35,19 +35,19 @@ GAINS = (200.0, 0.0, 10.0, 0.0, 0.0)
 
 @dataclass
 class Rig:
-    bench: Any
+    emulator: Any
     master: Master
     cyclic: CyclicExchange
     bridge: RobotBridge
 
     def store(self, node: int, key: tuple[int, int]) -> Any:
-        return self.bench.nodes[node].store.get(key)
+        return self.emulator.nodes[node].store.get(key)
 
     def state(self, node: int) -> str:
-        return str(self.bench.nodes[node].device.state.name)
+        return str(self.emulator.nodes[node].device.state.name)
 
     def brake(self, node: int) -> BrakeStatus:
-        return BrakeStatus(int(self.bench.physics.joint_state(node).brake_status))
+        return BrakeStatus(int(self.emulator.physics.joint_state(node).brake_status))
 
     def row(self, node: int) -> list[Any]:
         return list(self.cyclic.outputs.row(node))
@@ -60,12 +60,12 @@ def config() -> RobotConfig:
 
 @pytest.fixture
 def rig(config: RobotConfig) -> Iterator[Rig]:
-    from slave_emulators.bench import Bench
+    from slave_emulators.emulated_robot import EmulatedRobot
 
     channel = f"bridge-test-{uuid.uuid4().hex[:10]}"
-    bench_bus = can.Bus(interface="virtual", channel=channel, fd=True)
+    emulator_bus = can.Bus(interface="virtual", channel=channel, fd=True)
     master_bus = can.Bus(interface="virtual", channel=channel, fd=True)
-    bench = Bench(CONFIG_PATH, bench_bus, mode="lockstep").start()
+    emulator = EmulatedRobot(CONFIG_PATH, emulator_bus, mode="lockstep").start()
     master = Master(config, master_bus, sdo_timeout_s=1.0)
     cyclic = None
     try:
@@ -81,14 +81,14 @@ def rig(config: RobotConfig) -> Iterator[Rig]:
         bridge.all_idle()
         cyclic.start()
         cyclic.wait_image(2, 2.0)
-        yield Rig(bench, master, cyclic, bridge)
+        yield Rig(emulator, master, cyclic, bridge)
     finally:
         if cyclic is not None:
             cyclic.stop()
         master.close()
-        bench.stop()
+        emulator.stop()
         master_bus.shutdown()
-        bench_bus.shutdown()
+        emulator_bus.shutdown()
 
 
 def start(rig: Rig, ids: tuple[int, ...] = ARM1, mode: ControlMode = ControlMode.POSITION
@@ -171,7 +171,7 @@ def test_references_are_validated_before_anything_is_written(rig: Rig) -> None:
 
 
 def test_a_drive_that_does_not_enable_is_named_and_the_others_go_back(rig: Rig) -> None:
-    rig.bench.faults.encoder_fault(14)
+    rig.emulator.faults.encoder_fault(14)
     result = rig.bridge.start_motors([m.MotorStart(i, ControlMode.POSITION, GAINS)
                                       for i in ARM1])
     assert result.status == Status.TIMEOUT
@@ -199,7 +199,7 @@ def test_brakes_are_acknowledged_only_when_the_status_confirms(rig: Rig) -> None
 
 def test_a_brake_that_does_not_release_is_nacked_and_engaged_again(rig: Rig) -> None:
     start(rig)
-    rig.bench.faults.brake_fails(13)
+    rig.emulator.faults.brake_fails(13)
     result = rig.bridge.set_brakes((), release=True)
     assert result.status == Status.TIMEOUT
     assert "13 ENGAGED" in result.reason and "engaged again" in result.reason
@@ -214,7 +214,7 @@ def test_a_brake_that_does_not_release_is_nacked_and_engaged_again(rig: Rig) -> 
 
 def test_the_safe_stop_interrupts_a_waiting_command(rig: Rig) -> None:
     start(rig)
-    rig.bench.faults.brake_fails(13)
+    rig.emulator.faults.brake_fails(13)
     box: list[Any] = []
     waiter = threading.Thread(target=lambda: box.append(rig.bridge.set_brakes((), True)))
     waiter.start()
@@ -270,7 +270,7 @@ def test_sdo_read_write_info(rig: Rig) -> None:
     results = aborted.data.results
     assert [r.abort_code for r in results] == [0, 0x06090030]
     assert int(rig.store(11, (0x2030, 3))) == 7 and int(rig.store(11, (0x2030, 4))) == 0
-    rig.bench.faults.sdo_timeout(12, 0x2030)
+    rig.emulator.faults.sdo_timeout(12, 0x2030)
     timed_out = bridge.sdo_read([m.SdoKey(12, "user_data.int8_value"),
                                  m.SdoKey(12, "gains.gain_1")])
     assert timed_out.status == Status.SDO_ABORT

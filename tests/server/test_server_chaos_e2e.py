@@ -297,7 +297,7 @@ def _fault_run(rig: ServerRig, inject: str, restore: str, cause: SafetyCause,
                     t = time.monotonic() - t0
                     if t >= 0.4 and injected_at is None:
                         injected_at = time.time()  # not from this thread: it would stall
-                        injector = threading.Thread(target=rig.bench.command,
+                        injector = threading.Thread(target=rig.emulator.command,
                                                     args=(inject,), daemon=True)
                         injector.start()
                     try:
@@ -341,7 +341,7 @@ def _fault_run(rig: ServerRig, inject: str, restore: str, cause: SafetyCause,
                     [m.SdoKey(i, "Statusword") for i in others])}
                 assert all(w & 0x6F != 0x27 for w in words.values()), words
             finally:
-                rig.bench.command(restore)
+                rig.emulator.command(restore)
                 time.sleep(0.3)  # a restored node's heartbeat is back before the next run
         break
     if disturbed:

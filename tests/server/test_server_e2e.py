@@ -3,7 +3,7 @@
 Three set-ups:
 
 * ``MarmServer(sim=True)`` in this process (the emulator embedded in lockstep) for the
-  command and session behaviour, where the test also inspects the emulated bench;
+  command and session behaviour, where the test also inspects the emulated robot;
 * ``marmctl server --sim`` in a subprocess for the figure-6 sequence (the whole robot in
   one process, driven from this one);
 * the realtime emulator in its own process (``python -m slave_emulators``) with
@@ -30,8 +30,8 @@ from serverkit import (
     IDS,
     IMPEDANCE_GAINS,
     POSITION_GAINS,
-    BenchProcess,
     Driver,
+    EmulatorProcess,
     Sniffer,
     hold,
     min_jerk,
@@ -104,11 +104,11 @@ def ready(d: Driver, period_s: float = PERIOD, modes: dict[int, ControlMode] = M
 
 
 def drive_states(srv: MarmServer) -> dict[int, str]:
-    return {n: srv.bench.nodes[n].device.state.name for n in IDS}
+    return {n: srv.emulator.nodes[n].device.state.name for n in IDS}
 
 
-def bench_brakes(srv: MarmServer) -> dict[int, BrakeStatus]:
-    return {n: BrakeStatus(int(srv.bench.physics.joint_state(n).brake_status)) for n in IDS}
+def emulated_brakes(srv: MarmServer) -> dict[int, BrakeStatus]:
+    return {n: BrakeStatus(int(srv.emulator.physics.joint_state(n).brake_status)) for n in IDS}
 
 
 # --- the figure-6 sequence -------------------------------------------------------------
@@ -294,14 +294,14 @@ def test_verbose_logging_in_the_spirit_of_figure_8() -> None:
 
 
 class Rig:
-    """Bench process + server process on its marmsim bus + a listener on that bus."""
+    """Emulator process + server process on its marmsim bus + a listener on that bus."""
 
     def __init__(self) -> None:
-        self.bench = BenchProcess()
-        self._server = server_process("--bus", f"marmsim:{self.bench.channel}", sim=False,
+        self.emulator = EmulatorProcess()
+        self._server = server_process("--bus", f"marmsim:{self.emulator.channel}", sim=False,
                                       global_args=["-v"])
         self.proc, self.address = self._server.__enter__()
-        self.sniffer = Sniffer(self.bench.join())
+        self.sniffer = Sniffer(self.emulator.join())
 
     def log_tail(self, n: int = 40) -> str:
         """The server's last log lines (it runs with -v), for failure messages."""
@@ -310,7 +310,7 @@ class Rig:
     def close(self) -> None:
         self.sniffer.close()
         self._server.__exit__(None, None, None)
-        self.bench.close()
+        self.emulator.close()
 
 
 @pytest.fixture(scope="module")
@@ -482,7 +482,7 @@ def test_a_dropped_drive_stops_everything_safely(rig: Rig, rig_driver: Driver) -
     others = tuple(i for i in IDS if i != 23)
     dropped = time.time()
     try:
-        assert rig.bench.command("drop_node 23").startswith("ok")
+        assert rig.emulator.command("drop_node 23").startswith("ok")
         ev = d.wait_safety(SafetyCause.NODE_LOST, timeout_s=2.0)
         assert [e.cause for _, e in d.got.safety] == [SafetyCause.NODE_LOST]
         assert ev.node_id == 23 and ev.action == m.SafetyAction.RECOVERY
@@ -492,7 +492,7 @@ def test_a_dropped_drive_stops_everything_safely(rig: Rig, rig_driver: Driver) -
                    is not None, 1.0, "the other brakes ENGAGED on the bus")
         assert rig.sniffer.first(0x200, 2, after=dropped, nodes=others) is not None
     finally:
-        rig.bench.command("restore_node 23")
+        rig.emulator.command("restore_node 23")
     words = sdo_values(d, "Statusword", others)
     assert all(w & 0x6F != 0x27 for w in words.values()), words
 
@@ -561,7 +561,7 @@ def test_a_retried_request_is_answered_from_the_cache(make_server: Any) -> None:
     first, again = (r for r in d.raw_replies if r.re == 2000)
     assert first == again and first.ok
     assert counting.calls == [(m.MessageType.SET_LEDS, 2000)]
-    wait_until(lambda: int(srv.bench.nodes[11].store.get((0x2008, 0))) == 1, 1.0, "LED on")
+    wait_until(lambda: int(srv.emulator.nodes[11].store.get((0x2008, 0))) == 1, 1.0, "LED on")
     # a slow command retried while it runs: dropped, then answered once, executed once
     start = raw_request(d._codec, starts(POSITION_ONLY, POSITION_GAINS_ALL), 2001, sid)
     d.sock.sendto(start, d.address)
@@ -595,10 +595,10 @@ def test_quit_is_refused_unless_allowed(make_server: Any) -> None:
 def test_disconnect_while_motors_run_stops_them_first(make_server: Any) -> None:
     srv, d = make_server()
     ready(d, PERIOD, POSITION_ONLY, POSITION_GAINS_ALL)
-    assert bench_brakes(srv) == dict.fromkeys(IDS, BrakeStatus.RELEASED)
+    assert emulated_brakes(srv) == dict.fromkeys(IDS, BrakeStatus.RELEASED)
     assert d.call(m.Disconnect()).state == ServerState.IDLE
     assert "OPERATION_ENABLED" not in drive_states(srv).values()
-    wait_until(lambda: bench_brakes(srv) == dict.fromkeys(IDS, BrakeStatus.ENGAGED), 1.0,
+    wait_until(lambda: emulated_brakes(srv) == dict.fromkeys(IDS, BrakeStatus.ENGAGED), 1.0,
                "brakes engaged")
 
 
@@ -646,10 +646,10 @@ def test_bad_references_are_rejected_counted_and_never_applied(make_server: Any)
         assert ev.cause == SafetyCause.REF_REJECTED and why in ev.detail, ev.detail
         time.sleep(0.11)  # one REF_REJECTED event per 0.1 s at most
     assert srv.session.refs_rejected == len(cases)
-    feedback = srv.bench.nodes[11].store.get((0x2009, 1))
+    feedback = srv.emulator.nodes[11].store.get((0x2009, 1))
     assert float(feedback) == pytest.approx(q0[11], abs=1e-6)  # nothing was applied
     send(ref(position_ref_rad=[q0[11] + 0.01]))  # a good one is applied
-    wait_until(lambda: float(srv.bench.nodes[11].store.get((0x2009, 1)))
+    wait_until(lambda: float(srv.emulator.nodes[11].store.get((0x2009, 1)))
                == pytest.approx(q0[11] + 0.01, abs=1e-6), 1.0, "the reference applied")
     assert srv.session.refs_rejected == len(cases)
 
@@ -660,7 +660,7 @@ def test_command_refusals_name_the_problem(make_server: Any) -> None:
     d.call(m.GetSlavesDescription())
     unknown = d.fail(m.StartMotors((m.MotorStart(99, ControlMode.POSITION),)))
     assert unknown.error.status == Status.UNKNOWN_MOTOR and "99" in unknown.error.reason
-    srv.bench.faults.encoder_fault(14)
+    srv.emulator.faults.encoder_fault(14)
     faulted = d.fail(starts({i: ControlMode.POSITION for i in IDS[:6]},
                             dict.fromkeys(IDS[:6], POSITION_GAINS)))
     assert faulted.error.status == Status.TIMEOUT
@@ -686,7 +686,7 @@ def test_sdo_through_the_server(make_server: Any) -> None:
     assert process_data.error.status == Status.NOT_ALLOWED
     limits = d.fail(m.SdoWrite((m.SdoAssignment(11, "calibration.torque_sensor_gain", 3.0),)))
     assert limits.error.status == Status.OUT_OF_RANGE and "0.5..2.0" in limits.error.reason
-    srv.bench.faults.sdo_timeout(12, 0x2030)
+    srv.emulator.faults.sdo_timeout(12, 0x2030)
     timeout = d.fail(m.SdoRead((m.SdoKey(12, "user_data.int8_value"),)))
     assert isinstance(timeout.error, SdoAbortError) and timeout.error.code == 0x05040000
     info = d.call(m.SdoInfo(40)).data

@@ -17,9 +17,9 @@ JOINT = 16
 def test_a_reset_right_after_a_refused_one_clears_the_repaired_fault() -> None:
     srv = MarmServer(load_robot_config(), sim=True, port=0, switch_interval_s=0.0005).start()
     try:
-        bridge, faults = srv.bridge, srv.bench.faults
+        bridge, faults = srv.bridge, srv.emulator.faults
         assert bridge is not None
-        node = srv.bench.nodes[JOINT]
+        node = srv.emulator.nodes[JOINT]
         faults.encoder_fault(JOINT)
         wait_until(lambda: node.device.state.name == "FAULT", 2.0, "drive 16 in FAULT")
         refused = bridge.reset_faults([JOINT])  # the encoder is still frozen

@@ -5,7 +5,7 @@ gains are rejected (REF_REJECTED), and the drive never latches PARAMS_OUT_OF_RAN
 (which `motors reset` could not clear while the bad gains stayed in its RPDO).
 
 The emulator is embedded (``MarmServer(sim=True)``, lockstep), so the test reads the
-drive's own gains 0x2002 and fault bits 0x2005 on the bench.
+drive's own gains 0x2002 and fault bits 0x2005 on the emulator.
 """
 
 from __future__ import annotations
@@ -41,11 +41,11 @@ def served() -> Iterator[tuple[MarmServer, Driver]]:
 
 
 def drive_faults(srv: MarmServer) -> int:
-    return int(srv.bench.nodes[JOINT].store.get((0x2005, 0)))
+    return int(srv.emulator.nodes[JOINT].store.get((0x2005, 0)))
 
 
 def drive_gain_1(srv: MarmServer) -> float:
-    return float(srv.bench.nodes[JOINT].store.get((0x2002, 1)))
+    return float(srv.emulator.nodes[JOINT].store.get((0x2002, 1)))
 
 
 def test_negative_gains_in_start_motors_are_refused_naming_the_gain(

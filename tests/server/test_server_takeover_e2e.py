@@ -42,7 +42,7 @@ def takeover(d: Driver, period_s: float) -> Any:
 
 
 def drive_states(srv: MarmServer) -> set[str]:
-    return {srv.bench.nodes[n].device.state.name for n in ARM1}
+    return {srv.emulator.nodes[n].device.state.name for n in ARM1}
 
 
 def test_takeover_on_the_real_server(server: MarmServer,

@@ -1,10 +1,10 @@
 """CiA 402 state machine: the whole transition table, the controlword decoding, the
-statusword bits, and a walk by canopen's BaseNode402 over the lockstep bench."""
+statusword bits, and a walk by canopen's BaseNode402 over the lockstep emulator."""
 
 from __future__ import annotations
 
 import pytest
-from benchkit import canopen_network, running_bench, walk_402
+from emulatorkit import canopen_network, running_emulator, walk_402
 
 from slave_emulators.cia402 import (
     SW_MASK,
@@ -111,13 +111,13 @@ def test_controlword_walk_with_fault_reset_edge() -> None:
     assert control.on_controlword(0x8F) is None  # bit 7 held high, 0x0F ignored in SOD
 
 
-def test_basenode402_walk_over_the_lockstep_bench() -> None:
-    with running_bench() as (bench, _, channel), canopen_network(channel) as network:
+def test_basenode402_walk_over_the_lockstep_emulator() -> None:
+    with running_emulator() as (emulator, _, channel), canopen_network(channel) as network:
         seen = walk_402(
             network,
             12,
-            inject_fault=lambda: bench.faults.encoder_fault(12),
-            clear_fault=lambda: bench.faults.encoder_fault(12, False),
+            inject_fault=lambda: emulator.faults.encoder_fault(12),
+            clear_fault=lambda: emulator.faults.encoder_fault(12, False),
         )
     assert seen == [
         "SWITCH ON DISABLED",

@@ -12,10 +12,10 @@ from pathlib import Path
 import can
 import canopen
 import pytest
-from benchkit import CONFIG, DRIVE_EDS, DRIVE_IDS, NODE_IDS, running_bench
+from emulatorkit import CONFIG, DRIVE_EDS, DRIVE_IDS, NODE_IDS, running_emulator
 
-from slave_emulators.bench import Bench
 from slave_emulators.drive import CLASSICAL_RPDOS, CLASSICAL_TPDOS
+from slave_emulators.emulated_robot import EmulatedRobot
 from slave_emulators.marmsim import Hub
 from slave_emulators.topology import TopologyError, load_topology
 
@@ -49,8 +49,8 @@ def test_topology_reads_bus_fd(tmp_path: Path) -> None:
         load_topology(classical_config(tmp_path, fd="'no'"))
 
 
-def test_classical_bench_sends_only_8_byte_classical_pdos(tmp_path: Path) -> None:
-    with running_bench(config=classical_config(tmp_path)) as (_, master, _):
+def test_classical_emulator_sends_only_8_byte_classical_pdos(tmp_path: Path) -> None:
+    with running_emulator(config=classical_config(tmp_path)) as (_, master, _):
         master.nmt(0x01)
         master.clear()
         master.sync()
@@ -67,8 +67,8 @@ def test_classical_bench_sends_only_8_byte_classical_pdos(tmp_path: Path) -> Non
 
 
 def test_classical_drive_mapping_is_the_documented_one(tmp_path: Path) -> None:
-    with running_bench(config=classical_config(tmp_path)) as (bench, _, _):
-        store = bench.nodes[12].store
+    with running_emulator(config=classical_config(tmp_path)) as (emulator, _, _):
+        store = emulator.nodes[12].store
         for comm, mapping, layout in ((0x1800, 0x1A00, CLASSICAL_TPDOS),
                                       (0x1400, 0x1600, CLASSICAL_RPDOS)):
             for n, entries in enumerate(layout):
@@ -79,8 +79,8 @@ def test_classical_drive_mapping_is_the_documented_one(tmp_path: Path) -> None:
                 assert store.values[(comm + n, 1)] == base + 0x100 * n + 12
 
 
-def test_classical_bench_refuses_a_mapping_longer_than_8_bytes(tmp_path: Path) -> None:
-    with running_bench(config=classical_config(tmp_path)) as (_, master, _):
+def test_classical_emulator_refuses_a_mapping_longer_than_8_bytes(tmp_path: Path) -> None:
+    with running_emulator(config=classical_config(tmp_path)) as (_, master, _):
         # RPDO2 of drive 12 (2 entries of 32 bits): a third 32-bit entry makes 12 bytes
         sdo = master.sdo
         assert sdo(12, bytes([0x2F, 0x01, 0x16, 0x00, 0, 0, 0, 0])) is not None  # count 0
@@ -90,9 +90,9 @@ def test_classical_bench_refuses_a_mapping_longer_than_8_bytes(tmp_path: Path) -
     assert int.from_bytes(response[4:8], "little") == 0x06040042
 
 
-def test_fd_bench_keeps_fd_frames_for_short_pdos() -> None:
+def test_fd_emulator_keeps_fd_frames_for_short_pdos() -> None:
     """CANopen FD: a PDO that would fit 8 bytes still goes out as FD on an FD bus."""
-    with running_bench() as (_, master, _):
+    with running_emulator() as (_, master, _):
         sdo = master.sdo
         # shorten drive 12's TPDO1 to the statusword (2 bytes)
         assert sdo(12, bytes([0x2F, 0x00, 0x1A, 0x00, 1, 0, 0, 0])) is not None
@@ -105,17 +105,17 @@ def test_fd_bench_keeps_fd_frames_for_short_pdos() -> None:
 
 @contextlib.contextmanager
 def classical_marmsim(config: Path) -> Iterator[str]:
-    """A bench of ``config`` in realtime mode on a marmsim hub; yields the channel."""
+    """An emulator of ``config`` in realtime mode on a marmsim hub; yields the channel."""
     with Hub() as hub:
         channel = f"{hub.host}:{hub.port}"
-        bench_bus = can.Bus(interface="marmsim", channel=channel, fd=True)
-        bench = Bench(config, bench_bus, mode="realtime")
+        emulator_bus = can.Bus(interface="marmsim", channel=channel, fd=True)
+        emulator = EmulatedRobot(config, emulator_bus, mode="realtime")
         try:
-            bench.start()
+            emulator.start()
             yield channel
         finally:
-            bench.stop()
-            bench_bus.shutdown()
+            emulator.stop()
+            emulator_bus.shutdown()
 
 
 def test_basenode402_walks_a_classical_drive_through_its_pdos(tmp_path: Path) -> None:

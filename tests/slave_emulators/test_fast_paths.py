@@ -1,7 +1,7 @@
-"""The bench's cyclic fast paths change nothing a master can observe.
+"""The emulator's cyclic fast paths change nothing a master can observe.
 
 * RPDO fields whose bytes did not change are skipped (``Slave.skip_unchanged_rpdo_fields``)
-  and the drives' cyclic work runs on arrays (``Bench.vectorised_drives``,
+  and the drives' cyclic work runs on arrays (``EmulatedRobot.vectorised_drives``,
   :mod:`slave_emulators.drive_bank`): a long random scenario (RPDOs, SDO writes, NMT,
   injected faults) gives bit-identical frames and objects with and without either.
 * In realtime mode a master at the physics rate drives the physics steps from the SYNC.
@@ -19,9 +19,9 @@ from pathlib import Path
 import can
 import pytest
 import yaml
-from benchkit import CONFIG, TPDO_DRIVE, RawMaster, abort_code, drive_rpdo, running_bench
+from emulatorkit import CONFIG, TPDO_DRIVE, RawMaster, abort_code, drive_rpdo, running_emulator
 
-from slave_emulators.bench import build_physics
+from slave_emulators.emulated_robot import build_physics
 from slave_emulators.od_store import SdoAbort
 from slave_emulators.slave import _raw_format
 from slave_emulators.topology import load_topology
@@ -138,9 +138,9 @@ def _barrier(raw: RawMaster) -> None:
 def _run(
     plan: list[tuple[dict[int, bytes], list[Action]]], skip: bool, vectorised: bool
 ) -> tuple[list, dict]:
-    with running_bench() as (bench, raw, _):
-        bench.vectorised_drives = vectorised
-        for node in bench.nodes.values():
+    with running_emulator() as (emulator, raw, _):
+        emulator.vectorised_drives = vectorised
+        for node in emulator.nodes.values():
             node.skip_unchanged_rpdo_fields = skip
         raw.wait_count(0x700 + 41, 1)
         raw.nmt(0x01, 0)
@@ -157,7 +157,7 @@ def _run(
                 elif kind == "fault":
                     _barrier(raw)
                     name, node, active = args
-                    getattr(bench.faults, str(name))(node, active)
+                    getattr(emulator.faults, str(name))(node, active)
                 else:
                     command, node = args
                     raw.nmt(int(command), int(node))  # type: ignore[call-overload]
@@ -172,11 +172,11 @@ def _run(
                 info.key: node.store.encode(info, node.store.get(info.key))
                 for info in node.store
             }
-            for node_id, node in bench.nodes.items()
+            for node_id, node in emulator.nodes.items()
         }
-        applied = sum(node.rpdos_applied for node in bench.nodes.values())
-        unchanged = sum(node.rpdos_unchanged for node in bench.nodes.values())
-        bank = bench._drive_bank
+        applied = sum(node.rpdos_applied for node in emulator.nodes.values())
+        unchanged = sum(node.rpdos_unchanged for node in emulator.nodes.values())
+        bank = emulator._drive_bank
         phases = (bank.fast_phases, bank.per_node_phases)
     state = {"objects": objects, "applied": applied, "unchanged": unchanged, "phases": phases}
     return frames + [(0, r) for r in responses], state
@@ -210,7 +210,7 @@ def test_drives_on_arrays_change_nothing(seed: int) -> None:
 
 
 def test_drives_on_arrays_for_a_subset_of_the_nodes(tmp_path: Path) -> None:
-    """A bench of arm 2's drives and the power board only (a partial set-up): on arrays
+    """An emulator of arm 2's drives and the power board only (a partial set-up): on arrays
     it answers with the same TPDOs as node by node."""
     data = yaml.safe_load(CONFIG.read_text())
     arm2 = (21, 22, 23, 24, 25, 26)
@@ -227,14 +227,14 @@ def test_drives_on_arrays_for_a_subset_of_the_nodes(tmp_path: Path) -> None:
 
     def run(vectorised: bool) -> list[tuple[int, bytes]]:
         physics = build_physics(load_topology(CONFIG))  # the whole robot moves
-        with running_bench(config=config, physics=physics) as (bench, raw, _):
-            assert sorted(bench.nodes) == [*arm2, 41]
-            bench.vectorised_drives = vectorised
+        with running_emulator(config=config, physics=physics) as (emulator, raw, _):
+            assert sorted(emulator.nodes) == [*arm2, 41]
+            emulator.vectorised_drives = vectorised
             raw.wait_count(0x700 + 41, 1)
             raw.nmt(0x01, 0)
             raw.run_cycles(80, rpdos=rpdos, watch=POWER_TPDO)
             if vectorised:
-                assert bench._drive_bank.fast_phases > 2 * 80 * len(arm2)
+                assert emulator._drive_bank.fast_phases > 2 * 80 * len(arm2)
             return [(m.arbitration_id, bytes(m.data))
                     for m in raw.frames(lambda m: 0x180 < m.arbitration_id < 0x200)]
 
@@ -246,7 +246,7 @@ def test_drives_on_arrays_for_a_subset_of_the_nodes(tmp_path: Path) -> None:
 def test_objects_kept_on_arrays_are_what_an_sdo_upload_and_store_get_read() -> None:
     """Between cycles the drives' measured objects and references live in the bank's
     arrays (the TPDO comes from there); an SDO upload and ``store.get`` see them."""
-    with running_bench() as (bench, raw, _):
+    with running_emulator() as (emulator, raw, _):
         raw.wait_count(0x70C, 1)
         raw.nmt(0x01, 12)
         words = (0x06, 0x07, 0x0F)
@@ -256,11 +256,11 @@ def test_objects_kept_on_arrays_are_what_an_sdo_upload_and_store_get_read() -> N
             return {0x20C: drive_rpdo(words[min(cycle, 2)], POSITION, 1, (ref, 0.0, 0.0))}
 
         raw.run_cycles(40, rpdos=rpdos, watch=0x18C)
-        bank = bench._drive_bank
+        bank = emulator._drive_bank
         assert bank.fast_phases > 3 * 40 and bank._unwritten_measurements[1]
         position = raw.sdo(12, struct.pack("<BHB", 0x40, 0x2004, 1))  # link position
         statusword = raw.sdo(12, struct.pack("<BHB", 0x40, 0x6041, 0))
-        node = bench.nodes[12]
+        node = emulator.nodes[12]
         reference, feedback = node.store.get((0x2003, 1)), node.store.get((0x2009, 1))
         # the next SYNC's TPDO samples the objects as the last cycle left them
         tpdo = TPDO_DRIVE.unpack(raw.run_cycles(1, watch=0x18C)[0])
@@ -274,7 +274,7 @@ def test_objects_kept_on_arrays_are_what_an_sdo_upload_and_store_get_read() -> N
 
 def test_sdo_write_between_identical_rpdos_is_overwritten_by_the_next_one() -> None:
     """An RPDO repeating the same bytes still writes them after an SDO write."""
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         raw.wait_count(0x70B, 1)
         raw.nmt(0x01, 11)
         frame = drive_rpdo(0x00, POSITION, 0, (0.1, 0.0, 0.0), (321.0, 0.0, 10.0, 0.0, 0.0))
@@ -292,7 +292,7 @@ def test_sdo_write_between_identical_rpdos_is_overwritten_by_the_next_one() -> N
 def test_identical_controlword_after_a_quick_stop_enables_again() -> None:
     """The master keeps sending 0x0F; an SDO quick stop in between; the next identical
     RPDO enables the drive again (transition 16)."""
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         raw.wait_count(0x70C, 1)
         raw.nmt(0x01, 12)
         words = (0x06, 0x07, 0x0F, 0x0F, 0x0F)
@@ -319,12 +319,12 @@ def test_raw_format_compares_fields_bit_for_bit() -> None:
 
 
 def test_rpdo_value_rejected_by_a_validator_is_flagged_every_time_it_changes() -> None:
-    with running_bench() as (bench, raw, _):
+    with running_emulator() as (emulator, raw, _):
         raw.wait_count(0x70B, 1)
         raw.nmt(0x01, 11)
         bad = drive_rpdo(0x00, 0x55, 0)  # no such control mode
         raw.run_cycles(2, rpdos=lambda c: {0x20B: bad})
-        node = bench.nodes[11]
+        node = emulator.nodes[11]
         assert node.store.get((0x2000, 0)) == 0  # refused, kept
         assert node.store.get((0x2005, 0)) & (1 << 4)  # parameter out of range
         with pytest.raises(SdoAbort):
@@ -335,29 +335,29 @@ def test_rpdo_value_rejected_by_a_validator_is_flagged_every_time_it_changes() -
 
 
 def test_realtime_master_at_the_physics_rate_drives_the_steps() -> None:
-    with running_bench("realtime") as (bench, raw, _):
+    with running_emulator("realtime") as (emulator, raw, _):
         raw.wait_count(0x70B, 1)
         raw.nmt(0x01, 0)
         time.sleep(0.05)
         steps0, driven0, t0 = (
-            bench.counters.physics_steps,
-            bench.counters.sync_steps,
-            bench.physics.time_s,
+            emulator.counters.physics_steps,
+            emulator.counters.sync_steps,
+            emulator.physics.time_s,
         )
         wall0 = time.monotonic()
         deadline = time.monotonic()
         for _ in range(250):
-            deadline += bench.period_s
+            deadline += emulator.period_s
             raw.sync()
             time.sleep(max(0.0, deadline - time.monotonic()))
         raw.wait_for(lambda f: sum(1 for m in f if m.arbitration_id == POWER_TPDO) >= 250, 5)
-        steps = bench.counters.physics_steps - steps0
-        driven = bench.counters.sync_steps - driven0
-        simulated = bench.physics.time_s - t0
+        steps = emulator.counters.physics_steps - steps0
+        driven = emulator.counters.sync_steps - driven0
+        simulated = emulator.physics.time_s - t0
         wall = time.monotonic() - wall0
     print(f"{steps} steps ({driven} by the SYNC) in {wall:.3f} s, {simulated:.3f} s simulated")
     # (loose bounds: in one process the master's SYNCs are irregular, it shares the GIL
-    # with the bench, and the machine may be loaded: a SYNC less than 0.75 period after
+    # with the emulator, and the machine may be loaded: a SYNC less than 0.75 period after
     # the last step does not step, a step more than 2 periods late loses time)
     assert steps > 0.3 * wall / 0.002
     assert driven > 0.5 * steps  # the SYNC did most steps (the thread only fills gaps)
@@ -365,30 +365,31 @@ def test_realtime_master_at_the_physics_rate_drives_the_steps() -> None:
 
 
 def test_realtime_physics_runs_on_without_a_master() -> None:
-    with running_bench("realtime") as (bench, _, _):
+    with running_emulator("realtime") as (emulator, _, _):
         time.sleep(0.1)
-        steps0, t0 = bench.counters.physics_steps, bench.physics.time_s
+        steps0, t0 = emulator.counters.physics_steps, emulator.physics.time_s
         time.sleep(0.3)
-        assert bench.counters.physics_steps - steps0 > 0.4 * 0.3 / bench.period_s
-        assert bench.counters.sync_steps == 0
-        assert 0.15 < bench.physics.time_s - t0 < 0.4
+        assert emulator.counters.physics_steps - steps0 > 0.4 * 0.3 / emulator.period_s
+        assert emulator.counters.sync_steps == 0
+        assert 0.15 < emulator.physics.time_s - t0 < 0.4
 
 
 def test_realtime_physics_keeps_its_rate_under_a_slow_master() -> None:
     """SYNC every 3 periods: the physics thread steps in between, ~once per period."""
-    with running_bench("realtime") as (bench, raw, _):
+    with running_emulator("realtime") as (emulator, raw, _):
         raw.wait_count(0x70B, 1)
         raw.nmt(0x01, 0)
         time.sleep(0.05)
-        steps0, t0, wall0 = bench.counters.physics_steps, bench.physics.time_s, time.monotonic()
+        steps0, t0, wall0 = (emulator.counters.physics_steps, emulator.physics.time_s,
+                             time.monotonic())
         deadline = time.monotonic()
         for _ in range(80):
-            deadline += 3 * bench.period_s
+            deadline += 3 * emulator.period_s
             raw.sync()
             time.sleep(max(0.0, deadline - time.monotonic()))
-        steps = bench.counters.physics_steps - steps0
-        simulated = bench.physics.time_s - t0
+        steps = emulator.counters.physics_steps - steps0
+        simulated = emulator.physics.time_s - t0
         wall = time.monotonic() - wall0
     print(f"{steps} steps in {wall:.3f} s, {simulated:.3f} s simulated")
-    assert steps > 0.4 * wall / bench.period_s
+    assert steps > 0.4 * wall / emulator.period_s
     assert 0.5 * wall < simulated < 1.1 * wall

@@ -7,13 +7,13 @@ import time
 
 import canopen
 import pytest
-from benchkit import (
+from emulatorkit import (
     DRIVE_EDS,
     DriveTpdo,
     RawMaster,
     canopen_network,
     drive_rpdo,
-    running_bench,
+    running_emulator,
 )
 
 pytestmark = pytest.mark.timeout(60)
@@ -50,11 +50,11 @@ def _enable(raw: RawMaster, node: int, mode: int, brake: int = 0) -> list[DriveT
 
 
 def test_dropped_node_goes_silent_and_comes_back() -> None:
-    with running_bench() as (bench, raw, channel), canopen_network(channel) as network:
+    with running_emulator() as (emulator, raw, channel), canopen_network(channel) as network:
         node = network.add_node(12, str(DRIVE_EDS))
         raw.wait_count(0x70C, 1)
-        bench.faults.drop_node(12)
-        assert bench.faults.active() == ["node 12 dropped"]
+        emulator.faults.drop_node(12)
+        assert emulator.faults.active() == ["node 12 dropped"]
         raw.clear()
         time.sleep(0.3)
         assert not raw.by_cob(0x70C)  # no heartbeat
@@ -66,18 +66,18 @@ def test_dropped_node_goes_silent_and_comes_back() -> None:
         raw.wait_count(0x18B, 1)
         time.sleep(0.05)
         assert not raw.by_cob(0x18C)  # no PDO either
-        bench.faults.restore_node(12)
+        emulator.faults.restore_node(12)
         assert node.sdo[0x1000].raw == 0x00020192
         raw.wait_count(0x70C, 1)
-        assert bench.faults.active() == []
+        assert emulator.faults.active() == []
 
 
 def test_encoder_fault_sends_emcy_and_sets_the_fault_bits() -> None:
-    with running_bench() as (bench, raw, _):
+    with running_emulator() as (emulator, raw, _):
         raw.wait_count(0x70B, 1)
         raw.nmt(0x01, 11)
         assert _enable(raw, 11, 0x3B)[-1].statusword & 0x6F == 0x23  # SWITCHED ON, then OE
-        bench.faults.encoder_fault(11)
+        emulator.faults.encoder_fault(11)
         frames = raw.run_cycles(3, rpdos=lambda c: {0x20B: drive_rpdo(0x0F, 0x3B)}, watch=0x18B)
         _, register = _emcy(raw, 11, 0x7305)
         assert register & 0x01
@@ -87,7 +87,7 @@ def test_encoder_fault_sends_emcy_and_sets_the_fault_bits() -> None:
         assert last.error_register & 0x01
         assert last.brake_status == 2
         # still broken: a fault reset faults again; repaired: the reset sticks
-        bench.faults.encoder_fault(11, False)
+        emulator.faults.encoder_fault(11, False)
         frames = raw.run_cycles(
             3, rpdos=lambda c: {0x20B: drive_rpdo((0x00, 0x80, 0x80)[c], 0x3B)}, watch=0x18B
         )
@@ -101,7 +101,7 @@ def test_a_refused_gain_latches_params_out_of_range_until_a_fault_reset() -> Non
     latches fault bit 4 without a fault reaction; a fault reset (rising edge of bit 7)
     acknowledges it in that state too (it used to stay until the emulator restarted)."""
     params = 1 << 4
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         raw.wait_count(0x70B, 1)
         raw.nmt(0x01, 11)
         bad = (-50.0, 0.0, 10.0, 0.0, 0.0)
@@ -121,17 +121,17 @@ def test_a_refused_gain_latches_params_out_of_range_until_a_fault_reset() -> Non
 
 
 def test_over_temperature_warning_then_error() -> None:
-    with running_bench() as (bench, raw, _):
+    with running_emulator() as (emulator, raw, _):
         raw.wait_count(0x70D, 1)
         raw.nmt(0x01, 13)
         _enable(raw, 13, TORQUE)
-        bench.faults.over_temperature(13, 50.0)  # 25 + 50 > 70: warning only
+        emulator.faults.over_temperature(13, 50.0)  # 25 + 50 > 70: warning only
         frames = raw.run_cycles(3, rpdos=lambda c: {0x20D: drive_rpdo(0x0F, TORQUE)}, watch=0x18D)
         last = DriveTpdo.decode(frames[-1])
         assert last.fault_bits & (1 << 10) and not last.fault_bits & (1 << 11)
         assert last.statusword & 0x80  # warning
         assert last.statusword & 0x6F == 0x27  # still enabled
-        bench.faults.over_temperature(13, 70.0)  # > 85: error
+        emulator.faults.over_temperature(13, 70.0)  # > 85: error
         frames = raw.run_cycles(3, rpdos=lambda c: {0x20D: drive_rpdo(0x0F, TORQUE)}, watch=0x18D)
         _, register = _emcy(raw, 13, 0x4310)
         assert register & 0x08  # temperature bit of the error register
@@ -142,10 +142,10 @@ def test_over_temperature_warning_then_error() -> None:
 
 
 def test_brake_that_fails_to_release_stays_engaged() -> None:
-    with running_bench() as (bench, raw, _):
+    with running_emulator() as (emulator, raw, _):
         raw.wait_count(0x70C, 1)
         raw.nmt(0x01, 12)
-        bench.faults.brake_fails(12)
+        emulator.faults.brake_fails(12)
         _enable(raw, 12, TORQUE)
         frames = raw.run_cycles(
             100, rpdos=lambda c: {0x20C: drive_rpdo(0x0F, TORQUE, 1)}, watch=0x18C
@@ -156,7 +156,7 @@ def test_brake_that_fails_to_release_stays_engaged() -> None:
         assert tpdos[-1].fault_bits & (1 << 3)
         _emcy(raw, 12, 0x7121)
         # a working brake on the same joint releases
-        bench.faults.brake_fails(12, False)
+        emulator.faults.brake_fails(12, False)
         frames = raw.run_cycles(
             60, rpdos=lambda c: {0x20C: drive_rpdo(0x0F, TORQUE, 1)}, watch=0x18C
         )
@@ -164,29 +164,29 @@ def test_brake_that_fails_to_release_stays_engaged() -> None:
 
 
 def test_sdo_timeout_on_the_chosen_object_only() -> None:
-    with running_bench() as (bench, raw, channel), canopen_network(channel) as network:
+    with running_emulator() as (emulator, raw, channel), canopen_network(channel) as network:
         node = network.add_node(11, str(DRIVE_EDS))
         other = network.add_node(12, str(DRIVE_EDS))
         raw.wait_count(0x70B, 1)
-        bench.faults.sdo_timeout(11, 0x1018, 4)
+        emulator.faults.sdo_timeout(11, 0x1018, 4)
         with pytest.raises(canopen.SdoCommunicationError):
             _ = node.sdo[0x1018][4].raw
         assert node.sdo[0x1018][1].raw == 0x4D41524D
         assert other.sdo[0x1018][4].raw == 0x4D00000C
-        bench.faults.sdo_timeout(11, 0x2030)
+        emulator.faults.sdo_timeout(11, 0x2030)
         with pytest.raises(canopen.SdoCommunicationError):
             node.sdo.download(0x2030, 12, b"a long string value")
-        bench.faults.clear_all()
+        emulator.faults.clear_all()
         assert node.sdo[0x1018][4].raw == 0x4D00000B
         node.sdo.download(0x2030, 12, b"a long string value")
 
 
 def test_emcy_injection_and_error_history() -> None:
-    with running_bench() as (bench, raw, channel), canopen_network(channel) as network:
+    with running_emulator() as (emulator, raw, channel), canopen_network(channel) as network:
         node = network.add_node(40, "eds/marm_imu.eds")
         raw.wait_count(0x728, 1)
-        bench.faults.emcy(40, 0x5000)
-        bench.faults.emcy(40, 0x6100)
+        emulator.faults.emcy(40, 0x5000)
+        emulator.faults.emcy(40, 0x6100)
         _emcy(raw, 40, 0x6100)
         assert node.sdo[0x1003][0].raw == 2
         assert node.sdo[0x1003][1].raw == 0x6100  # newest first

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from benchkit import ROOT, RawMaster, abort_code, running_bench
+from emulatorkit import ROOT, RawMaster, abort_code, running_emulator
 
 from slave_emulators.persistence import ParameterStorage, StorageError
 
@@ -112,7 +112,7 @@ def _sdo_read_u32(raw: RawMaster, node: int, key: tuple[int, int]) -> int:
 
 def test_store_restart_restore_defaults(tmp_path: Path) -> None:
     state = tmp_path / "state"
-    with running_bench(state_dir=state) as (_, raw, _):
+    with running_emulator(state_dir=state) as (_, raw, _):
         raw.wait_count(0x70D, 1)
         assert _sdo_write_f32(raw, 13, GAIN, 1.25) is None
         assert _sdo_write_f32(raw, 13, (0x2010, 7), 90.0) is None
@@ -121,14 +121,14 @@ def test_store_restart_restore_defaults(tmp_path: Path) -> None:
         assert _sdo_read_u32(raw, 13, (0x1010, 1)) == 1  # reads 1: stores on command
         assert (state / "node_13.json").exists()
         assert not (state / "node_14.json").exists()
-    # a new bench on the same state directory (a power cycle)
-    with running_bench(state_dir=state) as (bench, raw, _):
+    # a new emulator on the same state directory (a power cycle)
+    with running_emulator(state_dir=state) as (emulator, raw, _):
         raw.wait_count(0x70D, 1)
         assert _sdo_read_f32(raw, 13, GAIN) == 1.25
         assert _sdo_read_f32(raw, 13, (0x2010, 7)) == 90.0
         assert _sdo_read_f32(raw, 14, GAIN) == 1.0
         # the joint limits commissioned from the URDF are the factory values
-        low, high = bench.physics.position_limits(13)
+        low, high = emulator.physics.position_limits(13)
         assert _sdo_read_f32(raw, 13, (0x2010, 1)) == pytest.approx(low)
         assert _sdo_read_f32(raw, 13, (0x2010, 2)) == pytest.approx(high)
         # restore defaults: effective at the next reset node, not before
@@ -144,7 +144,7 @@ def test_store_restart_restore_defaults(tmp_path: Path) -> None:
 
 
 def test_stored_parameters_survive_reset_node_without_state_dir() -> None:
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         raw.wait_count(0x70B, 1)
         assert _sdo_write_f32(raw, 11, GAIN, 0.75) is None
         raw.clear()

@@ -1,4 +1,4 @@
-"""SDO server: sans-IO protocol checks, then an independent canopen master over the bench.
+"""SDO server: sans-IO protocol checks, then an independent canopen master over the emulator.
 
 The master side is canopen's ``Network`` + ``RemoteNode`` (not our code), plus raw frames
 where canopen cannot produce the bad request (toggle error, block transfer, timeout).
@@ -14,9 +14,9 @@ from pathlib import Path
 
 import canopen
 import pytest
-from benchkit import DRIVE_EDS, RawMaster, abort_code, canopen_network, running_bench
+from emulatorkit import DRIVE_EDS, RawMaster, abort_code, canopen_network, running_emulator
 
-from slave_emulators.bench import Bench
+from slave_emulators.emulated_robot import EmulatedRobot
 from slave_emulators.od_store import AbortCode, ObjectInfo, ObjectStore, Value
 from slave_emulators.sdo_server import SdoServer
 
@@ -117,18 +117,19 @@ def test_transfer_timeout_and_mute_sans_io() -> None:
 
 # ---------------------------------------------------------------------------- canopen master
 @pytest.fixture
-def bench_and_node() -> Iterator[tuple[Bench, canopen.RemoteNode, RawMaster]]:
+def emulator_and_node() -> Iterator[tuple[EmulatedRobot, canopen.RemoteNode, RawMaster]]:
     with (
-        running_bench(sdo_timeout_s=0.3) as (bench, raw, channel),
+        running_emulator(sdo_timeout_s=0.3) as (emulator, raw, channel),
         canopen_network(channel) as network,
     ):
         node = canopen.RemoteNode(NODE, str(DRIVE_EDS))
         network.add_node(node)
-        yield bench, node, raw
+        yield emulator, node, raw
 
 
-def test_identity_and_device_name(bench_and_node: tuple[Bench, canopen.RemoteNode, RawMaster]):
-    _, node, _ = bench_and_node
+def test_identity_and_device_name(
+        emulator_and_node: tuple[EmulatedRobot, canopen.RemoteNode, RawMaster]):
+    _, node, _ = emulator_and_node
     assert node.sdo[0x1018][1].raw == 0x4D41524D
     assert node.sdo[0x1018][2].raw == 0x00010402
     assert node.sdo[0x1018][3].raw == 0x00010000
@@ -139,13 +140,13 @@ def test_identity_and_device_name(bench_and_node: tuple[Bench, canopen.RemoteNod
 
 
 def test_segmented_download_of_a_string(
-    bench_and_node: tuple[Bench, canopen.RemoteNode, RawMaster],
+    emulator_and_node: tuple[EmulatedRobot, canopen.RemoteNode, RawMaster],
 ) -> None:
-    bench, node, _ = bench_and_node
+    emulator, node, _ = emulator_and_node
     text = "the quick brown fox jumps over the lazy dog"
     node.sdo.download(0x2030, 12, text.encode())
     assert node.sdo.upload(0x2030, 12) == text.encode()
-    assert bench.nodes[NODE].store.get((0x2030, 12)) == text
+    assert emulator.nodes[NODE].store.get((0x2030, 12)) == text
     node.sdo.download(0x2030, 12, b"")
     assert node.sdo.upload(0x2030, 12) == b""
     node.sdo.download(0x2030, 13, bytes(range(20)))
@@ -170,8 +171,9 @@ def _abort(call: object, *args: object) -> int:
     return code
 
 
-def test_abort_codes(bench_and_node: tuple[Bench, canopen.RemoteNode, RawMaster]) -> None:
-    bench, node, _ = bench_and_node
+def test_abort_codes(
+        emulator_and_node: tuple[EmulatedRobot, canopen.RemoteNode, RawMaster]) -> None:
+    emulator, node, _ = emulator_and_node
     sdo = node.sdo
     u32 = struct.pack("<I", 1)
     assert _abort(sdo.upload, 0x1234, 0) == 0x06020000
@@ -202,16 +204,16 @@ def test_abort_codes(bench_and_node: tuple[Bench, canopen.RemoteNode, RawMaster]
     sdo.download(0x6060, 0, b"\x08")
     assert sdo[0x6061].raw in (-1, 8)  # display follows at the next measurement
     sdo.download(0x2010, 1, struct.pack("<f", -1.0))
-    assert bench.nodes[NODE].store.get((0x2010, 1)) == -1.0
+    assert emulator.nodes[NODE].store.get((0x2010, 1)) == -1.0
     # nothing was changed by the refused requests
     assert sdo[0x2011][2].raw == 1.0
     assert sdo[0x2000].raw == 0
 
 
 def test_toggle_block_and_timeout_aborts(
-    bench_and_node: tuple[Bench, canopen.RemoteNode, RawMaster],
+    emulator_and_node: tuple[EmulatedRobot, canopen.RemoteNode, RawMaster],
 ) -> None:
-    _, _, raw = bench_and_node
+    _, _, raw = emulator_and_node
     # toggle bit: open a segmented upload and ask for the first segment with toggle 1
     response = raw.sdo(NODE, struct.pack("<BHB", 0x40, 0x1008, 0))
     assert response is not None and response[0] == 0x41

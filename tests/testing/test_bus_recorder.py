@@ -1,5 +1,5 @@
 """marmctl.testing.bus_recorder: what the master sent and the emulated drives answered,
-recorded from a third participant on the same bus (lockstep bench + master in process)."""
+recorded from a third participant on the same bus (lockstep emulator + master in process)."""
 
 from __future__ import annotations
 
@@ -34,12 +34,12 @@ def config() -> RobotConfig:
 
 @pytest.fixture
 def rig(config: RobotConfig) -> Iterator[Rig]:
-    from slave_emulators.bench import Bench
+    from slave_emulators.emulated_robot import EmulatedRobot
 
     channel = f"recorder-test-{uuid.uuid4().hex[:10]}"
     buses = [can.Bus(interface="virtual", channel=channel, fd=True) for _ in range(2)]
-    bench = Bench(CONFIG_PATH, buses[0], mode="lockstep")
-    bench.start()
+    emulator = EmulatedRobot(CONFIG_PATH, buses[0], mode="lockstep")
+    emulator.start()
     master = Master(config, buses[1], sdo_timeout_s=0.5)
     recorder = BusRecorder(can.Bus(interface="virtual", channel=channel, fd=True), config)
     try:
@@ -50,7 +50,7 @@ def rig(config: RobotConfig) -> Iterator[Rig]:
     finally:
         recorder.close()
         master.close()
-        bench.stop()
+        emulator.stop()
         for bus in buses:
             bus.shutdown()
 

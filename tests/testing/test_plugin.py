@@ -51,16 +51,16 @@ def test_parse_target() -> None:
 
 
 def test_the_fixtures_give_a_connected_client(marm_server: Any, marm_client: MarmClient,
-                                              marm_bench: Any) -> None:
+                                              marm_emulator: Any) -> None:
     assert marm_client.state == ClientState.SLAVES_DESCRIBED
     assert marm_client.slaves is not None and len(marm_client.slaves.slaves) == 23
     assert marm_client.motor_status() is not None
     assert marm_client.period_s == pytest.approx(0.004)
     assert (marm_client.host, marm_client.port) == marm_server.address
-    marm_bench.faults.brake_fails(12)  # forwarded to the server's process
-    marm_bench.faults.brake_fails(12, False)
+    marm_emulator.faults.brake_fails(12)  # forwarded to the server's process
+    marm_emulator.faults.brake_fails(12, False)
     with pytest.raises(RuntimeError, match="no node 99"):
-        marm_bench.faults.brake_fails(99)
+        marm_emulator.faults.brake_fails(99)
     assert marm_server.safety_events == []
 
 
@@ -79,7 +79,7 @@ def test_the_example_passes_against_a_target_server(tmp_path: Path) -> None:
         assert f"marmctl: tests against the real server udp://{host}:{port}" in done.stdout
         # fault injection needs the simulator: skipped against a target
         probe = tmp_path / "test_probe.py"
-        probe.write_text("def test_needs_bench(marm_bench):\n    pass\n", encoding="utf-8")
+        probe.write_text("def test_needs_emulator(marm_emulator):\n    pass\n", encoding="utf-8")
         skipped = run_pytest(str(probe), f"--marm-target=udp://{host}:{port}",
                              "--rootdir", str(tmp_path))
         assert "1 skipped" in skipped.stdout, skipped.stdout + skipped.stderr

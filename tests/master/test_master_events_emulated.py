@@ -1,4 +1,4 @@
-"""Heartbeat loss/recovery and EMCY against the emulated bench; NMT control."""
+"""Heartbeat loss/recovery and EMCY against the emulated robot; NMT control."""
 
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ def test_dropped_node_is_lost_within_three_heartbeat_periods(rig: Rig) -> None:
 
     master.subscribe_heartbeat(on_event)
     dropped_at = time.monotonic()
-    rig.bench.faults.drop_node(13)
+    rig.emulator.faults.drop_node(13)
     assert lost.wait(1.0)
     event = next(e for e in events if isinstance(e, NodeLost))
     assert event.node_id == 13
@@ -38,7 +38,7 @@ def test_dropped_node_is_lost_within_three_heartbeat_periods(rig: Rig) -> None:
     assert event.detected_at - dropped_at <= 3 * period
     assert master.heartbeat.lost_ids() == [13]
     assert not any(isinstance(e, NodeLost) and e.node_id != 13 for e in events)
-    rig.bench.faults.restore_node(13)
+    rig.emulator.faults.restore_node(13)
     assert recovered.wait(1.0)
     assert master.heartbeat.lost_ids() == []
 
@@ -68,7 +68,7 @@ def test_emcy_reaches_subscribers_decoded(rig: Rig) -> None:
         cyclic.outputs.row(14)[cw_pos] = controlword_towards(state,
                                                              DriveState.OPERATION_ENABLED)
         image = cyclic.step()
-    rig.bench.faults.encoder_fault(14)
+    rig.emulator.faults.encoder_fault(14)
     for _ in range(5):
         cyclic.step()
         if arrived.wait(0.05):

@@ -1,9 +1,9 @@
-"""A bench that emulates some of the robot's nodes (partial hardware in the loop)."""
+"""An emulator that emulates some of the robot's nodes (partial hardware in the loop)."""
 
 from __future__ import annotations
 
 import pytest
-from benchkit import CONFIG, DriveTpdo, drive_rpdo, running_bench
+from emulatorkit import CONFIG, DriveTpdo, drive_rpdo, running_emulator
 
 from slave_emulators.__main__ import main as emulator_main
 from slave_emulators.topology import TopologyError, load_topology, parse_node_ids
@@ -13,15 +13,15 @@ START, TORQUE = 0x01, 0xCC
 
 
 def test_only_the_selected_nodes_are_on_the_bus_and_the_physics_stays_whole() -> None:
-    with running_bench(nodes=ARM2) as (bench, raw, _):
-        assert sorted(bench.nodes) == list(ARM2)
+    with running_emulator(nodes=ARM2) as (emulator, raw, _):
+        assert sorted(emulator.nodes) == list(ARM2)
         raw.wait_count(0x700 + 26, 1)
         raw.nmt(START, 0)
         # joint 22 (a gravity-loaded shoulder) enabled in torque mode at 0 Nm, released
         words = (0x06, 0x07, 0x0F)
         raw.run_cycles(3, rpdos=lambda c: {0x216: drive_rpdo(words[c], TORQUE, 0)},
                        watch=0x196)
-        shoulder1 = bench.physics.true_position(12)  # arm 1: not emulated here
+        shoulder1 = emulator.physics.true_position(12)  # arm 1: not emulated here
         frames = raw.run_cycles(200, rpdos=lambda c: {0x216: drive_rpdo(0x0F, TORQUE, 1)},
                                 watch=0x196)
         tpdos = [DriveTpdo.decode(f) for f in frames]
@@ -32,7 +32,7 @@ def test_only_the_selected_nodes_are_on_the_bus_and_the_physics_stays_whole() ->
     assert tpdos[-1].brake_status == 1
     assert abs(tpdos[-1].link_position_rad - tpdos[0].link_position_rad) > 0.05  # it falls
     # the absent drive's joint is simulated too, held where it was by its engaged brake
-    assert bench.physics.true_position(12) == pytest.approx(shoulder1, abs=1e-9)
+    assert emulator.physics.true_position(12) == pytest.approx(shoulder1, abs=1e-9)
 
 
 def test_a_selection_names_nodes_of_the_topology() -> None:

@@ -1,8 +1,8 @@
-"""The emulated MARM bench: all slaves of the robot on ONE python-can bus.
+"""The emulated MARM robot: all slaves of the robot on ONE python-can bus.
 
 Theory of operation
 -------------------
-One :class:`Bench` owns the shared :class:`RobotPhysics` and one :class:`Slave` per node
+One :class:`EmulatedRobot` owns the shared :class:`RobotPhysics` and one :class:`Slave` per node
 of the topology (18 drives, 3 FT6, the IMU, the power board), all served from a single
 ``can.BusABC`` (never one bus per slave: each extra receiver costs a deep copy per frame
 on the ``virtual`` interface). Threads:
@@ -16,7 +16,7 @@ on the ``virtual`` interface). Threads:
 * **timer** - heartbeats by wall clock (both modes) and the SDO transfer timeout.
 * **physics** (realtime mode only) - advances the physics with wall-clock time.
 
-At a SYNC the bench first samples and sends every node's TPDOs (one batch: the inputs
+At a SYNC the emulator first samples and sends every node's TPDOs (one batch: the inputs
 latched at the SYNC, so the answer is fast), then writes the RPDO data received before
 the SYNC to the objects (the outputs actuated at the SYNC). The drives do their share of
 this and of every physics step (demand, measurement) all at once on arrays
@@ -33,15 +33,15 @@ Then:
   or not SYNCs come. While a master sends SYNC at least at the physics rate, the receive
   thread itself does the step right after it has answered a SYNC, when one is due (a
   period, less a quarter of jitter, since the last): the physics then never competes with
-  the SYNC -> TPDO path, for the GIL or for ``bench.lock``, and the next SYNC finds it
+  the SYNC -> TPDO path, for the GIL or for ``emulator.lock``, and the next SYNC finds it
   done. Then the physics thread steps only when no SYNC did for 2.5 periods (a SYNC more
   than 1.5 periods late); without a master, or with one slower than 1.25 periods, it
   steps once per period. Drives whose master stopped sending SYNC for > 100 ms, or whose
   heartbeat consumer (0x1016) lost the master's heartbeat, react per 0x6007.
 
-Locks, always taken in this order: ``bench._step_lock`` makes one realtime step at a
-time, ``bench.lock`` guards every object store (each frame is handled under it),
-``bench.physics_lock`` guards the physics. Nodes touch the physics only in ``control()``
+Locks, always taken in this order: ``emulator._step_lock`` makes one realtime step at a
+time, ``emulator.lock`` guards every object store (each frame is handled under it),
+``emulator.physics_lock`` guards the physics. Nodes touch the physics only in ``control()``
 / ``measure()``, which run under both; a realtime step in the physics thread holds only
 the physics lock while it computes, so a SYNC is answered meanwhile.
 """
@@ -91,8 +91,8 @@ SYNC_DRIVES_BELOW = 1.25
 
 
 @dataclass
-class BenchCounters:
-    """What the bench has done since :meth:`Bench.start`."""
+class EmulatorCounters:
+    """What the emulator has done since :meth:`EmulatedRobot.start`."""
 
     frames_received: int = 0
     syncs: int = 0
@@ -142,7 +142,7 @@ def build_physics(topology: Topology) -> RobotPhysics:
     )
 
 
-#: SCHED_FIFO priorities of the bench's threads (``realtime_priority``): the SYNC path
+#: SCHED_FIFO priorities of the emulator's threads (``realtime_priority``): the SYNC path
 #: (receive thread; a hub relaying to it should run at the same priority) above the
 #: physics, the heartbeat timer below both.
 RECEIVE_PRIORITY = 30
@@ -165,7 +165,7 @@ def try_realtime_priority(priority: int) -> bool:
     return True
 
 
-class Bench:
+class EmulatedRobot:
     """All emulated slaves of the robot on one bus.
 
     :param config_path: the robot topology (``configs/marm.yaml``).
@@ -179,9 +179,9 @@ class Bench:
         and timer threads (:data:`RECEIVE_PRIORITY` > :data:`PHYSICS_PRIORITY` >
         :data:`TIMER_PRIORITY`). Only for a process of its own (``python -m
         slave_emulators``), whose other threads should be FIFO too (a thread the OS
-        preempts while it holds the GIL or ``bench.lock`` stalls the SYNC path).
+        preempts while it holds the GIL or ``emulator.lock`` stalls the SYNC path).
     :param nodes: emulate only these node ids (partial hardware in the loop: the others
-        are real, or another bench's). The physics still simulates the whole robot; the
+        are real, or another emulator's). The physics still simulates the whole robot; the
         joints of the drives not emulated here stay where their engaged brakes hold them.
     :raises TopologyError: a bad topology, or ``nodes`` names a node it does not have.
     """
@@ -203,7 +203,7 @@ class Bench:
             raise ValueError(f"mode must be 'lockstep' or 'realtime', not {mode!r}")
         #: The whole robot (the physics is built from it, every joint simulated).
         self.robot = load_topology(Path(config_path))
-        #: The nodes this bench emulates: all, or the ``nodes`` selection.
+        #: The nodes this emulator emulates: all, or the ``nodes`` selection.
         self.topology = self.robot if nodes is None else self.robot.subset(nodes)
         self.bus = bus
         self.mode: Mode = mode
@@ -213,7 +213,7 @@ class Bench:
         self.physics_lock = threading.RLock()
         self.physics = physics if physics is not None else build_physics(self.robot)
         self.storage = ParameterStorage(state_dir)
-        self.counters = BenchCounters()
+        self.counters = EmulatorCounters()
         self._send_lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -285,7 +285,7 @@ class Bench:
         return GenericSlave(spec, **common)
 
     # ------------------------------------------------------------------ life cycle
-    def start(self) -> Bench:
+    def start(self) -> EmulatedRobot:
         """Start the threads and boot every node (boot-up messages, then heartbeats)."""
         if self._started:
             return self
@@ -300,13 +300,13 @@ class Bench:
         if attach is not None and self._direct:
             attach(self._handle)
         else:
-            self._spawn(self._receive_loop, "bench-rx")
+            self._spawn(self._receive_loop, "emulator-rx")
         with self.lock, self.physics_lock:
             for node in self._slaves:
                 node.boot()
-        self._spawn(self._timer_loop, "bench-timer")
+        self._spawn(self._timer_loop, "emulator-timer")
         if self.mode == "realtime":
-            self._spawn(self._physics_loop, "bench-physics")
+            self._spawn(self._physics_loop, "emulator-physics")
         return self
 
     def stop(self, timeout: float = 2.0) -> None:
@@ -322,7 +322,7 @@ class Bench:
         self._threads.clear()
         self._started = False
 
-    def __enter__(self) -> Bench:
+    def __enter__(self) -> EmulatedRobot:
         return self.start()
 
     def __exit__(
@@ -354,7 +354,7 @@ class Bench:
             self.counters.frames_sent += len(messages)
         except (can.CanError, OSError, ValueError) as exc:
             self.counters.send_errors += 1
-            LOG.debug("bench send failed: %s", exc)
+            LOG.debug("emulator send failed: %s", exc)
 
     def _reroute(self, node: Slave) -> None:
         routes = {cob: n for cob, n in self._rpdo_routes.items() if n is not node}
@@ -409,8 +409,8 @@ class Bench:
                     with self.lock:
                         self._drive_bank.write_back(node.node_id)
                         node.on_sdo(bytes(message.data))
-        except Exception:  # a bad frame must not kill the bench
-            LOG.exception("bench: error handling frame 0x%03X", cob)
+        except Exception:  # a bad frame must not kill the emulator
+            LOG.exception("emulator: error handling frame 0x%03X", cob)
 
     def _on_nmt(self, data: bytes) -> None:
         if len(data) < 2:
@@ -472,7 +472,7 @@ class Bench:
 
     def _realtime_step(self, now: float, *, from_sync: bool) -> bool:
         """One realtime step of the wall-clock time elapsed since the last one (either
-        thread; one at a time). The physics thread's step releases ``bench.lock`` while
+        thread; one at a time). The physics thread's step releases ``emulator.lock`` while
         the physics computes. :return: whether it stepped."""
         if not self._step_lock.acquire(blocking=not from_sync):
             return False  # the physics thread is stepping right now
@@ -604,5 +604,5 @@ class Bench:
         }
 
     def node_ids(self, device_class: str | None = None) -> list[int]:
-        """Node ids on the bench (optionally of one class)."""
+        """Node ids on the emulator (optionally of one class)."""
         return [n.node_id for n in self._slaves if device_class in (None, n.device_class)]

@@ -1,4 +1,4 @@
-"""Realtime bench: in process on a virtual bus, and in ANOTHER process on a marmsim hub
+"""Realtime emulator: in process on a virtual bus, and in ANOTHER process on a marmsim hub
 (``python -m slave_emulators``), driven by an independent canopen master."""
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import can
 import canopen
 import pytest
-from benchkit import CONFIG, NODE_IDS, ROOT, RawMaster, abort_code, running_bench, walk_402
+from emulatorkit import CONFIG, NODE_IDS, ROOT, RawMaster, abort_code, running_emulator, walk_402
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -37,7 +37,7 @@ def _read(raw: RawMaster, node: int, index: int, sub: int, fmt: str) -> object:
 
 
 def test_realtime_boots_all_nodes_and_runs_physics_without_sync() -> None:
-    with running_bench("realtime") as (bench, raw, _):
+    with running_emulator("realtime") as (emulator, raw, _):
         assert raw.wait_for(
             lambda frames: (
                 {m.arbitration_id - 0x700 for m in frames if m.data == b"\x00"} >= set(NODE_IDS)
@@ -50,14 +50,14 @@ def test_realtime_boots_all_nodes_and_runs_physics_without_sync() -> None:
             _write(raw, 12, 0x6040, 0, "H", controlword)
         _write(raw, 12, 0x2006, 0, "B", 1)
         start = _read(raw, 12, 0x6064, 0, "i")
-        t0 = bench.physics.time_s
+        t0 = emulator.physics.time_s
         time.sleep(0.5)
-        assert bench.physics.time_s - t0 > 0.3  # physics advances with the wall clock
+        assert emulator.physics.time_s - t0 > 0.3  # physics advances with the wall clock
         assert _read(raw, 12, 0x2007, 0, "B") == 1  # released
         moved = _read(raw, 12, 0x6064, 0, "i")
         assert isinstance(moved, int) and isinstance(start, int)
         assert abs(moved - start) > 50_000  # > 0.05 rad
-        assert bench.counters.syncs == 0
+        assert emulator.counters.syncs == 0
         # heartbeats from every node, by wall clock
         raw.clear()
         time.sleep(0.25)
@@ -67,7 +67,7 @@ def test_realtime_boots_all_nodes_and_runs_physics_without_sync() -> None:
 
 
 def test_master_loss_quick_stops_the_drive() -> None:
-    with running_bench("realtime") as (_, raw, _):
+    with running_emulator("realtime") as (_, raw, _):
         raw.wait_count(0x710, 1)
         raw.nmt(0x01, 16)
         _write(raw, 16, 0x2000, 0, "B", 0x3B)
@@ -96,7 +96,7 @@ def test_a_lost_master_heartbeat_quick_stops_the_drive_although_sync_goes_on() -
     """The heartbeat consumer 0x1016:1 (master 0x7F, 150 ms): while SYNC keeps coming,
     the master's heartbeat stops; the drive reacts per 0x6007 (quick stop, then the
     brake), and not before its consumer time."""
-    with running_bench("realtime") as (_, raw, _):
+    with running_emulator("realtime") as (_, raw, _):
         raw.wait_count(0x710, 1)
         raw.nmt(0x01, 16)
         _write(raw, 16, 0x1016, 1, "I", (0x7F << 16) | 150)
@@ -124,7 +124,7 @@ def test_a_lost_master_heartbeat_quick_stops_the_drive_although_sync_goes_on() -
 
 
 def test_without_a_heard_producer_the_consumer_watches_nothing() -> None:
-    with running_bench("realtime") as (_, raw, _):
+    with running_emulator("realtime") as (_, raw, _):
         raw.wait_count(0x710, 1)
         raw.nmt(0x01, 16)
         _write(raw, 16, 0x1016, 1, "I", (0x7F << 16) | 50)
@@ -136,7 +136,7 @@ def test_without_a_heard_producer_the_consumer_watches_nothing() -> None:
 
 
 def test_realtime_sync_answer_in_process() -> None:
-    with running_bench("realtime") as (bench, raw, _):
+    with running_emulator("realtime") as (emulator, raw, _):
         raw.wait_count(0x70B, 1)
         raw.nmt(0x01, 0)
         deadline = time.monotonic()
@@ -145,14 +145,14 @@ def test_realtime_sync_answer_in_process() -> None:
             raw.sync()
             time.sleep(max(0.0, deadline - time.monotonic()))
         raw.wait_for(lambda f: sum(1 for m in f if m.arbitration_id == 0x1A9) >= 500, 10)
-        stats = bench.counters.sync_response_percentiles()
+        stats = emulator.counters.sync_response_percentiles()
     print("realtime in-process SYNC -> 23 TPDOs (virtual bus, master in the same process):", stats)
     assert stats["p50_us"] < 1000
 
 
 # ---------------------------------------------------------------------------- marmsim process
 @dataclass
-class BenchProcess:
+class EmulatorProcess:
     process: subprocess.Popen[str]
     channel: str
     lines: list[str]
@@ -175,7 +175,7 @@ class BenchProcess:
 
 
 @pytest.fixture
-def bench_process(tmp_path: object) -> Iterator[BenchProcess]:
+def emulator_process(tmp_path: object) -> Iterator[EmulatorProcess]:
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     process = subprocess.Popen(
         [sys.executable, "-m", "slave_emulators", "--config", str(CONFIG), "--port", "0"],
@@ -204,7 +204,7 @@ def bench_process(tmp_path: object) -> Iterator[BenchProcess]:
                 lines.append(line.strip())
 
     threading.Thread(target=pump, daemon=True).start()
-    handle = BenchProcess(process, fields["channel"], lines, lock)
+    handle = EmulatorProcess(process, fields["channel"], lines, lock)
     try:
         yield handle
     finally:
@@ -216,16 +216,17 @@ def bench_process(tmp_path: object) -> Iterator[BenchProcess]:
                 process.kill()
 
 
-def test_basenode402_walk_over_marmsim_in_another_process(bench_process: BenchProcess) -> None:
-    bus = can.Bus(interface="marmsim", channel=bench_process.channel, fd=True)
+def test_basenode402_walk_over_marmsim_in_another_process(
+        emulator_process: EmulatorProcess) -> None:
+    bus = can.Bus(interface="marmsim", channel=emulator_process.channel, fd=True)
     network = canopen.Network(bus)
     network.connect()
     try:
         seen = walk_402(
             network,
             12,
-            inject_fault=lambda: _ok(bench_process.command("encoder_fault 12 1")),
-            clear_fault=lambda: _ok(bench_process.command("encoder_fault 12 0")),
+            inject_fault=lambda: _ok(emulator_process.command("encoder_fault 12 1")),
+            clear_fault=lambda: _ok(emulator_process.command("encoder_fault 12 0")),
             sync_period_s=0.004,
         )
         node = network[12]
@@ -248,10 +249,10 @@ def _ok(reply: str) -> None:
     assert reply.startswith("ok"), reply
 
 
-def test_marmsim_bench_boots_heartbeats_and_answers_sync_at_500_hz(
-    bench_process: BenchProcess,
+def test_marmsim_emulator_boots_heartbeats_and_answers_sync_at_500_hz(
+    emulator_process: EmulatorProcess,
 ) -> None:
-    bus = can.Bus(interface="marmsim", channel=bench_process.channel, fd=True)
+    bus = can.Bus(interface="marmsim", channel=emulator_process.channel, fd=True)
     raw = RawMaster(bus)
     try:
         time.sleep(0.3)
@@ -283,7 +284,7 @@ def test_marmsim_bench_boots_heartbeats_and_answers_sync_at_500_hz(
         assert len(round_trips) >= 990
         tpdos = {m.arbitration_id for m in raw.frames() if 0x180 < m.arbitration_id < 0x200}
         assert len(tpdos) == 23
-        stats = json.loads(bench_process.command("stats").split(" ", 1)[1])
+        stats = json.loads(emulator_process.command("stats").split(" ", 1)[1])
     finally:
         raw.close()
         bus.shutdown()
@@ -293,7 +294,7 @@ def test_marmsim_bench_boots_heartbeats_and_answers_sync_at_500_hz(
         "p99_us": round_trips[int(len(round_trips) * 0.99)] * 1e6,
     }
     print(
-        "marmsim bench in its own process:",
+        "marmsim emulator in its own process:",
         stats["sync_response"],
         "late steps",
         stats["late_steps"],

@@ -1,6 +1,6 @@
-"""Test helpers for the emulated bench: a raw CAN master and the drive PDO layouts.
+"""Test helpers for the emulated robot: a raw CAN master and the drive PDO layouts.
 
-Everything here talks to the bench through CAN frames only (the bus is the contract).
+Everything here talks to the emulator through CAN frames only (the bus is the contract).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 import can
 import canopen
 
-from slave_emulators.bench import Bench, Mode
+from slave_emulators.emulated_robot import EmulatedRobot, Mode
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "configs" / "marm.yaml"
@@ -59,7 +59,7 @@ TPDO_DRIVE = struct.Struct("<HbB8fHB3fB12x")
 _channels = itertools.count()
 
 
-def unique_channel(prefix: str = "bench") -> str:
+def unique_channel(prefix: str = "emulator") -> str:
     """A virtual channel name no other test uses."""
     return f"{prefix}-{next(_channels)}-{time.monotonic_ns()}"
 
@@ -221,26 +221,26 @@ def abort_code(response: bytes | None) -> int | None:
 
 
 @contextlib.contextmanager
-def running_bench(
+def running_emulator(
     mode: Mode = "lockstep",
     state_dir: Path | None = None,
     config: Path = CONFIG,
     **kwargs: object,
-) -> Iterator[tuple[Bench, RawMaster, str]]:
-    """A started bench (of the topology ``config``) on a fresh virtual channel with a raw
+) -> Iterator[tuple[EmulatedRobot, RawMaster, str]]:
+    """A started emulator (of the topology ``config``) on a fresh virtual channel with a raw
     master attached before boot."""
     channel = unique_channel()
-    bench_bus = can.Bus(interface="virtual", channel=channel)
+    emulator_bus = can.Bus(interface="virtual", channel=channel)
     master_bus = can.Bus(interface="virtual", channel=channel)
     master = RawMaster(master_bus)
-    bench = Bench(config, bench_bus, mode=mode, state_dir=state_dir, **kwargs)  # type: ignore[arg-type]
+    emulator = EmulatedRobot(config, emulator_bus, mode=mode, state_dir=state_dir, **kwargs)  # type: ignore[arg-type]
     try:
-        bench.start()
-        yield bench, master, channel
+        emulator.start()
+        yield emulator, master, channel
     finally:
-        bench.stop()
+        emulator.stop()
         master.close()
-        bench_bus.shutdown()
+        emulator_bus.shutdown()
         master_bus.shutdown()
 
 

@@ -1,4 +1,4 @@
-"""Lockstep bench over a virtual bus, seen through CANopen frames only (NMT, SDO, PDO)."""
+"""Lockstep emulator over a virtual bus, seen through CANopen frames only (NMT, SDO, PDO)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import time
 import can
 import canopen
 import pytest
-from benchkit import (
+from emulatorkit import (
     CONFIG,
     DRIVE_EDS,
     NODE_IDS,
@@ -17,10 +17,10 @@ from benchkit import (
     abort_code,
     canopen_network,
     drive_rpdo,
-    running_bench,
+    running_emulator,
 )
 
-from slave_emulators.bench import Bench
+from slave_emulators.emulated_robot import EmulatedRobot
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -41,7 +41,7 @@ def _enable(raw: RawMaster, cob: int, mode: int, refs: tuple[float, float, float
 
 
 def test_all_nodes_boot_and_send_heartbeats() -> None:
-    with running_bench() as (bench, raw, _):
+    with running_emulator() as (emulator, raw, _):
         assert raw.wait_for(
             lambda frames: (
                 {m.arbitration_id - 0x700 for m in frames if m.data == b"\x00"} >= set(NODE_IDS)
@@ -54,11 +54,11 @@ def test_all_nodes_boot_and_send_heartbeats() -> None:
             beats = [m for m in raw.by_cob(0x700 + node)]
             assert len(beats) >= 2, node
             assert all(bytes(m.data) == b"\x7f" for m in beats)  # PRE-OPERATIONAL
-        assert sorted(bench.nodes) == NODE_IDS
+        assert sorted(emulator.nodes) == NODE_IDS
 
 
 def test_nmt_states_gate_sdo_and_pdo() -> None:
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         assert raw.wait_count(0x70B, 1)
         raw.sync()  # PRE-OPERATIONAL: no PDO
         assert _upload(raw, 11, 0x1000, 0) is not None  # SDO served
@@ -91,7 +91,7 @@ def test_nmt_states_gate_sdo_and_pdo() -> None:
 
 
 def test_heartbeat_period_follows_0x1017() -> None:
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         raw.wait_count(0x70B, 1)
         assert raw.sdo(11, struct.pack("<BHBH", 0x2B, 0x1017, 0, 20)) is not None
         raw.clear()
@@ -105,7 +105,7 @@ def test_heartbeat_period_follows_0x1017() -> None:
 
 
 def test_tpdo_is_fd_and_padded() -> None:
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         raw.wait_count(0x70B, 1)
         raw.nmt(START, 0)
         raw.sync()
@@ -137,7 +137,7 @@ def _brake_scenario(raw: RawMaster, release: bool, cycles: int = 200) -> list[Dr
 
 
 def test_gravity_loaded_joint_falls_with_the_brake_released() -> None:
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         raw.wait_count(0x70C, 1)
         tpdos = _brake_scenario(raw, release=True)
     assert tpdos[-1].statusword & 0x6F == 0x27
@@ -147,7 +147,7 @@ def test_gravity_loaded_joint_falls_with_the_brake_released() -> None:
 
 
 def test_joint_leaving_its_limits_sets_fault_bit_7() -> None:
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         raw.wait_count(0x70C, 1)
         for sub, value in ((1, -0.02), (2, 0.02)):  # narrow limits, before enabling
             request = struct.pack("<BHBf", 0x23, 0x2010, sub, value)
@@ -161,7 +161,7 @@ def test_joint_leaving_its_limits_sets_fault_bit_7() -> None:
 
 def test_brake_by_digital_outputs() -> None:
     """0x60FE:1 bit 0 (1 = brake set) under the mask 0x60FE:2, written by SDO."""
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         raw.wait_count(0x70C, 1)
         raw.nmt(START, 12)
         _enable(raw, 0x20C, TORQUE, (0.0, 0.0, 0.0))
@@ -180,7 +180,7 @@ def test_brake_by_digital_outputs() -> None:
 
 
 def test_gravity_loaded_joint_holds_with_the_brake_engaged() -> None:
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         raw.wait_count(0x70C, 1)
         tpdos = _brake_scenario(raw, release=False)
     assert tpdos[-1].statusword & 0x6F == 0x27
@@ -190,7 +190,7 @@ def test_gravity_loaded_joint_holds_with_the_brake_engaged() -> None:
 
 def test_position_mode_tracks_a_step() -> None:
     """Joint 16 (wrist, no gravity torque) with the default gains Kp 200, Kd 10."""
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         raw.wait_count(0x710, 1)
         raw.nmt(START, 16)
         _enable(raw, 0x210, POSITION, (0.0, 0.0, 0.0))
@@ -210,7 +210,7 @@ def test_position_mode_tracks_a_step() -> None:
 
 
 def test_csp_mode_and_rejected_references() -> None:
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         raw.wait_count(0x70B, 1)
         # CSP: 0x6060 = 8, target 0x607A in µrad (by SDO, before enabling)
         assert abort_code(raw.sdo(11, struct.pack("<BHBb", 0x2F, 0x6060, 0, 8))) is None
@@ -232,7 +232,7 @@ def test_csp_mode_and_rejected_references() -> None:
 
 
 def test_nan_reference_is_rejected_via_pdo() -> None:
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         raw.wait_count(0x70B, 1)
         raw.nmt(START, 11)
         _enable(raw, 0x20B, POSITION, (0.1, 0.0, 0.0))
@@ -245,7 +245,7 @@ def test_nan_reference_is_rejected_via_pdo() -> None:
 
 
 def _deterministic_run() -> list[bytes]:
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         raw.wait_count(0x70C, 1)
         raw.nmt(START, 0)
 
@@ -275,25 +275,25 @@ def test_lockstep_runs_are_bit_identical() -> None:
 
 
 def test_sync_answer_time() -> None:
-    """23 TPDOs leave the bench well under 1 ms after it picks the SYNC up."""
-    with running_bench() as (bench, raw, _):
+    """23 TPDOs leave the emulator well under 1 ms after it picks the SYNC up."""
+    with running_emulator() as (emulator, raw, _):
         raw.wait_count(0x70B, 1)
         raw.nmt(START, 0)
         for _ in range(300):
             raw.sync()
             time.sleep(0.002)
         raw.wait_for(lambda f: sum(1 for m in f if m.arbitration_id == 0x1A9) >= 300, 10)
-        stats = bench.counters.sync_response_percentiles()
+        stats = emulator.counters.sync_response_percentiles()
         print("lockstep SYNC -> 23 TPDOs (virtual bus, master in the same process):", stats)
-        assert bench.counters.tpdos_sent >= 300 * 23
+        assert emulator.counters.tpdos_sent >= 300 * 23
         assert stats["p50_us"] < 1000
 
 
-def test_bench_rejects_an_unknown_mode() -> None:
+def test_emulator_rejects_an_unknown_mode() -> None:
     bus = can.Bus(interface="virtual", channel="unused-mode")
     try:
         with pytest.raises(ValueError):
-            Bench(CONFIG, bus, mode="fast")  # type: ignore[arg-type]
+            EmulatedRobot(CONFIG, bus, mode="fast")  # type: ignore[arg-type]
     finally:
         bus.shutdown()
 
@@ -302,12 +302,12 @@ def test_sensor_tpdos_and_tare() -> None:
     ft = struct.Struct("<6fBH5x")
     imu = struct.Struct("<11f4x")
     power = struct.Struct("<6fH6x")
-    with running_bench() as (bench, raw, _):
+    with running_emulator() as (emulator, raw, _):
         raw.wait_count(0x711, 1)
         raw.nmt(START, 0)
         frames = raw.run_cycles(5, watch=0x191)
         wrench = ft.unpack(frames[-1])
-        expected = bench.physics.wrist_wrench(1)
+        expected = emulator.physics.wrist_wrench(1)
         assert wrench[:6] == pytest.approx(expected, abs=1e-3)
         assert wrench[2] == pytest.approx(-4.905, abs=0.01)  # the tool's weight
         assert [ft.unpack(f)[7] for f in frames] == [0, 1, 2, 3, 4]  # sample counter
@@ -328,7 +328,7 @@ def test_sensor_tpdos_and_tare() -> None:
 
 
 def test_rpdo_too_short_is_an_emcy() -> None:
-    with running_bench() as (_, raw, _):
+    with running_emulator() as (_, raw, _):
         raw.wait_count(0x70B, 1)
         raw.nmt(START, 11)
         raw.send(0x20B, b"\x06\x00", fd=True)
@@ -342,7 +342,7 @@ def test_pdo_remapping_by_sdo() -> None:
     """CiA 301 sequence: disable the PDO, zero the count, write entries, set the count,
     enable. (canopen's ``PdoMap.save()`` cannot be used: it iterates the mapping array
     through its count, which reads 0 right after it zeroed it, so it writes no entry.)"""
-    with running_bench() as (_, raw, channel), canopen_network(channel) as network:
+    with running_emulator() as (_, raw, channel), canopen_network(channel) as network:
         node = network.add_node(11, str(DRIVE_EDS))
         raw.wait_count(0x70B, 1)
         node.sdo[0x1800][1].raw = 0x8000018B  # disable
