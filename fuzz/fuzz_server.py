@@ -1,5 +1,7 @@
 """Long fuzz run of the MARM server: >= 100 000 hostile datagrams, counters per class.
 
+(Long because it is one command: the hostile generator and its targets share corpus and counters.)
+
 Targets (``--target``, several allowed; default ``session server``):
 
 ``session``

@@ -1,7 +1,8 @@
 """The layers of docs/architecture.md, read from every module's imports.
 
 Each rule names what a package may not import; a broken rule fails with the module and
-the import, so the next contributor knows which room a piece of code belongs in.
+the import, so the next contributor knows which room a piece of code belongs in. A module
+over 800 lines must say in its docstring why it is one piece.
 """
 
 from __future__ import annotations
@@ -117,3 +118,27 @@ def test_the_rules_name_real_packages() -> None:
         assert any(_within(m, package) for m in names), package
         for b in banned:
             assert any(_within(m, b) for m in names), (package, b)
+
+
+#: a module longer than this says at the top of its docstring why it is one piece
+LONG_MODULE_LINES = 800
+#: being split (issue 18) on another branch: exempt until that branch is merged
+BEING_SPLIT = frozenset({"marmctl/server/robot.py", "slave_emulators/physics.py"})
+
+
+def test_a_long_module_says_why_it_is_one_piece() -> None:
+    """Over ``LONG_MODULE_LINES``, the first 5 lines of the module docstring hold a
+    ``(Long because ...)`` line, as ``marmctl/client/client.py`` does."""
+    broken = []
+    for top in ("marmctl", "slave_emulators", "fuzz", "bench"):
+        for path in sorted((ROOT / top).rglob("*.py")):
+            rel = path.relative_to(ROOT).as_posix()
+            text = path.read_text(encoding="utf-8")
+            lines = len(text.splitlines())
+            if lines <= LONG_MODULE_LINES or rel in BEING_SPLIT:
+                continue
+            head = (ast.get_docstring(ast.parse(text)) or "").splitlines()[:5]
+            if not any(line.startswith("(Long because") for line in head):
+                broken.append(f"{rel}: {lines} lines and no '(Long because ...)' line at the "
+                              "top of its docstring: split it or say why it is one piece")
+    assert broken == [], "\n".join(broken)

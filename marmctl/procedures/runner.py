@@ -1,5 +1,7 @@
 """Run a scripted procedure (:mod:`marmctl.procedures.schema`) on a MarmClient.
 
+(Long because it is one interpreter: a ``do_*`` method for each step kind of the schema.)
+
 Theory of operation
 ===================
 

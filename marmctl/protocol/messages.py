@@ -1,6 +1,8 @@
 """Every message of the MARM client/server protocol: enums with explicit values and one
 frozen dataclass per message body.
 
+(Long because it is the whole vocabulary: one small frozen dataclass per message body.)
+
 Fields are typed, in SI units, with the unit in the name (``period_s``,
 ``position_ref_rad``). The wire schema of a field is attached to its annotation
 (``Annotated[int, IntS(1, 127)]``); :mod:`marmctl.protocol.codec` compiles those specs into

@@ -1,5 +1,7 @@
 """Sans-IO sessions of the MARM protocol: no sockets, threads or clocks.
 
+(Long because it is both ends of one state machine: they share its events and sequence rules.)
+
 Theory of operation
 -------------------
 Both sessions take bytes and the caller's ``now`` (seconds, monotonic) and return what

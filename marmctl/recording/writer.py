@@ -1,5 +1,7 @@
 """Telemetry recording: MCAP (JSON + JSON Schema per channel) or long-format CSV.
 
+(Long because one stream layout drives both formats: its encoders and recorder change with it.)
+
 Theory of operation
 -------------------
 :meth:`TelemetryRecorder.record` is called in the thread that receives the telemetry (the

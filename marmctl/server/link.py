@@ -1,5 +1,7 @@
 """The link half of the MARM server: the UDP socket, the protocol session and telemetry.
 
+(Long because it is one half of the server: threads that share a session lock, socket and pipe.)
+
 Theory of operation
 -------------------
 :class:`MarmServer` wires the sans-IO :class:`~marmctl.protocol.session.ServerSession` to

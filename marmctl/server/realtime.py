@@ -1,5 +1,7 @@
 """The realtime half of the MARM server: the fieldbus and every safety reaction.
 
+(Long because every safety reaction is decided here, in one cyclic hook over one process image.)
+
 Theory of operation
 -------------------
 :class:`RealtimeCore` owns the fieldbus: the CANopen :class:`~marmctl.master.master.
