@@ -28,7 +28,7 @@ Two ways to run it:
   it sleeps, except while an SDO transfer waits for its answer: then it receives until a
   half period before the SYNC (one SDO round trip per cycle otherwise);
 * **lockstep** (:meth:`CyclicExchange.step` / :meth:`CyclicExchange.run_lockstep`): one
-  cycle per call, as fast as the nodes answer (the emulated bench advances its physics
+  cycle per call, as fast as the nodes answer (the emulated robot advances its physics
   per SYNC, so simulated time is cycles × period). ``step`` waits for the receiver
   thread; ``run_lockstep`` owns ``bus.recv`` for its whole run, like the realtime loop.
 
