@@ -683,7 +683,7 @@ def test_a_refused_first_reference_leaves_the_comm_break_watchdog_armed(
         time.sleep(PERIOD)
     ev = d.wait_safety(SafetyCause.COMM_BREAK, 2.0)
     assert ev.action == m.SafetyAction.RECOVERY and "no reference" in ev.detail
-    wait_until(lambda: bench_brakes(srv)[11] == BrakeStatus.ENGAGED, 2.0, "brake engaged")
+    wait_until(lambda: emulated_brakes(srv)[11] == BrakeStatus.ENGAGED, 2.0, "brake engaged")
 
 
 def test_command_refusals_name_the_problem(make_server: Any) -> None:
