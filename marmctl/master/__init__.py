@@ -17,7 +17,13 @@ It works on any python-can bus the configuration names (``virtual``, ``marmsim``
         cyclic.start()
 """
 
-from marmctl.master.cia402 import Controlword, DriveState, controlword_towards, drive_state
+from marmctl.master.cia402 import (
+    Cia402Walk,
+    Controlword,
+    DriveState,
+    controlword_towards,
+    drive_state,
+)
 from marmctl.master.cyclic import (
     CycleHook,
     CycleStats,
@@ -55,6 +61,7 @@ from marmctl.od.tables import DataType, abort_text, emcy_text
 
 __all__ = [
     "BootUp",
+    "Cia402Walk",
     "Controlword",
     "CycleHook",
     "CycleStats",

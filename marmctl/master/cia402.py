@@ -1,6 +1,6 @@
 """CiA 402 drive states from the statusword, and the controlword that leads to a state.
 
-Pure functions, no I/O. The statusword masks are those of CiA 402 (ARCHITECTURE.md):
+No I/O. The statusword masks are those of CiA 402 (ARCHITECTURE.md):
 switch on disabled 0x4F -> 0x40, ready to switch on 0x6F -> 0x21, switched on
 0x6F -> 0x23, operation enabled 0x6F -> 0x27, quick stop active 0x6F -> 0x07, fault
 reaction active 0x4F -> 0x0F, fault 0x4F -> 0x08, not ready to switch on 0x4F -> 0x00.
@@ -8,16 +8,24 @@ reaction active 0x4F -> 0x0F, fault 0x4F -> 0x08, not ready to switch on 0x4F ->
 :func:`controlword_towards` gives the controlword of the next step on the shortest path
 from the current state to a target (one transition per cycle, as a master does over
 the cyclic path); a fault is left with a rising edge of bit 7 (fault reset), so the
-caller alternates 0x00 and 0x80 until the fault clears.
+caller alternates 0x00 and 0x80 until the fault clears. :class:`Cia402Walk` applies it
+to a set of drives over the cyclic exchange: one step per process image, written into
+the output rows.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from enum import Enum, IntEnum
+from typing import TYPE_CHECKING
 
 from marmctl.od.tables import CIA402_STATUSWORD_MASKS
 
-__all__ = ["Controlword", "DriveState", "controlword_towards", "drive_state"]
+if TYPE_CHECKING:
+    from marmctl.master.cyclic import OutputImage, ProcessImage
+    from marmctl.master.pdo import PdoCodec
+
+__all__ = ["Cia402Walk", "Controlword", "DriveState", "controlword_towards", "drive_state"]
 
 
 class DriveState(Enum):
@@ -107,3 +115,63 @@ def controlword_towards(
         DriveState.SWITCHED_ON: Controlword.SWITCH_ON,
         DriveState.OPERATION_ENABLED: Controlword.ENABLE_OPERATION,
     }[current])
+
+
+class Cia402Walk:
+    """Step drives' controlwords towards a CiA 402 state, one transition per image.
+
+    The cyclic form of :func:`controlword_towards` for a set of drives: :meth:`step`
+    reads each drive's statusword in a process image and writes the controlword of its
+    next step into its output row; a drive already in ``target`` keeps the controlword
+    it has (the one that led there holds the state). Nothing here waits or locks: the
+    caller feeds every new image and holds :attr:`OutputImage.lock
+    <marmctl.master.cyclic.OutputImage>` when another thread writes the rows too.
+
+    :param outputs: the output image the controlwords go into.
+    :param tpdo_codecs: the drives' TPDO codecs (where each statusword is).
+    :param node_ids: the drives.
+    :param target: switch on disabled, ready to switch on, switched on or operation
+        enabled.
+    :raises ValueError: an unsupported target.
+    :raises PdoError: a drive's RPDO does not map the Controlword or its TPDO the
+        Statusword.
+    """
+
+    def __init__(self, outputs: OutputImage, tpdo_codecs: Mapping[int, PdoCodec],
+                 node_ids: Iterable[int], target: DriveState) -> None:
+        if target not in _ORDER:
+            raise ValueError(f"Cia402Walk: unsupported target {target.value}")
+        self.target = target
+        self.node_ids = tuple(node_ids)
+        self._rows = outputs.rows()
+        #: (node id, statusword position in its TPDO row, controlword position in its
+        #: RPDO row)
+        self._drives = tuple((n, tpdo_codecs[n].field("Statusword"),
+                              outputs.field(n, "Controlword")) for n in self.node_ids)
+
+    def states(self, image: ProcessImage) -> dict[int, DriveState | None]:
+        """Each drive's state in ``image`` (``None``: an undefined statusword)."""
+        return {n: drive_state(int(image.row(n)[sw])) for n, sw, _ in self._drives}
+
+    def pending(self, image: ProcessImage) -> list[int]:
+        """The drives not in the target state in ``image`` (nothing is written)."""
+        target = self.target
+        return [n for n, sw, _ in self._drives
+                if drive_state(int(image.row(n)[sw])) is not target]
+
+    def step(self, image: ProcessImage) -> list[int]:
+        """Write the next controlword of every drive not in the target state in
+        ``image``.
+
+        :return: those drives (empty: every drive is there).
+        """
+        target, rows = self.target, self._rows
+        pending = []
+        for n, sw, cw in self._drives:
+            state = drive_state(int(image.row(n)[sw]))
+            if state is target:
+                continue
+            pending.append(n)
+            row = rows[n]
+            row[cw] = controlword_towards(state, target, int(row[cw]))
+        return pending

@@ -91,7 +91,7 @@ from marmctl.errors import (
     SdoValidationError,
     UnknownNodeError,
 )
-from marmctl.master.cia402 import DriveState, controlword_towards, drive_state
+from marmctl.master.cia402 import Cia402Walk, DriveState, drive_state
 from marmctl.master.cyclic import CyclicExchange, ProcessImage
 from marmctl.master.discovery import DiscoveryReport, parallel_upload
 from marmctl.master.master import Master
@@ -631,7 +631,9 @@ class RobotBridge:
 
     def _walk(self, ids: Sequence[int], target: DriveState, timeout_s: float,
               gen: int, *, track_position: bool = False) -> tuple[bool, ProcessImage]:
-        """Step the listed drives' controlwords towards ``target`` every new image.
+        """The CiA 402 walk of the listed drives towards ``target``
+        (:class:`~marmctl.master.cia402.Cia402Walk`), one step every new image, until
+        they are all there or the timeout.
 
         ``track_position``: until a drive reaches ``target``, its position reference
         follows its measured position in every image (a joint still coasting while its
@@ -639,28 +641,21 @@ class RobotBridge:
         was when START_MOTORS began)."""
         outputs = self.cyclic.outputs
         rows = outputs.rows()
+        walk = Cia402Walk(outputs, self.cyclic.tpdo_codecs, ids, target)
 
         def step(image: ProcessImage) -> bool:
-            done = True
             with outputs.lock:
                 if gen != self._gen:
                     raise _Aborted
-                for n in ids:
-                    state = drive_state(self.statusword(image, n))
-                    if state is target:
-                        continue
-                    done = False
-                    row = rows[n]
-                    rp = self._rp[n]
-                    if track_position:
+                pending = walk.step(image)
+                if track_position:
+                    for n in pending:
                         tp = self._tp[n]
                         if tp.link_position is not None and n not in image.missing:
                             measured = float(image.values[tp.slot][tp.link_position])
-                            row[rp.position] = measured
+                            rows[n][self._rp[n].position] = measured
                             self._seen_lo[n] = self._seen_hi[n] = measured
-                    pos = rp.controlword
-                    row[pos] = controlword_towards(state, target, int(row[pos]))
-            return done
+            return not pending
 
         return self._wait(step, timeout_s, gen)
 

@@ -9,7 +9,7 @@ import pytest
 from master_helpers import Rig
 
 from marmctl.errors import MasterError, PdoError, SdoValidationError
-from marmctl.master import DriveState, controlword_towards, drive_state
+from marmctl.master import Cia402Walk, DriveState
 
 POSITION = 0x3B
 RELEASE, ENGAGE = 1, 2
@@ -17,20 +17,15 @@ RELEASE, ENGAGE = 1, 2
 
 def _walk(cyclic, drives, target: DriveState, max_cycles: int = 40):
     """Step lockstep cycles, each drive's controlword one transition towards target."""
-    sw = {n: cyclic.tpdo_codecs[n].field("Statusword") for n in drives}
-    cw = {n: cyclic.outputs.field(n, "Controlword") for n in drives}
+    walk = Cia402Walk(cyclic.outputs, cyclic.tpdo_codecs, drives, target)
     image = cyclic.step()
     seen: dict[int, list[DriveState | None]] = {n: [] for n in drives}
     for _ in range(max_cycles):
-        states = {n: drive_state(image.row(n)[sw[n]]) for n in drives}
-        for n, s in states.items():
+        for n, s in walk.states(image).items():
             if not seen[n] or seen[n][-1] is not s:
                 seen[n].append(s)
-        if all(s is target for s in states.values()):
+        if not walk.step(image):
             return image, seen
-        for n in drives:
-            row = cyclic.outputs.row(n)
-            row[cw[n]] = controlword_towards(states[n], target, row[cw[n]])
         image = cyclic.step()
     raise AssertionError(f"drives did not reach {target}: {seen}")
 
