@@ -19,7 +19,7 @@ from typing import Any
 #: package (the log format ``marmctl --help`` needs) does not bring the whole server in
 _WHERE = {
     "CommBreakLadder": "safety", "CommBreakPolicy": "safety", "CommBreakWatchdog": "safety",
-    "JointLimits": "robot", "MarmServer": "core", "ReferenceRateMonitor": "safety",
+    "JointLimits": "joint_limits", "MarmServer": "core", "ReferenceRateMonitor": "safety",
     "RobotBridge": "robot", "TelemetryEncoder": "telemetry",
     "bus_config_from_spec": "core", "server_version": "core",
 }

@@ -1,5 +1,12 @@
 """The robot side of every server command, on the CANopen master.
 
+(Long because its commands share one output lock, one stop generation, the per-motor tables.)
+
+Pieces with a seam of their own live next to it: :mod:`~marmctl.server.pdo_layout`,
+:mod:`~marmctl.server.joint_limits`, :mod:`~marmctl.server.controlled_stop`,
+:mod:`~marmctl.server.sdo_commands`, and the CiA 402 walk
+(:class:`~marmctl.master.cia402.Cia402Walk`).
+
 Theory of operation
 -------------------
 :class:`RobotBridge` owns the drives' half of the cyclic exchange: it writes the RPDO
@@ -33,16 +40,14 @@ All references of one SET_MOTOR_REFS are written under the output lock, which th
 loop also holds while it packs the RPDOs: they go out on the RPDOs of the same cycle.
 
 References are validated before anything is written (:meth:`apply_references`): known
-started motor, the control mode it was started in, finite numbers, position within the
-joint limits 0x2010:1..2 (the drive's own check, after its encoder offset 0x2011:1),
-``|velocity| <= 0x2010:3``, ``|torque| <= 0x2010:4`` (``0x2010:5`` amperes in CURRENT mode),
-and gains within the EDS limits of 0x2002 and the mode's meaning (the clients' shared
-check, :class:`~marmctl.motion_limits.MotionLimits`, also in START_MOTORS and SET_GAINS:
-a third-party client's negative gain would latch PARAMS_OUT_OF_RANGE in the drive).
-A message with one bad record is rejected whole: a partial set of references for a
-multi-arm robot is not a safe motion. The limits are read by SDO when the slaves are
-described and, for drives whose cached limits were invalidated by an SDO write, when
-motors start.
+started motor, the control mode it was started in, finite numbers, the drive's limits
+(:class:`~marmctl.server.joint_limits.JointLimitTable`: position within 0x2010:1..2
+after the encoder offset 0x2011:1, velocity, torque or current), and gains within the
+EDS limits of 0x2002 and the mode's meaning (the clients' shared check,
+:class:`~marmctl.motion_limits.MotionLimits`, also in START_MOTORS and SET_GAINS: a
+third-party client's negative gain would latch PARAMS_OUT_OF_RANGE in the drive). A
+message with one bad record is rejected whole: a partial set of references for a
+multi-arm robot is not a safe motion.
 
 No jump after a start. START_MOTORS sets every started drive's position reference to its
 measured position, cycle after cycle until the drive is enabled (so the drive holds
@@ -57,47 +62,30 @@ back onto its path; a client that starts from a position it read in the telemetr
 accepted, also when a soft position loop lets a loaded joint sag away from its held
 position once the brakes open.
 
-Controlled stop (the comm-break ladder, :mod:`marmctl.server.safety`).
-:meth:`RobotBridge.begin_controlled_stop` samples each started drive's measured position
-and velocity; :meth:`RobotBridge.controlled_stop_step`, once per cycle, ramps the velocity
-reference linearly to zero over the stop's duration and moves the position reference
-along the matching braking curve from the measured position (position and impedance
-modes: ``q(t) = q0 + v0 (t - t^2 / 2D)``, clamped to the joint limits; velocity mode: the
-velocity reference alone). Torque and current references are left as they are: the server
-has no position loop in those modes, so those drives keep their last reference until the
-brakes. A safety stop (generation change) ends the ramp at once.
+Controlled stop (the comm-break ladder, :mod:`marmctl.server.safety`):
+:meth:`RobotBridge.begin_controlled_stop` samples the started drives into a
+:class:`~marmctl.server.controlled_stop.StopPlan`, :meth:`RobotBridge.controlled_stop_step`
+writes its ramp once per cycle; a safety stop (generation change) ends the ramp at once.
 """
 
 from __future__ import annotations
 
-import logging
 import math
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from marmctl.config import RobotConfig
-from marmctl.errors import (
-    MarmError,
-    MasterError,
-    SdoAbortError,
-    SdoError,
-    SdoTimeoutError,
-    SdoValidationError,
-    UnknownNodeError,
-)
+from marmctl.errors import MasterError, SdoAbortError, SdoError
 from marmctl.master.cia402 import Cia402Walk, DriveState, drive_state
 from marmctl.master.cyclic import CyclicExchange, ProcessImage
-from marmctl.master.discovery import DiscoveryReport, parallel_upload
+from marmctl.master.discovery import DiscoveryReport
 from marmctl.master.master import Master
 from marmctl.motion_limits import MotionLimits
-from marmctl.od.tables import SDO_PROTOCOL_TIMED_OUT, abort_text
-from marmctl.od.values import decode
 from marmctl.protocol.messages import (
     AuxOp,
     BrakeStatus,
@@ -107,12 +95,7 @@ from marmctl.protocol.messages import (
     MotorStart,
     NmtState,
     SdoAssignment,
-    SdoInfoReply,
     SdoKey,
-    SdoObjectInfo,
-    SdoReadReply,
-    SdoResult,
-    SdoWriteReply,
     SetMotorRefs,
     SlaveInfo,
     SlavesDescription,
@@ -120,6 +103,10 @@ from marmctl.protocol.messages import (
     stream_layouts,
 )
 from marmctl.protocol.session import CommandResult
+from marmctl.server.controlled_stop import RAMPED_MODES, StopPlan, stop_motor
+from marmctl.server.joint_limits import JointLimits, JointLimitTable
+from marmctl.server.pdo_layout import RpdoLayout, TpdoLayout, rpdo_layout, tpdo_layout
+from marmctl.server.sdo_commands import SdoCommands
 
 __all__ = [
     "BRAKE_ENGAGE",
@@ -144,85 +131,13 @@ _WARNING_BITS = int(FaultBits.TEMPERATURE_WARNING)
 #: (the RPDO goes out at the end of the cycle in progress, the drive applies it at the
 #: next SYNC, the TPDO of the SYNC after that shows the effect)
 CONFIRM_CYCLES = 3
-#: CiA 301 abort code for an SDO request the device did not answer in time
-SDO_TIMEOUT_ABORT = SDO_PROTOCOL_TIMED_OUT
-_SDO_TIMEOUT_TEXT = abort_text(SDO_PROTOCOL_TIMED_OUT)
-#: CiA 301 "Data type does not match, length of service parameter does not match": what
-#: an upload whose length does not fit the type (the EDS's or the raw --type) reports
-_TYPE_MISMATCH_ABORT = 0x06070010
 
-LOG = logging.getLogger("marmctl.server")
-
-_LIMIT_OBJECTS = ((0x2010, 1), (0x2010, 2), (0x2010, 3), (0x2010, 4), (0x2010, 5),
-                  (0x2011, 1))
-_LIMIT_INDICES = frozenset({0x2010, 0x2011})
 #: modes whose first reference after a start is checked against the measured position
 _POSITION_MODES = frozenset({ControlMode.POSITION, ControlMode.IMPEDANCE})
-#: modes a controlled stop ramps (position-like: position and velocity; velocity: velocity)
-_RAMPED_MODES = frozenset({int(ControlMode.POSITION), int(ControlMode.IMPEDANCE),
-                           int(ControlMode.VELOCITY)})
-_VELOCITY = int(ControlMode.VELOCITY)
 
 
 class _Aborted(Exception):
     """A safety stop happened while a command waited (internal)."""
-
-
-@dataclass(frozen=True)
-class JointLimits:
-    """What a drive accepts as references (0x2010) and its encoder offset (0x2011:1)."""
-
-    position_min_rad: float
-    position_max_rad: float
-    velocity_max_rad_s: float
-    torque_max_Nm: float
-    current_max_A: float
-    encoder_offset_rad: float
-
-
-@dataclass(frozen=True)
-class _Rpdo:
-    """Positions of the drive objects in a node's RPDO row."""
-
-    controlword: int
-    control_mode: int
-    brake: int
-    position: int
-    velocity: int
-    torque: int
-    #: the 5 gains' positions; None: not in the RPDOs (a classical CAN bus), set by SDO
-    gains: tuple[int | None, ...]
-    led: int | None
-
-    @property
-    def mapped_gains(self) -> tuple[tuple[int, int], ...]:
-        """(gain index 0-4, row position) of the gains the RPDOs carry."""
-        return tuple((k, pos) for k, pos in enumerate(self.gains) if pos is not None)
-
-
-@dataclass(frozen=True)
-class _Tpdo:
-    """Slot of a drive in the process image and positions in its TPDO tuple."""
-
-    slot: int
-    statusword: int
-    brake_status: int | None
-    link_position: int | None
-    fault_bits: int | None
-    link_velocity: int | None = None
-
-
-@dataclass
-class StopPlan:
-    """A controlled stop in progress (see :meth:`RobotBridge.begin_controlled_stop`)."""
-
-    started_s: float  #: when the stop began (the caller's clock)
-    duration_s: float
-    generation: int  #: the bridge generation it belongs to (a safety stop ends it)
-    #: (motor id, control mode, measured position, measured velocity, position bounds)
-    motors: list[tuple[int, int, float, float, float, float]]
-    steps: int = 0  #: cycles written so far
-    done: bool = False  #: the velocity reached zero
 
 
 def _names(ids: Iterable[int]) -> str:
@@ -268,11 +183,11 @@ class RobotBridge:
         self.drive_ids: tuple[int, ...] = tuple(
             n for n in config.drive_ids
             if n in self.present and n in outputs.codecs and n in slots)
-        self._rp: dict[int, _Rpdo] = {}
-        self._tp: dict[int, _Tpdo] = {}
+        self._rp: dict[int, RpdoLayout] = {}
+        self._tp: dict[int, TpdoLayout] = {}
         for n in self.drive_ids:
-            self._rp[n] = self._rpdo_positions(n)
-            self._tp[n] = self._tpdo_positions(n, slots[n])
+            self._rp[n] = rpdo_layout(outputs, n)
+            self._tp[n] = tpdo_layout(cyclic, n, slots[n])
         self._led_ids = tuple(n for n in self.drive_ids if self._rp[n].led is not None)
         #: gains no RPDO carries (classical CAN: gain 5), and what SDO last wrote there
         self._sdo_gain_mask = np.zeros((128, 5), dtype=bool)
@@ -285,13 +200,8 @@ class RobotBridge:
             if None not in self._rp[n].gains}
         # per-motor state, indexed by node id (numpy arrays for the reference hot path)
         self._started_mode = np.zeros(128, dtype=np.int16)  # 0: not started
-        self._pos_min = np.full(128, np.nan)
-        self._pos_max = np.full(128, np.nan)
-        self._vel_max = np.full(128, np.nan)
-        self._tor_max = np.full(128, np.nan)
-        self._cur_max = np.full(128, np.nan)
-        self._offset = np.zeros(128)
-        self._tor_limit = np.full(128, np.nan)  # torque or current limit by started mode
+        #: the drives' reference limits (0x2010, 0x2011:1), read by SDO
+        self._limits = JointLimitTable()
         self._known = np.zeros(128, dtype=bool)
         for n in self.drive_ids:
             self._known[n] = True
@@ -300,7 +210,7 @@ class RobotBridge:
         #: the range of positions measured since START_MOTORS (NaN: unknown)
         self._seen_lo = np.full(128, np.nan)
         self._seen_hi = np.full(128, np.nan)
-        self.limits: dict[int, JointLimits] = {}
+        self.limits: dict[int, JointLimits] = self._limits.limits
         #: the gains' EDS limits and meaning (the clients' check, without the URDF)
         self.motion_limits = MotionLimits.from_robot(config, urdf=False)
         self._started: tuple[int, ...] = ()
@@ -308,40 +218,8 @@ class RobotBridge:
         self._stopped_why: dict[int, str] = {}
         self._gen = 0
         self._sdo_lock = threading.Lock()
-
-    # --- PDO layout -------------------------------------------------------------------
-
-    def _rpdo_positions(self, node_id: int) -> _Rpdo:
-        out = self.cyclic.outputs
-        codec = out.codecs[node_id]
-
-        def pos(name: str) -> int:
-            try:
-                return out.field(node_id, name)
-            except MarmError as exc:
-                raise MasterError(f"drive {node_id}: its RPDO must map {name}: {exc}"
-                                  ) from None
-
-        def opt(name: str) -> int | None:
-            return codec.names.index(name) if name in codec.names else None
-
-        return _Rpdo(pos("Controlword"), pos("control_mode"), pos("brake_command"),
-                     pos("references.position_ref_rad"), pos("references.velocity_ref_rad_s"),
-                     pos("references.torque_ref_Nm"),
-                     tuple(opt(f"gains.gain_{k}") for k in range(1, 6)), opt("led"))
-
-    def _tpdo_positions(self, node_id: int, slot: int) -> _Tpdo:
-        names = self.cyclic.tpdo_codecs[node_id].names
-
-        def opt(name: str) -> int | None:
-            return names.index(name) if name in names else None
-
-        statusword = opt("Statusword")
-        if statusword is None:
-            raise MasterError(f"drive {node_id}: its TPDO must map the Statusword")
-        return _Tpdo(slot, statusword, opt("brake_status"),
-                     opt("measurements.link_position_rad"), opt("fault_bits"),
-                     opt("measurements.link_velocity_rad_s"))
+        self._sdo = SdoCommands(master, config, outputs.codecs, self._sdo_lock,
+                                self.invalidate_limits)
 
     # --- state --------------------------------------------------------------------
 
@@ -441,47 +319,14 @@ class RobotBridge:
     # --- limits -------------------------------------------------------------------
 
     def read_limits(self, node_ids: Iterable[int] | None = None) -> None:
-        """Read the joint limits 0x2010:1..5 and the encoder offset 0x2011:1 by SDO:
-        one expedited upload per object to all drives at once (six bus round trips
-        whatever the number of drives); a drive that does not answer one of them is
-        read again object by object, which raises the precise error.
+        """Read the joint limits 0x2010:1..5 and the encoder offset 0x2011:1 of the
+        drives (default: all) by SDO (:meth:`JointLimitTable.read
+        <marmctl.server.joint_limits.JointLimitTable.read>`).
 
         :raises SdoError: a read failed (the cache of that drive stays invalid).
         """
         ids = list(self.drive_ids if node_ids is None else node_ids)
-        if not ids:
-            return
-        table: dict[int, list[float]] = {n: [] for n in ids}
-        retry: set[int] = set()
-        with self._sdo_lock:
-            for obj in _LIMIT_OBJECTS:
-                asked = [n for n in ids if n not in retry]
-                try:
-                    answers = parallel_upload(self.master.network, dict.fromkeys(asked, obj),
-                                              timeout_s=self.master.sdo.timeout_s)
-                except Exception as exc:  # can.CanError and the like: read one by one
-                    answers = {}
-                    LOG.debug("parallel SDO upload failed: %s", exc)
-                for n in asked:
-                    raw = answers.get(n)
-                    if not isinstance(raw, bytes):
-                        retry.add(n)
-                        continue
-                    try:
-                        table[n].append(float(decode(self.master.sdo.resolve(n, obj), raw)))
-                    except (SdoValidationError, ValueError, TypeError):
-                        retry.add(n)
-            for n in retry:
-                table[n] = [float(self.master.sdo_read(n, obj)) for obj in _LIMIT_OBJECTS]
-        for n in ids:
-            limits = JointLimits(*table[n])
-            self.limits[n] = limits
-            self._pos_min[n], self._pos_max[n] = limits.position_min_rad, \
-                limits.position_max_rad
-            self._vel_max[n] = limits.velocity_max_rad_s
-            self._tor_max[n] = limits.torque_max_Nm
-            self._cur_max[n] = limits.current_max_A
-            self._offset[n] = limits.encoder_offset_rad
+        self._limits.read(self.master, ids, self._sdo_lock)
 
     def invalidate_limits(self, node_id: int) -> None:
         """Forget a drive's cached limits (re-read before its next start)."""
@@ -623,8 +468,7 @@ class RobotBridge:
                 self._started_mode[m.motor_id] = int(m.control_mode)
                 if m.control_mode in _POSITION_MODES and self.first_ref_max_jump_rad > 0:
                     self._jump_armed[m.motor_id] = True
-            self._tor_limit[:] = np.where(self._started_mode == int(ControlMode.CURRENT),
-                                          self._cur_max, self._tor_max)
+            self._limits.use_modes(self._started_mode)
             self._started = tuple(ids)
             self._stopped_why.clear()
         return CommandResult.ok()
@@ -1035,27 +879,9 @@ class RobotBridge:
                 return (f"motor {int(ids[i])}: gain {k + 1} is {float(gains[i, k]):g}, but "
                         f"the drive has {float(self._sdo_gains[ids[i], k]):g} and no RPDO "
                         "carries it on this bus (classical CAN): change it with SET_GAINS")
-        phys = pos - self._offset[ids]
-        lo, hi = self._pos_min[ids], self._pos_max[ids]
-        bad_pos = ~((phys >= lo) & (phys <= hi))
-        if bad_pos.any():
-            i = int(np.flatnonzero(bad_pos)[0])
-            off = self._offset[ids[i]]
-            return (f"motor {int(ids[i])}: position_ref_rad {pos[i]:.4f} outside the joint "
-                    f"limits {lo[i] + off:.4f}..{hi[i] + off:.4f}")
-        vmax = self._vel_max[ids]
-        bad_vel = ~(np.abs(vel) <= vmax)
-        if bad_vel.any():
-            i = int(np.flatnonzero(bad_vel)[0])
-            return (f"motor {int(ids[i])}: velocity_ref_rad_s {vel[i]:.4f} beyond the limit "
-                    f"{vmax[i]:.4f}")
-        tmax = self._tor_limit[ids]
-        bad_tor = ~(np.abs(tor) <= tmax)
-        if bad_tor.any():
-            i = int(np.flatnonzero(bad_tor)[0])
-            unit = "A" if started[i] == int(ControlMode.CURRENT) else "Nm"
-            return (f"motor {int(ids[i])}: torque_ref {tor[i]:.4f} beyond the limit "
-                    f"{tmax[i]:.4f} {unit}")
+        problem = self._limits.check(ids, started, pos, vel, tor)
+        if problem is not None:
+            return problem
         armed = self._jump_armed[ids]
         if armed.any():
             problem = self._first_ref_jump(ids, pos, armed)
@@ -1116,20 +942,13 @@ class RobotBridge:
         for n in self._started:
             mode = int(self._started_mode[n])
             tp = self._tp[n]
-            if mode not in _RAMPED_MODES or tp.link_position is None:
+            if mode not in RAMPED_MODES or tp.link_position is None:
                 continue
             row = image.values[tp.slot]
-            q0 = float(row[tp.link_position])
             v0 = float(row[tp.link_velocity]) if tp.link_velocity is not None else 0.0
-            vmax = float(self._vel_max[n])
-            if math.isfinite(vmax):
-                v0 = max(-vmax, min(vmax, v0))
-            if not (math.isfinite(q0) and math.isfinite(v0)):
-                q0, v0 = (q0 if math.isfinite(q0) else 0.0), 0.0
-            lo = float(self._pos_min[n] + self._offset[n])
-            hi = float(self._pos_max[n] + self._offset[n])
-            motors.append((n, mode, q0, v0, lo if math.isfinite(lo) else -math.inf,
-                           hi if math.isfinite(hi) else math.inf))
+            motors.append(stop_motor(n, mode, float(row[tp.link_position]), v0,
+                                     float(self._limits.vel_max[n]),
+                                     self._limits.position_bounds(n)))
         return StopPlan(now, duration_s, self._gen, motors)
 
     def controlled_stop_step(self, plan: StopPlan, now: float) -> bool:
@@ -1139,24 +958,23 @@ class RobotBridge:
         """
         if plan.generation != self._gen:
             return False
-        d = plan.duration_s
-        tau = min(max(now - plan.started_s, 0.0), d) if d > 0 else 0.0
-        scale = 1.0 - tau / d if d > 0 else 0.0
-        travel = tau - tau * tau / (2.0 * d) if d > 0 else 0.0
+        scale, refs = plan.references(now)
         outputs = self.cyclic.outputs
         rows = outputs.rows()
         with outputs.lock:
             if plan.generation != self._gen:
                 return False
-            for n, mode, q0, v0, lo, hi in plan.motors:
+            for n, velocity, position in refs:
                 rp = self._rp[n]
                 row = rows[n]
-                row[rp.velocity] = v0 * scale
-                if mode != _VELOCITY:
-                    row[rp.position] = min(hi, max(lo, q0 + v0 * travel))
+                row[rp.velocity] = velocity
+                if position is not None:
+                    row[rp.position] = position
         plan.steps += 1
         plan.done = scale == 0.0
         return True
+
+    # --- references, stored -------------------------------------------------------------
 
     def _store(self, ids: list[int], pos: list[float], vel: list[float], tor: list[float],
                gains: list[list[float]], aux: npt.NDArray[Any]) -> None:
@@ -1193,122 +1011,18 @@ class RobotBridge:
 
     # --- SDO ----------------------------------------------------------------------
 
-    def _check_nodes(self, node_ids: Iterable[int]) -> CommandResult | None:
-        configured = {n.node_id for n in self.config.nodes}
-        bad = sorted({n for n in node_ids if n not in configured})
-        if bad:
-            return CommandResult.nack(Status.UNKNOWN_MOTOR,
-                                      f"node(s) {_names(bad)} not configured "
-                                      f"(configured: {_names(sorted(configured))})")
-        return None
-
     def sdo_read(self, items: Sequence[SdoKey]) -> CommandResult:
-        """SDO_READ of several objects: every object is read; NACK SDO_ABORT (with every
-        result) if one aborted or timed out (abort code 0x05040000). Names that do not
-        resolve, or write-only objects, refuse the whole request (nothing is read)."""
-        refusal = self._check_nodes(i.node_id for i in items)
-        if refusal is not None:
-            return refusal
-        entries = []
-        for item in items:
-            try:
-                entry = self.master.sdo.resolve(item.node_id, item.obj, item.data_type)
-                self.master.dictionaries[item.node_id].check_read(entry)
-            except SdoValidationError as exc:
-                return CommandResult.nack(Status.BAD_REQUEST, _node_text(item.node_id, exc))
-            entries.append(entry)
-        results = []
-        failed = False
-        with self._sdo_lock:
-            for item, entry in zip(items, entries, strict=True):
-                try:
-                    value = self.master.sdo_read(item.node_id, (entry.index, entry.sub),
-                                                 item.data_type)
-                    results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
-                                             _wire_value(value), 0, ""))
-                except SdoAbortError as exc:
-                    failed = True
-                    results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
-                                             None, exc.code, exc.text[:512]))
-                except SdoValidationError as exc:  # the answer does not fit the type
-                    failed = True
-                    results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
-                                             None, _TYPE_MISMATCH_ABORT,
-                                             f"{abort_text(_TYPE_MISMATCH_ABORT)}: {exc}"
-                                             [:512]))
-                except (SdoTimeoutError, SdoError) as exc:
-                    failed = True
-                    results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
-                                             None, SDO_TIMEOUT_ABORT,
-                                             f"{_SDO_TIMEOUT_TEXT}: {exc}"[:512]))
-        reply = SdoReadReply(tuple(results))
-        if failed:
-            return CommandResult(Status.SDO_ABORT, "an SDO read failed", reply)
-        return CommandResult.ok(reply)
+        """SDO_READ (:meth:`SdoCommands.read <marmctl.server.sdo_commands.SdoCommands.read>`)."""
+        return self._sdo.read(items)
 
     def sdo_write(self, items: Sequence[SdoAssignment]) -> CommandResult:
-        """SDO_WRITE of several objects, in order, stopping at the first abort. Every
-        item is checked first (name, access, type, EDS limits; objects the RPDO carries
-        are refused: the server drives them every cycle): a refusal writes nothing."""
-        refusal = self._check_nodes(i.node_id for i in items)
-        if refusal is not None:
-            return refusal
-        staged = []
-        for item in items:
-            try:
-                entry = self.master.sdo.resolve(item.node_id, item.obj, item.data_type)
-            except SdoValidationError as exc:
-                return CommandResult.nack(Status.BAD_REQUEST, _node_text(item.node_id, exc))
-            try:
-                self.master.dictionaries[item.node_id].check_write(entry, item.value,
-                                                                   item.node_id)
-            except SdoValidationError as exc:
-                return CommandResult.nack(Status.OUT_OF_RANGE, _node_text(item.node_id, exc))
-            codec = self.cyclic.outputs.codecs.get(item.node_id)
-            if codec is not None and any(e.index == entry.index and e.sub == entry.sub
-                                         for e in codec.entries):
-                return CommandResult.nack(
-                    Status.NOT_ALLOWED, f"node {item.node_id}: {entry.describe()} is process "
-                                        "data (RPDO): the server writes it every cycle; use "
-                                        "the motor commands")
-            staged.append((item, entry))
-        results = []
-        with self._sdo_lock:
-            for item, entry in staged:
-                if entry.index in _LIMIT_INDICES:
-                    self.invalidate_limits(item.node_id)
-                try:
-                    value = self.master.sdo_write(item.node_id, (entry.index, entry.sub),
-                                                  item.value, item.data_type)
-                    results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
-                                             _wire_value(value), 0, ""))
-                except SdoAbortError as exc:
-                    results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
-                                             None, exc.code, exc.text[:512]))
-                    return CommandResult(Status.SDO_ABORT,
-                                         f"node {item.node_id} aborted the write of {item.obj}",
-                                         SdoWriteReply(tuple(results)))
-                except SdoError as exc:
-                    results.append(SdoResult(item.node_id, item.obj, entry.index, entry.sub,
-                                             None, SDO_TIMEOUT_ABORT,
-                                             f"{_SDO_TIMEOUT_TEXT}: {exc}"[:512]))
-                    return CommandResult(Status.SDO_ABORT,
-                                         f"node {item.node_id}: the write of {item.obj} "
-                                         "timed out", SdoWriteReply(tuple(results)))
-        return CommandResult.ok(SdoWriteReply(tuple(results)))
+        """SDO_WRITE (:meth:`SdoCommands.write
+        <marmctl.server.sdo_commands.SdoCommands.write>`)."""
+        return self._sdo.write(items)
 
     def sdo_info(self, node_id: int) -> CommandResult:
         """SDO_INFO: a node's object dictionary from its EDS."""
-        try:
-            infos = self.master.sdo_info(node_id)
-        except UnknownNodeError as exc:
-            return CommandResult.nack(Status.UNKNOWN_MOTOR, str(exc))
-        objects = tuple(
-            SdoObjectInfo(i.index, i.sub, i.name[:128], i.data_type, i.access,
-                          _opt_value(i.low), _opt_value(i.high), _opt_value(i.default),
-                          i.pdo_mappable, i.stored)
-            for i in infos[:1024])
-        return CommandResult.ok(SdoInfoReply(node_id, objects))
+        return self._sdo.info(node_id)
 
     # --- helpers for the core -------------------------------------------------------
 
@@ -1318,25 +1032,8 @@ class RobotBridge:
                 if drive_state(self.statusword(image, n)) is DriveState.OPERATION_ENABLED]
 
 
-def _node_text(node_id: int, exc: Exception) -> str:
-    text = str(exc)
-    return text if text.startswith(f"node {node_id}") else f"node {node_id}: {text}"
-
-
 def _mode_name(value: int) -> str:
     try:
         return ControlMode(value).name
     except ValueError:
         return f"0x{value:02X}"
-
-
-def _wire_value(value: Any) -> int | float | bool | str | bytes:
-    if isinstance(value, (bool, int, float, str, bytes)):
-        return value
-    if isinstance(value, bytearray):
-        return bytes(value)
-    return str(value)
-
-
-def _opt_value(value: Any) -> int | float | bool | str | bytes | None:
-    return None if value is None else _wire_value(value)
