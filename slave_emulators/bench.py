@@ -69,7 +69,7 @@ from .faults import FaultInjector
 from .generic import GenericSlave
 from .nmt import NmtState
 from .persistence import ParameterStorage
-from .physics import ActuatorParams, RobotPhysics
+from .physics import ActuatorParams, PhysicsOptions, RobotPhysics
 from .sensors import Ft6Slave, ImuSlave, PowerBoardSlave
 from .slave import Slave
 from .topology import NodeSpec, Topology, load_topology
@@ -126,20 +126,7 @@ class BenchCounters:
 
 def build_physics(topology: Topology) -> RobotPhysics:
     """The robot physics for ``topology`` (URDF + actuator table + simulation settings)."""
-    joint_ids = topology.joint_ids
-    actuators = {
-        jid: ActuatorParams.from_mapping(topology.actuators[jid % 10]) for jid in joint_ids
-    }
-    sim = topology.simulation
-    return RobotPhysics(
-        topology.urdf_path,
-        joint_ids,
-        actuators,
-        substeps_per_cycle=sim.substeps_per_cycle,
-        brake_release_time_s=sim.brake_release_time_s,
-        brake_engage_time_s=sim.brake_engage_time_s,
-        ambient_temperature_degC=sim.ambient_temperature_degC,
-    )
+    return RobotPhysics.from_options(PhysicsOptions.from_topology(topology))
 
 
 #: SCHED_FIFO priorities of the bench's threads (``realtime_priority``): the SYNC path

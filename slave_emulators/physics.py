@@ -1,5 +1,10 @@
 """Shared multi-body physics of the MARM bench and the power stages of its joint drives.
 
+(Long because the dynamics, brakes and sensors of a substep share one set of joint arrays.)
+
+The model and its constants are built in :mod:`slave_emulators.physics_setup`; this module
+steps them.
+
 Theory of operation
 ===================
 
@@ -87,7 +92,6 @@ run separately on their own ``Data``.
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
@@ -98,6 +102,14 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
+from .physics_setup import (
+    ActuatorParams,
+    BatteryParams,
+    PhysicsOptions,
+    actuator_params_from_config,
+    build_setup,
+)
+
 __all__ = [
     "ActuatorParams",
     "BatteryParams",
@@ -106,6 +118,7 @@ __all__ = [
     "ImuState",
     "JointCommand",
     "JointState",
+    "PhysicsOptions",
     "PowerState",
     "RobotPhysics",
     "actuator_params_from_config",
@@ -127,8 +140,6 @@ BRAKE_STICK_SPEED_RAD_S = 1e-9
 #: At most this many dynamics solves per substep (first solve + re-solves for
 #: saturation and brake slip).
 _MAX_SOLVES = 4
-
-_JOINT_NAME = re.compile(r"^arm(\d+)_joint(\d+)$")
 
 
 class ControlMode(IntEnum):
@@ -196,108 +207,6 @@ class JointState:
     brake_status: BrakeStatus
 
 
-@dataclass(frozen=True)
-class ActuatorParams:
-    """Per-joint actuator parameters the URDF cannot hold (all link side).
-
-    The first six come from ``configs/marm.yaml`` (``actuators``); the thermal and
-    mechanical extras have plausible defaults.
-
-    :ivar armature_kgm2: rotor inertia reflected through the gearbox.
-    :ivar viscous_Nms_per_rad: viscous friction.
-    :ivar coulomb_Nm: Coulomb friction (smoothed with tanh near zero velocity).
-    :ivar brake_holding_Nm: static holding torque of the brake.
-    :ivar torque_constant_Nm_per_A: link-side torque constant.
-    :ivar gear_ratio_motor_rad_per_link_rad: the gearbox ratio N (motor turns per link
-        turn). The drive's motor-side loops (POSITION, VELOCITY) output a motor torque
-        that the gearbox multiplies by N (see the module doc); the armature is already
-        the rotor inertia times N**2.
-    :ivar winding_resistance_ohm: phase resistance for the I^2*R copper loss.
-    :ivar thermal_resistance_K_per_W: winding-to-ambient thermal resistance.
-    :ivar thermal_time_constant_s: winding thermal time constant.
-    :ivar board_resistance_ohm: power-stage loss resistance heating the drive board.
-    :ivar board_thermal_resistance_K_per_W: board-to-ambient thermal resistance.
-    :ivar board_time_constant_s: board thermal time constant.
-    :ivar stiffness_Nm_per_rad: gearbox (harmonic drive) compliance.
-    :ivar brake_kinetic_ratio: kinetic / static brake friction while slipping.
-    """
-
-    armature_kgm2: float
-    viscous_Nms_per_rad: float
-    coulomb_Nm: float
-    brake_holding_Nm: float
-    torque_constant_Nm_per_A: float
-    gear_ratio_motor_rad_per_link_rad: float
-    winding_resistance_ohm: float = 0.3
-    thermal_resistance_K_per_W: float = 0.8
-    thermal_time_constant_s: float = 120.0
-    board_resistance_ohm: float = 0.03
-    board_thermal_resistance_K_per_W: float = 2.0
-    board_time_constant_s: float = 300.0
-    stiffness_Nm_per_rad: float = 20000.0
-    brake_kinetic_ratio: float = 0.8
-
-    @classmethod
-    def from_mapping(cls, values: Mapping[str, Any]) -> ActuatorParams:
-        """Build from one ``actuators`` entry of the robot config (unknown keys rejected).
-
-        :raises ValueError: on an unknown or missing key or a non-positive value.
-        """
-        known = set(cls.__dataclass_fields__)
-        unknown = set(values) - known
-        if unknown:
-            raise ValueError(f"unknown actuator parameter(s): {', '.join(sorted(unknown))}")
-        try:
-            params = cls(**{k: float(v) for k, v in values.items()})
-        except TypeError as exc:
-            raise ValueError(f"incomplete actuator parameters: {exc}") from None
-        params.validate()
-        return params
-
-    def validate(self) -> None:
-        """Check the values are physically meaningful.
-
-        :raises ValueError: if a value that must be positive is not (friction and
-            holding torque may be zero).
-        """
-        for name in self.__dataclass_fields__:
-            value = getattr(self, name)
-            if not math.isfinite(value):
-                raise ValueError(f"actuator parameter {name} is not finite: {value}")
-            may_be_zero = name in ("viscous_Nms_per_rad", "coulomb_Nm", "brake_holding_Nm",
-                                   "board_resistance_ohm", "winding_resistance_ohm")
-            if value < 0 or (value == 0 and not may_be_zero):
-                raise ValueError(f"actuator parameter {name} must be positive, got {value}")
-        if self.brake_kinetic_ratio > 1.0:
-            raise ValueError("brake_kinetic_ratio must not exceed 1")
-
-
-@dataclass(frozen=True)
-class BatteryParams:
-    """Battery and power-board model (a 13S Li-ion pack, 48 V nominal).
-
-    Open-circuit voltage ``v_empty + (v_full - v_empty) * soc``; terminal voltage sags
-    with the internal resistance, the load voltage further with the harness/switch.
-    """
-
-    v_empty_V: float = 42.0
-    v_full_V: float = 54.0
-    initial_soc: float = 0.5
-    capacity_Ah: float = 20.0
-    internal_resistance_ohm: float = 0.08
-    harness_resistance_ohm: float = 0.02
-    quiescent_current_A: float = 0.8
-    enabled_drive_current_A: float = 0.05
-    pcb_power_W: float = 4.0
-    pcb_thermal_resistance_K_per_W: float = 2.5
-    pcb_time_constant_s: float = 600.0
-    heatsink_resistance_ohm: float = 0.02
-    heatsink_thermal_resistance_K_per_W: float = 0.6
-    heatsink_time_constant_s: float = 900.0
-    battery_thermal_resistance_K_per_W: float = 1.5
-    battery_time_constant_s: float = 3600.0
-
-
 @dataclass(frozen=True, slots=True)
 class ImuState:
     """Base IMU reading (object 0x2200..0x2203).
@@ -324,20 +233,6 @@ class PowerState:
     pcb_temperature_degC: float
     heatsink_temperature_degC: float
     battery_temperature_degC: float
-
-
-def joint_id_from_name(name: str) -> int:
-    """Map a URDF joint name ``arm{a}_joint{j}`` to its drive id ``10*a + j``.
-
-    :raises ValueError: if the name does not follow the pattern.
-    """
-    match = _JOINT_NAME.match(name)
-    if match is None:
-        raise ValueError(f"joint {name!r} is not named arm<a>_joint<j>")
-    arm, index = int(match.group(1)), int(match.group(2))
-    if not 1 <= index <= 9:
-        raise ValueError(f"joint {name!r}: joint index must be 1..9")
-    return 10 * arm + index
 
 
 def _first_order(alpha: float, state: float, target: float) -> float:
@@ -378,78 +273,37 @@ class RobotPhysics:
             raise ValueError("substeps_per_cycle must be >= 1")
         if brake_release_time_s < 0 or brake_engage_time_s < 0:
             raise ValueError("brake times must not be negative")
-        model = pin.buildModelFromUrdf(str(urdf_path))
-        if model.nq != model.nv:
-            raise ValueError("every moving joint must be 'revolute' (nq != nv)")
+        setup = build_setup(urdf_path, joint_ids, actuators, initial_positions)
+        model = setup.model
         self._model: Any = model
-        self._data: Any = model.createData()
-        self._kin_data: Any = model.createData()
-        n = int(model.nv)
+        self._data: Any = setup.data
+        self._kin_data: Any = setup.kin_data
+        n = setup.n
         self._n = n
-
-        # --- joint id <-> velocity index -------------------------------------------
-        by_id: dict[int, int] = {}
-        for jindex in range(1, model.njoints):
-            if model.joints[jindex].nv != 1:
-                raise ValueError(f"joint {model.names[jindex]!r} is not a 1-DOF joint")
-            by_id[joint_id_from_name(model.names[jindex])] = int(model.joints[jindex].idx_v)
-        ids = tuple(int(j) for j in joint_ids)
-        if len(set(ids)) != len(ids):
-            raise ValueError("joint_ids contains duplicates")
-        if set(ids) != set(by_id):
-            raise ValueError(
-                f"joint_ids {sorted(ids)} do not match the URDF's joints {sorted(by_id)}"
-            )
-        missing = [j for j in ids if j not in actuators]
-        if missing:
-            raise ValueError(f"no actuator parameters for joint(s) {missing}")
-        self.joint_ids: tuple[int, ...] = ids
-        self._index: dict[int, int] = {j: by_id[j] for j in ids}
-
-        def per_joint(attr: str) -> FloatArray:
-            out = np.zeros(n)
-            for jid, i in self._index.items():
-                out[i] = float(getattr(actuators[jid], attr))
-            return out
-
-        for params in actuators.values():
-            params.validate()
-        self._armature = per_joint("armature_kgm2")
-        self._viscous = per_joint("viscous_Nms_per_rad")
-        self._coulomb = per_joint("coulomb_Nm")
-        self._holding = per_joint("brake_holding_Nm")
-        self._kinetic = self._holding * per_joint("brake_kinetic_ratio")
-        self._kt = per_joint("torque_constant_Nm_per_A")
-        # a list: read once per command change, cheaper than numpy scalar indexing
-        self._gear_ratios: list[float] = per_joint("gear_ratio_motor_rad_per_link_rad").tolist()
-        self._r_winding = per_joint("winding_resistance_ohm")
-        self._r_th = per_joint("thermal_resistance_K_per_W")
-        self._tau_th = per_joint("thermal_time_constant_s")
-        self._r_board = per_joint("board_resistance_ohm")
-        self._r_th_board = per_joint("board_thermal_resistance_K_per_W")
-        self._tau_board = per_joint("board_time_constant_s")
-        self._stiffness = per_joint("stiffness_Nm_per_rad")
+        self.joint_ids: tuple[int, ...] = setup.joint_ids
+        self._index: dict[int, int] = setup.index
+        self._armature = setup.armature
+        self._viscous = setup.viscous
+        self._coulomb = setup.coulomb
+        self._holding = setup.holding
+        self._kinetic = setup.kinetic
+        self._kt = setup.kt
+        self._gear_ratios: list[float] = setup.gear_ratios
+        self._r_winding = setup.r_winding
+        self._r_th = setup.r_th
+        self._tau_th = setup.tau_th
+        self._r_board = setup.r_board
+        self._r_th_board = setup.r_th_board
+        self._tau_board = setup.tau_board
+        self._stiffness = setup.stiffness
         self._coulomb_gain = self._coulomb / COULOMB_SMOOTHING_RAD_S
-
-        self._lower = np.array(model.lowerPositionLimit, dtype=float)
-        self._upper = np.array(model.upperPositionLimit, dtype=float)
-        self._effort = np.array(model.effortLimit, dtype=float)
-        self._velocity_limit = np.array(model.velocityLimit, dtype=float)
-        if np.any(self._effort <= 0):
-            raise ValueError("every joint needs a positive effort limit in the URDF")
+        self._lower = setup.lower
+        self._upper = setup.upper
+        self._effort = setup.effort
+        self._velocity_limit = setup.velocity_limit
 
         # --- state ------------------------------------------------------------------
-        self._q = np.zeros(n)
-        for jid, value in (initial_positions or {}).items():
-            if jid not in self._index:
-                raise ValueError(f"initial position for unknown joint id {jid}")
-            i = self._index[jid]
-            if not self._lower[i] <= value <= self._upper[i]:
-                raise ValueError(
-                    f"initial position {value} of joint {jid} outside "
-                    f"[{self._lower[i]}, {self._upper[i]}]"
-                )
-            self._q[i] = float(value)
+        self._q = setup.q0
         self._v = np.zeros(n)
         self._a = np.zeros(n)
         self.time_s: float = 0.0
@@ -520,28 +374,12 @@ class RobotPhysics:
         self._substeps = int(substeps_per_cycle)
 
         # --- wrist FT sensors and IMU ------------------------------------------------------
-        self._ft_frames: dict[int, tuple[int, Any]] = {}
-        for fid, frame in enumerate(model.frames):
-            m = re.match(r"^arm(\d+)_ft_sensor$", frame.name)
-            if m is None:
-                continue
-            # Links on fixed joints are merged into their parent: the tool's inertia is
-            # kept on the fixed-joint frame, expressed in that (= the sensor) frame.
-            parent = model.frames[frame.parentFrame]
-            self._ft_frames[int(m.group(1))] = (fid, parent.inertia.copy())
+        self._ft_frames: dict[int, tuple[int, Any]] = setup.ft_frames
         self._wrench_cache: dict[int, tuple[float, float, float, float, float, float]] = {}
-        self._gravity = np.array(model.gravity.linear, dtype=float)
+        self._gravity = setup.gravity
         self._minus_gravity = pin.Motion(-self._gravity, np.zeros(3))
-        self._imu_orientation: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
-        self._imu_specific_force: tuple[float, float, float] = (0.0, 0.0, -self._gravity[2])
-        if model.existFrame("imu_link"):
-            fid = model.getFrameId("imu_link")
-            pin.framesForwardKinematics(model, self._kin_data, self._q)
-            rot = np.array(self._kin_data.oMf[fid].rotation)
-            x, y, z, w = (float(c) for c in pin.Quaternion(rot).coeffs())
-            self._imu_orientation = (w, x, y, z)
-            f = rot.T @ (-self._gravity)  # fixed base: specific force = -g
-            self._imu_specific_force = (float(f[0]), float(f[1]), float(f[2]))
+        self._imu_orientation: tuple[float, float, float, float] = setup.imu_orientation
+        self._imu_specific_force: tuple[float, float, float] = setup.imu_specific_force
 
         # --- power board -----------------------------------------------------------------
         self._battery = battery or BatteryParams()
@@ -561,6 +399,21 @@ class RobotPhysics:
         )
         self._deflection = self._tau_sensor / self._stiffness
         self._update_measurements(0.0)
+
+    @classmethod
+    def from_options(cls, options: PhysicsOptions,
+                     initial_positions: Mapping[int, float] | None = None) -> RobotPhysics:
+        """The physics :class:`~slave_emulators.physics_setup.PhysicsOptions` describe."""
+        return cls(
+            options.urdf_path,
+            options.joint_ids,
+            options.actuators,
+            substeps_per_cycle=options.substeps_per_cycle,
+            brake_release_time_s=options.brake_release_time_s,
+            brake_engage_time_s=options.brake_engage_time_s,
+            ambient_temperature_degC=options.ambient_temperature_degC,
+            initial_positions=initial_positions,
+        )
 
     # ------------------------------------------------------------------ properties
     def _joint_index(self, joint_id: int) -> int:
@@ -1194,59 +1047,14 @@ class RobotPhysics:
 
 
 # ---------------------------------------------------------------------- config loading
-def actuator_params_from_config(
-    config: Mapping[str, Any], joint_ids: Sequence[int]
-) -> dict[int, ActuatorParams]:
-    """Actuator parameters by joint id from the robot config's ``actuators`` section.
-
-    The section is keyed by the joint index within an arm (1..6): joint id ``10*a + j``
-    gets entry ``j``.
-
-    :raises ValueError: if a joint's index has no entry or an entry is malformed.
-    """
-    section = config.get("actuators")
-    if not isinstance(section, Mapping):
-        raise ValueError("robot config has no 'actuators' mapping")
-    by_index = {int(k): ActuatorParams.from_mapping(v) for k, v in section.items()}
-    out: dict[int, ActuatorParams] = {}
-    for jid in joint_ids:
-        index = int(jid) % 10
-        if index not in by_index:
-            raise ValueError(f"no actuator parameters for joint index {index} (joint {jid})")
-        out[int(jid)] = by_index[index]
-    return out
-
-
 def physics_from_config(
     config_path: str | Path, initial_positions: Mapping[int, float] | None = None
 ) -> RobotPhysics:
-    """Build :class:`RobotPhysics` from ``configs/marm.yaml``.
-
-    The joints are the ``drive`` nodes, the URDF path is relative to the config file,
-    ``simulation`` gives substeps, brake times and ambient temperature.
+    """Build :class:`RobotPhysics` from ``configs/marm.yaml``
+    (:meth:`PhysicsOptions.from_config <slave_emulators.physics_setup.PhysicsOptions>`).
 
     :raises ValueError: on a malformed config.
     :raises OSError: if the config or URDF cannot be read.
     """
-    import yaml
-
-    path = Path(config_path)
-    config = yaml.safe_load(path.read_text())
-    if not isinstance(config, Mapping):
-        raise ValueError(f"{path}: not a mapping")
-    try:
-        urdf = path.parent / str(config["robot"]["urdf"])
-        joint_ids = [int(n["id"]) for n in config["nodes"] if n.get("class") == "drive"]
-    except (KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: missing robot.urdf or nodes: {exc}") from None
-    sim = config.get("simulation") or {}
-    return RobotPhysics(
-        urdf,
-        joint_ids,
-        actuator_params_from_config(config, joint_ids),
-        substeps_per_cycle=int(sim.get("substeps_per_cycle", 4)),
-        brake_release_time_s=float(sim.get("brake_release_time_ms", 60)) / 1000.0,
-        brake_engage_time_s=float(sim.get("brake_engage_time_ms", 40)) / 1000.0,
-        ambient_temperature_degC=float(sim.get("ambient_temperature_degC", 25.0)),
-        initial_positions=initial_positions,
-    )
+    return RobotPhysics.from_options(PhysicsOptions.from_config(config_path),
+                                     initial_positions)
