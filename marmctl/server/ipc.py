@@ -33,16 +33,24 @@ fire SAFETY_STOP); ``("lost", reason, session_id)`` the controller stayed silent
 session must fire CLIENT_LOST; ``("rejected", detail)`` a reference the realtime
 process refused; ``("called", token, value_or_exception)``; ``("closed", trace_stats)``
 the realtime process stopped safely and exits.
+
+:func:`open_channel` (the link) creates all of it, :meth:`Rings.attach` (the realtime
+process) attaches to the shared memory its :class:`Endpoints` name.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import socket
 from multiprocessing.connection import Connection
+from multiprocessing.context import BaseContext
 from typing import Any
 
-__all__ = ["REF_SLOTS", "TELEMETRY_SLOTS", "Endpoints", "ReadyInfo", "tick_pair"]
+from marmctl.server.shared_image import LINK_DTYPE, REF_DTYPE, TELEMETRY_DTYPE, SeqlockRing
+
+__all__ = ["REF_SLOTS", "TELEMETRY_SLOTS", "Channel", "Endpoints", "ReadyInfo", "Rings",
+           "open_channel", "tick_pair"]
 
 #: reference ring slots (>= 1 s at 500 Hz: the realtime process reads it every cycle)
 REF_SLOTS = 1024
@@ -60,6 +68,75 @@ class Endpoints:
     refs: str  #: shared-memory name of the reference ring
     link: str  #: shared-memory name of the link record
     telemetry: str  #: shared-memory name of the telemetry ring
+
+    def close(self) -> None:
+        """Close the pipe end and the tick socket (the shared memory is the
+        :class:`Rings`'). Idempotent."""
+        with contextlib.suppress(OSError):
+            self.conn.close()
+        with contextlib.suppress(OSError):
+            self.tick.close()
+
+
+@dataclasses.dataclass
+class Rings:
+    """The three seqlock rings of the channel, as one side holds them."""
+
+    refs: SeqlockRing  #: the reference ring (link → realtime)
+    link: SeqlockRing  #: the link record (link → realtime)
+    telemetry: SeqlockRing  #: the telemetry ring (realtime → link)
+
+    @classmethod
+    def create(cls) -> Rings:
+        """New blocks (the link's: they are unlinked when it closes them)."""
+        return cls(SeqlockRing(REF_DTYPE, REF_SLOTS), SeqlockRing(LINK_DTYPE, 1),
+                   SeqlockRing(TELEMETRY_DTYPE, TELEMETRY_SLOTS))
+
+    @classmethod
+    def attach(cls, endpoints: Endpoints) -> Rings:
+        """The blocks ``endpoints`` name (the realtime process's side)."""
+        return cls(SeqlockRing(REF_DTYPE, REF_SLOTS, name=endpoints.refs),
+                   SeqlockRing(LINK_DTYPE, 1, name=endpoints.link),
+                   SeqlockRing(TELEMETRY_DTYPE, TELEMETRY_SLOTS, name=endpoints.telemetry))
+
+    def close(self) -> None:
+        """Detach from every ring (and unlink the blocks this side created)."""
+        for ring in (self.refs, self.link, self.telemetry):
+            ring.close()
+
+
+@dataclasses.dataclass
+class Channel:
+    """The link's side of the channel, and the realtime side's ends to hand over."""
+
+    conn: Connection  #: the message pipe (the link end)
+    tick: socket.socket  #: the link end of the tick socket pair
+    rings: Rings  #: the shared memory (created by the link)
+    endpoints: Endpoints  #: the realtime process's ends
+
+    def close(self) -> None:
+        """Close both ends of the pipe and the tick sockets, and release the shared
+        memory. Idempotent."""
+        with contextlib.suppress(OSError):
+            self.conn.close()
+        with contextlib.suppress(OSError):
+            self.tick.close()
+        self.endpoints.close()
+        self.rings.close()
+
+
+def open_channel(ctx: BaseContext) -> Channel:
+    """The link's set-up: new shared-memory rings, a duplex pipe of ``ctx`` and the
+    tick socket pair."""
+    rings = Rings.create()
+    try:
+        conn, rt_conn = ctx.Pipe(duplex=True)
+        tick, rt_tick = tick_pair()
+    except BaseException:
+        rings.close()
+        raise
+    return Channel(conn, tick, rings, Endpoints(rt_conn, rt_tick, rings.refs.name,
+                                                rings.link.name, rings.telemetry.name))
 
 
 @dataclasses.dataclass(frozen=True)

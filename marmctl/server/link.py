@@ -101,10 +101,10 @@ from marmctl.protocol.states import IllegalTransition, ServerEvent, ServerState
 from marmctl.recording.can_trace import CanTraceStats, check_trace_path
 from marmctl.server.flight_recorder import default_flight_recorder_dir
 from marmctl.server.gate import DatagramGate, RxBatch
-from marmctl.server.ipc import REF_SLOTS, TELEMETRY_SLOTS, Endpoints, ReadyInfo, tick_pair
+from marmctl.server.ipc import Channel, ReadyInfo, open_channel
 from marmctl.server.realtime import RealtimeCore, RealtimeOptions, realtime_main
 from marmctl.server.safety import CommBreakPolicy
-from marmctl.server.shared_image import LINK_DTYPE, REF_DTYPE, TELEMETRY_DTYPE, SeqlockRing
+from marmctl.server.shared_image import TELEMETRY_DTYPE, SeqlockRing
 
 __all__ = ["MarmServer", "bus_config_from_spec", "server_version"]
 
@@ -403,10 +403,9 @@ class MarmServer:
         self._closing = threading.Event()
         self._quit = threading.Event()
         self._started = False
+        self._channel: Channel | None = None
         self._conn: Any = None
-        self._rt_conn: Any = None
         self._tick: socket.socket | None = None
-        self._rt_tick: socket.socket | None = None
         self._refs: SeqlockRing | None = None
         self._link: SeqlockRing | None = None
         self._telemetry_ring: SeqlockRing | None = None
@@ -557,15 +556,13 @@ class MarmServer:
             log_level=LOG.getEffectiveLevel() if self.realtime_half == "process" else None)
 
     def _start_realtime(self) -> None:
-        self._refs = SeqlockRing(REF_DTYPE, REF_SLOTS)
-        self._link = SeqlockRing(LINK_DTYPE, 1)
-        self._telemetry_ring = SeqlockRing(TELEMETRY_DTYPE, TELEMETRY_SLOTS)
-        self._publish_link()
         ctx = mp.get_context("spawn")
-        self._conn, self._rt_conn = ctx.Pipe(duplex=True)
-        self._tick, self._rt_tick = tick_pair()
-        endpoints = Endpoints(self._rt_conn, self._rt_tick, self._refs.name, self._link.name,
-                              self._telemetry_ring.name)
+        self._channel = channel = open_channel(ctx)
+        rings = channel.rings
+        self._refs, self._link, self._telemetry_ring = rings.refs, rings.link, rings.telemetry
+        self._publish_link()
+        self._conn, self._tick = channel.conn, channel.tick
+        endpoints = channel.endpoints
         options = self._options()
         if self.realtime_half == "thread":
             self.core = RealtimeCore(self.config, self._given_bus, options, endpoints)
@@ -662,13 +659,8 @@ class MarmServer:
         self._closed.set()
         if self._sock is not None:
             self._sock.close()
-        for end in (self._conn, self._rt_conn, self._tick, self._rt_tick):
-            if end is not None:
-                with contextlib.suppress(OSError):
-                    end.close()
-        for ring in (self._refs, self._link, self._telemetry_ring):
-            if ring is not None:
-                ring.close()
+        if self._channel is not None:
+            self._channel.close()
         self._refs = self._link = self._telemetry_ring = None
         if self._old_switch is not None:
             sys.setswitchinterval(self._old_switch)

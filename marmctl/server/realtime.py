@@ -109,7 +109,7 @@ from marmctl.protocol.session import CommandResult
 from marmctl.protocol.states import SERVER_TABLE, ServerEvent, ServerState
 from marmctl.recording.can_trace import CanTraceRecorder, CanTraceStats
 from marmctl.server.flight_recorder import FlightRecorder, with_flight_recorder_file
-from marmctl.server.ipc import REF_SLOTS, TELEMETRY_SLOTS, Endpoints, ReadyInfo
+from marmctl.server.ipc import Endpoints, ReadyInfo, Rings
 from marmctl.server.robot import RobotBridge, StopPlan
 from marmctl.server.safety import (
     CommBreakLadder,
@@ -118,12 +118,7 @@ from marmctl.server.safety import (
     RateTrip,
     ReferenceRateMonitor,
 )
-from marmctl.server.shared_image import (
-    LINK_DTYPE,
-    REF_DTYPE,
-    TELEMETRY_DTYPE,
-    SeqlockRing,
-)
+from marmctl.server.shared_image import LINK_DTYPE, SeqlockRing
 from marmctl.server.telemetry import TelemetryEncoder
 
 __all__ = ["RealtimeCore", "RealtimeOptions", "apply_fault", "realtime_main"]
@@ -311,6 +306,7 @@ class RealtimeCore:
         self._link_pid = 0  #: the link's process (0: unknown)
         self._link_stopped_at = 0.0  #: the link gone, the robot stopped: since when
         self._old_switch: float | None = None
+        self._rings: Rings | None = None
         self._refs_ring: SeqlockRing | None = None
         self._link_ring: SeqlockRing | None = None
         self._telemetry_ring: SeqlockRing | None = None
@@ -334,11 +330,9 @@ class RealtimeCore:
         self._started = True
         self._info = LOG.isEnabledFor(logging.INFO)
         self._debug = LOG.isEnabledFor(logging.DEBUG)
-        ends = self._endpoints
-        self._refs_ring = SeqlockRing(REF_DTYPE, REF_SLOTS, name=ends.refs)
-        self._link_ring = SeqlockRing(LINK_DTYPE, 1, name=ends.link)
-        self._telemetry_ring = SeqlockRing(TELEMETRY_DTYPE, TELEMETRY_SLOTS,
-                                           name=ends.telemetry)
+        self._rings = rings = Rings.attach(self._endpoints)
+        self._refs_ring, self._link_ring, self._telemetry_ring = (rings.refs, rings.link,
+                                                                  rings.telemetry)
         self._refs_ring.read_index = self._refs_ring.head
         self._start_fieldbus()
         for target, name in ((self._worker_loop, "marm-rt-worker"),
@@ -493,9 +487,8 @@ class RealtimeCore:
             with contextlib.suppress(Exception):
                 bus.shutdown()
         self._owned_buses.clear()
-        for ring in (self._refs_ring, self._link_ring, self._telemetry_ring):
-            if ring is not None:
-                ring.close()
+        if self._rings is not None:
+            self._rings.close()
         self._refs_ring = self._link_ring = self._telemetry_ring = None
         self._send(("closed", self.can_trace_stats))
         self.finished.set()
@@ -1466,7 +1459,4 @@ def realtime_main(spec: tuple[str, Any, Any], options: RealtimeOptions,
 
     gc.freeze()
     core.finished.wait()
-    with contextlib.suppress(Exception):
-        endpoints.conn.close()
-    with contextlib.suppress(OSError):
-        endpoints.tick.close()
+    endpoints.close()
