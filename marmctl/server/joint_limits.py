@@ -124,23 +124,25 @@ class JointLimitTable:
         their drives' limits, or None (NaN limits: refused)."""
         phys = pos - self.offset[ids]
         lo, hi = self.pos_min[ids], self.pos_max[ids]
-        bad_pos = ~((phys >= lo) & (phys <= hi))
-        if bad_pos.any():
-            i = int(np.flatnonzero(bad_pos)[0])
+        i = _first(~((phys >= lo) & (phys <= hi)))
+        if i is not None:
             off = self.offset[ids[i]]
             return (f"motor {int(ids[i])}: position_ref_rad {pos[i]:.4f} outside the joint "
                     f"limits {lo[i] + off:.4f}..{hi[i] + off:.4f}")
         vmax = self.vel_max[ids]
-        bad_vel = ~(np.abs(vel) <= vmax)
-        if bad_vel.any():
-            i = int(np.flatnonzero(bad_vel)[0])
+        i = _first(~(np.abs(vel) <= vmax))
+        if i is not None:
             return (f"motor {int(ids[i])}: velocity_ref_rad_s {vel[i]:.4f} beyond the limit "
                     f"{vmax[i]:.4f}")
         tmax = self.tor_limit[ids]
-        bad_tor = ~(np.abs(tor) <= tmax)
-        if bad_tor.any():
-            i = int(np.flatnonzero(bad_tor)[0])
+        i = _first(~(np.abs(tor) <= tmax))
+        if i is not None:
             unit = "A" if started[i] == _CURRENT else "Nm"
             return (f"motor {int(ids[i])}: torque_ref {tor[i]:.4f} beyond the limit "
                     f"{tmax[i]:.4f} {unit}")
         return None
+
+
+def _first(bad: npt.NDArray[np.bool_]) -> int | None:
+    """The index of the first true element (None: there is none)."""
+    return int(np.flatnonzero(bad)[0]) if bad.any() else None

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from typing import Any
+from typing import Any, TypeVar
 
 from marmctl.config import RobotConfig
 from marmctl.errors import (
@@ -24,6 +24,7 @@ from marmctl.errors import (
 )
 from marmctl.master.master import Master
 from marmctl.master.pdo import PdoCodec
+from marmctl.od.dictionary import ObjectEntry
 from marmctl.od.tables import SDO_PROTOCOL_TIMED_OUT, abort_text
 from marmctl.protocol.messages import (
     SdoAssignment,
@@ -48,6 +49,8 @@ _TYPE_MISMATCH_ABORT = 0x06070010
 #: the objects of the joint limits (0x2010) and the encoder offset (0x2011): a write
 #: there invalidates the bridge's cached limits of that drive
 LIMIT_INDICES = frozenset({0x2010, 0x2011})
+
+_Item = TypeVar("_Item", SdoKey, SdoAssignment)
 
 
 def _names(ids: Iterable[int]) -> str:
@@ -84,25 +87,61 @@ class SdoCommands:
                                       f"(configured: {_names(sorted(configured))})")
         return None
 
+    def _staged(self, items: Sequence[_Item],
+                refuse: Callable[[_Item, ObjectEntry], CommandResult | None]
+                ) -> tuple[list[tuple[_Item, ObjectEntry]], CommandResult | None]:
+        """Each item with its dictionary entry, or the first refusal: a node that is not
+        configured, a name that does not resolve (BAD_REQUEST), what ``refuse`` says
+        of an item and its entry (checked in item order)."""
+        refusal = self._check_nodes(i.node_id for i in items)
+        if refusal is not None:
+            return [], refusal
+        staged = []
+        for item in items:
+            try:
+                entry = self._master.sdo.resolve(item.node_id, item.obj, item.data_type)
+            except SdoValidationError as exc:
+                return [], CommandResult.nack(Status.BAD_REQUEST,
+                                              _node_text(item.node_id, exc))
+            refusal = refuse(item, entry)
+            if refusal is not None:
+                return [], refusal
+            staged.append((item, entry))
+        return staged, None
+
+    def _refuse_read(self, item: SdoKey, entry: ObjectEntry) -> CommandResult | None:
+        try:
+            self._master.dictionaries[item.node_id].check_read(entry)
+        except SdoValidationError as exc:
+            return CommandResult.nack(Status.BAD_REQUEST, _node_text(item.node_id, exc))
+        return None
+
+    def _refuse_write(self, item: SdoAssignment, entry: ObjectEntry) -> CommandResult | None:
+        try:
+            self._master.dictionaries[item.node_id].check_write(entry, item.value,
+                                                                item.node_id)
+        except SdoValidationError as exc:
+            return CommandResult.nack(Status.OUT_OF_RANGE, _node_text(item.node_id, exc))
+        codec = self._rpdo_codecs.get(item.node_id)
+        if codec is not None and any(e.index == entry.index and e.sub == entry.sub
+                                     for e in codec.entries):
+            return CommandResult.nack(
+                Status.NOT_ALLOWED, f"node {item.node_id}: {entry.describe()} is process "
+                                    "data (RPDO): the server writes it every cycle; use "
+                                    "the motor commands")
+        return None
+
     def read(self, items: Sequence[SdoKey]) -> CommandResult:
         """SDO_READ of several objects: every object is read; NACK SDO_ABORT (with every
         result) if one aborted or timed out (abort code 0x05040000). Names that do not
         resolve, or write-only objects, refuse the whole request (nothing is read)."""
-        refusal = self._check_nodes(i.node_id for i in items)
+        staged, refusal = self._staged(items, self._refuse_read)
         if refusal is not None:
             return refusal
-        entries = []
-        for item in items:
-            try:
-                entry = self._master.sdo.resolve(item.node_id, item.obj, item.data_type)
-                self._master.dictionaries[item.node_id].check_read(entry)
-            except SdoValidationError as exc:
-                return CommandResult.nack(Status.BAD_REQUEST, _node_text(item.node_id, exc))
-            entries.append(entry)
         results = []
         failed = False
         with self._lock:
-            for item, entry in zip(items, entries, strict=True):
+            for item, entry in staged:
                 try:
                     value = self._master.sdo_read(item.node_id, (entry.index, entry.sub),
                                                   item.data_type)
@@ -132,28 +171,9 @@ class SdoCommands:
         """SDO_WRITE of several objects, in order, stopping at the first abort. Every
         item is checked first (name, access, type, EDS limits; objects the RPDO carries
         are refused: the server drives them every cycle): a refusal writes nothing."""
-        refusal = self._check_nodes(i.node_id for i in items)
+        staged, refusal = self._staged(items, self._refuse_write)
         if refusal is not None:
             return refusal
-        staged = []
-        for item in items:
-            try:
-                entry = self._master.sdo.resolve(item.node_id, item.obj, item.data_type)
-            except SdoValidationError as exc:
-                return CommandResult.nack(Status.BAD_REQUEST, _node_text(item.node_id, exc))
-            try:
-                self._master.dictionaries[item.node_id].check_write(entry, item.value,
-                                                                    item.node_id)
-            except SdoValidationError as exc:
-                return CommandResult.nack(Status.OUT_OF_RANGE, _node_text(item.node_id, exc))
-            codec = self._rpdo_codecs.get(item.node_id)
-            if codec is not None and any(e.index == entry.index and e.sub == entry.sub
-                                         for e in codec.entries):
-                return CommandResult.nack(
-                    Status.NOT_ALLOWED, f"node {item.node_id}: {entry.describe()} is process "
-                                        "data (RPDO): the server writes it every cycle; use "
-                                        "the motor commands")
-            staged.append((item, entry))
         results = []
         with self._lock:
             for item, entry in staged:
