@@ -282,25 +282,18 @@ class RobotPhysics:
         self._n = n
         self.joint_ids: tuple[int, ...] = setup.joint_ids
         self._index: dict[int, int] = setup.index
-        self._armature = setup.armature
-        self._viscous = setup.viscous
-        self._coulomb = setup.coulomb
-        self._holding = setup.holding
-        self._kinetic = setup.kinetic
-        self._kt = setup.kt
+        # the constants of the set-up, per joint in velocity-index order
+        (self._armature, self._viscous, self._coulomb, self._holding, self._kinetic,
+         self._kt) = (setup.armature, setup.viscous, setup.coulomb, setup.holding,
+                      setup.kinetic, setup.kt)
         self._gear_ratios: list[float] = setup.gear_ratios
-        self._r_winding = setup.r_winding
-        self._r_th = setup.r_th
-        self._tau_th = setup.tau_th
-        self._r_board = setup.r_board
-        self._r_th_board = setup.r_th_board
-        self._tau_board = setup.tau_board
+        (self._r_winding, self._r_th, self._tau_th, self._r_board, self._r_th_board,
+         self._tau_board) = (setup.r_winding, setup.r_th, setup.tau_th, setup.r_board,
+                             setup.r_th_board, setup.tau_board)
         self._stiffness = setup.stiffness
         self._coulomb_gain = self._coulomb / COULOMB_SMOOTHING_RAD_S
-        self._lower = setup.lower
-        self._upper = setup.upper
-        self._effort = setup.effort
-        self._velocity_limit = setup.velocity_limit
+        self._lower, self._upper = setup.lower, setup.upper
+        self._effort, self._velocity_limit = setup.effort, setup.velocity_limit
 
         # --- state ------------------------------------------------------------------
         self._q = setup.q0
