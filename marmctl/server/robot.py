@@ -3,9 +3,9 @@
 (Long because its commands share one output lock, one stop generation, the per-motor tables.)
 
 Pieces with a seam of their own live next to it: :mod:`~marmctl.server.pdo_layout`,
-:mod:`~marmctl.server.joint_limits`, :mod:`~marmctl.server.controlled_stop`,
-:mod:`~marmctl.server.sdo_commands`, and the CiA 402 walk
-(:class:`~marmctl.master.cia402.Cia402Walk`).
+:mod:`~marmctl.server.joint_limits`, :mod:`~marmctl.server.first_reference`,
+:mod:`~marmctl.server.controlled_stop`, :mod:`~marmctl.server.sdo_commands`, and the
+CiA 402 walk (:class:`~marmctl.master.cia402.Cia402Walk`).
 
 Theory of operation
 -------------------
@@ -49,18 +49,13 @@ third-party client's negative gain would latch PARAMS_OUT_OF_RANGE in the drive)
 message with one bad record is rejected whole: a partial set of references for a
 multi-arm robot is not a safe motion.
 
-No jump after a start. START_MOTORS sets every started drive's position reference to its
-measured position, cycle after cycle until the drive is enabled (so the drive holds
-where it is when it is enabled, even if the joint was still coasting while its brake
-engaged), and the first position reference of each motor after the start (position and
-impedance modes) must lie within ``first_ref_max_jump_rad`` of the positions the joint
-has occupied since then (the held position, and wherever it has moved to since, as
-measured every cycle by :meth:`RobotBridge.track_measured`). A client that resumes a
-trajectory after a trip, where the robot no longer is, is refused with the distance in
-the reason (counted in :attr:`RobotBridge.refs_jump_refused`) instead of jerking the arm
-back onto its path; a client that starts from a position it read in the telemetry is
-accepted, also when a soft position loop lets a loaded joint sag away from its held
-position once the brakes open.
+No jump after a start (:class:`~marmctl.server.first_reference.FirstReferenceGuard`):
+START_MOTORS sets every started drive's position reference to its measured position,
+cycle after cycle until the drive is enabled, and the first position reference of each
+motor after the start (position and impedance modes) must lie within
+``first_ref_max_jump_rad`` of the positions the joint has occupied since then (measured
+every cycle by :meth:`RobotBridge.track_measured`; refusals are counted in
+:attr:`RobotBridge.refs_jump_refused`).
 
 Controlled stop (the comm-break ladder, :mod:`marmctl.server.safety`):
 :meth:`RobotBridge.begin_controlled_stop` samples the started drives into a
@@ -104,6 +99,7 @@ from marmctl.protocol.messages import (
 )
 from marmctl.protocol.session import CommandResult
 from marmctl.server.controlled_stop import RAMPED_MODES, StopPlan, stop_motor
+from marmctl.server.first_reference import FirstReferenceGuard
 from marmctl.server.joint_limits import JointLimits, JointLimitTable
 from marmctl.server.pdo_layout import RpdoLayout, TpdoLayout, rpdo_layout, tpdo_layout
 from marmctl.server.sdo_commands import SdoCommands
@@ -168,9 +164,8 @@ class RobotBridge:
                  start_timeout_per_10_s: float = 1.0,
                  first_ref_max_jump_rad: float = 0.0) -> None:
         self.master = master
-        self.first_ref_max_jump_rad = first_ref_max_jump_rad
-        #: first references refused for starting too far from the measured position
-        self.refs_jump_refused = 0
+        #: the check of each motor's first position reference after a start
+        self._guard = FirstReferenceGuard(first_ref_max_jump_rad)
         self.cyclic = cyclic
         self.config = config
         self.present = frozenset(present)
@@ -205,11 +200,6 @@ class RobotBridge:
         self._known = np.zeros(128, dtype=bool)
         for n in self.drive_ids:
             self._known[n] = True
-        #: motors whose first position reference after START_MOTORS is still to come
-        self._jump_armed = np.zeros(128, dtype=bool)
-        #: the range of positions measured since START_MOTORS (NaN: unknown)
-        self._seen_lo = np.full(128, np.nan)
-        self._seen_hi = np.full(128, np.nan)
         self.limits: dict[int, JointLimits] = self._limits.limits
         #: the gains' EDS limits and meaning (the clients' check, without the URDF)
         self.motion_limits = MotionLimits.from_robot(config, urdf=False)
@@ -441,8 +431,8 @@ class RobotBridge:
                 if tp.link_position is not None:
                     measured = float(image.values[tp.slot][tp.link_position])
                 row[rp.position] = measured
-                self._seen_lo[m.motor_id] = self._seen_hi[m.motor_id] = \
-                    measured if tp.link_position is not None else math.nan
+                self._guard.hold(m.motor_id,
+                                 measured if tp.link_position is not None else math.nan)
                 row[rp.velocity] = 0.0
                 row[rp.torque] = 0.0
         timeout = self.start_timeout(len(ids))
@@ -463,11 +453,9 @@ class RobotBridge:
             if gen != self._gen:
                 return self._aborted("START_MOTORS")
             self._started_mode[:] = 0
-            self._jump_armed[:] = False
             for m in motors:
                 self._started_mode[m.motor_id] = int(m.control_mode)
-                if m.control_mode in _POSITION_MODES and self.first_ref_max_jump_rad > 0:
-                    self._jump_armed[m.motor_id] = True
+            self._guard.arm(m.motor_id for m in motors if m.control_mode in _POSITION_MODES)
             self._limits.use_modes(self._started_mode)
             self._started = tuple(ids)
             self._stopped_why.clear()
@@ -498,7 +486,7 @@ class RobotBridge:
                         if tp.link_position is not None and n not in image.missing:
                             measured = float(image.values[tp.slot][tp.link_position])
                             rows[n][self._rp[n].position] = measured
-                            self._seen_lo[n] = self._seen_hi[n] = measured
+                            self._guard.hold(n, measured)
             return not pending
 
         return self._wait(step, timeout_s, gen)
@@ -633,7 +621,7 @@ class RobotBridge:
             self._write_safe_outputs(ids, set(started))
             for n in ids:
                 self._started_mode[n] = 0
-                self._jump_armed[n] = False
+                self._guard.disarm(n)
             for n in started:
                 self._stopped_why[n] = why
             self._started = tuple(n for n in self._started if n not in started)
@@ -882,27 +870,34 @@ class RobotBridge:
         problem = self._limits.check(ids, started, pos, vel, tor)
         if problem is not None:
             return problem
-        armed = self._jump_armed[ids]
-        if armed.any():
-            problem = self._first_ref_jump(ids, pos, armed)
-            if problem is not None:
-                self.refs_jump_refused += 1
-                return problem
-            self._jump_armed[ids] = False
+        problem = self._guard.check(ids, pos)
+        if problem is not None:
+            return problem
         self._store(ids.tolist(), pos.tolist(), vel.tolist(), tor.tolist(), gains.tolist(),
                     rec["aux_op"])
         return None
 
     @property
+    def first_ref_max_jump_rad(self) -> float:
+        """How far a motor's first position reference after a start may lie from where
+        its joint has been since (0: no check)."""
+        return self._guard.max_jump_rad
+
+    @property
+    def refs_jump_refused(self) -> int:
+        """First references refused for starting too far from the measured position."""
+        return self._guard.refused
+
+    @property
     def awaiting_first_refs(self) -> bool:
         """Some started motor's first position reference is still to come."""
-        return bool(self._jump_armed.any())
+        return self._guard.awaiting
 
     def track_measured(self, image: ProcessImage) -> None:
         """Widen each waiting motor's range of measured positions (cyclic thread, every
         cycle while :attr:`awaiting_first_refs`)."""
-        armed = self._jump_armed
-        lo, hi = self._seen_lo, self._seen_hi
+        guard = self._guard
+        armed, lo, hi = guard.armed, guard.seen_lo, guard.seen_hi
         values = image.values
         for n in self._started:
             if not armed[n]:
@@ -915,22 +910,6 @@ class RobotBridge:
                 lo[n] = q
             elif q > hi[n]:
                 hi[n] = q
-
-    def _first_ref_jump(self, ids: npt.NDArray[np.intp], pos: npt.NDArray[np.float64],
-                        armed: npt.NDArray[np.bool_]) -> str | None:
-        """Why the first reference of some motor jumps away from where the joint is."""
-        lo, hi = self._seen_lo[ids], self._seen_hi[ids]
-        limit = self.first_ref_max_jump_rad
-        bad = armed & ((pos < lo - limit) | (pos > hi + limit))  # NaN (unknown): no check
-        if not bad.any():
-            return None
-        k = int(np.flatnonzero(bad)[0])
-        q, a, b = float(pos[k]), float(lo[k]), float(hi[k])
-        where = f"{a:.4f} rad" if b - a < 5e-5 else f"{a:.4f}..{b:.4f} rad"
-        return (f"motor {int(ids[k])}: first position reference after START_MOTORS "
-                f"{q:.4f} rad is {max(a - q, q - b):.4f} rad from where the joint has been "
-                f"since the start ({where}; at most {limit:g} rad): start the motion from "
-                "the measured position")
 
     # --- controlled stop (comm-break ladder) -------------------------------------------
 
