@@ -1,4 +1,4 @@
-"""Shared multi-body physics of the MARM bench and the power stages of its joint drives.
+"""Shared multi-body physics of the emulated MARM and the power stages of its joint drives.
 
 (Long because the dynamics, brakes and sensors of a substep share one set of joint arrays.)
 

@@ -122,8 +122,6 @@ def test_the_rules_name_real_packages() -> None:
 
 #: a module longer than this says at the top of its docstring why it is one piece
 LONG_MODULE_LINES = 800
-#: being split (issue 18) on another branch: exempt until that branch is merged
-BEING_SPLIT = frozenset({"marmctl/server/robot.py", "slave_emulators/physics.py"})
 
 
 def test_a_long_module_says_why_it_is_one_piece() -> None:
@@ -135,7 +133,7 @@ def test_a_long_module_says_why_it_is_one_piece() -> None:
             rel = path.relative_to(ROOT).as_posix()
             text = path.read_text(encoding="utf-8")
             lines = len(text.splitlines())
-            if lines <= LONG_MODULE_LINES or rel in BEING_SPLIT:
+            if lines <= LONG_MODULE_LINES:
                 continue
             head = (ast.get_docstring(ast.parse(text)) or "").splitlines()[:5]
             if not any(line.startswith("(Long because") for line in head):
