@@ -244,8 +244,10 @@ def test_after_a_trip_motion_resumes_only_from_the_measured_position(
     d.wait_safety(SafetyCause.COMM_BREAK, timeout_s=2.0)
     d.wait_for(lambda: d.session.state == ClientState.MOTORS_STOPPED, 2.0,
                "MOTORS_STOPPED")
-    # the robot at rest: every brake engaged (the swinging joints coast until then)
-    rig.recorder.wait_all("tpdo", lambda f: f.brake_status == 2, last, 2.0)
+    # the robot at rest: every brake engaged and every joint still (a swinging joint
+    # slips on its engaged brake until it stops; START_MOTORS takes the measured position)
+    rig.recorder.wait_all("tpdo", lambda f: f.brake_status == 2 and abs(f.link_velocity)
+                          < 1e-6, last, 2.0)
     time.sleep(0.1)
     # no automatic resume: a reference now is refused (the state stays MOTORS_STOPPED)
     d.got.safety.clear()
@@ -274,6 +276,7 @@ def test_after_a_trip_motion_resumes_only_from_the_measured_position(
     before = d.call(m.GetServerStatus()).data
 
     # resuming the old trajectory where the robot no longer is: refused, counted
+    time.sleep(0.11)  # one REF_REJECTED event per 0.1 s at most (the one above)
     d.got.safety.clear()
     far = dict(meas)
     far[21] = meas[21] + 0.3
