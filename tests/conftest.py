@@ -29,6 +29,29 @@ def _long_lived_heap_frozen() -> Iterator[None]:
     yield
 
 
+#: the oldest generation's threshold while a timing test runs: no full collection then
+_NO_FULL_COLLECTION = 1_000_000
+
+
+@pytest.fixture(autouse=True)
+def _no_full_collection_during_timing_tests(request: pytest.FixtureRequest) -> Iterator[None]:
+    """No full garbage collection while a test that brings up a robot runs: in this
+    process (test clients, bus recorders at ~21 000 frames/s) one took 17-33 ms, long
+    enough for a 500 Hz test client to miss the 10 ms comm-break allowance. Garbage
+    cycles wait for the next module's collection; what the client library does for a
+    user's stream is ``marmctl.control.realtime.streaming_tuning``."""
+    node = request.node
+    if node.get_closest_marker("e2e") is None and node.get_closest_marker("realtime") is None:
+        yield
+        return
+    threshold = gc.get_threshold()
+    gc.set_threshold(threshold[0], threshold[1], _NO_FULL_COLLECTION)
+    try:
+        yield
+    finally:
+        gc.set_threshold(*threshold)
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _server_state_in_a_temporary_directory(tmp_path_factory: pytest.TempPathFactory
                                            ) -> Iterator[None]:
