@@ -18,12 +18,18 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m marmctl.demo
 
+FAST := -m "not e2e and not gui and not realtime"
+SLOW := -m "e2e or gui or realtime"
+
+# Lint, the fast tier on both cores, then the tests that bring up a robot one at a time
+# (their verdicts rest on timing: they never share the machine with each other).
 test: $(STAMP) lint
-	$(PY) -m pytest -q
+	MARM_TEST_TIER=fast $(PY) -m pytest -q -n 2 $(FAST)
+	$(PY) -m pytest -q --durations=15 $(SLOW)
 
 # The tests that start no process and bring up no robot (see tests/conftest.py).
 test-fast: $(STAMP)
-	MARM_TEST_TIER=fast $(PY) -m pytest -q -m "not e2e and not gui and not realtime"
+	MARM_TEST_TIER=fast $(PY) -m pytest -q -n 2 $(FAST)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check marmctl slave_emulators tests bench
