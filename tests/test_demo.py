@@ -29,45 +29,27 @@ def session_processes(sid: int) -> list[str]:
     return out
 
 
-def test_demo_runs_reports_and_leaves_no_process_behind() -> None:
+def test_demo_runs_reports_survives_a_stall_and_leaves_no_process_behind() -> None:
+    """The demo as ``make demo`` runs it, held up once (SIGSTOP) for longer than its
+    comm-break threshold in the middle of the trajectory: the server stops the robot, the
+    demo says why and runs the trajectory once more; both jobs pass and are reported, in
+    under 2 minutes, and nothing it started is left running. (One run for both stories:
+    the GMV job and the second trajectory run the way a new user's demo does.)"""
+    import signal
+    import threading
+
     t0 = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", "marmctl.demo"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True, env={**os.environ, "NO_COLOR": "1"})
     sid = proc.pid  # a new session: its id is the demo's pid
-    try:
-        out, err = proc.communicate(timeout=120)
-    except subprocess.TimeoutExpired:
-        os.killpg(sid, 9)
-        proc.communicate()
-        raise AssertionError("the demo took more than 2 minutes") from None
-    elapsed = time.monotonic() - t0
-    assert elapsed < 120
-    leftovers = session_processes(sid)
-    assert leftovers == [], f"processes left behind: {leftovers}"
-    assert "starting the simulator" in err and "starting the server" in err
-    assert "stopping everything the demo started" in err
-    assert "everything it started is stopped" in err
-    assert proc.returncode == 0, out[-3000:] + err[-3000:]
-    assert "procedure gmv" in out and "trajectory: tracking error per joint" in out
-    assert out.count("PASSED") >= 2
-
-
-def test_a_stall_of_the_machine_stops_the_robot_and_the_demo_runs_that_job_again() -> None:
-    """The demo held up (SIGSTOP) for longer than its comm-break threshold in the middle
-    of the trajectory: the server stops the robot, the demo says why and runs the
-    trajectory once more, and passes."""
-    import signal
-    import threading
-
-    proc = subprocess.Popen([sys.executable, "-m", "marmctl.demo"], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True, env={**os.environ, "NO_COLOR": "1"})
     assert proc.stderr is not None and proc.stdout is not None
     err: list[str] = []
     out: list[str] = []
     reader = threading.Thread(target=lambda: out.append(proc.stdout.read()), daemon=True)
     reader.start()
+    timer = threading.Timer(120.0, lambda: os.killpg(sid, signal.SIGKILL))
+    timer.start()
     try:
         stalled = False
         for line in proc.stderr:
@@ -78,15 +60,23 @@ def test_a_stall_of_the_machine_stops_the_robot_and_the_demo_runs_that_job_again
                 time.sleep(0.3)  # the demo's threshold is 50 ms
                 proc.send_signal(signal.SIGCONT)
                 stalled = True
-        proc.wait(120)
+        proc.wait(10)
     finally:
+        timer.cancel()
         if proc.poll() is None:
-            os.killpg(proc.pid, 9)
+            os.killpg(sid, signal.SIGKILL)
             proc.wait()
+    elapsed = time.monotonic() - t0
     reader.join(5)
-    text = "".join(err)
+    text, report = "".join(err), "".join(out)
+    assert elapsed < 120, "the demo took more than 2 minutes"
+    assert session_processes(sid) == [], "processes left behind"
     assert stalled, text
+    assert "starting the simulator" in text and "starting the server" in text
     assert "safety event COMM_BREAK" in text, text
     assert "the server stopped the robot, as it must; the trajectory once more" in text, text
-    assert proc.returncode == 0, text[-3000:]
-    assert session_processes(proc.pid) == []
+    assert "stopping everything the demo started" in text
+    assert "everything it started is stopped" in text
+    assert proc.returncode == 0, report[-3000:] + text[-3000:]
+    assert "procedure gmv" in report and "trajectory: tracking error per joint" in report
+    assert report.count("PASSED") >= 2
