@@ -545,11 +545,17 @@ def _fmt_identity(identity: Identity) -> str:
 def default_profile(path: str | Path) -> Profile:
     """``marm`` for a MARM file ([DeviceInfo] VendorNumber 0x4D41524D), else ``cia306``."""
     try:
-        ini = read_ini(path)
+        return _profile_of(read_ini(path))
+    except (OSError, EdsError):
+        return Profile.CIA306
+
+
+def _profile_of(ini: IniFile) -> Profile:
+    try:
         text = ini.get("DeviceInfo", "VendorNumber") if ini.parser.has_section(
             "DeviceInfo") else None
         return Profile.MARM if text and resolve_value(text) == MARM_VENDOR_ID else Profile.CIA306
-    except (OSError, EdsError, ValueError):
+    except ValueError:
         return Profile.CIA306
 
 
@@ -561,13 +567,13 @@ def check_eds(path: str | Path, profile: Profile | None = None,
     :param expected: the identity the file must have (0x1000, 0x1018:1..3).
     """
     source = Path(path)
-    chosen = profile if profile is not None else default_profile(source)
     try:
-        ini = read_ini(source)
+        ini = read_ini(source)  # read once: the profile and the checks use the same text
     except (OSError, EdsError) as exc:
         text = re.sub(r"^:(\d+):", r"line \1:", str(exc).removeprefix(source.name))
         return [Finding(Severity.ERROR, source.name, None,
                         f"cannot parse: {text.lstrip(': ')}")]
+    chosen = profile if profile is not None else _profile_of(ini)
     return _Checker(ini, chosen).run(expected)
 
 
