@@ -899,6 +899,9 @@ class ServerSession:
         self._busy: int | None = None  #: token of the running state-changing command
         self._period_s = 0.004
         self._figures = StatusFigures()
+        #: the robot side's figures as of now, for GET_SERVER_STATUS (None: the figures of
+        #: the last periodic status, up to ``status_period_s`` old)
+        self.figures_now: Callable[[], StatusFigures] | None = None
         self._last_ref_report = -math.inf
         #: (when, event) of the last safety events streamed, oldest first
         self._safety_history: deque[tuple[float, SafetyEvent]] = deque(
@@ -1364,6 +1367,8 @@ class ServerSession:
         if cmd == MessageType.PING:
             return CommandResult.ok(PingReply(now))
         if cmd == MessageType.GET_SERVER_STATUS:
+            if self.figures_now is not None:  # counters as of the request, not the beat
+                self._figures = self.figures_now()
             return CommandResult.ok(self.status(now))
         if cmd == MessageType.QUIT_SERVER and not self.allow_quit:
             return CommandResult.nack(Status.NOT_ALLOWED,

@@ -389,6 +389,7 @@ class MarmServer:
         #: the bus is the simulator (what CONNECT tells clients; fault injection needs it)
         self.simulator = not report_real_bus and _is_simulated_bus(sim, bus, config)
         self.session.simulator = self.simulator
+        self.session.figures_now = self.figures
         self._given_bus = bus
         #: the realtime half when it runs in a thread of this process
         self.core: RealtimeCore | None = None

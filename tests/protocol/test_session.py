@@ -337,6 +337,21 @@ def test_get_server_status_returns_the_figures() -> None:
     assert data.period_s == 0.004
 
 
+def test_get_server_status_takes_the_robot_sides_figures_as_of_the_request() -> None:
+    """With ``figures_now`` the ACK carries the counters of the moment it is sent, not
+    those of the last periodic status (a REF_REJECTED just reported is already counted)."""
+    h = Harness()
+    h.ok(h.client_connect())
+    h.server.send_status(h.now, m.StatusFigures(cycle=42, refs_rejected=0))
+    live = {"cycle": 43, "refs_rejected": 1}
+    h.server.figures_now = lambda: m.StatusFigures(**live)
+    data = h.ok(m.GetServerStatus()).reply.data
+    assert isinstance(data, m.ServerStatus)
+    assert (data.cycle, data.refs_rejected) == (43, 1)
+    live["refs_rejected"] = 2
+    assert h.ok(m.GetServerStatus()).reply.data.refs_rejected == 2
+
+
 # --- lossy link ----------------------------------------------------------------------
 
 
