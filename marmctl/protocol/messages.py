@@ -774,7 +774,9 @@ class Ping:
 
 @dataclass(frozen=True)
 class GetServerStatus:
-    """Ask for one :class:`ServerStatus` now (as reply data)."""
+    """Ask for one :class:`ServerStatus` now (as reply data): its counters and figures are
+    as of the request (the periodic status carries those of its own time, up to one
+    status period old)."""
 
     MSG_TYPE: ClassVar[MessageType] = MessageType.GET_SERVER_STATUS
 
