@@ -676,8 +676,9 @@ class CyclicExchange:
         # Own the bus receive while running: from the SYNC until the TPDOs are in, this
         # thread receives and dispatches every frame itself (first those that queued up
         # since the last cycle: heartbeats, SDO answers), one thread hop less per TPDO.
-        # Between cycles it only sleeps: measured on the marmsim bus, waiting in recv()
-        # there instead made the wake-up, hence the SYNC, ~0.5 ms late under load.
+        # Between cycles it sleeps (measured on the marmsim bus, waiting in recv() there
+        # instead made the wake-up, hence the SYNC, ~0.5 ms late under load), unless an
+        # SDO answer is awaited: see below.
         network = self.network
         owner = network.pause_rx()
         bus = network.bus
