@@ -779,7 +779,8 @@ class MarmClient:
 
     def release_brakes(self, ids: Iterable[int] | None = None, *,
                        timeout_s: float | None = None) -> None:
-        """RELEASE_BRAKES; the ACK comes once every brake status reads RELEASED.
+        """RELEASE_BRAKES; the ACK comes once every brake status reads RELEASED, and
+        :meth:`motor` shows it when this returns.
 
         :raises MessageError: bad ids.
         :raises MotionRefused: a motor started in IDLE mode (no torque: its joint would
@@ -796,7 +797,8 @@ class MarmClient:
 
     def engage_brakes(self, ids: Iterable[int] | None = None, *,
                       timeout_s: float | None = None) -> None:
-        """ENGAGE_BRAKES; the ACK comes once every brake status reads ENGAGED.
+        """ENGAGE_BRAKES; the ACK comes once every brake status reads ENGAGED, and
+        :meth:`motor` shows it when this returns.
 
         :raises MessageError: bad ids.
         :raises CommandRejected: TIMEOUT (a brake did not confirm), WRONG_STATE, ...
@@ -1335,10 +1337,14 @@ class MarmClient:
                 # gets the lock as soon as it is released). Each datagram's outcome is
                 # completed in the same hold: a safety event moves the session to
                 # MOTORS_STOPPED, and feed_motors() must then find the stop to raise
-                # SafetyStop, not an illegal transition
+                # SafetyStop, not an illegal transition. The telemetry is stored before the
+                # outcome is completed: the server sends a command's confirming telemetry
+                # before its ACK, so the woken caller reads the state the ACK confirms
+                store = self._streams.store
                 for data in datagrams:
                     with self._lock:
                         received = self._session.receive(data, now)
+                        store(received, now)
                         self._complete(received)
                     events.extend(received)
                 with self._lock:
@@ -1350,9 +1356,10 @@ class MarmClient:
                         else:
                             polled.append(item)
                     self._keepalive(now)
+                    store(polled, now)
                     self._complete(polled)
                 events.extend(polled)
-                self._streams.dispatch(events, now)
+                self._streams.notify(events)
         except BaseException as exc:  # a bug: fail every command rather than hang them
             self.loop_error = exc
             log.exception("the receive thread died")

@@ -123,29 +123,46 @@ class StreamStore:
 
     def dispatch(self, events: list[Event], now: float) -> None:
         """Update the stores and call the handlers (never under the session lock)."""
-        if not events:
-            return
-        handlers = self._handlers
+        self.store(events, now)
+        self.notify(events)
+
+    def store(self, events: list[Event], now: float) -> None:
+        """Update the latest telemetry, status and safety event from ``events``.
+
+        The receive loop stores each datagram's events before it completes a command
+        with them: a caller woken by an ACK then reads telemetry at least as new as the
+        telemetry the server sent before that ACK."""
         for ev in events:
-            key: MessageType | None = None
             if isinstance(ev, TelemetryReceived):
                 body = ev.body
-                key = body.MSG_TYPE
                 rec = body.records
                 if rec.flags.writeable:
                     rec = rec.copy()
                     rec.flags.writeable = False
                 snap = Telemetry(rec, body.cycle, ev.seq, ev.timestamp_s, now)
                 with self._data_lock:
-                    self._telemetry[key] = snap
+                    self._telemetry[body.MSG_TYPE] = snap
             elif isinstance(ev, StatusReceived):
-                key = MessageType.SERVER_STATUS
                 with self._data_lock:
                     self._server_status = ev.status
             elif isinstance(ev, SafetyEventReceived):
-                key = MessageType.SAFETY_EVENT
                 with self._data_lock:
                     self._safety_event = ev.event
+
+    def notify(self, events: list[Event]) -> None:
+        """Log what needs it and call the handlers of ``events`` (already stored; never
+        under the session lock: a handler may call the client)."""
+        if not events:
+            return
+        handlers = self._handlers
+        for ev in events:
+            key: MessageType | None = None
+            if isinstance(ev, TelemetryReceived):
+                key = ev.body.MSG_TYPE
+            elif isinstance(ev, StatusReceived):
+                key = MessageType.SERVER_STATUS
+            elif isinstance(ev, SafetyEventReceived):
+                key = MessageType.SAFETY_EVENT
                 log.warning("safety event %s (%s): %s", ev.event.cause.name,
                             ev.event.action.name, ev.event.detail)
             elif isinstance(ev, Rejected):

@@ -971,6 +971,11 @@ class MarmServer:
         session = self.session
         if kind == "result":
             _, token, result = message
+            if session.controller is not None and session.state in _TELEMETRY_STATES:
+                # the telemetry of the image that confirmed the result goes out before
+                # its ACK (the realtime half committed it first): a client reads the
+                # state the ACK confirms as soon as the ACK is in
+                self._stream_new_telemetry()
             with self._lock:
                 replied = session.complete(token, result, now)
                 self._dispatch(replied, now)
@@ -1048,20 +1053,9 @@ class MarmServer:
             return
         session = self.session
         if session.controller is not None and session.state in _TELEMETRY_STATES:
-            # every cycle's telemetry, in order: a tick the link was late for (its
-            # thread not scheduled, the interpreter lock held) streams the cycles since
-            # the last one, as the cyclic thread did before the split
-            records = ring.read_new()
-            if not records:
+            if not self._stream_new_telemetry():
                 return
             now = time.monotonic()
-            for tm in records:
-                cycle = int(tm["cycle"])
-                if cycle != self._last_stream_cycle:
-                    self._last_stream_cycle = cycle
-                    self._stream_telemetry(tm, cycle, now)
-            self._tm[...] = records[-1]
-            self._tm_valid = True
             if now >= self._next_status:
                 self._next_status = max(self._next_status + self.status_period_s, now)
                 self._send_status(now)
@@ -1085,6 +1079,24 @@ class MarmServer:
         if now >= self._next_status:
             self._next_status = max(self._next_status + self.status_period_s, now)
             self._send_status(now)
+
+    def _stream_new_telemetry(self) -> bool:
+        """Stream every cycle's telemetry the ring holds since the last call, in order
+        (False: none): a tick the link was late for (its thread not scheduled, the
+        interpreter lock held) streams the cycles since the last one."""
+        ring = self._telemetry_ring
+        records = ring.read_new() if ring is not None else None
+        if not records:
+            return False
+        now = time.monotonic()
+        for tm in records:
+            cycle = int(tm["cycle"])
+            if cycle != self._last_stream_cycle:
+                self._last_stream_cycle = cycle
+                self._stream_telemetry(tm, cycle, now)
+        self._tm[...] = records[-1]
+        self._tm_valid = True
+        return True
 
     def _stream_telemetry(self, tm: npt.NDArray[np.void], cycle: int, now: float) -> None:
         """The four telemetry messages of a cycle to whoever the session streams to."""

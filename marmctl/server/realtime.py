@@ -136,6 +136,14 @@ _WORKER_FIFO_PRIORITY = 35
 _JITTER_HISTORY = 8192
 #: how often the jitter p99 figure is recomputed (a partition of 8192 values)
 _FIGURES_PERIOD_S = 0.1
+#: commands whose ACK confirms what the telemetry shows (brake status, CiA 402 state,
+#: fault bits): their result waits for the telemetry of the image that confirmed it, so
+#: a client reads the confirmed state as soon as the ACK is in
+_CONFIRMED_IN_TELEMETRY = frozenset({
+    MessageType.START_MOTORS, MessageType.STOP_MOTORS, MessageType.RELEASE_BRAKES,
+    MessageType.ENGAGE_BRAKES, MessageType.RESET_FAULTS})
+#: how many cycles a result waits at most for that telemetry (the link may be gone)
+_PUBLISH_WAIT_CYCLES = 3
 
 
 @contextlib.contextmanager
@@ -277,6 +285,9 @@ class RealtimeCore:
         self._trips: collections.deque[tuple[str, Any, float]] = collections.deque()
         self._t0 = time.monotonic()
         self._cycle = 0
+        #: the process-image cycle whose telemetry the ring holds last
+        self._published_image = 0
+        self._published = threading.Condition()
         self._last_sync: float | None = None
         self._jitter = np.zeros(_JITTER_HISTORY)
         self._jitter_n = 0
@@ -694,11 +705,24 @@ class RealtimeCore:
                 result = CommandResult.nack(Status.INTERNAL, f"{cmd.name} failed: {exc!r}")
             if not observer:
                 self._job_done_at = time.monotonic()
+            if token and cmd in _CONFIRMED_IN_TELEMETRY:
+                self._await_published()
             if token:
                 self._send(("result", token, result))
             if not observer:
                 with self._jobs_ready:
                     self._jobs_running -= 1
+
+    def _await_published(self) -> None:
+        """Wait until the telemetry ring holds the latest process image's telemetry
+        (the image a job just decided from), at most a few cycles."""
+        cyclic = self.cyclic
+        image = cyclic.image if cyclic is not None else None
+        if cyclic is None or image is None:
+            return
+        timeout = _PUBLISH_WAIT_CYCLES * cyclic.period_s
+        with self._published:
+            self._published.wait_for(lambda: self._published_image >= image.cycle, timeout)
 
     # --- fieldbus helpers -------------------------------------------------------------
 
@@ -943,6 +967,9 @@ class RealtimeCore:
                 rec[field][:n] = records
         self._fill_figures(rec["figures"], now)
         ring.commit()
+        with self._published:
+            self._published_image = image.cycle
+            self._published.notify_all()
         with contextlib.suppress(OSError):
             self._tick.send(b"t")
 

@@ -25,6 +25,7 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
+import numpy as np
 import pytest
 from serverkit import (
     IDS,
@@ -728,3 +729,36 @@ def test_sdo_through_the_server(make_server: Any) -> None:
     assert d.call(m.SdoWrite((m.SdoAssignment(11, "joint_limits.position_max_rad", 0.5),))).ok
     d.call(starts({11: ControlMode.POSITION}, {11: POSITION_GAINS}))
     assert srv.bridge is not None and srv.bridge.limits[11].position_max_rad == 0.5
+
+
+def test_after_each_acked_command_the_telemetry_shows_what_it_confirmed(
+        make_server: Any) -> None:
+    """A command's ACK confirms a state the telemetry shows (brake status, CiA 402 state):
+    the server sends the telemetry of the image that confirmed it before the ACK, and the
+    client stores it before it wakes the caller. So ``client.motor(j)`` right after
+    ``release_brakes()`` reads RELEASED, never the cycle before (the example test failed
+    on a clean clone reading ENGAGED there)."""
+    from marmctl.client import MarmClient
+
+    srv, _ = make_server()
+    ids = (12, 13, 16, 22, 32)
+    host, port = srv.address
+
+    def seen(field: str) -> set[int]:
+        t = client.motor_status()
+        assert t is not None
+        rows = t.records[np.isin(t.records["motor_id"], ids)]
+        return {int(v) for v in rows[field]}
+
+    with MarmClient(host, port, period_s=PERIOD, client_name="acked") as client:
+        client.connect()
+        client.retrieve_slave_info()
+        for _ in range(8):
+            client.start_motors(dict.fromkeys(ids, (ControlMode.POSITION, POSITION_GAINS)))
+            assert seen("cia402_state") == {int(m.Cia402State.OPERATION_ENABLED)}
+            client.release_brakes(ids)
+            assert seen("brake_status") == {int(BrakeStatus.RELEASED)}
+            client.engage_brakes(ids)
+            assert seen("brake_status") == {int(BrakeStatus.ENGAGED)}
+            client.stop_motors()
+            assert int(m.Cia402State.OPERATION_ENABLED) not in seen("cia402_state")
