@@ -281,16 +281,22 @@ def run_rig(results: dict[str, Any]) -> None:
 
     with SimProcess(CONFIG_PATH) as emulator, server_process(
             "--bus", emulator.bus_spec) as (proc, (host, port)):
-        recorder = BusRecorder(emulator.join(reconnect=False), load_robot_config(CONFIG_PATH))
         fifo = try_realtime_scheduling(30)  # the client threads inherit it
+        # the same pings against a server whose emulator runs in another process, before
+        # the recorder joins: it handles every frame of the bus in this process, and the
+        # ping loop waiting for the interpreter lock behind it doubled the p99 (327 ->
+        # 627-659 us, measured side by side)
+        rtts = _rtts_marmctl((host, port), PINGS)
+        results["link.ping_marmsim_p50_us"] = _pct(rtts, 0.5) * 1e6
+        results["link.ping_marmsim_p99_us"] = _pct(rtts, 0.99) * 1e6
+        print(f"   ping vs marmctl server --bus marmsim (emulator in its own process): "
+              f"p50 {results['link.ping_marmsim_p50_us']:.0f} us, p99 "
+              f"{results['link.ping_marmsim_p99_us']:.0f} us")
+        if fifo:
+            normal_scheduling()  # the recorder's thread is not the client's: no FIFO
+        recorder = BusRecorder(emulator.join(reconnect=False), load_robot_config(CONFIG_PATH))
+        fifo = try_realtime_scheduling(30)
         try:
-            # the same pings against a server whose emulator runs in another process
-            rtts = _rtts_marmctl((host, port), PINGS)
-            results["link.ping_marmsim_p50_us"] = _pct(rtts, 0.5) * 1e6
-            results["link.ping_marmsim_p99_us"] = _pct(rtts, 0.99) * 1e6
-            print(f"   ping vs marmctl server --bus marmsim (emulator in its own process): "
-                  f"p50 {results['link.ping_marmsim_p50_us']:.0f} us, p99 "
-                  f"{results['link.ping_marmsim_p99_us']:.0f} us")
             client = MarmClient(host, port, period_s=REACTION_PERIOD_S,
                                 client_name="bench-link")
             safety: list[Any] = []
