@@ -1,9 +1,11 @@
 """The paper's figure 6 through MarmClient only, against the real server on the emulated
 MARM (``MarmServer(sim=True)``) over UDP on 127.0.0.1.
 
-Everything shares one process here (client, server, cyclic loop, physics): the server
-runs with the CLI's short GIL switch interval and a comm-break threshold of 50 ms
-instead of 10 ms, and the period is 3 ms (in the paper's 2.0-4.44 ms band, with room
+The server runs as ``marmctl server --sim`` does, its realtime half (cyclic loop and
+physics) in a process of its own: in one process with the client, a slower hour of this
+machine starved the client's loop (a rolling mean of 4.75 ms at a 3 ms period). It runs
+with the CLI's short GIL switch interval and a comm-break threshold of 50 ms instead of
+10 ms, and the period is 3 ms (in the paper's 2.0-4.44 ms band, with room
 below the 4.44 ms limit of the rolling mean), so that the scheduling hiccups of this
 shared process on a loaded test machine do not stop the robot; commands wait 3 s per
 attempt instead of 1 s (describing 18 drives is many SDO reads, slow on a loaded
@@ -33,8 +35,9 @@ from marmctl import (
 )
 from marmctl.chaos.proxy import ChaosProxy
 from marmctl.config import load_robot_config
+from marmctl.control.realtime import realtime_scope
 from marmctl.errors import MarmError
-from marmctl.protocol.messages import Cia402State, DeviceClass, SafetyCause
+from marmctl.protocol.messages import Cia402State, DeviceClass, SafetyCause, SdoKey
 from marmctl.protocol.session import StateChanged
 
 pytestmark = pytest.mark.timeout(30)
@@ -56,7 +59,7 @@ def server() -> Iterator[Any]:
     """One simulated robot for the module (each test connects and disconnects)."""
     config = load_robot_config(CONFIG)
     srv = core.MarmServer(config, sim=True, port=0, switch_interval_s=0.0005,
-                          comm_break_threshold_s=0.05)
+                          comm_break_threshold_s=0.05, realtime_half="process")
     with srv:
         yield srv
 
@@ -87,7 +90,9 @@ def test_figure_6_sequence_through_marm_client(server: Any) -> None:
     safety_before = len(server.safety_events)
     states: list[tuple[ClientState, ClientState]] = []
     motor_messages = [0]
-    with MarmClient(*address, client_name="pytest-e2e", timeout_s=TIMEOUT_S) as client:
+    # as a user's control loop runs: SCHED_FIFO for it and the client's receive thread
+    with realtime_scope(), \
+            MarmClient(*address, client_name="pytest-e2e", timeout_s=TIMEOUT_S) as client:
         client.register_handler(StateChanged, lambda ev: states.append((ev.old, ev.new)))
         client.register_handler(MessageType.MOTOR_STATUS, lambda ev: motor_messages.
                                 __setitem__(0, motor_messages[0] + 1))
@@ -241,7 +246,6 @@ def test_the_client_refuses_motion_past_a_limit_before_sending(server: Any) -> N
     motion limits (URDF, EDS 0x2002): nothing past a limit reaches the server."""
     from marmctl.errors import MotionRefused
 
-    feedback = server.emulator.nodes[JOINT].store
     with MarmClient(*server.address, client_name="pytest-limits",
                     timeout_s=TIMEOUT_S) as client:
         client.connect(PERIOD_S)
@@ -254,7 +258,11 @@ def test_the_client_refuses_motion_past_a_limit_before_sending(server: Any) -> N
         assert server.session.state == ServerState.SLAVES_DESCRIBED  # nothing was sent
         client.start_motors({JOINT: ControlMode.POSITION})
         time.sleep(0.05)
-        held = float(feedback.get((0x2009, 1)))  # the reference the drive applies
+        def applied() -> float:  # the position reference the drive applies, 0x2009:1
+            return float(client.sdo_read_many(
+                [SdoKey(JOINT, "reference_feedback.position_ref_rad")])[0].value)
+
+        held = applied()
         with pytest.raises(MotionRefused, match=rf"target \+9\.0000 rad of joint {JOINT} "
                                                 r"is outside its limits"):
             client.feed_motors({JOINT: 9.0})
@@ -263,6 +271,7 @@ def test_the_client_refuses_motion_past_a_limit_before_sending(server: Any) -> N
         assert client.state == ClientState.MOTORS_STARTED
         assert server.session.state == ServerState.MOTORS_STARTED  # no reference arrived
         time.sleep(0.05)
-        assert float(feedback.get((0x2009, 1))) == pytest.approx(held, abs=1e-6)
-        assert float(feedback.get((0x2002, 3))) == pytest.approx(10.0)
+        assert applied() == pytest.approx(held, abs=1e-6)
+        kd = client.sdo_read_many([SdoKey(JOINT, "gains.gain_3")])[0].value
+        assert float(kd) == pytest.approx(10.0)
         client.stop_motors()
