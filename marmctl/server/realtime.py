@@ -132,6 +132,14 @@ _SIM_FIFO_PRIORITY = 30
 #: the pipe reader and the command worker, below the cyclic thread (50)
 _PIPE_FIFO_PRIORITY = 40
 _WORKER_FIFO_PRIORITY = 35
+#: the fieldbus's own threads (a marmsim bus's reader, the master's receiver and its
+#: heartbeat producer): the cyclic thread waits for the TPDOs they take in, the drives'
+#: heartbeat consumers for the heartbeat they send. Under SCHED_OTHER, ordinary load on
+#: the machine delayed them by 300 ms (every node "lost" at once, SYNC gaps of 159 ms)
+_FIELDBUS_FIFO_PRIORITY = 45
+#: the flight recorder's and the CAN trace's writers: lowest FIFO, so that ordinary load
+#: never preempts them while they hold the interpreter lock (the cyclic thread waits)
+_RECORDER_FIFO_PRIORITY = 1
 #: cycle-period deviations kept for the jitter figure (16 s at 500 Hz)
 _JITTER_HISTORY = 8192
 #: how often the jitter p99 figure is recomputed (a partition of 8192 values)
@@ -380,16 +388,19 @@ class RealtimeCore:
                 bus = can.Bus(interface="marmlocal", channel=self.sim_channel,
                               fd=config.bus.fd)
                 self._owned_buses.append(bus)
-        if bus is None:
-            bus = open_bus(config.bus)
-            self._owned_buses.append(bus)
-        # the embedded lockstep emulator shares this process: under load it answers later
-        master = Master(config, bus, sdo_timeout_s=1.0 if options.sim else 0.5)
+        with _inherited_fifo(_FIELDBUS_FIFO_PRIORITY):
+            if bus is None:
+                bus = open_bus(config.bus)
+                self._owned_buses.append(bus)
+            # the embedded lockstep emulator shares this process: under load it answers
+            # later
+            master = Master(config, bus, sdo_timeout_s=1.0 if options.sim else 0.5)
         self.master = master
-        if options.can_trace is not None:
-            self.can_trace = CanTraceRecorder(options.can_trace)
-            self.can_trace.attach(master.network)
-        self._start_flight_recorder(master)
+        with _inherited_fifo(_RECORDER_FIFO_PRIORITY):
+            if options.can_trace is not None:
+                self.can_trace = CanTraceRecorder(options.can_trace)
+                self.can_trace.attach(master.network)
+            self._start_flight_recorder(master)
         master.subscribe_heartbeat(self._on_heartbeat)
         master.subscribe_emcy(self._on_emcy)
         report = master.discover()
