@@ -82,6 +82,33 @@ async def until(pilot: Any, cond: Callable[[], Any], timeout_s: float = 30.0,
         await pilot.pause(0.05)
 
 
+async def click(pilot: Any, selector: str, timeout_s: float = 30.0) -> None:
+    """Click the widget ``selector`` once it is laid out and nothing covers it.
+
+    A widget just mounted (a joint row after Start) can be in the DOM before it has a
+    region on screen: textual's ``pilot.click`` then lands elsewhere and returns False,
+    and the test would wait for a reaction to a click that never happened.
+    """
+    from textual.css.query import QueryError
+
+    end = time.monotonic() + timeout_s
+    while True:
+        screen = pilot.app.screen
+        try:
+            widget = screen.query_one(selector)
+            region = widget.region
+            if region.area and region.center in screen.size.region and \
+                    screen.get_widget_at(*region.center)[0] is widget:
+                break
+        except (QueryError, LookupError):  # not mounted or not under the pointer yet
+            pass
+        if time.monotonic() > end:
+            raise AssertionError(f"{selector}: not on screen within {timeout_s:g} s")
+        await pilot.pause(0.05)
+    assert await pilot.click(selector, offset=(region.width // 2, region.height // 2)), \
+        f"the click on {selector} landed on another widget"
+
+
 def run(coro: Any) -> Any:
     """Run an async scenario (the tests are plain functions)."""
     return asyncio.run(coro)

@@ -7,7 +7,7 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
-from gui_kit import controller, run, said, start_server, until
+from gui_kit import click, controller, run, said, start_server, until
 from textual.widgets import DataTable, Input, Static
 
 from marmctl.config import load_robot_config
@@ -51,7 +51,7 @@ def test_bus_page_lists_the_slaves_and_browses_sdo_by_name(sim: Any) -> None:
 
             # the dictionary of a node, filtered, a row picked by Enter, read by its name
             bus.select_node(NODE)
-            await pilot.click("#sdo-load")
+            await click(pilot, "#sdo-load")
             await until(pilot, lambda: bus.dictionary is not None
                         and bus.dictionary.node_id == NODE, what="dictionary")
             assert said(app, f"node {NODE}: {len(bus.dictionary.objects)} objects", "ok")
@@ -62,7 +62,7 @@ def test_bus_page_lists_the_slaves_and_browses_sdo_by_name(sim: Any) -> None:
             await pilot.press("enter")
             await until(pilot, lambda: app.query_one("#sdo-object", Input).value
                         == "Statusword", what="name picked")
-            await pilot.click("#sdo-read")
+            await click(pilot, "#sdo-read")
             await until(pilot, lambda: bus.last_result is not None, what="read")
             result = bus.last_result
             assert result is not None and result.obj == "Statusword"
@@ -75,23 +75,23 @@ def test_bus_page_lists_the_slaves_and_browses_sdo_by_name(sim: Any) -> None:
             app.query_one("#sdo-filter", Input).value = ""
             app.query_one("#sdo-object", Input).value = GAIN
             bus.last_result = None
-            await pilot.click("#sdo-read")
+            await click(pilot, "#sdo-read")
             await until(pilot, lambda: bus.last_result is not None, what="read gain")
             assert bus.last_result is not None
             original = bus.last_result.value
             assert isinstance(original, float)
             try:
                 app.query_one("#sdo-value", Input).value = "1.05"
-                await pilot.click("#sdo-write")
+                await click(pilot, "#sdo-write")
                 await until(pilot, lambda: said(app, f"node {NODE} written: {GAIN}", "ok"))
                 bus.last_result = None
-                await pilot.click("#sdo-read")
+                await click(pilot, "#sdo-read")
                 await until(pilot, lambda: bus.last_result is not None
                             and bus.last_result.value == pytest.approx(1.05, abs=1e-6))
 
                 # out of the EDS limits: refused before sending, nothing written
                 app.query_one("#sdo-value", Input).value = "3"
-                await pilot.click("#sdo-write")
+                await click(pilot, "#sdo-write")
                 await until(pilot, lambda: said(app, "nothing was written", "error"))
                 assert "must be within" in app.errors()[-1]
             finally:
@@ -99,7 +99,7 @@ def test_bus_page_lists_the_slaves_and_browses_sdo_by_name(sim: Any) -> None:
 
             # an object the EDS does not have: the server's refusal, in red
             app.query_one("#sdo-object", Input).value = "no_such_object"
-            await pilot.click("#sdo-read")
+            await click(pilot, "#sdo-read")
             await until(pilot, lambda: said(app, "no object 'no_such_object'", "error"))
             assert "no object" in str(app.query_one("#sdo-result", Static).render())
             await pilot.press("ctrl+q")

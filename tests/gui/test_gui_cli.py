@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 from click.testing import CliRunner
-from gui_kit import JOINT, controller, free_udp_port, start_server, wait_for
+from gui_kit import JOINT, click, controller, free_udp_port, start_server, wait_for
 
 from marmctl.protocol.messages import BrakeStatus, Cia402State
 from marmctl.protocol.states import ClientState
@@ -78,15 +78,15 @@ def test_a_session_from_the_command_line_ends_safely(sim: Any,
             seen["period_s"] = client.period_s
             seen["configured"] = len(app.configured)
             app.query_one("#joints", SelectionList).select(JOINT)
-            await pilot.click("#start")
+            await click(pilot, "#start")
             await until(pilot, lambda: app.query_one(f"#row-{JOINT}"), what="row")
-            await pilot.click("#release")
+            await click(pilot, "#release")
             await until(pilot, lambda: client.motor(JOINT).brake_status
                         == BrakeStatus.RELEASED, what="released")
             q0 = client.motor(JOINT).link_position_rad
             app.query_one("#speed", Input).value = "0.1"
             app.query_one(f"#target-{JOINT}", Input).value = f"{q0 + 0.3:.4f}"
-            await pilot.click(f"#send-{JOINT}")
+            await click(pilot, f"#send-{JOINT}")
             await until(pilot, lambda: abs(client.motor(JOINT).link_position_rad - q0)
                         > 0.02, what="moving")
             seen["state"] = client.state  # still moving when the user quits

@@ -8,7 +8,7 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
-from gui_kit import JOINT, controller, run, said, start_server, until
+from gui_kit import JOINT, click, controller, run, said, start_server, until
 from rich.text import Text
 from textual.widgets import DataTable, Input, SelectionList, Static
 
@@ -46,25 +46,25 @@ def test_gui_shows_errors_as_messages_and_highlights_faults(sim: Any) -> None:
         app = MarmGui(GuiModel(client), refresh_s=0.2)
         async with app.run_test(size=(200, 60)) as pilot:
             # refused before anything is sent
-            await pilot.click("#start")
+            await click(pilot, "#start")
             await until(pilot, lambda: said(app, "start: pick the joints first", "error"))
             app.query_one("#joints", SelectionList).select(JOINT)
-            await pilot.click("#mode-impedance")
+            await click(pilot, "#mode-impedance")
             await until(pilot, lambda: app.query_one("#gain-0", Input).value == "1000")
             assert str(app.query_one("#gain-label-0").render()) == "stiffness"
             app.query_one("#gain-1", Input).value = "abc"
-            await pilot.click("#start")
+            await click(pilot, "#start")
             await until(pilot, lambda: said(app, "gain 2 (damping): 'abc' is not a number",
                                             "error"))
             assert client.state == ClientState.SLAVES_DESCRIBED  # nothing was started
             app.query_one("#gain-1", Input).value = "10"
-            await pilot.click("#start")
+            await click(pilot, "#start")
             await until(pilot, lambda: said(app, f"{JOINT} in IMPEDANCE mode", "ok"))
             await until(pilot, lambda: app.query_one(f"#row-{JOINT}"), what="joint row")
             assert client.started_motors[JOINT].control_mode == ControlMode.IMPEDANCE
 
             # a target for a braked joint
-            await pilot.click(f"#send-{JOINT}")
+            await click(pilot, f"#send-{JOINT}")
             await until(pilot, lambda: said(app, f"joint {JOINT}: brake ENGAGED; release "
                                                  "it first", "error"))
             # a command the state does not allow (SDO writes wait for the motors to stop)
@@ -73,7 +73,7 @@ def test_gui_shows_errors_as_messages_and_highlights_faults(sim: Any) -> None:
             bus.select_node(JOINT)
             app.query_one("#sdo-object", Input).value = "calibration.torque_sensor_gain"
             app.query_one("#sdo-value", Input).value = "1.05"
-            await pilot.click("#sdo-write")
+            await click(pilot, "#sdo-write")
             await until(pilot, lambda: said(app, "SDO_WRITE is not allowed in state "
                                                  "MOTORS_STARTED", "error"))
             assert "not allowed" in str(app.query_one("#sdo-result", Static).render())
@@ -82,7 +82,7 @@ def test_gui_shows_errors_as_messages_and_highlights_faults(sim: Any) -> None:
             await pilot.press("f1")
             faults.brake_fails(JOINT)
             try:
-                await pilot.click("#release")
+                await click(pilot, "#release")
                 await until(pilot, lambda: said(app, "release brakes:", "error"))
                 await until(pilot, lambda: said(app, "safety event EMCY: node 16", "error"))
                 await until(pilot, lambda: client.state == ClientState.MOTORS_STOPPED)
@@ -92,7 +92,7 @@ def test_gui_shows_errors_as_messages_and_highlights_faults(sim: Any) -> None:
             finally:
                 faults.brake_fails(JOINT, active=False)
             # nothing moves any more: the stream refuses, with a message
-            await pilot.click(f"#send-{JOINT}")
+            await click(pilot, f"#send-{JOINT}")
             await until(pilot, lambda: len([e for e in app.errors()
                                             if "release it first" in e]) >= 2)
 
@@ -102,7 +102,7 @@ def test_gui_shows_errors_as_messages_and_highlights_faults(sim: Any) -> None:
                 await pilot.press("f3")
                 bus.select_node(11)
                 app.query_one("#sdo-object", Input).value = "calibration.torque_sensor_gain"
-                await pilot.click("#sdo-read")
+                await click(pilot, "#sdo-read")
                 await until(pilot, lambda: said(app, "SDO abort 0x05040000", "error"),
                             timeout_s=60)
                 result = app.query_one("#sdo-result", Static).render()

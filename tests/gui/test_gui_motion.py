@@ -11,7 +11,7 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
-from gui_kit import JOINT, Recorder, controller, run, said, start_server, until
+from gui_kit import JOINT, Recorder, click, controller, run, said, start_server, until
 from textual.widgets import DataTable, Input, SelectionList
 
 from marmctl.gui.app import MarmGui
@@ -54,7 +54,7 @@ def test_gui_starts_moves_brakes_and_stops_a_joint(sim: Any) -> None:
             # pick the joint, position mode (the default), default gains, Start
             app.query_one("#joints", SelectionList).select(JOINT)
             assert app.query_one("#gain-0", Input).value == "200"
-            await pilot.click("#start")
+            await click(pilot, "#start")
             await until(pilot, lambda: app.query_one(f"#row-{JOINT}"), what="joint row")
             assert client.state == ClientState.MOTORS_STARTED
             assert said(app, f"controllers started: {JOINT} in POSITION mode", "ok")
@@ -64,7 +64,7 @@ def test_gui_starts_moves_brakes_and_stops_a_joint(sim: Any) -> None:
                         what="drive enabled in position mode")
 
             # brakes: the observer and the row show them released
-            await pilot.click("#release")
+            await click(pilot, "#release")
             await until(pilot, lambda: client.motor(JOINT).brake_status  # type: ignore[union-attr]
                         == BrakeStatus.RELEASED, what="brake released")
             await until(pilot, lambda: "released" in str(
@@ -75,7 +75,7 @@ def test_gui_starts_moves_brakes_and_stops_a_joint(sim: Any) -> None:
             target = q0 + MOVE_RAD
             app.query_one(f"#target-{JOINT}", Input).value = f"{target:.4f}"
             rec.start()
-            await pilot.click(f"#send-{JOINT}")
+            await click(pilot, f"#send-{JOINT}")
             await until(pilot, lambda: abs(pos() - target) < 0.01, what="at the target")
             samples = rec.stop()
             assert client.state == ClientState.MOTORS_CONTROLLED
@@ -111,7 +111,7 @@ def test_gui_starts_moves_brakes_and_stops_a_joint(sim: Any) -> None:
             await pilot.press("f1")
             app.query_one("#speed", Input).value = "0.1"
             app.query_one(f"#target-{JOINT}", Input).value = f"{q0:.4f}"
-            await pilot.click(f"#send-{JOINT}")
+            await click(pilot, f"#send-{JOINT}")
             await pilot.press("f2")
             first = str(page.cell(JOINT, "pos rad"))
             await until(pilot, lambda: str(page.cell(JOINT, "pos rad")) != first,
@@ -134,16 +134,16 @@ def test_gui_starts_moves_brakes_and_stops_a_joint(sim: Any) -> None:
 
             # stop the references (LAST_REF), engage the brake, stop the controller
             await pilot.press("f1")
-            await pilot.click("#stop-refs")
+            await click(pilot, "#stop-refs")
             await until(pilot, lambda: client.state == ClientState.MOTORS_STARTED,
                         what="references stopped")
             await until(pilot, lambda: (st := client.server_status()) is not None
                         and st.state == ServerState.MOTORS_STARTED, what="server started")
             assert said(app, "references stopped (LAST_REF)", "ok")
-            await pilot.click("#engage")
+            await click(pilot, "#engage")
             await until(pilot, lambda: client.motor(JOINT).brake_status  # type: ignore[union-attr]
                         == BrakeStatus.ENGAGED, what="brake engaged")
-            await pilot.click("#stop-motors")
+            await click(pilot, "#stop-motors")
             await until(pilot, lambda: client.state == ClientState.MOTORS_STOPPED,
                         what="controllers stopped")
             await until(pilot, lambda: not app.query(f"#row-{JOINT}"), what="row removed")
