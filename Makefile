@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test test-fast lint bench fuzz clean
+.PHONY: install bytecode demo test test-fast lint bench fuzz clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -15,7 +15,13 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-demo: $(STAMP)
+# The project's bytecode, compiled once: with PYTHONDONTWRITEBYTECODE set (as on these
+# VMs) every process the tests start (servers, their realtime halves, CLI runs) compiled
+# every module again, about 0.25 s each (compileall only redoes what changed).
+bytecode: $(STAMP)
+	@$(PY) -m compileall -q marmctl slave_emulators bench tests > /dev/null
+
+demo: $(STAMP) bytecode
 	$(PY) -m marmctl.demo
 
 FAST := -m "not e2e and not gui and not realtime"
@@ -23,12 +29,12 @@ SLOW := -m "e2e or gui or realtime"
 
 # Lint, the fast tier on both cores, then the tests that bring up a robot one at a time
 # (their verdicts rest on timing: they never share the machine with each other).
-test: $(STAMP) lint
+test: $(STAMP) bytecode lint
 	MARM_TEST_TIER=fast $(PY) -m pytest -q -n 2 $(FAST)
 	$(PY) -m pytest -q --durations=15 $(SLOW)
 
 # The tests that start no process and bring up no robot (see tests/conftest.py).
-test-fast: $(STAMP)
+test-fast: $(STAMP) bytecode
 	MARM_TEST_TIER=fast $(PY) -m pytest -q -n 2 $(FAST)
 
 lint: $(STAMP)
