@@ -7,7 +7,8 @@ emulators' own processes keep theirs: :mod:`marmctl.server` is its own room and
 * **SCHED_FIFO** for the calling thread (:func:`try_fifo`, :func:`realtime_scope`),
   falling back silently where the system does not allow it. Threads started inside
   :func:`realtime_scope` inherit it (POSIX); a child process can start under it
-  (:func:`fifo_preexec`).
+  (:func:`fifo_preexec`), and otherwise starts under the ordinary policy
+  (:func:`ordinary_scheduling`), whatever its parent thread runs at.
 * **the interpreter's switch interval**, shortened while streaming so that no other
   thread of the process holds the interpreter lock for long;
 * **the garbage collector**: the long-lived heap is frozen out of its scans
@@ -31,6 +32,7 @@ __all__ = [
     "STREAM_SWITCH_INTERVAL_S",
     "fifo_preexec",
     "freeze_heap",
+    "ordinary_scheduling",
     "realtime_scope",
     "streaming_tuning",
     "try_fifo",
@@ -88,6 +90,34 @@ def realtime_scope(priority: int = FIFO_PRIORITY) -> Iterator[bool]:
     got = try_fifo(restore, priority)
     try:
         yield got
+    finally:
+        _undo(restore)
+
+
+@contextlib.contextmanager
+def ordinary_scheduling() -> Iterator[None]:
+    """SCHED_OTHER for the calling thread while the block runs, then its policy again.
+
+    A process started in the block inherits it: its start-up (imports, EDS files, a
+    second or more of CPU) does not run under SCHED_FIFO, where it would preempt every
+    ordinary thread of the machine and spend the realtime budget that running servers
+    and controllers need (six server starts from a FIFO thread cost a controller
+    streaming to another server 7 comm breaks; docs/performance.md).
+    """
+    getter = getattr(os, "sched_getscheduler", None)
+    setter = getattr(os, "sched_setscheduler", None)
+    restore: list[Callable[[], None]] = []
+    if getter is not None and setter is not None:
+        try:
+            policy = getter(0)
+            if policy != os.SCHED_OTHER:
+                param = os.sched_getparam(0)
+                setter(0, os.SCHED_OTHER, os.sched_param(0))
+                restore.append(lambda: setter(0, policy, param))
+        except (OSError, ValueError):
+            pass
+    try:
+        yield
     finally:
         _undo(restore)
 

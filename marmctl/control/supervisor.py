@@ -24,6 +24,8 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from marmctl.control.realtime import ordinary_scheduling
+
 __all__ = ["STDERR_MODES", "ChildFailed", "ChildProcess"]
 
 #: Where the child's stderr goes: into stdout, drained into :meth:`ChildProcess.stderr_tail`,
@@ -86,11 +88,14 @@ class ChildProcess:
         self._tail.clear()
         err: int | None = {"stdout": subprocess.STDOUT, "tail": subprocess.PIPE,
                            "inherit": None}[self.stderr]
-        self._proc = subprocess.Popen(
-            self.cmd, stdin=subprocess.PIPE if self.stdin else subprocess.DEVNULL,
-            stdout=subprocess.PIPE, stderr=err, text=True, bufsize=1,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=self.preexec_fn,
-            cwd=self.cwd)
+        # a child starts under the ordinary policy unless its preexec_fn says otherwise,
+        # even when started from a realtime thread (a controller's, a test's)
+        with ordinary_scheduling():
+            self._proc = subprocess.Popen(
+                self.cmd, stdin=subprocess.PIPE if self.stdin else subprocess.DEVNULL,
+                stdout=subprocess.PIPE, stderr=err, text=True, bufsize=1,
+                env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=self.preexec_fn,
+                cwd=self.cwd)
         self._readers = [threading.Thread(target=self._read_stdout, daemon=True)]
         if self.stderr == "tail":
             self._readers.append(threading.Thread(target=self._read_stderr, daemon=True))

@@ -116,6 +116,12 @@ class Master:
                                         name="marm-master-heartbeat", daemon=True)
         self._poller.start()
 
+    def service_threads(self) -> tuple[threading.Thread, ...]:
+        """The master's own threads: the receiver (every frame of the bus) and the
+        heartbeat producer/consumer poller, for a caller that schedules them."""
+        rx = self.network.rx_thread
+        return (self._poller,) if rx is None else (rx, self._poller)
+
     # --- frames -----------------------------------------------------------------------
 
     def _heartbeat_handler(self, node_id: int) -> Callable[[can.Message], None]:

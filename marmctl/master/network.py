@@ -119,6 +119,11 @@ class MasterNetwork(canopen.Network):
                                            daemon=True)
         self._rx_thread.start()
 
+    @property
+    def rx_thread(self) -> threading.Thread | None:
+        """The receiver thread (None before :meth:`start`)."""
+        return self._rx_thread
+
     def disconnect(self) -> None:
         """Stop the receiver thread; the bus stays open (its owner shuts it down)."""
         self._running.clear()

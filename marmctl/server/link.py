@@ -104,7 +104,12 @@ from marmctl.recording.can_trace import CanTraceStats, check_trace_path
 from marmctl.server.flight_recorder import default_flight_recorder_dir
 from marmctl.server.gate import DatagramGate, RxBatch
 from marmctl.server.ipc import Channel, ReadyInfo, open_channel
-from marmctl.server.realtime import RealtimeCore, RealtimeOptions, realtime_main
+from marmctl.server.realtime import (
+    RealtimeCore,
+    RealtimeOptions,
+    ordinary_scheduling,
+    realtime_main,
+)
 from marmctl.server.safety import CommBreakPolicy
 from marmctl.server.shared_image import TELEMETRY_DTYPE, SeqlockRing
 
@@ -580,7 +585,9 @@ class MarmServer:
             spec = (str(config.source_path), config.bus, config.safety)
             self._process = ctx.Process(target=realtime_main, name="marm-realtime",
                                         args=(spec, options, endpoints), daemon=True)
-            self._process.start()
+            # its threads take their own priorities once it is set up
+            with ordinary_scheduling():
+                self._process.start()
         deadline = time.monotonic() + _START_TIMEOUT_S
         while True:
             if self._conn.poll(0.1):

@@ -123,7 +123,7 @@ from marmctl.server.safety import (
 from marmctl.server.shared_image import LINK_DTYPE, SeqlockRing
 from marmctl.server.telemetry import TelemetryEncoder
 
-__all__ = ["RealtimeCore", "RealtimeOptions", "apply_fault", "realtime_main"]
+__all__ = ["RealtimeCore", "RealtimeOptions", "apply_fault", "ordinary_scheduling", "realtime_main"]
 
 LOG = logging.getLogger("marmctl.server")
 
@@ -157,20 +157,50 @@ _PUBLISH_WAIT_CYCLES = 3
 @contextlib.contextmanager
 def _inherited_fifo(priority: int) -> Iterator[None]:
     """SCHED_FIFO for the calling thread while the block runs (the threads it starts
-    inherit it), then its previous policy again; nothing if not permitted."""
+    inherit it), then its previous policy again; nothing if not permitted.
+
+    ``priority`` 0: SCHED_OTHER instead (:func:`ordinary_scheduling`)."""
     try:
         policy = os.sched_getscheduler(0)
         param = os.sched_getparam(0)
     except (AttributeError, OSError):
         yield
         return
-    changed = try_realtime_scheduling(priority)
+    if priority:
+        changed = try_realtime_scheduling(priority)
+    else:
+        changed = policy != os.SCHED_OTHER
+        if changed:
+            try:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                changed = False
     try:
         yield
     finally:
         if changed:
             with contextlib.suppress(OSError):
                 os.sched_setscheduler(0, policy, param)
+
+
+def _raise_to_fifo(threads: Iterable[threading.Thread], priority: int) -> None:
+    """SCHED_FIFO at ``priority`` for running ``threads`` (Linux: by thread id); nothing
+    where not permitted."""
+    for thread in threads:
+        tid = thread.native_id
+        if tid is not None:
+            with contextlib.suppress(AttributeError, OSError):
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+
+
+def ordinary_scheduling() -> contextlib.AbstractContextManager[None]:
+    """SCHED_OTHER for the calling thread while the block runs: a process started in the
+    block inherits it, so that its start-up (imports, EDS files, seconds of CPU) never
+    runs under a realtime policy, where it preempts every ordinary thread and spends the
+    realtime budget of the machine that running servers and controllers need. Measured:
+    six server starts from a SCHED_FIFO thread cost a 333 Hz controller streaming to
+    another server 7 comm breaks (no reference for 53-56 ms)."""
+    return _inherited_fifo(0)
 
 
 def apply_fault(faults: Any, body: InjectFault) -> None:
@@ -388,13 +418,15 @@ class RealtimeCore:
                 bus = can.Bus(interface="marmlocal", channel=self.sim_channel,
                               fd=config.bus.fd)
                 self._owned_buses.append(bus)
-        with _inherited_fifo(_FIELDBUS_FIFO_PRIORITY):
-            if bus is None:
+        if bus is None:
+            with _inherited_fifo(_FIELDBUS_FIFO_PRIORITY):  # its reader thread, if any
                 bus = open_bus(config.bus)
-                self._owned_buses.append(bus)
-            # the embedded lockstep emulator shares this process: under load it answers
-            # later
-            master = Master(config, bus, sdo_timeout_s=1.0 if options.sim else 0.5)
+            self._owned_buses.append(bus)
+        # the EDS files read and checked under the ordinary policy (a second of CPU), the
+        # master's threads then raised; the embedded lockstep emulator shares this
+        # process: under load it answers later
+        master = Master(config, bus, sdo_timeout_s=1.0 if options.sim else 0.5)
+        _raise_to_fifo(master.service_threads(), _FIELDBUS_FIFO_PRIORITY)
         self.master = master
         with _inherited_fifo(_RECORDER_FIFO_PRIORITY):
             if options.can_trace is not None:

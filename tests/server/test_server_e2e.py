@@ -386,8 +386,15 @@ def test_references_at_225_and_500_hz_run_without_a_trip(rig: Rig, rig_driver: D
         assert times[-1] - times[0] >= 1.5
         before, st = _controlled_statuses_during(d, since)
         assert st.ref_window == 100
+        # the server's rolling mean is the client's own pace over the same 100 sends
+        # (the client skips a slot it is late for: a loaded machine makes it > period)
+        arrived = next(t for t, s in d.got.statuses if s is st)
+        sent = [t for t in times if t <= arrived + (time.time() - time.monotonic())]
+        window = sent[-(st.ref_window + 1):]
+        client_mean = (window[-1] - window[0]) / (len(window) - 1)
+        assert st.ref_period_mean_s == pytest.approx(client_mean, rel=0.05), period
         if kept_pace:
-            assert st.ref_period_mean_s == pytest.approx(period, rel=0.05)
+            assert st.ref_period_mean_s == pytest.approx(period, rel=0.1)
         assert st.rate_violations == before.rate_violations
         assert st.comm_breaks == before.comm_breaks
         assert st.refs_rejected == before.refs_rejected
