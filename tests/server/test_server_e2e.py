@@ -212,14 +212,13 @@ def test_figure6_sequence_with_the_robot_in_one_process() -> None:
     assert safety == []
 
 
-#: 100 windows of the rate check's 100 samples; the 10-minute run is `bench link`'s
-EDGE_RUN_S = 20.0
+EDGE_RUN_S = 60.0
 
 
 @pytest.mark.timeout(EDGE_RUN_S + 90)
-def test_marmclient_at_500_hz_with_rate_streams_20_s_without_a_rate_trip() -> None:
+def test_marmclient_at_500_hz_with_rate_streams_60_s_without_a_rate_trip() -> None:
     """A new user's 500 Hz loop: ``MarmClient(period_s=0.002)``, start, release, then
-    ``feed_motors`` + the default :class:`Rate` (catch-up) for 20 s against ``marmctl
+    ``feed_motors`` + the default :class:`Rate` (catch-up) for 60 s against ``marmctl
     server --sim``: the rate check at the band's edge (2.0 ms) never trips. A COMM_BREAK
     is the right answer when this loaded machine stalls the client or the server's
     process beyond the comm-break allowance (measured: load average 10 on 2 cores, the
