@@ -207,6 +207,9 @@ class RobotBridge:
         #: motors a per-arm safety stop took out of the started set, and why
         self._stopped_why: dict[int, str] = {}
         self._gen = 0
+        #: the first image cycle that shows the effect of the last write that changed the
+        #: drives' state (controlword, brake): no command decides on an older image
+        self._settled_from = 0
         self._sdo_lock = threading.Lock()
         self._sdo = SdoCommands(master, config, outputs.codecs, self._sdo_lock,
                                 self.invalidate_limits)
@@ -495,15 +498,17 @@ class RobotBridge:
               min_cycles: int = 0) -> tuple[bool, ProcessImage]:
         """Call ``predicate`` on every new process image until it is true (True) or the
         timeout (False); images of fewer than ``min_cycles`` cycles after the call are
-        not shown to it.
+        not shown to it, nor images that may predate the last write that changed the
+        drives' state (a START_MOTORS right after a safety stop saw its drives still
+        OPERATION ENABLED and was done before they had even disabled).
 
         :raises _Aborted: a safety stop happened meanwhile.
         """
         deadline = time.monotonic() + timeout_s
         image = self._image()
-        first = image.cycle + min_cycles
+        first = max(image.cycle + min_cycles, self._settled_from)
         after = image.cycle
-        if min_cycles == 0 and predicate(image):
+        if image.cycle >= first and predicate(image):
             return True, image
         while True:
             if gen != self._gen:
@@ -532,6 +537,7 @@ class RobotBridge:
         with outputs.lock:
             if gen is not None and gen != self._gen:
                 return
+            self._note_state_write()
             for n in ids:
                 rp = self._rp[n]
                 row = rows[n]
@@ -592,9 +598,17 @@ class RobotBridge:
             self._write_safe_outputs(self.drive_ids, started)
         return sorted(started)
 
+    def _note_state_write(self) -> None:
+        """A write that changes the drives' state went into the output rows: images
+        before :data:`CONFIRM_CYCLES` from now may still show the state before it."""
+        image = self.cyclic.image
+        if image is not None:
+            self._settled_from = max(self._settled_from, image.cycle + CONFIRM_CYCLES)
+
     def _write_safe_outputs(self, ids: Iterable[int], started: set[int]) -> None:
         """Idle control mode, brake engaged, disable operation for the ``started`` drives
         and disable voltage for the others, in the output rows (output lock held)."""
+        self._note_state_write()
         rows = self.cyclic.outputs.rows()
         for n in ids:
             rp = self._rp[n]

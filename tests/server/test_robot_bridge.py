@@ -236,6 +236,21 @@ def test_the_safe_stop_interrupts_a_waiting_command(rig: Rig) -> None:
                "arm 1's drives to leave OPERATION ENABLED")
 
 
+def test_a_start_right_after_a_safe_stop_enables_the_drives_again(rig: Rig) -> None:
+    """The safe stop's disable goes out with the next RPDOs, so for a few cycles the
+    images still show the drives OPERATION ENABLED: a START_MOTORS at once must not take
+    them as enabled (it was done at once, and its drives then disabled and stayed so: the
+    brake release that followed timed out with every brake ENGAGED)."""
+    start(rig)
+    assert rig.bridge.set_brakes((), True).status == Status.OK
+    rig.bridge.safe_stop()
+    start(rig)  # at once
+    assert {rig.state(n) for n in ARM1} == {"OPERATION_ENABLED"}
+    assert all(rig.row(n)[rig.cyclic.outputs.field(n, "Controlword")] == 0x0F for n in ARM1)
+    result = rig.bridge.set_brakes((), True)
+    assert result.status == Status.OK, result.reason
+
+
 def test_stop_motors_stops_all_started_motors(rig: Rig) -> None:
     start(rig)
     partial = rig.bridge.stop_motors((11,))
