@@ -403,6 +403,17 @@ def test_references_at_225_and_500_hz_run_without_a_trip(rig: Rig, rig_driver: D
     d.call(m.StopMotors())
 
 
+def _first_out_of_band(times: list[float], window: int, margin: float) -> int | None:
+    """How many references the client had sent when its own trailing ``window`` send
+    intervals first averaged outside the band (225-500 Hz) by more than ``margin``."""
+    low, high = 0.002 * (1 - margin), (1 / 225) * (1 + margin)
+    for k in range(window, len(times)):
+        mean = (times[k] - times[k - window]) / window
+        if not low <= mean <= high:
+            return k + 1
+    return None
+
+
 @pytest.mark.parametrize("period_s", [0.005, 0.0046, 0.0019])
 def test_rates_outside_the_band_trip_the_rate_check_once_the_window_is_full(
         rig: Rig, rig_driver: Driver, period_s: float) -> None:
@@ -429,10 +440,16 @@ def test_rates_outside_the_band_trip_the_rate_check_once_the_window_is_full(
     assert ev.figures["ref_period_mean_s"] == pytest.approx(period_s, rel=0.05)
     assert ev.figures["ref_period_fitted_s"] == pytest.approx(period_s, rel=0.05)
     assert ev.figures["window"] == 100
-    # the 101st reference completes the window of 100 intervals: not one before (the
-    # client hears of the trip within ~10 ms, plus one cycle of the realtime process:
-    # it reads the references from shared memory once per cycle)
-    assert 101 <= len(times) <= 101 + math.ceil((0.010 + PERIOD) / period_s), len(times)
+    # the 101st reference completes the window of 100 intervals: not one before, and
+    # the trip follows the first window that is out of band by the client's own send
+    # times (101 for a steady stream; later when this machine made the client skip
+    # slots, which brings a 1.9 ms stream's mean back into the band). The client hears
+    # of the trip within ~10 ms, plus one cycle of the realtime process (it reads the
+    # references from shared memory once per cycle).
+    due = _first_out_of_band(times, 100, margin=0.01)
+    assert due is not None, ("the client's own stream never left the band", len(times))
+    assert 101 <= len(times) <= due + math.ceil((0.010 + PERIOD) / period_s), \
+        (len(times), due)
     # (references sent before the client saw the event are refused: REF_REJECTED)
     assert [e.cause for _, e in d.got.safety
             if e.cause != SafetyCause.REF_REJECTED] == [SafetyCause.RATE_DEGRADED]
