@@ -135,8 +135,11 @@ _WORKER_FIFO_PRIORITY = 35
 #: the fieldbus's own threads (a marmsim bus's reader, the master's receiver and its
 #: heartbeat producer): the cyclic thread waits for the TPDOs they take in, the drives'
 #: heartbeat consumers for the heartbeat they send. Under SCHED_OTHER, ordinary load on
-#: the machine delayed them by 300 ms (every node "lost" at once, SYNC gaps of 159 ms)
-_FIELDBUS_FIFO_PRIORITY = 45
+#: the machine delayed them by 300 ms (every node "lost" at once, SYNC gaps of 159 ms).
+#: Above ordinary load, below an application's realtime threads (marmctl's clients ask
+#: for 20): they handle every frame of the bus, and at 45 they preempted a controller's
+#: thread that held its interpreter lock (its other threads then waited)
+_FIELDBUS_FIFO_PRIORITY = 10
 #: the flight recorder's and the CAN trace's writers: lowest FIFO, so that ordinary load
 #: never preempts them while they hold the interpreter lock (the cyclic thread waits)
 _RECORDER_FIFO_PRIORITY = 1
