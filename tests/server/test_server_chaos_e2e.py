@@ -41,7 +41,7 @@ from serverkit import (
     start_holding,
 )
 
-from marmctl.errors import SafetyStop
+from marmctl.errors import CommandRejected, SafetyStop
 from marmctl.protocol import messages as m
 from marmctl.protocol.messages import ControlMode, SafetyCause
 from marmctl.protocol.session import CommandFailed
@@ -94,10 +94,15 @@ def through(rig: ServerRig, profile: str, seed: int = 1, **kwargs: Any
             d.close()
 
 
-def restart(d: Driver) -> dict[int, float]:
+def restart(d: Driver, rig: ServerRig) -> dict[int, float]:
+    """After a trip: the motors started and the brakes released again (a refusal fails
+    with the server's log, which tells why)."""
     d.wait_for(lambda: d.session.state == ClientState.MOTORS_STOPPED, 3.0,
                "the client in MOTORS_STOPPED")
-    return start_holding(d)
+    try:
+        return start_holding(d)
+    except CommandRejected as exc:
+        raise AssertionError(f"restart after a trip: {exc}\n{rig.log_tail(60)}") from exc
 
 
 def swing(q0: dict[int, float], on_tick: Callable[[float], None] | None = None) -> Any:
@@ -142,7 +147,7 @@ def test_500_hz_through_5_percent_loss_and_1_ms_jitter_without_a_trip(
             if not stalled or attempt == LOSSY_ATTEMPTS - 1:
                 break
             if d.got.safety:
-                q0 = restart(d)
+                q0 = restart(d, rig)
                 # the trip's last reports (rejected references, sent every 0.1 s) come in
                 # before the next run clears the events, not during it
                 time.sleep(0.3)
@@ -191,7 +196,7 @@ def test_a_50_ms_outage_mid_trajectory_engages_the_brakes_in_time(rig: ServerRig
                     round(1e3 * gap, 1), rig.log_tail())
                 voided.append(("before the outage", round(1e3 * send_gap(times), 1),
                                round(1e3 * gap, 1)))
-                q0 = restart(d)
+                q0 = restart(d, rig)
                 continue
             start_s, last_up = cut[0]
             t_cmd = rec.wait_all("rpdo", lambda f: f.brake == 2, last_up, 2.0)
@@ -204,7 +209,7 @@ def test_a_50_ms_outage_mid_trajectory_engages_the_brakes_in_time(rig: ServerRig
                 break
             voided.append(("stalled", round(1e3 * send_gap(before), 1),
                            round(1e3 * gap_before, 1), round(1e3 * sync_gap, 1)))
-            q0 = restart(d)
+            q0 = restart(d, rig)
         else:  # no verdict either way: every run was disturbed by this machine
             pytest.skip(f"this machine stalled in every one of {ATTEMPTS} runs "
                         f"(why, client gap, forwarded gap[, SYNC gap] ms): {voided}")
