@@ -140,9 +140,6 @@ _WORKER_FIFO_PRIORITY = 35
 #: for 20): they handle every frame of the bus, and at 45 they preempted a controller's
 #: thread that held its interpreter lock (its other threads then waited)
 _FIELDBUS_FIFO_PRIORITY = 10
-#: the flight recorder's and the CAN trace's writers: lowest FIFO, so that ordinary load
-#: never preempts them while they hold the interpreter lock (the cyclic thread waits)
-_RECORDER_FIFO_PRIORITY = 1
 #: cycle-period deviations kept for the jitter figure (16 s at 500 Hz)
 _JITTER_HISTORY = 8192
 #: how often the jitter p99 figure is recomputed (a partition of 8192 values)
@@ -431,11 +428,12 @@ class RealtimeCore:
         master = Master(config, bus, sdo_timeout_s=1.0 if options.sim else 0.5)
         _raise_to_fifo(master.service_threads(), _FIELDBUS_FIFO_PRIORITY)
         self.master = master
-        with _inherited_fifo(_RECORDER_FIFO_PRIORITY):
-            if options.can_trace is not None:
-                self.can_trace = CanTraceRecorder(options.can_trace)
-                self.can_trace.attach(master.network)
-            self._start_flight_recorder(master)
+        # the writers stay ordinary: a flight-recorder dump is seconds of CPU after a trip,
+        # which under SCHED_FIFO starved the controller that started again meanwhile
+        if options.can_trace is not None:
+            self.can_trace = CanTraceRecorder(options.can_trace)
+            self.can_trace.attach(master.network)
+        self._start_flight_recorder(master)
         master.subscribe_heartbeat(self._on_heartbeat)
         master.subscribe_emcy(self._on_emcy)
         report = master.discover()
