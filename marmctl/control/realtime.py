@@ -27,6 +27,8 @@ import os
 import sys
 from collections.abc import Callable, Iterator
 
+from marmctl.scheduling import ordinary_scheduling
+
 __all__ = [
     "FIFO_PRIORITY",
     "STREAM_SWITCH_INTERVAL_S",
@@ -90,34 +92,6 @@ def realtime_scope(priority: int = FIFO_PRIORITY) -> Iterator[bool]:
     got = try_fifo(restore, priority)
     try:
         yield got
-    finally:
-        _undo(restore)
-
-
-@contextlib.contextmanager
-def ordinary_scheduling() -> Iterator[None]:
-    """SCHED_OTHER for the calling thread while the block runs, then its policy again.
-
-    A process started in the block inherits it: its start-up (imports, EDS files, a
-    second or more of CPU) does not run under SCHED_FIFO, where it would preempt every
-    ordinary thread of the machine and spend the realtime budget that running servers
-    and controllers need (six server starts from a FIFO thread cost a controller
-    streaming to another server 7 comm breaks; docs/performance.md).
-    """
-    getter = getattr(os, "sched_getscheduler", None)
-    setter = getattr(os, "sched_setscheduler", None)
-    restore: list[Callable[[], None]] = []
-    if getter is not None and setter is not None:
-        try:
-            policy = getter(0)
-            if policy != os.SCHED_OTHER:
-                param = os.sched_getparam(0)
-                setter(0, os.SCHED_OTHER, os.sched_param(0))
-                restore.append(lambda: setter(0, policy, param))
-        except (OSError, ValueError):
-            pass
-    try:
-        yield
     finally:
         _undo(restore)
 

@@ -101,15 +101,11 @@ from marmctl.protocol.session import (
 )
 from marmctl.protocol.states import IllegalTransition, ServerEvent, ServerState
 from marmctl.recording.can_trace import CanTraceStats, check_trace_path
+from marmctl.scheduling import ordinary_scheduling
 from marmctl.server.flight_recorder import default_flight_recorder_dir
 from marmctl.server.gate import DatagramGate, RxBatch
 from marmctl.server.ipc import Channel, ReadyInfo, open_channel
-from marmctl.server.realtime import (
-    RealtimeCore,
-    RealtimeOptions,
-    ordinary_scheduling,
-    realtime_main,
-)
+from marmctl.server.realtime import RealtimeCore, RealtimeOptions, realtime_main
 from marmctl.server.safety import CommBreakPolicy
 from marmctl.server.shared_image import TELEMETRY_DTYPE, SeqlockRing
 

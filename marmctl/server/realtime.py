@@ -123,7 +123,7 @@ from marmctl.server.safety import (
 from marmctl.server.shared_image import LINK_DTYPE, SeqlockRing
 from marmctl.server.telemetry import TelemetryEncoder
 
-__all__ = ["RealtimeCore", "RealtimeOptions", "apply_fault", "ordinary_scheduling", "realtime_main"]
+__all__ = ["RealtimeCore", "RealtimeOptions", "apply_fault", "realtime_main"]
 
 LOG = logging.getLogger("marmctl.server")
 
@@ -137,8 +137,8 @@ _WORKER_FIFO_PRIORITY = 35
 #: heartbeat consumers for the heartbeat they send. Under SCHED_OTHER, ordinary load on
 #: the machine delayed them by 300 ms (every node "lost" at once, SYNC gaps of 159 ms).
 #: Above ordinary load, below an application's realtime threads (marmctl's clients ask
-#: for 20): they handle every frame of the bus, and at 45 they preempted a controller's
-#: thread that held its interpreter lock (its other threads then waited)
+#: for 20): they handle every frame of the bus, and must not preempt a controller's
+#: thread that holds its interpreter lock (its other threads would wait)
 _FIELDBUS_FIFO_PRIORITY = 10
 #: cycle-period deviations kept for the jitter figure (16 s at 500 Hz)
 _JITTER_HISTORY = 8192
@@ -157,24 +157,14 @@ _PUBLISH_WAIT_CYCLES = 3
 @contextlib.contextmanager
 def _inherited_fifo(priority: int) -> Iterator[None]:
     """SCHED_FIFO for the calling thread while the block runs (the threads it starts
-    inherit it), then its previous policy again; nothing if not permitted.
-
-    ``priority`` 0: SCHED_OTHER instead (:func:`ordinary_scheduling`)."""
+    inherit it), then its previous policy again; nothing if not permitted."""
     try:
         policy = os.sched_getscheduler(0)
         param = os.sched_getparam(0)
     except (AttributeError, OSError):
         yield
         return
-    if priority:
-        changed = try_realtime_scheduling(priority)
-    else:
-        changed = policy != os.SCHED_OTHER
-        if changed:
-            try:
-                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-            except OSError:
-                changed = False
+    changed = try_realtime_scheduling(priority)
     try:
         yield
     finally:
@@ -191,16 +181,6 @@ def _raise_to_fifo(threads: Iterable[threading.Thread], priority: int) -> None:
         if tid is not None:
             with contextlib.suppress(AttributeError, OSError):
                 os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
-
-
-def ordinary_scheduling() -> contextlib.AbstractContextManager[None]:
-    """SCHED_OTHER for the calling thread while the block runs: a process started in the
-    block inherits it, so that its start-up (imports, EDS files, seconds of CPU) never
-    runs under a realtime policy, where it preempts every ordinary thread and spends the
-    realtime budget of the machine that running servers and controllers need. Measured:
-    six server starts from a SCHED_FIFO thread cost a 333 Hz controller streaming to
-    another server 7 comm breaks (no reference for 53-56 ms)."""
-    return _inherited_fifo(0)
 
 
 def apply_fault(faults: Any, body: InjectFault) -> None:
@@ -428,8 +408,8 @@ class RealtimeCore:
         master = Master(config, bus, sdo_timeout_s=1.0 if options.sim else 0.5)
         _raise_to_fifo(master.service_threads(), _FIELDBUS_FIFO_PRIORITY)
         self.master = master
-        # the writers stay ordinary: a flight-recorder dump is seconds of CPU after a trip,
-        # which under SCHED_FIFO starved the controller that started again meanwhile
+        # the writers stay ordinary: a flight-recorder dump is seconds of CPU right after
+        # a trip, when the controller starts again
         if options.can_trace is not None:
             self.can_trace = CanTraceRecorder(options.can_trace)
             self.can_trace.attach(master.network)
