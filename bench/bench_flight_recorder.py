@@ -4,14 +4,17 @@
   3 IMU, 1 power board), the references of one SET_MOTOR_REFS (18 motors), one bus frame
   through the tap, as CPU time of the calling thread (``time.thread_time``) per call;
 * the frames per cycle of the embedded simulator (what the frame ring is sized for);
-* a dump of a full 10 s ring at 500 Hz: the writer thread's CPU time and wall time, the
-  file size.
+* a dump of a full 10 s ring at 500 Hz: the writer's CPU time (the forked child's), the
+  CPU time it costs the recording process, the wall time, the file size;
+* how long the fork holds the interpreter lock of a ``MarmServer(sim=True)`` (the realtime
+  threads wait that long once per dump), and that process's resident size.
 
 Figures go into ``results`` (``flight_recorder.*``).
 """
 
 from __future__ import annotations
 
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -35,7 +38,9 @@ def _per_call_us(fn: Any, calls: int = CALLS) -> float:
     return (time.thread_time() - t0) / calls * 1e6
 
 
-def _frames_per_cycle() -> float:
+def _sim_server_figures() -> tuple[float, float, float]:
+    """A ``MarmServer(sim=True)``: bus frames per cycle, the fork pause of one dump (s),
+    the process's resident size (MB)."""
     from marmctl.config import load_robot_config
     from marmctl.server.core import MarmServer
 
@@ -46,7 +51,18 @@ def _frames_per_cycle() -> float:
         time.sleep(1.0)
         f0, c0 = rec.frames.written, rec.motors.written
         time.sleep(2.0)
-        return (rec.frames.written - f0) / max(1, rec.motors.written - c0)
+        per_cycle = (rec.frames.written - f0) / max(1, rec.motors.written - c0)
+        rec.dump("COMM_BREAK", _bench_event, time.monotonic() - rec.after_trip_s)
+        rec.wait_idle(120.0)
+        pause = rec.dumps[-1].fork_pause_s
+        with open("/proc/self/statm") as statm:
+            rss_mb = int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+        return per_cycle, pause, rss_mb
+
+
+def _bench_event(path: Path | None) -> m.SafetyEvent:
+    return m.SafetyEvent(m.SafetyCause.COMM_BREAK, m.SafetyAction.RECOVERY,
+                         m.ServerState.MOTORS_STOPPED, 0, 0, f"bench {path}", {})
 
 
 def run(results: dict[str, Any]) -> None:
@@ -71,17 +87,13 @@ def run(results: dict[str, Any]) -> None:
             for _ in range(rec.frames.capacity):
                 rec.frames.on_sent(frame)
             cpu0, wall0 = time.process_time(), time.monotonic()
-            rec.dump("COMM_BREAK", lambda p: m.SafetyEvent(
-                m.SafetyCause.COMM_BREAK, m.SafetyAction.RECOVERY, m.ServerState.MOTORS_STOPPED,
-                0, 0, f"bench {p}", {}), time.monotonic() - rec.after_trip_s)
+            rec.dump("COMM_BREAK", _bench_event, time.monotonic() - rec.after_trip_s)
             rec.wait_idle(600.0)
-            cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+            own_cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
             (dump,) = rec.dumps
-            size = dump.bytes_written
-            state = dump.state
         finally:
             rec.close()
-    per_cycle_sim = _frames_per_cycle()
+    per_cycle_sim, sim_fork_pause, sim_rss_mb = _sim_server_figures()
     figures = {
         "flight_recorder.telemetry_per_cycle_us": round(telemetry_us, 2),
         "flight_recorder.refs_per_message_us": round(refs_us, 2),
@@ -89,10 +101,14 @@ def run(results: dict[str, Any]) -> None:
         "flight_recorder.sim_frames_per_cycle": round(per_cycle_sim, 1),
         "flight_recorder.cycle_cost_us": round(telemetry_us + refs_us
                                                + per_cycle_sim * frame_us, 1),
-        "flight_recorder.dump_10s_cpu_s": round(cpu, 2),
+        "flight_recorder.dump_10s_cpu_s": round(dump.cpu_s, 2),
+        "flight_recorder.dump_10s_recorder_cpu_s": round(own_cpu, 3),
         "flight_recorder.dump_10s_wall_s": round(wall, 2),
-        "flight_recorder.dump_10s_bytes": size,
-        "flight_recorder.dump_state": state,
+        "flight_recorder.dump_10s_bytes": dump.bytes_written,
+        "flight_recorder.dump_state": dump.state,
+        "flight_recorder.writer": "forked" if rec.fork else "thread",
+        "flight_recorder.sim_server_fork_pause_ms": round(sim_fork_pause * 1e3, 2),
+        "flight_recorder.sim_server_rss_mb": round(sim_rss_mb),
     }
     for k, v in figures.items():
         print(f"  {k:44s} {v}")

@@ -16,17 +16,20 @@ waits for) of three things in preallocated rings in memory:
 Each ring has one counter of the entries written, raised only after an entry is
 complete. On a trip (:meth:`FlightRecorder.dump`, called where the SAFETY_EVENT is made)
 the recorder only names the file and queues a job: nothing is copied or written in the
-caller. Its writer thread (nice 19, at most 20 % of a CPU: a dump competing for the CPU
-made the embedded simulator's heartbeats late) waits ``after_trip_s`` (the reaction is in
-the file too), copies
-the rings oldest first in slices (releasing the GIL between them) while the producers go
-on, drops the entries that were overwritten during the copy (counter before and after),
-and writes the MCAP file with the recording's schemas
-(:mod:`marmctl.recording.writer`): ``/marm/motor_status``, ``/marm/ft6``, ``/marm/imu``,
-``/marm/power``, ``/marm/motor_refs``, ``/marm/can_frames`` (columnar batches) and the
-trip's ``/marm/safety_events``. A write that fails (a full disk, a directory that
-cannot be created) loses that dump — logged and listed with its error — never the robot.
-A trip while the previous dump is still waiting goes into that same file.
+caller. Its writer thread waits ``after_trip_s`` (the reaction is in the file too) and
+until the robot stands still (at most 2 s more: the fork holds the interpreter lock for a
+few ms), then forks: the child has the rings as they were at that instant (copy on
+write), encodes them at nice 10 and exits, so the seconds of encoding share no
+interpreter lock with the cyclic loop. Where the platform cannot fork, the thread itself
+copies the rings in slices (at most 20 % of a CPU, the GIL released between them) while
+the producers go on, drops the entries overwritten during the copy (counter before and
+after), and encodes while the robot stands still. Either writes the MCAP file with the
+recording's schemas (:mod:`marmctl.recording.writer`): ``/marm/motor_status``,
+``/marm/ft6``, ``/marm/imu``, ``/marm/power``, ``/marm/motor_refs``,
+``/marm/can_frames`` (columnar batches) and the trip's ``/marm/safety_events``. A write
+that fails (a full disk, a directory that cannot be created) loses that dump — logged
+and listed with its error — never the robot. A trip while the previous dump is still
+waiting goes into that same file.
 """
 
 from __future__ import annotations
@@ -34,11 +37,13 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime
+import gc
 import json
 import logging
 import math
 import os
 import re
+import signal
 import struct
 import threading
 import time
@@ -118,6 +123,11 @@ _YIELD_S = 0.0002  #: the writer sleeps at least this long between slices
 #: its heartbeats) fall behind by 1.4 s (every node "lost"); paced, nothing was late
 _WRITER_DUTY = 0.2
 _MOVING_POLL_S = 0.05  #: how often a paused writer looks whether the motion has ended
+#: a forked writer forks once the robot stands still (the fork holds the interpreter lock:
+#: 6.7 ms of CPU in a 184 MB ``MarmServer(sim=True)``), at the latest this long after the
+#: trip's ``after_trip_s``: the rings hold this much more, so that the trip's window is
+#: still there
+_STILL_WAIT_S = 2.0
 
 
 def _pace(since: float, duty: float = _WRITER_DUTY) -> float:
@@ -129,6 +139,15 @@ def _pace(since: float, duty: float = _WRITER_DUTY) -> float:
 
 
 Pace = Callable[[float], float]
+
+
+def _no_pace(since: float) -> float:
+    return since
+
+
+class _WriterFailed(Exception):
+    """The forked writer's own error message."""
+
 _MAX_QUEUED = 4  #: dumps waiting at most (more trips in a burst share the last file)
 _HISTORY = 16  #: dumps remembered for :attr:`FlightRecorder.dumps`
 #: how a SAFETY_EVENT's detail names the dump (``flight_recorder_file`` parses it)
@@ -265,6 +284,10 @@ class DumpRecord:
     error: str | None = None
     bytes_written: int = 0
     span_s: float = 0.0  #: seconds of telemetry before the trip it holds
+    cpu_s: float = 0.0  #: CPU time of the writing (the forked child's, or the thread's)
+    #: the CPU time of the fork, which holds this process's interpreter lock (0: written
+    #: in a thread)
+    fork_pause_s: float = 0.0
     _trip_mono: float = 0.0
     _taken: bool = False  #: the rings were copied: later trips need a new file
 
@@ -285,13 +308,19 @@ class FlightRecorder:
     :param after_trip_s: how long after the trip the rings are copied (the reaction).
     :param metadata: ``str -> str`` items stored in every dump (MCAP metadata
         ``marmctl``: server version, robot name).
+    :param moving: says the robot moves: a writer thread (no fork) waits before encoding.
+    :param fork: write each dump in a forked child (None: where ``os.fork`` exists).
+        In a thread, a writer that ordinary load preempted while it held the interpreter
+        lock stalled every realtime thread of the process: under two CPU hogs the
+        embedded simulator's heartbeats came 1-2 s late.
     :raises ValueError: a bad parameter.
     """
 
     def __init__(self, seconds: float, directory: Path | str, *, motors: int, ft6: int,
                  imu: int, power: int, nodes: int, after_trip_s: float = 0.5,
                  metadata: dict[str, str] | None = None,
-                 moving: Callable[[], bool] | None = None) -> None:
+                 moving: Callable[[], bool] | None = None,
+                 fork: bool | None = None) -> None:
         if not (math.isfinite(seconds) and seconds > 0):
             raise ValueError(f"the flight recorder keeps > 0 s, got {seconds!r}")
         if not (math.isfinite(after_trip_s) and after_trip_s >= 0):
@@ -304,7 +333,8 @@ class FlightRecorder:
         #: would share the interpreter lock with the cyclic loop and delay the next
         #: safety reaction (measured: a comm break 0.7-3.6 ms late while a dump was written)
         self._moving = moving
-        cycles = math.ceil((seconds + after_trip_s) / _MIN_PERIOD_S) + 16
+        self.fork = hasattr(os, "fork") if fork is None else fork
+        cycles = math.ceil((seconds + after_trip_s + _STILL_WAIT_S) / _MIN_PERIOD_S) + 16
         self.motors = _RecordRing(MOTOR_STATUS_DTYPE, cycles, max(1, motors))
         self.ft6 = _RecordRing(FT6_DTYPE, cycles, max(1, ft6))
         self.imu = _RecordRing(IMU_DTYPE, cycles, max(1, imu))
@@ -427,8 +457,6 @@ class FlightRecorder:
         return self._pace(since)
 
     def _run(self) -> None:
-        with contextlib.suppress(OSError, AttributeError):  # the lowest CPU priority
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
         while True:
             with self._lock:
                 while not self._jobs and not self._closing:
@@ -442,12 +470,20 @@ class FlightRecorder:
                     self._wake.wait(wait)
                 job._taken = True  # a trip from now on starts a new file
             try:
-                self._write(job)
+                if self.fork:
+                    self._wait_until_still(job)
+                    self._write_forked(job)
+                else:
+                    cpu = time.thread_time()
+                    self._write(job, self._pace, self._encode_pace)
+                    job.cpu_s = time.thread_time() - cpu
                 job.state = "written"
                 LOG.warning("flight recorder: %s written (%.1f s before the %s trip, "
                             "%d bytes)", job.path, job.span_s, job.cause, job.bytes_written)
             except Exception as exc:  # a full disk loses the dump, never the robot
-                job.state, job.error = "failed", f"{type(exc).__name__}: {exc}"
+                job.state = "failed"
+                job.error = (str(exc) if isinstance(exc, _WriterFailed)
+                             else f"{type(exc).__name__}: {exc}")
                 LOG.error("flight recorder: %s lost: %s (the robot is unaffected)",
                           job.path, job.error)
                 with contextlib.suppress(OSError):
@@ -455,7 +491,64 @@ class FlightRecorder:
             with self._lock:
                 self._jobs.popleft()
 
-    def _write(self, job: DumpRecord) -> None:
+    def _wait_until_still(self, job: DumpRecord) -> None:
+        """Until the robot stands still, or ``_STILL_WAIT_S`` is used up."""
+        deadline = job._trip_mono + self.after_trip_s + _STILL_WAIT_S
+        while (self._moving is not None and not self._closing and self._moving()
+               and time.monotonic() < deadline):
+            time.sleep(_MOVING_POLL_S)
+
+    def _write_forked(self, job: DumpRecord) -> None:
+        """:meth:`_write` in a forked child; its figures (or its error) come back through
+        a pipe."""
+        # imported before the fork: the child must take no import lock another thread held
+        import mcap.writer  # noqa: F401
+
+        import marmctl.recording.writer  # noqa: F401
+
+        job.path.parent.mkdir(parents=True, exist_ok=True)  # fail before the fork
+        read_fd, write_fd = os.pipe()
+        forked = time.thread_time()  # CPU time: the wait for the lock afterwards is not
+        pid = os.fork()
+        if pid:
+            job.fork_pause_s = time.thread_time() - forked
+        else:  # the child: this thread only, the rings as they were at the fork
+            code = 1
+            try:
+                os.close(read_fd)
+                gc.disable()  # a collection would touch (and copy) the server's pages
+                # a Ctrl-C of the terminal stops the server, which waits for this dump;
+                # the server's own SIGTERM handler is not this process's
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                with contextlib.suppress(OSError):
+                    os.nice(10)
+                self._write(job, _no_pace, _no_pace)
+                report: dict[str, Any] = {"bytes": job.bytes_written, "span_s": job.span_s}
+                code = 0
+            except BaseException as exc:  # reported to the parent
+                report = {"error": f"{type(exc).__name__}: {exc}"}
+            finally:
+                with contextlib.suppress(BaseException):
+                    os.write(write_fd, json.dumps(report).encode())
+                os._exit(code)
+        os.close(write_fd)
+        chunks: list[bytes] = []
+        try:
+            while chunk := os.read(read_fd, 4096):
+                chunks.append(chunk)
+        finally:
+            os.close(read_fd)
+            _, status, usage = os.wait4(pid, 0)
+        job.cpu_s = usage.ru_utime + usage.ru_stime
+        report = json.loads(b"".join(chunks) or b"{}")
+        if "error" in report:
+            raise _WriterFailed(str(report["error"]))
+        if "bytes" not in report:
+            raise _WriterFailed(f"the writer process died (wait status {status})")
+        job.bytes_written, job.span_s = int(report["bytes"]), float(report["span_s"])
+
+    def _write(self, job: DumpRecord, pace: Pace, encode_pace: Pace) -> None:
         from mcap.writer import CompressionType, Writer
 
         from marmctl.recording.writer import (
@@ -468,7 +561,6 @@ class FlightRecorder:
 
         since = job._trip_mono - self.seconds
         job.path.parent.mkdir(parents=True, exist_ok=True)  # fail before the work
-        pace, encode_pace = self._pace, self._encode_pace
         telemetry = [(stream_spec(name), ring.snapshot(pace), body_type)
                      for name, ring, body_type
                      in (("motor_status", self.motors, MotorStatus),

@@ -5,6 +5,8 @@ that cannot be written loses the dump, never the robot."""
 from __future__ import annotations
 
 import json
+import os
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -28,7 +30,7 @@ from marmctl.testing import wait_until
 
 pytestmark = pytest.mark.timeout(120)
 
-PERIOD = 0.004
+PERIOD = 0.003  # mid-band (2.0-4.44 ms): stalls of this process (and its server) do not trip
 NODE = 16
 GAINS = (200.0, 0.0, 10.0, 0.0, 0.0)
 KEEP_S = 1.5  #: the flight recorder's window in these tests (shorter than the stream)
@@ -46,13 +48,28 @@ def server(dump_dir: Path) -> Iterator[MarmServer]:
     with MarmServer(load_robot_config(), sim=True, port=0, switch_interval_s=0.0005,
                     comm_break_threshold_s=0.1, flight_recorder_s=KEEP_S,
                     flight_recorder_dir=dump_dir) as srv:
+        recorder = srv.flight_recorder
+        assert recorder is not None
+        # a dump holds KEEP_S before its trip: the server runs that long first
+        wait_until(lambda: recorder.motors.written > 0 and time.monotonic()
+                   - recorder.motors.time_s[0] > KEEP_S + 0.2, 10.0, "KEEP_S of telemetry")
         yield srv
 
 
-def _comm_break(srv: MarmServer) -> tuple[m.SafetyEvent, float, float]:
-    """Start NODE, stream references for STREAM_S, go silent: (event, wall time of the
-    first and of the last reference)."""
+#: the trips a stream ending in silence makes: the comm break, or the rate out of band
+#: first when this process (its server is in it) stalled the stream
+_TRIPS = (SafetyCause.COMM_BREAK, SafetyCause.RATE_DEGRADED)
+
+
+def _trip(srv: MarmServer) -> tuple[m.SafetyEvent, list[float]]:
+    """Start NODE, stream references for STREAM_S (until a trip), go silent: (the trip's
+    event as the server made it, the wall times the references were sent)."""
     wait_until(lambda: srv.session.controller is None, 10.0, "no controller")
+    since = len(srv.safety_events)
+
+    def trips() -> list[m.SafetyEvent]:  # the server's own list: a datagram may be lost
+        return [ev for ev in srv.safety_events[since:] if ev.cause in _TRIPS]
+
     d = Driver(srv.address, name="tripping")
     try:
         d.connect(PERIOD)
@@ -60,12 +77,12 @@ def _comm_break(srv: MarmServer) -> tuple[m.SafetyEvent, float, float]:
         d.call(m.StartMotors((m.MotorStart(NODE, ControlMode.POSITION, GAINS),)))
         q0 = {NODE: d.positions()[NODE]}
         sent = d.stream(PERIOD, STREAM_S, hold(q0), {NODE: ControlMode.POSITION},
-                        {NODE: GAINS})
-        ev = d.wait_safety(SafetyCause.COMM_BREAK, timeout_s=5.0)
+                        {NODE: GAINS}, stop=lambda: bool(trips()))
+        wait_until(lambda: bool(trips()), 5.0, "a COMM_BREAK (or RATE_DEGRADED) trip")
         d.call(m.Disconnect())
     finally:
         d.close()
-    return ev, sent[0], sent[-1]
+    return trips()[0], sent
 
 
 def _messages(path: Path) -> dict[str, list[tuple[int, Any]]]:
@@ -77,14 +94,41 @@ def _messages(path: Path) -> dict[str, list[tuple[int, Any]]]:
     return out
 
 
-def test_a_trip_writes_the_seconds_before_it(server: MarmServer, dump_dir: Path) -> None:
-    ev, first_ref, last_ref = _comm_break(server)
+@pytest.mark.parametrize("fork", [True, False], ids=["forked-writer", "writer-thread"])
+def test_a_trip_writes_the_seconds_before_it(server: MarmServer, dump_dir: Path,
+                                             fork: bool,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """Both writers: a forked child (where the platform forks) and the paced thread."""
+    recorder = server.flight_recorder
+    assert recorder is not None
+    recorder.fork = fork
+    forks: list[int] = []
+    real_fork = os.fork
+
+    def counted_fork() -> int:
+        pid = real_fork()
+        if pid:
+            forks.append(pid)
+        return pid
+
+    monkeypatch.setattr(os, "fork", counted_fork)
+    try:
+        _trip_writes_the_seconds_before_it(server, dump_dir)
+    finally:
+        recorder.fork = True
+    assert len(forks) == (1 if fork else 0)
+
+
+def _trip_writes_the_seconds_before_it(server: MarmServer, dump_dir: Path) -> None:
+    ev, sent = _trip(server)
+    first_ref, last_ref = sent[0], sent[-1]
     assert ev.action == SafetyAction.RECOVERY
     # the SAFETY_EVENT names the file; the dump is written in the background
     name = flight_recorder_file(ev.detail)
     assert name is not None, ev.detail
     path = Path(name)
-    assert path.parent == dump_dir and "comm_break" in path.name
+    cause = ev.cause.name
+    assert path.parent == dump_dir and cause.lower() in path.name
     recorder = server.flight_recorder
     assert recorder is not None and recorder.wait_idle(60.0)
     (dump,) = [d for d in recorder.dumps if d.path == path]
@@ -108,7 +152,9 @@ def test_a_trip_writes_the_seconds_before_it(server: MarmServer, dump_dir: Path)
     assert all(r["motor_id"] == [NODE] for _, r in refs)
     assert ref_times[-1] == pytest.approx(last_ref, abs=0.2)
     assert ref_times[0] == pytest.approx(max(first_ref, dump.trip_time - KEEP_S), abs=0.2)
-    assert len(refs) > 0.5 * min(STREAM_S, KEEP_S) / PERIOD
+    # every reference sent in the window before the trip (a datagram may be lost)
+    in_window = [t for t in sent if dump.trip_time - KEEP_S + 0.05 < t < dump.trip_time - 0.05]
+    assert len(refs) >= 0.9 * len(in_window) > 0, (len(refs), len(in_window))
     # the bus: frames both ways (SYNC/RPDOs sent, TPDOs received) before the trip
     batches = [b for _, b in msgs["/marm/can_frames"]]
     rx = [x for b in batches for x in b["rx"]]
@@ -118,11 +164,11 @@ def test_a_trip_writes_the_seconds_before_it(server: MarmServer, dump_dir: Path)
     assert all(len(d) <= 128 for b in batches for d in b["data"])
     # the event itself
     (event_msg,) = msgs["/marm/safety_events"]
-    assert event_msg[1]["cause"] == int(SafetyCause.COMM_BREAK)
+    assert event_msg[1]["cause"] == int(ev.cause)
     assert name in event_msg[1]["detail"]
     with path.open("rb") as f:
         meta = {r.name: r.metadata for r in make_reader(f).iter_metadata()}
-    assert meta["marmctl.flight_recorder"]["cause"] == "COMM_BREAK"
+    assert meta["marmctl.flight_recorder"]["cause"] == cause
     assert meta["marmctl"]["simulator"] == "true"
     # the recording reader (and so `marmctl plot`) opens it too
     recording = load_recording(path)
@@ -137,7 +183,7 @@ def test_a_trip_writes_the_seconds_before_it(server: MarmServer, dump_dir: Path)
     assert code == 0
     doc = json.loads(out.getvalue())
     listed = doc["safety"]["flight_recorder"]
-    assert listed and listed[-1]["file"] == name and listed[-1]["cause"] == "COMM_BREAK"
+    assert listed and listed[-1]["file"] == name and listed[-1]["cause"] == cause
     with CliRunner().isolation() as (out, _err, _):
         code = main(["--port", str(server.address[1]), "status"])
     assert code == 0 and "flight recorder" in out.getvalue().decode()
@@ -151,7 +197,7 @@ def test_a_dump_that_cannot_be_written_is_lost_not_the_robot(
     blocker.write_text("the dump directory cannot be created here")
     recorder.directory = blocker / "dumps"
     try:
-        ev, _, _ = _comm_break(server)
+        ev, _ = _trip(server)
         name = flight_recorder_file(ev.detail)
         assert name is not None and ev.action == SafetyAction.RECOVERY
         assert recorder.wait_idle(60.0)
@@ -161,6 +207,37 @@ def test_a_dump_that_cannot_be_written_is_lost_not_the_robot(
         assert not Path(name).exists()
     finally:
         recorder.directory = blocker.parent
+    _the_robot_goes_on(server)
+
+
+def test_a_dump_the_forked_writer_cannot_open_is_reported(
+        server: MarmServer, dump_dir: Path) -> None:
+    """The child's own error comes back through its pipe, and the robot goes on."""
+    recorder = server.flight_recorder
+    assert recorder is not None and recorder.fork
+    opened: list[Path] = []
+    original = recorder._file_for
+
+    def a_directory_in_the_way(cause: str, wall: float) -> Path:
+        path = original(cause, wall)
+        path.mkdir(parents=True)  # open(path, "wb") fails in the child
+        opened.append(path)
+        return path
+
+    recorder._file_for = a_directory_in_the_way
+    try:
+        ev, _ = _trip(server)
+        assert recorder.wait_idle(60.0)
+    finally:
+        del recorder._file_for
+    dump = recorder.dumps[-1]
+    assert [dump.path] == opened and flight_recorder_file(ev.detail) == str(dump.path)
+    assert dump.state == "failed"
+    assert dump.error is not None and dump.error.startswith("IsADirectoryError"), dump.error
+    _the_robot_goes_on(server)
+
+
+def _the_robot_goes_on(server: MarmServer) -> None:
     # the robot goes on: a controller connects and starts motors again
     d = Driver(server.address, name="after")
     try:
