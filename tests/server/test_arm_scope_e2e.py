@@ -98,19 +98,51 @@ def _drop_soon(server: MarmServer, node: int) -> threading.Thread:
     return thread
 
 
+def _stall_trips(events: list[SafetyEvent]) -> list[SafetyEvent]:
+    """The trips of a stall of this loaded machine (not what the test is about): a comm
+    break, the rate out of band, or a node other than the dropped one "lost"."""
+    return [e for e in events if (e.action == SafetyAction.RECOVERY and e.cause in (
+        SafetyCause.COMM_BREAK, SafetyCause.RATE_DEGRADED)) or (
+        e.cause == SafetyCause.NODE_LOST and e.node_id != 23)]
+
+
+def _settle_attempt(r: Rig, since: int, dropped: bool) -> list[SafetyEvent]:
+    """After an attempt: the server's safety events since index ``since``, once the
+    NODE_LOST of node 23 was made (if it was dropped) and the server left
+    MOTORS_CONTROLLED, and once the client heard each of them (a late event of this
+    attempt must not land in the next)."""
+    server, client = r.server, r.client
+
+    def events() -> list[SafetyEvent]:
+        return server.safety_events[since:]
+
+    if dropped:
+        wait_until(lambda: any(e.cause == SafetyCause.NODE_LOST and e.node_id == 23
+                               for e in events()), 3.0, "the server's NODE_LOST of node 23")
+    wait_until(lambda: getattr(client.server_status(), "state", None)
+               in (ServerState.MOTORS_STARTED, ServerState.MOTORS_STOPPED), 2.0,
+               "the server out of MOTORS_CONTROLLED")
+    made = [(e.cause, e.action) for e in events() if e.cause != SafetyCause.REF_REJECTED]
+    wait_until(lambda: all(m in {(e.cause, e.action) for e in r.safety} for m in made), 2.0,
+               f"the client hearing {made}")
+    return events()
+
+
 def test_a_lost_drive_of_arm_2_stops_arm_2_while_arm_1_follows_its_references() -> None:
     with rig(SafetyScope.ARM) as r, realtime():
         client, server = r.client, r.server
         moved: dict[int, float] | None = None
+        stalls: list[list[SafetyEvent]] = []
         for _attempt in range(5):  # a stall of this loaded machine (comm break, rate): again
             r.safety.clear()
+            since = len(server.safety_events)
             q0 = r.ready()
             target = min_jerk(q0, {11: 0.3, 31: -0.2}, 1.2)
             state_after_stop: ClientState | None = None
             dropped_at = None
             rate = Rate(PERIOD)
             t0 = time.monotonic()
-            try:
+            with contextlib.suppress(SafetyStop):  # judged below from the server's events
                 while (t := time.monotonic() - t0) < 1.6:
                     if t >= 0.3 and dropped_at is None:
                         dropped_at = time.time()
@@ -122,15 +154,24 @@ def test_a_lost_drive_of_arm_2_stops_arm_2_while_arm_1_follows_its_references() 
                     rate.sleep()
                 q = target(1.6)
                 client.feed_motors(q, RefFlag.LAST_REF)
+            events = _settle_attempt(r, since, dropped_at is not None)
+            # a trip that came after the last reference was sent counts as well
+            stalled = _stall_trips(events)
+            if not stalled:
                 moved = q0
                 break
-            except SafetyStop:
-                if any(e.action == SafetyAction.RECOVERY and e.cause not in (
-                        SafetyCause.COMM_BREAK, SafetyCause.RATE_DEGRADED) for e in r.safety):
-                    raise
-                server.emulator.faults.restore_node(23)
-                wait_until(lambda: 23 not in server._lost, 3.0, "node 23 back")
-        assert moved is not None, f"this process stalled on every attempt: {r.safety}"
+            stalls.append(stalled)
+            assert all(e.cause in (SafetyCause.NODE_LOST, SafetyCause.REF_REJECTED,
+                                   SafetyCause.RATE_RECOVERED)
+                       for e in events if e not in stalled), events
+            server.emulator.faults.restore_node(23)
+            wait_until(lambda: not server._lost, 3.0, "every node back")
+            if any(e.action == SafetyAction.RECOVERY for e in stalled):
+                wait_until(lambda: client.state == ClientState.MOTORS_STOPPED, 2.0,
+                           "the client stopped by the stall's trip")
+            else:  # only arms stopped: the others still run
+                client.stop_motors()
+        assert moved is not None, f"this process stalled on every attempt: {stalls}"
         assert dropped_at is not None
 
         # the client was told which arm stopped, and went on controlling the others
