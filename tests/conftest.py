@@ -184,8 +184,16 @@ _running_fast_test: list[str] = []
 _processes_started: list[str] = []
 
 
+#: threads whose processes are a server's own, short-lived, not the test's: the flight
+#: recorder's writer forks a child per dump of a trip
+_SERVER_OWN_FORKERS = frozenset({"marmctl-flight-recorder"})
+
+
 def _on_audit_event(event: str, args: tuple[object, ...]) -> None:
-    if event in _PROCESS_EVENTS and _running_fast_test:
+    import threading
+
+    if event in _PROCESS_EVENTS and _running_fast_test and \
+            threading.current_thread().name not in _SERVER_OWN_FORKERS:
         _processes_started.append(event)
 
 
