@@ -20,7 +20,7 @@ from rich.console import Console
 from marmctl import BrakeStatus, ClientState, ControlMode, MarmClient, Rate, RefFlag
 from marmctl.cli.monitor import render_frame
 from marmctl.control.telemetry import MonitorFeed, Snapshot
-from marmctl.protocol.messages import FaultBits, Role
+from marmctl.protocol.messages import FaultBits, MessageType, Role, SafetyCause, SafetyEvent
 from marmctl.protocol.states import ServerState
 
 pytestmark = pytest.mark.timeout(90)
@@ -66,7 +66,10 @@ class Mover:
         self.stop = threading.Event()
         self.error: BaseException | None = None
         self.states: set[ClientState] = set()
+        #: every SAFETY_EVENT, in order (``last_safety_event`` keeps only the last)
+        self.safety: list[SafetyEvent] = []
         c = self.client
+        c.register_handler(MessageType.SAFETY_EVENT, lambda ev: self.safety.append(ev.event))
         c.connect()
         c.retrieve_slave_info()
         wait_for(lambda: c.motor(JOINT) is not None)
@@ -164,9 +167,12 @@ def test_monitor_follows_a_moving_joint_and_highlights_a_fault(sim_server: Any) 
         assert re.search(r"\x1b\[[0-9;]*41m0x[0-9A-F]{4} [A-Z_|]*LINK_ENCODER", line), line
         # the controller is stopped by the fault's EMCY (the server's safety), not by
         # the observer
-        wait_for(lambda: mover.client.last_safety_event is not None)
-        ev = mover.client.last_safety_event
-        assert ev is not None and ev.cause.name == "EMCY" and ev.node_id == FAULTY
+        wait_for(lambda: any(e.cause == SafetyCause.EMCY for e in mover.safety))
+        # the first event that stopped anything: the mover's LAST_REF, just sent, can
+        # reach the realtime core (once per cycle) after the fault's trip, and is
+        # refused then (REF_REJECTED, the last event)
+        ev = next(e for e in mover.safety if e.cause != SafetyCause.REF_REJECTED)
+        assert ev.cause == SafetyCause.EMCY and ev.node_id == FAULTY, mover.safety
         feed.close()
     finally:
         observer.stop_client()
