@@ -55,6 +55,7 @@ import msgpack
 import numpy as np
 
 from marmctl.config import load_robot_config
+from marmctl.control.safe_stop import safe_stop
 from marmctl.control.supervisor import ChildProcess
 from marmctl.master import try_realtime_scheduling
 from marmctl.protocol.messages import BrakeStatus
@@ -467,8 +468,8 @@ def run_rig(results: dict[str, Any]) -> None:
                   f"MOTOR_STATUS gaps {alone['gap_pct']:.3f} -> {observed['gap_pct']:.3f} %; "
                   f"the observer got {results['link.observer_received_pct']:.1f} % of the "
                   "periods")
-            client.engage_brakes()
-            client.stop_motors()
+            # a trip may have stopped the motors already: the one safe stop decides
+            safe_stop(client, stop_motors=True, warn=print)
             client.stop_client()
         finally:
             if fifo:
@@ -486,7 +487,7 @@ def run_edge(results: dict[str, Any]) -> None:
     break that followed a send gap beyond the allowance)."""
     from marmctl.client import MarmClient, Rate
     from marmctl.errors import SafetyStop
-    from marmctl.protocol.messages import ControlMode, MessageType, RefFlag, SafetyCause
+    from marmctl.protocol.messages import ControlMode, MessageType, SafetyCause
 
     if EDGE_SECONDS <= 0:
         return
@@ -526,9 +527,7 @@ def run_edge(results: dict[str, Any]) -> None:
                     rate.reset()
                     continue
                 rate.sleep()
-            client.feed_motors(q0, RefFlag.LAST_REF)
-            client.engage_brakes()
-            client.stop_motors()
+            safe_stop(client, stop_motors=True, hold=q0, warn=print)
     finally:
         if fifo:
             normal_scheduling()
