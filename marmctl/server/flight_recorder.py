@@ -19,7 +19,7 @@ the recorder only names the file and queues a job: nothing is copied or written 
 caller. Its writer thread waits ``after_trip_s`` (the reaction is in the file too) and
 until the robot stands still (at most 2 s more: the fork holds the interpreter lock for a
 few ms), then forks: the child has the rings as they were at that instant (copy on
-write), encodes them at nice 10 and exits, so the seconds of encoding share no
+write), encodes them at nice 19 and exits, so the seconds of encoding share no
 interpreter lock with the cyclic loop. Where the platform cannot fork, the thread itself
 copies the rings in slices (at most 20 % of a CPU, the GIL released between them) while
 the producers go on, drops the entries overwritten during the copy (counter before and
@@ -522,7 +522,7 @@ class FlightRecorder:
                 signal.signal(signal.SIGINT, signal.SIG_IGN)
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
                 with contextlib.suppress(OSError):
-                    os.nice(10)
+                    os.nice(19)  # its own process: the lowest priority costs nobody the lock
                 self._write(job, _no_pace, _no_pace)
                 report: dict[str, Any] = {"bytes": job.bytes_written, "span_s": job.span_s}
                 code = 0
