@@ -228,7 +228,8 @@ def render_categories() -> str:
     notes = _comments(c.RejectCategory)
     out = ["| category | counted by | cause |", "|---|---|---|"]
     for member in c.RejectCategory:
-        by = "decoder" if member in c.DECODE_CATEGORIES else "session"
+        by = ("decoder" if member in c.DECODE_CATEGORIES else
+              "link" if member is c.RejectCategory.SOCKET_OVERFLOW else "session")
         out.append(f"| `{member.value}` | {by} | {notes.get(member.name, '')} |")
     return "\n".join(out) + "\n"
 

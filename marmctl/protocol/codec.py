@@ -85,6 +85,10 @@ class RejectCategory(StrEnum):
     STALE = "stale"  #: older than what was already applied (references) or evicted
     SEQ_REUSED = "seq_reused"  #: a known sequence number with different bytes
     UNEXPECTED_REPLY = "unexpected_reply"  #: a reply to nothing pending (late/duplicate)
+    # counted by the server's link (the kernel's count, read from each datagram):
+    #: dropped by the kernel, the socket's receive buffer full (Linux `SO_RXQ_OVFL`),
+    #: whoever sent them
+    SOCKET_OVERFLOW = "socket_overflow"
 
 
 #: The categories the decoder itself assigns (the rest are counted by the sessions).

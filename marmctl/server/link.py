@@ -68,7 +68,7 @@ import numpy.typing as npt
 from marmctl.config import BusConfig, RobotConfig, SafetyConfig
 from marmctl.errors import ServerError
 from marmctl.master.cyclic import try_realtime_scheduling
-from marmctl.protocol.codec import Authenticator
+from marmctl.protocol.codec import Authenticator, RejectCategory
 from marmctl.protocol.messages import (
     DEFAULT_PORT,
     Ft6Status,
@@ -121,7 +121,10 @@ _TELEMETRY_STATES = frozenset({ServerState.SLAVES_DESCRIBED, ServerState.MOTORS_
 #: Linux SO_TIMESTAMPNS / SCM_TIMESTAMPNS (Python's socket module lacks the constant)
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _TIMESPEC = struct.Struct("@qq")
-_ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size)
+#: Linux SO_RXQ_OVFL: each datagram carries the socket's count of kernel drops so far
+_SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
+_DROPS = struct.Struct("@I")
+_ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_DROPS.size)
 _RECV_TIMEOUT_S = 0.05
 #: datagrams taken from the socket per receive round at most
 _RX_BATCH = 256
@@ -424,6 +427,7 @@ class MarmServer:
         self._next_idle_telemetry = 0.0
         self._last_stream_cycle = 0
         self._clock_offset, self._clock_offset_at = _clock_offset(), time.monotonic()
+        self._kernel_drops = 0  #: the socket's SO_RXQ_OVFL count last seen
         tag_len = getattr(authenticator, "tag_len", None)
         self._gate = DatagramGate(tag_len if isinstance(tag_len, int) else None,
                                   self.session.stats)
@@ -613,6 +617,8 @@ class MarmServer:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF_BYTES)
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
             sock.bind((self.bind, self.port))
         except OSError as exc:
             sock.close()
@@ -845,16 +851,25 @@ class MarmServer:
             self._poll_session(monotonic())
 
     def _arrival(self, ancillary: list[tuple[int, int, bytes]]) -> float:
-        """The kernel's receive timestamp on the monotonic clock (now without one)."""
+        """The kernel's receive timestamp on the monotonic clock (now without one); the
+        kernel's drops since the last datagram are counted (``socket_overflow``)."""
         now = time.monotonic()
+        arrival = now
         for level, kind, cdata in ancillary:
-            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and \
-                    len(cdata) >= _TIMESPEC.size:
+            if level != socket.SOL_SOCKET:
+                continue
+            if kind == _SO_TIMESTAMPNS and len(cdata) >= _TIMESPEC.size:
                 if now - self._clock_offset_at > _CLOCK_OFFSET_REFRESH_S:
                     self._clock_offset, self._clock_offset_at = _clock_offset(), now
                 sec, nsec = _TIMESPEC.unpack(cdata[:_TIMESPEC.size])
-                return min(now, sec + nsec * 1e-9 - self._clock_offset)
-        return now
+                arrival = min(now, sec + nsec * 1e-9 - self._clock_offset)
+            elif kind == _SO_RXQ_OVFL and len(cdata) >= _DROPS.size:
+                (drops,) = _DROPS.unpack(cdata[:_DROPS.size])
+                if drops > self._kernel_drops:  # a cumulative count
+                    self.session.stats.counts[RejectCategory.SOCKET_OVERFLOW] += \
+                        drops - self._kernel_drops
+                    self._kernel_drops = drops
+        return arrival
 
     def _handle_datagram(self, data: bytes, peer: Any, arrival: float) -> None:
         if self._info:
