@@ -160,7 +160,11 @@ def test_ladder_stages_on_the_bus(rig: ServerRig, driver: Driver) -> None:
         # already slowed it: the drive held the last reference meanwhile)
         measured = [f.link_velocity for f in tpdo if f.node == node and f.t < t_stop]
         assert abs(ramp[0]) > 0.05, (node, ramp[0])
-        assert ramp[0] == pytest.approx(measured[-1], abs=0.05), (node, ramp[0], measured[-3:])
+        # (of the last TPDO on the bus, or of the one before when the last came after the
+        # server read its image that cycle: seen in a slow hour, 0.933 against the last
+        # 0.881 and the one before 0.933)
+        assert min(abs(ramp[0] - v) for v in measured[-2:]) <= 0.05, (
+            node, ramp[0], measured[-3:])
         assert all(abs(b) <= abs(a) + 1e-6 for a, b in itertools.pairwise(ramp)), ramp
         assert abs(ramp[-1]) <= 0.1 * abs(ramp[0]), ramp
         pos = [f.position_ref for f in rec.rpdos(node, t_stop - 1e-4, t_brakes - 1e-4)]
