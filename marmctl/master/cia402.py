@@ -117,13 +117,20 @@ def controlword_towards(
     }[current])
 
 
+#: the controlword's device-control command bits (CiA 402: 0-3 and 7, fault reset)
+_COMMAND_BITS = 0x8F
+
+
 class Cia402Walk:
     """Step drives' controlwords towards a CiA 402 state, one transition per image.
 
     The cyclic form of :func:`controlword_towards` for a set of drives: :meth:`step`
     reads each drive's statusword in a process image and writes the controlword of its
-    next step into its output row; a drive already in ``target`` keeps the controlword
-    it has (the one that led there holds the state). Nothing here waits or locks: the
+    next step into its output row. A drive already in ``target`` keeps its controlword if
+    that holds the state; one that would lead away (a safe stop's "disable operation"
+    the drive has not applied yet) is replaced by the holding one, and the drive counts
+    as pending until a later image: a drive may show the target while its row already
+    takes it out. Nothing here waits or locks: the
     caller feeds every new image and holds :attr:`OutputImage.lock
     <marmctl.master.cyclic.OutputImage>` when another thread writes the rows too.
 
@@ -169,9 +176,15 @@ class Cia402Walk:
         pending = []
         for n, sw, cw in self._drives:
             state = drive_state(int(image.row(n)[sw]))
+            row = rows[n]
             if state is target:
+                word = int(row[cw])
+                hold = controlword_towards(state, target, word)
+                if word & _COMMAND_BITS == hold:
+                    continue
+                row[cw] = (word & ~_COMMAND_BITS) | hold  # the other bits are not ours
+                pending.append(n)
                 continue
             pending.append(n)
-            row = rows[n]
             row[cw] = controlword_towards(state, target, int(row[cw]))
         return pending

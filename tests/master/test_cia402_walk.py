@@ -106,6 +106,24 @@ def test_a_drive_already_there_keeps_its_controlword(drives: Drives) -> None:
     assert walk.step(drives.image()) == []
 
 
+def test_a_drive_there_whose_controlword_would_take_it_out_gets_the_holding_one(
+        drives: Drives) -> None:
+    """A safe stop's "disable operation" in 12's row, not applied yet: the image still
+    shows 12 operation enabled, and a walk to it must not stop there (the drive would
+    disable right after, and stay so)."""
+    drives.walk(Cia402Walk(drives.outputs, drives.tpdo, NODES,
+                           DriveState.OPERATION_ENABLED))
+    drives.outputs.set(12, "Controlword", int(Controlword.SWITCH_ON))  # disable operation
+    walk = Cia402Walk(drives.outputs, drives.tpdo, NODES, DriveState.OPERATION_ENABLED)
+    image = drives.image()
+    assert set(walk.states(image).values()) == {DriveState.OPERATION_ENABLED}
+    assert walk.step(image) == [12]
+    assert [drives.controlword(n) for n in NODES] == [Controlword.ENABLE_OPERATION] * 3
+    drives.apply()
+    assert walk.step(drives.image()) == []
+    assert all(c.state is State402.OPERATION_ENABLED for c in drives.control.values())
+
+
 def test_a_fault_is_reset_by_a_rising_edge_then_the_walk_goes_on(drives: Drives) -> None:
     drives.control[13].fault()
     walk = Cia402Walk(drives.outputs, drives.tpdo, NODES, DriveState.SWITCHED_ON)
