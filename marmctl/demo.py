@@ -40,6 +40,9 @@ __all__ = ["DEMO_COMM_BREAK_MS", "DEMO_PERIOD_S", "ServerProcess", "demo_traject
 
 #: The demo server's comm-break threshold (see the module docstring).
 DEMO_COMM_BREAK_MS = 50.0
+#: the demo's exit status when this machine held up every attempt of a job (a rate or
+#: comm-break trip of the client's own making, each time): EX_TEMPFAIL, "try again"
+EXIT_MACHINE_TOO_BUSY = 75
 #: The demo's reference period: 2 ms, the paper's top rate (500 Hz) at the band's edge.
 #: The rate check judges a window's mean only when its least-squares period agrees
 #: (docs/safety.md), so a loop's catch-up after a hiccup does not trip it.
@@ -156,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     started = time.monotonic()
     obj = CliContext(out=out, err=err)
     ok = False
+    held_up: list[str] = []  #: the jobs this machine held up on every attempt, and why
     try:
         with _stack(err) as (_, server):
             assert server.address is not None
@@ -172,6 +176,8 @@ def main(argv: list[str] | None = None) -> int:
                             report = run(client, display)
                     why = None if report.ok else scheduling_stall(
                         report, 0.9 * DEMO_COMM_BREAK_MS / 1e3)
+                    if why is not None and attempt == 3:
+                        held_up.append(f"the {name}: {why}")
                     if why is None or attempt == 3:
                         return report
                     err.print(f"[yellow]this machine held the demo up ({why}); the server "
@@ -198,6 +204,11 @@ def main(argv: list[str] | None = None) -> int:
     verdict = "[green]PASSED[/]" if ok else "[red]FAILED[/]"
     err.print(f"demo {verdict} in {time.monotonic() - started:.1f} s; everything it started "
               "is stopped")
+    if not ok and held_up:
+        err.print(f"[yellow]this machine held up every attempt of {'; '.join(held_up)}: "
+                  f"the server stopped the robot each time, as it must. Try the demo "
+                  f"again on a quieter machine (exit status {EXIT_MACHINE_TOO_BUSY}).[/]")
+        return EXIT_MACHINE_TOO_BUSY
     return 0 if ok else 1
 
 
