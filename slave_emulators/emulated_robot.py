@@ -399,6 +399,11 @@ class EmulatedRobot:
         except Exception:  # a bad frame must not kill the emulator
             LOG.exception("emulator: error handling frame 0x%03X", cob)
 
+    def write_back(self, node_id: int | None = None) -> None:
+        """Bring the drive objects (one, or all with None) up to date with the vectorised
+        drive bank, before code outside the cycle acts on a drive (emulator lock held)."""
+        self._drive_bank.write_back(node_id)
+
     def _on_nmt(self, data: bytes) -> None:
         if len(data) < 2:
             return

@@ -13,6 +13,9 @@ What each fault does on the bus:
   after a release, fault bit 3 and EMCY 0x7121 follow.
 * :meth:`~FaultInjector.sdo_timeout`: the node never answers SDO requests for that
   object (the master sees an SDO timeout); other objects are served.
+* :meth:`~FaultInjector.abort_connection`: the drive reacts once as to a lost master,
+  by its 0x6007 option code (3, quick stop, by default): it leaves OPERATION ENABLED
+  without a fault while the master is still there.
 * :meth:`~FaultInjector.emcy`: the node sends an arbitrary EMCY
   (:meth:`~FaultInjector.clear_emcy`: the "error reset" EMCY).
 """
@@ -83,6 +86,17 @@ class FaultInjector:
         with self._emulator.lock, self._emulator.physics_lock:
             self._emulator.physics.set_brake_fault(self._joint(node_id), active)
             (self._brakes.add if active else self._brakes.discard)(node_id)
+
+    def abort_connection(self, node_id: int) -> None:
+        """Make drive ``node_id`` react once by its abort connection option (0x6007)."""
+        from .drive import DriveSlave
+
+        emulator = self._emulator
+        with emulator.lock, emulator.physics_lock:
+            drive = self._node(self._joint(node_id))
+            assert isinstance(drive, DriveSlave)
+            emulator.write_back(node_id)  # the drive's state from the vectorised bank
+            drive.master_lost()
 
     def sdo_timeout(self, node_id: int, index: int, sub: int | None = None) -> None:
         """Never answer SDO requests for ``index`` (``sub`` ``None``: all subindices)."""

@@ -271,6 +271,10 @@ class SafetyCause(IntEnum):
     #: the server's realtime process is gone: the drives stop by their heartbeat
     #: consumers (0x1016/0x6007); the server exits
     REALTIME_LOST = 8
+    #: a started drive left OPERATION ENABLED by itself, without a fault (its own 0x6007
+    #: reaction or quick stop): its brake and references no longer do what the client
+    #: expects
+    DRIVE_DISABLED = 9
 
 
 class SafetyAction(IntEnum):

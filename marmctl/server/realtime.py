@@ -956,6 +956,10 @@ class RealtimeCore:
             faulted = bridge.faulted(image, bridge.started)
             if faulted:
                 self._drive_fault(faulted, image, now)
+            else:
+                disabled = bridge.left_operation_enabled(image)
+                if disabled:
+                    self._drive_disabled(disabled, image, now)
         link = self._link
         if int(link["controller"]) and not self._jobs_running and \
                 int(link["session_id"]) != self._lost_session:
@@ -1335,6 +1339,15 @@ class RealtimeCore:
         self._recover(SafetyCause.EMCY, detail[:512], {"drives_faulted": float(len(faulted))},
                       now, node_id=node, emcy_code=active.code if active else 0)
 
+    def _drive_disabled(self, disabled: list[int], image: ProcessImage, now: float) -> None:
+        bridge = self.bridge
+        assert bridge is not None
+        detail = "drive(s) left operation enabled by themselves: " + "; ".join(
+            f"{bridge.describe_drive(image, n)}, statusword 0x{bridge.statusword(image, n):04X}"
+            for n in disabled)
+        self._recover(SafetyCause.DRIVE_DISABLED, detail[:512],
+                      {"drives_disabled": float(len(disabled))}, now, node_id=disabled[0])
+
     def _recover(self, cause: SafetyCause, detail: str, figures: dict[str, float],
                  now: float, *, node_id: int = 0, emcy_code: int = 0,
                  stop: bool = True) -> None:
@@ -1402,7 +1415,8 @@ class RealtimeCore:
         or a drive fault of a node of that arm), 0: the whole robot (``scope: robot``, a
         base node, rate and comm-break trips)."""
         if self.config.safety.scope is not SafetyScope.ARM or not node_id or \
-                cause not in (SafetyCause.NODE_LOST, SafetyCause.EMCY):
+                cause not in (SafetyCause.NODE_LOST, SafetyCause.EMCY,
+                              SafetyCause.DRIVE_DISABLED):
             return 0
         return self.config.arm_stopped_by(node_id)
 

@@ -204,6 +204,10 @@ class RobotBridge:
         #: the gains' EDS limits and meaning (the clients' check, without the URDF)
         self.motion_limits = MotionLimits.from_robot(config, urdf=False)
         self._started: tuple[int, ...] = ()
+        #: the drives this server holds in OPERATION ENABLED: a START_MOTORS confirmed
+        #: them there and no write since took them out (a tuple: the cyclic thread reads
+        #: it without the output lock)
+        self._held_enabled: tuple[int, ...] = ()
         #: motors a per-arm safety stop took out of the started set, and why
         self._stopped_why: dict[int, str] = {}
         self._gen = 0
@@ -249,7 +253,8 @@ class RobotBridge:
         value = int(image.values[tp.slot][tp.brake_status])
         return BrakeStatus(value) if value in (0, 1, 2, 3) else BrakeStatus.ERROR
 
-    def _describe_drive(self, image: ProcessImage, node_id: int) -> str:
+    def describe_drive(self, image: ProcessImage, node_id: int) -> str:
+        """``"23 quick stop active (fault bits ...)"``: a drive's state in an image."""
         tp = self._tp[node_id]
         row = image.values[tp.slot]
         state = drive_state(int(row[tp.statusword]))
@@ -272,6 +277,30 @@ class RobotBridge:
             if tp is not None and int(values[tp.slot][tp.statusword]) & 0x4F in (0x08, 0x0F):
                 out.append(n)
         return out
+
+    def left_operation_enabled(self, image: ProcessImage) -> list[int]:
+        """The drives this server holds in OPERATION ENABLED whose statusword shows
+        another state without a fault: the drive disabled itself (its 0x6007 reaction to
+        a master it lost, its own quick stop). Images older than the last state write
+        are not judged (cheap: for the cyclic thread)."""
+        held = self._held_enabled
+        if not held or image.cycle < self._settled_from:
+            return []
+        out = []
+        values = image.values
+        for n in held:
+            tp = self._tp.get(n)
+            if tp is None:
+                continue
+            word = int(values[tp.slot][tp.statusword])
+            if word & 0x6F != 0x27 and word & 0x4F not in (0x08, 0x0F):
+                out.append(n)
+        return out
+
+    def _release_held(self, ids: Iterable[int]) -> None:
+        """A write takes these drives out of OPERATION ENABLED (output lock held)."""
+        gone = set(ids)
+        self._held_enabled = tuple(n for n in self._held_enabled if n not in gone)
 
     # --- validation helpers ---------------------------------------------------------
 
@@ -451,7 +480,7 @@ class RobotBridge:
             return CommandResult.nack(
                 Status.TIMEOUT, f"drive(s) did not reach operation enabled within "
                                 f"{timeout:.1f} s: "
-                                + "; ".join(self._describe_drive(image, n) for n in bad))
+                                + "; ".join(self.describe_drive(image, n) for n in bad))
         with outputs.lock:
             if gen != self._gen:
                 return self._aborted("START_MOTORS")
@@ -461,6 +490,7 @@ class RobotBridge:
             self._guard.arm(m.motor_id for m in motors if m.control_mode in _POSITION_MODES)
             self._limits.use_modes(self._started_mode)
             self._started = tuple(ids)
+            self._held_enabled = tuple(ids)
             self._stopped_why.clear()
         return CommandResult.ok()
 
@@ -532,12 +562,14 @@ class RobotBridge:
 
     def _disable(self, ids: Iterable[int], gen: int | None, controlword: int) -> None:
         """Idle control mode, brake engaged and ``controlword`` for ``ids``."""
+        ids = list(ids)
         outputs = self.cyclic.outputs
         rows = outputs.rows()
         with outputs.lock:
             if gen is not None and gen != self._gen:
                 return
             self._note_state_write()
+            self._release_held(ids)
             for n in ids:
                 rp = self._rp[n]
                 row = rows[n]
@@ -608,7 +640,9 @@ class RobotBridge:
     def _write_safe_outputs(self, ids: Iterable[int], started: set[int]) -> None:
         """Idle control mode, brake engaged, disable operation for the ``started`` drives
         and disable voltage for the others, in the output rows (output lock held)."""
+        ids = list(ids)
         self._note_state_write()
+        self._release_held(ids)
         rows = self.cyclic.outputs.rows()
         for n in ids:
             rp = self._rp[n]
@@ -747,7 +781,7 @@ class RobotBridge:
         return CommandResult.nack(
             Status.TIMEOUT, f"fault(s) still present after a fault reset and "
                             f"{self.stop_timeout_s:.1f} s (the cause is still there): "
-                            + "; ".join(self._describe_drive(image, n) for n in wanted
+                            + "; ".join(self.describe_drive(image, n) for n in wanted
                                         if self.faulted(image, [n])
                                         or self._fault_bits(image, n) & ~_WARNING_BITS))
 

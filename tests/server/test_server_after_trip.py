@@ -85,3 +85,46 @@ def test_get_server_status_reports_the_last_safety_events(server: MarmServer) ->
     assert 0.0 <= last.age_s < time.monotonic() - asked + 5.0
     # the periodic status stays small: no history in it
     assert d.got.statuses and all(not s.recent_safety_events for _, s in d.got.statuses)
+
+
+def test_a_started_drive_that_disables_itself_is_a_safety_stop(server: MarmServer) -> None:
+    """A drive that leaves OPERATION ENABLED on its own (its 0x6007 quick stop) while the
+    motors run: the next RELEASE_BRAKES would time out with every brake engaged, and its
+    references would do nothing. The server stops the motors and says which drive; a
+    stop the server commands itself is no such event."""
+    wait_until(lambda: server.session.controller is None, 10.0, "no controller")
+    ids = (NODE - 1, NODE)
+    d = Driver(server.address, name="disabled")
+    try:
+        d.connect(PERIOD)
+        d.call(m.GetSlavesDescription())
+        starts = tuple(m.MotorStart(n, ControlMode.POSITION, GAINS) for n in ids)
+        modes = dict.fromkeys(ids, ControlMode.POSITION)
+        gains = dict.fromkeys(ids, GAINS)
+        # a commanded stop: the drives leave OPERATION ENABLED, nothing to report
+        d.call(m.StartMotors(starts))
+        q0 = {n: d.positions()[n] for n in ids}
+        d.stream(PERIOD, 0.2, hold(q0), modes, gains, last=True)
+        assert d.call(m.StopMotors(())).ok
+        time.sleep(0.1)
+        assert not d.got.safety
+        # the drive's own quick stop
+        d.call(m.StartMotors(starts))
+        d.stream(PERIOD, 0.2, hold(q0), modes, gains)
+        assert not d.got.safety
+        server.emulator.faults.abort_connection(NODE)
+        d.stream(PERIOD, 0.3, hold(q0), modes, gains, stop=lambda: bool(d.got.safety))
+        ev = d.wait_safety(SafetyCause.DRIVE_DISABLED, timeout_s=2.0)
+        assert ev.action == SafetyAction.RECOVERY
+        assert ev.node_id == NODE
+        assert f"{NODE} quick stop active" in ev.detail, ev.detail
+        assert ev.figures["drives_disabled"] == 1.0
+        wait_until(lambda: server.session.state == ServerState.MOTORS_STOPPED, 2.0,
+                   "MOTORS_STOPPED")
+        time.sleep(0.1)
+        # one event: the references the stream sent until it heard it were refused
+        causes = [e.cause for _, e in d.got.safety if e.cause != SafetyCause.REF_REJECTED]
+        assert causes == [SafetyCause.DRIVE_DISABLED]
+        d.call(m.Disconnect())
+    finally:
+        d.close()
