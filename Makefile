@@ -25,13 +25,14 @@ demo: $(STAMP) bytecode
 	$(PY) -m marmctl.demo
 
 FAST := -m "not e2e and not gui and not realtime"
-SLOW := -m "e2e or gui or realtime"
+SHARED := -m "not realtime"
+TIMING := -m "realtime"
 
-# Lint, the fast tier on both cores, then the tests that bring up a robot one at a time
-# (their verdicts rest on timing: they never share the machine with each other).
+# Lint, every test whose verdict does not rest on timing on both cores (robots included),
+# then the timing tests one at a time (they never share the machine with each other).
 test: $(STAMP) bytecode lint
-	MARM_TEST_TIER=fast $(PY) -m pytest -q -n 2 $(FAST)
-	$(PY) -m pytest -q --durations=15 $(SLOW)
+	MARM_TEST_TIER=shared $(PY) -m pytest -q -n 2 --durations=10 $(SHARED)
+	$(PY) -m pytest -q --durations=15 $(TIMING)
 
 # The tests that start no process and bring up no robot (see tests/conftest.py).
 test-fast: $(STAMP) bytecode

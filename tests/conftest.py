@@ -145,8 +145,17 @@ E2E_TESTS = (
 )
 #: tests (node-id prefixes) whose verdict rests on timing at the robot's rates
 REALTIME_TESTS = (
+    # robot jobs streaming at 4 ms, near the band's 4.44 ms edge (a held-up sender trips)
+    "tests/apps/test_gmv.py",
+    "tests/apps/test_gravity_job.py",
+    "tests/apps/test_trajectory_job.py",
     "tests/master/test_master_realtime.py",
+    "tests/procedures/test_procedures_faults.py",
+    "tests/procedures/test_procedures_measurements.py",
+    "tests/procedures/test_procedures_recording.py",
+    "tests/procedures/test_procedures_run.py",
     "tests/server/test_arm_scope_e2e.py",
+    "tests/server/test_partial_hil_e2e.py",
     "tests/server/test_server_chaos_e2e.py",
     "tests/server/test_server_e2e.py",
     "tests/server/test_server_flood_e2e.py",
@@ -198,12 +207,13 @@ def _on_audit_event(event: str, args: tuple[object, ...]) -> None:
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    """In the fast tier (``MARM_TEST_TIER=fast``, set by ``make test-fast``) listen for
-    processes being started, and for multiprocessing's, which raise no audit event."""
+    """With ``MARM_TEST_TIER`` set (``make test``, ``make test-fast``) listen for processes
+    being started, and for multiprocessing's, which raise no audit event: a test without
+    the ``e2e`` or ``gui`` marker must start none."""
     import os
     import sys
 
-    if os.environ.get("MARM_TEST_TIER") != "fast":
+    if not os.environ.get("MARM_TEST_TIER"):
         return
     import multiprocessing.process
 
@@ -219,9 +229,11 @@ def pytest_configure(config: pytest.Config) -> None:
 
 @pytest.hookimpl(wrapper=True)
 def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
-    """Note the processes started by a test, its fixtures' set-up included."""
+    """Note the processes started by a test of the fast tier, its fixtures' set-up
+    included."""
     _processes_started.clear()
-    _running_fast_test.append(item.nodeid)
+    if item.get_closest_marker("e2e") is None and item.get_closest_marker("gui") is None:
+        _running_fast_test.append(item.nodeid)
     try:
         return (yield)
     finally:

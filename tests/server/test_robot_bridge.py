@@ -177,8 +177,10 @@ def test_a_drive_that_does_not_enable_is_named_and_the_others_go_back(rig: Rig) 
     assert result.status == Status.TIMEOUT
     assert "14 fault" in result.reason and "LINK_ENCODER" in result.reason
     assert "; 1" not in result.reason  # no other drive is named
-    time.sleep(0.1)
-    assert "OPERATION_ENABLED" not in {rig.state(n) for n in ARM1}
+    # the others were sent back (disable voltage) when the start gave up: a few cycles,
+    # longer on a loaded machine
+    wait_until(lambda: "OPERATION_ENABLED" not in {rig.state(n) for n in ARM1}, 2.0,
+               "every drive of arm 1 out of OPERATION ENABLED")
     assert rig.bridge.started == ()
 
 
