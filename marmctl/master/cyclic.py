@@ -459,40 +459,40 @@ class CyclicExchange:
 
     # --- one cycle --------------------------------------------------------------------
 
-    def _receive_until(self, receive: Callable[[float], can.Message | None], end: float,
+    def _receive_until(self, receive: BatchReceive, end: float,
                        done: threading.Event | None = None) -> None:
         """Receive and dispatch frames in this thread until ``end`` (monotonic) or until
         ``done`` is set (by a TPDO handler run from here)."""
         monotonic = time.monotonic
-        dispatch = self.network.dispatch
+        dispatch = self.network.dispatch_batch
         while done is None or not done.is_set():
             # past the end, still take what is already queued (a master thread that was
             # preempted must not count frames that came in time as missing)
             remaining = max(0.0, end - monotonic())
             try:
-                msg = receive(remaining)
+                msgs = receive(remaining)
             except (can.CanError, OSError, ValueError) as exc:
                 self.stats.last_error = f"receive: {exc}"
                 if remaining <= 0.0:
                     return
                 time.sleep(min(remaining, 0.001))
                 continue
-            if msg is not None:
-                dispatch(msg)
+            if msgs:
+                dispatch(msgs)
             elif remaining <= 0.0:
                 return
 
     def _cycle(self, tpdo_timeout: float,
-               receive: Callable[[float], can.Message | None] | None = None,
+               receive: BatchReceive | None = None,
                perf: Callable[[], float] = time.perf_counter) -> ProcessImage:
         stats = self.stats
         if receive is not None:
             # frames queued since the last cycle (heartbeats, SDO answers, a TPDO that
             # came after its deadline) belong to before this SYNC
-            dispatch = self.network.dispatch
+            dispatch = self.network.dispatch_batch
             try:
-                while (msg := receive(0.0)) is not None:
-                    dispatch(msg)
+                while msgs := receive(0.0):
+                    dispatch(msgs)
             except (can.CanError, OSError, ValueError) as exc:
                 stats.last_error = f"receive: {exc}"
         with self._rx_lock:
@@ -622,7 +622,7 @@ class CyclicExchange:
         # one thread hop less per frame.
         owner = cycles > 1 and self.network.pause_rx()
         bus = self.network.bus
-        receive = bus.recv if owner and bus is not None else None
+        receive = batch_receiver(bus) if owner and bus is not None else None
         try:
             with self._lockstep_lock:
                 image = self._cycle(timeout_s, receive)
@@ -682,7 +682,7 @@ class CyclicExchange:
         network = self.network
         owner = network.pause_rx()
         bus = network.bus
-        receive = bus.recv if owner and bus is not None else None
+        receive = batch_receiver(bus) if owner and bus is not None else None
         guard = _SYNC_GUARD_PERIODS * period
         cpu0 = time.thread_time()
         wall0 = monotonic()
@@ -738,6 +738,25 @@ class CyclicExchange:
         fifo = self.stats.sched_fifo
         self.stats = CycleStats(sched_fifo=fifo)
         self._reset_requested = False
+
+
+#: receive what has come (waiting up to the timeout for the first frame): [] if nothing
+BatchReceive = Callable[[float], Sequence[can.Message]]
+
+
+def batch_receiver(bus: can.BusABC) -> BatchReceive:
+    """The bus's ``recv_batch`` (marmsim, marmlocal: the frames read together in one
+    call), else ``recv`` one frame at a time."""
+    batch: BatchReceive | None = getattr(bus, "recv_batch", None)
+    if batch is not None:
+        return batch
+    recv = bus.recv
+
+    def one(timeout: float) -> Sequence[can.Message]:
+        msg = recv(timeout)
+        return () if msg is None else (msg,)
+
+    return one
 
 
 def period_jitter_us(times: Sequence[float], period_s: float) -> dict[str, float]:

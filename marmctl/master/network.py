@@ -8,7 +8,10 @@ and never starts canopen's ``can.Notifier``. One receiver thread (:meth:`start`)
 cyclic path's TPDO slots: one dict lookup, no canopen code) or to canopen's subscriber
 table (:meth:`canopen.Network.notify`: SDO responses, heartbeats, EMCY, ...). *Taps*
 (:meth:`add_tap`) see every frame received (discovery's boot-up listener, recorders);
-*send taps* (:meth:`add_tx_tap`) every frame sent (the CAN trace).
+*send taps* (:meth:`add_tx_tap`) every frame sent (the CAN trace). A tap added with
+``batch=True`` gets the frames of a batch in one call (the flight recorder: one lock per
+batch). :meth:`dispatch_batch` is :meth:`dispatch` for the frames a bus's ``recv_batch``
+returns at once (the cyclic loop's receive).
 
 :meth:`send_message` (which canopen's SDO/NMT/SYNC code calls) is overridden for CAN FD:
 with ``fd=True`` every frame is sent with ``is_fd``/``bitrate_switch`` set and its data
@@ -44,6 +47,7 @@ LOG = logging.getLogger(__name__)
 
 #: A fast handler / tap: called in the receiver thread with the received message.
 FrameHandler = Callable[[can.Message], None]
+BatchHandler = Callable[[Sequence[can.Message]], None]
 
 _RECV_POLL_S = 0.05
 
@@ -90,6 +94,8 @@ class MasterNetwork(canopen.Network):
         self.fast_handlers: dict[int, FrameHandler] = {}
         self._taps: list[FrameHandler] = []
         self._tx_taps: list[FrameHandler] = []
+        self._batch_taps: list[BatchHandler] = []
+        self._tx_batch_taps: list[BatchHandler] = []
         self._rx_thread: threading.Thread | None = None
         self._running = threading.Event()
         self._pause_request = threading.Event()
@@ -132,22 +138,33 @@ class MasterNetwork(canopen.Network):
             thread.join(2.0)
         self._rx_thread = None
 
-    def add_tap(self, tap: FrameHandler) -> None:
-        """Call ``tap(msg)`` for every received frame (in the receiver thread)."""
-        self._taps = [*self._taps, tap]
+    def add_tap(self, tap: Any, *, batch: bool = False) -> None:
+        """Call ``tap(msg)`` for every received frame (in the receiving thread); with
+        ``batch``, ``tap(msgs)`` once for the frames received together."""
+        if batch:
+            self._batch_taps = [*self._batch_taps, tap]
+        else:
+            self._taps = [*self._taps, tap]
 
-    def remove_tap(self, tap: FrameHandler) -> None:
+    def remove_tap(self, tap: Any) -> None:
         """Stop calling ``tap`` (no error if it was not added)."""
-        self._taps = [t for t in self._taps if t != tap]  # bound methods: equal, not identical
+        # bound methods: equal, not identical
+        self._taps = [t for t in self._taps if t != tap]
+        self._batch_taps = [t for t in self._batch_taps if t != tap]
 
-    def add_tx_tap(self, tap: FrameHandler) -> None:
+    def add_tx_tap(self, tap: Any, *, batch: bool = False) -> None:
         """Call ``tap(msg)`` for every frame sent (in the sender's thread, after the send;
-        the cyclic loop reuses its RPDO messages: a tap that keeps one must copy it)."""
-        self._tx_taps = [*self._tx_taps, tap]
+        the cyclic loop reuses its RPDO messages: a tap that keeps one must copy it);
+        with ``batch``, ``tap(msgs)`` once per batch sent."""
+        if batch:
+            self._tx_batch_taps = [*self._tx_batch_taps, tap]
+        else:
+            self._tx_taps = [*self._tx_taps, tap]
 
-    def remove_tx_tap(self, tap: FrameHandler) -> None:
+    def remove_tx_tap(self, tap: Any) -> None:
         """Stop calling ``tap`` for sent frames (no error if it was not added)."""
         self._tx_taps = [t for t in self._tx_taps if t != tap]
+        self._tx_batch_taps = [t for t in self._tx_batch_taps if t != tap]
 
     def _tapped_sent(self, msgs: Sequence[can.Message]) -> None:
         for tap in self._tx_taps:
@@ -155,9 +172,17 @@ class MasterNetwork(canopen.Network):
                 try:
                     tap(msg)
                 except Exception:
-                    self.handler_errors += 1
-                    if self.handler_errors == 1:
-                        LOG.exception("send tap failed on 0x%X", msg.arbitration_id)
+                    self._tap_failed("send tap", msg)
+        for batch_tap in self._tx_batch_taps:
+            try:
+                batch_tap(msgs)
+            except Exception:
+                self._tap_failed("send tap", msgs[0])
+
+    def _tap_failed(self, what: str, msg: can.Message) -> None:
+        self.handler_errors += 1
+        if self.handler_errors == 1:
+            LOG.exception("%s failed on 0x%X", what, msg.arbitration_id)
 
     @property
     def awaiting_replies(self) -> bool:
@@ -214,10 +239,38 @@ class MasterNetwork(canopen.Network):
                 self.notify(msg.arbitration_id, msg.data, msg.timestamp)
             for tap in self._taps:
                 tap(msg)
+            for batch_tap in self._batch_taps:
+                batch_tap((msg,))
         except Exception:
-            self.handler_errors += 1
-            if self.handler_errors == 1:
-                LOG.exception("fieldbus handler failed on 0x%X", msg.arbitration_id)
+            self._tap_failed("fieldbus handler", msg)
+
+    def dispatch_batch(self, msgs: Sequence[can.Message]) -> None:
+        """:meth:`dispatch` for frames received together: each to its handler, in order,
+        then the taps (a batch tap once, with the frames that are not error or remote
+        frames)."""
+        self.frames_received += len(msgs)
+        handlers = self.fast_handlers
+        kept = []
+        for msg in msgs:
+            if msg.is_error_frame or msg.is_remote_frame:
+                continue
+            kept.append(msg)
+            try:
+                handler = handlers.get(msg.arbitration_id)
+                if handler is not None:
+                    handler(msg)
+                else:
+                    self.notify(msg.arbitration_id, msg.data, msg.timestamp)
+                for tap in self._taps:
+                    tap(msg)
+            except Exception:
+                self._tap_failed("fieldbus handler", msg)
+        if kept:
+            for batch_tap in self._batch_taps:
+                try:
+                    batch_tap(kept)
+                except Exception:
+                    self._tap_failed("fieldbus tap", kept[0])
 
     def _rx_loop(self) -> None:
         bus = self.bus
@@ -274,7 +327,7 @@ class MasterNetwork(canopen.Network):
             msg = self.make_message(can_id, data)
         with self.send_lock:
             self.bus.send(msg, timeout=self.send_timeout_s)
-        if self._tx_taps:
+        if self._tx_taps or self._tx_batch_taps:
             self._tapped_sent((msg,))
 
     def send_batch(self, msgs: Sequence[can.Message]) -> None:
@@ -293,5 +346,5 @@ class MasterNetwork(canopen.Network):
                 timeout = self.send_timeout_s
                 for msg in msgs:
                     send(msg, timeout=timeout)
-        if self._tx_taps:
+        if self._tx_taps or self._tx_batch_taps:
             self._tapped_sent(msgs)

@@ -255,11 +255,31 @@ class _FrameRing:
                              flags, msg.dlc, len(data), rx, data)
             self.written += 1
 
+    def push_many(self, msgs: Sequence[can.Message], rx: int) -> None:
+        """:meth:`push` for frames received or sent together: one lock, one time."""
+        now = time.monotonic()
+        pack, buf, cap = _FRAME.pack_into, self._buf, self.capacity
+        with self._lock:
+            for msg in msgs:
+                data = msg.data
+                flags = (msg.is_extended_id | (msg.is_fd << 1) | (msg.bitrate_switch << 2)
+                         | (msg.is_error_frame << 3))
+                # one entry at a time, as push: a snapshot drops only the entry in flight
+                pack(buf, (self.written % cap) * 80, now, msg.arbitration_id, flags, msg.dlc,
+                     len(data), rx, data)
+                self.written += 1
+
     def on_received(self, msg: can.Message) -> None:
         self.push(msg, 1)
 
     def on_sent(self, msg: can.Message) -> None:
         self.push(msg, 0)
+
+    def on_received_batch(self, msgs: Sequence[can.Message]) -> None:
+        self.push_many(msgs, 1)
+
+    def on_sent_batch(self, msgs: Sequence[can.Message]) -> None:
+        self.push_many(msgs, 0)
 
     def snapshot(self, pace: Pace = _pace) -> npt.NDArray[Any]:
         cap = self.capacity
@@ -360,8 +380,8 @@ class FlightRecorder:
     def attach(self, network: Any) -> None:
         """Tap a :class:`~marmctl.master.network.MasterNetwork`: every frame received and
         sent goes into the frame ring."""
-        network.add_tap(self.frames.on_received)
-        network.add_tx_tap(self.frames.on_sent)
+        network.add_tap(self.frames.on_received_batch, batch=True)
+        network.add_tx_tap(self.frames.on_sent_batch, batch=True)
         self._network = network
 
     def on_telemetry(self, bodies: tuple[MotorStatus, Ft6Status, ImuStatus, PowerStatus],
@@ -436,8 +456,8 @@ class FlightRecorder:
         """Finish the queued dumps (their wait after the trip is cut short), then stop."""
         network, self._network = self._network, None
         if network is not None:
-            network.remove_tap(self.frames.on_received)
-            network.remove_tx_tap(self.frames.on_sent)
+            network.remove_tap(self.frames.on_received_batch)
+            network.remove_tx_tap(self.frames.on_sent_batch)
         with self._lock:
             self._closing = True
             self._wake.notify()

@@ -454,6 +454,25 @@ class MarmSimBus(can.BusABC):
         self._disconnect(conn, reason)
         raise can.CanOperationError(f"marmsim: {reason} (hub {self._address})") from failure
 
+    def recv_batch(self, timeout: float | None = None) -> list[can.Message]:
+        """Every frame received, waiting up to ``timeout`` (None: forever) for the first;
+        an empty list when none came. Not part of python-can's API: the fast path of a
+        cyclic receiver (one read of the socket usually holds a whole cycle's TPDOs).
+
+        :raises can.CanOperationError: as :meth:`recv`.
+        """
+        first = self.recv(timeout)
+        if first is None:
+            return []
+        frames = [first]
+        rx = self._rx
+        with contextlib.suppress(IndexError):
+            while rx:
+                frames.append(rx.popleft())  # atomic, as in _recv_internal
+        if self._filters is not None and len(frames) > 1:
+            frames[1:] = [f for f in frames[1:] if self._matches_filters(f)]
+        return frames
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         rx = self._rx
         try:

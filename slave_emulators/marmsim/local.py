@@ -116,6 +116,24 @@ class LocalBus(can.BusABC):
                 return queue.popleft(), False
         return None, False
 
+    def recv_batch(self, timeout: float | None = None) -> list[can.Message]:
+        """Every frame queued for this bus, waiting up to ``timeout`` (None: forever) for
+        the first; an empty list when none came. Not part of python-can's API: the fast
+        path of a cyclic receiver (one lock per batch, as :meth:`send_batch`).
+
+        :raises can.CanOperationError: the bus is shut down.
+        """
+        first, _ = self._recv_internal(timeout)
+        if first is None:
+            return []
+        queue = self._queue
+        with self._cond:
+            frames = [first, *queue]
+            queue.clear()
+        if self._filters is not None:
+            frames = [f for f in frames if self._matches_filters(f)]
+        return frames
+
     def attach_receiver(self, handler: Callable[[can.Message], None] | None) -> None:
         """Deliver this bus's frames by calling ``handler(msg)`` in the sender's thread
         (after the filters) instead of queueing them for :meth:`recv`; ``None`` goes back

@@ -45,3 +45,46 @@ def test_pause_right_after_resume_parks_the_receiver_every_time() -> None:
         network.disconnect()
         bus.shutdown()
         peer.shutdown()
+
+
+def test_a_batch_goes_to_each_handler_in_order_and_once_to_a_batch_tap() -> None:
+    channel = f"batch-{uuid.uuid4().hex[:8]}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    network = MasterNetwork(bus, fd=False)
+    handled: list[int] = []
+    per_frame: list[int] = []
+    batches: list[list[int]] = []
+    sent_batches: list[list[int]] = []
+    try:
+        network.fast_handlers[0x181] = lambda msg: handled.append(msg.data[0])
+        network.add_tap(lambda msg: per_frame.append(msg.arbitration_id))
+        network.add_tap(lambda msgs: batches.append([m.arbitration_id for m in msgs]),
+                        batch=True)
+
+        def failing(msgs: object) -> None:
+            raise RuntimeError("a broken tap")
+
+        network.add_tap(failing, batch=True)
+        network.add_tx_tap(lambda msgs: sent_batches.append([m.arbitration_id
+                                                             for m in msgs]), batch=True)
+        frames = [can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False),
+                  can.Message(arbitration_id=0x181, is_error_frame=True),
+                  can.Message(arbitration_id=0x701, data=b"\x05", is_extended_id=False),
+                  can.Message(arbitration_id=0x181, data=b"\x02", is_extended_id=False)]
+        network.dispatch_batch(frames)
+        assert handled == [1, 2]
+        assert per_frame == [0x181, 0x701, 0x181]  # not the error frame
+        assert batches == [[0x181, 0x701, 0x181]]
+        assert network.frames_received == 4
+        assert network.handler_errors == 1  # the broken tap, counted, not raised
+        network.dispatch(frames[2])  # one frame: a batch tap gets a batch of one
+        assert batches[-1] == [0x701]
+        assert network.handler_errors == 2
+        network.send_batch(frames[2:])
+        assert sent_batches == [[0x701, 0x181]]
+        network.remove_tap(failing)
+        network.dispatch(frames[0])
+        assert network.handler_errors == 2  # removed: not called any more
+        assert handled == [1, 2, 1]
+    finally:
+        bus.shutdown()

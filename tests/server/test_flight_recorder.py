@@ -23,6 +23,7 @@ from marmctl.protocol.messages import ControlMode, SafetyAction, SafetyCause
 from marmctl.recording.reader import load_recording
 from marmctl.server.core import MarmServer
 from marmctl.server.flight_recorder import (
+    _FrameRing,
     _RecordRing,
     flight_recorder_file,
 )
@@ -261,3 +262,22 @@ def test_the_ring_keeps_the_newest_entries_in_order() -> None:
     assert snap.cycle.tolist() == list(range(16, 25))
     assert snap.records["motor_id"][:, 1].tolist() == [k + 100 for k in range(16, 25)]
     assert (snap.counts == 2).all()
+
+
+def test_the_frame_ring_keeps_a_batch_as_single_frames_in_order() -> None:
+    import can
+
+    ring = _FrameRing(8)
+    frames = [can.Message(arbitration_id=0x180 + k, data=bytes([k] * (k % 3 + 1)),
+                          is_extended_id=False) for k in range(6)]
+    ring.push_many(frames[:3], 1)
+    ring.on_sent(frames[3])
+    ring.on_sent_batch(frames[4:])
+    ring.on_received_batch(frames)  # 12 in all: the ring keeps the newest
+    assert ring.written == 12
+    snap = ring.snapshot()
+    # 8 slots: frames 4..11, less the one a producer could be writing meanwhile
+    assert snap["arbitration_id"].tolist() == [0x180 + k for k in (5, 0, 1, 2, 3, 4, 5)]
+    assert snap["rx"].tolist() == [0, 1, 1, 1, 1, 1, 1]
+    assert [bytes(r["data"][:r["length"]]) for r in snap] == [
+        bytes(frames[k].data) for k in (5, 0, 1, 2, 3, 4, 5)]

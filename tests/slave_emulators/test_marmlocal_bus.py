@@ -151,3 +151,23 @@ def test_an_attached_handler_gets_the_frames_in_the_senders_thread_uncopied(
     finally:
         for bus in (a, b, c):
             bus.shutdown()
+
+
+def test_recv_batch_takes_every_queued_frame_in_order(channel: str) -> None:
+    a = can.Bus(interface="marmlocal", channel=channel)
+    b = can.Bus(interface="marmlocal", channel=channel,
+                can_filters=[{"can_id": 0x180, "can_mask": 0x780}])
+    try:
+        assert b.recv_batch(0.0) == []  # type: ignore[attr-defined]
+        t0 = time.monotonic()
+        assert b.recv_batch(0.05) == []  # type: ignore[attr-defined]
+        assert time.monotonic() - t0 >= 0.04  # it waited for a first frame
+        a.send_batch([can.Message(arbitration_id=cob, data=bytes([i]), is_extended_id=False)
+                      for i, cob in enumerate((0x181, 0x701, 0x182, 0x183))])
+        got = b.recv_batch(1.0)  # type: ignore[attr-defined]
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
+            (0x181, b"\x00"), (0x182, b"\x02"), (0x183, b"\x03")]  # filtered, in order
+        assert b.recv_batch(0.0) == []  # type: ignore[attr-defined]
+    finally:
+        a.shutdown()
+        b.shutdown()

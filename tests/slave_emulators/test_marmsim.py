@@ -392,6 +392,24 @@ def test_batches_filters_and_classic_mode(hub: Hub) -> None:
             fd_bus.send(msg(0x100, bytes(9)))
 
 
+def test_recv_batch_returns_what_one_read_brought(hub: Hub) -> None:
+    with buses({"channel": hub.address, "fd": True},
+               {"channel": hub.address, "fd": True,
+                "can_filters": [{"can_id": 0x180, "can_mask": 0x780}]}) as (sender, bus):
+        assert isinstance(bus, MarmSimBus)
+        assert bus.recv_batch(0.02) == []
+        sender.send_batch([msg(0x181, b"1"), msg(0x701, b"\x05"), msg(0x182, b"2"),
+                           msg(0x183, b"3", fd=True)])
+        got: list[can.Message] = []
+        deadline = time.monotonic() + 3.0
+        while len(got) < 3 and time.monotonic() < deadline:
+            got += bus.recv_batch(0.5)
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
+            (0x181, b"1"), (0x182, b"2"), (0x183, b"3")]  # filtered, in order
+        assert got[2].is_fd
+        assert bus.recv_batch(0.05) == []
+
+
 @pytest.mark.timeout(30)
 def test_reader_thread_queues_while_nobody_reads_and_drops_oldest(hub: Hub) -> None:
     with buses({"channel": hub.address, "fd": True},
