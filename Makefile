@@ -27,12 +27,16 @@ demo: $(STAMP) bytecode
 FAST := -m "not e2e and not gui and not realtime"
 SHARED := -m "not realtime"
 TIMING := -m "realtime"
+# the files and tests of the realtime table in tests/conftest.py: the timing run collects
+# only them (2 s instead of 14 s for the whole suite)
+TIMING_TESTS = $(shell $(PY) -c "import runpy; \
+	print(' '.join(runpy.run_path('tests/conftest.py')['REALTIME_TESTS']))")
 
 # Lint, every test whose verdict does not rest on timing on both cores (robots included),
 # then the timing tests one at a time (they never share the machine with each other).
 test: $(STAMP) bytecode lint
 	MARM_TEST_TIER=shared $(PY) -m pytest -q -n 2 --durations=10 $(SHARED)
-	$(PY) -m pytest -q --durations=15 $(TIMING)
+	$(PY) -m pytest -q --durations=15 $(TIMING) $(TIMING_TESTS)
 
 # The tests that start no process and bring up no robot (see tests/conftest.py).
 test-fast: $(STAMP) bytecode

@@ -136,14 +136,16 @@ E2E_TESTS = (
     "tests/server/test_server_kill_e2e.py",
     "tests/server/test_shared_image.py::test_reader_never_returns_a_torn_record_from_a_writer_in_another_process",
     "tests/slave_emulators/test_marmsim.py::test_can_logger_joins_and_records",
-    "tests/slave_emulators/test_marmsim.py::test_cross_process",
+    "tests/slave_emulators/test_marmsim.py::"
+    "test_cross_process_10000_frames_each_way_none_lost_order_kept",
     "tests/slave_emulators/test_persistence.py::test_kill_9_during_store",
     "tests/test_config.py::test_reading_a_config_does_not_slow_the_start_up",
     "tests/test_demo.py",
     "tests/test_sim_process.py",
     "tests/testing/test_plugin.py",
 )
-#: tests (node-id prefixes) whose verdict rests on timing at the robot's rates
+#: tests whose verdict rests on timing at the robot's rates: files or whole node ids
+#: (``make test`` collects only these for its timing run)
 REALTIME_TESTS = (
     # robot jobs streaming at 4 ms, near the band's 4.44 ms edge (a held-up sender trips)
     "tests/apps/test_gmv.py",
@@ -162,7 +164,8 @@ REALTIME_TESTS = (
     "tests/server/test_server_kill_e2e.py",
     "tests/server/test_server_ladder_e2e.py",
     "tests/slave_emulators/test_emulated_robot_realtime.py",
-    "tests/slave_emulators/test_marmsim.py::test_cross_process",
+    "tests/slave_emulators/test_marmsim.py::"
+    "test_cross_process_10000_frames_each_way_none_lost_order_kept",
     "tests/test_demo.py",
 )
 
