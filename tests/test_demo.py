@@ -73,16 +73,19 @@ def test_demo_runs_reports_survives_a_stall_and_leaves_no_process_behind() -> No
     assert session_processes(sid) == [], "processes left behind"
     assert stalled, text
     assert "starting the simulator" in text and "starting the server" in text
-    assert "safety event COMM_BREAK" in text, text
-    assert "the server stopped the robot, as it must; the trajectory once more" in text, text
     assert "stopping everything the demo started" in text
     assert "everything it started is stopped" in text
     from marmctl.demo import EXIT_MACHINE_TOO_BUSY
 
-    if proc.returncode == EXIT_MACHINE_TOO_BUSY:  # no verdict on the jobs either way
+    if proc.returncode == EXIT_MACHINE_TOO_BUSY:
+        # every attempt of a job was already stopped by the machine's own stalls (the
+        # SIGSTOP may have hit a robot that was stopped already): no verdict on the jobs,
+        # nor on the stall
         said = " ".join(text.split())  # rich wraps the message at the console's width
         start = said.index("this machine held up every attempt")
         pytest.skip(f"the demo says: {said[start:said.index('(exit status', start)]}")
+    assert "safety event COMM_BREAK" in text, text
+    assert "the server stopped the robot, as it must; the trajectory once more" in text, text
     assert proc.returncode == 0, report[-3000:] + text[-3000:]
     assert "procedure gmv" in report and "trajectory: tracking error per joint" in report
     assert report.count("PASSED") >= 2
