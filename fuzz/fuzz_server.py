@@ -14,9 +14,10 @@ Targets (``--target``, several allowed; default ``session server``):
     hostile, the state, the controller and the session id unchanged, no ACK to anybody
     but the controller's own retransmissions.
 ``server``
-    A real :class:`~marmctl.server.core.MarmServer` (``sim=True``, keyed) over UDP on
-    127.0.0.1 while a :class:`~marmctl.client.MarmClient` (another process) holds a joint
-    with references at 250 Hz. Phases: a baseline without attack; 10 000 each of
+    A real :class:`~marmctl.server.core.MarmServer` (``sim=True``, keyed, its realtime
+    half in a process of its own as ``marmctl server``) over UDP on 127.0.0.1 while a
+    :class:`~marmctl.client.MarmClient` (another process) holds a joint with references
+    at 250 Hz. Phases: a baseline without attack; 10 000 each of
     unsigned, wrongly signed, replayed and foreign-session datagrams (none accepted, the
     trajectory unaffected: no safety event, still Motors Controlled); the hostile corpus
     (no crash, no hang, no drive enabled that the client did not start, no safety event:
@@ -783,8 +784,11 @@ def run_server(n: int, seed: int, rate_per_s: float, attack_each: int) -> list[P
     joint = 16
     logging.getLogger("marmctl").setLevel(logging.ERROR)  # the recoveries log warnings
     config = load_robot_config(ROOT / "configs" / "marm.yaml")
+    # two processes, as ``marmctl server``: the flood lands in the link process, the
+    # cyclic loop and the embedded emulator run in the realtime process
     srv = MarmServer(config, sim=True, port=0, authenticator=HmacAuthenticator(KEY),
-                     switch_interval_s=0.0005, comm_break_threshold_s=0.05)
+                     switch_interval_s=0.0005, comm_break_threshold_s=0.05,
+                     realtime_half="process")
     results: list[PhaseResult] = []
     flooder = Flooder(rate_per_s)  # before the server: its start-up disturbs nothing
     ctx = mp.get_context("spawn")
