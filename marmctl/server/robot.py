@@ -279,10 +279,14 @@ class RobotBridge:
         return out
 
     def left_operation_enabled(self, image: ProcessImage) -> list[int]:
-        """The drives this server holds in OPERATION ENABLED whose statusword shows
-        another state without a fault: the drive disabled itself (its 0x6007 reaction to
-        a master it lost, its own quick stop). Images older than the last state write
-        are not judged (cheap: for the cyclic thread)."""
+        """The drives this server holds in OPERATION ENABLED whose statusword shows a
+        state a drive only enters by itself: QUICK STOP ACTIVE, SWITCH ON DISABLED or NOT
+        READY TO SWITCH ON (its 0x6007 reaction to a master it lost, its own quick stop;
+        a fault is :meth:`faulted`'s). SWITCHED ON and READY TO SWITCH ON are not: a drive
+        gets there only by a controlword, the echo of an older command of this server
+        that reached it late (after a safe stop, on a loaded machine; the next RPDOs
+        enable it again). Images older than the last state write are not judged (cheap:
+        for the cyclic thread)."""
         held = self._held_enabled
         if not held or image.cycle < self._settled_from:
             return []
@@ -293,7 +297,7 @@ class RobotBridge:
             if tp is None:
                 continue
             word = int(values[tp.slot][tp.statusword])
-            if word & 0x6F != 0x27 and word & 0x4F not in (0x08, 0x0F):
+            if word & 0x6F == 0x07 or word & 0x4F in (0x40, 0x00):
                 out.append(n)
         return out
 

@@ -343,3 +343,28 @@ def test_telemetry_records_equal_the_process_image(rig: Rig, config: RobotConfig
     for body in (motors, ft6, imu, power):
         decoded = codec.decode(codec.encode(body, seq=1, session_id=1, timestamp_s=0.0))
         assert decoded.body == body and decoded.body.cycle == 77
+
+
+def test_a_drive_out_of_operation_enabled_by_itself_is_told_from_a_late_command(
+        rig: Rig) -> None:
+    """QUICK STOP ACTIVE is the drive's own doing (0x6007); SWITCHED ON only follows a
+    controlword: a late echo of one of the server's, which its next RPDOs undo."""
+    start(rig)
+
+    def judged(node: int = 12) -> tuple[int, list[int]]:
+        """(the node's statusword, the drives judged out by themselves) of a new image"""
+        image = rig.cyclic.wait_image(rig.cyclic.image.cycle, 1.0)  # type: ignore[union-attr]
+        return rig.bridge.statusword(image, node), rig.bridge.left_operation_enabled(image)
+
+    assert judged()[1] == []
+    with rig.emulator.lock:  # a late 0x07 (disable operation), as from an old RPDO
+        rig.emulator.write_back(12)
+        rig.emulator.nodes[12].write((0x6040, 0), 0x07)
+    seen = [judged() for _ in range(6)]
+    assert any(word & 0x6F == 0x23 for word, _ in seen), seen  # SWITCHED ON was seen
+    assert all(out == [] for _, out in seen), seen
+    wait_until(lambda: rig.state(12) == "OPERATION_ENABLED", 1.0, "drive 12 enabled again")
+    rig.emulator.faults.abort_connection(13)  # its own quick stop
+    wait_until(lambda: judged(13)[1] == [13], 1.0, "drive 13 judged out by itself")
+    rig.bridge.stop_motors(())
+    assert judged()[1] == []  # stopped by the server: released
