@@ -1411,9 +1411,10 @@ class RealtimeCore:
         return event, path
 
     def _arm_in_scope(self, cause: SafetyCause, node_id: int) -> int:
-        """The arm a safety event stops under ``safety.scope: arm`` (a node lost, an EMCY
-        or a drive fault of a node of that arm), 0: the whole robot (``scope: robot``, a
-        base node, rate and comm-break trips)."""
+        """The arm a safety event stops under ``safety.scope: arm`` (a node lost, an
+        EMCY, a drive fault or a drive that disabled itself, of a node of that arm; one
+        arm per event), 0: the whole robot (``scope: robot``, a base node, rate and
+        comm-break trips)."""
         if self.config.safety.scope is not SafetyScope.ARM or not node_id or \
                 cause not in (SafetyCause.NODE_LOST, SafetyCause.EMCY,
                               SafetyCause.DRIVE_DISABLED):
