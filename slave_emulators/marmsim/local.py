@@ -14,7 +14,8 @@ lockstep simulation spends most of its bus time on:
   copies each frame for each receiver: ~3x the cost);
 * ``send_batch`` delivers a whole cycle's frames with one lock and one wake-up per
   receiver (the master's SYNC + RPDOs, the emulator's TPDOs), so a receiver does not
-  wake up once per frame while the sender still holds the GIL.
+  wake up once per frame while the sender still holds the GIL; ``recv_batch`` takes
+  everything queued under one lock (the master's cyclic receive).
 
 * ``attach_receiver(handler)`` makes a bus deliver by calling ``handler(msg)`` in the
   sender's thread instead of queueing (what the lockstep emulator does: no thread hop at
