@@ -255,4 +255,7 @@ def test_recording_the_real_server_matches_what_the_client_saw(tmp_path: Path,
     assert len(ms) >= 0.9 * span
     for name in ("ft6", "imu", "power"):
         assert abs(len(recording.streams[name]) - len(ms)) <= 2
-    assert len(recording.server_status) >= 10
+    # the server's status every 0.1 s of the recording; a starved server process sends
+    # a late one and skips the missed ones (on the shared machine: 9 in 2.3 s once)
+    recorded_s = float(ms.log_time_ns[-1] - ms.log_time_ns[0]) / 1e9
+    assert len(recording.server_status) >= max(2, int(0.3 * recorded_s / 0.1)), recorded_s
