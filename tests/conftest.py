@@ -164,6 +164,12 @@ REALTIME_TESTS = (
     "tests/server/test_server_kill_e2e.py",
     "tests/server/test_server_ladder_e2e.py",
     "tests/slave_emulators/test_emulated_robot_realtime.py",
+    # the realtime emulator's physics rate against the wall clock
+    "tests/slave_emulators/test_fast_paths.py::"
+    "test_realtime_master_at_the_physics_rate_drives_the_steps",
+    "tests/slave_emulators/test_fast_paths.py::test_realtime_physics_runs_on_without_a_master",
+    "tests/slave_emulators/test_fast_paths.py::"
+    "test_realtime_physics_keeps_its_rate_under_a_slow_master",
     "tests/slave_emulators/test_marmsim.py::"
     "test_cross_process_10000_frames_each_way_none_lost_order_kept",
     "tests/test_demo.py",
