@@ -228,21 +228,7 @@ class MasterNetwork(canopen.Network):
     def dispatch(self, msg: can.Message) -> None:
         """Hand one received frame to its fast handler, or to canopen, then to the taps.
         Handler exceptions are counted (the first one is logged), never raised."""
-        self.frames_received += 1
-        if msg.is_error_frame or msg.is_remote_frame:
-            return
-        try:
-            handler = self.fast_handlers.get(msg.arbitration_id)
-            if handler is not None:
-                handler(msg)
-            else:
-                self.notify(msg.arbitration_id, msg.data, msg.timestamp)
-            for tap in self._taps:
-                tap(msg)
-            for batch_tap in self._batch_taps:
-                batch_tap((msg,))
-        except Exception:
-            self._tap_failed("fieldbus handler", msg)
+        self.dispatch_batch((msg,))
 
     def dispatch_batch(self, msgs: Sequence[can.Message]) -> None:
         """:meth:`dispatch` for frames received together: each to its handler, in order,
