@@ -62,6 +62,7 @@ __all__ = [
     "StreamStats",
     "check_move",
     "check_segments",
+    "stream_stats",
 ]
 
 #: The allowed reference rate (the server's safety band).
@@ -383,23 +384,36 @@ class ReferenceStream:
     def stats(self) -> StreamStats:
         """The figures of the stream so far (the intervals end with the last try, sent
         or refused)."""
-        sent = np.sort(np.asarray(self._sent + self._refused, dtype=float))
-        n = len(self._sent)
-        if len(sent) < 2:
-            return StreamStats(self.period_s, n, 0.0, 0.0, self.window, 0.0, 0.0, 0.0,
-                               self.late, self.overruns, self._fifo)
-        intervals = np.diff(sent)
-        w = min(self.window, len(intervals))
-        csum = np.concatenate(([0.0], np.cumsum(intervals)))
-        rolling = (csum[w:] - csum[:-w]) / w
-        return StreamStats(
-            period_s=self.period_s, sent=n, duration_s=float(sent[-1] - sent[0]),
-            mean_period_s=float(intervals.mean()), rolling_window=w,
-            rolling_min_hz=float(1.0 / rolling.max()),
-            rolling_max_hz=float(1.0 / max(rolling.min(), 1e-9)),
-            max_gap_s=float(intervals.max()), late=self.late,
-            overruns=self.overruns, realtime=self._fifo,
-            period_p99_s=float(np.percentile(intervals, 99)))
+        return stream_stats(self._sent + self._refused, self.period_s, window=self.window,
+                            sent=len(self._sent), late=self.late, overruns=self.overruns,
+                            realtime=self._fifo)
+
+
+def stream_stats(times: Iterable[float], period_s: float, *, window: int = 100,
+                 sent: int | None = None, late: int = 0, overruns: int = 0,
+                 realtime: bool = False) -> StreamStats:
+    """The figures of a reference stream from the times its references were sent.
+
+    :param times: the send times (s, one clock; any order).
+    :param window: the rolling-mean window (the server's is 100).
+    :param sent: how many of them went out (default: all).
+    """
+    stamps = np.sort(np.asarray(list(times), dtype=float))
+    n = len(stamps) if sent is None else sent
+    if len(stamps) < 2:
+        return StreamStats(period_s, n, 0.0, 0.0, window, 0.0, 0.0, 0.0, late, overruns,
+                           realtime)
+    intervals = np.diff(stamps)
+    w = min(window, len(intervals))
+    csum = np.concatenate(([0.0], np.cumsum(intervals)))
+    rolling = (csum[w:] - csum[:-w]) / w
+    return StreamStats(
+        period_s=period_s, sent=n, duration_s=float(stamps[-1] - stamps[0]),
+        mean_period_s=float(intervals.mean()), rolling_window=w,
+        rolling_min_hz=float(1.0 / rolling.max()),
+        rolling_max_hz=float(1.0 / max(rolling.min(), 1e-9)),
+        max_gap_s=float(intervals.max()), late=late, overruns=overruns, realtime=realtime,
+        period_p99_s=float(np.percentile(intervals, 99)))
 
 
 # --------------------------------------------------------------------------- limits

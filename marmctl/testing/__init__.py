@@ -24,13 +24,14 @@ forwards the calls to the child (``server.emulator.faults.brake_fails(12)``).
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import subprocess
 import sys
 import threading
 import time
 import warnings
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -38,6 +39,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 from urllib.parse import urlparse
 
 from marmctl.control.realtime import freeze_heap, try_fifo
+from marmctl.control.stream import StreamStats, stream_stats
 from marmctl.control.supervisor import ChildFailed, ChildProcess
 
 if TYPE_CHECKING:
@@ -47,9 +49,12 @@ if TYPE_CHECKING:
 __all__ = [
     "DEFAULT_TEST_COMM_BREAK_S",
     "MarmTarget",
+    "SentReferences",
     "SimServerProcess",
     "parse_target",
+    "references_recorded",
     "retry_on_stall",
+    "retry_while_stalled",
     "scheduling_stall",
     "start_sim_server",
     "wait_until",
@@ -192,7 +197,10 @@ def wait_until_described(address: tuple[str, int], nodes: int, timeout_s: float 
 
 # --------------------------------------------------------------------------- flakiness
 def _streams(report: Any) -> Iterable[Mapping[str, Any]]:
-    """Every reference-stream figure set a job or procedure report carries."""
+    """Every reference-stream figure set a job or procedure report carries (or the
+    :class:`~marmctl.control.stream.StreamStats` given)."""
+    if isinstance(report, StreamStats):
+        yield report.to_dict()
     stream = getattr(report, "stream", None)
     if stream is not None and hasattr(stream, "to_dict"):
         yield stream.to_dict()
@@ -244,6 +252,66 @@ def retry_on_stall(run: Callable[[], _R], attempts: int = 3) -> _R:
         warnings.warn(f"robot job attempt {attempt} failed on a scheduling stall ({why}); "
                       "running it again", RuntimeWarning, stacklevel=2)
     raise AssertionError("unreachable")  # pragma: no cover
+
+
+class SentReferences:
+    """The references this process's clients sent while :func:`references_recorded` ran:
+    the time of each :meth:`~marmctl.client.MarmClient.feed_motors` call."""
+
+    def __init__(self) -> None:
+        self.times: list[float] = []
+        self.period_s = 0.0  #: the period of the client that sent the last one
+
+    def stats(self) -> StreamStats:
+        """The figures of what was sent, as the server's rolling-mean check sees them."""
+        return stream_stats(self.times, self.period_s)
+
+
+@contextlib.contextmanager
+def references_recorded() -> Iterator[SentReferences]:
+    """Note the time of every ``feed_motors`` call of any :class:`MarmClient` in this
+    process while the block runs: the sender's own figures of a test that streams with
+    its own loop (an example program, a ``Rate`` loop), for :func:`scheduling_stall`."""
+    from marmctl.client import MarmClient
+
+    record = SentReferences()
+    feed = MarmClient.feed_motors
+
+    def feed_noted(client: MarmClient, *args: Any, **kwargs: Any) -> Any:
+        record.times.append(time.monotonic())
+        record.period_s = client.period_s
+        return feed(client, *args, **kwargs)
+
+    setattr(MarmClient, "feed_motors", functools.wraps(feed)(feed_noted))  # noqa: B010
+    try:
+        yield record
+    finally:
+        setattr(MarmClient, "feed_motors", feed)  # noqa: B010
+
+
+def retry_while_stalled(body: Callable[[], _R], attempts: int = 3) -> _R:
+    """Run a test body that streams references with its own loop, again (up to
+    ``attempts`` times) while it raised with its own stream stalled by the machine
+    (:func:`scheduling_stall` of the references it sent, :func:`references_recorded`).
+    Any other failure is raised at once; a body that stalled in every attempt is skipped
+    (no verdict either way: the server rightly stopped a stream that was out of band).
+    """
+    import pytest
+
+    stalls: list[str] = []
+    for attempt in range(1, attempts + 1):
+        with references_recorded() as sent:
+            try:
+                return body()
+            except Exception:
+                why = scheduling_stall(sent.stats())
+                if why is None:
+                    raise
+        stalls.append(why)
+        warnings.warn(f"attempt {attempt} failed on a scheduling stall ({why})",
+                      RuntimeWarning, stacklevel=2)
+    pytest.skip(f"this machine stalled the test's own reference stream in every one of "
+                f"{attempts} attempts: {'; '.join(stalls)}")
 
 
 # --------------------------------------------------------------------------- child process

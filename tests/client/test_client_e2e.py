@@ -39,6 +39,7 @@ from marmctl.control.realtime import realtime_scope
 from marmctl.errors import MarmError
 from marmctl.protocol.messages import Cia402State, DeviceClass, SafetyCause, SdoKey
 from marmctl.protocol.session import StateChanged
+from marmctl.testing import retry_while_stalled
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -86,6 +87,12 @@ def min_jerk(u: float) -> float:
 
 
 def test_figure_6_sequence_through_marm_client(server: Any) -> None:
+    # its own Rate loop at 3 ms in this process: see test_the_example_program_runs
+    retry_while_stalled(lambda: figure_6_sequence(server))
+
+
+def figure_6_sequence(server: Any) -> None:
+    wait_for(lambda: server.session.state == ServerState.IDLE)  # after an attempt too
     address = server.address
     safety_before = len(server.safety_events)
     states: list[tuple[ClientState, ClientState]] = []
@@ -235,10 +242,17 @@ def test_the_example_program_runs(server: Any) -> None:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     host, port = server.address
-    assert module.main(["--host", host, "--port", str(port), "--period-ms", "3",
-                        "--timeout-ms", str(TIMEOUT_S * 1000),
-                        "--joint", "26",
-                        "--delta", "-0.15", "--duration", "0.8"]) == 0
+
+    def run() -> None:
+        wait_for(lambda: server.session.state == ServerState.IDLE)  # after an attempt too
+        assert module.main(["--host", host, "--port", str(port), "--period-ms", "3",
+                            "--timeout-ms", str(TIMEOUT_S * 1000),
+                            "--joint", "26",
+                            "--delta", "-0.15", "--duration", "0.8"]) == 0
+
+    # its own Rate loop in this process: a machine that holds it up out of the band
+    # (CI: a rolling mean of 5.84 ms at 3 ms) is rightly stopped, and that is no verdict
+    retry_while_stalled(run)
 
 
 def test_the_client_refuses_motion_past_a_limit_before_sending(server: Any) -> None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -15,10 +16,13 @@ from typing import Any
 import pytest
 
 from marmctl import ClientState, MarmClient
+from marmctl.errors import MarmError
 from marmctl.testing import (
     MarmTarget,
     SimServerProcess,
     parse_target,
+    references_recorded,
+    retry_while_stalled,
     scheduling_stall,
     wait_until_described,
 )
@@ -101,6 +105,64 @@ def test_scheduling_stall_reads_the_senders_own_figures() -> None:
     assert "left 225-500 Hz" in (scheduling_stall(Report(
         {"stream": {"max_gap_s": 0.01, "within_band": False, "rolling_min_hz": 210,
                     "rolling_max_hz": 260}})) or "")
+
+
+def send_refs(gaps_s: list[float]) -> None:
+    """feed_motors of a client that is not connected (it refuses each one, after
+    :func:`references_recorded` noted it), with these pauses between them."""
+    client = MarmClient("127.0.0.1", 9, period_s=0.003)
+    for gap in [0.0, *gaps_s]:
+        time.sleep(gap)
+        with pytest.raises(MarmError):
+            client.feed_motors({16: 0.0})
+
+
+def test_references_recorded_notes_every_feed_of_any_client_while_it_runs() -> None:
+    original = MarmClient.feed_motors
+    with references_recorded() as sent:
+        send_refs([0.003, 0.06])
+    send_refs([0.003])  # after the block: not noted
+    assert MarmClient.feed_motors is original
+    assert len(sent.times) == 3 and sent.period_s == 0.003
+    stats = sent.stats()
+    assert stats.sent == 3 and stats.max_gap_s >= 0.06
+    assert "held up" in (scheduling_stall(stats) or "")
+
+
+def test_retry_while_stalled_retries_only_a_failure_of_a_stalled_stream() -> None:
+    calls: list[str] = []
+
+    def stalls_then_passes() -> str:
+        calls.append("try")
+        send_refs([0.06] if len(calls) == 1 else [0.003])
+        assert len(calls) > 1, "the server stopped the stream"
+        return "done"
+
+    with pytest.warns(RuntimeWarning, match=r"attempt 1 failed on a scheduling stall "
+                                            r"\(the test process was held up"):
+        assert retry_while_stalled(stalls_then_passes) == "done"
+    assert len(calls) == 2
+
+    def fails_in_band() -> None:  # a failure of the code under test: no second try
+        calls.append("in band")
+        send_refs([0.003, 0.003])
+        raise AssertionError("the joint missed its target")
+
+    calls.clear()
+    with pytest.raises(AssertionError, match="missed its target"):
+        retry_while_stalled(fails_in_band)
+    assert calls == ["in band"]
+
+    def always_stalls() -> None:
+        calls.append("stall")
+        send_refs([0.06])
+        raise AssertionError("stopped")
+
+    calls.clear()
+    with pytest.warns(RuntimeWarning), pytest.raises(pytest.skip.Exception,
+                                                     match="in every one of 2 attempts"):
+        retry_while_stalled(always_stalls, attempts=2)
+    assert calls == ["stall", "stall"]
 
 
 def test_wait_until_described_counts_the_nodes(marm_server: Any) -> None:
