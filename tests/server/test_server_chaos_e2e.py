@@ -95,14 +95,29 @@ def through(rig: ServerRig, profile: str, seed: int = 1, **kwargs: Any
 
 
 def restart(d: Driver, rig: ServerRig) -> dict[int, float]:
-    """After a trip: the motors started and the brakes released again (a refusal fails
-    with the server's log, which tells why)."""
-    d.wait_for(lambda: d.session.state == ClientState.MOTORS_STOPPED, 3.0,
-               "the client in MOTORS_STOPPED")
-    try:
-        return start_holding(d)
-    except CommandRejected as exc:
-        raise AssertionError(f"restart after a trip: {exc}\n{rig.log_tail(60)}") from exc
+    """After a trip: the motors started and the brakes released again. A safety stop
+    that interrupts the restart while the master's SYNC stalled (a stall of this machine:
+    a heartbeat missed, a drive's own SYNC watchdog) makes it try again, at most
+    ``ATTEMPTS`` times; any other refusal fails with the server's log, which tells why."""
+    stalls = []
+    for _attempt in range(ATTEMPTS):
+        d.wait_for(lambda: d.session.state == ClientState.MOTORS_STOPPED, 3.0,
+                   "the client in MOTORS_STOPPED")
+        t0 = time.time()
+        try:
+            return start_holding(d)
+        except SafetyStop as exc:
+            sync_gap = rig.recorder.max_sync_gap(t0 - 0.2, time.time())
+            events = [e.detail for _, e in d.got.safety[-3:]]
+            if sync_gap <= STALL_S:
+                raise AssertionError(f"restart after a trip: {exc} with no stall (SYNC gap "
+                                     f"{1e3 * sync_gap:.1f} ms); safety events {events}\n"
+                                     f"{rig.log_tail(60)}") from exc
+            stalls.append((round(1e3 * sync_gap, 1), events))
+        except CommandRejected as exc:
+            raise AssertionError(f"restart after a trip: {exc}\n{rig.log_tail(60)}") from exc
+    pytest.skip(f"this machine stalled every one of {ATTEMPTS} restarts after a trip "
+                f"(SYNC gap ms, safety events): {stalls}")
 
 
 def swing(q0: dict[int, float], on_tick: Callable[[float], None] | None = None) -> Any:
