@@ -214,6 +214,10 @@ class RobotBridge:
         #: the first image cycle that shows the effect of the last write that changed the
         #: drives' state (controlword, brake): no command decides on an older image
         self._settled_from = 0
+        #: drives a write took out of OPERATION ENABLED that no image has shown out of it
+        #: yet, with the image cycle of that write (output lock held): a drive that answers
+        #: late still shows the old state, which no START_MOTORS may take for its own
+        self._disable_unseen: dict[int, int] = {}
         self._sdo_lock = threading.Lock()
         self._sdo = SdoCommands(master, config, outputs.codecs, self._sdo_lock,
                                 self.invalidate_limits)
@@ -480,11 +484,15 @@ class RobotBridge:
         if not ok:
             bad = [n for n in ids
                    if drive_state(self.statusword(image, n)) is not DriveState.OPERATION_ENABLED]
+            late = [n for n in ids if n in self._disable_unseen and n not in bad]
             self._disable(ids, gen, CW_DISABLE_VOLTAGE)
             return CommandResult.nack(
                 Status.TIMEOUT, f"drive(s) did not reach operation enabled within "
                                 f"{timeout:.1f} s: "
-                                + "; ".join(self.describe_drive(image, n) for n in bad))
+                                + "; ".join([self.describe_drive(image, n) for n in bad]
+                                            + [f"{n} never showed the last disable (its "
+                                               "status is older than that command)"
+                                               for n in late]))
         with outputs.lock:
             if gen != self._gen:
                 return self._aborted("START_MOTORS")
@@ -511,12 +519,18 @@ class RobotBridge:
         outputs = self.cyclic.outputs
         rows = outputs.rows()
         walk = Cia402Walk(outputs, self.cyclic.tpdo_codecs, ids, target)
+        unseen = self._disable_unseen
+        first_look = True
 
         def step(image: ProcessImage) -> bool:
+            nonlocal first_look
             with outputs.lock:
                 if gen != self._gen:
                     raise _Aborted
+                late = self._late_answers(image, ids, first_look) if unseen else ()
+                first_look = False
                 pending = walk.step(image)
+                pending.extend(n for n in late if n not in pending)
                 if track_position:
                     for n in pending:
                         tp = self._tp[n]
@@ -527,6 +541,26 @@ class RobotBridge:
             return not pending
 
         return self._wait(step, timeout_s, gen)
+
+    def _late_answers(self, image: ProcessImage, ids: Sequence[int], first_look: bool
+                      ) -> list[int]:
+        """The drives among ``ids`` that ``image`` shows in OPERATION ENABLED while a
+        disable written since has not been seen yet: their image is older than the
+        write's effect (output lock held). A drive seen out of OPERATION ENABLED is
+        settled; so is one whose disable may never have gone out (written less than two
+        cycles before the walk's first image: the walk's own controlword replaces it)."""
+        unseen = self._disable_unseen
+        late = []
+        for n in ids:
+            written = unseen.get(n)
+            if written is None:
+                continue
+            if drive_state(self.statusword(image, n)) is not DriveState.OPERATION_ENABLED \
+                    or (first_look and image.cycle < written + 2):
+                del unseen[n]
+            else:
+                late.append(n)
+        return late
 
     def _wait(self, predicate: Callable[[ProcessImage], bool], timeout_s: float, gen: int,
               min_cycles: int = 0) -> tuple[bool, ProcessImage]:
@@ -574,6 +608,7 @@ class RobotBridge:
                 return
             self._note_state_write()
             self._release_held(ids)
+            self._note_disable(ids)
             for n in ids:
                 rp = self._rp[n]
                 row = rows[n]
@@ -641,12 +676,21 @@ class RobotBridge:
         if image is not None:
             self._settled_from = max(self._settled_from, image.cycle + CONFIRM_CYCLES)
 
+    def _note_disable(self, ids: Iterable[int]) -> None:
+        """A write takes these drives out of OPERATION ENABLED (output lock held): until
+        an image shows it, their OPERATION ENABLED is an old answer."""
+        image = self.cyclic.image
+        cycle = image.cycle if image is not None else 0
+        for n in ids:
+            self._disable_unseen[n] = cycle
+
     def _write_safe_outputs(self, ids: Iterable[int], started: set[int]) -> None:
         """Idle control mode, brake engaged, disable operation for the ``started`` drives
         and disable voltage for the others, in the output rows (output lock held)."""
         ids = list(ids)
         self._note_state_write()
         self._release_held(ids)
+        self._note_disable(ids)
         rows = self.cyclic.outputs.rows()
         for n in ids:
             rp = self._rp[n]

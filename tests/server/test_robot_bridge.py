@@ -357,14 +357,46 @@ def test_a_drive_out_of_operation_enabled_by_itself_is_told_from_a_late_command(
         return rig.bridge.statusword(image, node), rig.bridge.left_operation_enabled(image)
 
     assert judged()[1] == []
-    with rig.emulator.lock:  # a late 0x07 (disable operation), as from an old RPDO
-        rig.emulator.write_back(12)
-        rig.emulator.nodes[12].write((0x6040, 0), 0x07)
-    seen = [judged() for _ in range(6)]
+    seen: list[tuple[int, list[int]]] = []
+    for _ in range(20):
+        with rig.emulator.lock:  # a late 0x07 (disable operation), as from an old RPDO
+            rig.emulator.write_back(12)
+            rig.emulator.nodes[12].write((0x6040, 0), 0x07)
+        # (the next RPDO's 0x0F may overwrite it before any SYNC applies it: again)
+        seen += [judged() for _ in range(4)]
+        if any(word & 0x6F == 0x23 for word, _ in seen):
+            break
     assert any(word & 0x6F == 0x23 for word, _ in seen), seen  # SWITCHED ON was seen
     assert all(out == [] for _, out in seen), seen
     wait_until(lambda: rig.state(12) == "OPERATION_ENABLED", 1.0, "drive 12 enabled again")
-    rig.emulator.faults.abort_connection(13)  # its own quick stop
-    wait_until(lambda: judged(13)[1] == [13], 1.0, "drive 13 judged out by itself")
+    for _ in range(20):  # its own quick stop (which the next RPDOs' 0x0F may undo
+        rig.emulator.faults.abort_connection(13)  # before any TPDO shows it: again)
+        if any(judged(13)[1] == [13] for _ in range(4)):
+            break
+    else:
+        raise AssertionError("drive 13's own quick stop was never judged out by itself")
     rig.bridge.stop_motors(())
     assert judged()[1] == []  # stopped by the server: released
+
+
+def test_a_restart_waits_for_the_drives_to_show_the_safe_stop_they_were_sent(
+        rig: Rig) -> None:
+    """A drive that answers late (an emulator process behind the bus, a slow CAN drive)
+    still shows OPERATION ENABLED after a safe stop's "disable operation" went out: a
+    START_MOTORS then must not take that old state for its own. It is done once each
+    drive has shown the stop and then the enable of the new start."""
+    start(rig)
+    result: list[Any] = []
+    with rig.emulator.lock:  # the drives answer nothing new for a while: stale images
+        rig.bridge.safe_stop()
+        sent = rig.cyclic.image.cycle  # type: ignore[union-attr]
+        rig.cyclic.wait_image(sent + 3, 1.0)  # the disable went out in the RPDOs
+        worker = threading.Thread(target=lambda: result.append(rig.bridge.start_motors(
+            [m.MotorStart(i, ControlMode.POSITION, GAINS) for i in ARM1])))
+        worker.start()
+        rig.cyclic.wait_image(rig.cyclic.image.cycle + 10, 1.0)  # type: ignore[union-attr]
+        assert result == [], "START_MOTORS was done on images from before the stop"
+    worker.join(5.0)
+    assert result and result[0].status == Status.OK, result
+    assert {rig.state(n) for n in ARM1} == {"OPERATION_ENABLED"}
+    assert rig.bridge.left_operation_enabled(rig.cyclic.image) == []  # type: ignore[arg-type]
