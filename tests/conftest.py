@@ -131,16 +131,7 @@ E2E_TESTS = (
     "tests/recording/test_writer.py::test_kill_9_while_recording",
     "tests/server/test_arm_scope_e2e.py",
     "tests/server/test_classical_can_e2e.py",
-    # (its in-process servers' command and session tests are not: no stream, no clock)
-    "tests/server/test_server_e2e.py::test_figure6_sequence_with_the_robot_in_one_process",
-    "tests/server/test_server_e2e.py::"
-    "test_marmclient_at_500_hz_with_rate_streams_60_s_without_a_rate_trip",
-    "tests/server/test_server_e2e.py::test_verbose_logging_in_the_spirit_of_figure_8",
-    "tests/server/test_server_e2e.py::test_references_at_225_and_500_hz_run_without_a_trip",
-    "tests/server/test_server_e2e.py::"
-    "test_rates_outside_the_band_trip_the_rate_check_once_the_window_is_full",
-    "tests/server/test_server_e2e.py::test_comm_break_engages_the_brakes_on_the_bus",
-    "tests/server/test_server_e2e.py::test_a_dropped_drive_stops_everything_safely",
+    "tests/server/test_server_e2e.py",
     "tests/server/test_server_flood_e2e.py",
     "tests/server/test_server_kill_e2e.py",
     "tests/server/test_shared_image.py::test_reader_never_returns_a_torn_record_from_a_writer_in_another_process",

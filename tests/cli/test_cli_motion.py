@@ -193,10 +193,11 @@ def test_negative_gains_are_refused_before_anything_is_sent(sim_server: Any,
 
 
 class _InterruptingStream(marmctl.control.stream.ReferenceStream):
-    """A stream whose 31st wait raises KeyboardInterrupt (Ctrl-C in the middle of a move)."""
+    """A stream that raises KeyboardInterrupt from its 31st wait (Ctrl-C in the middle of a
+    move)."""
 
     def wait(self) -> None:
-        if self.ticks == 30:
+        if self.ticks >= 30:  # (not ==: a loop that falls behind skips ticks)
             raise KeyboardInterrupt
         super().wait()
 
@@ -216,10 +217,14 @@ def test_ctrl_c_during_a_one_shot_move_stops_safely(sim_server: Any, port: int,
 
 
 class _StallingStream(marmctl.control.stream.ReferenceStream):
-    """A stream that stalls at its 21st wait for longer than the comm-break threshold."""
+    """A stream that stalls once, at its 21st wait, for longer than the comm-break
+    threshold."""
+
+    stalled = False
 
     def wait(self) -> None:
-        if self.ticks == 20:
+        if self.ticks >= 20 and not self.stalled:  # (a loop that falls behind skips ticks)
+            self.stalled = True
             time.sleep(COMM_BREAK_S + 0.5)
         super().wait()
 

@@ -112,7 +112,7 @@ def test_leaving_the_shell_stops_the_motors(sim_server: Any, port: int) -> None:
 
 class _InterruptingStream(marmctl.control.stream.ReferenceStream):
     def wait(self) -> None:
-        if self.ticks == 25:
+        if self.ticks >= 25:  # (not ==: a loop that falls behind skips ticks)
             raise KeyboardInterrupt
         super().wait()
 

@@ -186,14 +186,18 @@ def test_a_drive_that_does_not_enable_is_named_and_the_others_go_back(rig: Rig) 
 
 def test_brakes_are_acknowledged_only_when_the_status_confirms(rig: Rig) -> None:
     start(rig)
-    t0 = time.monotonic()
-    assert rig.bridge.set_brakes((), release=True).status == Status.OK
-    released_after = time.monotonic() - t0
+
+    def cycles_of(release: bool) -> int:
+        """how many cycles (the emulator's time: one physics step of 4 ms per SYNC; the
+        wall clock is shorter when the loop catches up a late slot) the ACK took"""
+        c0 = rig.cyclic.image.cycle  # type: ignore[union-attr]
+        assert rig.bridge.set_brakes((), release=release).status == Status.OK
+        return rig.cyclic.image.cycle - c0  # type: ignore[union-attr]
+
+    released_after = cycles_of(True)
     assert {rig.brake(n) for n in ARM1} == {BrakeStatus.RELEASED}
-    assert released_after >= 0.06  # the emulated release time: the ACK waited for it
-    t0 = time.monotonic()
-    assert rig.bridge.set_brakes((), release=False).status == Status.OK
-    assert time.monotonic() - t0 >= 0.04
+    assert released_after >= round(0.060 / PERIOD)  # the emulated release time: the ACK
+    assert cycles_of(False) >= round(0.040 / PERIOD)  # waited for it; and the engage time
     assert {rig.brake(n) for n in ARM1} == {BrakeStatus.ENGAGED}
     wrong = rig.bridge.set_brakes((21,), release=True)
     assert wrong.status == Status.UNKNOWN_MOTOR and "not started" in wrong.reason
