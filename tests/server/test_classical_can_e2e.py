@@ -26,7 +26,10 @@ def test_server_moves_a_joint_of_a_classical_can_marm(tmp_path: Path) -> None:
     from marmctl.client import MarmClient, Rate
 
     config = classical_config(tmp_path)
-    with server_process(global_args=("--config", str(config))) as (_, (host, port)), \
+    # the comm-break threshold of the tests' servers (DEFAULT_TEST_COMM_BREAK_S): the
+    # classical PDOs are under test here, and this process shares two cores with others
+    with server_process("--comm-break-ms", "50",
+                        global_args=("--config", str(config))) as (_, (host, port)), \
             realtime(), MarmClient(host, port, period_s=0.004, client_name="classic") as client:
         client.connect()
         client.retrieve_slave_info()
