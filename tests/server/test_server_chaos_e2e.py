@@ -151,14 +151,17 @@ def test_500_hz_through_5_percent_loss_and_1_ms_jitter_without_a_trip(
             times = d.stream(PERIOD, LOSSY_SECONDS, swing(q0), MODES, GAINS, last=True,
                              last_copies=3)
             t1 = time.time()
+            time.sleep(0.05)  # the safety events of the last cycles in, before judging
             forwarded_gap, forwarded = proxy.up_gap(times[0], t1)
             runs.append((round(1e3 * send_gap(times), 1), round(1e3 * forwarded_gap, 1),
                          round(1e3 * rec.max_sync_gap(t0, t1), 1), len(d.got.safety)))
-            # judged against the link the server saw: void if what the proxy forwarded
-            # (the client's pace and the losses together) had a silence close to a
-            # break, or if the master itself stalled
-            stalled = forwarded_gap > PERIOD + THRESHOLD - 0.001 or \
-                rec.max_sync_gap(t0, t1) > STALL_S
+            # judged against the link the server saw: a trip is void if what the proxy
+            # forwarded (the client's pace and the losses together) had a silence close
+            # to a break, or if the master itself stalled; a run without a trip is a
+            # verdict whatever the machine did meanwhile
+            stalled = bool(d.got.safety) and (
+                forwarded_gap > PERIOD + THRESHOLD - 0.001
+                or rec.max_sync_gap(t0, t1) > STALL_S)
             if not stalled or attempt == LOSSY_ATTEMPTS - 1:
                 break
             if d.got.safety:
