@@ -174,10 +174,11 @@ def test_500_hz_through_5_percent_loss_and_1_ms_jitter_without_a_trip(
         if stalled:  # no verdict either way: a trip after a stall is the server's duty
             pytest.skip(f"this machine stalled in every one of {LOSSY_ATTEMPTS} runs "
                         f"(client gap, forwarded gap, SYNC gap ms, safety events): {runs}")
+        # no trip the link does not explain (the events and the server's log say which)
+        assert d.got.safety == [], (runs, d.got.safety, rig.log_tail())
         # the link the server saw: ~5 % of the references lost, none for a threshold
         lost = 1.0 - forwarded / len(times)
         assert 0.02 < lost < 0.09, (lost, forwarded, len(times))
-        assert d.got.safety == [], (d.got.safety, rig.log_tail())
         d.wait_for(lambda: d.session.state == ClientState.MOTORS_STARTED, 2.0,
                    "MOTORS_STARTED after LAST_REF")
         time.sleep(0.25)
