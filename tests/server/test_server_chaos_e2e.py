@@ -16,7 +16,8 @@ disturbed by a stall of this shared machine (the client's own send gaps, the mas
 SYNC gaps, the proxy's forwarding gaps) is done again, at most ``ATTEMPTS`` times (the
 no-trip run: ``LOSSY_ATTEMPTS`` shorter runs); if the machine stalled in every one there is
 no verdict, a skip that gives the figures. The safety bounds are never loosened, and a trip
-the link does not explain fails at once.
+that neither the link nor a hold-up of the server's own receive path (its comm break saw
+a longer silence than the proxy left) explains fails at once.
 """
 
 from __future__ import annotations
@@ -129,6 +130,16 @@ def swing(q0: dict[int, float], on_tick: Callable[[float], None] | None = None) 
     return target
 
 
+def server_late_s(events: list[m.SafetyEvent], forwarded_gap_s: float) -> float:
+    """How much longer the server's comm break saw its silence, at detection, than the
+    longest silence the proxy left: its own receive path (the link process, then the
+    realtime process) held a forwarded reference up for that long, a stall of this
+    machine. 0 without a comm break."""
+    detected = [e.figures.get("detected_after_s", 0.0) for e in events
+                if e.cause == SafetyCause.COMM_BREAK]
+    return max(0.0, max(detected, default=0.0) - forwarded_gap_s)
+
+
 def send_gap(times: list[float]) -> float:
     return max((b - a for a, b in itertools.pairwise(times)), default=0.0)
 
@@ -210,11 +221,12 @@ def test_a_50_ms_outage_mid_trajectory_engages_the_brakes_in_time(rig: ServerRig
             if not cut:  # stopped before the outage: only a silence the server saw may
                 gap, _ = proxy.up_gap(times[0], time.time())  # explain it
                 events = [e.detail for _, e in d.got.safety]
-                assert gap > PERIOD + THRESHOLD - 0.001, (
+                late = server_late_s([e for _, e in d.got.safety], gap)
+                assert gap > PERIOD + THRESHOLD - 0.001 or late > PERIOD, (
                     "a trip before the outage with no silence on the link", events,
                     round(1e3 * gap, 1), rig.log_tail())
                 voided.append(("before the outage", round(1e3 * send_gap(times), 1),
-                               round(1e3 * gap, 1)))
+                               round(1e3 * gap, 1), round(1e3 * late, 1)))
                 q0 = restart(d, rig)
                 continue
             start_s, last_up = cut[0]
