@@ -192,6 +192,8 @@ def test_wire_round_trip_preserves_every_field() -> None:
         assert same_frame(sent, got), (sent, got)
         assert got.timestamp == sent.timestamp
         assert got.is_rx and got.channel == "x"
+        # what the constructor would have built: mutable data, the DLC of the frame
+        assert type(got.data) is bytearray and got.dlc == sent.dlc
     assert out[4].is_remote_frame and out[4].dlc == 3 and out[4].data == b""
 
 
