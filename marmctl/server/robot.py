@@ -530,7 +530,14 @@ class RobotBridge:
                 late = self._late_answers(image, ids, first_look) if unseen else ()
                 first_look = False
                 pending = walk.step(image)
-                pending.extend(n for n in late if n not in pending)
+                for n in late:
+                    # the walk took the stale OPERATION ENABLED for its target and wrote
+                    # the holding controlword; the disable goes out again until an image
+                    # shows it (late answers that arrive in a burst are folded into one
+                    # image: the one that showed the disable may never be seen)
+                    rows[n][self._rp[n].controlword] = CW_DISABLE_OPERATION
+                    if n not in pending:
+                        pending.append(n)
                 if track_position:
                     for n in pending:
                         tp = self._tp[n]
