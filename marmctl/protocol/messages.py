@@ -105,6 +105,8 @@ __all__ = [
     "StopMotors",
     "StreamLayout",
     "Takeover",
+    "as_bytes",
+    "copy_records",
     "make_records",
     "stream_layouts",
 ]
@@ -611,6 +613,24 @@ def _from_rows(dtype: np.dtype[np.void], rows: Iterable[Any]) -> Records:
         for f_ in fields(row):
             rec[f_.name][i] = getattr(row, f_.name)
     return rec
+
+
+def as_bytes(records: npt.NDArray[Any]) -> npt.NDArray[np.void]:
+    """The same memory as ``records``, each record one opaque void item: what the
+    per-cycle copies go through. numpy copies a packed structured dtype field by field
+    (measured: a 0-d telemetry record 28.8 µs, 18 motor records 6.4 µs; as bytes 0.3 and
+    0.9 µs). The last axis must be contiguous.
+    """
+    return records.view(np.dtype((np.void, records.dtype.itemsize)))
+
+
+def copy_records(dst: npt.NDArray[Any], src: npt.NDArray[Any]) -> None:
+    """``dst[...] = src``: as bytes when both hold the same dtype (see :func:`as_bytes`),
+    field by field (numpy's conversions) otherwise."""
+    if dst.dtype == src.dtype:
+        as_bytes(dst)[...] = as_bytes(src)
+    else:
+        dst[...] = src
 
 
 def _records_eq(a: Any, b: Any) -> bool:

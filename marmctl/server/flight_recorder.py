@@ -68,6 +68,7 @@ from marmctl.protocol.messages import (
     PowerStatus,
     SafetyEvent,
     SetMotorRefs,
+    as_bytes,
 )
 
 __all__ = ["CAN_FRAMES_TOPIC", "FRAME_DTYPE", "DumpRecord", "FlightRecorder",
@@ -209,18 +210,31 @@ class _RecordRing:
         self.capacity = capacity
         self.rows = rows
         self.records = np.zeros((capacity, rows), dtype)
-        self.counts = np.zeros(capacity, np.int16)
-        self.time_s = np.zeros(capacity)
-        self.cycle = np.zeros(capacity, np.int64)
+        # one structured row per entry, written in one assignment (4 pushes a cycle)
+        self._meta = np.zeros(capacity, [("counts", np.int16), ("time_s", np.float64),
+                                         ("cycle", np.int64)])
+        self.counts = self._meta["counts"]
+        self.time_s = self._meta["time_s"]
+        self.cycle = self._meta["cycle"]
         self.written = 0  #: entries pushed; raised after the entry is complete
+        # byte views (a view costs more than the copy): the ring's, and the last source's
+        # (the telemetry encoder fills the same arrays every cycle)
+        self._bytes = as_bytes(self.records)
+        self._source: npt.NDArray[Any] | None = None
+        self._source_bytes: npt.NDArray[Any] | None = None
 
     def push(self, records: npt.NDArray[Any], time_s: float, cycle: int) -> None:
         i = self.written % self.capacity
         n = min(len(records), self.rows)
-        self.records[i, :n] = records[:n]
-        self.counts[i] = n
-        self.time_s[i] = time_s
-        self.cycle[i] = cycle
+        if records is not self._source:
+            self._source = records
+            self._source_bytes = as_bytes(records) if records.dtype == self.records.dtype \
+                else None
+        if self._source_bytes is not None:
+            self._bytes[i, :n] = self._source_bytes[:n]
+        else:
+            self.records[i, :n] = records[:n]
+        self._meta[i] = (n, time_s, cycle)
         self.written += 1
 
     def snapshot(self, pace: Pace = _pace) -> _Snapshot:

@@ -82,6 +82,8 @@ from marmctl.protocol.messages import (
     SetMotorRefs,
     Status,
     StatusFigures,
+    as_bytes,
+    copy_records,
 )
 from marmctl.protocol.session import (
     ClientConnected,
@@ -417,6 +419,7 @@ class MarmServer:
         self._link: SeqlockRing | None = None
         self._telemetry_ring: SeqlockRing | None = None
         self._tm = np.zeros((), TELEMETRY_DTYPE)
+        self._tm_bytes = as_bytes(self._tm)
         self._tm_valid = False
         self._last_rx = 0.0
         self._rx_busy = False
@@ -838,7 +841,8 @@ class MarmServer:
                 if gate.admit(data, peer, controller, sid):
                     batch.add(data, peer, self._arrival(ancillary), known)
                     for data, peer, arrival in batch.known:
-                        self._handle_datagram(data, peer, arrival)
+                        # the link record goes out once, with the busy flag's end below
+                        self._handle_datagram(data, peer, arrival, publish=False)
                     batch.known.clear()
             self._set_busy(False)
             end = monotonic() + batch.stranger_budget_s
@@ -871,7 +875,10 @@ class MarmServer:
                     self._kernel_drops = drops
         return arrival
 
-    def _handle_datagram(self, data: bytes, peer: Any, arrival: float) -> None:
+    def _handle_datagram(self, data: bytes, peer: Any, arrival: float, *,
+                         publish: bool = True) -> None:
+        """One datagram through the session (``publish``: the controller's also updates
+        the link record now; False: the caller publishes it soon)."""
         if self._info:
             self._log_request(data)
         session = self.session
@@ -880,7 +887,8 @@ class MarmServer:
             if peer == session.controller:
                 self._last_rx = now
                 self._dispatch(session.receive(data, peer, arrival), now)
-                self._publish_link()
+                if publish:
+                    self._publish_link()
             else:
                 self._dispatch(session.receive(data, peer, arrival), now)
 
@@ -937,7 +945,8 @@ class MarmServer:
         rec["flags"] = int(refs.flags)
         n = len(records)
         rec["count"] = n
-        rec["records"][:n] = records
+        if n:
+            copy_records(rec["records"][:n], records)
         ring.commit()
         return None
 
@@ -1112,7 +1121,7 @@ class MarmServer:
             if cycle != self._last_stream_cycle:
                 self._last_stream_cycle = cycle
                 self._stream_telemetry(tm, cycle, now)
-        self._tm[...] = records[-1]
+        self._tm_bytes[...] = as_bytes(records[-1])
         self._tm_valid = True
         return True
 

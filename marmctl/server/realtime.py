@@ -106,6 +106,7 @@ from marmctl.protocol.messages import (
     Status,
     StopMotors,
     Takeover,
+    as_bytes,
 )
 from marmctl.protocol.session import CommandResult
 from marmctl.protocol.states import SERVER_TABLE, ServerEvent, ServerState
@@ -152,6 +153,8 @@ _CONFIRMED_IN_TELEMETRY = frozenset({
     MessageType.ENGAGE_BRAKES, MessageType.RESET_FAULTS})
 #: how many cycles a result waits at most for that telemetry (the link may be gone)
 _PUBLISH_WAIT_CYCLES = 3
+#: the streams of a telemetry ring record, in TelemetryEncoder.build's order
+_TELEMETRY_FIELDS = ("motors", "ft6", "imu", "power")
 
 
 @contextlib.contextmanager
@@ -286,6 +289,9 @@ class RealtimeCore:
         self.can_trace: CanTraceRecorder | None = None
         self.can_trace_stats: CanTraceStats | None = None
         self._telemetry: TelemetryEncoder | None = None
+        #: the telemetry ring's scratch record and, per stream, (count field, the
+        #: encoder's records, their byte view, the slot's byte view): see _publish
+        self._telemetry_copies: tuple[Any, list[tuple[str, Any, Any, Any]]] | None = None
         self.rate = ReferenceRateMonitor(options.rolling_window)
         self.ladder = CommBreakLadder(options.idle_period_s, self.policy)
         self._stop_plan: StopPlan | None = None
@@ -987,13 +993,25 @@ class RealtimeCore:
         rec["cycle"] = self._cycle
         rec["time"] = now
         motors, ft6, imu, power = bodies
-        for field, count, body in (("motors", "n_motors", motors), ("ft6", "n_ft6", ft6),
-                                   ("imu", "n_imu", imu), ("power", "n_power", power)):
-            records = body.records
+        arrays = (motors.records, ft6.records, imu.records, power.records)
+        cached = self._telemetry_copies
+        if cached is None or cached[0] is not rec or any(
+                array is not copy[1] for array, copy in zip(arrays, cached[1], strict=True)):
+            # the encoder fills the same arrays every cycle and the slot is the ring's
+            # scratch record: the byte views are made once (a view costs more than the
+            # copy)
+            copies = []
+            for field, array in zip(_TELEMETRY_FIELDS, arrays, strict=True):
+                if array.dtype != rec[field].dtype:
+                    raise TypeError(f"telemetry {field}: records of {array.dtype}, the "
+                                    f"ring holds {rec[field].dtype}")
+                copies.append(("n_" + field, array, as_bytes(array), as_bytes(rec[field])))
+            cached = self._telemetry_copies = (rec, copies)
+        for count, records, source, slot in cached[1]:
             n = len(records)
             rec[count] = n
             if n:
-                rec[field][:n] = records
+                slot[:n] = source
         self._fill_figures(rec["figures"], now)
         ring.commit()
         with self._published:

@@ -44,6 +44,7 @@ from marmctl.protocol.messages import (
     MOTOR_REF_DTYPE,
     MOTOR_STATUS_DTYPE,
     POWER_DTYPE,
+    as_bytes,
 )
 
 __all__ = [
@@ -137,6 +138,8 @@ class SeqlockRing:
         self._lock: npt.NDArray[np.uint64] = self._ring["lock"]
         self._index: npt.NDArray[np.uint64] = self._ring["index"]
         self._payload: npt.NDArray[np.void] = self._ring["payload"]
+        self._payload_bytes = as_bytes(self._payload)
+        self._out_views: dict[int, tuple[npt.NDArray[np.void], npt.NDArray[np.void]]] = {}
         if self._owner:
             self._head[0] = 0
             self._lock[:] = 0
@@ -192,14 +195,18 @@ class SeqlockRing:
         if index >= int(self._head[0]):
             return None
         k = index % self.slots
-        lock, slot_index, payload = self._lock, self._index, self._payload
-        dest = np.zeros((), self.dtype) if out is None else out
+        lock, slot_index, payload = self._lock, self._index, self._payload_bytes
+        target = None if out is None else self._bytes_of(out)
+        raw = bytearray()
         for _ in range(retries):
             before = int(lock[k])
             if before & 1:
                 continue  # the writer is in this slot now
             held = int(slot_index[k])
-            dest[...] = payload[k]
+            if target is None:
+                raw = bytearray(payload[k])
+            else:
+                target[...] = payload[k]
             if int(lock[k]) != before:
                 continue  # torn: the writer came by during the copy
             if held != index:
@@ -207,8 +214,22 @@ class SeqlockRing:
                 if held > index or head - index > self.slots:
                     raise Overrun(head - self.slots - index)
                 return None  # pragma: no cover - published index not yet in the slot
-            return dest
+            if out is None:
+                return np.frombuffer(raw, self.dtype).reshape(())
+            return out
         raise Overrun(1)  # the writer kept the slot busy: treat as lost
+
+    def _bytes_of(self, out: npt.NDArray[np.void]) -> npt.NDArray[np.void]:
+        """``as_bytes(out)``, kept for the few buffers a reader passes every cycle (a
+        view costs more than the copy)."""
+        cached = self._out_views.get(id(out))
+        if cached is None or cached[0] is not out:
+            if out.dtype != self.dtype or out.shape != ():
+                raise ValueError(f"out must be a 0-d array of {self.dtype}")
+            if len(self._out_views) >= 8:
+                self._out_views.clear()
+            cached = self._out_views[id(out)] = (out, as_bytes(out))
+        return cached[1]
 
     def read_new(self) -> list[npt.NDArray[np.void]]:
         """The records written since this reader's last call, oldest first (records
@@ -251,6 +272,7 @@ class SeqlockRing:
         if shm is None:
             return
         del self._head, self._ring, self._lock, self._index, self._payload
+        del self._payload_bytes
         with contextlib.suppress(BufferError):
             shm.close()
         if self._owner:

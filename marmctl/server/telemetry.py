@@ -137,15 +137,32 @@ class _ClassPlan:
         # the nodes of a class share one mapping unless a custom mapping says otherwise
         self.uniform = len({c.names for c in codecs}) <= 1
         self.columns = self.per_node[0] if self.per_node else []
+        rec = self.records
+        # the field views and column indexes, resolved once: a field lookup or a list
+        # turned into an index every cycle cost as much as the copies
+        self._scalars = [(rec[f], cols[0]) for f, cols in self.columns if len(cols) == 1]
+        self._scalar_cols = np.array([c for _, c in self._scalars], dtype=np.intp)
+        self._vectors = [(rec[f], np.array(cols, dtype=np.intp))
+                         for f, cols in self.columns if len(cols) > 1]
 
     def fill(self, values: list[tuple[Any, ...]]) -> npt.NDArray[np.void]:
         rec = self.records
         if not self.slots:
             return rec
+        if self.uniform and len(self.slots) == 1:  # one node (IMU, power board): no table
+            row = values[self.slots[0]]
+            for view, col in self._scalars:
+                view[0] = row[col]
+            for view, positions in self._vectors:
+                view[0] = [row[c] for c in positions]
+            return rec
         if self.uniform:
             table = np.array([values[s] for s in self.slots], dtype=np.float64)
-            for field, cols in self.columns:
-                rec[field] = table[:, cols[0]] if len(cols) == 1 else table[:, cols]
+            for (view, _), column in zip(self._scalars, table[:, self._scalar_cols].T,
+                                         strict=True):
+                view[...] = column
+            for view, positions in self._vectors:
+                view[...] = table[:, positions]
             return rec
         for i, (slot, columns) in enumerate(zip(self.slots, self.per_node, strict=True)):
             row = values[slot]

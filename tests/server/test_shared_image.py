@@ -47,13 +47,15 @@ def test_reader_never_returns_a_torn_record_from_a_writer_in_another_process() -
         assert started.wait(30.0)
         seen, latest = 0, 0
         last = -1
+        buffer = np.zeros((), _DTYPE)
         while proc.is_alive() or ring.read_index < ring.head:
             for record in ring.read_new():
                 assert _consistent(record)
                 assert int(record["index"]) > last  # oldest first, never twice
                 last = int(record["index"])
                 seen += 1
-            newest = ring.latest()
+            # a fresh copy, then into a buffer the reader keeps (its byte view cached)
+            newest = ring.latest() if latest % 2 else ring.latest(buffer)
             if newest is not None:
                 assert _consistent(newest)
                 latest += 1
@@ -87,6 +89,41 @@ def test_single_process_order_overrun_and_latest() -> None:
         assert newest is not None and int(newest["index"]) == 6
     finally:
         ring.close()
+
+
+def test_a_read_is_a_copy_of_its_own_and_a_buffer_must_fit() -> None:
+    ring = SeqlockRing(_DTYPE, 4)
+    try:
+        ring.slot()["index"] = 1
+        ring.commit()
+        (first,) = ring.read_new()
+        ring.slot()["index"] = 2
+        ring.commit()
+        buffer = np.zeros((), _DTYPE)
+        assert ring.latest(buffer) is buffer and int(buffer["index"]) == 2
+        assert int(first["index"]) == 1  # not a view of the slot
+        first["tail"] = 7  # writable, and only its own
+        assert int(ring.latest()["tail"]) == 0  # type: ignore[index]
+        with pytest.raises(ValueError, match="0-d array"):
+            ring.latest(np.zeros(1, _DTYPE))
+    finally:
+        ring.close()
+
+
+def test_copy_records_copies_bytes_of_one_dtype_and_converts_others() -> None:
+    from marmctl.protocol.messages import MOTOR_STATUS_DTYPE, copy_records
+
+    src = np.zeros(3, MOTOR_STATUS_DTYPE)
+    src["motor_id"] = (11, 12, 13)
+    src["link_position_rad"] = (0.5, -1.25, 2.0)
+    dst = np.zeros(5, MOTOR_STATUS_DTYPE)
+    copy_records(dst[1:4], src)
+    assert dst[1:4].tobytes() == src.tobytes()
+    assert dst[0].tobytes() == bytes(MOTOR_STATUS_DTYPE.itemsize)
+    wide = np.zeros(3, [(name, "<f8") for name in MOTOR_STATUS_DTYPE.names])
+    copy_records(wide, src)  # another layout: field by field, converted
+    assert list(wide["motor_id"]) == [11.0, 12.0, 13.0]
+    assert list(wide["link_position_rad"]) == [0.5, -1.25, 2.0]
 
 
 def test_second_handle_in_the_same_process_sees_the_writer() -> None:
