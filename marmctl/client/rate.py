@@ -22,7 +22,8 @@ samples push the mean past 4.44 ms and the robot is stopped, although the applic
 kept its pace on average. Catching up (returning at once until the schedule is met
 again) keeps the long-run rate exactly ``1 / period_s``. A loop that fell behind by more
 than ``max_lag_periods`` does not try to catch up (that would be a burst of stale
-references): the schedule restarts from now and the skipped ticks are counted in
+references, and a window of them shorter than the server allows at the band's fast
+edge): the schedule restarts from the next tick and the skipped ticks are counted in
 :attr:`Rate.overruns`. (The server's comm-break watchdog trips after period + 10 ms of
 silence anyway.)
 """
@@ -48,7 +49,7 @@ class Rate:
         ``max_lag_periods`` is negative.
     """
 
-    def __init__(self, period_s: float, *, max_lag_periods: float = 4.0,
+    def __init__(self, period_s: float, *, max_lag_periods: float = 3.0,
                  clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = time.sleep) -> None:
         if not (math.isfinite(period_s) and period_s > 0):
@@ -78,7 +79,10 @@ class Rate:
 
         Late by up to ``max_lag_periods``: return at once (the next calls catch up).
         Later than that: skip the missed ticks (counted in :attr:`overruns`); the next
-        deadline is then one period from the last missed one, in the future.
+        deadline is then one period from the last missed one, in the future. So the work
+        after a call never starts more than ``max_lag_periods`` behind its deadline: a
+        window of ``N`` references spans at least ``N - max_lag_periods`` periods, which
+        is what the server's rate check allows at the band's fast edge.
         """
         now = self._clock()
         delay = self._deadline - now
@@ -88,11 +92,10 @@ class Rate:
         late = max(0.0, now - self._deadline)
         if late > 0:
             self.late += 1
-        self._deadline += self.period_s
-        lag = now - self._deadline
-        if lag > self.max_lag_periods * self.period_s:
-            missed = math.floor(lag / self.period_s) + 1
+        if late > self.max_lag_periods * self.period_s:
+            missed = math.floor(late / self.period_s)
             self.overruns += missed
             self._deadline += missed * self.period_s
+        self._deadline += self.period_s
         self.ticks += 1
         return late

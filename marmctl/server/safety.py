@@ -7,8 +7,10 @@ read here) and polled once per cycle.
 * :class:`ReferenceRateMonitor` keeps a rolling mean of the reference inter-arrival time
   over a window (default 100 samples, as boost's ``rolling_mean`` in the original). Once
   the window is full, a mean period outside the allowed band — 2.0 ms to 4.44 ms, i.e.
-  225 Hz to 500 Hz — is a trip. Before the window is full nothing is judged: a handful of
-  samples says nothing about a rate. The rolling mean telescopes to the window's span
+  225 Hz to 500 Hz — is a trip (with a slack: 2 % at the slow edge, at the fast edge
+  the lag a client's ``Rate`` may catch up, 4.5 periods over the window: 1.91 ms at
+  100). Before the window is full nothing is judged: a handful of samples says nothing
+  about a rate. The rolling mean telescopes to the window's span
   over its sample count, ``(t[N] - t[0]) / N``: only its two end arrivals count, so one
   reference that arrived late by ``d`` (a client hiccup its ``Rate`` then catches up)
   moves the mean by ``d / N`` while it sits at the window's start, e.g. 2.0 -> 1.92 ms
@@ -65,6 +67,12 @@ DEFAULT_COMM_BREAK_THRESHOLD_S = 0.010
 # A mean sitting exactly on the band's edge must not trip from float noise or from the
 # scheduling quantum of a loop that aims at 500 Hz: allow this relative slack.
 BAND_TOLERANCE = 0.02
+#: At the fast edge, the lag a client loop may catch up: marmctl.client.Rate never lets
+#: the work after a call start more than 4 periods behind its deadline, so a window of
+#: N references spans at least N - 4 periods; half a period more for the path's jitter.
+#: The fast edge allows this many periods over the window (4.5 % at 100), at least
+#: BAND_TOLERANCE.
+CATCH_UP_PERIODS = 4.5
 
 
 @dataclass(frozen=True)
@@ -120,6 +128,7 @@ class ReferenceRateMonitor:
         min_period_s: float = MIN_PERIOD_S,
         max_period_s: float = MAX_PERIOD_S,
         tolerance: float = BAND_TOLERANCE,
+        catch_up_periods: float = CATCH_UP_PERIODS,
     ) -> None:
         if window < 2:
             raise ValueError(f"rolling window must be at least 2 samples, got {window}")
@@ -128,7 +137,7 @@ class ReferenceRateMonitor:
         self.window = window
         self.min_period_s = min_period_s
         self.max_period_s = max_period_s
-        self._low = min_period_s * (1.0 - tolerance)
+        self._low = min_period_s * (1.0 - max(tolerance, catch_up_periods / window))
         self._high = max_period_s * (1.0 + tolerance)
         self._intervals: deque[float] = deque(maxlen=window)
         self._arrivals: deque[float] = deque(maxlen=window + 1)

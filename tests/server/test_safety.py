@@ -85,7 +85,7 @@ def rate_client_arrivals(period_s: float, count: int, hiccups: dict[int, float],
 
 def test_rate_catch_up_after_a_hiccup_at_the_band_edge_does_not_trip() -> None:
     # A 2.0 ms client stalled for 7 ms now and then catches up (Rate): while the late
-    # sample opens the window the rolling mean is 2.0 - 7/100 = 1.93 ms, beyond the 2 %
+    # sample opens the window the rolling mean is 2.0 - 7/100 = 1.93 ms, beyond a 2 %
     # tolerance; the fitted period of the same window stays at 2.0 ms.
     rng = random.Random(3)
     arrivals = rate_client_arrivals(0.002, 3000, {i: 0.007 for i in range(150, 3000, 230)},
@@ -99,6 +99,29 @@ def test_rate_catch_up_after_a_hiccup_at_the_band_edge_does_not_trip() -> None:
             fitted = monitor.fitted_period_s()
             assert fitted is not None and abs(fitted - 0.002) < 0.002 * 0.01
     assert lowest < 0.002 * (1 - BAND_TOLERANCE)  # the paper's mean alone would trip
+
+
+@pytest.mark.parametrize(("extra_s", "stretch"), [(0.0001, 40), (0.0002, 30), (0.0003, 26),
+                                                 (0.001, 8), (0.0015, 5)])
+def test_a_starved_rate_client_at_the_fast_edge_never_trips(extra_s: float,
+                                                             stretch: int) -> None:
+    # A 2.0 ms Rate client starved for a while: every iteration takes the period plus a
+    # little, its lag grows until Rate catches up (or skips), then it runs on time again;
+    # single stalls of up to 12 ms besides. Its windows are never shorter than 96
+    # periods (Rate's 3 periods of lag plus a stall inside one iteration), inside the
+    # fast edge's 4.5 periods: nothing trips. (The loaded bench of 2026-12-25 03:43 had 7
+    # trips of this kind in 600 s with the 2 % tolerance alone.)
+    rng = random.Random(int(extra_s * 1e6) + stretch)
+    hiccups = {i: 0.002 + extra_s for i in range(300, 300 + stretch)}
+    hiccups.update({rng.randint(500, 1100): rng.uniform(0.001, 0.012) for _ in range(6)})
+    arrivals = rate_client_arrivals(0.002, 1300, hiccups, rng)
+    monitor = ReferenceRateMonitor(window=100)
+    lowest = math.inf
+    for now in arrivals:
+        assert monitor.on_reference(now) is None
+        if monitor.window_full:
+            lowest = min(lowest, monitor.mean_period_s or math.inf)
+    assert lowest >= 0.002 * (1 - 4 / 100) - 1e-9
 
 
 @pytest.mark.parametrize("period_s", [0.0019, 0.0046])
