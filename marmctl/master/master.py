@@ -27,13 +27,12 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import can
 
 from marmctl.config import DeviceClass, NodeConfig, RobotConfig
-from marmctl.errors import MarmError, MasterError, PdoError, SdoTimeoutError, UnknownNodeError
+from marmctl.errors import MasterError, PdoError, SdoTimeoutError, UnknownNodeError
 from marmctl.master.cyclic import CyclicExchange
 from marmctl.master.discovery import Discovery, DiscoveryReport
 from marmctl.master.emcy import EmcyConsumer, EmcyEvent
@@ -270,32 +269,6 @@ class Master:
         :raises SdoTimeoutError: no response in time.
         """
         return self.sdo.write(node_id, obj, value, data_type)
-
-    def sdo_write_nodes(self, node_ids: Iterable[int], obj: ObjectAddress, value: Any,
-                        max_parallel: int = 8) -> dict[int, MarmError]:
-        """Write the same object on several nodes, up to ``max_parallel`` transfers at a
-        time (each node has its own SDO channel): a slow or silent node costs its own
-        timeout, not one per node after it.
-
-        :return: node id -> the error of its write (empty: every write was confirmed).
-        """
-        ids = list(dict.fromkeys(node_ids))
-        errors: dict[int, MarmError] = {}
-
-        def write(node_id: int) -> None:
-            try:
-                self.sdo.write(node_id, obj, value)
-            except MarmError as exc:
-                errors[node_id] = exc
-
-        if len(ids) <= 1 or max_parallel <= 1:
-            for node_id in ids:
-                write(node_id)
-            return errors
-        with ThreadPoolExecutor(max_workers=min(max_parallel, len(ids)),
-                                thread_name_prefix="marm-sdo") as pool:
-            list(pool.map(write, ids))
-        return errors
 
     def sdo_info(self, node_id: int) -> list[ObjectInfo]:
         """The objects of a node's EDS (index, sub, name, type, access, limits, ...).

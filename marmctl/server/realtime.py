@@ -757,22 +757,21 @@ class RealtimeCore:
     # --- fieldbus helpers -------------------------------------------------------------
 
     def _write_cycle_period(self, period_s: float) -> None:
-        """0x1006 (µs) of every present node that has it, several nodes at a time (a
-        starved or silent node must not hold CONNECT's reply for one SDO timeout per
-        node; errors are logged)."""
+        """0x1006 (µs) of every present node that has it (errors are logged)."""
         master = self.master
         if master is None:
             return
-        nodes = []
+        micros = round(period_s * 1e6)
         for n in self.present:
             if self.config.node(n).device_class is DeviceClass.GENERIC:
                 continue  # a third-party device keeps its own cycle period
             entry = master.dictionaries[n].get(0x1006)
-            if entry is not None and entry.writable:
-                nodes.append(n)
-        errors = master.sdo_write_nodes(nodes, 0x1006, round(period_s * 1e6))
-        for n, exc in sorted(errors.items()):
-            LOG.warning("node %d: cannot write the cycle period 0x1006: %s", n, exc)
+            if entry is None or not entry.writable:
+                continue
+            try:
+                master.sdo_write(n, 0x1006, micros)
+            except MarmError as exc:
+                LOG.warning("node %d: cannot write the cycle period 0x1006: %s", n, exc)
 
     def _idle_period_if_free(self) -> CommandResult:
         """After the controller left: the idle period, unless a new controller came

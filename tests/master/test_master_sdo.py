@@ -134,25 +134,3 @@ def test_timeout_is_a_typed_error(rig: Rig) -> None:
         rig.master.sdo_read(12, "calibration.torque_sensor_gain")
     assert time.monotonic() - started < 1.0
     assert rig.master.sdo_read(12, "calibration.torque_sensor_offset_Nm") == 0.0
-
-
-def test_one_object_written_on_many_nodes_at_once(rig: Rig, sniffer: Sniffer) -> None:
-    """``sdo_write_nodes``: every node gets the value, a silent node costs only its own
-    write (its error is returned, the others are confirmed), and the requests to the other
-    nodes go out while the silent node's request is still unanswered."""
-    nodes = [11, 12, 13, 14, 15, 16, 21, 22, 23, 24, 25, 26, 31, 32, 33, 34, 35, 36]
-    rig.emulator.faults.sdo_timeout(12, 0x1006)
-    errors = rig.master.sdo_write_nodes(nodes, 0x1006, 3000)
-    assert list(errors) == [12]
-    assert isinstance(errors[12], SdoTimeoutError)
-    assert "no valid SDO response" in str(errors[12])
-    rig.emulator.faults.clear_sdo(12)
-    assert {n: rig.master.sdo_read(n, 0x1006) for n in nodes if n != 12} == \
-        dict.fromkeys([n for n in nodes if n != 12], 3000)
-    frames = [m for m in sniffer.frames() if 0x600 < m.arbitration_id < 0x680]
-    to_12 = [i for i, m in enumerate(frames) if m.arbitration_id == 0x60C]
-    assert len(to_12) == 2  # the request, then the master's abort after the timeout
-    request, abort = to_12
-    assert frames[abort].data[0] == 0x80
-    others_meanwhile = {frames[i].arbitration_id - 0x600 for i in range(request + 1, abort)}
-    assert len(others_meanwhile) >= 8  # not one after another: 8 channels at a time
