@@ -403,13 +403,15 @@ def test_references_at_225_and_500_hz_run_without_a_trip(rig: Rig, rig_driver: D
     d.call(m.StopMotors())
 
 
-def _first_out_of_band(times: list[float], window: int, margin: float) -> int | None:
-    """How many references the client had sent when its own trailing ``window`` send
-    intervals first averaged outside the band (225-500 Hz) by more than ``margin``."""
-    low, high = 0.002 * (1 - margin), (1 / 225) * (1 + margin)
-    for k in range(window, len(times)):
-        mean = (times[k] - times[k - window]) / window
-        if not low <= mean <= high:
+def _first_out_of_band(times: list[float], window: int) -> int | None:
+    """How many references the client had sent when the server's rate check, fed the
+    client's own send times, would first trip (the band with its slack, the
+    least-squares confirmation)."""
+    from marmctl.server.safety import ReferenceRateMonitor
+
+    monitor = ReferenceRateMonitor(window)
+    for k, sent in enumerate(times):
+        if monitor.on_reference(sent) is not None:
             return k + 1
     return None
 
@@ -446,7 +448,7 @@ def test_rates_outside_the_band_trip_the_rate_check_once_the_window_is_full(
     # slots, which brings a 1.9 ms stream's mean back into the band). The client hears
     # of the trip within ~10 ms, plus one cycle of the realtime process (it reads the
     # references from shared memory once per cycle).
-    due = _first_out_of_band(times, 100, margin=0.01)
+    due = _first_out_of_band(times, 100)
     assert due is not None, ("the client's own stream never left the band", len(times))
     assert 101 <= len(times) <= due + math.ceil((0.010 + PERIOD) / period_s), \
         (len(times), due)
