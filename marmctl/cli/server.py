@@ -117,10 +117,11 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
 
     The cyclic loop (SYNC -> TPDOs -> safety -> RPDOs -> telemetry) runs at the client's
     period. Safety: a rolling mean of the reference period outside 2.0-4.44 ms (once the
-    window is full), a comm break, a lost node or a drive fault engage the brakes, idle
-    the drives and stop the motors; nothing resumes by itself (START_MOTORS again). A comm
-    break can first hold the last reference and then stop the drives in a controlled way
-    (--comm-break-hold-periods, --comm-break-stop-ms; the safety section of the config
+    window is full; with a slack, 1.91-4.53 ms at 100: docs/safety.md), a comm break, a
+    lost node or a drive fault engage the brakes, idle the drives and stop the motors;
+    nothing resumes by itself (START_MOTORS again). A comm break can first hold the last
+    reference and then stop the drives in a controlled way (--comm-break-hold-periods,
+    --comm-break-stop-ms; the safety section of the config
     sets the defaults, docs/safety.md has the stages and their timings). Quiet by default; -v logs
     requests and the mean reference period (figure 8 of the paper), -vv every reference.
     Ctrl-C or SIGTERM stops the motors safely and exits. With a shared key (the global
