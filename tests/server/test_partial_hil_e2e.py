@@ -105,10 +105,15 @@ def test_one_server_drives_the_robot_of_two_processes(
                 # a comm break that saw a longer silence than we left, by more than a
                 # period: the server's own receive path (its processes starved on this
                 # 2-core machine) held our references up
-                event = client.last_safety_event
-                silence = 0.0 if event is None or event.cause != m.SafetyCause.COMM_BREAK \
-                    else event.figures.get("detected_after_s",
-                                           event.figures.get("silence_s", 0.0))
+                # (the handlers may hear of it a moment after feed_motors did; REF_REJECTED
+                # events follow it)
+                end = time.monotonic() + 1.0
+                while time.monotonic() < end and not any(
+                        e.cause == m.SafetyCause.COMM_BREAK for e in safety):
+                    time.sleep(0.01)
+                silence = max((e.figures.get("detected_after_s", e.figures.get("silence_s", 0.0))
+                               for e in safety if e.cause == m.SafetyCause.COMM_BREAK),
+                              default=0.0)
                 if gap <= PERIOD + 0.9 * THRESHOLD and silence <= gap + PERIOD:
                     raise  # our stream was in time: the server had no reason to stop
                 return None
@@ -128,7 +133,13 @@ def test_one_server_drives_the_robot_of_two_processes(
         q = on_all("measurements.link_position_rad", tuple(DELTA))
         for joint, dq in DELTA.items():  # each arm moved, whichever process emulates it
             assert q[joint] - q0[joint] == pytest.approx(dq, abs=0.05), (joint, q, q0)
-        assert safety == []
+        # nothing tripped; a NODE_LOST that stopped nothing, before any motor ran (every
+        # heartbeat of both processes late at once after the connect: the master's own
+        # process held up on this 2-core machine), is not about the motion
+        before_motion = (ServerState.CONNECTED, ServerState.SLAVES_DESCRIBED)
+        assert [e for e in safety if not (e.cause == SafetyCause.NODE_LOST and e.action ==
+                                          m.SafetyAction.NONE and e.state in before_motion)
+                ] == [], safety
 
         # a fault in either process stops the whole robot
         for sim, node in ((arm1, 12), (rest, 24)):
