@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import random
+from typing import Any
 
 import pytest
 
@@ -83,6 +84,20 @@ def rate_client_arrivals(period_s: float, count: int, hiccups: dict[int, float],
     return out
 
 
+def lowest_mean_without_a_trip(arrivals: list[float], on_full_window: Any = None) -> float:
+    """Feed a window-100 monitor; no arrival may trip it. The lowest rolling mean of its
+    full windows (``on_full_window(monitor)`` runs at each)."""
+    monitor = ReferenceRateMonitor(window=100)
+    lowest = math.inf
+    for now in arrivals:
+        assert monitor.on_reference(now) is None
+        if monitor.window_full:
+            lowest = min(lowest, monitor.mean_period_s or math.inf)
+            if on_full_window is not None:
+                on_full_window(monitor)
+    return lowest
+
+
 def test_rate_catch_up_after_a_hiccup_at_the_band_edge_does_not_trip() -> None:
     # A 2.0 ms client stalled for 7 ms now and then catches up (Rate): while the late
     # sample opens the window the rolling mean is 2.0 - 7/100 = 1.93 ms, beyond a 2 %
@@ -90,14 +105,11 @@ def test_rate_catch_up_after_a_hiccup_at_the_band_edge_does_not_trip() -> None:
     rng = random.Random(3)
     arrivals = rate_client_arrivals(0.002, 3000, {i: 0.007 for i in range(150, 3000, 230)},
                                     rng)
-    monitor = ReferenceRateMonitor(window=100)
-    lowest = math.inf
-    for now in arrivals:
-        assert monitor.on_reference(now) is None
-        if monitor.window_full:
-            lowest = min(lowest, monitor.mean_period_s or math.inf)
-            fitted = monitor.fitted_period_s()
-            assert fitted is not None and abs(fitted - 0.002) < 0.002 * 0.01
+    def fit_stays_at_the_period(monitor: ReferenceRateMonitor) -> None:
+        fitted = monitor.fitted_period_s()
+        assert fitted is not None and abs(fitted - 0.002) < 0.002 * 0.01
+
+    lowest = lowest_mean_without_a_trip(arrivals, fit_stays_at_the_period)
     assert lowest < 0.002 * (1 - BAND_TOLERANCE)  # the paper's mean alone would trip
 
 
@@ -115,13 +127,7 @@ def test_a_starved_rate_client_at_the_fast_edge_never_trips(extra_s: float,
     hiccups = {i: 0.002 + extra_s for i in range(300, 300 + stretch)}
     hiccups.update({rng.randint(500, 1100): rng.uniform(0.001, 0.012) for _ in range(6)})
     arrivals = rate_client_arrivals(0.002, 1300, hiccups, rng)
-    monitor = ReferenceRateMonitor(window=100)
-    lowest = math.inf
-    for now in arrivals:
-        assert monitor.on_reference(now) is None
-        if monitor.window_full:
-            lowest = min(lowest, monitor.mean_period_s or math.inf)
-    assert lowest >= 0.002 * (1 - 4 / 100) - 1e-9
+    assert lowest_mean_without_a_trip(arrivals) >= 0.002 * (1 - 4 / 100) - 1e-9
 
 
 @pytest.mark.parametrize("period_s", [0.0019, 0.0046])
