@@ -308,6 +308,19 @@ class Driver:
         return times
 
 
+def first_out_of_band(times: list[float], window: int = 100) -> int | None:
+    """How many references a client had sent when the server's rate check, fed the
+    client's own send times, would first trip (the band with its slack, the
+    least-squares confirmation); None if the client's own stream never left the band."""
+    from marmctl.server.safety import ReferenceRateMonitor
+
+    monitor = ReferenceRateMonitor(window)
+    for k, sent in enumerate(times):
+        if monitor.on_reference(sent) is not None:
+            return k + 1
+    return None
+
+
 def hold(q0: dict[int, float]) -> Callable[[float], dict[int, float]]:
     """A target that holds ``q0``."""
     return lambda t: q0

@@ -37,7 +37,9 @@ from serverkit import (
     POSITION_GAINS,
     Driver,
     ServerRig,
+    first_out_of_band,
     ready_holding,
+    realtime,
     server_rig,
     start_holding,
 )
@@ -309,7 +311,8 @@ def _fault_run(rig: ServerRig, inject: str, restore: str, cause: SafetyCause,
     disturbed: list[Any] = []
     for attempt in range(ATTEMPTS):
         events: list[m.SafetyEvent] = []
-        with MarmClient(host, port, period_s=0.004, client_name="fault-test") as client:
+        with realtime(), \
+                MarmClient(host, port, period_s=0.004, client_name="fault-test") as client:
             client.register_handler(m.MessageType.SAFETY_EVENT,
                                     lambda ev, events=events: events.append(ev.event))
             client.connect()
@@ -363,11 +366,19 @@ def _fault_run(rig: ServerRig, inject: str, restore: str, cause: SafetyCause,
                     assert time.monotonic() < deadline, ("no handler call", events)
                     time.sleep(0.01)
                 ev = found[0]
-                if ev.cause == SafetyCause.COMM_BREAK and send_gap(sent) > 0.004 + STALL_S:
+                # a stall of this machine that held the client up longer than the
+                # comm-break allowance, or slowed its own stream out of the band, stops
+                # the robot before the fault does: the server was right, no verdict here
+                stalled = (ev.cause == SafetyCause.COMM_BREAK
+                           and send_gap(sent) > 0.004 + STALL_S) or \
+                    (ev.cause == SafetyCause.RATE_DEGRADED
+                     and first_out_of_band(sent[:-1]) is not None)  # (not the refused try)
+                if stalled:
                     disturbed.append([e.detail for e in events])
                     if attempt == ATTEMPTS - 1:
-                        pytest.skip(f"this machine stalled the client into a comm break in "
-                                    f"every one of {ATTEMPTS} runs: {disturbed}")
+                        pytest.skip(f"this machine stalled the client into a stop before "
+                                    f"the fault in every one of {ATTEMPTS} runs: "
+                                    f"{disturbed}")
                     continue  # this machine stalled the client: once more
                 # every arm stopped: brakes engaged on every drive (still on the bus)
                 others = tuple(i for i in IDS if i != node) if inject.startswith("drop") \

@@ -34,6 +34,7 @@ from serverkit import (
     Driver,
     EmulatorProcess,
     Sniffer,
+    first_out_of_band,
     hold,
     min_jerk,
     raw_request,
@@ -416,19 +417,6 @@ def test_references_at_225_and_500_hz_run_without_a_trip(rig: Rig, rig_driver: D
     d.call(m.StopMotors())
 
 
-def _first_out_of_band(times: list[float], window: int) -> int | None:
-    """How many references the client had sent when the server's rate check, fed the
-    client's own send times, would first trip (the band with its slack, the
-    least-squares confirmation)."""
-    from marmctl.server.safety import ReferenceRateMonitor
-
-    monitor = ReferenceRateMonitor(window)
-    for k, sent in enumerate(times):
-        if monitor.on_reference(sent) is not None:
-            return k + 1
-    return None
-
-
 @pytest.mark.parametrize("period_s", [0.005, 0.0046, 0.0019])
 def test_rates_outside_the_band_trip_the_rate_check_once_the_window_is_full(
         rig: Rig, rig_driver: Driver, period_s: float) -> None:
@@ -461,7 +449,7 @@ def test_rates_outside_the_band_trip_the_rate_check_once_the_window_is_full(
     # slots, which brings a 1.9 ms stream's mean back into the band). The client hears
     # of the trip within ~10 ms, plus one cycle of the realtime process (it reads the
     # references from shared memory once per cycle).
-    due = _first_out_of_band(times, 100)
+    due = first_out_of_band(times)
     assert due is not None, ("the client's own stream never left the band", len(times))
     assert 101 <= len(times) <= due + math.ceil((0.010 + PERIOD) / period_s), \
         (len(times), due)
