@@ -59,7 +59,7 @@ def _replay(policy: str, period_s: float, n: int, stalls: dict[int, float]
     for k in range(n):
         sends.append(clock.now)
         clock.now += WORK_S + stalls.get(k, 0.0)
-        sched.wait(sends[-1])
+        sched.wait()
     return np.asarray(sends), sched.overruns
 
 

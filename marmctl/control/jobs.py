@@ -34,7 +34,13 @@ from marmctl.control.steps import StepFailed, StepLog, StepResult, render_steps
 from marmctl.control.stop_procedure import stop_procedure
 from marmctl.control.stream import RATE_MAX_HZ, RATE_MIN_HZ, ReferenceStream, StreamStats
 from marmctl.errors import MarmError
-from marmctl.protocol.messages import FaultBits, MessageType, RefFlag, SafetyEvent
+from marmctl.protocol.messages import (
+    RATE_BAND_TOLERANCE,
+    FaultBits,
+    MessageType,
+    RefFlag,
+    SafetyEvent,
+)
 from marmctl.protocol.states import ClientState
 
 if TYPE_CHECKING:
@@ -236,7 +242,8 @@ class JobReport:
             parts.append(Text(
                 f"reference stream: {s.sent} refs in {s.duration_s:.2f} s, rolling mean "
                 f"{s.rolling_min_hz:.1f}-{s.rolling_max_hz:.1f} Hz (window "
-                f"{s.rolling_window}; allowed {RATE_MIN_HZ:.0f}-{RATE_MAX_HZ:.0f}), longest "
+                f"{s.rolling_window}; allowed {RATE_MIN_HZ:.0f}-{RATE_MAX_HZ:.0f} ± "
+                f"{RATE_BAND_TOLERANCE:.0%}), longest "
                 f"gap {s.max_gap_s * 1e3:.1f} ms, SCHED_FIFO {'yes' if s.realtime else 'no'}",
                 style=style))
         if self.server:

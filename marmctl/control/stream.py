@@ -18,9 +18,13 @@ The catch-up policy (:class:`CatchUpPolicy`, the only one). The server stops the
 when the rolling mean of the reference period (window 100) leaves 2.0-4.44 ms, so a loop
 that was held up (the machine was busy) catches up on the ticks it missed, which keeps
 the long-run rate -- and the server's rolling mean -- at ``1 / period``. It catches up
-*gradually*: two references are never closer than 0.99 x 2.0 ms nor than 55 % of the
-period, because a burst of back-to-back references would make the rolling mean of the
-window that follows the hold-up too fast (at a 2 ms period any burst trips the server).
+*gradually*: two ticks never begin closer than 0.99 x 2.0 ms nor than 55 % of the
+period (so their references go out as far apart, give or take the jitter of the work
+before each send), because a burst of back-to-back references would make the rolling
+mean of the window that follows the hold-up too fast (at a 2 ms period any burst trips
+the server). The spacing is between the ticks' starts, not from a send to the next start:
+counted from the send, the work before every send added itself to every interval, and a
+loop at 2 ms with 0.8 ms of work ran at 360 Hz for good.
 At 2 ms there is next to no room to catch up: the stream then runs a little late. A loop
 more than ``max_lag_periods`` (25) behind does not catch up at all: the missed ticks are
 skipped (:attr:`ReferenceStream.overruns`; the comm-break watchdog guards such stalls).
@@ -45,7 +49,7 @@ import numpy as np
 
 from marmctl.control.realtime import streaming_tuning
 from marmctl.errors import MarmError, MotionRefused
-from marmctl.protocol.messages import PERIOD_MAX_S, PERIOD_MIN_S, RefFlag
+from marmctl.protocol.messages import PERIOD_MAX_S, PERIOD_MIN_S, RATE_BAND_TOLERANCE, RefFlag
 
 if TYPE_CHECKING:
     from marmctl.client import MarmClient
@@ -53,7 +57,9 @@ if TYPE_CHECKING:
 __all__ = [
     "CATCH_UP_MIN_FRACTION",
     "DEFAULT_MAX_LAG_PERIODS",
+    "RATE_MAX_ALLOWED_HZ",
     "RATE_MAX_HZ",
+    "RATE_MIN_ALLOWED_HZ",
     "RATE_MIN_HZ",
     "CatchUpPolicy",
     "Reference",
@@ -68,7 +74,11 @@ __all__ = [
 #: The allowed reference rate (the server's safety band).
 RATE_MIN_HZ = 1.0 / PERIOD_MAX_S
 RATE_MAX_HZ = 1.0 / PERIOD_MIN_S
-#: Catching up, two references are never closer than this fraction of the period (nor
+#: ... with the slack the server's rate check allows at its edges (220.6-510.2 Hz): a
+#: stream catching up at 2 ms (1.98 ms apart) is in band.
+RATE_MIN_ALLOWED_HZ = RATE_MIN_HZ / (1.0 + RATE_BAND_TOLERANCE)
+RATE_MAX_ALLOWED_HZ = RATE_MAX_HZ / (1.0 - RATE_BAND_TOLERANCE)
+#: Catching up, two ticks never begin closer than this fraction of the period (nor
 #: than the server's 2.0 ms floor minus 1 %).
 CATCH_UP_MIN_FRACTION = 0.55
 #: A loop further behind than this many periods skips the ticks it missed.
@@ -80,7 +90,7 @@ class CatchUpPolicy:
     """When the next reference may go out (pure: the caller passes the times).
 
     :ivar period_s: the reference period.
-    :ivar min_interval_s: catching up, two references are never closer than this.
+    :ivar min_interval_s: catching up, two ticks never begin closer than this.
     :ivar max_lag_periods: further behind than this, the missed ticks are skipped.
     """
 
@@ -104,13 +114,13 @@ class CatchUpPolicy:
         min_interval = min(period_s, max(floor, CATCH_UP_MIN_FRACTION * period_s))
         return cls(period_s, min_interval, max_lag_periods)
 
-    def schedule(self, now: float, deadline: float, last_send: float
+    def schedule(self, now: float, deadline: float, last_wake: float
                  ) -> tuple[float, int]:
         """When to wake for the tick due at ``deadline``, and how many ticks to skip.
 
         :param now: the time now.
         :param deadline: the tick's absolute deadline.
-        :param last_send: when the last reference went out.
+        :param last_wake: when the last tick began (the loop woke for it).
         :returns: ``(wake, missed)``: sleep until ``wake`` (no sleep when it has passed);
             ``missed`` ticks are skipped (the deadline moves on by as many periods).
         """
@@ -120,7 +130,7 @@ class CatchUpPolicy:
         if lag > self.max_lag_periods * period:
             missed = math.floor(lag / period)
             deadline += missed * period
-        return max(deadline, last_send + self.min_interval_s), missed
+        return max(deadline, last_wake + self.min_interval_s), missed
 
 
 class Schedule:
@@ -142,30 +152,31 @@ class Schedule:
         self.tick = 0  #: deadlines passed so far (skipped ones included)
         self.late = 0  #: ticks that found their deadline passed
         self.overruns = 0  #: ticks skipped (the loop fell more than max_lag_periods behind)
+        self._last_wake = self.t0
 
     def start(self) -> None:
         """(Re)start the schedule from now."""
-        self.t0 = self._clock()
+        self.t0 = self._last_wake = self._clock()
         self.tick = 0
 
     def deadline(self) -> float:
         """The absolute deadline of the current tick."""
         return self.t0 + self.tick * self.policy.period_s
 
-    def wait(self, last_send: float) -> None:
-        """Sleep to the next deadline (the policy decides when a late loop goes on).
-
-        :param last_send: when the last reference went out (on the same clock).
-        """
+    def wait(self) -> None:
+        """Sleep to the next deadline (the policy decides when a late loop goes on); the
+        next tick begins when this returns."""
         self.tick += 1
         now = self._clock()
-        wake, missed = self.policy.schedule(now, self.deadline(), last_send)
+        wake, missed = self.policy.schedule(now, self.deadline(), self._last_wake)
         self.tick += missed
         self.overruns += missed
         if now > self.deadline():
             self.late += 1
         if wake > now:
             self._sleep(wake - now)
+            now = self._clock()
+        self._last_wake = now
 
 
 @dataclass(frozen=True)
@@ -208,8 +219,10 @@ class StreamStats:
     realtime: bool
     period_p99_s: float = 0.0  #: the 99th percentile of the intervals between references
 
-    def within(self, low_hz: float = RATE_MIN_HZ, high_hz: float = RATE_MAX_HZ) -> bool:
-        """The rolling-mean rate stayed within ``low_hz..high_hz`` (default 225-500 Hz)."""
+    def within(self, low_hz: float = RATE_MIN_ALLOWED_HZ,
+               high_hz: float = RATE_MAX_ALLOWED_HZ) -> bool:
+        """The rolling-mean rate stayed within ``low_hz..high_hz`` (default: the server's
+        band of 225-500 Hz with the slack its rate check allows, 220.6-510.2 Hz)."""
         if self.sent < 2:
             return True
         return low_hz <= self.rolling_min_hz and self.rolling_max_hz <= high_hz
@@ -271,7 +284,6 @@ class ReferenceStream:
         self.schedule = Schedule(self.policy, clock=clock, sleep=sleep)
         self._sent: list[float] = []
         self._refused: list[float] = []  #: tries the client refused
-        self._last_send = -math.inf
         self._fifo = False
         self._tuning: contextlib.ExitStack | None = None
         self.last_refs: Any = None  #: the last references sent
@@ -283,7 +295,7 @@ class ReferenceStream:
 
     @property
     def min_interval_s(self) -> float:
-        """Catching up, two references are never closer than this."""
+        """Catching up, two ticks never begin closer than this."""
         return self.policy.min_interval_s
 
     # -- life cycle
@@ -352,13 +364,12 @@ class ReferenceStream:
             raise
         now = self._clock()
         self._sent.append(now)
-        self._last_send = now
         self.last_refs = refs
 
     def wait(self) -> None:
         """Sleep to the next absolute deadline ``start + k * period`` (the catch-up
         policy decides when a late loop goes on: :meth:`CatchUpPolicy.schedule`)."""
-        self.schedule.wait(self._last_send)
+        self.schedule.wait()
 
     @property
     def ticks(self) -> int:

@@ -119,6 +119,11 @@ DEFAULT_PORT = 54321
 PERIOD_MIN_S = 1.0 / 500.0
 #: ... down to 225 Hz (4.44 ms).
 PERIOD_MAX_S = 1.0 / 225.0
+#: The relative slack of the server's rate check at both edges of that band (float noise,
+#: a loop's scheduling quantum, a catch-up 1 % faster than 500 Hz): the rolling mean
+#: trips beyond 2.0 ms - 2 % and 4.44 ms + 2 % (over a short window the fast edge allows
+#: more: docs/safety.md, *The band's edge*).
+RATE_BAND_TOLERANCE = 0.02
 #: Most motors (records) one message may carry.
 MAX_MOTORS = 64
 

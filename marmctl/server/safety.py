@@ -60,13 +60,15 @@ from enum import IntEnum
 import numpy as np
 import numpy.typing as npt
 
+from marmctl.protocol.messages import RATE_BAND_TOLERANCE
+
 MIN_PERIOD_S = 1.0 / 500.0  # 2.0 ms: the fastest allowed reference rate
 MAX_PERIOD_S = 1.0 / 225.0  # 4.44 ms: the slowest allowed reference rate
 DEFAULT_WINDOW = 100
 DEFAULT_COMM_BREAK_THRESHOLD_S = 0.010
 # A mean sitting exactly on the band's edge must not trip from float noise or from the
 # scheduling quantum of a loop that aims at 500 Hz: allow this relative slack.
-BAND_TOLERANCE = 0.02
+BAND_TOLERANCE = RATE_BAND_TOLERANCE
 #: At the fast edge, the lag a client loop may catch up: marmctl.client.Rate never lets
 #: the work after a call start more than 4 periods behind its deadline, so a window of
 #: N references spans at least N - 4 periods; half a period more for the path's jitter.

@@ -220,15 +220,16 @@ def scheduling_stall(report: Any, threshold_s: float = 0.9 * DEFAULT_TEST_COMM_B
     The test process's *own* figures of its reference stream decide: a gap between two
     references longer than ``threshold_s`` (the process was not scheduled: the streaming
     thread sleeps to absolute deadlines and catches up, so only a hold-up of the whole
-    process makes such a gap), or a rolling-mean rate outside 225-500 Hz measured at the
-    sender. A server that trips while the sender's stream was in band is *not* a stall.
+    process makes such a gap), or a rolling-mean rate measured at the sender outside
+    225-500 Hz and the slack the server allows (220.6-510.2 Hz). A server that trips
+    while the sender's stream was in band is *not* a stall.
     """
     for figures in _streams(report):
         gap = float(figures.get("max_gap_s", 0.0))
         if gap > threshold_s:
             return f"the test process was held up {gap * 1e3:.0f} ms between two references"
         if figures.get("within_band") is False:
-            return (f"the sender's own rolling-mean rate left 225-500 Hz "
+            return (f"the sender's own rolling-mean rate left 225-500 Hz ± 2 % "
                     f"({figures.get('rolling_min_hz', 0):.0f}-"
                     f"{figures.get('rolling_max_hz', 0):.0f} Hz)")
     return None

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from marmctl.control.stream import Reference, ReferenceStream
+from marmctl.control.stream import Reference, ReferenceStream, stream_stats
 from marmctl.errors import SafetyStop
 from marmctl.protocol.messages import RefFlag, SafetyCause
 from marmctl.testing import scheduling_stall
@@ -120,6 +120,36 @@ def test_at_2_ms_the_stream_never_bursts() -> None:
     gaps = np.diff(np.asarray(stream._sent))
     assert gaps.min() >= 0.00198 - 1e-12  # the server's window never sees > 505 Hz
     assert stream.stats().rolling_max_hz < 500 * 1.02
+
+
+def test_control_at_2_ms_with_work_before_each_send_keeps_500_hz() -> None:
+    """``control`` computes each reference (here 0.8 ms) before its send: the ticks keep
+    their 2 ms grid (the spacing counted from the last send ran this loop at 360 Hz)."""
+    client = _FakeClient()
+    client.period_s = 0.002
+    fake = _FakeTime()
+    stream = ReferenceStream(client, realtime=False, clock=fake.clock,  # type: ignore[arg-type]
+                             sleep=fake.sleep)
+
+    def next_reference(t: float) -> Reference:
+        fake.now += 0.0008
+        return Reference(np.zeros(0), last=t >= 4.0 - 1e-9)
+
+    with stream:
+        stream.control(next_reference)
+    stats = stream.stats()
+    assert stats.sent == 2001 and stats.late == 0 and stats.overruns == 0
+    assert np.diff(np.asarray(stream._sent)) == pytest.approx(np.full(2000, 0.002))
+    assert stats.within()
+
+
+def test_in_band_means_the_band_with_the_slack_the_server_allows() -> None:
+    """225-500 Hz with the rate check's 2 % at either edge: a 2 ms stream catching up
+    1.98 ms apart is in band, a 1.95 ms or a 4.6 ms one is not."""
+    for period_s, inside in ((0.00198, True), (0.00195, False), (0.0045, True),
+                             (0.0046, False)):
+        stats = stream_stats(np.arange(300) * period_s, period_s)
+        assert stats.within() is inside, period_s
 
 
 def test_control_asks_the_application_on_the_schedule_and_ends_with_last_ref() -> None:

@@ -31,18 +31,20 @@ class FakeClock:
 
 
 def run(period_s: float, n: int, work_s: float, stalls: dict[int, float],
-        max_lag_periods: float = 25.0) -> tuple[Schedule, np.ndarray]:
-    """A loop that sends at once, works, then waits: the send times (the stream's)."""
+        max_lag_periods: float = 25.0, work_before_send_s: float = 0.0
+        ) -> tuple[Schedule, np.ndarray]:
+    """A loop that works ``work_before_send_s`` (computing the reference, as
+    ``ReferenceStream.control``'s callback does), sends, works ``work_s`` (and a stall),
+    then waits: the send times (the stream's)."""
     clock = FakeClock()
     sched = Schedule(CatchUpPolicy.for_period(period_s, max_lag_periods), clock=clock,
                      sleep=clock.sleep)
     sends: list[float] = []
-    last = -math.inf
     for k in range(n):
-        last = clock.now
-        sends.append(last)
+        clock.work(work_before_send_s)
+        sends.append(clock.now)
         clock.work(work_s + stalls.get(k, 0.0))
-        sched.wait(last)
+        sched.wait()
     return sched, np.asarray(sends)
 
 
@@ -106,6 +108,21 @@ def test_at_2_ms_there_is_no_burst_the_stream_runs_late_instead() -> None:
     assert sends[-1] - sends[0] > 399 * 0.002
 
 
+def test_the_work_before_each_send_does_not_slow_a_2_ms_stream() -> None:
+    """The spacing is between the ticks' starts: counted from the last send, the 0.8 ms
+    spent on each reference before its send added to every interval (360 Hz for good,
+    the demo's trajectory tripped the rate check)."""
+    sched, sends = run(0.002, 2000, 0.0002, {}, work_before_send_s=0.0008)
+    assert np.diff(sends) == pytest.approx(np.full(1999, 0.002))
+    assert sched.late == 0 and sched.overruns == 0
+    # held up once: made up at 1 % a period, never closer than 1.98 ms, nothing skipped
+    sched, sends = run(0.002, 2000, 0.0002, {500: 0.010}, work_before_send_s=0.0008)
+    gaps = np.diff(sends)
+    assert gaps.min() >= 0.00198 - 1e-12 and sched.overruns == 0
+    assert gaps[-100:] == pytest.approx(np.full(100, 0.002))  # back on the grid
+    assert sends[-1] - sends[0] == pytest.approx(1999 * 0.002, abs=1e-9)
+
+
 def test_a_stall_beyond_the_lag_limit_skips_the_missed_ticks() -> None:
     sched, sends = run(0.004, 50, 0.0005, {10: 0.5})
     assert sched.overruns == math.floor((0.5 + 0.0005 - 0.004) / 0.004)
@@ -135,5 +152,5 @@ def test_restart_begins_a_new_grid_from_now() -> None:
     clock.work(1.0)
     sched.start()
     start = clock.now
-    sched.wait(clock.now)
+    sched.wait()
     assert sched.tick == 1 and clock.now == pytest.approx(start + 0.003)
