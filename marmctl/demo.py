@@ -1,19 +1,26 @@
 """``make demo``: the whole chain on the built-in simulator, end to end, in about a minute.
 
-1. the realtime simulator in its own process (23 emulated CANopen nodes on a marmsim
-   bus: :class:`~marmctl.sim_process.SimProcess`);
-2. the server against it (``marmctl server --bus marmsim:HOST:PORT --port 0``, a
-   subprocess: the CANopen master, the UDP protocol, the safety checks);
+1. the server with its simulator (``marmctl server --sim --port 0``, a subprocess: the
+   link process, and the realtime process with the CANopen master, the safety checks
+   and the 23 emulated CANopen nodes on its bus, in lockstep with the master's SYNC);
+2. it waits until the server listens;
 3. through the client API: the GMV test procedure (paper figure 11) and a short
-   trajectory (homing, one round trip) with live progress, then both reports;
-4. everything it started is stopped (server: SIGINT, its safe stop; simulator:
-   SIGTERM), and waited for -- no process is left behind, also on Ctrl-C or an error.
+   trajectory (homing, one round trip) at 500 Hz with live progress, then both reports;
+4. everything it started is stopped (SIGINT: the server's safe stop) and waited for --
+   no process is left behind, also on Ctrl-C or an error.
+
+Why ``--sim`` and not the simulator in a process of its own (``marmctl sim`` on a marmsim
+bus, as the HIL tests run it): on a 2-core machine that set-up used the whole machine at
+500 Hz (emulator 74 %, realtime process 53 %, client 43 %, link 24 % of a core), and the
+demo's client, the emulator or the master's heartbeat went short in turn. With the
+emulator in the realtime process the demo passed 3 of 3 runs with no retry
+(docs/performance.md).
 
 The demo server uses a comm-break threshold of 50 ms instead of 10 ms: the demo runs
-three Python processes with realtime loops on whatever machine it is given, often a
-busy laptop or CI runner; a scheduling hiccup there must not end the demo. A longer
-hold-up still stops the robot, as it must; the demo then says so and runs that use case
-again (up to 3 times). Everything else is the default.
+realtime loops in three Python processes on whatever machine it is given, often a busy
+laptop or CI runner; a scheduling hiccup there must not end the demo. A longer hold-up
+still stops the robot, as it must; the demo then says so and runs that use case again
+(up to 3 times). Everything else is the default.
 """
 
 from __future__ import annotations
@@ -33,7 +40,6 @@ from rich.rule import Rule
 from marmctl.control.supervisor import ChildFailed, ChildProcess
 from marmctl.errors import MarmError, MissingExtraError
 from marmctl.extras import require_simulator
-from marmctl.sim_process import SimProcess, SimulatorError
 
 __all__ = ["DEMO_COMM_BREAK_MS", "DEMO_PERIOD_S", "ServerProcess", "demo_trajectory_config",
            "main"]
@@ -115,27 +121,23 @@ def demo_trajectory_config(homing_s: float = 3.0, trajectory_s: float = 2.5,
 
 
 @contextlib.contextmanager
-def _stack(err: Console) -> Iterator[tuple[SimProcess, ServerProcess]]:
-    """Simulator and server, stopped (and reaped) whatever happens."""
-    sim = SimProcess()
+def _stack(err: Console) -> Iterator[ServerProcess]:
+    """The server with its simulator, stopped (and reaped) whatever happens."""
     server: ServerProcess | None = None
     try:
-        err.print("[bold]1/4 starting the simulator[/] (23 emulated CANopen nodes, realtime "
-                  "physics, marmsim bus) ...")
-        sim.start()
-        err.print(f"    simulator ready on marmsim {sim.channel}")
-        err.print(f"[bold]2/4 starting the server[/] (marmctl server --bus {sim.bus_spec}, "
+        err.print(f"[bold]1/4 starting the server with its simulator[/] (marmctl server "
+                  f"--sim: 23 emulated CANopen nodes on the realtime process's bus, "
                   f"comm-break {DEMO_COMM_BREAK_MS:g} ms) ...")
-        server = ServerProcess(["--bus", sim.bus_spec, "--port", "0", "--comm-break-ms",
+        server = ServerProcess(["--sim", "--port", "0", "--comm-break-ms",
                                 f"{DEMO_COMM_BREAK_MS:g}"]).start()
         assert server.address is not None
-        err.print(f"    server listening on udp://{server.address[0]}:{server.address[1]}")
-        yield sim, server
+        err.print(f"[bold]2/4 the server listens[/] on udp://{server.address[0]}:"
+                  f"{server.address[1]}")
+        yield server
     finally:
         err.print("[bold]4/4 stopping everything the demo started[/] ...")
         if server is not None:
             server.stop()
-        sim.stop()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -161,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     ok = False
     held_up: list[str] = []  #: the jobs this machine held up on every attempt, and why
     try:
-        with _stack(err) as (_, server):
+        with _stack(err) as server:
             assert server.address is not None
             err.print("[bold]3/4 the use cases, through the client API[/]")
             address = server.address
@@ -198,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         err.print("[yellow]demo interrupted; everything it started is stopped[/]")
         return 130
-    except (MarmError, SimulatorError) as exc:
+    except MarmError as exc:
         err.print(f"[red]demo failed:[/] {exc}")
         return 1
     verdict = "[green]PASSED[/]" if ok else "[red]FAILED[/]"

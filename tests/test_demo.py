@@ -1,5 +1,5 @@
-"""``make demo`` (python -m marmctl.demo) on a fresh checkout: simulator and server
-started, the GMV procedure and a short trajectory run and reported, everything stopped
+"""``make demo`` (python -m marmctl.demo) on a fresh checkout: the server with its
+simulator started, the GMV procedure and a short trajectory run and reported, everything stopped
 -- in under 2 minutes, with no process left behind (checked with ps)."""
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ def test_demo_runs_reports_survives_a_stall_and_leaves_no_process_behind() -> No
     assert elapsed < 120, "the demo took more than 2 minutes"
     assert session_processes(sid) == [], "processes left behind"
     assert stalled, text
-    assert "starting the simulator" in text and "starting the server" in text
+    assert "starting the server with its simulator" in text and "the server listens" in text
     assert "stopping everything the demo started" in text
     assert "everything it started is stopped" in text
     from marmctl.demo import EXIT_MACHINE_TOO_BUSY
