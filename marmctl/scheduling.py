@@ -1,13 +1,52 @@
-"""Scheduling policy helpers shared by the server's processes and the client side (which
-may not import each other): a child process that must not start under SCHED_FIFO."""
+"""Scheduling helpers shared by the server's processes and the client side (which may not
+import each other): a child process that must not start under SCHED_FIFO, and threads
+that carry their names into the operating system."""
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
+import functools
 import os
-from collections.abc import Iterator
+import sys
+from collections.abc import Callable, Iterator
 
-__all__ = ["ordinary_scheduling"]
+__all__ = ["name_os_thread", "ordinary_scheduling", "os_named"]
+
+_PR_SET_NAME = 15
+#: the kernel keeps 15 bytes of a thread's name (``/proc/PID/task/TID/comm``)
+_OS_NAME_BYTES = 15
+
+
+@functools.cache
+def _prctl() -> Callable[..., int] | None:
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+def name_os_thread(name: str) -> None:
+    """Give the calling thread ``name`` in the operating system too (Linux: its first 15
+    bytes), so that ``top -H``, ``ps -L`` and profilers tell the server's threads apart
+    (Python 3.11 leaves every thread named after the program); nothing elsewhere."""
+    prctl = _prctl()
+    if prctl is not None:
+        prctl(_PR_SET_NAME, name.encode("ascii", "replace")[:_OS_NAME_BYTES], 0, 0, 0)
+
+
+def os_named(target: Callable[[], None], name: str) -> Callable[[], None]:
+    """``target`` that first names its thread ``name`` in the operating system: for
+    ``threading.Thread(target=os_named(run, name), name=name)``."""
+
+    def run() -> None:
+        name_os_thread(name)
+        target()
+
+    return run
 
 
 @contextlib.contextmanager

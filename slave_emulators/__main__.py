@@ -53,6 +53,7 @@ import can
 
 from .emulated_robot import RECEIVE_PRIORITY, EmulatedRobot, try_realtime_priority
 from .marmsim import Hub
+from .os_threads import name_os_thread
 from .topology import parse_node_ids
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "marm.yaml"
@@ -157,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     sys.setswitchinterval(SWITCH_INTERVAL_S)
+    name_os_thread("marm-emulator")  # the process's name in ps and top
     # Inherited by the hub's relay thread, or by the joined bus's own threads.
     fifo = try_realtime_priority(RECEIVE_PRIORITY)
     hub: Hub | None = None

@@ -68,6 +68,7 @@ from .drive_bank import DriveBank
 from .faults import FaultInjector
 from .generic import GenericSlave
 from .nmt import NmtState
+from .os_threads import os_named
 from .persistence import ParameterStorage
 from .physics import ActuatorParams, PhysicsOptions, RobotPhysics
 from .sensors import Ft6Slave, ImuSlave, PowerBoardSlave
@@ -321,7 +322,7 @@ class EmulatedRobot:
         self.stop()
 
     def _spawn(self, target: Callable[[], None], name: str) -> None:
-        thread = threading.Thread(target=target, name=name, daemon=True)
+        thread = threading.Thread(target=os_named(target, name), name=name, daemon=True)
         thread.start()
         self._threads.append(thread)
 

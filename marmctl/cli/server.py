@@ -18,6 +18,7 @@ from marmctl.cli.context import CliContext
 from marmctl.config import SafetyScope, load_robot_config
 from marmctl.extras import require_simulator
 from marmctl.protocol.messages import DEFAULT_PORT
+from marmctl.scheduling import name_os_thread
 from marmctl.server.log_format import configure_server_logging
 
 #: ``sys.setswitchinterval`` of ``marmctl server``: a datagram that arrives while the
@@ -176,6 +177,7 @@ def server(obj: CliContext, config_path: Path | None, bind: str, port: int,
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
+        name_os_thread("marm-server")  # the link process's name in ps and top
         srv.start()
         # the long-lived heap (EDS dictionaries, the model, compiled codecs) leaves the
         # collector's scans: a full collection of it pauses every thread for milliseconds

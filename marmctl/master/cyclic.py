@@ -66,6 +66,7 @@ from marmctl.master.network import MasterNetwork
 from marmctl.master.pdo import PdoCodec
 from marmctl.od.dictionary import ObjectAddress
 from marmctl.od.values import to_python
+from marmctl.scheduling import os_named
 
 __all__ = [
     "CycleHook",
@@ -651,8 +652,8 @@ class CyclicExchange:
             raise MasterError("the cyclic exchange is already running")
         self.install()
         self._running.set()
-        self._thread = threading.Thread(target=self._run, name="marm-master-cyclic",
-                                        daemon=True)
+        self._thread = threading.Thread(target=os_named(self._run, "marm-master-cyclic"),
+                                        name="marm-master-cyclic", daemon=True)
         self._thread.start()
 
     def stop(self, timeout_s: float = 2.0) -> None:

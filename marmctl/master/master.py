@@ -49,6 +49,7 @@ from marmctl.master.pdo import (
 from marmctl.master.sdo import ObjectInfo, SdoService
 from marmctl.od.check import log_eds_findings
 from marmctl.od.dictionary import EdsDictionary, ObjectAddress, load_eds
+from marmctl.scheduling import os_named
 
 __all__ = ["CONSUMER_TIME_PERIODS", "MASTER_NODE_ID", "Master"]
 
@@ -112,8 +113,9 @@ class Master:
         self._cyclic: CyclicExchange | None = None
         self._closed = threading.Event()
         self.network.start()
-        self._poller = threading.Thread(target=self._poll_heartbeats,
-                                        name="marm-master-heartbeat", daemon=True)
+        self._poller = threading.Thread(
+            target=os_named(self._poll_heartbeats, "marm-master-heartbeat"),
+            name="marm-master-heartbeat", daemon=True)
         self._poller.start()
 
     def service_threads(self) -> tuple[threading.Thread, ...]:

@@ -40,6 +40,7 @@ import canopen
 from marmctl.config import BusConfig
 from marmctl.errors import MasterError
 from marmctl.master.pdo import fd_length
+from marmctl.scheduling import os_named
 
 __all__ = ["FrameHandler", "MasterNetwork", "open_bus"]
 
@@ -121,8 +122,8 @@ class MasterNetwork(canopen.Network):
         if self._rx_thread is not None and self._rx_thread.is_alive():
             return
         self._running.set()
-        self._rx_thread = threading.Thread(target=self._rx_loop, name="marm-master-rx",
-                                           daemon=True)
+        self._rx_thread = threading.Thread(target=os_named(self._rx_loop, "marm-master-rx"),
+                                           name="marm-master-rx", daemon=True)
         self._rx_thread.start()
 
     @property

@@ -70,6 +70,7 @@ from marmctl.protocol.messages import (
     SetMotorRefs,
     as_bytes,
 )
+from marmctl.scheduling import os_named
 
 __all__ = ["CAN_FRAMES_TOPIC", "FRAME_DTYPE", "DumpRecord", "FlightRecorder",
            "default_flight_recorder_dir", "flight_recorder_file"]
@@ -385,8 +386,9 @@ class FlightRecorder:
         self._closing = False
         self._network: Any = None
         self.lost = 0  #: trips whose dump was dropped (a burst beyond the queue)
-        self._thread = threading.Thread(target=self._run, name="marmctl-flight-recorder",
-                                        daemon=True)
+        self._thread = threading.Thread(
+            target=os_named(self._run, "marm-flight-recorder"), name="marmctl-flight-recorder",
+            daemon=True)
         self._thread.start()
 
     # -- producers (never block) ---------------------------------------------------------

@@ -103,7 +103,7 @@ from marmctl.protocol.session import (
 )
 from marmctl.protocol.states import IllegalTransition, ServerEvent, ServerState
 from marmctl.recording.can_trace import CanTraceStats, check_trace_path
-from marmctl.scheduling import ordinary_scheduling
+from marmctl.scheduling import ordinary_scheduling, os_named
 from marmctl.server.flight_recorder import default_flight_recorder_dir
 from marmctl.server.gate import DatagramGate, RxBatch
 from marmctl.server.ipc import Channel, ReadyInfo, open_channel
@@ -633,7 +633,7 @@ class MarmServer:
         self._send(("bound", self.address[1], os.getpid()))
         for target, name in ((self._rx_loop, "marm-server-rx"),
                              (self._realtime_loop, "marm-server-realtime-reader")):
-            thread = threading.Thread(target=target, name=name, daemon=True)
+            thread = threading.Thread(target=os_named(target, name), name=name, daemon=True)
             thread.start()
             self._threads.append(thread)
         LOG.info("listening on udp://%s:%d (realtime %s, pid %d)", *self.address,

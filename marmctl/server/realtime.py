@@ -111,6 +111,7 @@ from marmctl.protocol.messages import (
 from marmctl.protocol.session import CommandResult
 from marmctl.protocol.states import SERVER_TABLE, ServerEvent, ServerState
 from marmctl.recording.can_trace import CanTraceRecorder, CanTraceStats
+from marmctl.scheduling import name_os_thread, os_named
 from marmctl.server.flight_recorder import FlightRecorder, with_flight_recorder_file
 from marmctl.server.ipc import Endpoints, ReadyInfo, Rings
 from marmctl.server.robot import RobotBridge, StopPlan
@@ -374,7 +375,8 @@ class RealtimeCore:
         self._start_fieldbus()
         for target, name in ((self._worker_loop, "marm-rt-worker"),
                              (self._pipe_loop, "marm-rt-pipe")):
-            thread = threading.Thread(target=target, name=name, daemon=True)
+            thread = threading.Thread(target=os_named(target, name), name=name,
+                                      daemon=True)
             thread.start()
             self._threads.append(thread)
         self._send(("ready", ReadyInfo(
@@ -1520,6 +1522,7 @@ def realtime_main(spec: tuple[str, Any, Any], options: RealtimeOptions,
     (it asks for the safe stop): they are ignored here."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    name_os_thread("marm-realtime")  # the process's name in ps and top
     from marmctl.config import load_robot_config
 
     path, bus, safety = spec

@@ -40,6 +40,7 @@ from typing import Any
 import can
 from can.bus import CanProtocol
 
+from ..os_threads import os_named
 from . import wire
 from .hub import DEFAULT_PORT
 
@@ -212,7 +213,8 @@ class MarmSimBus(can.BusABC):
         self._conn: _Connection | None = conn
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
         self._reader = threading.Thread(
-            target=self._read_loop, name=f"marmsim-reader-{self._address}", daemon=True
+            target=os_named(self._read_loop, "marmsim-reader"),
+            name=f"marmsim-reader-{self._address}", daemon=True
         )
         self._reader.start()
 

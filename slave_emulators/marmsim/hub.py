@@ -39,6 +39,7 @@ from typing import Any
 import can
 from can.bus import CanProtocol
 
+from ..os_threads import os_named
 from . import wire
 
 __all__ = ["DEFAULT_PORT", "Hub", "HubLocalBus", "PeerStats"]
@@ -273,7 +274,8 @@ class Hub:
         self._selector = selectors.DefaultSelector()
         self._selector.register(listener, selectors.EVENT_READ, None)
         self._selector.register(self._wake_r, selectors.EVENT_READ, None)
-        self._thread = threading.Thread(target=self._run, name=f"marmsim-hub-{self._port}",
+        self._thread = threading.Thread(target=os_named(self._run, "marmsim-hub"),
+                                        name=f"marmsim-hub-{self._port}",
                                         daemon=True)
         self._thread.start()
         LOG.info("marmsim hub listening on %s", self.address)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
+import os
 import re
 import sys
 import time
@@ -789,3 +790,43 @@ def test_after_each_acked_command_the_telemetry_shows_what_it_confirmed(
             assert seen("brake_status") == {int(BrakeStatus.ENGAGED)}
             client.stop_motors()
             assert int(m.Cia402State.OPERATION_ENABLED) not in seen("cia402_state")
+
+
+def _os_thread_names(pid: int) -> set[str]:
+    names = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(OSError), open(f"/proc/{pid}/task/{tid}/comm") as f:
+            names.add(f.read().strip())
+    return names
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="thread names in /proc")
+def test_the_servers_threads_carry_their_names_into_the_operating_system() -> None:
+    """``top -H`` and profilers tell the server's threads apart: each has its name (its
+    first 15 bytes) in the OS too, and each process is named after its part."""
+    with server_process() as (proc, _):
+        link = _os_thread_names(proc.pid)
+        # (the other child is multiprocessing's resource tracker)
+        realtime = [int(c) for c in os.listdir("/proc") if c.isdigit()
+                    and _parent_of(int(c)) == proc.pid and "spawn_main" in _cmdline(int(c))]
+        assert len(realtime) == 1, realtime
+        names = _os_thread_names(realtime[0])
+    assert {"marm-server", "marm-server-rx", "marm-server-rea"} <= link, link
+    assert {"marm-realtime", "marm-master-cyc", "marm-master-hea", "marm-rt-worker",
+            "marm-rt-pipe"} <= names, names
+
+
+def _parent_of(pid: int) -> int | None:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
