@@ -490,6 +490,11 @@ class EmulatedRobot:
                 self.physics.step(dt)
             with self.lock, self.physics_lock:
                 self._measure()
+                if self._input_backlog():
+                    # frames not read yet may hold the master's heartbeat or SYNC: this
+                    # emulator is behind, not the master gone (a drive has a CPU of its
+                    # own; the emulator shares one). The next step decides.
+                    return True
                 last_sync = self._last_sync
                 now = time.monotonic()
                 for drive in self._drives:
@@ -505,6 +510,16 @@ class EmulatedRobot:
             return True
         finally:
             self._step_lock.release()
+
+    def _input_backlog(self) -> int:
+        """Frames the bus has received that the receive thread has not read yet (0 when
+        the bus cannot tell)."""
+        pending = getattr(self.bus, "pending", None)  # the marmsim buses
+        if isinstance(pending, int):
+            return pending
+        queue = getattr(self.bus, "queue", None)  # python-can's virtual bus
+        qsize = getattr(queue, "qsize", None)
+        return int(qsize()) if callable(qsize) else 0
 
     @property
     def cycle_period_s(self) -> float:

@@ -456,6 +456,11 @@ class MarmSimBus(can.BusABC):
         self._disconnect(conn, reason)
         raise can.CanOperationError(f"marmsim: {reason} (hub {self._address})") from failure
 
+    @property
+    def pending(self) -> int:
+        """Frames received from the hub and not read yet."""
+        return len(self._rx)
+
     def recv_batch(self, timeout: float | None = None) -> list[can.Message]:
         """Every frame received, waiting up to ``timeout`` (None: forever) for the first;
         an empty list when none came. Not part of python-can's API: the fast path of a

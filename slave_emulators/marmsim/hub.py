@@ -725,6 +725,11 @@ class HubLocalBus(can.BusABC):
         """Frames dropped because the receive queue was full."""
         return self._part.frames_dropped
 
+    @property
+    def pending(self) -> int:
+        """Frames received and not read yet."""
+        return self._part.queued_frames()
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Put ``msg`` on the bus, stamped with ``time.time()``.
 

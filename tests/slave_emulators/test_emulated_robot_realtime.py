@@ -123,6 +123,56 @@ def test_a_lost_master_heartbeat_quick_stops_the_drive_although_sync_goes_on() -
         assert _read(raw, 16, 0x2007, 0, "B") == 2  # brake engaged
 
 
+def test_an_emulator_behind_its_own_input_does_not_lose_the_master() -> None:
+    """The emulator's receive thread is held up 0.4 s (this process starved) while the
+    master goes on with SYNC and its heartbeat: the frames wait in the bus queue, and
+    the watchdogs (heartbeat consumer 150 ms, SYNC 100 ms) wait for them instead of
+    deciding "master lost" on what the emulator has not read yet (a drive has a CPU of
+    its own)."""
+    with running_emulator("realtime") as (emulator, raw, _):
+        raw.wait_count(0x710, 1)
+        raw.nmt(0x01, 16)
+        _write(raw, 16, 0x1016, 1, "I", (0x7F << 16) | 150)
+        _enable(raw, 16)
+        _write(raw, 16, 0x2006, 0, "B", 1)
+
+        def master(seconds: float) -> None:
+            end = time.monotonic() + seconds
+            i = 0
+            while time.monotonic() < end:
+                raw.sync()
+                if i % 10 == 0:
+                    raw.send(0x77F, b"\x05")
+                i += 1
+                time.sleep(0.004)
+
+        master(0.2)
+        assert _read(raw, 16, 0x6041, 0, "H") & 0x6F == 0x27  # type: ignore[operator]
+        bus = emulator.bus
+        receive = bus.recv
+        held = threading.Event()
+        held.set()
+
+        def held_up_recv(timeout: float | None = None) -> can.Message | None:
+            while held.is_set():
+                time.sleep(0.005)
+            return receive(timeout)
+
+        bus.recv = held_up_recv  # type: ignore[method-assign]
+        try:
+            master(0.4)  # queued, unread: 100 SYNCs, 10 heartbeats
+            assert bus.queue.qsize() > 50  # type: ignore[attr-defined]
+            steps = emulator.counters.physics_steps
+            held.clear()
+            master(0.2)
+        finally:
+            held.clear()
+            bus.recv = receive  # type: ignore[method-assign]
+        assert emulator.counters.physics_steps > steps  # the physics went on meanwhile
+        assert _read(raw, 16, 0x6041, 0, "H") & 0x6F == 0x27  # type: ignore[operator]
+        assert _read(raw, 16, 0x2007, 0, "B") == 1  # brake still released
+
+
 def test_without_a_heard_producer_the_consumer_watches_nothing() -> None:
     with running_emulator("realtime") as (_, raw, _):
         raw.wait_count(0x710, 1)
