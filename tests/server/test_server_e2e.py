@@ -804,16 +804,24 @@ def _os_thread_names(pid: int) -> set[str]:
 def test_the_servers_threads_carry_their_names_into_the_operating_system() -> None:
     """``top -H`` and profilers tell the server's threads apart: each has its name (its
     first 15 bytes) in the OS too, and each process is named after its part."""
+    link_names = {"marm-server", "marm-server-rx", "marm-server-rea"}
+    realtime_names = {"marm-realtime", "marm-master-cyc", "marm-master-hea", "marm-rt-worker",
+                      "marm-rt-pipe"}
     with server_process() as (proc, _):
-        link = _os_thread_names(proc.pid)
         # (the other child is multiprocessing's resource tracker)
         realtime = [int(c) for c in os.listdir("/proc") if c.isdigit()
                     and _parent_of(int(c)) == proc.pid and "spawn_main" in _cmdline(int(c))]
         assert len(realtime) == 1, realtime
-        names = _os_thread_names(realtime[0])
-    assert {"marm-server", "marm-server-rx", "marm-server-rea"} <= link, link
-    assert {"marm-realtime", "marm-master-cyc", "marm-master-hea", "marm-rt-worker",
-            "marm-rt-pipe"} <= names, names
+        # a thread names itself when it first runs: on a loaded machine, after the
+        # server says it listens
+        deadline = time.monotonic() + 10.0
+        while not (link_names <= (link := _os_thread_names(proc.pid))
+                   and realtime_names <= (names := _os_thread_names(realtime[0]))):
+            if time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
+    assert link_names <= link, link
+    assert realtime_names <= names, names
 
 
 def _parent_of(pid: int) -> int | None:
