@@ -156,6 +156,10 @@ REALTIME_TESTS = (
     "tests/procedures/test_procedures_measurements.py",
     "tests/procedures/test_procedures_recording.py",
     "tests/procedures/test_procedures_run.py",
+    # the server's telemetry, one MOTOR_STATUS per 2 ms cycle for 2 s (beside another
+    # worker its link process sent 44 % of the cycles' once: 379 of 854)
+    "tests/recording/test_recording_cli.py::"
+    "test_recording_the_real_server_matches_what_the_client_saw",
     "tests/server/test_arm_scope_e2e.py",
     "tests/server/test_partial_hil_e2e.py",
     "tests/server/test_server_chaos_e2e.py",
