@@ -21,6 +21,7 @@ import can
 
 from marmctl.client import MarmClient
 from marmctl.config import RobotConfig, load_robot_config
+from marmctl.control.realtime import realtime_scope
 from marmctl.server.core import MarmServer
 from slave_emulators.emulated_robot import EmulatedRobot
 
@@ -44,7 +45,12 @@ def emulated_robot(state_dir: Path, config: RobotConfig | None = None,
     emulator = EmulatedRobot(cfg.source_path, emulator_bus, mode="lockstep", state_dir=state_dir)
     server: MarmServer | None = None
     try:
-        emulator.start()
+        # as MarmServer(sim=True) starts its own: the emulator's threads inherit
+        # SCHED_FIFO 30 (when permitted). Under the ordinary policy another process's
+        # load preempted them holding this process's interpreter lock, and the server's
+        # SDO requests timed out after 0.5 s (beside a 500 Hz test on the other worker).
+        with realtime_scope(30):
+            emulator.start()
         server = MarmServer(cfg, server_bus, port=0, switch_interval_s=0.0005,
                             comm_break_threshold_s=0.05, idle_timeout_s=idle_timeout_s)
         server.start()
