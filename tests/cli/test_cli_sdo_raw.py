@@ -31,6 +31,7 @@ def _without_user_data(text: str) -> str:
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
     from marmctl.config import load_robot_config
+    from marmctl.control.realtime import realtime_scope
     from marmctl.server.core import MarmServer
     from slave_emulators.emulated_robot import EmulatedRobot
 
@@ -50,7 +51,8 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
     emulator_bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
     master_bus = can.Bus(interface="marmlocal", channel=channel, fd=True)
     emulator = EmulatedRobot(CONFIG, emulator_bus, mode="lockstep")  # the device: 0x2030 included
-    emulator.start()
+    with realtime_scope(30):  # as MarmServer(sim=True) starts its own (calibration_kit)
+        emulator.start()
     srv = MarmServer(config, master_bus, port=0, switch_interval_s=0.0005,
                      comm_break_threshold_s=0.25, rolling_window=10_000)
     try:
