@@ -161,6 +161,9 @@ REALTIME_TESTS = (
     "tests/recording/test_recording_cli.py::"
     "test_recording_the_real_server_matches_what_the_client_saw",
     "tests/server/test_arm_scope_e2e.py",
+    # a MarmClient streaming at 4 ms with Rate (beside another worker: means of 4.7 ms
+    # and 6.8 ms in two clones, the rate check rightly tripped)
+    "tests/server/test_classical_can_e2e.py",
     "tests/server/test_partial_hil_e2e.py",
     "tests/server/test_server_chaos_e2e.py",
     # (its in-process servers' command and session tests are not: no stream, no clock)
