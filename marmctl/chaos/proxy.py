@@ -34,6 +34,11 @@ __all__ = ["ChaosProxy", "Direction"]
 Direction = Literal["up", "down", "both"]
 Address = tuple[str, int]
 _MAX_DATAGRAM = 65535
+#: each socket's receive buffer: room for bursts while the proxy's thread is held up
+#: (the default 208 KiB holds ~270 small datagrams: a 15 ms hold-up of a paced 20
+#: datagrams/ms lost 48 of 2000 before the proxy saw them; the kernel caps it at
+#: net.core.rmem_max)
+_RCVBUF_BYTES = 4 << 20
 
 
 @dataclass
@@ -48,6 +53,13 @@ class _Out:
     sock: socket.socket
     data: bytes
     addr: Address | None  #: None: the socket is connected (upstream)
+
+
+def _datagram_socket() -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    with contextlib.suppress(OSError):
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF_BYTES)
+    return sock
 
 
 class ChaosProxy:
@@ -85,7 +97,7 @@ class ChaosProxy:
         self._shell = {"up": _ShellCounters(), "down": _ShellCounters()}
         self._lock = threading.Lock()
         self._wake_cv = threading.Condition(self._lock)
-        self._listen = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._listen = _datagram_socket()
         try:
             self._listen.bind(listen)
         except OSError as exc:
@@ -208,7 +220,7 @@ class ChaosProxy:
         if sock is not None:
             self._clients.move_to_end(client)
             return sock
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock = _datagram_socket()
         sock.bind((self._listen.getsockname()[0], 0))
         sock.connect(self.upstream)
         sock.setblocking(False)
