@@ -106,6 +106,7 @@ E2E_FIXTURES = frozenset({
     "test_flight_recorder.server",
     "test_partial_hil_e2e.two_simulators",
     "test_recording_cli.server",
+    "test_recording_cli.server_elsewhere",
     "test_server_after_trip.server",
     "test_server_chaos_e2e.rig",
     "test_server_e2e.rig",

@@ -215,14 +215,25 @@ def server() -> Any:
         yield srv
 
 
-def test_recording_the_real_server_matches_what_the_client_saw(tmp_path: Path,
-                                                               server: Any) -> None:
+@pytest.fixture
+def server_elsewhere() -> Any:
+    """``MarmServer(sim=True)`` in a child process: in this process its link, realtime core
+    and emulator shared one interpreter lock with the client and the recorder, and the
+    link skipped telemetry cycles (576 MOTOR_STATUS for 755 cycles in a timing run)."""
+    from marmctl.testing import SimServerProcess
+
+    with SimServerProcess(switch_interval_s=0.0005, comm_break_threshold_s=0.05) as srv:
+        yield srv
+
+
+def test_recording_the_real_server_matches_what_the_client_saw(
+        tmp_path: Path, server_elsewhere: Any) -> None:
     from marmctl.client import MarmClient
     from marmctl.recording.writer import TelemetryRecorder
 
     path = tmp_path / "server.mcap"
     seen: list[Any] = []
-    with MarmClient(*server.address, period_s=0.002, timeout_s=3.0) as client:
+    with MarmClient(*server_elsewhere.address, period_s=0.002, timeout_s=3.0) as client:
         rec = TelemetryRecorder(path)
         rec.attach(client)
         client.register_handler(MessageType.MOTOR_STATUS, lambda ev: seen.append(ev.body))
